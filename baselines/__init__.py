@@ -1,0 +1,7 @@
+"""Baselines the paper's controllers are compared with.
+
+Importing this package registers them: ``deterministic`` (noise-free tree search), and, as
+they land, ``ekf-ipopt``, ``ekf-bonmin`` (EKF-linearised NMPC with CasADi) and ``particle``.
+"""
+
+from . import deterministic  # noqa: F401

@@ -1,0 +1,52 @@
+"""Deterministic NMPC: point estimate, noise-free prediction, exhaustive search over U^N.
+
+All |U|^N sequences are propagated as one batch: level n holds |U|^n states, and the reward
+of every sequence is accumulated along the tree before the best is taken.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from nmpc_compare.interface import Choice, Controller, register_controller
+
+__all__ = ["DeterministicTreeSearch"]
+
+
+@register_controller("deterministic")
+class DeterministicTreeSearch(Controller):
+    """Exhaustive noise-free tree search from the belief's mean (the paper: the measurement)."""
+
+    name = "deterministic"
+
+    def __init__(self, system, reward, *, horizon: int = 4, estimator=None):
+        super().__init__(system, reward, horizon=horizon, estimator=estimator)
+        for n in range(self.horizon):
+            if self.reward.stage(n).state.n_dm:
+                raise ValueError("the deterministic controller evaluates rewards at points and "
+                                 "cannot use a reward with a Dirac-mixture part")
+        if self.reward.terminal.n_dm:
+            raise ValueError("the deterministic controller cannot use a terminal reward with a Dirac part")
+
+    def sequence_values(self, k: int, x0: np.ndarray) -> np.ndarray:
+        """Total reward of every sequence in U^N from state x0 (d,), as (|U|,)*N."""
+        sys, U = self.system, self.system.inputs
+        nu = sys.n_inputs
+        x = np.asarray(x0, dtype=float)[None]             # (1, d): level 0
+        value = np.zeros(1)
+        for n in range(self.horizon):
+            stage = self.reward.stage(n)
+            value = value + stage.state.evaluate_gm(x)     # same for every child
+            # children: (B, |U|) — every node expanded with every input at once
+            value = (value[:, None] + stage.input_values(nu)[None, :]).reshape(-1)
+            x = sys.mean_next(x[:, None, :], U[None, :, :], k + n).reshape(-1, sys.state_dim)
+        value = value + self.reward.terminal.evaluate_gm(x)
+        return value.reshape((nu,) * self.horizon)
+
+    def _decide(self, k, belief) -> Choice:
+        x0 = belief.mean()
+        values = self.sequence_values(k, x0)
+        flat = int(np.argmax(values))
+        best = np.unravel_index(flat, values.shape)
+        return Choice(input_index=int(best[0]), predicted_value=float(values.flat[flat]),
+                      diagnostics={"sequence": [int(i) for i in best]})

@@ -1,0 +1,81 @@
+"""Input validation shared by every public constructor.
+
+Each helper names the argument it checks and states what was expected, so that bad
+input is refused before any computation with a readable ``ValueError``/``TypeError``.
+"""
+
+from __future__ import annotations
+
+import numbers
+
+import numpy as np
+
+__all__ = [
+    "as_float_array",
+    "check_finite",
+    "check_spd",
+    "check_positive_int",
+    "check_positive_float",
+]
+
+
+def as_float_array(value, name: str, *, ndim: int | None = None, shape: tuple | None = None,
+                   allow_empty: bool = False) -> np.ndarray:
+    """Convert ``value`` to a finite float64 array, checking its rank and shape.
+
+    ``shape`` may contain ``None`` for a free axis.
+    """
+    if isinstance(value, (str, bytes)) or value is None:
+        raise TypeError(f"{name} must be an array of numbers, got {type(value).__name__}")
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"{name} must be an array of numbers ({exc})") from None
+    if ndim is not None and arr.ndim != ndim:
+        raise ValueError(f"{name} must have {ndim} dimension(s), got shape {arr.shape}")
+    if shape is not None:
+        if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
+            want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
+            raise ValueError(f"{name} must have shape {want}, got {arr.shape}")
+    if not allow_empty and arr.size == 0:
+        raise ValueError(f"{name} must not be empty, got shape {arr.shape}")
+    check_finite(arr, name)
+    return arr
+
+
+def check_finite(arr: np.ndarray, name: str) -> None:
+    """Refuse NaN and infinity."""
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite, got NaN or inf")
+
+
+def check_spd(covs: np.ndarray, name: str, *, rtol: float = 1e-9) -> None:
+    """Refuse covariances (..., d, d) that are not symmetric positive definite."""
+    if covs.ndim < 2 or covs.shape[-1] != covs.shape[-2]:
+        raise ValueError(f"{name} must be square matrices (..., d, d), got shape {covs.shape}")
+    scale = np.maximum(np.abs(covs).max(axis=(-1, -2), keepdims=True), 1e-300)
+    if not np.all(np.abs(covs - np.swapaxes(covs, -1, -2)) <= rtol * scale + 1e-15):
+        raise ValueError(f"{name} must be symmetric")
+    try:
+        np.linalg.cholesky(covs)
+    except np.linalg.LinAlgError:
+        raise ValueError(f"{name} must be positive definite") from None
+
+
+def check_positive_int(value, name: str, *, minimum: int = 1) -> int:
+    """Refuse anything but an integer >= ``minimum`` (bools included)."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise TypeError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    if value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value}")
+    return int(value)
+
+
+def check_positive_float(value, name: str, *, strict: bool = True) -> float:
+    """Refuse a non-finite, negative (or, if ``strict``, zero) number."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise TypeError(f"{name} must be a real number, got {value!r}")
+    value = float(value)
+    if not np.isfinite(value) or value < 0 or (strict and value == 0):
+        raise ValueError(f"{name} must be a {'positive' if strict else 'non-negative'} finite number, got {value}")
+    return value

@@ -1,0 +1,54 @@
+"""State estimators: turn measurements into the belief a controller plans from.
+
+Every estimator has ``reset(rng)`` (new run), ``update(k, y) -> GaussianMixture`` (the belief
+at step k after measurement y_k) and ``applied(k, u)`` (the input applied at step k, so that
+a filter can predict to k + 1). The extended and unscented Kalman filters built on filterpy
+live in ``nmpc_compare.kalman``.
+"""
+
+from __future__ import annotations
+
+import abc
+
+import numpy as np
+
+from .mixtures import GaussianMixture
+from .systems import System
+
+__all__ = ["Estimator", "MeasurementBelief"]
+
+
+class Estimator(abc.ABC):
+    """Base of the pluggable state estimators."""
+
+    def __init__(self, system: System):
+        if not isinstance(system, System):
+            raise TypeError(f"system must be a System, got {type(system).__name__}")
+        self.system = system
+
+    def reset(self, rng: np.random.Generator | None = None) -> None:
+        """Forget everything from the previous run."""
+
+    @abc.abstractmethod
+    def update(self, k: int, y: np.ndarray) -> GaussianMixture:
+        """The belief at step k after measurement y (p,)."""
+
+    def applied(self, k: int, u: np.ndarray) -> None:
+        """The input u (m,) was applied at step k."""
+
+
+class MeasurementBelief(Estimator):
+    """The paper's belief N(y_k, R): the measurement with its noise, no memory.
+
+    Needs the identity measurement y = x + v.
+    """
+
+    def __init__(self, system: System):
+        super().__init__(system)
+        if not system.has_identity_measurement:
+            raise ValueError("MeasurementBelief needs the identity measurement y = x + v; "
+                             "use an EKF or UKF estimator for a general h(x)")
+        self._cov = np.array(system.measurement_noise)[None]
+
+    def update(self, k: int, y: np.ndarray) -> GaussianMixture:
+        return GaussianMixture(np.ones(1), np.asarray(y, dtype=float)[None], self._cov, validate=False)

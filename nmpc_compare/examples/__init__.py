@@ -1,0 +1,1 @@
+"""Ready-made systems and rewards, importable by users and tests alike."""

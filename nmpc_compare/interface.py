@@ -1,0 +1,175 @@
+"""The one controller interface every controller implements, and the registry of them.
+
+A closed loop drives a controller like this::
+
+    ctrl = make_controller("stochastic-tree", system, reward, horizon=4)
+    ctrl.reset(seed)                      # new run: explicit generator or seed
+    for k in range(T):
+        decision = ctrl.step(k, y_k)      # measurement y_k (p,) -> Decision
+        apply(decision.input)
+
+``Controller.step`` validates the measurement, asks the controller's state estimator for the
+belief, lets the subclass decide (``_decide``), tells the estimator which input was applied,
+and wraps everything into a ``Decision`` with the wall time spent.
+"""
+
+from __future__ import annotations
+
+import abc
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Any
+
+import numpy as np
+
+from ._validation import check_positive_int
+from .rewards import Reward
+from .systems import System
+
+__all__ = ["Decision", "Choice", "Controller", "register_controller", "make_controller",
+           "controller_names", "as_generator"]
+
+
+@dataclass(frozen=True)
+class Decision:
+    """What a controller did at one step.
+
+    input : the applied input value (m,), always a member of U.
+    input_index : its index in ``system.inputs``.
+    predicted_value : the controller's own estimate of the value of its choice.
+    wall_time_s : wall-clock seconds spent in the step (estimation included).
+    fell_back, fallback_reason : whether the controller used its fallback, and why.
+    diagnostics : free, read-only mapping of controller-specific figures.
+    """
+
+    input: np.ndarray
+    input_index: int
+    predicted_value: float
+    wall_time_s: float
+    fell_back: bool = False
+    fallback_reason: str | None = None
+    diagnostics: Mapping[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Choice:
+    """What a subclass's ``_decide`` returns; ``Controller.step`` turns it into a Decision."""
+
+    input_index: int
+    predicted_value: float
+    fell_back: bool = False
+    fallback_reason: str | None = None
+    diagnostics: Mapping[str, Any] = field(default_factory=dict)
+
+
+def as_generator(rng) -> np.random.Generator:
+    """A Generator from a Generator, a SeedSequence, an int seed, or None (fresh entropy)."""
+    if isinstance(rng, np.random.Generator):
+        return rng
+    if rng is None or isinstance(rng, (np.random.SeedSequence, int, np.integer)) and not isinstance(rng, bool):
+        return np.random.default_rng(rng)
+    raise TypeError(f"rng must be a numpy Generator, SeedSequence, int seed or None, got {type(rng).__name__}")
+
+
+class Controller(abc.ABC):
+    """Base of every controller: validation, estimation, timing, and the Decision object.
+
+    Subclasses set ``name`` and implement ``_decide(k, belief) -> Choice``; they may override
+    ``_reset`` for per-run state. ``estimator`` is any object with ``reset(rng)``,
+    ``update(k, y) -> GaussianMixture`` and ``applied(k, u)`` (see ``nmpc_compare.estimators``);
+    the default is the paper's belief N(y_k, R).
+    """
+
+    name: str = "controller"
+
+    def __init__(self, system: System, reward: Reward, *, horizon: int = 4, estimator=None):
+        if not isinstance(system, System):
+            raise TypeError(f"system must be a System, got {type(system).__name__}")
+        if not isinstance(reward, Reward):
+            raise TypeError(f"reward must be a Reward, got {type(reward).__name__}")
+        self.horizon = check_positive_int(horizon, "horizon")
+        reward.check(system.state_dim, system.n_inputs, self.horizon)
+        self.system = system
+        self.reward = reward
+        if estimator is None:
+            from .estimators import MeasurementBelief
+            estimator = MeasurementBelief(system)
+        for method in ("reset", "update", "applied"):
+            if not callable(getattr(estimator, method, None)):
+                raise TypeError(f"estimator must have a {method}() method, got {type(estimator).__name__}")
+        self.estimator = estimator
+        self.rng = np.random.default_rng(0)
+        self._reset_called = False
+
+    def reset(self, rng=None) -> None:
+        """Start a new run. ``rng``: Generator, SeedSequence or int seed; all randomness comes from it."""
+        self.rng = as_generator(rng)
+        self.estimator.reset(self.rng)
+        self._reset()
+        self._reset_called = True
+
+    def _reset(self) -> None:
+        """Per-run state of a subclass (none by default)."""
+
+    def step(self, k: int, measurement) -> Decision:
+        """Decide the input at time step k from the new measurement y_k (p,)."""
+        if not self._reset_called:
+            raise RuntimeError(f"{self.name}: call reset(rng) before the first step")
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0:
+            raise ValueError(f"k must be a non-negative integer time step, got {k!r}")
+        y = self.system.check_measurement(measurement)
+        t0 = time.perf_counter()
+        belief = self.estimator.update(int(k), y)
+        choice = self._decide(int(k), belief)
+        u = self.system.inputs[choice.input_index]
+        self.estimator.applied(int(k), u)
+        wall = time.perf_counter() - t0
+        return Decision(input=u.copy(), input_index=int(choice.input_index),
+                        predicted_value=float(choice.predicted_value), wall_time_s=wall,
+                        fell_back=bool(choice.fell_back), fallback_reason=choice.fallback_reason,
+                        diagnostics=MappingProxyType(dict(choice.diagnostics)))
+
+    @abc.abstractmethod
+    def _decide(self, k: int, belief) -> Choice:
+        """Choose an input index from the belief (a GaussianMixture)."""
+
+
+_REGISTRY: dict[str, Callable[..., Controller]] = {}
+
+
+def register_controller(name: str, factory: Callable[..., Controller] | None = None):
+    """Register ``factory(system, reward, **settings) -> Controller`` under ``name``.
+
+    Usable as a decorator on a Controller subclass.
+    """
+    def _register(f):
+        if not isinstance(name, str) or not name:
+            raise ValueError("name must be a non-empty string")
+        _REGISTRY[name] = f
+        return f
+    return _register if factory is None else _register(factory)
+
+
+def _load_builtin() -> None:
+    # Importing the modules registers their controllers.
+    from . import controllers  # noqa: F401
+    try:
+        import baselines  # noqa: F401
+    except ImportError:  # pragma: no cover - baselines ship with the package
+        pass
+
+
+def controller_names() -> list[str]:
+    """Names of every registered controller."""
+    _load_builtin()
+    return sorted(_REGISTRY)
+
+
+def make_controller(name: str, system: System, reward: Reward, **settings) -> Controller:
+    """Build the controller registered as ``name``; unknown settings raise TypeError."""
+    _load_builtin()
+    if name not in _REGISTRY:
+        raise ValueError(f"unknown controller {name!r}; registered: {', '.join(sorted(_REGISTRY))}")
+    return _REGISTRY[name](system, reward, **settings)

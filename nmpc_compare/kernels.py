@@ -1,0 +1,139 @@
+"""Batched Gaussian kernels: the arithmetic behind every closed-form expression.
+
+All functions take plain arrays with arbitrary leading batch axes and broadcast them;
+nothing here validates (the mixture classes do). Shapes: points ``(..., M, d)``,
+means ``(..., L, d)``, covariances ``(..., L, d, d)``; pairwise results are ``(..., L, M)``.
+
+Kernels are computed in the log domain through Cholesky factors; signed weighted sums
+are taken after shifting by the largest log kernel, so that a sum of tiny kernels keeps
+its relative precision instead of underflowing to zero.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = [
+    "log_normal",
+    "log_normal_pairwise",
+    "log_normal_product_pairwise",
+    "signed_weighted_sum_exp",
+    "log_weighted_sum_exp",
+    "gm_pdf",
+    "gm_expect_gm",
+    "gm_expect_dm",
+    "gm_moments",
+]
+
+_LOG_2PI = np.log(2.0 * np.pi)
+
+
+def _chol_inv_logdet(cov: np.ndarray):
+    """Inverse Cholesky factor and log-determinant of a stack of SPD matrices (..., d, d)."""
+    d = cov.shape[-1]
+    if d == 1:
+        var = cov[..., 0, 0]
+        return (1.0 / np.sqrt(var))[..., None, None], np.log(var)
+    if d == 2:
+        # Closed form for the common planar case: avoids per-matrix LAPACK calls.
+        a = cov[..., 0, 0]
+        b = cov[..., 1, 0]
+        c = cov[..., 1, 1]
+        l11 = np.sqrt(a)
+        l21 = b / l11
+        l22 = np.sqrt(c - l21 * l21)
+        inv = np.zeros(cov.shape)
+        inv[..., 0, 0] = 1.0 / l11
+        inv[..., 1, 1] = 1.0 / l22
+        inv[..., 1, 0] = -l21 / (l11 * l22)
+        return inv, 2.0 * (np.log(l11) + np.log(l22))
+    chol = np.linalg.cholesky(cov)
+    inv = np.linalg.inv(chol)
+    logdet = 2.0 * np.log(np.diagonal(chol, axis1=-2, axis2=-1)).sum(axis=-1)
+    return inv, logdet
+
+
+def log_normal(diff: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """log N(diff; 0, cov) for diff (..., d) and cov (..., d, d), broadcast against each other.
+
+    The Cholesky factorisation is done once per distinct covariance (its own shape),
+    not per broadcast pair.
+    """
+    d = diff.shape[-1]
+    inv, logdet = _chol_inv_logdet(cov)
+    z = np.matmul(inv, diff[..., None])[..., 0]
+    maha = np.einsum("...i,...i->...", z, z)
+    return -0.5 * (maha + logdet + d * _LOG_2PI)
+
+
+def log_normal_pairwise(points: np.ndarray, means: np.ndarray, covs: np.ndarray) -> np.ndarray:
+    """log N(points_j; means_i, covs_i) as an (..., L, M) array."""
+    diff = points[..., None, :, :] - means[..., :, None, :]           # (..., L, M, d)
+    inv, logdet = _chol_inv_logdet(covs)                                # (..., L, d, d), (..., L)
+    z = np.einsum("...lij,...lmj->...lmi", inv, diff)
+    maha = np.einsum("...i,...i->...", z, z)
+    d = points.shape[-1]
+    return -0.5 * (maha + logdet[..., None] + d * _LOG_2PI)
+
+
+def log_normal_product_pairwise(means_a, covs_a, means_b, covs_b) -> np.ndarray:
+    """log ∫ N(x; a_i, A_i) N(x; b_j, B_j) dx = log N(a_i; b_j, A_i + B_j), as (..., L, M)."""
+    diff = means_a[..., :, None, :] - means_b[..., None, :, :]       # (..., L, M, d)
+    cov = covs_a[..., :, None, :, :] + covs_b[..., None, :, :, :]     # (..., L, M, d, d)
+    return log_normal(diff, cov)
+
+
+def signed_weighted_sum_exp(logk: np.ndarray, weights: np.ndarray, axis) -> np.ndarray:
+    """sum(weights * exp(logk)) over ``axis``, computed with a max shift (weights may be signed)."""
+    shift = np.max(logk, axis=axis, keepdims=True)
+    shift = np.where(np.isfinite(shift), shift, 0.0)
+    total = np.sum(weights * np.exp(logk - shift), axis=axis, keepdims=True)
+    return np.squeeze(total * np.exp(shift), axis=axis)
+
+
+def log_weighted_sum_exp(logk: np.ndarray, log_weights: np.ndarray, axis) -> np.ndarray:
+    """log sum(exp(log_weights + logk)) over ``axis`` for non-negative weights."""
+    s = logk + log_weights
+    shift = np.max(s, axis=axis, keepdims=True)
+    shift = np.where(np.isfinite(shift), shift, 0.0)
+    out = np.log(np.sum(np.exp(s - shift), axis=axis, keepdims=True)) + shift
+    return np.squeeze(out, axis=axis)
+
+
+def gm_pdf(weights, means, covs, points) -> np.ndarray:
+    """Value of the (signed) GM sum_i w_i N(x; m_i, C_i) at points (..., M, d) -> (..., M)."""
+    logk = log_normal_pairwise(points, means, covs)                     # (..., L, M)
+    return signed_weighted_sum_exp(logk, weights[..., :, None], axis=-2)
+
+
+def gm_expect_gm(w, m, c, v, n, dcov) -> np.ndarray:
+    """E_f{g} = sum_ij w_i v_j N(m_i; n_j, C_i + D_j) for GM density f and GM function g.
+
+    f: w (..., L), m (..., L, d), c (..., L, d, d); g: v (M,), n (M, d), dcov (M, d, d).
+    Returns (...,).
+    """
+    if v.shape[-1] == 0:
+        return np.zeros(w.shape[:-1])
+    logk = log_normal_product_pairwise(m, c, n, dcov)                   # (..., L, M)
+    weights = w[..., :, None] * v[..., None, :]
+    return signed_weighted_sum_exp(logk, weights, axis=(-2, -1))
+
+
+def gm_expect_dm(w, m, c, v, p) -> np.ndarray:
+    """E_f{g} = sum_ij w_i v_j N(p_j; m_i, C_i) for GM density f and DM function g (eq. 9).
+
+    f: w (..., L), m (..., L, d), c (..., L, d, d); g: v (M,), p (M, d). Returns (...,).
+    """
+    if v.shape[-1] == 0:
+        return np.zeros(w.shape[:-1])
+    logk = log_normal_pairwise(p, m, c)                                 # (..., L, M)
+    weights = w[..., :, None] * v[..., None, :]
+    return signed_weighted_sum_exp(logk, weights, axis=(-2, -1))
+
+
+def gm_moments(w, m, c):
+    """Mean (..., d) and covariance (..., d, d) of a GM density with weights summing to 1."""
+    mean = np.einsum("...l,...ld->...d", w, m)
+    dev = m - mean[..., None, :]
+    cov = np.einsum("...l,...lij->...ij", w, c) + np.einsum("...l,...li,...lj->...ij", w, dev, dev)
+    return mean, 0.5 * (cov + np.swapaxes(cov, -1, -2))

@@ -1,0 +1,241 @@
+"""Noisy discrete-time systems with a finite input set, defined once with CasADi symbols.
+
+    x_{k+1} = a_k(x_k, u_k) + w_k,   w_k ~ N(0, Q_k(x_k, u_k))
+    y_k     = h_k(x_k) + v_k,        v_k ~ N(0, R)
+
+From the one symbolic definition come batched numeric evaluation (many points and inputs
+per call, no Python loop per point), the Jacobian da/dx for the EKF baseline, and the
+CasADi functions themselves for the NLP baselines.
+
+Shapes: a state is (d,), an input (m,), a measurement (p,); batch axes lead and broadcast.
+"""
+
+from __future__ import annotations
+
+import inspect
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+
+from ._validation import as_float_array, check_spd
+
+__all__ = ["System"]
+
+
+def _arity(fn) -> int:
+    try:
+        params = inspect.signature(fn).parameters.values()
+    except (TypeError, ValueError):
+        return 3
+    return sum(p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD) for p in params)
+
+
+def _call_sym(fn, *args):
+    """Call a user's symbolic callable with as many of (x, u, k) as it takes."""
+    return fn(*args[: _arity(fn)])
+
+
+def _validate_inputs(inputs) -> np.ndarray:
+    arr = np.asarray(inputs, dtype=float) if not isinstance(inputs, (str, bytes)) else None
+    if arr is None:
+        raise TypeError("inputs must be an array of input values (|U|,) or (|U|, m)")
+    if arr.ndim == 1:
+        arr = arr[:, None]
+    if arr.ndim != 2:
+        raise ValueError(f"inputs must have shape (|U|,) or (|U|, m), got {np.shape(inputs)}")
+    arr = as_float_array(arr, "inputs", allow_empty=True)
+    if arr.shape[0] == 0 or arr.shape[1] == 0:
+        raise ValueError("inputs must hold at least one input value (the input set U is empty)")
+    if np.unique(arr, axis=0).shape[0] != arr.shape[0]:
+        raise ValueError("inputs must not contain duplicated input values")
+    arr.setflags(write=False)
+    return arr
+
+
+@dataclass(frozen=True, eq=False)
+class System:
+    """A noisy nonlinear system with a finite input set U.
+
+    Parameters
+    ----------
+    dynamics : callable ``(x, u[, k]) -> casadi expression (d,)``; called once with symbols.
+    state_dim : d.
+    inputs : the finite input set, (|U|,) for scalar inputs or (|U|, m).
+    process_noise : constant Q (d, d), or a callable ``(x, u[, k]) -> (d, d)`` CasADi expression
+        for inhomogeneous (state/input/time dependent) noise.
+    measurement_noise : R (p, p).
+    measurement : callable ``(x[, k]) -> (p,)``; default the identity y = x + v.
+    time_variant : declare that ``dynamics`` (or noise) depends on k.
+    name, state_names : labels for reports and plots.
+    """
+
+    dynamics: object
+    state_dim: int
+    inputs: np.ndarray
+    process_noise: object
+    measurement_noise: np.ndarray
+    measurement: object = None
+    time_variant: bool = False
+    name: str = "system"
+    state_names: tuple = ()
+    _fns: dict = field(default_factory=dict, repr=False, compare=False)
+
+    def __post_init__(self):
+        d = self.state_dim
+        if isinstance(d, bool) or not isinstance(d, (int, np.integer)) or d < 1:
+            raise ValueError(f"state_dim must be a positive integer, got {d!r}")
+        if not callable(self.dynamics):
+            raise TypeError("dynamics must be a callable (x, u[, k]) returning a CasADi expression")
+        inputs = _validate_inputs(self.inputs)
+        object.__setattr__(self, "inputs", inputs)
+        m = inputs.shape[1]
+        x = ca.SX.sym("x", d)
+        u = ca.SX.sym("u", m)
+        k = ca.SX.sym("k")
+        u_arg = u if m > 1 else u[0]
+        out = _call_sym(self.dynamics, x, u_arg, k)
+        a_expr = ca.vertcat(*out) if isinstance(out, (list, tuple)) else ca.SX(out)
+        if a_expr.shape != (d, 1):
+            raise ValueError(f"dynamics must return {d} values (state_dim), got shape {a_expr.shape}")
+        fns = self._fns
+        fns["a"] = ca.Function("a", [x, u, k], [a_expr], ["x", "u", "k"], ["x_next"])
+        fns["A"] = ca.Function("A", [x, u, k], [ca.jacobian(a_expr, x)], ["x", "u", "k"], ["A"])
+
+        if callable(self.process_noise):
+            q_expr = _call_sym(self.process_noise, x, u_arg, k)
+            q_expr = ca.SX(q_expr) if not isinstance(q_expr, ca.SX) else q_expr
+            if q_expr.shape != (d, d):
+                raise ValueError(f"process_noise must return a ({d}, {d}) matrix, got {q_expr.shape}")
+            fns["Q"] = ca.Function("Q", [x, u, k], [q_expr], ["x", "u", "k"], ["Q"])
+            fns["Q_const"] = None
+        else:
+            q = as_float_array(self.process_noise, "process_noise", shape=(d, d))
+            check_spd(q, "process_noise")
+            q.setflags(write=False)
+            object.__setattr__(self, "process_noise", q)
+            fns["Q"] = ca.Function("Q", [x, u, k], [ca.SX(ca.DM(q))], ["x", "u", "k"], ["Q"])
+            fns["Q_const"] = q
+
+        if self.measurement is None:
+            h_expr = x
+        else:
+            if not callable(self.measurement):
+                raise TypeError("measurement must be a callable (x[, k]) returning a CasADi expression")
+            out = _call_sym(self.measurement, x, k)
+            h_expr = ca.vertcat(*out) if isinstance(out, (list, tuple)) else ca.SX(out)
+        if h_expr.shape[1] != 1:
+            raise ValueError(f"measurement must return a column of values, got shape {h_expr.shape}")
+        p = h_expr.shape[0]
+        fns["h"] = ca.Function("h", [x, k], [h_expr], ["x", "k"], ["y"])
+        fns["H"] = ca.Function("H", [x, k], [ca.jacobian(h_expr, x)], ["x", "k"], ["H"])
+        r = as_float_array(self.measurement_noise, "measurement_noise", shape=(p, p))
+        check_spd(r, "measurement_noise")
+        r.setflags(write=False)
+        object.__setattr__(self, "measurement_noise", r)
+        fns["identity_measurement"] = self.measurement is None
+        if self.state_names and len(self.state_names) != d:
+            raise ValueError(f"state_names must name {d} states, got {len(self.state_names)}")
+        object.__setattr__(self, "state_names", tuple(self.state_names) or tuple(f"x{i}" for i in range(d)))
+
+    # ----------------------------------------------------------------- basic facts
+    @property
+    def input_dim(self) -> int:
+        return self.inputs.shape[1]
+
+    @property
+    def n_inputs(self) -> int:
+        return self.inputs.shape[0]
+
+    @property
+    def measurement_dim(self) -> int:
+        return self.measurement_noise.shape[0]
+
+    @property
+    def has_constant_noise(self) -> bool:
+        return self._fns["Q_const"] is not None
+
+    @property
+    def has_identity_measurement(self) -> bool:
+        return self._fns["identity_measurement"]
+
+    @property
+    def casadi_functions(self) -> dict:
+        """The CasADi functions ``a(x,u,k)``, ``A(x,u,k)`` (= da/dx), ``Q(x,u,k)``, ``h(x,k)``, ``H(x,k)``."""
+        return {key: self._fns[key] for key in ("a", "A", "Q", "h", "H")}
+
+    def check_state(self, x, name: str = "x") -> np.ndarray:
+        """Validate one state (d,)."""
+        return as_float_array(x, name, shape=(self.state_dim,))
+
+    def check_measurement(self, y, name: str = "measurement") -> np.ndarray:
+        """Validate one measurement (p,)."""
+        return as_float_array(y, name, shape=(self.measurement_dim,))
+
+    # ------------------------------------------------------- batched numeric forms
+    def _eval(self, key, x, u, k):
+        x = np.asarray(x, dtype=float)
+        u = np.asarray(u, dtype=float)
+        batch = np.broadcast_shapes(x.shape[:-1], u.shape[:-1])
+        n = int(np.prod(batch, dtype=int))
+        X = np.broadcast_to(x, batch + x.shape[-1:]).reshape(n, -1).T
+        Uu = np.broadcast_to(u, batch + u.shape[-1:]).reshape(n, -1).T
+        out = np.asarray(self._fns[key](X, Uu, float(k)))
+        return out, batch, n
+
+    def mean_next(self, x, u, k: int = 0) -> np.ndarray:
+        """a_k(x, u) for x (..., d), u (..., m), broadcast -> (..., d)."""
+        out, batch, n = self._eval("a", x, u, k)
+        return out.T.reshape(batch + (self.state_dim,))
+
+    def _matrix_eval(self, key, x, u, k):
+        out, batch, n = self._eval(key, x, u, k)
+        d = self.state_dim
+        rows = out.shape[0]
+        if n == 1 and out.shape[1] == d:
+            mats = out[None]
+        else:
+            mats = out.reshape(rows, n, d).transpose(1, 0, 2)
+        return mats.reshape(batch + (rows, d))
+
+    def process_cov(self, x, u, k: int = 0) -> np.ndarray:
+        """Q_k(x, u) for x (..., d), u (..., m), broadcast -> (..., d, d)."""
+        if self.has_constant_noise:
+            batch = np.broadcast_shapes(np.shape(x)[:-1], np.shape(u)[:-1])
+            return np.broadcast_to(self._fns["Q_const"], batch + self._fns["Q_const"].shape)
+        return self._matrix_eval("Q", x, u, k)
+
+    def jacobian_x(self, x, u, k: int = 0) -> np.ndarray:
+        """da_k/dx at (x, u), x (..., d), u (..., m) -> (..., d, d)."""
+        return self._matrix_eval("A", x, u, k)
+
+    def measure_mean(self, x, k: int = 0) -> np.ndarray:
+        """h_k(x) for x (..., d) -> (..., p)."""
+        x = np.asarray(x, dtype=float)
+        batch = x.shape[:-1]
+        n = int(np.prod(batch, dtype=int))
+        out = np.asarray(self._fns["h"](x.reshape(n, -1).T, float(k)))
+        return out.T.reshape(batch + (self.measurement_dim,))
+
+    def measurement_jacobian(self, x, k: int = 0) -> np.ndarray:
+        """dh_k/dx at one state x (d,) -> (p, d)."""
+        return np.asarray(self._fns["H"](np.asarray(x, dtype=float), float(k)))
+
+    # ---------------------------------------------------------------- simulation
+    def simulate_step(self, x, u, k: int, eps) -> np.ndarray:
+        """True next state a_k(x, u) + chol(Q_k(x, u)) @ eps for a standard-normal eps (d,)."""
+        mean = self.mean_next(x, u, k)
+        chol = np.linalg.cholesky(self.process_cov(x, u, k))
+        return mean + chol @ np.asarray(eps, dtype=float)
+
+    def simulate_measurement(self, x, k: int, eps) -> np.ndarray:
+        """h_k(x) + chol(R) @ eps for a standard-normal eps (p,)."""
+        return self.measure_mean(x, k) + np.linalg.cholesky(self.measurement_noise) @ np.asarray(eps, dtype=float)
+
+    def input_index(self, u) -> int:
+        """Index of input value u in U; ValueError if u is not a member."""
+        u = np.atleast_1d(np.asarray(u, dtype=float))
+        hits = np.flatnonzero(np.all(np.isclose(self.inputs, u[None, :], rtol=0, atol=1e-12), axis=1))
+        if hits.size == 0:
+            raise ValueError(f"input {u.tolist()} is not a member of the input set {self.inputs.tolist()}")
+        return int(hits[0])

@@ -1,0 +1,251 @@
+"""Hybrid transition densities and closed-form Gaussian-mixture prediction (METHOD.md §3).
+
+The transition density f(x'|x, u) = N(x'; a(x, u), Q(x, u)) is approximated by
+
+    f_u(x'|x) ≈ sum_i omega_i delta(x - mu_i) N(x'; a(mu_i, u), Q(mu_i, u)),
+
+exact in x' and approximate only in the Dirac positions mu_i and quadrature weights omega_i.
+Prediction of any density f is then the GM sum_i omega_i f(mu_i) N(x'; a(mu_i, u), Q(mu_i, u)),
+renormalised; the lost mass 1 - sum_i omega_i f(mu_i) is reported.
+
+Two placements of the Dirac points:
+
+- ``OnlinePlacement``: an n^d grid along the principal axes of the current density's
+  covariance, spanning ±c standard deviations (default 5 x 5 = 25 points in 2-D, c = 2.5).
+  omega_i = h^d sqrt(det C) for spacing h (in standard deviations): the cell volume
+  carried through the affine map. The choice of c trades truncation (small c loses the
+  tails and shrinks the covariance) against aliasing (large c spaces the points wider than
+  the narrow components of a predicted GM, which then are sampled unevenly); on the robot
+  example c = 2.5 is the best of a scan, see docs/hybrid_densities.md.
+- ``FixedGrid``: a regular grid over a box, shared by every input, for dynamic programming.
+  omega_i = cell volume. ``FixedGrid.aliasing`` measures how far sum_i omega_i N(mu_i; m, C)
+  strays from 1 as m moves between grid points (METHOD.md §4): keep the spacing below about
+  two kernel standard deviations per axis.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import kernels
+from ._validation import as_float_array, check_positive_float, check_positive_int, check_spd
+from .mixtures import GaussianMixture
+from .systems import System
+
+__all__ = ["OnlinePlacement", "FixedGrid", "PredictionBatch", "Prediction", "predict_batch",
+           "HybridTransition"]
+
+
+@dataclass(frozen=True)
+class OnlinePlacement:
+    """Dirac points on a grid of ±``spread`` standard deviations along the principal axes.
+
+    ``points_per_axis`` n gives L = n^d points.
+    """
+
+    points_per_axis: int = 5
+    spread: float = 2.5
+
+    def __post_init__(self):
+        check_positive_int(self.points_per_axis, "points_per_axis")
+        check_positive_float(self.spread, "spread")
+
+    def n_points(self, dim: int) -> int:
+        return self.points_per_axis ** dim
+
+    def unit_grid(self, dim: int):
+        """Grid in standard-normal coordinates (L, d) and its spacing h."""
+        n = self.points_per_axis
+        if n == 1:
+            return np.zeros((1, dim)), None
+        axis = np.linspace(-self.spread, self.spread, n)
+        grid = np.stack(np.meshgrid(*([axis] * dim), indexing="ij"), axis=-1).reshape(-1, dim)
+        return grid, axis[1] - axis[0]
+
+    def place(self, mean: np.ndarray, cov: np.ndarray):
+        """Points (..., L, d) and log quadrature weight (...,) for densities of mean (..., d), cov (..., d, d)."""
+        d = mean.shape[-1]
+        grid, h = self.unit_grid(d)
+        evals, evecs = np.linalg.eigh(cov)
+        evals = np.maximum(evals, 1e-300)
+        transform = evecs * np.sqrt(evals)[..., None, :]                     # (..., d, d)
+        points = mean[..., None, :] + np.einsum("...ij,lj->...li", transform, grid)
+        half_logdet = 0.5 * np.log(evals).sum(axis=-1)
+        if h is None:   # one point at the mean: omega makes omega * N(mean; mean, C) = 1
+            log_omega = 0.5 * d * np.log(2 * np.pi) + half_logdet
+        else:
+            log_omega = d * np.log(h) + half_logdet
+        return points, log_omega
+
+
+@dataclass(frozen=True, eq=False)
+class FixedGrid:
+    """A fixed set of Dirac points mu_i (L, d) with quadrature weights omega_i (L,).
+
+    Build a regular one with ``FixedGrid.box(lower, upper, counts)``.
+    """
+
+    points: np.ndarray
+    weights: np.ndarray
+    lower: np.ndarray | None = None
+    upper: np.ndarray | None = None
+
+    def __post_init__(self):
+        pts = as_float_array(self.points, "points", ndim=2, allow_empty=True)
+        if pts.shape[0] == 0:
+            raise ValueError("points of a grid must hold at least one point, got none")
+        w = as_float_array(self.weights, "weights", shape=(pts.shape[0],))
+        if np.any(w <= 0):
+            raise ValueError("weights (quadrature weights) of a grid must be positive")
+        for name, arr in (("points", pts), ("weights", w)):
+            arr.setflags(write=False)
+            object.__setattr__(self, name, arr)
+
+    @classmethod
+    def box(cls, lower, upper, counts) -> "FixedGrid":
+        """Regular grid with ``counts[j]`` points from ``lower[j]`` to ``upper[j]`` (cell-centred weights)."""
+        lower = as_float_array(lower, "lower", ndim=1)
+        d = lower.shape[0]
+        upper = as_float_array(upper, "upper", shape=(d,))
+        counts = np.asarray(counts)
+        if counts.shape != (d,) or not np.issubdtype(counts.dtype, np.integer) or np.any(counts < 1):
+            raise ValueError(f"counts must be {d} positive integers (points per axis), got {counts.tolist()}")
+        if np.any(upper <= lower):
+            raise ValueError(f"upper must exceed lower on every axis, got lower={lower.tolist()}, upper={upper.tolist()}")
+        axes = [np.linspace(lo, hi, n) if n > 1 else np.array([(lo + hi) / 2])
+                for lo, hi, n in zip(lower, upper, counts)]
+        spacing = np.array([(hi - lo) / (n - 1) if n > 1 else hi - lo for lo, hi, n in zip(lower, upper, counts)])
+        pts = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, d)
+        return cls(pts, np.full(pts.shape[0], np.prod(spacing)), lower, upper)
+
+    @property
+    def dim(self) -> int:
+        return self.points.shape[1]
+
+    @property
+    def n_points(self) -> int:
+        return self.points.shape[0]
+
+    @property
+    def spacing(self) -> np.ndarray | None:
+        """Spacing per axis of a box grid, else None."""
+        if self.lower is None:
+            return None
+        counts = [np.unique(self.points[:, j]).size for j in range(self.dim)]
+        return np.array([(hi - lo) / (n - 1) if n > 1 else hi - lo
+                         for lo, hi, n in zip(self.lower, self.upper, counts)])
+
+    def mass(self, means: np.ndarray, covs: np.ndarray) -> np.ndarray:
+        """sum_i omega_i N(mu_i; m, C) for Gaussians means (..., d), covs (..., d, d) -> (...,).
+
+        Close to 1 for a Gaussian well inside the grid, 0 for one off it.
+        """
+        logk = kernels.log_normal_pairwise(self.points, means[..., None, :], covs[..., None, :, :])[..., 0, :]
+        return np.exp(kernels.log_weighted_sum_exp(logk, np.log(self.weights), axis=-1))
+
+    def aliasing(self, cov, n_probe: int = 200, margin: float = 4.0,
+                 rng: np.random.Generator | None = None) -> float:
+        """Largest |sum_i omega_i N(mu_i; m, cov) - 1| over random m in the grid's interior.
+
+        The interior stays ``margin`` standard deviations away from the box edges, so that
+        only aliasing (spacing too coarse for the kernel width) shows, not truncation.
+        """
+        if self.lower is None:
+            raise ValueError("aliasing needs a box grid (FixedGrid.box)")
+        cov = as_float_array(cov, "cov", shape=(self.dim, self.dim))
+        check_spd(cov, "cov")
+        rng = np.random.default_rng(0) if rng is None else rng
+        std = np.sqrt(np.diag(cov))
+        lo, hi = self.lower + margin * std, self.upper - margin * std
+        if np.any(hi <= lo):
+            raise ValueError("the grid is too small for this covariance to have an interior")
+        probes = rng.uniform(lo, hi, size=(n_probe, self.dim))
+        mass = self.mass(probes, np.broadcast_to(cov, (n_probe, self.dim, self.dim)))
+        return float(np.max(np.abs(mass - 1.0)))
+
+
+@dataclass(frozen=True)
+class PredictionBatch:
+    """Predicted GMs for a batch of densities and every input.
+
+    weights (..., L), means (..., |U|, L, d), covs (..., |U|, L, d, d), lost_mass (...,).
+    The weights do not depend on u because the Dirac points are shared by all inputs.
+    """
+
+    weights: np.ndarray
+    means: np.ndarray
+    covs: np.ndarray
+    lost_mass: np.ndarray
+
+
+def predict_batch(system: System, w, m, c, points, log_omega, inputs, k: int = 0) -> PredictionBatch:
+    """Closed-form hybrid prediction of GM densities w (..., K), m (..., K, d), c (..., K, d, d).
+
+    points (..., L, d) and log_omega (..., L) or (...,) are the Dirac positions and log
+    quadrature weights per density; inputs (U, m). No validation: this is the hot path.
+    """
+    logk = kernels.log_normal_pairwise(points, m, c)                         # (..., K, L)
+    with np.errstate(divide="ignore"):
+        log_f = kernels.log_weighted_sum_exp(logk, np.log(w)[..., :, None], axis=-2)   # (..., L)
+    log_omega = np.asarray(log_omega)
+    log_alpha = log_f + (log_omega if log_omega.ndim == log_f.ndim else log_omega[..., None])
+    log_mass = kernels.log_weighted_sum_exp(log_alpha, 0.0, axis=-1)
+    weights = np.exp(log_alpha - log_mass[..., None])
+    pts = points[..., None, :, :]
+    us = inputs[:, None, :]
+    means = system.mean_next(pts, us, k)
+    covs = system.process_cov(np.broadcast_to(pts, means.shape), us, k)
+    return PredictionBatch(weights, means, covs, 1.0 - np.exp(log_mass))
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """One predicted density and the probability mass the Dirac points did not capture."""
+
+    density: GaussianMixture
+    lost_mass: float
+
+
+class HybridTransition:
+    """Closed-form prediction of Gaussian mixtures through a system's hybrid transition density.
+
+    ``placement``: an ``OnlinePlacement`` (points follow the density) or a ``FixedGrid``.
+    """
+
+    def __init__(self, system: System, placement: OnlinePlacement | FixedGrid | None = None):
+        if not isinstance(system, System):
+            raise TypeError(f"system must be a System, got {type(system).__name__}")
+        placement = OnlinePlacement() if placement is None else placement
+        if not isinstance(placement, (OnlinePlacement, FixedGrid)):
+            raise TypeError("placement must be an OnlinePlacement or a FixedGrid")
+        if isinstance(placement, FixedGrid) and placement.dim != system.state_dim:
+            raise ValueError(f"grid has dimension {placement.dim} but the system's state has {system.state_dim}")
+        self.system = system
+        self.placement = placement
+
+    def _points(self, density: GaussianMixture):
+        if isinstance(self.placement, FixedGrid):
+            return self.placement.points, np.log(self.placement.weights)
+        mean, cov = kernels.gm_moments(density.weights, density.means, density.covs)
+        return self.placement.place(mean, cov)
+
+    def predict_all(self, density: GaussianMixture, k: int = 0) -> list[Prediction]:
+        """Predicted densities for every input of U, in the order of ``system.inputs``."""
+        if not isinstance(density, GaussianMixture):
+            raise TypeError(f"density must be a GaussianMixture, got {type(density).__name__}")
+        if density.dim != self.system.state_dim:
+            raise ValueError(f"density has dimension {density.dim} but the system's state has "
+                             f"{self.system.state_dim}")
+        points, log_omega = self._points(density)
+        batch = predict_batch(self.system, density.weights, density.means, density.covs,
+                              points, log_omega, self.system.inputs, k)
+        if not np.isfinite(batch.lost_mass) or batch.lost_mass >= 1.0 - 1e-12:
+            raise ValueError("the density has no mass on the Dirac points (it lies off the grid)")
+        return [Prediction(GaussianMixture(batch.weights, batch.means[j], batch.covs[j], validate=False),
+                           float(batch.lost_mass)) for j in range(self.system.n_inputs)]
+
+    def predict(self, density: GaussianMixture, u, k: int = 0) -> Prediction:
+        """Predicted density for one input value u (a member of U)."""
+        return self.predict_all(density, k)[self.system.input_index(u)]
