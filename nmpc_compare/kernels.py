@@ -53,6 +53,25 @@ def _chol_inv_logdet(cov: np.ndarray):
     return inv, logdet
 
 
+def _maha(inv: np.ndarray, diff: np.ndarray) -> np.ndarray:
+    """|inv @ diff|^2 for lower-triangular inv (..., d, d) broadcast against diff (..., d).
+
+    For small d the triangular product is spelled out over the d(d+1)/2 entries: elementwise
+    products over the whole batch beat einsum/matmul on tiny matrices by 2-7x.
+    """
+    d = diff.shape[-1]
+    if d > 4:
+        z = np.matmul(inv, diff[..., None])[..., 0]
+        return np.einsum("...i,...i->...", z, z)
+    out = None
+    for i in range(d):
+        zi = inv[..., i, 0] * diff[..., 0]
+        for j in range(1, i + 1):
+            zi = zi + inv[..., i, j] * diff[..., j]
+        out = zi * zi if out is None else out + zi * zi
+    return out
+
+
 def log_normal(diff: np.ndarray, cov: np.ndarray) -> np.ndarray:
     """log N(diff; 0, cov) for diff (..., d) and cov (..., d, d), broadcast against each other.
 
@@ -61,17 +80,14 @@ def log_normal(diff: np.ndarray, cov: np.ndarray) -> np.ndarray:
     """
     d = diff.shape[-1]
     inv, logdet = _chol_inv_logdet(cov)
-    z = np.matmul(inv, diff[..., None])[..., 0]
-    maha = np.einsum("...i,...i->...", z, z)
-    return -0.5 * (maha + logdet + d * _LOG_2PI)
+    return -0.5 * (_maha(inv, diff) + logdet + d * _LOG_2PI)
 
 
 def log_normal_pairwise(points: np.ndarray, means: np.ndarray, covs: np.ndarray) -> np.ndarray:
     """log N(points_j; means_i, covs_i) as an (..., L, M) array."""
     diff = points[..., None, :, :] - means[..., :, None, :]           # (..., L, M, d)
     inv, logdet = _chol_inv_logdet(covs)                                # (..., L, d, d), (..., L)
-    z = np.einsum("...lij,...lmj->...lmi", inv, diff)
-    maha = np.einsum("...i,...i->...", z, z)
+    maha = _maha(inv[..., :, None, :, :], diff)
     d = points.shape[-1]
     return -0.5 * (maha + logdet[..., None] + d * _LOG_2PI)
 

@@ -68,6 +68,8 @@ class System:
     measurement : callable ``(x[, k]) -> (p,)``; default the identity y = x + v.
     time_variant : declare that ``dynamics`` (or noise) depends on k.
     name, state_names : labels for reports and plots.
+    region : optional (lower (d,), upper (d,)) box where states are expected to stay; the
+        default extent of the dynamic-programming grid.
     """
 
     dynamics: object
@@ -79,6 +81,7 @@ class System:
     time_variant: bool = False
     name: str = "system"
     state_names: tuple = ()
+    region: tuple | None = None
     _fns: dict = field(default_factory=dict, repr=False, compare=False)
 
     def __post_init__(self):
@@ -137,6 +140,14 @@ class System:
         if self.state_names and len(self.state_names) != d:
             raise ValueError(f"state_names must name {d} states, got {len(self.state_names)}")
         object.__setattr__(self, "state_names", tuple(self.state_names) or tuple(f"x{i}" for i in range(d)))
+        if self.region is not None:
+            if not isinstance(self.region, (tuple, list)) or len(self.region) != 2:
+                raise ValueError("region must be a pair (lower, upper) of state-sized arrays")
+            lo = as_float_array(self.region[0], "region lower", shape=(d,))
+            hi = as_float_array(self.region[1], "region upper", shape=(d,))
+            if np.any(hi <= lo):
+                raise ValueError(f"region upper must exceed lower on every axis, got {lo.tolist()}, {hi.tolist()}")
+            object.__setattr__(self, "region", (lo, hi))
 
     # ----------------------------------------------------------------- basic facts
     @property

@@ -33,6 +33,12 @@ INPUTS = (-0.2, 0.0, 0.2)
 INITIAL_STATE_LOW = np.array([0.0, -np.pi / 4])
 INITIAL_STATE_HIGH = np.array([6.0, np.pi / 4])
 
+#: Where the controlled robot stays: the default extent of the DP grid. Starting at most at
+#: x = 6 heading away at pi/4, the robot needs four turns of 0.2 to head back, by when it
+#: is about 1.8 further out; orientations stay within pi/4 plus a few turns and noise.
+REGION_LOW = np.array([-2.0, -1.3])
+REGION_HIGH = np.array([10.0, 1.3])
+
 #: The reconstructed reward: six signed Gaussian components (weights, means, covariances).
 REWARD_WEIGHTS = np.array([0.3542, 0.3188, 0.2479, 0.1240, 0.1240, -0.0885])
 REWARD_MEANS = np.array([
@@ -67,6 +73,7 @@ def robot_wall_system() -> System:
         measurement_noise=np.diag(np.square(MEASUREMENT_STD)),
         name="robot-wall",
         state_names=("x", "alpha"),
+        region=(REGION_LOW, REGION_HIGH),
     )
 
 

@@ -1,0 +1,287 @@
+"""Stochastic NMPC with a value function computed offline by dynamic programming (METHOD.md §4).
+
+Offline, on a fixed grid of Dirac points mu_i with quadrature weights omega_i shared by all
+inputs::
+
+    J_N(x) = g_N(x)
+    z_i(u) = ∫ N(x'; a_n(mu_i, u), Q(mu_i, u)) J_{n+1}(x') dx'              (closed form)
+    J_n(x) = g_n^x(x) + sum_i omega_i max_u (g_n^u(u) + z_i(u)) delta(x - mu_i)
+
+for n = N-1 … 1: each J_n is a GM part (the stage reward) plus a DM part on the grid.
+Online, from the belief f: one closed-form hybrid prediction f_u per input and
+
+    V(u) = E_f{g_0^x} + g_0^u(u) + E_{f_u}{J_1},        u* = argmax_u V(u),
+
+so that the online cost does not depend on N. A belief whose predictions have little mass
+on the grid sees only the GM part of J_1; it is detected and the step falls back to the
+tree search, with the reason in the decision.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from dataclasses import dataclass
+
+import numpy as np
+
+from .. import kernels
+from .._validation import check_positive_float, check_positive_int
+from ..interface import Choice, Controller, register_controller
+from ..mixtures import MixtureFunction
+from ..rewards import Reward
+from ..systems import System
+from ..transition import FixedGrid, OnlinePlacement, predict_batch
+from .tree_search import StochasticTreeSearch
+
+__all__ = ["ValueFunction", "build_value_function", "default_grid", "DynamicProgrammingController"]
+
+_FORMAT = "nmpc-compare/value-function/1"
+
+
+def default_grid(system: System, spacing_std: float = 1.8) -> FixedGrid:
+    """A box grid over ``system.region`` whose spacing is ``spacing_std`` process-noise std per axis.
+
+    At 1.8 standard deviations the aliasing error sum_i omega_i N(mu_i; m, Q) - 1 stays
+    below 2 exp(-2 pi^2 / 1.8^2) ≈ 0.5 % per axis (Poisson summation).
+    """
+    if system.region is None:
+        raise ValueError("the system has no region: pass grid=FixedGrid.box(lower, upper, counts) "
+                         "or grid=(lower, upper, counts)")
+    lo, hi = system.region
+    centre = 0.5 * (lo + hi)
+    q = system.process_cov(centre, system.inputs[0], 0)
+    std = np.sqrt(np.diag(q))
+    counts = np.ceil((hi - lo) / (spacing_std * std)).astype(int) + 1
+    return FixedGrid.box(lo, hi, counts)
+
+
+def _as_grid(grid, system: System) -> FixedGrid:
+    if grid is None:
+        return default_grid(system)
+    if isinstance(grid, FixedGrid):
+        return grid
+    if isinstance(grid, (tuple, list)) and len(grid) == 3:
+        return FixedGrid.box(*grid)
+    raise TypeError("grid must be a FixedGrid, a (lower, upper, counts) triple, or None for the default")
+
+
+def _fingerprint(system: System, reward: Reward, grid: FixedGrid, horizon: int) -> dict:
+    """Hashes identifying what a value function was built for."""
+    rng = np.random.default_rng(20070709)
+    lo, hi = grid.points.min(axis=0), grid.points.max(axis=0)
+    probe = rng.uniform(lo, hi, size=(16, system.state_dim))
+    u = system.inputs[rng.integers(system.n_inputs, size=16)]
+    parts = [system.inputs, system.mean_next(probe, u, 0), system.process_cov(probe, u, 0)]
+
+    def digest(arrays):
+        h = hashlib.sha256()
+        for a in arrays:
+            h.update(np.round(np.ascontiguousarray(a, dtype=float), 10).tobytes())
+        return h.hexdigest()[:16]
+
+    rparts = []
+    for n in range(horizon):
+        st = reward.stage(n)
+        rparts += [st.state.gm_weights, st.state.gm_means, st.state.gm_covs, st.state.dm_weights,
+                   st.state.dm_points, st.input_values(system.n_inputs)]
+    rparts += [reward.terminal.gm_weights, reward.terminal.gm_means, reward.terminal.gm_covs]
+    return {"system": digest(parts), "reward": digest(rparts),
+            "grid": digest([grid.points, grid.weights]), "horizon": int(horizon)}
+
+
+@dataclass(frozen=True, eq=False)
+class ValueFunction:
+    """The offline value functions J_1 … J_N of one horizon on one grid.
+
+    ``stages[n - 1]`` is J_n as a MixtureFunction (GM part: g_n^x; DM part: the grid).
+    ``build_time_s`` is the offline wall time; ``meta`` identifies system, reward, grid, N.
+    """
+
+    stages: tuple
+    grid: FixedGrid
+    horizon: int
+    meta: dict
+    build_time_s: float = 0.0
+
+    def J(self, n: int) -> MixtureFunction:
+        if not 1 <= n <= self.horizon:
+            raise ValueError(f"value functions exist for n = 1..{self.horizon}, asked for {n}")
+        return self.stages[n - 1]
+
+    def save(self, path) -> None:
+        """Write to an .npz file atomically."""
+        arrays = {"grid_points": self.grid.points, "grid_weights": self.grid.weights}
+        if self.grid.lower is not None:
+            arrays["grid_lower"], arrays["grid_upper"] = self.grid.lower, self.grid.upper
+        for n, J in enumerate(self.stages, start=1):
+            for key in ("gm_weights", "gm_means", "gm_covs", "dm_weights", "dm_points"):
+                arrays[f"J{n}_{key}"] = getattr(J, key)
+        header = dict(self.meta, format=_FORMAT, build_time_s=self.build_time_s)
+        arrays["header"] = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
+        path = os.fspath(path)
+        folder = os.path.dirname(os.path.abspath(path))
+        fd, tmp = tempfile.mkstemp(dir=folder, suffix=".npz.tmp")
+        with os.fdopen(fd, "wb") as fh:
+            np.savez(fh, **arrays)
+        os.replace(tmp, path)
+
+    @classmethod
+    def load(cls, path, system: System | None = None, reward: Reward | None = None,
+             grid: FixedGrid | None = None, horizon: int | None = None) -> "ValueFunction":
+        """Read a saved value function; refuse a corrupt file or one built for something else."""
+        try:
+            with np.load(os.fspath(path), allow_pickle=False) as data:
+                header = json.loads(bytes(data["header"]).decode())
+                if header.get("format") != _FORMAT:
+                    raise ValueError("format")
+                N = int(header["horizon"])
+                g = FixedGrid(data["grid_points"], data["grid_weights"],
+                              data["grid_lower"] if "grid_lower" in data else None,
+                              data["grid_upper"] if "grid_upper" in data else None)
+                stages = tuple(MixtureFunction(**{key: data[f"J{n}_{key}"] for key in
+                                                  ("gm_weights", "gm_means", "gm_covs", "dm_weights", "dm_points")})
+                               for n in range(1, N + 1))
+        except FileNotFoundError:
+            raise
+        except Exception as exc:  # any decoding problem means the file is not a value function
+            raise ValueError(f"{os.fspath(path)!r} is not a readable value-function file ({exc})") from None
+        meta = {key: header[key] for key in ("system", "reward", "grid", "horizon")}
+        vf = cls(stages, g, N, meta, float(header.get("build_time_s", 0.0)))
+        if system is not None:
+            vf.check_matches(system, reward, grid if grid is not None else g, horizon if horizon else N)
+        return vf
+
+    def check_matches(self, system: System, reward: Reward, grid: FixedGrid, horizon: int) -> None:
+        """Refuse this value function for another system, reward, grid or horizon."""
+        want = _fingerprint(system, reward, grid, horizon)
+        wrong = [key for key in ("system", "reward", "grid", "horizon") if want[key] != self.meta[key]]
+        if wrong:
+            raise ValueError(f"value function was built for another {', '.join(wrong)} "
+                             f"(file: {self.meta}, expected: {want})")
+
+    def expected_next(self, n: int, means: np.ndarray, covs: np.ndarray) -> np.ndarray:
+        """E{J_n(x')} for Gaussians x' ~ N(means (..., d), covs (..., d, d)) -> (...,)."""
+        one = np.ones(means.shape[:-1] + (1,))
+        return self.J(n).expect_under_gm(one, means[..., None, :], covs[..., None, :, :])
+
+
+def build_value_function(system: System, reward: Reward, horizon: int, grid=None, *, k0: int = 0) -> ValueFunction:
+    """Dynamic programming J_N … J_1 on a fixed grid (``k0``: the time of stage 0)."""
+    import time
+
+    horizon = check_positive_int(horizon, "horizon")
+    reward.check(system.state_dim, system.n_inputs, horizon)
+    grid = _as_grid(grid, system)
+    if grid.dim != system.state_dim:
+        raise ValueError(f"grid has dimension {grid.dim} but the system's state has {system.state_dim}")
+    t0 = time.perf_counter()
+    mu, omega = grid.points, grid.weights
+    J = reward.terminal
+    stages = [J]
+    nu = system.n_inputs
+    pts = np.broadcast_to(mu, (nu,) + mu.shape)
+    us = system.inputs[:, None, :]
+    for n in range(horizon - 1, 0, -1):
+        means = system.mean_next(pts, us, k0 + n)                       # (|U|, L, d)
+        covs = system.process_cov(pts, us, k0 + n)                      # (|U|, L, d, d)
+        one = np.ones(means.shape[:-1] + (1,))
+        z = J.expect_under_gm(one, means[..., None, :], covs[..., None, :, :])     # (|U|, L)
+        stage = reward.stage(n)
+        best = np.max(stage.input_values(nu)[:, None] + z, axis=0)     # (L,)
+        J = stage.state + MixtureFunction(dm_weights=omega * best, dm_points=mu, validate=False,
+                                          dim=system.state_dim)
+        stages.append(J)
+    stages.reverse()
+    meta = _fingerprint(system, reward, grid, horizon)
+    return ValueFunction(tuple(stages), grid, horizon, meta, time.perf_counter() - t0)
+
+
+@register_controller("stochastic-dp")
+class DynamicProgrammingController(Controller):
+    """Online step from an offline value function: one hybrid prediction per input against J_1.
+
+    value_function : a ValueFunction, a path to a saved one, or None to build it here.
+    grid : the DP grid (FixedGrid, (lower, upper, counts), or None for ``default_grid``).
+    min_grid_mass : below this predicted mass on the grid the step falls back to the tree search.
+    """
+
+    name = "stochastic-dp"
+
+    def __init__(self, system, reward, *, horizon: int = 4, estimator=None, grid=None,
+                 value_function=None, points_per_axis: int = 5, spread: float = 2.5,
+                 min_grid_mass: float = 0.9):
+        super().__init__(system, reward, horizon=horizon, estimator=estimator)
+        if system.time_variant:
+            raise ValueError("stochastic-dp builds its value function once for stages k0 + n; a "
+                             "time-variant system needs one per start time: use stochastic-tree")
+        self.min_grid_mass = check_positive_float(min_grid_mass, "min_grid_mass")
+        self.placement = OnlinePlacement(points_per_axis, spread)
+        if value_function is None:
+            self.value_function = build_value_function(system, reward, self.horizon, grid)
+        else:
+            if not isinstance(value_function, ValueFunction):
+                value_function = ValueFunction.load(value_function)
+            g = _as_grid(grid, system) if grid is not None else value_function.grid
+            value_function.check_matches(system, reward, g, self.horizon)
+            self.value_function = value_function
+        self.grid = self.value_function.grid
+        # J_1 = g_1^x + sum_i omega_i b_i delta(x - mu_i): the grid part is appended last, so one
+        # kernel against the grid serves both E{J_1} and the predicted mass on the grid.
+        if self.horizon > 1:
+            J1, G = self.value_function.J(1), self.grid.n_points
+            if not np.array_equal(J1.dm_points[-G:], self.grid.points):
+                raise ValueError("value function's J_1 does not end with its grid's Dirac part")
+            self._rest = self.reward.stage(1).state
+            self._grid_weights = J1.dm_weights[-G:]
+        self._fallback = StochasticTreeSearch(system, reward, horizon=self.horizon,
+                                              points_per_axis=points_per_axis, spread=spread)
+
+    def input_values(self, k: int, belief) -> tuple[np.ndarray, np.ndarray]:
+        """V(u) over U (|U|,) and the predicted mass on the grid per input (|U|,)."""
+        sys = self.system
+        w, m, c = belief.weights, belief.means, belief.covs
+        mean, cov = kernels.gm_moments(w, m, c)
+        points, log_omega = self.placement.place(mean, cov)
+        pred = predict_batch(sys, w, m, c, points, log_omega, sys.inputs, k)
+        pw = np.broadcast_to(pred.weights, pred.means.shape[:-1])         # (|U|, L)
+        stage = self.reward.stage(0)
+        now = stage.state.expect_under_gm(w, m, c) + stage.input_values(sys.n_inputs)
+        if self.horizon == 1:
+            return now + self.reward.terminal.expect_under_gm(pw, pred.means, pred.covs), np.ones(sys.n_inputs)
+        logk = kernels.log_normal_pairwise(self.grid.points, pred.means, pred.covs)   # (|U|, L, G)
+        grid_part = kernels.signed_weighted_sum_exp(
+            logk, pw[..., None] * self._grid_weights, axis=(-2, -1))
+        mass = kernels.signed_weighted_sum_exp(logk, pw[..., None] * self.grid.weights, axis=(-2, -1))
+        values = now + self._rest.expect_under_gm(pw, pred.means, pred.covs) + grid_part
+        return values, mass
+
+    def _decide(self, k, belief) -> Choice:
+        values, mass = self.input_values(k, belief)
+        if self.horizon > 1 and np.min(mass) < self.min_grid_mass:
+            seq = self._fallback.sequence_values(k, belief)
+            flat = int(np.argmax(seq))
+            first = int(np.unravel_index(flat, seq.shape)[0])
+            return Choice(input_index=first, predicted_value=float(seq.flat[flat]), fell_back=True,
+                          fallback_reason=f"belief off the DP grid: predicted mass on grid "
+                                          f"{float(np.min(mass)):.3f} < {self.min_grid_mass}; used the tree search",
+                          diagnostics={"grid_mass": mass.tolist()})
+        best = int(np.argmax(values))
+        return Choice(input_index=best, predicted_value=float(values[best]),
+                      diagnostics={"grid_mass": mass.tolist(), "values": values.tolist()})
+
+    # ------------------------------------------------------------ state-known policy
+    def state_values(self, x, n: int = 0, k: int = 0) -> np.ndarray:
+        """Q_n(x, u) = g_n^x(x) + g_n^u(u) + E{J_{n+1}(x') | x, u} for states x (B, d) -> (B, |U|).
+
+        With the state known, argmax_u is the DP (feedback) policy at stage n and max_u is J_n(x).
+        """
+        sys = self.system
+        x = np.atleast_2d(np.asarray(x, dtype=float))
+        means = sys.mean_next(x[:, None, :], sys.inputs[None], k + n)      # (B, |U|, d)
+        covs = sys.process_cov(x[:, None, :], sys.inputs[None], k + n)
+        z = self.value_function.expected_next(n + 1, means, covs)          # (B, |U|)
+        stage = self.reward.stage(n)
+        return stage.state.evaluate_gm(x)[:, None] + stage.input_values(sys.n_inputs)[None] + z

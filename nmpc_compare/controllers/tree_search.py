@@ -1,0 +1,71 @@
+"""Stochastic NMPC by exhaustive tree search with hybrid transition densities (METHOD.md §4).
+
+From the belief f_0 every node of the tree over U^N is predicted in closed form (online
+Dirac placement, L = 25 by default in 2-D) and its expected stage reward integrated in
+closed form. Each level of the tree is one batch: level n holds |U|^n Gaussian mixtures of
+L components, stored as arrays (B, L), (B, L, d), (B, L, d, d).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..interface import Choice, Controller, register_controller
+from ..mixtures import GaussianMixture
+from ..kernels import gm_moments
+from ..transition import OnlinePlacement, predict_batch
+
+__all__ = ["StochasticTreeSearch", "expand_level"]
+
+
+def expand_level(system, placement: OnlinePlacement, w, m, c, k: int):
+    """Predict every density of a level (B nodes) under every input.
+
+    Returns children w (B*|U|, L), m (B*|U|, L, d), c (B*|U|, L, d, d), node-major (the
+    children of node b are rows b*|U| … b*|U| + |U| - 1), and the lost mass per parent (B,).
+    """
+    mean, cov = gm_moments(w, m, c)
+    points, log_omega = placement.place(mean, cov)
+    pred = predict_batch(system, w, m, c, points, log_omega, system.inputs, k)
+    B, nu, L, d = pred.means.shape
+    cw = np.broadcast_to(pred.weights[:, None, :], (B, nu, L)).reshape(B * nu, L)
+    cm = pred.means.reshape(B * nu, L, d)
+    cc = np.broadcast_to(pred.covs, (B, nu, L, d, d)).reshape(B * nu, L, d, d)
+    return cw, cm, cc, pred.lost_mass
+
+
+@register_controller("stochastic-tree")
+class StochasticTreeSearch(Controller):
+    """Exhaustive tree search over U^N with closed-form GM prediction and expected rewards.
+
+    points_per_axis, spread : the online Dirac placement (L = points_per_axis ** d).
+    """
+
+    name = "stochastic-tree"
+
+    def __init__(self, system, reward, *, horizon: int = 4, estimator=None,
+                 points_per_axis: int = 5, spread: float = 2.5):
+        super().__init__(system, reward, horizon=horizon, estimator=estimator)
+        self.placement = OnlinePlacement(points_per_axis, spread)
+
+    def sequence_values(self, k: int, belief: GaussianMixture) -> np.ndarray:
+        """Closed-form expected total reward of every sequence in U^N, as (|U|,)*N."""
+        nu = self.system.n_inputs
+        w, m, c = belief.weights[None], belief.means[None], belief.covs[None]
+        value = self.reward.stage(0).state.expect_under_gm(w, m, c)        # (1,)
+        self._max_lost = 0.0
+        for n in range(self.horizon):
+            w, m, c, lost = expand_level(self.system, self.placement, w, m, c, k + n)
+            self._max_lost = max(self._max_lost, float(np.max(np.abs(lost))))
+            value = (value[:, None] + self.reward.stage(n).input_values(nu)[None, :]).reshape(-1)
+            g = self.reward.stage(n + 1).state if n + 1 < self.horizon else self.reward.terminal
+            value = value + g.expect_under_gm(w, m, c)
+        return value.reshape((nu,) * self.horizon)
+
+    def _decide(self, k, belief) -> Choice:
+        values = self.sequence_values(k, belief)
+        flat = int(np.argmax(values))
+        best = np.unravel_index(flat, values.shape)
+        return Choice(input_index=int(best[0]), predicted_value=float(values.flat[flat]),
+                      diagnostics={"sequence": [int(i) for i in best],
+                                   "max_abs_lost_mass": self._max_lost})
