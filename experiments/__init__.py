@@ -1,0 +1,9 @@
+"""Registered experiments: ``nmpc-compare run NAME`` looks NAME up here.
+
+Each entry maps a name to a module that defines a module-level ``study`` or a
+``make_study()`` function returning a ``nmpc_compare.study.Study``.
+"""
+
+EXPERIMENTS = {
+    "robot-wall": "experiments.robot_wall",
+}

@@ -1,0 +1,155 @@
+"""The ``nmpc-compare`` command.
+
+    nmpc-compare run EXPERIMENT [--runs R] [--steps T] [--seed S] [--workers W]
+                     [--scheduler ADDRESS] [--controllers a,b,...] [--out DIR] [--fail-fast]
+    nmpc-compare report DIR
+    nmpc-compare list
+
+EXPERIMENT is a registered name (``nmpc-compare list``) or the path of a Python file that
+defines a module-level ``study`` or ``make_study()``. Bad arguments exit with status 2 and
+one line on stderr; a study stopped by ``--fail-fast`` exits with status 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shlex
+import sys
+
+__all__ = ["main"]
+
+
+class _UsageError(Exception):
+    pass
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):          # one line, no usage dump
+        raise _UsageError(message)
+
+
+def _positive(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def _nonnegative(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {value}")
+    return value
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="nmpc-compare", description="Stochastic NMPC comparisons: run studies and report them.")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    r = sub.add_parser("run", help="run a study (skipping the runs already stored in --out) and report it")
+    r.add_argument("experiment", help="registered experiment name or path of a Python file defining a study")
+    r.add_argument("--runs", type=_positive, help="number of Monte Carlo runs R")
+    r.add_argument("--steps", type=_positive, help="steps per run T")
+    r.add_argument("--seed", type=_nonnegative, help="the study's seed")
+    r.add_argument("--workers", type=_positive, default=None,
+                   help="local worker processes (default: number of CPUs)")
+    r.add_argument("--scheduler", default=None, help="Dask scheduler address (tcp://host:port)")
+    r.add_argument("--controllers", default=None,
+                   help="comma-separated controller labels or registered names (the baseline is always included)")
+    r.add_argument("--out", default=None, help="output directory (default: out/<experiment>)")
+    r.add_argument("--fail-fast", action="store_true", help="stop at the first failed run")
+    r.add_argument("--no-progress", action="store_true", help="no progress bar")
+    rep = sub.add_parser("report", help="rebuild the report from the stored results in DIR")
+    rep.add_argument("dir")
+    sub.add_parser("list", help="list the registered experiments and controllers")
+    return p
+
+
+def _select_controllers(study, text: str):
+    from .interface import controller_names
+    from .study import ControllerSpec, StudyError
+    wanted = [w.strip() for w in text.split(",") if w.strip()]
+    if not wanted:
+        raise StudyError("--controllers names no controller")
+    known = set(controller_names())
+    chosen = []
+    for w in wanted:
+        spec = next((s for s in study.controllers if s.label == w), None)
+        if spec is None:
+            if w not in known:
+                raise StudyError(f"unknown controller {w!r}; registered: {', '.join(sorted(known))}")
+            spec = ControllerSpec(w)
+        if spec.label not in [c.label for c in chosen]:
+            chosen.append(spec)
+    if study.baseline not in [c.label for c in chosen]:
+        chosen.insert(0, study.spec(study.baseline))
+    return tuple(chosen)
+
+
+def _run(args) -> int:
+    from .study import load_experiment, run_study, write_report
+    study = load_experiment(args.experiment)
+    changes = {k: getattr(args, k) for k in ("runs", "steps", "seed") if getattr(args, k) is not None}
+    if args.controllers is not None:
+        changes["controllers"] = _select_controllers(study, args.controllers)
+    if changes:
+        study = study.replace(**changes)
+    out = args.out or os.path.join("out", study.experiment)
+    command = "nmpc-compare " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else None
+    outcome = run_study(study, out, workers=args.workers, scheduler=args.scheduler,
+                        fail_fast=args.fail_fast, progress=not args.no_progress, command=command)
+    stats = write_report(out, study=study)
+    total = study.runs * len(study.controllers)
+    print(f"{study.experiment}: {outcome.computed} run(s) computed, {outcome.skipped} already stored, "
+          f"{outcome.failed} failed now, in {outcome.wall_time_s:.1f} s; report: "
+          f"{os.path.join(out, 'report.md')}", file=sys.stderr)
+    for c in stats.controllers:
+        print(f"  {c.label:<20} mean {c.mean_reward:.4f}  {100 * c.normalized:6.1f} %  "
+              f"failed {c.n_failed}/{study.runs}", file=sys.stderr)
+    if outcome.stopped_early:
+        print(f"nmpc-compare: stopped at the first failed run (--fail-fast); "
+              f"{total - outcome.skipped - outcome.computed} run(s) not computed", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _report(args) -> int:
+    from .study import write_report
+    write_report(args.dir)
+    print(os.path.join(args.dir, "report.md"))
+    return 0
+
+
+def _list(args) -> int:
+    from .interface import controller_names
+    from .study import experiment_names
+    print("experiments:")
+    for name in experiment_names():
+        print(f"  {name}")
+    print("controllers:")
+    for name in controller_names():
+        print(f"  {name}")
+    return 0
+
+
+def main(argv=None) -> int:
+    from .study import StudyError
+    try:
+        args = _parser().parse_args(argv)
+        return {"run": _run, "report": _report, "list": _list}[args.command](args)
+    except (_UsageError, StudyError) as exc:
+        print(f"nmpc-compare: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("nmpc-compare: interrupted; re-run the same command to continue", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

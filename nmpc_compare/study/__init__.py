@@ -1,0 +1,25 @@
+"""Monte Carlo comparison studies: definition, execution, results store, statistics, report.
+
+    from nmpc_compare.study import Study, UniformBox, run_study, write_report
+    study = Study(experiment="mine", system=make_system, reward=make_reward,
+                  initial=UniformBox(low, high), controllers=["deterministic", "stochastic-tree"])
+    run_study(study, "out/mine", workers=2)
+    write_report("out/mine")
+
+The same study runs from the command line: ``nmpc-compare run path/to/file.py``.
+"""
+
+from .definition import ControllerSpec, Study, StudyError, UniformBox, run_noise, run_seed_sequence
+from .execution import StudyOutcome, run_closed_loop, run_study
+from .loading import experiment_names, load_experiment
+from .statistics import (ControllerStats, PairedComparison, StudyStatistics, TestResult, holm,
+                         paired_comparison, study_statistics)
+from .store import ResultStore, RunRecord
+from .report import summary_dict, write_report
+
+__all__ = [
+    "Study", "ControllerSpec", "UniformBox", "StudyError", "run_noise", "run_seed_sequence",
+    "run_study", "run_closed_loop", "StudyOutcome", "load_experiment", "experiment_names",
+    "ControllerStats", "PairedComparison", "StudyStatistics", "TestResult", "holm",
+    "paired_comparison", "study_statistics", "ResultStore", "RunRecord", "write_report", "summary_dict",
+]

@@ -1,0 +1,333 @@
+"""What a study is: a frozen definition, validated at construction, with a stable identity.
+
+A study compares controllers on one noisy system in R Monte Carlo runs of T steps. Every
+controller sees, in run r, the same initial state and the same process- and measurement-noise
+sequences (common random numbers), derived from one ``SeedSequence(seed)``:
+
+    run r                 SeedSequence(seed, spawn_key=(r,))       (= SeedSequence(seed).spawn(R)[r])
+      initial state       child 0 of run r
+      process noise       child 1: eps_w (T, d) standard normal
+      measurement noise   child 2: eps_v (T, p) standard normal
+      controller rng      child 3: the same for every controller, so comparisons stay paired
+
+Separate children keep a run's first T steps identical when the study is made longer.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import json
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Any
+
+import numpy as np
+
+from .._validation import as_float_array, check_positive_int
+
+__all__ = ["Study", "ControllerSpec", "UniformBox", "StudyError", "run_seed_sequence", "run_noise"]
+
+
+class StudyError(ValueError):
+    """A study that cannot be run as asked (unknown experiment or controller, bad counts, an
+    output directory holding another study). The CLI turns it into exit status 2."""
+
+
+def _json_canonical(value) -> str:
+    return json.dumps(value, sort_keys=True, separators=(",", ":"))
+
+
+def _short_hash(text: str, n: int = 16) -> str:
+    return hashlib.sha256(text.encode()).hexdigest()[:n]
+
+
+@dataclass(frozen=True)
+class UniformBox:
+    """Initial states uniform in the box [low, high] (d,)."""
+
+    low: tuple
+    high: tuple
+
+    def __post_init__(self):
+        low = as_float_array(self.low, "low", ndim=1)
+        high = as_float_array(self.high, "high", shape=low.shape)
+        if np.any(high < low):
+            raise ValueError(f"high must be >= low in every coordinate, got low={low.tolist()}, high={high.tolist()}")
+        object.__setattr__(self, "low", tuple(float(v) for v in low))
+        object.__setattr__(self, "high", tuple(float(v) for v in high))
+
+    @property
+    def dim(self) -> int:
+        return len(self.low)
+
+    def sample(self, rng: np.random.Generator) -> np.ndarray:
+        """One initial state (d,)."""
+        return rng.uniform(np.array(self.low), np.array(self.high))
+
+    def describe(self) -> dict:
+        return {"type": "uniform", "low": list(self.low), "high": list(self.high)}
+
+
+@dataclass(frozen=True)
+class ControllerSpec:
+    """A controller of the study: registry ``name``, keyword ``settings``, and a unique ``label``
+    (default: the name) under which it appears in results and reports."""
+
+    name: str
+    settings: Mapping[str, Any] = field(default_factory=dict)
+    label: str | None = None
+
+    def __post_init__(self):
+        if not isinstance(self.name, str) or not self.name:
+            raise TypeError(f"controller name must be a non-empty string, got {self.name!r}")
+        if not isinstance(self.settings, Mapping):
+            raise TypeError(f"settings of controller {self.name!r} must be a mapping, got {type(self.settings).__name__}")
+        try:
+            _json_canonical(dict(self.settings))
+        except (TypeError, ValueError) as exc:
+            raise TypeError(f"settings of controller {self.name!r} must be JSON-serialisable ({exc})") from None
+        object.__setattr__(self, "settings", MappingProxyType(dict(self.settings)))
+        label = self.name if self.label is None else self.label
+        if not isinstance(label, str) or not label or "/" in label:
+            raise ValueError(f"controller label must be a non-empty string without '/', got {label!r}")
+        object.__setattr__(self, "label", label)
+
+    @property
+    def key(self) -> str:
+        """Directory key of its results: the label and a hash of (name, settings)."""
+        return f"{self.label}-{_short_hash(_json_canonical([self.name, dict(self.settings)]), 10)}"
+
+    def describe(self) -> dict:
+        return {"label": self.label, "name": self.name, "settings": dict(self.settings)}
+
+    def __reduce__(self):
+        return (ControllerSpec, (self.name, dict(self.settings), self.label))
+
+
+def _as_spec(c) -> ControllerSpec:
+    if isinstance(c, ControllerSpec):
+        return c
+    if isinstance(c, str):
+        return ControllerSpec(c)
+    if isinstance(c, (tuple, list)) and len(c) == 2 and isinstance(c[0], str):
+        return ControllerSpec(c[0], c[1])
+    raise TypeError(f"each controller must be a name, a (name, settings) pair or a ControllerSpec, got {c!r}")
+
+
+def _reference(fn) -> str:
+    return f"{getattr(fn, '__module__', '?')}.{getattr(fn, '__qualname__', type(fn).__name__)}"
+
+
+@dataclass(frozen=True)
+class Study:
+    """A Monte Carlo comparison of controllers on one system.
+
+    experiment : the study's name (reports, default output directory).
+    system, reward : zero-argument callables returning the ``System`` and the ``Reward``; module
+        level functions, so that worker processes can import them (a study loaded from a file
+        is re-loaded from that file in the workers).
+    initial : the distribution of initial states (``UniformBox``).
+    controllers : names, (name, settings) pairs or ``ControllerSpec``; ``horizon`` is passed to
+        every controller unless its settings set their own.
+    baseline : the label every other controller is compared with (default: the first).
+    runs, steps, seed, horizon : R, T, the one seed of the study, N.
+    """
+
+    experiment: str
+    system: Callable
+    reward: Callable
+    initial: UniformBox
+    controllers: tuple
+    baseline: str | None = None
+    runs: int = 100
+    steps: int = 40
+    seed: int = 0
+    horizon: int = 4
+    source: str | None = field(default=None, compare=False)
+
+    def __post_init__(self):
+        if not isinstance(self.experiment, str) or not self.experiment or "/" in self.experiment:
+            raise ValueError(f"experiment must be a non-empty name without '/', got {self.experiment!r}")
+        for name in ("system", "reward"):
+            if not callable(getattr(self, name)):
+                raise TypeError(f"{name} must be a zero-argument callable returning the {name}")
+        if not isinstance(self.initial, UniformBox):
+            raise TypeError(f"initial must be a UniformBox, got {type(self.initial).__name__}")
+        if isinstance(self.controllers, (str, bytes)) or not hasattr(self.controllers, "__iter__"):
+            raise TypeError("controllers must be a sequence of names, (name, settings) pairs or ControllerSpecs")
+        specs = tuple(_as_spec(c) for c in self.controllers)
+        if not specs:
+            raise ValueError("controllers must name at least one controller")
+        labels = [s.label for s in specs]
+        if len(set(labels)) != len(labels):
+            raise ValueError(f"controller labels must be unique, got {labels}")
+        object.__setattr__(self, "controllers", specs)
+        baseline = labels[0] if self.baseline is None else self.baseline
+        if baseline not in labels:
+            raise ValueError(f"baseline {baseline!r} is not one of the controllers {labels}")
+        object.__setattr__(self, "baseline", baseline)
+        for name in ("runs", "steps", "horizon"):
+            object.__setattr__(self, name, check_positive_int(getattr(self, name), name))
+        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
+        object.__setattr__(self, "seed", int(self.seed))
+
+    # ----------------------------------------------------------------- facts
+    @property
+    def labels(self) -> list[str]:
+        return [s.label for s in self.controllers]
+
+    def spec(self, label: str) -> ControllerSpec:
+        for s in self.controllers:
+            if s.label == label:
+                return s
+        raise KeyError(label)
+
+    def replace(self, **changes) -> "Study":
+        """A new study with some fields changed (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+    @functools.cached_property
+    def problem(self):
+        """(system, reward), built once per process and study."""
+        return _build_problem(self.system, self.reward)
+
+    def describe(self) -> dict:
+        """The definition as JSON-friendly data (stored in the manifest)."""
+        return {
+            "experiment": self.experiment,
+            "system": _reference(self.system), "reward": _reference(self.reward),
+            "initial": self.initial.describe(),
+            "controllers": [s.describe() for s in self.controllers],
+            "baseline": self.baseline, "runs": self.runs, "steps": self.steps,
+            "seed": self.seed, "horizon": self.horizon, "source": self.source,
+        }
+
+    @functools.cached_property
+    def identity(self) -> str:
+        """Hash of what fixes the meaning of run r: everything but the run count and the controllers.
+
+        A study with more runs or other controllers on the same system, reward, initial
+        distribution, steps, seed, horizon and baseline extends the same results; anything
+        else is another study. The system and reward enter through a fingerprint of their
+        numbers and of the dynamics evaluated at fixed points, so that editing them changes it.
+        """
+        d = self.describe()
+        core = {k: d[k] for k in ("experiment", "initial", "steps", "seed", "horizon", "baseline")}
+        core["problem"] = _problem_fingerprint(*self.problem)
+        return _short_hash(_json_canonical(core), 24)
+
+    def __reduce__(self):
+        # A study loaded from a registered name or a file is re-loaded from there in a worker
+        # process (its factories may live in a module the worker cannot import by name).
+        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
+                  if f.name not in ("system", "reward")}
+        if self.source is not None:
+            return (_rebuild_from_source, (self.source, fields))
+        return (_rebuild, (self.system, self.reward, fields))
+
+
+def _rebuild(system, reward, fields):
+    return Study(system=system, reward=reward, **fields)
+
+
+@functools.lru_cache(maxsize=32)
+def _loaded(source: str) -> Study:
+    from .loading import load_experiment
+    return load_experiment(source)
+
+
+def _rebuild_from_source(source, fields):
+    base = _loaded(source)
+    return Study(system=base.system, reward=base.reward, **fields)
+
+
+_PROBLEMS: dict = {}
+
+
+def _build_problem(system_factory, reward_factory):
+    from ..rewards import Reward
+    from ..systems import System
+    key = (system_factory, reward_factory)
+    try:
+        return _PROBLEMS[key]
+    except (KeyError, TypeError):
+        pass
+    system, reward = system_factory(), reward_factory()
+    if not isinstance(system, System):
+        raise TypeError(f"the study's system factory must return a System, got {type(system).__name__}")
+    if not isinstance(reward, Reward):
+        raise TypeError(f"the study's reward factory must return a Reward, got {type(reward).__name__}")
+    if reward.dim != system.state_dim:
+        raise ValueError(f"reward has state dimension {reward.dim} but the system's state has {system.state_dim}")
+    if reward.stage(0).state.n_dm:
+        raise ValueError("the study scores true states with the stage reward g_0, which needs a "
+                         "pointwise value: g_0 must not have a Dirac-mixture part")
+    try:
+        _PROBLEMS[key] = (system, reward)
+    except TypeError:
+        pass
+    return system, reward
+
+
+def _problem_fingerprint(system, reward) -> str:
+    rng = np.random.default_rng(12345)
+    pts = rng.standard_normal((8, system.state_dim)) * 2.0
+    nexts = system.mean_next(pts[:, None, :], system.inputs[None, :, :], 0)
+    parts = [system.inputs, np.asarray(system.measurement_noise), nexts,
+             system.process_cov(pts[:, None, :], system.inputs[None, :, :], 0),
+             system.measure_mean(pts, 0)]
+    stages = [reward.stage(0)] if not reward.is_stage_dependent else [reward.stage(n) for n in range(64)
+                                                                       if _has_stage(reward, n)]
+    for s in stages:
+        f = s.state
+        parts += [f.gm_weights, f.gm_means, f.gm_covs, f.dm_weights, f.dm_points,
+                  s.input_values(system.n_inputs)]
+    t = reward.terminal
+    parts += [t.gm_weights, t.gm_means, t.gm_covs, t.dm_weights, t.dm_points]
+    h = hashlib.sha256()
+    for p in parts:
+        a = np.ascontiguousarray(np.round(np.asarray(p, dtype=float), 12))
+        h.update(str(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()[:24]
+
+
+def _has_stage(reward, n) -> bool:
+    try:
+        reward.stage(n)
+        return True
+    except ValueError:
+        return False
+
+
+# --------------------------------------------------------------- common random numbers
+def run_seed_sequence(seed: int, run: int) -> np.random.SeedSequence:
+    """The seed sequence of run ``run``: child ``run`` of ``SeedSequence(seed)``."""
+    return np.random.SeedSequence(seed, spawn_key=(int(run),))
+
+
+def _child(ss: np.random.SeedSequence, i: int) -> np.random.SeedSequence:
+    return np.random.SeedSequence(ss.entropy, spawn_key=tuple(ss.spawn_key) + (i,))
+
+
+@dataclass(frozen=True)
+class RunNoise:
+    """Everything random in run r, shared by every controller."""
+
+    x0: np.ndarray                       # (d,)
+    process: np.ndarray                  # (T, d) standard normal
+    measurement: np.ndarray              # (T, p) standard normal
+    controller_seed: np.random.SeedSequence
+
+
+def run_noise(study: Study, run: int, state_dim: int, measurement_dim: int) -> RunNoise:
+    """The initial state, the noise sequences and the controller's seed of run ``run``."""
+    ss = run_seed_sequence(study.seed, run)
+    x0 = study.initial.sample(np.random.default_rng(_child(ss, 0)))
+    w = np.random.default_rng(_child(ss, 1)).standard_normal((study.steps, state_dim))
+    v = np.random.default_rng(_child(ss, 2)).standard_normal((study.steps, measurement_dim))
+    return RunNoise(x0=x0, process=w, measurement=v, controller_seed=_child(ss, 3))

@@ -1,0 +1,266 @@
+"""Running a study: one closed loop per (controller, run), serially, on a local process pool,
+or on a Dask distributed cluster — with the same results whatever the executor.
+
+The closed loop of run r (noise from ``run_noise``, the same for every controller):
+
+    y_k     = system.simulate_measurement(x_k, k, eps_v[k])
+    u_k     = ctrl.step(k, y_k).input
+    x_{k+1} = system.simulate_step(x_k, u_k, k, eps_w[k])
+    r_k     = g_0^x(x_k) + g_0^u(u_k)           (the stage reward at the TRUE state)
+
+for k = 0 … T-1; the run's average step reward is mean_k r_k. Controllers are built once per
+worker process (cached by study, name and settings) and ``reset`` with run r's controller seed.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import os
+import sys
+import time
+import traceback
+from collections.abc import Iterable
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass
+
+import numpy as np
+
+from .definition import ControllerSpec, Study, StudyError, run_noise
+from .store import ResultStore, RunRecord
+
+__all__ = ["run_closed_loop", "run_study", "StudyOutcome", "check_controllers"]
+
+
+def check_controllers(study: Study) -> None:
+    """Refuse a study naming a controller that is not registered."""
+    from ..interface import controller_names
+    known = controller_names()
+    unknown = [s.name for s in study.controllers if s.name not in known]
+    if unknown:
+        raise StudyError(f"unknown controller(s) {', '.join(unknown)}; registered: {', '.join(known)}")
+
+
+# ------------------------------------------------------------- per-process controller cache
+_CONTROLLERS: dict = {}
+
+
+def _controller(study: Study, spec: ControllerSpec):
+    from ..interface import make_controller
+    key = (study.identity, spec.name, json.dumps(dict(spec.settings), sort_keys=True))
+    ctrl = _CONTROLLERS.get(key)
+    if ctrl is None:
+        system, reward = study.problem
+        settings = {"horizon": study.horizon, **dict(spec.settings)}
+        ctrl = make_controller(spec.name, system, reward, **settings)
+        _CONTROLLERS[key] = ctrl
+    return ctrl
+
+
+def _jsonable(value, depth: int = 0):
+    """A JSON-serialisable copy of a diagnostics value, or a sentinel if there is none."""
+    if depth > 6:
+        return _SKIP
+    if value is None or isinstance(value, (bool, str)):
+        return value
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        return float(value)
+    if isinstance(value, np.ndarray):
+        if value.size > 10_000 or value.dtype.kind not in "biuf":
+            return _SKIP
+        return value.tolist()
+    if isinstance(value, (list, tuple)):
+        out = [_jsonable(v, depth + 1) for v in value]
+        return _SKIP if any(v is _SKIP for v in out) else out
+    if hasattr(value, "items"):
+        out = {}
+        for k, v in value.items():
+            v = _jsonable(v, depth + 1)
+            if v is not _SKIP:
+                out[str(k)] = v
+        return out
+    return _SKIP
+
+
+_SKIP = object()
+
+
+def run_closed_loop(study: Study, label: str, run: int) -> RunRecord:
+    """Run ``run`` of the controller ``label``; a controller that raises gives a failed record."""
+    spec = study.spec(label)
+    system, reward = study.problem
+    T, d, p = study.steps, system.state_dim, system.measurement_dim
+    noise = run_noise(study, run, d, p)
+    stage = reward.stage(0)
+    input_reward = stage.input_values(system.n_inputs)
+    states = np.full((T + 1, d), np.nan)
+    states[0] = noise.x0
+    inputs = np.full((T, system.input_dim), np.nan)
+    indices = np.full(T, -1, dtype=int)
+    measurements = np.full((T, p), np.nan)
+    rewards = np.full(T, np.nan)
+    times = np.full(T, np.nan)
+    predicted = np.full(T, np.nan)
+    fell_back = np.zeros(T, dtype=bool)
+    reasons: list = [None] * T
+    diagnostics: list = [None] * T
+    status, error, done = "ok", None, 0
+    try:
+        ctrl = _controller(study, spec)
+        ctrl.reset(np.random.default_rng(noise.controller_seed))
+        x = noise.x0
+        for k in range(T):
+            y = system.simulate_measurement(x, k, noise.measurement[k])
+            measurements[k] = y
+            decision = ctrl.step(k, y)
+            u = np.asarray(decision.input, dtype=float)
+            idx = int(decision.input_index)
+            inputs[k], indices[k] = u, idx
+            rewards[k] = float(stage.state(x[None])[0]) + float(input_reward[idx])
+            times[k] = decision.wall_time_s
+            predicted[k] = decision.predicted_value
+            fell_back[k] = decision.fell_back
+            reasons[k] = decision.fallback_reason
+            diag = _jsonable(decision.diagnostics)
+            diagnostics[k] = None if diag is _SKIP else diag
+            x = system.simulate_step(x, u, k, noise.process[k])
+            if not np.all(np.isfinite(x)):
+                raise FloatingPointError(f"the state became non-finite at step {k + 1}")
+            states[k + 1] = x
+            done = k + 1
+    except Exception as exc:  # a failed run is data, not a crash of the study
+        status = "failed"
+        error = f"{type(exc).__name__}: {exc}"
+        tb = traceback.format_exc(limit=8)
+    else:
+        tb = None
+    return RunRecord(label=label, key=spec.key, name=spec.name, settings=dict(spec.settings), run=run,
+                     status=status, error=error, traceback=tb, steps_done=done, states=states,
+                     inputs=inputs, input_indices=indices, measurements=measurements, rewards=rewards,
+                     step_times=times, predicted_values=predicted, fell_back=fell_back,
+                     fallback_reasons=reasons, diagnostics=diagnostics)
+
+
+def _task(study: Study, label: str, run: int) -> RunRecord:
+    # Module-level, so that process pools and Dask workers can import it.
+    return run_closed_loop(study, label, run)
+
+
+# ------------------------------------------------------------------------- executors
+@dataclass(frozen=True)
+class StudyOutcome:
+    """What ``run_study`` did: runs computed now, runs found done, failed runs among those
+    computed now, and whether it stopped early (``fail_fast``)."""
+
+    computed: int
+    skipped: int
+    failed: int
+    stopped_early: bool
+    wall_time_s: float
+
+
+def _serial(study, todo):
+    for label, run in todo:
+        yield _task(study, label, run)
+
+
+def _pool(study, todo, workers):
+    ctx = multiprocessing.get_context("forkserver")
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as ex:
+        pending = {ex.submit(_task, study, label, run) for label, run in todo}
+        try:
+            while pending:
+                finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in finished:
+                    yield fut.result()
+        finally:
+            for fut in pending:
+                fut.cancel()
+
+
+def _dask(study, todo, address):
+    try:
+        from distributed import Client, as_completed
+    except ImportError:  # pragma: no cover - optional dependency
+        raise StudyError("--scheduler needs dask.distributed (pip install 'nmpc-compare[dist]')") from None
+    client = address if isinstance(address, Client) else None
+    own = client is None
+    if own:
+        try:
+            client = Client(address, timeout="20s")
+        except (OSError, TimeoutError) as exc:
+            raise StudyError(f"cannot connect to the Dask scheduler at {address}: {exc}") from None
+    try:
+        futures = [client.submit(_task, study, label, run, pure=False) for label, run in todo]
+        try:
+            for fut in as_completed(futures):
+                yield fut.result()
+        finally:
+            client.cancel([f for f in futures if not f.done()])
+    finally:
+        if own:
+            client.close()
+
+
+def run_study(study: Study, out, *, workers: int | None = None, scheduler=None, fail_fast: bool = False,
+              progress: bool = False, command: str | None = None) -> StudyOutcome:
+    """Run every (controller, run) of ``study`` not yet stored in ``out``; store each as it finishes.
+
+    workers : local processes (default: the number of CPUs); 1 runs in this process.
+    scheduler : a Dask scheduler address (or a ``distributed.Client``); overrides ``workers``.
+    fail_fast : stop at the first failed run (the others stay stored).
+    progress : a tqdm bar on stderr.
+    command : the command line, kept in the manifest for the report.
+    """
+    check_controllers(study)
+    system, _ = study.problem
+    if study.initial.dim != system.state_dim:
+        raise StudyError(f"the initial distribution has dimension {study.initial.dim} "
+                         f"but the system's state has {system.state_dim}")
+    if workers is None:
+        workers = os.cpu_count() or 1
+    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
+        raise StudyError(f"workers must be a positive integer, got {workers!r}")
+    store = ResultStore(out)
+    store.open(study, command)
+    todo = [(label, r) for r in range(study.runs) for label in study.labels
+            if not store.has(study.spec(label).key, r)]
+    skipped = study.runs * len(study.labels) - len(todo)
+    t0 = time.perf_counter()
+    if not todo:
+        source: Iterable = iter(())
+    elif scheduler is not None:
+        source = _dask(study, todo, scheduler)
+    elif workers == 1 or len(todo) == 1:
+        source = _serial(study, todo)
+    else:
+        source = _pool(study, todo, int(min(workers, len(todo))))
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=len(todo), file=sys.stderr, unit="run", desc=study.experiment,
+                   dynamic_ncols=True)
+    computed = failed = 0
+    stopped = False
+    try:
+        for record in source:
+            store.write(record)
+            computed += 1
+            if bar is not None:
+                bar.update(1)
+            if record.status != "ok":
+                failed += 1
+                if bar is not None:
+                    bar.set_postfix(failed=failed)
+                if fail_fast:
+                    stopped = True
+                    break
+    finally:
+        if hasattr(source, "close"):
+            source.close()
+        if bar is not None:
+            bar.close()
+    return StudyOutcome(computed=computed, skipped=skipped, failed=failed, stopped_early=stopped,
+                        wall_time_s=time.perf_counter() - t0)

@@ -1,0 +1,84 @@
+"""Finding a study: a registered experiment name, or the path of a Python file defining one.
+
+A file defines its study as a module-level ``study`` (a ``Study``) or a ``make_study()``
+function returning one. Registered experiments live in the ``experiments`` package
+(``experiments.EXPERIMENTS`` maps a name to the module that defines it the same way).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+import importlib.util
+import os
+import sys
+
+from .definition import Study, StudyError
+
+__all__ = ["load_experiment", "experiment_names"]
+
+
+def experiment_names() -> list[str]:
+    """Names of the registered experiments."""
+    try:
+        from experiments import EXPERIMENTS
+    except ImportError:  # pragma: no cover - the package ships with nmpc-compare
+        return []
+    return sorted(EXPERIMENTS)
+
+
+def _study_from_module(module, where: str) -> Study:
+    if hasattr(module, "make_study"):
+        study = module.make_study()
+    elif hasattr(module, "study"):
+        study = module.study
+    else:
+        raise StudyError(f"{where} defines neither a module-level 'study' nor a 'make_study()' function")
+    if not isinstance(study, Study):
+        raise StudyError(f"{where} must define a Study, got {type(study).__name__}")
+    return study
+
+
+def _import_file(path: str):
+    # A stable module name per file, so that functions defined there have a stable reference.
+    digest = hashlib.sha256(path.encode()).hexdigest()[:12]
+    name = f"_nmpc_study_{os.path.splitext(os.path.basename(path))[0]}_{digest}"
+    name = "".join(ch if ch.isalnum() or ch == "_" else "_" for ch in name)
+    if name in sys.modules:
+        return sys.modules[name]
+    spec = importlib.util.spec_from_file_location(name, path)
+    if spec is None or spec.loader is None:
+        raise StudyError(f"cannot import the study file {path}")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    try:
+        spec.loader.exec_module(module)
+    except BaseException:
+        del sys.modules[name]
+        raise
+    return module
+
+
+def load_experiment(source: str) -> Study:
+    """The study registered as ``source``, or defined in the Python file ``source``.
+
+    The returned study remembers its source, so that worker processes re-load it from there.
+    """
+    if not isinstance(source, str) or not source:
+        raise StudyError(f"experiment must be a registered name or a path to a .py file, got {source!r}")
+    try:
+        from experiments import EXPERIMENTS
+    except ImportError:  # pragma: no cover
+        EXPERIMENTS = {}
+    if source in EXPERIMENTS:
+        module = importlib.import_module(EXPERIMENTS[source])
+        study = _study_from_module(module, f"experiment {source!r}")
+        return study.replace(source=source)
+    if source.endswith(".py") or os.sep in source:
+        path = os.path.abspath(source)
+        if not os.path.isfile(path):
+            raise StudyError(f"no study file {source!r}")
+        study = _study_from_module(_import_file(path), source)
+        return study.replace(source=path)
+    known = ", ".join(sorted(EXPERIMENTS)) or "none"
+    raise StudyError(f"unknown experiment {source!r}; registered: {known} (or give the path of a .py file)")

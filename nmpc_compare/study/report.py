@@ -1,0 +1,312 @@
+"""The report of a study, rebuilt from the stored runs alone: report.md, summary.json, figures.
+
+Figures (PNG, matplotlib's Agg canvas, no display needed):
+
+- ``trajectories.png``  one run's states over the steps for every controller (the paper's Fig. 4a)
+- ``step_reward.png``   that run's reward per step, and the mean per step over all runs (Fig. 4b)
+- ``differences.png``   distribution of the paired differences of the average step reward
+- ``reward.png``        the stage reward g_0^x (Fig. 3), when the study's system can be loaded
+- ``value_function.png`` the DP value function J_1, when a ``stochastic-dp`` controller takes part
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+
+import numpy as np
+
+from .definition import ControllerSpec, StudyError
+from .statistics import StudyStatistics, study_statistics
+from .store import ResultStore, atomic_write_text
+
+__all__ = ["write_report", "summary_dict", "load_results"]
+
+
+def _num(x):
+    """A float for JSON; non-finite values (e.g. a p-value of a degenerate test) become null."""
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def load_results(out):
+    """(definition, {label: [RunRecord or None] * runs}, StudyStatistics) of a stored study."""
+    store = ResultStore(out)
+    definition = store.manifest()["definition"]
+    records = store.records(definition)
+    return definition, records, study_statistics(records, definition["baseline"])
+
+
+def summary_dict(definition: dict, stats: StudyStatistics) -> dict:
+    """The machine-readable summary, in the format of issue 5."""
+    controllers = {}
+    for c in stats.controllers:
+        cmp_ = next((p for p in stats.comparisons if p.a == c.label), None)
+        win = 0.0 if cmp_ is None else cmp_.win_rate       # the baseline never beats itself
+        controllers[c.label] = {
+            "mean_reward": _num(c.mean_reward), "normalized": _num(c.normalized),
+            "ci95": [_num(c.ci95[0]), _num(c.ci95[1])], "win_rate": _num(win),
+            "failed_runs": int(c.n_failed), "step_time_median_s": _num(c.step_time_median_s),
+        }
+    comparisons = [{"a": p.a, "b": p.b, "test": t.test, "statistic": _num(t.statistic),
+                    "pvalue": _num(t.pvalue), "pvalue_holm": _num(t.pvalue_holm)}
+                   for p in stats.comparisons for t in p.tests()]
+    return {"experiment": definition["experiment"], "runs": int(definition["runs"]),
+            "steps": int(definition["steps"]), "seed": int(definition["seed"]),
+            "baseline": definition["baseline"], "controllers": controllers, "comparisons": comparisons}
+
+
+# ------------------------------------------------------------------------ markdown
+def _fmt_p(p) -> str:
+    if p is None or not math.isfinite(p):
+        return "–"
+    return f"{p:.2g}" if p >= 1e-300 else "< 1e-300"
+
+
+def _markdown(definition, stats: StudyStatistics, figures: list[str], command: str | None) -> str:
+    base = definition["baseline"]
+    lines = [f"# Study `{definition['experiment']}`", ""]
+    lines += [f"{definition['runs']} runs of {definition['steps']} steps, horizon N = {definition['horizon']}, "
+              f"seed {definition['seed']}, baseline `{base}`; initial states "
+              f"U[{definition['initial']['low']}, {definition['initial']['high']}].", ""]
+    if command:
+        lines += ["Command:", "", f"    {command}", ""]
+    lines += ["**Average step reward** of a run: the mean over k = 0 … T-1 of the stage reward "
+              "g_0(x_k, u_k) = g_0^x(x_k) + g_0^u(u_k) at the *true* state x_k and the applied input u_k. "
+              "The table gives its mean over the runs with a 95 % t-interval, normalised to the "
+              "baseline's mean (100 %). Comparisons are paired (the same initial state and noise "
+              "in run r for every controller) and use the runs both controllers completed; "
+              "p-values are two-sided, Holm-adjusted per test across the controllers.", ""]
+    head = ("| controller | runs ok | failed | avg step reward | normalised | 95 % CI | win rate "
+            "| p t-test (Holm) | p Wilcoxon (Holm) | p sign (Holm) | d_z | median step time | fallbacks |")
+    lines += [head, "|" + "|".join(["---"] * 13) + "|"]
+    for c in stats.controllers:
+        cmp_ = next((p for p in stats.comparisons if p.a == c.label), None)
+        if cmp_ is None:
+            win = ptt = pw = ps = dz = "–"
+        else:
+            win = f"{100 * cmp_.win_rate:.0f} %" if math.isfinite(cmp_.win_rate) else "–"
+            ptt = f"{_fmt_p(cmp_.ttest.pvalue)} ({_fmt_p(cmp_.ttest.pvalue_holm)})"
+            pw = f"{_fmt_p(cmp_.wilcoxon.pvalue)} ({_fmt_p(cmp_.wilcoxon.pvalue_holm)})"
+            ps = f"{_fmt_p(cmp_.sign.pvalue)} ({_fmt_p(cmp_.sign.pvalue_holm)})"
+            dz = f"{cmp_.cohen_dz:.2f}" if math.isfinite(cmp_.cohen_dz) else "–"
+        name = f"`{c.label}`" + (" (baseline)" if c.label == base else "")
+        norm = f"{100 * c.normalized:.1f} %" if math.isfinite(c.normalized) else "–"
+        ci = f"[{c.ci95[0]:.4f}, {c.ci95[1]:.4f}]" if math.isfinite(c.ci95[0]) else "–"
+        st = f"{1e3 * c.step_time_median_s:.2f} ms" if math.isfinite(c.step_time_median_s) else "–"
+        fb = f"{100 * c.fallback_share:.1f} %" if math.isfinite(c.fallback_share) else "–"
+        lines.append(f"| {name} | {c.n_ok} | {c.n_failed} | {c.mean_reward:.4f} | {norm} | {ci} | {win} "
+                     f"| {ptt} | {pw} | {ps} | {dz} | {st} | {fb} |")
+    missing = sum(c.n_missing for c in stats.controllers)
+    if missing:
+        lines += ["", f"**{missing} run(s) not computed yet** (re-run the same command to complete the study)."]
+    lines += ["", "win rate: share of paired runs with a strictly larger average step reward than the "
+              "baseline; d_z: Cohen's effect size of the paired differences (mean / standard deviation); "
+              "fallbacks: share of steps where the controller used its fallback.", ""]
+    for f in figures:
+        lines += [f"![{f}]({f})", ""]
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------- figures
+def _figure(ncols=1, nrows=1, size=(7.0, 4.0)):
+    from matplotlib.figure import Figure
+    fig = Figure(figsize=size, layout="constrained")
+    axes = fig.subplots(nrows, ncols, squeeze=False)
+    return fig, axes
+
+
+def _example_run(records: dict, runs: int) -> int | None:
+    for r in range(runs):
+        if all(recs[r] is not None and recs[r].ok for recs in records.values()):
+            return r
+    return None
+
+
+def _fig_trajectories(path, records, run, state_names):
+    d = next(iter(records.values()))[run].states.shape[1]
+    fig, axes = _figure(1, d, (7.0, 2.6 * d))
+    for label, recs in records.items():
+        rec = recs[run]
+        k = np.arange(rec.states.shape[0])
+        for i in range(d):
+            axes[i, 0].plot(k, rec.states[:, i], marker=".", label=label)
+    for i in range(d):
+        axes[i, 0].set_ylabel(state_names[i] if state_names else f"x{i}")
+        axes[i, 0].grid(alpha=0.3)
+    axes[-1, 0].set_xlabel("step k")
+    axes[0, 0].set_title(f"true states of run {run}")
+    axes[0, 0].legend(fontsize=8)
+    fig.savefig(path, dpi=110)
+
+
+def _fig_step_reward(path, records, run):
+    fig, axes = _figure(2, 1, (10.0, 3.8))
+    for label, recs in records.items():
+        rec = recs[run]
+        axes[0, 0].plot(np.arange(rec.rewards.size), rec.rewards, marker=".", label=label)
+        ok = [r.rewards for r in recs if r is not None and r.ok]
+        if ok:
+            axes[0, 1].plot(np.arange(ok[0].size), np.mean(ok, axis=0), label=label)
+    axes[0, 0].set_title(f"reward per step, run {run}")
+    axes[0, 1].set_title("mean reward per step over the runs")
+    for ax in axes[0]:
+        ax.set_xlabel("step k")
+        ax.set_ylabel("g_0(x_k, u_k)")
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=8)
+    fig.savefig(path, dpi=110)
+
+
+def _fig_differences(path, records, baseline, stats):
+    others = [c.a for c in stats.comparisons]
+    fig, axes = _figure(1, 1, (7.0, 1.0 + 0.7 * max(1, len(others))))
+    ax = axes[0, 0]
+    base = records[baseline]
+    rng = np.random.default_rng(0)      # jitter only
+    data = []
+    for i, label in enumerate(others):
+        diffs = np.array([a.average_reward - b.average_reward for a, b in zip(records[label], base)
+                          if a is not None and b is not None and a.ok and b.ok])
+        data.append(diffs)
+        if diffs.size:
+            ax.scatter(diffs, i + rng.uniform(-0.15, 0.15, diffs.size), s=9, alpha=0.6)
+    nonempty = [i for i, d in enumerate(data) if d.size]
+    if nonempty:
+        ax.boxplot([data[i] for i in nonempty], positions=nonempty, vert=False, widths=0.5,
+                   showfliers=False)
+    ax.axvline(0.0, color="k", lw=0.8)
+    ax.set_yticks(range(len(others)), others)
+    ax.set_ylim(-0.6, len(others) - 0.4)
+    ax.set_xlabel(f"average step reward minus {baseline}'s, per run")
+    ax.set_title("paired differences (> 0: better than the baseline)")
+    ax.grid(alpha=0.3, axis="x")
+    fig.savefig(path, dpi=110)
+
+
+def _plot_region(system, definition):
+    if getattr(system, "region", None) is not None:
+        lo, hi = (np.asarray(v, dtype=float) for v in system.region)
+    else:
+        lo = np.asarray(definition["initial"]["low"], dtype=float)
+        hi = np.asarray(definition["initial"]["high"], dtype=float)
+        pad = 0.25 * np.maximum(hi - lo, 1e-6)
+        lo, hi = lo - pad, hi + pad
+    return lo, hi
+
+
+def _contour(ax, fn, lo, hi, names, title, n=120, levels=30):
+    xs, ys = np.linspace(lo[0], hi[0], n), np.linspace(lo[1], hi[1], n)
+    X, Y = np.meshgrid(xs, ys)
+    Z = fn(np.stack([X.ravel(), Y.ravel()], axis=-1)).reshape(X.shape)
+    cs = ax.contourf(X, Y, Z, levels=levels, cmap="viridis")
+    ax.figure.colorbar(cs, ax=ax)
+    ax.set_xlabel(names[0])
+    ax.set_ylabel(names[1])
+    ax.set_title(title)
+
+
+def _fig_reward(path, system, reward, definition) -> bool:
+    fn = reward.stage(0).state
+    if fn.dim > 2:
+        return False
+    fig, axes = _figure(1, 1, (6.5, 4.5))
+    ax = axes[0, 0]
+    lo, hi = _plot_region(system, definition)
+    try:
+        from ..plotting import plot_reward
+    except ImportError:
+        plot_reward = None
+    if plot_reward is not None:
+        plot_reward(fn, ax=ax)
+    elif fn.dim == 2:
+        _contour(ax, fn.evaluate_gm, lo, hi, system.state_names, "stage reward g^x")
+    else:
+        xs = np.linspace(lo[0], hi[0], 400)
+        ax.plot(xs, fn.evaluate_gm(xs[:, None]))
+        ax.set_xlabel(system.state_names[0])
+        ax.set_title("stage reward g^x")
+    fig.savefig(path, dpi=110)
+    return True
+
+
+def _fig_value_function(path, study, definition) -> bool:
+    specs = [ControllerSpec(c["name"], c["settings"], c["label"]) for c in definition["controllers"]]
+    spec = next((s for s in specs if s.name == "stochastic-dp"), None)
+    if spec is None or definition["horizon"] < 2:
+        return False
+    from .execution import _controller
+    ctrl = _controller(study, spec)
+    if not callable(getattr(ctrl, "state_values", None)) or ctrl.system.state_dim != 2:
+        return False
+    system = ctrl.system
+    lo, hi = _plot_region(system, definition)
+    fig, axes = _figure(2, 1, (11.0, 4.5))
+
+    def J1(x):
+        return np.max(ctrl.state_values(x, n=1), axis=1)
+
+    def policy(x):
+        return system.inputs[np.argmax(ctrl.state_values(x, n=0), axis=1), 0]
+
+    _contour(axes[0, 0], J1, lo, hi, system.state_names,
+             "DP value function J_1(x) = max_u Q_1(x, u)")
+    grid = getattr(ctrl, "grid", None)
+    if grid is not None:
+        axes[0, 0].scatter(grid.points[:, 0], grid.points[:, 1], s=3, c="w", alpha=0.6)
+    u = np.sort(system.inputs[:, 0])
+    edges = np.concatenate([[u[0] - 1], 0.5 * (u[1:] + u[:-1]), [u[-1] + 1]]) if u.size > 1 else [u[0] - 1, u[0] + 1]
+    _contour(axes[0, 1], policy, lo, hi, system.state_names, "DP input u at stage 0 (state known)",
+             n=120, levels=edges)
+    fig.savefig(path, dpi=110)
+    return True
+
+
+# ------------------------------------------------------------------------- public
+def write_report(out, *, study=None, command: str | None = None) -> StudyStatistics:
+    """Write report.md, summary.json and the figures into ``out`` from its stored runs.
+
+    ``study``: the Study (for the reward and value-function figures); default: re-loaded from
+    the source in the manifest, and those figures are left out if that is not possible.
+    """
+    definition, records, stats = load_results(out)
+    root = ResultStore(out).root
+    if command is None:
+        command = ResultStore(out).manifest().get("command")
+    summary = summary_dict(definition, stats)
+    atomic_write_text(os.path.join(root, "summary.json"), json.dumps(summary, indent=2) + "\n")
+    if study is None and definition.get("source"):
+        try:
+            from .loading import load_experiment
+            study = load_experiment(definition["source"])
+            study = study.replace(**{k: definition[k] for k in ("runs", "steps", "seed", "horizon")})
+        except Exception:   # the report of the stored runs does not need it
+            study = None
+    system = reward = None
+    if study is not None:
+        try:
+            system, reward = study.problem
+        except Exception:
+            study = None
+    state_names = list(system.state_names) if system is not None else None
+    figures = []
+    run = _example_run(records, definition["runs"])
+    if run is not None:
+        _fig_trajectories(os.path.join(root, "trajectories.png"), records, run, state_names)
+        _fig_step_reward(os.path.join(root, "step_reward.png"), records, run)
+        figures += ["trajectories.png", "step_reward.png"]
+    if stats.comparisons:
+        _fig_differences(os.path.join(root, "differences.png"), records, definition["baseline"], stats)
+        figures.append("differences.png")
+    if system is not None and _fig_reward(os.path.join(root, "reward.png"), system, reward, definition):
+        figures.append("reward.png")
+    if study is not None:
+        try:
+            if _fig_value_function(os.path.join(root, "value_function.png"), study, definition):
+                figures.append("value_function.png")
+        except Exception:   # a figure is not worth failing the report for
+            pass
+    text = _markdown(definition, stats, figures, command)
+    atomic_write_text(os.path.join(root, "report.md"), text + "\n")
+    return stats

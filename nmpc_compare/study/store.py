@@ -1,0 +1,186 @@
+"""The results store: one JSON file per finished (controller, run), written atomically.
+
+Layout of an output directory OUT::
+
+    OUT/study.json                      manifest: identity and definition of the study
+    OUT/runs/<label>-<hash>/r00012.json one finished run (status "ok" or "failed")
+
+A file is written to a temporary name, flushed to disk and renamed (``os.replace``), so a run
+file exists only when complete: a study killed at any point loses at most the runs in flight,
+and re-running it recomputes exactly those. Floats are stored with ``repr`` precision, so a
+stored run reads back bit for bit.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from .definition import Study, StudyError
+
+__all__ = ["RunRecord", "ResultStore", "MANIFEST", "FORMAT"]
+
+MANIFEST = "study.json"
+FORMAT = 1
+
+_ARRAYS = {"states": float, "inputs": float, "input_indices": int, "measurements": float,
+           "rewards": float, "step_times": float, "predicted_values": float, "fell_back": bool}
+
+
+@dataclass(frozen=True, eq=False)
+class RunRecord:
+    """One closed loop: (T+1, d) states, (T, m) inputs, (T,) input indices, (T, p) measurements,
+    (T,) rewards at the true states, (T,) step wall times, (T,) predicted values, (T,) fallback
+    flags and reasons, per-step diagnostics (their JSON-serialisable part); status "ok" or
+    "failed" with the error message; ``steps_done`` steps completed before a failure."""
+
+    label: str
+    key: str
+    name: str
+    settings: dict
+    run: int
+    status: str
+    error: str | None
+    traceback: str | None
+    steps_done: int
+    states: np.ndarray
+    inputs: np.ndarray
+    input_indices: np.ndarray
+    measurements: np.ndarray
+    rewards: np.ndarray
+    step_times: np.ndarray
+    predicted_values: np.ndarray
+    fell_back: np.ndarray
+    fallback_reasons: list
+    diagnostics: list
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+    @property
+    def average_reward(self) -> float:
+        """Mean over the T steps of the stage reward at the true state (NaN for a failed run)."""
+        return float(np.mean(self.rewards)) if self.ok else float("nan")
+
+    def to_json(self) -> dict:
+        out = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            out[f.name] = v.tolist() if isinstance(v, np.ndarray) else v
+        return out
+
+    @classmethod
+    def from_json(cls, data: dict) -> "RunRecord":
+        kw = dict(data)
+        for name, dtype in _ARRAYS.items():
+            kw[name] = np.asarray(kw[name], dtype=dtype)
+        return cls(**kw)
+
+    def same_result(self, other: "RunRecord") -> bool:
+        """Equal in everything but the wall times (which no two executions share)."""
+        a, b = self.to_json(), other.to_json()
+        a.pop("step_times"), b.pop("step_times")
+        a.pop("traceback"), b.pop("traceback")
+        return json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
+
+
+def atomic_write_text(path: str, text: str) -> None:
+    """Write ``text`` to ``path`` so that ``path`` is either absent/old or complete."""
+    directory = os.path.dirname(path) or "."
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".part", dir=directory)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+class ResultStore:
+    """The runs of one study in one output directory."""
+
+    def __init__(self, root):
+        self.root = os.path.abspath(os.fspath(root))
+        self.runs_dir = os.path.join(self.root, "runs")
+
+    # ------------------------------------------------------------------ manifest
+    @property
+    def manifest_path(self) -> str:
+        return os.path.join(self.root, MANIFEST)
+
+    def manifest(self) -> dict:
+        """The stored manifest; StudyError if the directory holds no study."""
+        try:
+            with open(self.manifest_path) as fh:
+                return json.load(fh)
+        except FileNotFoundError:
+            raise StudyError(f"{self.root} holds no study results (no {MANIFEST})") from None
+        except json.JSONDecodeError as exc:
+            raise StudyError(f"{self.manifest_path} is not a valid manifest ({exc})") from None
+
+    def open(self, study: Study, command: str | None = None) -> None:
+        """Create the directory for ``study``, or check that it holds results of the same study."""
+        if os.path.exists(self.manifest_path):
+            stored = self.manifest()
+            if stored.get("identity") != study.identity:
+                raise StudyError(f"{self.root} holds the results of another study "
+                                 f"({stored.get('definition', {}).get('experiment', '?')}, identity "
+                                 f"{stored.get('identity')} != {study.identity}); choose another --out")
+        elif os.path.isdir(self.root) and os.listdir(self.root):
+            raise StudyError(f"{self.root} is not empty and holds no study; choose another --out")
+        os.makedirs(self.runs_dir, exist_ok=True)
+        for spec in study.controllers:
+            os.makedirs(os.path.join(self.runs_dir, spec.key), exist_ok=True)
+            self._clean(os.path.join(self.runs_dir, spec.key))
+        manifest = {"format": FORMAT, "identity": study.identity, "definition": study.describe(),
+                    "command": command}
+        atomic_write_text(self.manifest_path, json.dumps(manifest, indent=2) + "\n")
+
+    @staticmethod
+    def _clean(directory: str) -> None:
+        # Temporary files of runs that were in flight when a previous execution was killed.
+        for name in os.listdir(directory):
+            if name.startswith(".tmp-"):
+                try:
+                    os.unlink(os.path.join(directory, name))
+                except FileNotFoundError:
+                    pass
+
+    # ---------------------------------------------------------------------- runs
+    def path(self, key: str, run: int) -> str:
+        return os.path.join(self.runs_dir, key, f"r{run:05d}.json")
+
+    def has(self, key: str, run: int) -> bool:
+        return os.path.exists(self.path(key, run))
+
+    def write(self, record: RunRecord) -> None:
+        os.makedirs(os.path.join(self.runs_dir, record.key), exist_ok=True)
+        atomic_write_text(self.path(record.key, record.run), json.dumps(record.to_json()))
+
+    def read(self, key: str, run: int) -> RunRecord | None:
+        try:
+            with open(self.path(key, run)) as fh:
+                return RunRecord.from_json(json.load(fh))
+        except FileNotFoundError:
+            return None
+
+    def records(self, definition: dict | None = None) -> dict[str, list]:
+        """{label: [RunRecord or None for a missing run] * runs} for the stored (or given) definition."""
+        definition = self.manifest()["definition"] if definition is None else definition
+        from .definition import ControllerSpec
+        out = {}
+        for c in definition["controllers"]:
+            spec = ControllerSpec(c["name"], c["settings"], c["label"])
+            out[spec.label] = [self.read(spec.key, r) for r in range(definition["runs"])]
+        return out
