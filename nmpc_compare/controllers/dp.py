@@ -83,7 +83,7 @@ def _fingerprint(system: System, reward: Reward, grid: FixedGrid, horizon: int) 
         return h.hexdigest()[:16]
 
     rparts = []
-    for n in range(horizon):
+    for n in range(horizon if reward.is_stage_dependent else 1):
         st = reward.stage(n)
         rparts += [st.state.gm_weights, st.state.gm_means, st.state.gm_covs, st.state.dm_weights,
                    st.state.dm_points, st.input_values(system.n_inputs)]
@@ -271,6 +271,15 @@ class DynamicProgrammingController(Controller):
         best = int(np.argmax(values))
         return Choice(input_index=best, predicted_value=float(values[best]),
                       diagnostics={"grid_mass": mass.tolist(), "values": values.tolist()})
+
+    def check_initial_states(self, lower, upper) -> None:
+        """Refuse a grid whose box covers none of the initial states in [lower, upper]."""
+        lo = np.asarray(lower, dtype=float)
+        hi = np.asarray(upper, dtype=float)
+        glo, ghi = self.grid.points.min(axis=0), self.grid.points.max(axis=0)
+        if np.any(hi < glo) or np.any(lo > ghi):
+            raise ValueError(f"the DP grid [{glo.tolist()}, {ghi.tolist()}] covers none of the initial "
+                             f"states in [{lo.tolist()}, {hi.tolist()}]; widen grid= or the system's region")
 
     # ------------------------------------------------------------ state-known policy
     def state_values(self, x, n: int = 0, k: int = 0) -> np.ndarray:

@@ -1,0 +1,185 @@
+"""Dynamic-programming value functions: consistency with the tree search and with simulation."""
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from nmpc_compare import FixedGrid, GaussianMixture, MixtureFunction, Reward, StageReward, System
+from nmpc_compare.controllers import (DynamicProgrammingController, StochasticTreeSearch, ValueFunction,
+                                      build_value_function)
+from nmpc_compare.examples.robot_wall import robot_wall_reward, robot_wall_system
+
+SYSTEM, REWARD = robot_wall_system(), robot_wall_reward()
+STATES = np.array([[3.0, 0.3], [0.5, -0.5], [1.0, 0.0], [5.0, 0.6], [2.0, -0.3], [4.0, 0.0]])
+
+
+@pytest.fixture(scope="module")
+def dp4():
+    return DynamicProgrammingController(SYSTEM, REWARD, horizon=4)
+
+
+def beliefs():
+    return [GaussianMixture.gaussian(x, SYSTEM.measurement_noise) for x in STATES]
+
+
+def test_horizon_one_dp_equals_the_tree_search():
+    dp = DynamicProgrammingController(SYSTEM, REWARD, horizon=1)
+    tree = StochasticTreeSearch(SYSTEM, REWARD, horizon=1)
+    for b in beliefs():
+        values, _ = dp.input_values(0, b)
+        np.testing.assert_allclose(values, tree.sequence_values(0, b), rtol=1e-12)
+
+
+def test_dp_value_is_at_least_the_open_loop_tree_value(dp4):
+    tree = StochasticTreeSearch(SYSTEM, REWARD, horizon=4)
+    gaps = []
+    for b in beliefs():
+        gaps.append(dp4.input_values(0, b)[0].max() - tree.sequence_values(0, b).max())
+    # Feedback can only help; the two approximations (fixed grid vs online placement) differ
+    # by < 1 % of a value of order 1, so allow 0.01 below.
+    assert min(gaps) > -0.01, gaps
+    assert max(gaps) > 0.005          # and on this noisy system feedback does help somewhere
+
+
+def integrator(std):
+    """x' = x + u in 1-D with U = {-0.5, 0, 0.5}, process noise std ``std``, reward peak at 2."""
+    system = System(dynamics=lambda x, u: x + u, state_dim=1, inputs=[-0.5, 0.0, 0.5],
+                    process_noise=[[std ** 2]], measurement_noise=[[1e-6]])
+    reward = Reward(MixtureFunction(gm_weights=[1.0], gm_means=[[2.0]], gm_covs=[[[0.6 ** 2]]]))
+    grid = FixedGrid.box([-2.0], [5.0], [int(7 / (1.5 * std)) + 1])
+    return system, reward, grid
+
+
+@pytest.mark.parametrize("horizon", [2, 3, 5])
+def test_nearly_noise_free_dp_agrees_with_the_tree_for_every_horizon(horizon):
+    # Without noise the open-loop optimum is the closed-loop one. The value of feedback grows
+    # like the noise variance (measured: 0.035 at std 0.05, 0.004 at 0.02, N = 5); at std 0.002
+    # it is ~5e-5. What remains is the grid's quadrature: spacing 1.5 std aliases by up to
+    # 2 exp(-2 pi^2 / 1.5^2) = 3e-4 per stage, so values agree to 1e-3 relative.
+    std = 0.002
+    system, reward, grid = integrator(std)
+    dp = DynamicProgrammingController(system, reward, horizon=horizon, grid=grid)
+    tree = StochasticTreeSearch(system, reward, horizon=horizon)
+    for x0 in (-1.0, 0.3, 1.9, 3.0):
+        b = GaussianMixture.gaussian([x0], [[std ** 2]])
+        v_dp, v_tree = dp.input_values(0, b)[0], tree.sequence_values(0, b)
+        assert v_dp.max() == pytest.approx(v_tree.max(), rel=1e-3)
+        assert np.argmax(v_dp) == np.unravel_index(np.argmax(v_tree), v_tree.shape)[0]
+
+
+@pytest.mark.parametrize("x0", [[3.0, 0.3], [0.5, -0.5], [1.0, 0.0], [5.0, 0.6]])
+def test_dp_value_matches_the_reward_collected_by_the_dp_policy(dp4, x0):
+    """J_0(x0) against Monte Carlo of the DP feedback policy on the true system, state known.
+
+    Tolerance: 4 Monte Carlo standard errors plus 1.5 % of |J_0|. The latter is the grid's
+    quadrature error: its aliasing check (< 0.7 % per stage for the process-noise kernel)
+    compounds over the three stages that use the grid.
+    """
+    x0 = np.array(x0)
+    J0 = dp4.state_values(x0, 0)[0].max()
+    rng = np.random.default_rng(11)
+    M = 20000
+    X, total = np.repeat(x0[None], M, axis=0), np.zeros(M)
+    for n in range(4):
+        u = np.argmax(dp4.state_values(X, n), axis=1)
+        total += REWARD.stage(n).state.evaluate_gm(X)
+        X = SYSTEM.mean_next(X, SYSTEM.inputs[u]) + rng.standard_normal(X.shape) * [0.5, 0.05]
+    total += REWARD.terminal.evaluate_gm(X)
+    se = total.std() / np.sqrt(M)
+    assert abs(total.mean() - J0) < 4 * se + 0.015 * abs(J0)
+
+
+def test_default_grid_keeps_aliasing_within_two_percent(dp4):
+    assert dp4.grid.aliasing(SYSTEM.process_noise) < 0.02
+
+
+def test_input_and_stage_dependent_rewards_are_honoured():
+    from nmpc_compare import HybridTransition, expectation
+
+    g = REWARD.terminal
+    tables = [np.array([-0.3, 0.0, -0.3]), np.array([-0.1, 0.0, -0.2]), np.zeros(3)]
+    stages = [StageReward(g, tables[0]), StageReward(g.scaled(0.5), tables[1]), StageReward(g, tables[2])]
+    reward = Reward(stages, terminal=g.scaled(2.0))
+    b = GaussianMixture.gaussian([3.0, 0.3], SYSTEM.measurement_noise)
+    tree = StochasticTreeSearch(SYSTEM, reward, horizon=3).sequence_values(0, b)
+    tr = HybridTransition(SYSTEM)
+    for seq in np.ndindex(3, 3, 3):
+        f, total = b, expectation(b, g)
+        for n, i in enumerate(seq):
+            f = tr.predict_all(f, n)[i].density
+            nxt = stages[n + 1].state if n + 1 < 3 else reward.terminal
+            total += tables[n][i] + expectation(f, nxt)
+        assert tree[seq] == pytest.approx(total, rel=1e-10)
+    # With N = 1 DP and tree use the same formula.
+    dp1 = DynamicProgrammingController(SYSTEM, reward, horizon=1)
+    np.testing.assert_allclose(dp1.input_values(0, b)[0],
+                               StochasticTreeSearch(SYSTEM, reward, horizon=1).sequence_values(0, b), rtol=1e-12)
+    # DP with these rewards: at the reward's peak the turning penalty makes going straight best,
+    # and the DP value is again at least the tree's.
+    at_peak = GaussianMixture.gaussian([1.0, 0.0], SYSTEM.measurement_noise)
+    dp3 = DynamicProgrammingController(SYSTEM, reward, horizon=3)
+    assert np.argmax(dp3.input_values(0, at_peak)[0]) == 1
+    assert dp3.input_values(0, b)[0].max() > tree.max() - 0.01
+
+
+def test_saved_value_function_gives_identical_decisions(tmp_path, dp4):
+    path = tmp_path / "vf.npz"
+    dp4.value_function.save(path)
+    loaded = DynamicProgrammingController(SYSTEM, REWARD, horizon=4, value_function=str(path))
+    for b in beliefs():
+        np.testing.assert_array_equal(loaded.input_values(0, b)[0], dp4.input_values(0, b)[0])
+
+
+def test_corrupt_or_mismatched_value_function_files_are_refused(tmp_path, dp4):
+    path = tmp_path / "vf.npz"
+    dp4.value_function.save(path)
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a value function")
+    with pytest.raises(ValueError, match="not a readable value-function file"):
+        ValueFunction.load(bad)
+    truncated = tmp_path / "truncated.npz"
+    truncated.write_bytes(path.read_bytes()[:2000])
+    with pytest.raises(ValueError, match="not a readable value-function file"):
+        ValueFunction.load(truncated)
+    other_system = System(dynamics=lambda x, u: ca.vertcat(x[0] + 0.9 * ca.sin(x[1]), x[1] + u), state_dim=2,
+                          inputs=[-0.2, 0.0, 0.2], process_noise=SYSTEM.process_noise,
+                          measurement_noise=SYSTEM.measurement_noise, region=SYSTEM.region)
+    with pytest.raises(ValueError, match="another system"):
+        DynamicProgrammingController(other_system, REWARD, horizon=4, value_function=str(path))
+    other_grid = FixedGrid.box([-2.0, -1.3], [10.0, 1.3], [16, 30])
+    with pytest.raises(ValueError, match="another grid"):
+        DynamicProgrammingController(SYSTEM, REWARD, horizon=4, value_function=str(path), grid=other_grid)
+    with pytest.raises(ValueError, match="another horizon"):
+        DynamicProgrammingController(SYSTEM, REWARD, horizon=3, value_function=str(path))
+
+
+def test_belief_off_the_grid_falls_back_to_the_tree_search(dp4):
+    dp4.reset(0)
+    d = dp4.step(0, np.array([25.0, 0.0]))        # far outside the grid's x-range [-2, 10]
+    assert d.fell_back and "off the DP grid" in d.fallback_reason
+    tree = StochasticTreeSearch(SYSTEM, REWARD, horizon=4)
+    tree.reset(0)
+    assert d.input_index == tree.step(0, np.array([25.0, 0.0])).input_index
+    assert not dp4.step(1, np.array([3.0, 0.1])).fell_back
+
+
+def test_grid_that_covers_no_initial_state_is_refused(dp4):
+    with pytest.raises(ValueError, match="covers none of the initial states"):
+        dp4.check_initial_states([20.0, -0.5], [30.0, 0.5])
+    dp4.check_initial_states([0.0, -np.pi / 4], [6.0, np.pi / 4])
+
+
+def test_bad_dp_settings_are_refused():
+    with pytest.raises(ValueError, match="horizon"):
+        build_value_function(SYSTEM, REWARD, 0)
+    with pytest.raises(ValueError, match="points_per_axis"):
+        DynamicProgrammingController(SYSTEM, REWARD, horizon=2, points_per_axis=0)
+    with pytest.raises(ValueError, match="counts"):
+        DynamicProgrammingController(SYSTEM, REWARD, horizon=2, grid=([-1.0, -1.0], [1.0, 1.0], [0, 3]))
+    with pytest.raises(ValueError, match="dimension"):
+        DynamicProgrammingController(SYSTEM, REWARD, horizon=2, grid=FixedGrid.box([0.0], [1.0], [5]))
+    no_region = System(dynamics=lambda x, u: x + u, state_dim=1, inputs=[0.0, 1.0], process_noise=[[1.0]],
+                       measurement_noise=[[1.0]])
+    r1 = Reward(MixtureFunction(gm_weights=[1.0], gm_means=[[0.0]], gm_covs=[[[1.0]]]))
+    with pytest.raises(ValueError, match="no region"):
+        DynamicProgrammingController(no_region, r1, horizon=2)

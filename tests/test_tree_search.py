@@ -1,0 +1,139 @@
+"""Tree searches against brute force and against an exactly solvable linear-Gaussian problem."""
+
+import itertools
+
+import casadi as ca
+import numpy as np
+import pytest
+from scipy.stats import multivariate_normal
+
+from baselines.deterministic import DeterministicTreeSearch
+from nmpc_compare import GaussianMixture, MixtureFunction, Reward, StageReward, System
+from nmpc_compare.controllers import StochasticTreeSearch
+from nmpc_compare.examples.robot_wall import (REWARD_COVS, REWARD_MEANS, REWARD_WEIGHTS,
+                                              robot_wall_reward, robot_wall_system)
+
+
+def reward_np(x):
+    """The robot reward, evaluated independently with scipy."""
+    return sum(w * multivariate_normal(m, c).pdf(x) for w, m, c in zip(REWARD_WEIGHTS, REWARD_MEANS, REWARD_COVS))
+
+
+def brute_force_deterministic(x0, horizon, inputs, input_table=None):
+    best = (None, -np.inf)
+    table = np.zeros(len(inputs)) if input_table is None else input_table
+    for seq in itertools.product(range(len(inputs)), repeat=horizon):
+        x, total = np.array(x0, float), 0.0
+        for i in seq:
+            total += reward_np(x) + table[i]
+            x = np.array([x[0] + np.sin(x[1]), x[1] + inputs[i]])
+        total += reward_np(x)
+        if total > best[1]:
+            best = (seq, total)
+    return best
+
+
+@pytest.mark.parametrize("x0", [[3.0, 0.3], [0.4, -0.6], [5.5, 0.7], [1.2, 0.05]])
+@pytest.mark.parametrize("horizon", [1, 3])
+def test_deterministic_tree_equals_brute_force(x0, horizon):
+    system, reward = robot_wall_system(), robot_wall_reward()
+    ctrl = DeterministicTreeSearch(system, reward, horizon=horizon)
+    ctrl.reset(0)
+    d = ctrl.step(0, np.array(x0))
+    seq, value = brute_force_deterministic(x0, horizon, [-0.2, 0.0, 0.2])
+    assert d.input_index == seq[0]
+    assert d.predicted_value == pytest.approx(value, rel=1e-10, abs=1e-12)
+
+
+def test_deterministic_tree_honours_input_reward():
+    system = robot_wall_system()
+    table = np.array([-0.05, 0.0, -0.05])           # turning costs
+    reward = Reward(StageReward(robot_wall_reward().terminal, table))
+    ctrl = DeterministicTreeSearch(system, reward, horizon=3)
+    ctrl.reset(0)
+    d = ctrl.step(0, np.array([2.5, 0.25]))
+    seq, value = brute_force_deterministic([2.5, 0.25], 3, [-0.2, 0.0, 0.2], table)
+    assert (d.input_index, d.predicted_value) == (seq[0], pytest.approx(value, rel=1e-10))
+
+
+def linear_problem(process_std=0.3):
+    """x' = A x + B u + w in 2-D with U = {-0.5, 0, 0.5}, and a single-Gaussian reward."""
+    A = np.array([[1.0, 0.3], [0.0, 0.9]])
+    B = np.array([0.0, 1.0])
+    Q = np.diag([process_std ** 2, (0.5 * process_std) ** 2])
+    system = System(dynamics=lambda x, u: ca.mtimes(ca.DM(A), x) + ca.DM(B) * u, state_dim=2,
+                    inputs=[-0.5, 0.0, 0.5], process_noise=Q, measurement_noise=np.diag([0.2, 0.1]) ** 2)
+    centre, D = np.array([2.0, 0.0]), np.diag([0.6, 0.4]) ** 2
+    g = MixtureFunction(gm_weights=[1.0], gm_means=[centre], gm_covs=[D])
+    return system, Reward(g), (A, B, Q, centre, D)
+
+
+def exact_sequence_values(params, m0, P0, inputs, horizon):
+    """Exact E{sum_n g(x_n)} for every sequence: Kalman predictions and the Gaussian product rule."""
+    A, B, Q, centre, D = params
+    out = np.empty((len(inputs),) * horizon)
+    for seq in itertools.product(range(len(inputs)), repeat=horizon):
+        m, P = np.array(m0, float), np.array(P0, float)
+        total = multivariate_normal(centre, P + D).pdf(m)
+        for i in seq:
+            m, P = A @ m + B * inputs[i], A @ P @ A.T + Q
+            total += multivariate_normal(centre, P + D).pdf(m)
+        out[seq] = total
+    return out
+
+
+@pytest.mark.parametrize("m0", [[0.0, 0.0], [3.5, 0.5], [1.0, -1.0], [2.0, 1.2], [-1.0, 0.8]])
+def test_stochastic_tree_picks_the_exact_optimum_of_a_linear_gaussian_problem(m0):
+    system, reward, params = linear_problem()
+    P0 = system.measurement_noise
+    horizon = 3
+    exact = exact_sequence_values(params, m0, P0, [-0.5, 0.0, 0.5], horizon)
+    ctrl = StochasticTreeSearch(system, reward, horizon=horizon)
+    approx = ctrl.sequence_values(0, GaussianMixture.gaussian(m0, P0))
+    # The hybrid prediction of a Gaussian keeps ~97 % of its variance per step (5 x 5 points
+    # at ±2.5 sigma), so values agree to a few 1e-3 of the reward's peak (0.66) ...
+    assert np.max(np.abs(approx - exact)) < 2.5e-3     # measured: at most 1.7e-3
+    # ... and the chosen sequence is the exact optimum.
+    assert np.unravel_index(np.argmax(approx), approx.shape) == np.unravel_index(np.argmax(exact), exact.shape)
+    ctrl.reset(0)
+    assert ctrl.step(0, np.array(m0)).input_index == np.unravel_index(np.argmax(exact), exact.shape)[0]
+
+
+def test_stochastic_tree_converges_to_exact_values_with_more_points():
+    system, reward, params = linear_problem()
+    m0, P0 = [1.0, 0.5], system.measurement_noise
+    exact = exact_sequence_values(params, m0, P0, [-0.5, 0.0, 0.5], 2)
+    errors = []
+    for n in (3, 5, 7, 9):
+        approx = StochasticTreeSearch(system, reward, horizon=2, points_per_axis=n,
+                                      spread=2.5 + 0.25 * (n - 5)).sequence_values(0, GaussianMixture.gaussian(m0, P0))
+        errors.append(np.max(np.abs(approx - exact)))
+    assert errors[-1] < 2e-4
+    assert errors[0] > errors[1] > errors[-1]
+
+
+def test_stochastic_tree_batched_levels_equal_a_sequence_by_sequence_recursion():
+    """The batched tree against predicting each sequence on its own with HybridTransition."""
+    from nmpc_compare import HybridTransition, OnlinePlacement, expectation
+
+    system, reward = robot_wall_system(), robot_wall_reward()
+    belief = GaussianMixture.gaussian([2.0, 0.4], system.measurement_noise)
+    values = StochasticTreeSearch(system, reward, horizon=3).sequence_values(0, belief)
+    tr = HybridTransition(system, OnlinePlacement(5, 2.5))
+    g = reward.terminal
+    for seq in itertools.product(range(3), repeat=3):
+        f, total = belief, expectation(belief, g)
+        for n, i in enumerate(seq):
+            f = tr.predict_all(f, n)[i].density
+            total += expectation(f, g)
+        assert values[seq] == pytest.approx(total, rel=1e-10)
+
+
+def test_bad_settings_are_refused():
+    system, reward = robot_wall_system(), robot_wall_reward()
+    with pytest.raises(ValueError, match="points_per_axis"):
+        StochasticTreeSearch(system, reward, points_per_axis=0)
+    with pytest.raises(ValueError, match="horizon"):
+        StochasticTreeSearch(system, reward, horizon=0)
+    with pytest.raises(ValueError, match="spread"):
+        StochasticTreeSearch(system, reward, spread=-1.0)
