@@ -1,0 +1,483 @@
+"""EKF-linearised NMPC with CasADi: relaxed (IPOPT) and mixed-integer (Bonmin) (METHOD.md §5).
+
+The belief N(m, P) (by default from ``nmpc_compare.kalman.EKFEstimator``) is propagated over
+the horizon with the linearised covariance recursion, in CasADi symbols:
+
+    m_{n+1} = a_{k+n}(m_n, u_n),   P_{n+1} = A_n P_n A_n^T + Q_{k+n}(m_n, u_n),   A_n = da/dx (m_n, u_n)
+
+and the objective is the closed-form expected reward under these Gaussians,
+
+    J = sum_{n=0}^{N-1} ( E{g_n^x} + g_n^u(u_n) ) + E{g_N},
+    E{GM part} = sum_j v_j N(m; n_j, P + D_j),   E{DM part} = sum_j v_j N(p_j; m, P).
+
+(Stage 0's E{g_0^x} does not depend on the inputs; it is included so that the value is
+comparable with the tree searches.) A belief with several components is collapsed to its
+moments first.
+
+Two controllers, each building its NLP solver **once** (``nlpsol`` with m, P and k as
+parameters), warm-started from its previous solution shifted by one stage:
+
+- ``ekf-ipopt``: u_n continuous in the box [min U, max U] (per input component), g^u
+  interpolated piecewise-linearly over U (scalar inputs; a vector input with an input table is
+  refused). The applied input is, among the members of U neighbouring the relaxed first input
+  (the enclosing values per component; for scalar U the one or two bracketing values), the one
+  whose sequence — the rest of the relaxed plan rounded to the nearest members of U — scores
+  best on the same objective, evaluated numerically.
+- ``ekf-bonmin``: binary one-hot variables b_{n,i} per stage with sum_i b_{n,i} = 1,
+  u_n = sum_i b_{n,i} U_i and g^u_n = sum_i b_{n,i} g^u_n(U_i) (vector inputs work alike).
+  ``algorithm`` chooses Bonmin's B-BB (NLP branch and bound, default) or B-Hyb. The objective
+  is not concave, so Bonmin is a heuristic here; tests compare it with exhaustive search.
+
+Solver failure is not a crash: the decision's ``fell_back``/``fallback_reason`` carry the
+solver status and the input comes from an exhaustive numpy search over U^N of the same
+objective (``ekf_sequence_values``) when |U|^N <= ``EXHAUSTIVE_LIMIT``, otherwise from the
+previous plan shifted by one stage (the first input of U on the first step).
+
+Solver output is silenced (IPOPT print_level 0; Bonmin's log levels 0 and, because its B-BB
+node log ignores them, stdout — file descriptor 1 and ``sys.stdout`` — sent to /dev/null
+during the solve, under a process-wide lock).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import os
+import sys
+import threading
+from collections.abc import Mapping
+
+import casadi as ca
+import numpy as np
+
+from nmpc_compare._validation import as_float_array
+from nmpc_compare.interface import Choice, Controller, register_controller
+from nmpc_compare.kalman import EKFEstimator
+
+__all__ = ["EKFIpoptNMPC", "EKFBonminNMPC", "ekf_objective", "ekf_sequence_values", "EXHAUSTIVE_LIMIT"]
+
+#: Largest |U|^N for which the fallback enumerates every sequence.
+EXHAUSTIVE_LIMIT = 200_000
+
+_LOG_2PI = float(np.log(2.0 * np.pi))
+_STDOUT_LOCK = threading.Lock()
+try:
+    _LIBC = ctypes.CDLL(None)
+except OSError:  # pragma: no cover - no C library handle on this platform
+    _LIBC = None
+
+
+def _flush_c_stdout() -> None:
+    if _LIBC is not None:
+        _LIBC.fflush(None)
+
+
+# --------------------------------------------------------------------- numpy reference
+def _expect_gaussians(g, m: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """E{g} under N(m_b, P_b) for a batch m (B, d), P (B, d, d) -> (B,)."""
+    B = m.shape[0]
+    return g.expect_under_gm(np.ones((B, 1)), m[:, None, :], P[:, None, :, :])
+
+
+def ekf_sequence_values(system, reward, mean, cov, k: int, horizon: int) -> np.ndarray:
+    """EKF-linearised expected total reward of every sequence in U^N, as (|U|,)*N (numpy).
+
+    The tree is expanded level by level as one batch (|U|^n nodes at level n).
+    """
+    nu, U = system.n_inputs, system.inputs
+    m = np.asarray(mean, dtype=float)[None]
+    P = np.asarray(cov, dtype=float)[None]
+    value = _expect_gaussians(reward.stage(0).state, m, P)
+    for n in range(horizon):
+        B = m.shape[0]
+        mm = np.repeat(m, nu, axis=0)
+        PP = np.repeat(P, nu, axis=0)
+        uu = np.tile(U, (B, 1))
+        A = system.jacobian_x(mm, uu, k + n)
+        Q = system.process_cov(mm, uu, k + n)
+        m = system.mean_next(mm, uu, k + n)
+        P = A @ PP @ np.swapaxes(A, -1, -2) + Q
+        value = (value[:, None] + reward.stage(n).input_values(nu)[None, :]).reshape(-1)
+        g = reward.stage(n + 1).state if n + 1 < horizon else reward.terminal
+        value = value + _expect_gaussians(g, m, P)
+    return value.reshape((nu,) * horizon)
+
+
+def ekf_objective(system, reward, m, P, k: int, input_indices) -> float:
+    """EKF-linearised expected total reward of one index sequence (N,) from N(m, P) (numpy)."""
+    idx = np.asarray(input_indices)
+    if idx.ndim != 1 or idx.size == 0 or not np.issubdtype(idx.dtype, np.integer):
+        raise ValueError(f"input_indices must be a non-empty 1-D integer sequence, got {input_indices!r}")
+    if np.any(idx < 0) or np.any(idx >= system.n_inputs):
+        raise ValueError(f"input_indices must lie in 0..{system.n_inputs - 1}, got {idx.tolist()}")
+    m = system.check_state(m, "m")[None]
+    P = as_float_array(P, "P", shape=(system.state_dim, system.state_dim))[None]
+    horizon = idx.size
+    value = float(_expect_gaussians(reward.stage(0).state, m, P)[0])
+    for n, i in enumerate(idx):
+        u = system.inputs[i][None]
+        A = system.jacobian_x(m, u, k + n)
+        Q = system.process_cov(m, u, k + n)
+        m, P = system.mean_next(m, u, k + n), A @ P @ np.swapaxes(A, -1, -2) + Q
+        value += float(reward.stage(n).input_values(system.n_inputs)[i])
+        g = reward.stage(n + 1).state if n + 1 < horizon else reward.terminal
+        value += float(_expect_gaussians(g, m, P)[0])
+    return value
+
+
+# --------------------------------------------------------------------- CasADi pieces
+def _inverse_and_logdet(S):
+    d = S.shape[0]
+    if d == 1:
+        return 1.0 / S, ca.log(S)
+    if d == 2:
+        det = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]
+        inv = ca.vertcat(ca.horzcat(S[1, 1], -S[0, 1]), ca.horzcat(-S[1, 0], S[0, 0])) / det
+        return inv, ca.log(det)
+    return ca.inv_minor(S), ca.log(ca.det(S))
+
+
+def _gauss(diff, S):
+    """N(diff; 0, S) in CasADi symbols."""
+    inv, logdet = _inverse_and_logdet(S)
+    d = S.shape[0]
+    return ca.exp(-0.5 * (ca.mtimes([diff.T, inv, diff]) + logdet + d * _LOG_2PI))
+
+
+def _expected_reward_sym(g, m, P):
+    """Closed-form E{g} under N(m, P), symbolic."""
+    total = 0
+    for v, n, D in zip(g.gm_weights, g.gm_means, g.gm_covs):
+        total = total + float(v) * _gauss(m - ca.DM(n), P + ca.DM(D))
+    for v, p in zip(g.dm_weights, g.dm_points):
+        total = total + float(v) * _gauss(ca.DM(p) - m, P)
+    return total
+
+
+def _piecewise_linear(knots: np.ndarray, values: np.ndarray):
+    """A function u -> the piecewise-linear interpolant of (knots, values), exact on [knots[0], knots[-1]]."""
+    order = np.argsort(knots)
+    s, t = knots[order], values[order]
+    if s.size == 1:
+        return lambda u: float(t[0])
+    slopes = np.diff(t) / np.diff(s)
+
+    def f(u):
+        out = float(t[0]) + float(slopes[0]) * (u - float(s[0]))
+        for i in range(1, s.size - 1):
+            out = out + float(slopes[i] - slopes[i - 1]) * ca.fmax(0, u - float(s[i]))
+        return out
+    return f
+
+
+@contextlib.contextmanager
+def _stdout_silenced():
+    """Send the process's stdout (fd 1 and sys.stdout) to /dev/null; for native solver logs."""
+    with _STDOUT_LOCK:
+        try:
+            sys.stdout.flush()
+        except Exception:  # pragma: no cover - a closed or odd sys.stdout
+            pass
+        saved = os.dup(1)
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        try:
+            _flush_c_stdout()
+            os.dup2(devnull, 1)
+            with open(os.devnull, "w") as sink, contextlib.redirect_stdout(sink):
+                yield          # CasADi routes some native logs through Python's sys.stdout
+        finally:
+            _flush_c_stdout()          # the solver's buffered lines go to /dev/null, not later to fd 1
+            os.dup2(saved, 1)
+            os.close(devnull)
+            os.close(saved)
+
+
+class _EKFNMPCBase(Controller):
+    """Shared: symbolic EKF horizon, the solver built once, warm start, fallback."""
+
+    name = "ekf-nmpc"
+    #: Number of NLP solvers built by all instances of this class (tests count constructions).
+    total_solver_constructions = 0
+
+    def __init__(self, system, reward, *, horizon: int = 4, estimator=None,
+                 solver_options: Mapping | None = None):
+        if estimator is None:
+            estimator = EKFEstimator(system)
+        super().__init__(system, reward, horizon=horizon, estimator=estimator)
+        if solver_options is not None and not isinstance(solver_options, Mapping):
+            raise TypeError(f"solver_options must be a mapping of CasADi/solver options, "
+                            f"got {type(solver_options).__name__}")
+        self._extra_options = dict(solver_options or {})
+        d = system.state_dim
+        self._m_sym = ca.SX.sym("m", d)
+        self._P_sym = ca.SX.sym("P", d, d)
+        self._k_sym = ca.SX.sym("k")
+        self._p_sym = ca.vertcat(self._m_sym, ca.vec(self._P_sym), self._k_sym)
+        self.solver_constructions = 0
+        x, f, g = self._formulate()
+        self._x_sym = x
+        self._objective_fn = ca.Function(self.name.replace("-", "_") + "_objective", [x, self._p_sym], [f])
+        self._solver = self._build_solver(x, f, g)
+        self._warm = None
+        self._previous_plan = None
+
+    # subclass API -------------------------------------------------------------------
+    def _formulate(self):
+        """(decision vector, objective J (to maximise), constraints or None)."""
+        raise NotImplementedError
+
+    def _solver_plugin_and_options(self) -> tuple[str, dict]:
+        raise NotImplementedError
+
+    # shared ---------------------------------------------------------------------------
+    def _objective_sym(self, u_of, gu_of):
+        """J in symbols, given u_n = u_of(n) (m,) and the input reward gu_of(n)."""
+        fns = self.system.casadi_functions
+        m, P = self._m_sym, self._P_sym
+        J = _expected_reward_sym(self.reward.stage(0).state, m, P)
+        for n in range(self.horizon):
+            u = u_of(n)
+            kn = self._k_sym + n
+            A = fns["A"](m, u, kn)
+            Q = fns["Q"](m, u, kn)
+            m = fns["a"](m, u, kn)
+            P = ca.mtimes([A, P, A.T]) + Q
+            J = J + gu_of(n)
+            g = self.reward.stage(n + 1).state if n + 1 < self.horizon else self.reward.terminal
+            J = J + _expected_reward_sym(g, m, P)
+        return J
+
+    def _build_solver(self, x, f, g):
+        plugin, opts = self._solver_plugin_and_options()
+        opts.update(self._extra_options)
+        nlp = {"x": x, "p": self._p_sym, "f": -f}
+        if g is not None:
+            nlp["g"] = g
+        solver = ca.nlpsol(self.name.replace("-", "_") + "_solver", plugin, nlp, opts)
+        self.solver_constructions += 1
+        type(self).total_solver_constructions += 1
+        return solver
+
+    def _params(self, k, m, P) -> np.ndarray:
+        return np.concatenate([m, np.asarray(P, dtype=float).reshape(-1, order="F"), [float(k)]])
+
+    def _reset(self) -> None:
+        self._warm = None
+        self._previous_plan = None
+
+    def _shift(self, plan: np.ndarray) -> np.ndarray:
+        """A plan with stages along the last axis, shifted by one stage (last stage repeated)."""
+        return np.concatenate([plan[..., 1:], plan[..., -1:]], axis=-1)
+
+    def _fallback(self, k, m, P, reason: str, diagnostics: dict) -> Choice:
+        nu, N = self.system.n_inputs, self.horizon
+        if nu ** N <= EXHAUSTIVE_LIMIT:
+            values = ekf_sequence_values(self.system, self.reward, m, P, k, N)
+            flat = int(np.argmax(values))
+            seq = np.array(np.unravel_index(flat, values.shape))
+            how = "exhaustive search over U^N"
+        else:
+            prev = getattr(self, "_previous_plan", None)
+            seq = np.zeros(N, dtype=int) if prev is None else np.concatenate([prev[1:], prev[-1:]])
+            how = "previous plan shifted" if prev is not None else "first input of U"
+        value = ekf_objective(self.system, self.reward, m, P, k, seq)
+        self._remember(seq)
+        diagnostics.update(sequence=[int(i) for i in seq], fallback=how)
+        return Choice(input_index=int(seq[0]), predicted_value=value, fell_back=True,
+                      fallback_reason=f"{reason}; input from {how}", diagnostics=diagnostics)
+
+    def _remember(self, seq: np.ndarray) -> None:
+        self._previous_plan = np.asarray(seq, dtype=int)
+        self._warm = self._warm_from_sequence(self._previous_plan)
+
+    def _warm_from_sequence(self, seq):
+        raise NotImplementedError
+
+    def _solve(self, x0, params, bounds: dict):
+        """Call the solver; returns (x, status, success, stats)."""
+        try:
+            with self._quiet():
+                out = self._solver(x0=x0, p=params, **bounds)
+            stats = self._solver.stats()
+            status = str(stats.get("return_status", "unknown"))
+            success = bool(stats.get("success", False))
+            return np.asarray(out["x"]).reshape(-1), status, success, stats
+        except RuntimeError as exc:   # CasADi raises on evaluation errors inside the solver
+            return None, f"solver error: {exc}".splitlines()[0][:200], False, {}
+
+    def _quiet(self):
+        return contextlib.nullcontext()
+
+    def objective(self, k: int, m, P, input_indices) -> float:
+        """The solver's own CasADi objective J at an index sequence (N,) from N(m, P)."""
+        idx = np.asarray(input_indices, dtype=int)
+        if idx.shape != (self.horizon,) or np.any(idx < 0) or np.any(idx >= self.system.n_inputs):
+            raise ValueError(f"input_indices must be {self.horizon} indices in 0..{self.system.n_inputs - 1}, "
+                             f"got {input_indices!r}")
+        x = self._decision_from_sequence(idx)
+        return float(self._objective_fn(x, self._params(k, np.asarray(m, float), P)))
+
+    def _decision_from_sequence(self, idx):
+        raise NotImplementedError
+
+    def _decide(self, k, belief) -> Choice:
+        m, P = belief.mean(), belief.cov()
+        return self._decide_gaussian(k, m, P)
+
+
+@register_controller("ekf-ipopt")
+class EKFIpoptNMPC(_EKFNMPCBase):
+    """EKF-linearised NMPC, inputs relaxed to [min U, max U] and solved by IPOPT.
+
+    Settings: ``horizon``, ``estimator`` (default EKFEstimator), ``solver_options`` (extra
+    nlpsol/IPOPT options, e.g. {"ipopt.max_iter": 50}).
+    """
+
+    name = "ekf-ipopt"
+
+    def _formulate(self):
+        sysm, N = self.system, self.horizon
+        nu, mdim = sysm.n_inputs, sysm.input_dim
+        tables = [self.reward.stage(n).input_values(nu) for n in range(N)]
+        if mdim > 1 and any(np.any(t != 0) for t in tables):
+            raise ValueError("ekf-ipopt interpolates the input reward g^u over U only for scalar inputs; "
+                             "use ekf-bonmin for a vector input with an input table")
+        u = ca.SX.sym("u", mdim, N)
+        if mdim == 1:
+            interp = [_piecewise_linear(sysm.inputs[:, 0], t) for t in tables]
+            gu_of = (lambda n: interp[n](u[0, n]))
+        else:
+            gu_of = (lambda n: 0.0)
+        J = self._objective_sym(lambda n: u[:, n], gu_of)
+        self._lb = np.tile(sysm.inputs.min(axis=0), N)
+        self._ub = np.tile(sysm.inputs.max(axis=0), N)
+        self._default_x0 = 0.5 * (self._lb + self._ub)
+        return ca.vec(u), J, None
+
+    def _solver_plugin_and_options(self):
+        return "ipopt", {"ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": False,
+                         "error_on_fail": False}
+
+    def _warm_from_sequence(self, seq):
+        return self.system.inputs[seq].T.reshape(-1, order="F")
+
+    def _decision_from_sequence(self, idx):
+        return self.system.inputs[idx].T.reshape(-1, order="F")
+
+    def relaxed_objective(self, k: int, m, P, values) -> float:
+        """The CasADi objective at continuous inputs ``values`` (N, m) (or (N,) for scalar inputs)."""
+        vals = np.asarray(values, dtype=float).reshape(self.horizon, self.system.input_dim)
+        return float(self._objective_fn(vals.T.reshape(-1, order="F"), self._params(k, np.asarray(m, float), P)))
+
+    def _neighbours(self, u0: np.ndarray) -> np.ndarray:
+        """Indices of the members of U enclosing u0 per component (the two nearest if none)."""
+        U = self.system.inputs
+        ok = np.ones(U.shape[0], dtype=bool)
+        for c in range(U.shape[1]):
+            levels = np.unique(U[:, c])
+            lo = levels[levels <= u0[c] + 1e-12]
+            hi = levels[levels >= u0[c] - 1e-12]
+            allowed = [lv for lv in (lo.max() if lo.size else None, hi.min() if hi.size else None) if lv is not None]
+            ok &= np.isin(U[:, c], allowed)
+        idx = np.flatnonzero(ok)
+        if idx.size == 0:
+            idx = np.argsort(np.linalg.norm(U - u0[None], axis=1))[:2]
+        return idx
+
+    def _decide_gaussian(self, k, m, P) -> Choice:
+        sysm, N = self.system, self.horizon
+        params = self._params(k, m, P)
+        x0 = self._default_x0 if self._warm is None else self._shift(
+            self._warm.reshape(N, -1).T).T.reshape(-1)
+        x, status, success, stats = self._solve(x0, params, {"lbx": self._lb, "ubx": self._ub})
+        diagnostics = {"solver_status": status, "solver_constructions": self.solver_constructions,
+                       "iterations": int(stats.get("iter_count", -1)) if stats else -1}
+        if not success or x is None or not np.all(np.isfinite(x)):
+            return self._fallback(k, m, P, f"IPOPT failed ({status})", diagnostics)
+        relaxed = x.reshape(N, sysm.input_dim)
+        U = sysm.inputs
+        rest = np.argmin(np.linalg.norm(U[None, :, :] - relaxed[1:, None, :], axis=2), axis=1)
+        cands = self._neighbours(relaxed[0])
+        scores = []
+        for i in cands:
+            seq = np.concatenate([[i], rest]).astype(int)
+            scores.append(float(self._objective_fn(self._decision_from_sequence(seq), params)))
+        best = int(np.argmax(scores))
+        seq = np.concatenate([[cands[best]], rest]).astype(int)
+        self._previous_plan = seq
+        self._warm = x                      # warm start from the relaxed optimum itself
+        diagnostics.update(relaxed_value=float(self._objective_fn(x, params)),
+                           relaxed_first_input=relaxed[0].tolist(),
+                           candidates=[int(i) for i in cands], candidate_values=scores,
+                           sequence=[int(i) for i in seq])
+        return Choice(input_index=int(seq[0]), predicted_value=scores[best], diagnostics=diagnostics)
+
+
+@register_controller("ekf-bonmin")
+class EKFBonminNMPC(_EKFNMPCBase):
+    """EKF-linearised NMPC over the discrete inputs, one-hot binaries per stage, solved by Bonmin.
+
+    Settings: ``horizon``, ``estimator`` (default EKFEstimator), ``algorithm`` ("B-BB" or
+    "B-Hyb"), ``solver_options`` (extra nlpsol/Bonmin options, e.g. {"bonmin.time_limit": 5}).
+    """
+
+    name = "ekf-bonmin"
+    ALGORITHMS = ("B-BB", "B-Hyb")
+
+    def __init__(self, system, reward, *, horizon: int = 4, estimator=None, algorithm: str = "B-BB",
+                 solver_options: Mapping | None = None):
+        if algorithm not in self.ALGORITHMS:
+            raise ValueError(f"algorithm must be one of {self.ALGORITHMS}, got {algorithm!r}")
+        self.algorithm = algorithm
+        super().__init__(system, reward, horizon=horizon, estimator=estimator, solver_options=solver_options)
+
+    def _formulate(self):
+        sysm, N = self.system, self.horizon
+        nu = sysm.n_inputs
+        b = ca.SX.sym("b", nu, N)
+        U = ca.DM(sysm.inputs)                                        # (nu, m)
+        tables = [ca.DM(self.reward.stage(n).input_values(nu)) for n in range(N)]
+        J = self._objective_sym(lambda n: ca.mtimes(U.T, b[:, n]), lambda n: ca.dot(tables[n], b[:, n]))
+        g = ca.sum1(b).T                                              # (N,): one input per stage
+        self._nb = nu * N
+        return ca.vec(b), J, g
+
+    def _solver_plugin_and_options(self):
+        quiet = {f"bonmin.{key}": 0 for key in ("print_level", "bb_log_level", "nlp_log_level", "oa_log_level",
+                                                 "milp_log_level", "lp_log_level", "fp_log_level",
+                                                 "oa_cuts_log_level")}
+        return "bonmin", {"discrete": [True] * self._nb, "print_time": False, "error_on_fail": False,
+                          "bonmin.algorithm": self.algorithm, "bonmin.sb": "yes", **quiet}
+
+    def _quiet(self):
+        return _stdout_silenced()
+
+    def _warm_from_sequence(self, seq):
+        return self._decision_from_sequence(seq)
+
+    def _decision_from_sequence(self, idx):
+        onehot = np.zeros((self.system.n_inputs, self.horizon))
+        onehot[idx, np.arange(self.horizon)] = 1.0
+        return onehot.reshape(-1, order="F")
+
+    def _decide_gaussian(self, k, m, P) -> Choice:
+        nu, N = self.system.n_inputs, self.horizon
+        params = self._params(k, m, P)
+        if self._warm is None:
+            x0 = np.full(nu * N, 1.0 / nu)
+        else:
+            x0 = self._shift(self._warm.reshape(N, nu).T).T.reshape(-1)
+        bounds = {"lbx": 0.0, "ubx": 1.0, "lbg": 1.0, "ubg": 1.0}
+        x, status, success, stats = self._solve(x0, params, bounds)
+        diagnostics = {"solver_status": status, "solver_constructions": self.solver_constructions,
+                       "algorithm": self.algorithm}
+        if not success or x is None or not np.all(np.isfinite(x)):
+            return self._fallback(k, m, P, f"Bonmin failed ({status})", diagnostics)
+        b = x.reshape(N, nu)                      # row n: the one-hot of stage n
+        if np.max(np.abs(b - np.round(b))) > 1e-6:
+            return self._fallback(k, m, P, f"Bonmin returned a non-integral point ({status})", diagnostics)
+        seq = np.argmax(b, axis=1).astype(int)
+        value = float(self._objective_fn(self._decision_from_sequence(seq), params))
+        self._remember(seq)
+        diagnostics.update(sequence=[int(i) for i in seq])
+        return Choice(input_index=int(seq[0]), predicted_value=value, diagnostics=diagnostics)

@@ -1,0 +1,365 @@
+"""EKF-linearised NMPC: the CasADi objective against a numpy reference written here, Bonmin and
+the relaxed IPOPT variant against exhaustive search, solvers built once, failures as data."""
+
+import itertools
+
+import casadi as ca
+import numpy as np
+import pytest
+from scipy.stats import multivariate_normal
+
+from nmpc_compare import GaussianMixture, MixtureFunction, Reward, StageReward, System, make_controller
+from nmpc_compare.examples.robot_wall import (REWARD_COVS, REWARD_MEANS, REWARD_WEIGHTS,
+                                              robot_wall_reward, robot_wall_system)
+from baselines.ekf_nmpc import EKFBonminNMPC, EKFIpoptNMPC, ekf_objective, ekf_sequence_values
+
+
+# ------------------------------------------------------------ the independent numpy reference
+def expect_gm(weights, means, covs, m, P):
+    return sum(v * multivariate_normal.pdf(m, mean=n, cov=P + D) for v, n, D in zip(weights, means, covs))
+
+
+def expect_dm(weights, points, m, P):
+    return sum(v * multivariate_normal.pdf(p, mean=m, cov=P) for v, p in zip(weights, points))
+
+
+def reference_objective(model, m, P, k, u_values):
+    """sum_n (E g_n^x + g_n^u(u_n)) + E g_N along the EKF-linearised Gaussians; u_values (N, m)."""
+    m, P = np.array(m, float), np.array(P, float)
+    N = len(u_values)
+    total = model.expect_state(0, m, P)
+    for n, u in enumerate(u_values):
+        A, Q = model.A(m, u, k + n), model.Q(m, u, k + n)
+        m, P = model.a(m, u, k + n), A @ P @ A.T + Q
+        total += model.input_reward(n, u)
+        total += model.expect_state(n + 1, m, P) if n + 1 < N else model.expect_terminal(m, P)
+    return total
+
+
+class RobotReference:
+    """The robot example written out by hand."""
+
+    U = np.array([[-0.2], [0.0], [0.2]])
+
+    def a(self, x, u, k):
+        return np.array([x[0] + np.sin(x[1]), x[1] + u[0]])
+
+    def A(self, x, u, k):
+        return np.array([[1.0, np.cos(x[1])], [0.0, 1.0]])
+
+    def Q(self, x, u, k):
+        return np.diag([0.25, 0.0025])
+
+    def expect_state(self, n, m, P):
+        return expect_gm(REWARD_WEIGHTS, REWARD_MEANS, REWARD_COVS, m, P)
+
+    expect_terminal = lambda self, m, P: self.expect_state(0, m, P)   # noqa: E731
+
+    def input_reward(self, n, u):
+        return 0.0
+
+
+# a time-variant system with state/input-dependent noise, unevenly spaced inputs, stage-dependent
+# rewards with input tables, and a terminal reward with a Dirac part
+TV_U = np.array([-0.3, 0.0, 0.1, 0.4])
+TV_TABLES = [np.array([0.05, 0.0, -0.02, 0.08]), np.array([0.0, 0.1, 0.0, -0.1]), np.array([0.02, 0.0, 0.03, 0.0])]
+TV_STAGE = [
+    (np.array([1.0, -0.3]), np.array([[0.5, 0.2], [1.0, -0.5]]),
+     np.array([[[0.4, 0.1], [0.1, 0.3]], [[1.0, 0.0], [0.0, 2.0]]])),
+    (np.array([0.7]), np.array([[0.8, 0.0]]), np.array([[[0.6, 0.0], [0.0, 0.2]]])),
+    (np.array([0.9, 0.2]), np.array([[0.3, 0.3], [1.2, -0.2]]),
+     np.array([[[0.2, 0.0], [0.0, 0.2]], [[0.5, -0.1], [-0.1, 0.4]]])),
+]
+TV_TERM_GM = (np.array([0.5]), np.array([[0.6, 0.1]]), np.array([[[0.3, 0.05], [0.05, 0.3]]]))
+TV_TERM_DM = (np.array([0.2, -0.1, 0.3]), np.array([[0.5, 0.0], [1.0, 0.5], [0.2, -0.4]]))
+
+
+def tv_system():
+    return System(
+        dynamics=lambda x, u, k: ca.vertcat(x[0] + 0.5 * ca.sin(x[1]) + 0.01 * k, 0.9 * x[1] + u),
+        state_dim=2, inputs=TV_U,
+        process_noise=lambda x, u: ca.diag(ca.vertcat(0.05 + 0.02 * x[0] ** 2, 0.01 + 0.05 * u ** 2)),
+        measurement_noise=np.diag([0.1, 0.05]), time_variant=True)
+
+
+def tv_reward():
+    stages = [StageReward(MixtureFunction(gm_weights=w, gm_means=mu, gm_covs=c), input_table=t)
+              for (w, mu, c), t in zip(TV_STAGE, TV_TABLES)]
+    term = MixtureFunction(gm_weights=TV_TERM_GM[0], gm_means=TV_TERM_GM[1], gm_covs=TV_TERM_GM[2],
+                           dm_weights=TV_TERM_DM[0], dm_points=TV_TERM_DM[1])
+    return Reward(stages, terminal=term)
+
+
+class TVReference:
+    U = TV_U[:, None]
+
+    def a(self, x, u, k):
+        return np.array([x[0] + 0.5 * np.sin(x[1]) + 0.01 * k, 0.9 * x[1] + u[0]])
+
+    def A(self, x, u, k):
+        return np.array([[1.0, 0.5 * np.cos(x[1])], [0.0, 0.9]])
+
+    def Q(self, x, u, k):
+        return np.diag([0.05 + 0.02 * x[0] ** 2, 0.01 + 0.05 * u[0] ** 2])
+
+    def expect_state(self, n, m, P):
+        return expect_gm(*TV_STAGE[n], m, P)
+
+    def expect_terminal(self, m, P):
+        return expect_gm(*TV_TERM_GM, m, P) + expect_dm(*TV_TERM_DM, m, P)
+
+    def input_reward(self, n, u):
+        return float(np.interp(u[0], TV_U, TV_TABLES[n]))   # TV_U is sorted
+
+
+# a vector input (m = 2) that is not a Cartesian grid, with an input table
+VEC_U = np.array([[-1.0, 0.0], [0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [0.5, -0.5]])
+VEC_TABLE = np.array([0.0, 0.05, 0.0, -0.03, 0.02])
+
+
+def vec_system():
+    return System(dynamics=lambda x, u: ca.vertcat(x[0] + 0.3 * u[0] + 0.1 * ca.sin(x[1]), 0.8 * x[1] + 0.4 * u[1]),
+                  state_dim=2, inputs=VEC_U, process_noise=np.diag([0.02, 0.03]),
+                  measurement_noise=np.diag([0.1, 0.1]))
+
+
+def vec_reward():
+    g = MixtureFunction(gm_weights=[1.0, -0.4], gm_means=[[0.8, 0.3], [0.0, 0.0]],
+                        gm_covs=[np.diag([0.3, 0.2]), np.diag([0.5, 0.5])])
+    return Reward(StageReward(g, input_table=VEC_TABLE))
+
+
+class VecReference:
+    U = VEC_U
+
+    def a(self, x, u, k):
+        return np.array([x[0] + 0.3 * u[0] + 0.1 * np.sin(x[1]), 0.8 * x[1] + 0.4 * u[1]])
+
+    def A(self, x, u, k):
+        return np.array([[1.0, 0.1 * np.cos(x[1])], [0.0, 0.8]])
+
+    def Q(self, x, u, k):
+        return np.diag([0.02, 0.03])
+
+    def expect_state(self, n, m, P):
+        return expect_gm([1.0, -0.4], [[0.8, 0.3], [0.0, 0.0]], [np.diag([0.3, 0.2]), np.diag([0.5, 0.5])], m, P)
+
+    expect_terminal = lambda self, m, P: self.expect_state(0, m, P)   # noqa: E731
+
+    def input_reward(self, n, u):
+        return float(VEC_TABLE[np.flatnonzero(np.all(VEC_U == u, axis=1))[0]])
+
+
+def random_gaussian(rng, low, high, scale):
+    m = rng.uniform(low, high)
+    L = np.diag(scale * rng.uniform(0.5, 2.0, size=len(m)))
+    L[1, 0] = 0.3 * scale[0] * rng.uniform(-1, 1)
+    return m, L @ L.T
+
+
+# ------------------------------------------------------------ (a) the objective
+CASES = {
+    "robot": (robot_wall_system, robot_wall_reward, RobotReference, ([0.0, -0.8], [6.0, 0.8]), [0.5, 0.05]),
+    "time-variant": (tv_system, tv_reward, TVReference, ([-0.5, -0.5], [1.5, 0.5]), [0.4, 0.3]),
+    "vector-input": (vec_system, vec_reward, VecReference, ([-0.5, -0.5], [1.5, 0.5]), [0.3, 0.3]),
+}
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_casadi_objective_equals_numpy_reference(case):
+    make_sys, make_rew, Ref, box, scale = CASES[case]
+    sysm, rew, ref = make_sys(), make_rew(), Ref()
+    N = 3
+    rng = np.random.default_rng(11)
+    ctrls = [EKFBonminNMPC(sysm, rew, horizon=N)]
+    if sysm.input_dim == 1:
+        ctrls.append(EKFIpoptNMPC(sysm, rew, horizon=N))
+    for trial in range(4):
+        m, P = random_gaussian(rng, *box, np.array(scale))
+        k = int(rng.integers(0, 5))
+        values = ekf_sequence_values(sysm, rew, m, P, k, N)
+        for seq in itertools.product(range(sysm.n_inputs), repeat=N):
+            want = reference_objective(ref, m, P, k, ref.U[list(seq)])
+            assert abs(values[seq] - want) <= 1e-9 * max(1.0, abs(want))
+            assert abs(ekf_objective(sysm, rew, m, P, k, np.array(seq)) - want) <= 1e-9 * max(1.0, abs(want))
+            for c in ctrls:
+                got = c.objective(k, m, P, seq)
+                assert abs(got - want) <= 1e-9 * max(1.0, abs(want)), (type(c).__name__, seq, got, want)
+        if sysm.input_dim == 1:        # the relaxed objective between the members of U too
+            ipopt = ctrls[1]
+            lo, hi = sysm.inputs.min(), sysm.inputs.max()
+            for _ in range(10):
+                u = rng.uniform(lo, hi, size=(N, 1))
+                want = reference_objective(ref, m, P, k, u)
+                assert abs(ipopt.relaxed_objective(k, m, P, u) - want) <= 1e-9 * max(1.0, abs(want))
+
+
+# ------------------------------------------------------------ (b) against exhaustive search
+def bonmin_vs_exhaustive(ctrl, states, sysm, rew, N):
+    matches, worse = 0, []
+    for i, (m, P) in enumerate(states):
+        ctrl.reset(0)                               # cold start for every state
+        values = ekf_sequence_values(sysm, rew, m, P, 0, N)
+        best = values.max()
+        choice = ctrl._decide(0, GaussianMixture.gaussian(m, P))
+        assert not choice.fell_back, choice.fallback_reason
+        got = values[tuple(choice.diagnostics["sequence"])]
+        assert got <= best + 1e-12
+        assert abs(choice.predicted_value - got) <= 1e-9
+        if got >= best - 1e-9 * max(1.0, abs(best)):
+            matches += 1
+        else:
+            worse.append((i, best - got))
+    return matches / len(states), worse
+
+
+def robot_states(n, seed):
+    rng = np.random.default_rng(seed)
+    return [random_gaussian(rng, [0.0, -np.pi / 4], [6.0, np.pi / 4], np.array([0.5, 0.05])) for _ in range(n)]
+
+
+def test_bonmin_matches_exhaustive_search_on_random_states():
+    sysm, rew, N = robot_wall_system(), robot_wall_reward(), 3
+    states = robot_states(30, seed=21)
+    bb = EKFBonminNMPC(sysm, rew, horizon=N, algorithm="B-BB")
+    share_bb, worse_bb = bonmin_vs_exhaustive(bb, states, sysm, rew, N)
+    hyb = EKFBonminNMPC(sysm, rew, horizon=N, algorithm="B-Hyb")
+    share_hyb, worse_hyb = bonmin_vs_exhaustive(hyb, states, sysm, rew, N)
+    print(f"\nBonmin B-BB matches the exhaustive optimum on {share_bb:.0%} of {len(states)} states "
+          f"(worse: {[(i, f'{g:.2e}') for i, g in worse_bb]}); "
+          f"B-Hyb on {share_hyb:.0%} (worse: {[(i, f'{g:.2e}') for i, g in worse_hyb]})")
+    # B-BB branches on NLP relaxations and copes with the non-concave objective; B-Hyb's outer
+    # approximation cuts assume convexity and may cut off the optimum (it stays feasible, though:
+    # bonmin_vs_exhaustive checks that every answer is a valid sequence no better than the optimum)
+    assert share_bb >= 0.9
+    assert share_bb >= share_hyb
+
+
+def test_bonmin_with_vector_inputs_matches_exhaustive_search():
+    sysm, rew, N = vec_system(), vec_reward(), 2
+    rng = np.random.default_rng(5)
+    states = [random_gaussian(rng, [-0.5, -0.5], [1.5, 0.5], np.array([0.3, 0.3])) for _ in range(10)]
+    share, worse = bonmin_vs_exhaustive(EKFBonminNMPC(sysm, rew, horizon=N), states, sysm, rew, N)
+    print(f"\nBonmin (vector input) matches exhaustive search on {share:.0%}; worse: {worse}")
+    assert share >= 0.9
+
+
+def test_relaxed_variant_applies_a_member_of_U_and_reports_its_share():
+    sysm, rew, N = robot_wall_system(), robot_wall_reward(), 3
+    states = robot_states(30, seed=22)
+    ctrl = EKFIpoptNMPC(sysm, rew, horizon=N)
+    first_matches = value_matches = 0
+    for m, P in states:
+        ctrl.reset(0)
+        values = ekf_sequence_values(sysm, rew, m, P, 0, N)
+        best = np.unravel_index(np.argmax(values), values.shape)
+        choice = ctrl._decide(0, GaussianMixture.gaussian(m, P))
+        assert not choice.fell_back, choice.fallback_reason
+        assert 0 <= choice.input_index < sysm.n_inputs
+        seq = tuple(choice.diagnostics["sequence"])
+        assert choice.input_index == seq[0]
+        assert abs(choice.predicted_value - values[seq]) <= 1e-9
+        # the applied input is the best of the candidates around the relaxed first input
+        u0 = choice.diagnostics["relaxed_first_input"][0]
+        cands = choice.diagnostics["candidates"]
+        assert all(abs(sysm.inputs[i, 0] - u0) < 0.2 + 1e-9 for i in cands)
+        assert choice.input_index in cands
+        first_matches += choice.input_index == best[0]
+        value_matches += values[seq] >= values[best] - 1e-9
+    print(f"\nrelaxed IPOPT: first input equals the exhaustive optimum's on {first_matches / len(states):.0%}, "
+          f"its sequence is an exhaustive optimum on {value_matches / len(states):.0%} of {len(states)} states")
+    assert first_matches / len(states) >= 0.5
+
+
+def test_input_table_is_honoured_by_both_solvers():
+    # a large bonus on one input must make both controllers choose it at every stage
+    sysm = robot_wall_system()
+    g = robot_wall_reward().terminal
+    rew = Reward(StageReward(g, input_table=[0.0, 0.0, 5.0]))
+    m, P = np.array([1.0, 0.0]), np.diag([0.25, 0.0025])
+    for cls in (EKFIpoptNMPC, EKFBonminNMPC):
+        ctrl = cls(sysm, rew, horizon=3)
+        ctrl.reset(0)
+        choice = ctrl._decide(0, GaussianMixture.gaussian(m, P))
+        assert choice.diagnostics["sequence"] == [2, 2, 2], cls.__name__
+
+
+# ------------------------------------------------------------ (c) built once; failures; silence
+def closed_loop(ctrl, sysm, steps, seed):
+    rng = np.random.default_rng(seed)
+    x = np.array([3.0, 0.2])
+    out = []
+    for k in range(steps):
+        d = ctrl.step(k, sysm.simulate_measurement(x, k, rng.standard_normal(2)))
+        out.append(d)
+        x = sysm.simulate_step(x, d.input, k, rng.standard_normal(2))
+    return out
+
+
+@pytest.mark.parametrize("name", ["ekf-ipopt", "ekf-bonmin"])
+def test_solver_is_built_once_per_controller(name):
+    sysm, rew = robot_wall_system(), robot_wall_reward()
+    ctrl = make_controller(name, sysm, rew, horizon=3)
+    after_build = type(ctrl).total_solver_constructions
+    decisions = []
+    for run in range(3):
+        ctrl.reset(run)
+        decisions += closed_loop(ctrl, sysm, 10, seed=run)
+    assert ctrl.solver_constructions == 1
+    assert type(ctrl).total_solver_constructions == after_build       # stepping built nothing
+    assert all(d.diagnostics["solver_constructions"] == 1 for d in decisions)
+    assert not any(d.fell_back for d in decisions)
+
+
+def test_warm_start_is_used_and_cleared_by_reset():
+    sysm, rew = robot_wall_system(), robot_wall_reward()
+    ctrl = make_controller("ekf-ipopt", sysm, rew, horizon=3)
+    ctrl.reset(0)
+    closed_loop(ctrl, sysm, 3, seed=0)
+    assert ctrl._warm is not None
+    ctrl.reset(0)
+    assert ctrl._warm is None and ctrl._previous_plan is None
+
+
+@pytest.mark.parametrize("name, options", [("ekf-ipopt", {"ipopt.max_iter": 1}),
+                                           ("ekf-bonmin", {"bonmin.node_limit": 0})])
+def test_solver_failure_is_a_recorded_fallback(name, options):
+    sysm, rew = robot_wall_system(), robot_wall_reward()
+    ctrl = make_controller(name, sysm, rew, horizon=3, solver_options=options)
+    ctrl.reset(0)
+    y = np.array([2.0, 0.3])
+    d = ctrl.step(0, y)
+    assert d.fell_back
+    assert "failed" in d.fallback_reason and "exhaustive" in d.fallback_reason
+    assert d.diagnostics["solver_status"] in d.fallback_reason
+    values = ekf_sequence_values(sysm, rew, y, sysm.measurement_noise, 0, 3)
+    assert d.input_index == np.unravel_index(np.argmax(values), values.shape)[0]
+    assert abs(d.predicted_value - values.max()) <= 1e-12
+
+
+def test_solvers_are_silent(capfd):
+    sysm, rew = robot_wall_system(), robot_wall_reward()
+    for name in ("ekf-ipopt", "ekf-bonmin"):
+        ctrl = make_controller(name, sysm, rew, horizon=3)
+        ctrl.reset(0)
+        closed_loop(ctrl, sysm, 3, seed=1)
+    hyb = make_controller("ekf-bonmin", sysm, rew, horizon=3, algorithm="B-Hyb")
+    hyb.reset(0)
+    closed_loop(hyb, sysm, 3, seed=1)
+    out, err = capfd.readouterr()
+    assert out == "" and err == ""
+
+
+def test_bad_settings_are_refused():
+    sysm, rew = robot_wall_system(), robot_wall_reward()
+    with pytest.raises(ValueError, match="algorithm"):
+        make_controller("ekf-bonmin", sysm, rew, algorithm="B-OA-foo")
+    with pytest.raises(TypeError, match="solver_options"):
+        make_controller("ekf-ipopt", sysm, rew, solver_options=3)
+    with pytest.raises(ValueError, match="scalar inputs"):
+        make_controller("ekf-ipopt", vec_system(), vec_reward())
+    ctrl = make_controller("ekf-ipopt", sysm, rew, horizon=2)
+    with pytest.raises(ValueError, match="input_indices"):
+        ctrl.objective(0, [1.0, 0.0], np.eye(2), [0, 5])
+    with pytest.raises(ValueError, match="input_indices"):
+        ekf_objective(sysm, rew, [1.0, 0.0], np.eye(2), 0, [0.5])
