@@ -101,7 +101,7 @@ def _run(args) -> int:
     if changes:
         study = study.replace(**changes)
     out = args.out or os.path.join("out", study.experiment)
-    command = "nmpc-compare " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else None
+    command = "nmpc-compare " + " ".join(shlex.quote(a) for a in args.argv)
     outcome = run_study(study, out, workers=args.workers, scheduler=args.scheduler,
                         fail_fast=args.fail_fast, progress=not args.no_progress, command=command)
     stats = write_report(out, study=study)
@@ -141,7 +141,9 @@ def _list(args) -> int:
 def main(argv=None) -> int:
     from .study import StudyError
     try:
+        argv = list(sys.argv[1:] if argv is None else argv)
         args = _parser().parse_args(argv)
+        args.argv = argv
         return {"run": _run, "report": _report, "list": _list}[args.command](args)
     except (_UsageError, StudyError) as exc:
         print(f"nmpc-compare: error: {exc}", file=sys.stderr)

@@ -167,7 +167,10 @@ def _serial(study, todo):
 
 
 def _pool(study, todo, workers):
+    # A fork server imports the package (CasADi, scipy) once; each worker forks from it ready.
+    # (Plain fork would copy this process's threads' locks; spawn would re-import per worker.)
     ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(["nmpc_compare.study.execution", "nmpc_compare.controllers", "baselines"])
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as ex:
         pending = {ex.submit(_task, study, label, run) for label, run in todo}
         try:

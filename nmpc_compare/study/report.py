@@ -174,8 +174,10 @@ def _fig_differences(path, records, baseline, stats):
             ax.scatter(diffs, i + rng.uniform(-0.15, 0.15, diffs.size), s=9, alpha=0.6)
     nonempty = [i for i, d in enumerate(data) if d.size]
     if nonempty:
-        ax.boxplot([data[i] for i in nonempty], positions=nonempty, vert=False, widths=0.5,
-                   showfliers=False)
+        import matplotlib
+        horizontal = ({"orientation": "horizontal"} if tuple(map(int, matplotlib.__version__.split(".")[:2])) >= (3, 10)
+                      else {"vert": False})
+        ax.boxplot([data[i] for i in nonempty], positions=nonempty, widths=0.5, showfliers=False, **horizontal)
     ax.axvline(0.0, color="k", lw=0.8)
     ax.set_yticks(range(len(others)), others)
     ax.set_ylim(-0.6, len(others) - 0.4)

@@ -1,0 +1,107 @@
+"""The nmpc-compare command: list, run (registered and file experiments), report, bad arguments."""
+
+import json
+import os
+import re
+import subprocess
+import sys
+
+import pytest
+
+from nmpc_compare.cli import main
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def one_line_error(capsys):
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("nmpc-compare: error:"), err
+    return err[0]
+
+
+def test_list(capsys):
+    assert main(["list"]) == 0
+    out = capsys.readouterr().out
+    assert "robot-wall" in out and "deterministic" in out
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["run", "no-such-experiment"], "unknown experiment"),
+    (["run", "robot-wall", "--runs", "0"], "positive integer"),
+    (["run", "robot-wall", "--runs", "-3"], "positive integer"),
+    (["run", "robot-wall", "--steps", "x"], "positive integer"),
+    (["run", "robot-wall", "--controllers", "deterministic,nope"], "unknown controller 'nope'"),
+    (["frobnicate"], "invalid choice"),
+    (["run"], "required"),
+])
+def test_bad_arguments_exit_2_with_one_line(argv, message, capsys, tmp_path):
+    assert main(argv + ["--out", str(tmp_path / "o")] if argv[:1] == ["run"] and len(argv) > 1 else argv) == 2
+    assert message in one_line_error(capsys)
+
+
+def test_report_of_a_directory_without_a_study(capsys, tmp_path):
+    assert main(["report", str(tmp_path)]) == 2
+    assert "holds no study" in one_line_error(capsys)
+
+
+def test_run_then_report_and_refuse_another_study(capsys, tmp_path):
+    out = str(tmp_path / "rw")
+    argv = ["run", "robot-wall", "--runs", "3", "--steps", "4", "--workers", "1", "--controllers",
+            "stochastic-tree", "--out", out, "--no-progress"]
+    assert main(argv) == 0
+    err = capsys.readouterr().err
+    assert "6 run(s) computed" in err                    # the baseline is always included
+    summary = json.load(open(os.path.join(out, "summary.json")))
+    assert set(summary) == {"experiment", "runs", "steps", "seed", "baseline", "controllers", "comparisons"}
+    assert (summary["experiment"], summary["runs"], summary["steps"], summary["baseline"]) == \
+        ("robot-wall", 3, 4, "deterministic")
+    assert set(summary["controllers"]) == {"deterministic", "stochastic-tree"}
+    for c in summary["controllers"].values():
+        assert set(c) == {"mean_reward", "normalized", "ci95", "win_rate", "failed_runs", "step_time_median_s"}
+        assert len(c["ci95"]) == 2 and isinstance(c["failed_runs"], int)
+    assert summary["controllers"]["deterministic"]["normalized"] == 1.0
+    assert [(c["a"], c["b"], c["test"]) for c in summary["comparisons"]] == \
+        [("stochastic-tree", "deterministic", t) for t in ("ttest_rel", "wilcoxon", "sign")]
+    for c in summary["comparisons"]:
+        assert set(c) == {"a", "b", "test", "statistic", "pvalue", "pvalue_holm"}
+    for fig in ("trajectories.png", "step_reward.png", "differences.png", "reward.png"):
+        with open(os.path.join(out, fig), "rb") as fh:
+            assert fh.read(8) == b"\x89PNG\r\n\x1a\n"
+    report = open(os.path.join(out, "report.md")).read()
+    assert "| `stochastic-tree` | 3 | 0 |" in report and "nmpc-compare run robot-wall" in report
+    # rebuild the report from the stored runs alone
+    os.remove(os.path.join(out, "summary.json"))
+    assert main(["report", out]) == 0
+    assert json.load(open(os.path.join(out, "summary.json"))) == summary
+    capsys.readouterr()
+    # the same output directory with another seed is another study
+    assert main(argv[:-1] + ["--seed", "9", "--no-progress"]) == 2
+    assert "another study" in one_line_error(capsys)
+
+
+def test_the_console_script_runs_the_documented_example(tmp_path):
+    """docs/own_study.md: the example file, run with the documented command."""
+    text = open(os.path.join(ROOT, "docs", "own_study.md")).read()
+    code = re.findall(r"```python\n(.*?)```", text, re.S)[0]
+    assert len(code.strip().splitlines()) < 40
+    (tmp_path / "heater.py").write_text(code)
+    command = re.search(r"^    (nmpc-compare run heater\.py.*)$", text, re.M).group(1).split()
+    exe = os.path.join(os.path.dirname(sys.executable), "nmpc-compare")
+    exe = exe if os.path.exists(exe) else "nmpc-compare"
+    # fewer runs than the file's, to stay fast; the file's own values are tested in-process below
+    res = subprocess.run([exe, *command[1:], "--runs", "4", "--steps", "5"], cwd=tmp_path,
+                         capture_output=True, text=True, timeout=180)
+    assert res.returncode == 0, res.stderr
+    assert "8/8" in res.stderr and "run" in res.stderr          # the progress bar: runs done, rate
+    summary = json.load(open(tmp_path / "out" / "heater" / "summary.json"))
+    assert summary["experiment"] == "heater" and summary["runs"] == 4
+    assert set(summary["controllers"]) == {"deterministic", "stochastic-tree"}
+    assert all(c["failed_runs"] == 0 for c in summary["controllers"].values())
+    # the Python snippet of the page, on the same directory: everything is already stored
+    snippet = re.findall(r"```python\n(.*?)```", text, re.S)[1]
+    env = dict(os.environ, PYTHONPATH=ROOT)
+    res = subprocess.run([sys.executable, "-c", snippet.replace("run_study(study,", "run_study(study.replace(runs=4, steps=5),")
+                          + "\nprint(stats.to_frame().shape)"], cwd=tmp_path, capture_output=True, text=True,
+                         timeout=180, env=env)
+    assert res.returncode == 0, res.stderr
+    assert "(2," in res.stdout

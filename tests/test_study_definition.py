@@ -1,0 +1,139 @@
+"""Study definition: validation, identity, common random numbers, pickling to workers."""
+
+import pickle
+
+import numpy as np
+import pytest
+
+from nmpc_compare.examples.robot_wall import robot_wall_reward, robot_wall_system
+from nmpc_compare.study import ControllerSpec, Study, StudyError, UniformBox, load_experiment, run_noise
+from nmpc_compare.study.definition import run_seed_sequence
+
+
+def make(**kw):
+    base = dict(experiment="t", system=robot_wall_system, reward=robot_wall_reward,
+                initial=UniformBox([0.0, -0.5], [6.0, 0.5]), controllers=["deterministic"],
+                runs=3, steps=5, seed=7, horizon=2)
+    base.update(kw)
+    return Study(**base)
+
+
+def test_validation_names_the_argument():
+    with pytest.raises(ValueError, match="runs"):
+        make(runs=0)
+    with pytest.raises(TypeError, match="steps"):
+        make(steps=2.5)
+    with pytest.raises(ValueError, match="baseline"):
+        make(baseline="nope")
+    with pytest.raises(ValueError, match="unique"):
+        make(controllers=["deterministic", ("deterministic", {})])
+    with pytest.raises(TypeError, match="JSON"):
+        make(controllers=[("deterministic", {"x": object()})])
+    with pytest.raises(ValueError, match="high"):
+        UniformBox([1.0], [0.0])
+    with pytest.raises(TypeError, match="system"):
+        make(system=3)
+    with pytest.raises(ValueError, match="seed"):
+        make(seed=-1)
+
+
+def test_specs_and_baseline_default():
+    s = make(controllers=["deterministic", ControllerSpec("deterministic", {"horizon": 1}, label="det1")])
+    assert s.labels == ["deterministic", "det1"]
+    assert s.baseline == "deterministic"
+    assert s.spec("det1").key != s.spec("deterministic").key        # settings enter the key
+
+
+def test_identity_fixes_the_meaning_of_a_run_only():
+    s = make()
+    assert make().identity == s.identity
+    # more runs or other controllers extend the same study ...
+    assert make(runs=10).identity == s.identity
+    assert make(controllers=["deterministic", "stochastic-tree"]).identity == s.identity
+    # ... other seeds, steps, horizon, initial box or experiment make another
+    for kw in (dict(seed=8), dict(steps=6), dict(horizon=3), dict(experiment="u"),
+               dict(initial=UniformBox([0.0, -0.5], [5.0, 0.5]))):
+        assert make(**kw).identity != s.identity, kw
+
+
+def _other_reward():
+    from nmpc_compare import Reward
+    from nmpc_compare.examples.robot_wall import robot_wall_state_reward
+    return Reward(robot_wall_state_reward().scaled(2.0))
+
+
+def test_identity_sees_the_reward_numbers():
+    assert make(reward=_other_reward).identity != make().identity
+
+
+def test_run_seed_is_the_spawned_child():
+    for r in (0, 3, 17):
+        a = np.random.SeedSequence(7).spawn(20)[r].generate_state(4)
+        assert np.array_equal(run_seed_sequence(7, r).generate_state(4), a)
+
+
+def test_noise_of_a_run_does_not_depend_on_the_run_count_or_length():
+    short, long_ = make(steps=5, runs=3), make(steps=12, runs=50)
+    for r in range(3):
+        a, b = run_noise(short, r, 2, 2), run_noise(long_, r, 2, 2)
+        assert np.array_equal(a.x0, b.x0)
+        assert np.array_equal(a.process, b.process[:5])
+        assert np.array_equal(a.measurement, b.measurement[:5])
+        assert a.controller_seed.generate_state(2).tolist() == b.controller_seed.generate_state(2).tolist()
+    n0, n1 = run_noise(short, 0, 2, 2), run_noise(short, 1, 2, 2)
+    assert not np.array_equal(n0.process, n1.process)
+    assert not np.array_equal(n0.process, n0.measurement)
+
+
+def test_initial_states_are_uniform_in_the_box():
+    s = make(runs=4000)
+    x0 = np.array([run_noise(s, r, 2, 2).x0 for r in range(2000)])
+    low, high = np.array([0.0, -0.5]), np.array([6.0, 0.5])
+    assert np.all(x0 >= low) and np.all(x0 <= high)
+    se = (high - low) / np.sqrt(12 * len(x0))
+    assert np.all(np.abs(x0.mean(0) - 0.5 * (low + high)) < 4.5 * se)
+    assert np.allclose(x0.var(0), (high - low) ** 2 / 12, rtol=0.1)
+    # the noise is standard normal
+    w = np.concatenate([run_noise(s, r, 2, 2).process for r in range(200)])
+    assert abs(w.mean()) < 4.5 / np.sqrt(w.size) and abs(w.std() - 1) < 0.05
+
+
+def test_pickled_study_equals_itself():
+    s = make(controllers=["deterministic", ("stochastic-tree", {"points_per_axis": 3})])
+    t = pickle.loads(pickle.dumps(s))
+    assert t == s and t.identity == s.identity
+
+
+def test_a_study_from_a_file_reloads_from_the_file(tmp_path):
+    f = tmp_path / "mystudy.py"
+    f.write_text(
+        "from nmpc_compare.examples.robot_wall import robot_wall_system, robot_wall_reward\n"
+        "from nmpc_compare.study import Study, UniformBox\n"
+        "def system():\n    return robot_wall_system()\n"
+        "study = Study(experiment='mine', system=system, reward=robot_wall_reward,\n"
+        "              initial=UniformBox([1, 0], [2, 0.1]), controllers=['deterministic'], runs=2, steps=3)\n")
+    s = load_experiment(str(f))
+    assert s.source == str(f) and s.experiment == "mine"
+    payload = pickle.dumps(s.replace(runs=5))
+    assert b"mystudy" in payload          # by its path, not by the module of its functions
+    t = pickle.loads(payload)
+    assert t.runs == 5 and t.identity == s.identity
+
+
+def test_unknown_experiment_and_bad_files(tmp_path):
+    with pytest.raises(StudyError, match="unknown experiment"):
+        load_experiment("no-such-experiment")
+    with pytest.raises(StudyError, match="no study file"):
+        load_experiment(str(tmp_path / "missing.py"))
+    f = tmp_path / "empty.py"
+    f.write_text("x = 1\n")
+    with pytest.raises(StudyError, match="neither"):
+        load_experiment(str(f))
+
+
+def test_robot_wall_is_the_papers_study():
+    s = load_experiment("robot-wall")
+    assert (s.runs, s.steps, s.horizon, s.baseline) == (100, 40, 4, "deterministic")
+    assert s.initial.low == (0.0, -np.pi / 4) and s.initial.high == (6.0, np.pi / 4)
+    from nmpc_compare.interface import controller_names
+    assert set(s.labels) <= set(controller_names()) and "deterministic" in s.labels

@@ -1,0 +1,115 @@
+"""Statistics against hand formulas and known examples."""
+
+import math
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from nmpc_compare.study import holm, paired_comparison, study_statistics
+from nmpc_compare.study.store import RunRecord
+
+
+def test_holm_known_example():
+    p = [0.01, 0.04, 0.03, 0.005]
+    # sorted 0.005*4 = 0.02, 0.01*3 = 0.03, 0.03*2 = 0.06, 0.04*1 = 0.04 -> monotone 0.06
+    assert np.allclose(holm(p), [0.03, 0.06, 0.06, 0.02])
+    assert np.allclose(holm([0.5, 0.9]), [1.0, 1.0])
+    out = holm([0.01, np.nan, 0.02])
+    assert np.isnan(out[1]) and np.allclose(out[[0, 2]], [0.02, 0.02])
+    assert holm([]).shape == (0,)
+
+
+def test_holm_against_a_loop_implementation():
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        p = rng.uniform(0, 0.2, rng.integers(1, 9))
+        order = np.argsort(p)
+        m = p.size
+        ref = np.empty(m)
+        running = 0.0
+        for i, j in enumerate(order):
+            running = max(running, min(1.0, (m - i) * p[j]))
+            ref[j] = running
+        assert np.allclose(holm(p), ref)
+
+
+def test_paired_t_by_hand():
+    xb = np.array([1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
+    d = np.array([0.3, 0.1, 0.4, -0.1, 0.5, 0.2])
+    c = paired_comparison("a", "b", xb + d, xb)
+    n = d.size
+    t = d.mean() / (d.std(ddof=1) / math.sqrt(n))
+    assert c.ttest.statistic == pytest.approx(t, rel=1e-10)
+    assert c.ttest.pvalue == pytest.approx(2 * stats.t.sf(abs(t), n - 1), rel=1e-10)
+    assert c.cohen_dz == pytest.approx(d.mean() / d.std(ddof=1), rel=1e-10)
+    assert c.mean_difference == pytest.approx(d.mean())
+    half = stats.t.ppf(0.975, n - 1) * d.std(ddof=1) / math.sqrt(n)
+    assert c.ci95_difference == pytest.approx((d.mean() - half, d.mean() + half), rel=1e-10)
+    assert (c.wins, c.losses, c.ties, c.win_rate) == (5, 1, 0, 5 / 6)
+
+
+def test_sign_and_wilcoxon_exact_small_cases():
+    xb = np.zeros(10)
+    d = np.array([1, 2, 3, 4, 5, 6, 7, 8, -0.5, -0.25])       # 8 wins, 2 losses
+    c = paired_comparison("a", "b", xb + d, xb)
+    # sign test: two-sided binomial, P(K >= 8) * 2 with K ~ Bin(10, 1/2)
+    assert c.sign.pvalue == pytest.approx(2 * (45 + 10 + 1) / 1024)
+    assert c.sign.statistic == 8
+    # Wilcoxon: the losses hold ranks 1 and 2 -> W = 3; exact two-sided p = 2 * #{subsets with sum <= 3} / 2^10
+    assert c.wilcoxon.statistic == 3
+    # rank subsets with sum <= 3: {}, {1}, {2}, {3}, {1,2} -> 5
+    assert c.wilcoxon.pvalue == pytest.approx(2 * 5 / 1024)
+
+
+def test_degenerate_differences_do_not_crash():
+    x = np.array([1.0, 2.0, 3.0])
+    same = paired_comparison("a", "b", x, x)
+    assert same.ttest.pvalue == 1.0 and same.wilcoxon.pvalue == 1.0 and same.sign.pvalue == 1.0
+    assert same.win_rate == 0.0 and same.ties == 3
+    shift = paired_comparison("a", "b", x + 1, x)
+    assert math.isnan(shift.ttest.statistic) and shift.cohen_dz == np.inf
+    with pytest.raises(ValueError, match="paired"):
+        paired_comparison("a", "b", x, x[:2])
+
+
+def _record(label, run, rewards, status="ok", times=None):
+    T = len(rewards)
+    return RunRecord(label=label, key=label, name=label, settings={}, run=run, status=status,
+                     error=None if status == "ok" else "boom", traceback=None, steps_done=T,
+                     states=np.zeros((T + 1, 2)), inputs=np.zeros((T, 1)), input_indices=np.zeros(T, int),
+                     measurements=np.zeros((T, 2)), rewards=np.asarray(rewards, float),
+                     step_times=np.full(T, 0.001) if times is None else np.asarray(times),
+                     predicted_values=np.zeros(T), fell_back=np.zeros(T, bool),
+                     fallback_reasons=[None] * T, diagnostics=[None] * T)
+
+
+def test_study_statistics_pairs_only_completed_runs_and_applies_holm():
+    rng = np.random.default_rng(3)
+    base = rng.uniform(0.2, 0.3, (8, 4))
+    a = base + 0.05 + rng.normal(0, 0.01, base.shape)
+    b = base + 0.001 * rng.normal(size=base.shape)
+    records = {
+        "base": [_record("base", r, base[r]) for r in range(8)],
+        "a": [_record("a", r, a[r]) if r != 2 else _record("a", r, a[r], status="failed") for r in range(8)],
+        "b": [_record("b", r, b[r]) if r != 5 else None for r in range(8)],
+    }
+    s = study_statistics(records, "base")
+    ca, cb = s.comparison("a"), s.comparison("b")
+    keep_a = [r for r in range(8) if r != 2]
+    ref = stats.ttest_rel(a[keep_a].mean(1), base[keep_a].mean(1))
+    assert ca.n_pairs == 7 and ca.ttest.pvalue == pytest.approx(ref.pvalue, rel=1e-12)
+    assert cb.n_pairs == 7
+    assert s.controller("a").n_failed == 1 and s.controller("b").n_missing == 1
+    assert s.controller("a").mean_reward == pytest.approx(a[keep_a].mean())
+    assert s.controller("a").normalized == pytest.approx(a[keep_a].mean() / base.mean())
+    assert s.controller("base").normalized == 1.0
+    for test in ("ttest", "wilcoxon", "sign"):
+        p = [getattr(ca, test).pvalue, getattr(cb, test).pvalue]
+        assert np.allclose([getattr(ca, test).pvalue_holm, getattr(cb, test).pvalue_holm], holm(p))
+    df = s.to_frame()
+    assert list(df.index) == ["base", "a", "b"]
+    assert df.loc["a", "ttest_rel_pvalue"] == ca.ttest.pvalue
+    assert df.loc["base", "n_ok"] == 8
+    cf = s.comparisons_frame()
+    assert list(cf.columns) == ["a", "b", "test", "statistic", "pvalue", "pvalue_holm"] and len(cf) == 6
