@@ -76,6 +76,7 @@ class GaussianMixture:
         mean = as_float_array(mean, "mean", ndim=1)
         d = mean.shape[0]
         cov = as_float_array(cov, "cov", shape=(d, d))
+        check_spd(cov, "cov")
         return cls(np.ones(1), mean[None], cov[None])
 
     @property

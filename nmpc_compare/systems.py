@@ -97,7 +97,11 @@ class System:
         u = ca.SX.sym("u", m)
         k = ca.SX.sym("k")
         u_arg = u if m > 1 else u[0]
-        out = _call_sym(self.dynamics, x, u_arg, k)
+        try:
+            out = _call_sym(self.dynamics, x, u_arg, k)
+        except Exception as exc:  # e.g. CasADi's out-of-bounds index when u or x has too few entries
+            raise ValueError(f"dynamics could not be evaluated with a state of size {d} and an input of "
+                             f"size {m}: {exc}") from exc
         a_expr = ca.vertcat(*out) if isinstance(out, (list, tuple)) else ca.SX(out)
         if a_expr.shape != (d, 1):
             raise ValueError(f"dynamics must return {d} values (state_dim), got shape {a_expr.shape}")
@@ -246,6 +250,8 @@ class System:
     def input_index(self, u) -> int:
         """Index of input value u in U; ValueError if u is not a member."""
         u = np.atleast_1d(np.asarray(u, dtype=float))
+        if u.shape != (self.input_dim,):
+            raise ValueError(f"input must have shape ({self.input_dim},) (one value of U), got {u.shape}")
         hits = np.flatnonzero(np.all(np.isclose(self.inputs, u[None, :], rtol=0, atol=1e-12), axis=1))
         if hits.size == 0:
             raise ValueError(f"input {u.tolist()} is not a member of the input set {self.inputs.tolist()}")
