@@ -6,3 +6,4 @@ they land, ``ekf-ipopt``, ``ekf-bonmin`` (EKF-linearised NMPC with CasADi) and `
 
 from . import deterministic  # noqa: F401
 from . import ekf_nmpc  # noqa: F401
+from . import particle  # noqa: F401

@@ -1,0 +1,214 @@
+"""Particle stochastic NMPC: the sample mean converges to the exact expected reward like 1/sqrt(S),
+common random numbers couple the branches, the numpy replay of the model equals CasADi."""
+
+import casadi as ca
+import numpy as np
+import pytest
+from scipy.stats import multivariate_normal
+
+from nmpc_compare import GaussianMixture, MixtureFunction, Reward, StageReward, System, make_controller
+from nmpc_compare.examples.robot_wall import robot_wall_reward, robot_wall_system
+from baselines.particle import ParticleTreeSearch, _NumpyForm
+
+# ------------------------------------------------------------ a linear-Gaussian case, exactly
+F = np.array([[1.0, 0.4], [-0.1, 0.9]])
+B = np.array([0.3, 0.5])
+Q = np.array([[0.06, 0.01], [0.01, 0.04]])
+U = np.array([-1.0, 0.0, 1.0])
+TABLE = np.array([0.02, 0.0, -0.01])
+G_W = np.array([1.0, -0.5])
+G_M = np.array([[0.5, 0.0], [-0.5, 0.5]])
+G_C = np.array([[[0.3, 0.05], [0.05, 0.2]], [[0.4, 0.0], [0.0, 0.4]]])
+M0 = np.array([0.2, -0.1])
+P0 = np.array([[0.2, 0.03], [0.03, 0.1]])
+N = 2
+
+
+def linear_system():
+    Fd, Bd = ca.DM(F), ca.DM(B)
+    return System(dynamics=lambda x, u: ca.mtimes(Fd, x) + Bd * u, state_dim=2, inputs=U,
+                  process_noise=Q, measurement_noise=np.eye(2) * 0.1)
+
+
+def linear_reward():
+    return Reward(StageReward(MixtureFunction(gm_weights=G_W, gm_means=G_M, gm_covs=G_C), input_table=TABLE))
+
+
+def exact_value(seq):
+    """Kalman prediction and the Gaussian-product integral, written out here."""
+    def expect(m, P):
+        return sum(w * multivariate_normal.pdf(m, mean=mu, cov=P + C) for w, mu, C in zip(G_W, G_M, G_C))
+    m, P = M0.copy(), P0.copy()
+    total = expect(m, P)
+    for i in seq:
+        m, P = F @ m + B * U[i], F @ P @ F.T + Q
+        total += TABLE[i] + expect(m, P)
+    return total
+
+
+def errors_over_seeds(ctrl, seeds, belief, exact):
+    out = []
+    for seed in seeds:
+        ctrl.reset(seed)
+        out.append(ctrl.sequence_values(0, belief) - exact)
+    return np.array(out)                                     # (R, |U|, |U|)
+
+
+@pytest.fixture(scope="module")
+def linear_case():
+    sysm, rew = linear_system(), linear_reward()
+    exact = np.array([[exact_value((i, j)) for j in range(3)] for i in range(3)])
+    return sysm, rew, GaussianMixture.gaussian(M0, P0), exact
+
+
+def test_particle_error_shrinks_like_one_over_sqrt_S(linear_case):
+    sysm, rew, belief, exact = linear_case
+    sizes = [25, 100, 400, 1600]
+    rms = []
+    for S in sizes:
+        ctrl = ParticleTreeSearch(sysm, rew, horizon=N, n_particles=S)
+        err = errors_over_seeds(ctrl, range(200), belief, exact)
+        rms.append(np.sqrt(np.mean(err ** 2)))
+    slope = np.polyfit(np.log(sizes), np.log(rms), 1)[0]
+    ratio = rms[1] / rms[3]                                  # S and 16 S
+    print(f"\nRMS error {dict(zip(sizes, np.round(rms, 5)))}; log-log slope {slope:.3f}; "
+          f"RMS(100)/RMS(1600) = {ratio:.2f} (1/sqrt(S): 4)")
+    # 200 seeds: each RMS has a relative standard error of about 5 %, so the slope of four points
+    # spread over log S in [3.2, 7.4] is within about 0.03 of -0.5, the ratio within about 7 % of 4
+    assert abs(slope + 0.5) < 0.1
+    assert 3.2 < ratio < 5.0
+
+
+def test_particle_estimate_is_unbiased_with_the_stated_standard_error(linear_case):
+    sysm, rew, belief, exact = linear_case
+    S, R = 400, 200
+    ctrl = ParticleTreeSearch(sysm, rew, horizon=N, n_particles=S)
+    z = []
+    for seed in range(R):
+        ctrl.reset(seed)
+        returns = ctrl.particle_returns(0, belief)          # (3, 3, S)
+        est = returns.mean(axis=-1)
+        se = returns.std(axis=-1, ddof=1) / np.sqrt(S)
+        z.append(((est - exact) / se).ravel())
+    z = np.array(z)                                          # (R, 9)
+    # per sequence: mean z ~ N(0, 1/R); mean z^2 ~ chi2_R / R
+    assert np.all(np.abs(z.mean(axis=0)) < 4.5 / np.sqrt(R))
+    mean_sq = (z ** 2).mean(axis=0)
+    assert np.all((mean_sq > 0.65) & (mean_sq < 1.45)), mean_sq
+
+
+def test_common_random_numbers_couple_the_branches(linear_case):
+    sysm, rew, belief, exact = linear_case
+    ctrl = ParticleTreeSearch(sysm, rew, horizon=N, n_particles=100)
+    err = errors_over_seeds(ctrl, range(100), belief, exact)
+    a, b = err[:, 1, 1], err[:, 1, 2]            # neighbouring sequences
+    # with independent draws Var(a - b) = Var(a) + Var(b); shared draws make it much smaller
+    assert np.var(a - b) < 0.3 * (np.var(a) + np.var(b))
+    # and the same seed gives the same estimate
+    ctrl.reset(5)
+    v1 = ctrl.sequence_values(0, belief)
+    ctrl.reset(5)
+    np.testing.assert_array_equal(ctrl.sequence_values(0, belief), v1)
+
+
+def test_robot_particle_estimate_approaches_fine_hybrid_tree():
+    # the hybrid tree search with a fine placement is close to exact on the robot at N = 2;
+    # the particle estimate with many samples must agree within its standard error plus a
+    # small allowance for the placement error of the tree
+    sysm, rew = robot_wall_system(), robot_wall_reward()
+    belief = GaussianMixture.gaussian([1.5, 0.3], sysm.measurement_noise)
+    tree = make_controller("stochastic-tree", sysm, rew, horizon=2, points_per_axis=15, spread=4.0)
+    ref = tree.sequence_values(0, belief)
+    ctrl = ParticleTreeSearch(sysm, rew, horizon=2, n_particles=40000)
+    ctrl.reset(3)
+    returns = ctrl.particle_returns(0, belief)
+    est = returns.mean(axis=-1)
+    se = returns.std(axis=-1, ddof=1) / np.sqrt(returns.shape[-1])
+    assert np.all(np.abs(est - ref) < 4 * se + 2e-3), (est - ref, se)
+
+
+def test_decision_picks_the_best_sample_mean(linear_case):
+    sysm, rew, belief, exact = linear_case
+    ctrl = ParticleTreeSearch(sysm, rew, horizon=N, n_particles=4000)
+    ctrl.reset(1)
+    values = ctrl.sequence_values(0, belief)
+    ctrl.reset(1)
+    choice = ctrl._decide(0, belief)
+    best = np.unravel_index(np.argmax(values), values.shape)
+    assert choice.input_index == best[0] and choice.diagnostics["sequence"] == list(best)
+    assert choice.predicted_value == pytest.approx(values.max(), abs=1e-12)
+    # with 4000 particles the chosen sequence's exact value is near the exact optimum
+    assert exact[best] >= exact.max() - 4 * choice.diagnostics["value_standard_error"]
+
+
+# ------------------------------------------------------------ the numpy replay of the model
+def tv_system():
+    return System(
+        dynamics=lambda x, u, k: ca.vertcat(x[0] + 0.5 * ca.sin(x[1]) + 0.01 * k + ca.fmax(x[0], 0.2) ** 2 * 0.1,
+                                            ca.if_else(x[1] > 0, 0.9 * x[1], 0.8 * x[1]) + u / (1 + ca.exp(x[0]))),
+        state_dim=2, inputs=(-0.3, 0.0, 0.4),
+        process_noise=lambda x, u: ca.diag(ca.vertcat(0.05 + 0.02 * x[0] ** 2, 0.01 + 0.05 * u ** 2)),
+        measurement_noise=np.diag([0.1, 0.05]), time_variant=True)
+
+
+@pytest.mark.parametrize("make", [robot_wall_system, tv_system])
+def test_numpy_form_equals_casadi(make):
+    sysm = make()
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(500, 2))
+    u = sysm.inputs[rng.integers(sysm.n_inputs, size=500)]
+    fa = _NumpyForm.compile(sysm.casadi_functions["a"])
+    fq = _NumpyForm.compile(sysm.casadi_functions["Q"])
+    for k in (0, 3):
+        np.testing.assert_allclose(fa(500, x, u, float(k))[0][..., 0], sysm.mean_next(x, u, k), rtol=1e-13, atol=1e-14)
+        np.testing.assert_allclose(fq(500, x, u, float(k))[0], sysm.process_cov(x, u, k), rtol=1e-13, atol=1e-14)
+
+
+def test_unknown_operation_falls_back_to_casadi_with_identical_results():
+    sysm = System(dynamics=lambda x, u: ca.vertcat(x[0] + ca.erfinv(0.5 * ca.tanh(x[1])), x[1] + u),
+                  state_dim=2, inputs=(-0.2, 0.0, 0.2), process_noise=np.diag([0.25, 0.0025]),
+                  measurement_noise=np.diag([0.25, 0.0025]))
+    assert _NumpyForm.compile(sysm.casadi_functions["a"]) is None
+    rew = robot_wall_reward()
+    ctrl = ParticleTreeSearch(sysm, rew, horizon=2, n_particles=50)
+    assert ctrl._a_np is None
+    ctrl.reset(0)
+    d = ctrl.step(0, np.array([2.0, 0.1]))
+    assert 0 <= d.input_index < 3
+    # the state-dependent-noise system through both paths: same numbers
+    tv = tv_system()
+    g = MixtureFunction(gm_weights=[1.0], gm_means=[[0.5, 0.0]], gm_covs=[np.eye(2)])
+    fast = ParticleTreeSearch(tv, Reward(g), horizon=3, n_particles=30)
+    slow = ParticleTreeSearch(tv, Reward(g), horizon=3, n_particles=30)
+    slow._a_np = slow._q_np = None
+    belief = GaussianMixture.gaussian([0.4, 0.1], np.diag([0.1, 0.05]))
+    fast.reset(9)
+    slow.reset(9)
+    np.testing.assert_allclose(fast.sequence_values(2, belief), slow.sequence_values(2, belief), rtol=1e-12)
+
+
+# ------------------------------------------------------------ interface
+def test_vector_inputs_and_mixture_beliefs():
+    sysm = System(dynamics=lambda x, u: ca.vertcat(x[0] + 0.3 * u[0], 0.8 * x[1] + 0.4 * u[1]), state_dim=2,
+                  inputs=[[-1.0, 0.0], [0.0, 0.0], [0.0, 1.0], [1.0, 1.0]], process_noise=np.eye(2) * 0.02,
+                  measurement_noise=np.eye(2) * 0.1)
+    g = MixtureFunction(gm_weights=[1.0], gm_means=[[0.8, 0.3]], gm_covs=[np.eye(2) * 0.3])
+    ctrl = ParticleTreeSearch(sysm, Reward(g), horizon=2, n_particles=64)
+    ctrl.reset(0)
+    belief = GaussianMixture([0.3, 0.7], [[0.0, 0.0], [1.0, 0.5]], [np.eye(2) * 0.1, np.eye(2) * 0.2])
+    assert ctrl.sequence_values(0, belief).shape == (4, 4)
+    assert ctrl.particle_returns(0, belief).shape == (4, 4, 64)
+
+
+def test_bad_settings_are_refused():
+    sysm = robot_wall_system()
+    dm = MixtureFunction(gm_weights=[1.0], gm_means=[[1.0, 0.0]], gm_covs=[np.eye(2)],
+                         dm_weights=[0.5], dm_points=[[1.0, 0.0]])
+    with pytest.raises(ValueError, match="Dirac"):
+        make_controller("particle", sysm, Reward(dm))
+    with pytest.raises(ValueError, match="Dirac"):
+        make_controller("particle", sysm, Reward(robot_wall_reward().terminal, terminal=dm))
+    with pytest.raises(ValueError, match="n_particles"):
+        make_controller("particle", sysm, robot_wall_reward(), n_particles=0)
+    with pytest.raises(TypeError, match="n_particles"):
+        make_controller("particle", sysm, robot_wall_reward(), n_particles=10.5)
