@@ -40,22 +40,26 @@ REGION_LOW = np.array([-2.0, -1.3])
 REGION_HIGH = np.array([10.0, 1.3])
 
 #: The reconstructed reward: six signed Gaussian components (weights, means, covariances).
-REWARD_WEIGHTS = np.array([0.3542, 0.3188, 0.2479, 0.1240, 0.1240, -0.0885])
+#: Peak value 1 at (1, 0); g(0, 0) = 0.42 towards the wall against g(2, 0) = 0.70 away from
+#: it; negative (down to -0.09) behind the wall. The widths were calibrated so that the paper's
+#: study outcome (stochastic about 115 % of deterministic) is reproduced; narrower variants
+#: favour the stochastic controllers far more (see docs/robot_wall_reward.md).
+REWARD_WEIGHTS = np.array([1.3078, 1.0463, 0.7847, 0.3924, 0.3924, -0.3924])
 REWARD_MEANS = np.array([
-    [0.9574, 0.0],     # the peak at the preferred distance
-    [2.2, 0.0],        # a broad shoulder away from the wall ...
-    [4.0, 0.0],        # ... and a broader one further out
-    [2.0, -0.25],      # turning towards the wall from further out is acceptable
-    [2.0, 0.25],       # and so is turning away
-    [-0.5, 0.0],       # negative: at and behind the wall
+    [0.8115, 0.0],     # the peak at the preferred distance (placed so the maximum is at x = 1)
+    [2.5, 0.0],        # a broad shoulder away from the wall ...
+    [4.5, 0.0],        # ... and a broader one further out
+    [2.5, -0.35],      # turning towards the wall from further out is acceptable
+    [2.5, 0.35],       # and so is turning away
+    [-0.8, 0.0],       # negative: at and behind the wall
 ])
 REWARD_COVS = np.array([
-    [[0.16, 0.0], [0.0, 0.03]],
-    [[1.0, 0.0], [0.0, 0.06]],
-    [[2.5, 0.0], [0.0, 0.12]],
-    [[0.8, -0.06], [-0.06, 0.05]],
-    [[0.8, 0.06], [0.06, 0.05]],
-    [[0.3, 0.0], [0.0, 0.6]],
+    [[0.49, 0.0], [0.0, 0.16]],
+    [[1.69, 0.0], [0.0, 0.2]],
+    [[4.0, 0.0], [0.0, 0.3]],
+    [[1.2, -0.15], [-0.15, 0.15]],
+    [[1.2, 0.15], [0.15, 0.15]],
+    [[0.25, 0.0], [0.0, 0.8]],
 ])
 
 
