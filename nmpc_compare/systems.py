@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
+from ._numpy_replay import NumpyForm
 from ._validation import as_float_array, check_spd
 
 __all__ = ["System"]
@@ -141,6 +142,8 @@ class System:
         r.setflags(write=False)
         object.__setattr__(self, "measurement_noise", r)
         fns["identity_measurement"] = self.measurement is None
+        # numpy replays of the SX functions for fast batched evaluation (None: use CasADi)
+        fns["np"] = {key: NumpyForm.compile(fns[key]) for key in ("a", "A", "Q", "h")}
         if self.state_names and len(self.state_names) != d:
             raise ValueError(f"state_names must name {d} states, got {len(self.state_names)}")
         object.__setattr__(self, "state_names", tuple(self.state_names) or tuple(f"x{i}" for i in range(d)))
@@ -189,29 +192,29 @@ class System:
 
     # ------------------------------------------------------- batched numeric forms
     def _eval(self, key, x, u, k):
+        """Evaluate function ``key`` at broadcast (x, u): returns (n, rows, cols), batch shape."""
         x = np.asarray(x, dtype=float)
         u = np.asarray(u, dtype=float)
         batch = np.broadcast_shapes(x.shape[:-1], u.shape[:-1])
         n = int(np.prod(batch, dtype=int))
-        X = np.broadcast_to(x, batch + x.shape[-1:]).reshape(n, -1).T
-        Uu = np.broadcast_to(u, batch + u.shape[-1:]).reshape(n, -1).T
-        out = np.asarray(self._fns[key](X, Uu, float(k)))
-        return out, batch, n
+        X = np.broadcast_to(x, batch + x.shape[-1:]).reshape(n, -1)
+        Uu = np.broadcast_to(u, batch + u.shape[-1:]).reshape(n, -1)
+        replay = self._fns["np"][key]
+        if replay is not None:
+            return replay(n, X, Uu, float(k))[0], batch
+        fn = self._fns[key]
+        out = np.asarray(fn(X.T, Uu.T, float(k)))                  # (rows, n * cols)
+        rows, cols = fn.size_out(0)
+        return out.reshape(rows, n, cols).transpose(1, 0, 2), batch
 
     def mean_next(self, x, u, k: int = 0) -> np.ndarray:
         """a_k(x, u) for x (..., d), u (..., m), broadcast -> (..., d)."""
-        out, batch, n = self._eval("a", x, u, k)
-        return out.T.reshape(batch + (self.state_dim,))
+        out, batch = self._eval("a", x, u, k)
+        return out[..., 0].reshape(batch + (self.state_dim,))
 
     def _matrix_eval(self, key, x, u, k):
-        out, batch, n = self._eval(key, x, u, k)
-        d = self.state_dim
-        rows = out.shape[0]
-        if n == 1 and out.shape[1] == d:
-            mats = out[None]
-        else:
-            mats = out.reshape(rows, n, d).transpose(1, 0, 2)
-        return mats.reshape(batch + (rows, d))
+        out, batch = self._eval(key, x, u, k)
+        return out.reshape(batch + out.shape[1:])
 
     def process_cov(self, x, u, k: int = 0) -> np.ndarray:
         """Q_k(x, u) for x (..., d), u (..., m), broadcast -> (..., d, d)."""
@@ -229,8 +232,13 @@ class System:
         x = np.asarray(x, dtype=float)
         batch = x.shape[:-1]
         n = int(np.prod(batch, dtype=int))
-        out = np.asarray(self._fns["h"](x.reshape(n, -1).T, float(k)))
-        return out.T.reshape(batch + (self.measurement_dim,))
+        X = x.reshape(n, -1)
+        replay = self._fns["np"]["h"]
+        if replay is not None:
+            out = replay(n, X, float(k))[0][..., 0]
+        else:
+            out = np.asarray(self._fns["h"](X.T, float(k))).T
+        return out.reshape(batch + (self.measurement_dim,))
 
     def measurement_jacobian(self, x, k: int = 0) -> np.ndarray:
         """dh_k/dx at one state x (d,) -> (p, d)."""

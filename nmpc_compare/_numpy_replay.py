@@ -1,0 +1,106 @@
+"""CasADi SX functions replayed instruction by instruction on numpy arrays.
+
+CasADi's own numeric evaluation of a function over n points (a wide argument) costs about a
+microsecond per point plus a fixed call overhead of tens of microseconds; replaying the
+function's SX instructions on arrays of n values evaluates the whole batch at numpy speed,
+about 30 times faster on the robot example. Functions with an operation the replay does not
+know (``NumpyForm.compile`` returns None) are evaluated by CasADi instead.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+from scipy import special
+
+__all__ = ["NumpyForm"]
+
+
+def _op_table() -> dict:
+    """CasADi SX operation codes -> numpy functions, for the ones a model is likely to use."""
+    unary = {"ASSIGN": lambda a: a, "NEG": np.negative, "SQ": np.square, "TWICE": lambda a: 2.0 * a,
+             "INV": lambda a: 1.0 / a, "SQRT": np.sqrt, "EXP": np.exp, "LOG": np.log, "SIN": np.sin,
+             "COS": np.cos, "TAN": np.tan, "ASIN": np.arcsin, "ACOS": np.arccos, "ATAN": np.arctan,
+             "SINH": np.sinh, "COSH": np.cosh, "TANH": np.tanh, "ASINH": np.arcsinh, "ACOSH": np.arccosh,
+             "ATANH": np.arctanh, "FABS": np.abs, "SIGN": np.sign, "FLOOR": np.floor, "CEIL": np.ceil,
+             "ERF": special.erf, "LOG1P": np.log1p, "EXPM1": np.expm1,
+             "NOT": lambda a: (a == 0).astype(float)}
+    binary = {"ADD": np.add, "SUB": np.subtract, "MUL": np.multiply, "DIV": np.divide, "POW": np.power,
+              "CONSTPOW": np.power, "FMIN": np.fmin, "FMAX": np.fmax, "ATAN2": np.arctan2,
+              "HYPOT": np.hypot, "COPYSIGN": np.copysign, "FMOD": np.fmod,
+              "LT": lambda a, b: (a < b).astype(float), "LE": lambda a, b: (a <= b).astype(float),
+              "EQ": lambda a, b: (a == b).astype(float), "NE": lambda a, b: (a != b).astype(float),
+              "AND": lambda a, b: ((a != 0) & (b != 0)).astype(float),
+              "OR": lambda a, b: ((a != 0) | (b != 0)).astype(float),
+              "IF_ELSE_ZERO": lambda c, a: np.where(c != 0, a, 0.0)}
+    table = {}
+    for names, arity in ((unary, 1), (binary, 2)):
+        for name, fn in names.items():
+            code = getattr(ca, "OP_" + name, None)
+            if code is not None:
+                table[int(code)] = (arity, fn)
+    return table
+
+
+_OPS = _op_table()
+
+
+class NumpyForm:
+    """A CasADi SX function replayed instruction by instruction on numpy arrays.
+
+    Every value is a vector over a batch of n points, so one pass evaluates the whole batch at
+    numpy speed (CasADi's own evaluation of a wide argument costs about a microsecond per
+    point, which would make the sampler look slower than it needs to be). ``compile`` returns
+    None for an operation it does not know; the caller then uses the CasADi function.
+    Inputs are dense columns; outputs come back as dense arrays (n, rows, cols).
+    """
+
+    def __init__(self, fn: ca.Function, program, out_shapes, out_nz):
+        self.fn, self.program, self.out_shapes, self.out_nz = fn, program, out_shapes, out_nz
+
+    @classmethod
+    def compile(cls, fn: ca.Function):
+        if not fn.is_a("SXFunction"):
+            return None
+        program = []
+        for i in range(fn.n_instructions()):
+            op = int(fn.instruction_id(i))
+            ins, outs = fn.instruction_input(i), fn.instruction_output(i)
+            if op == ca.OP_INPUT:
+                program.append(("in", outs[0], ins[0], ins[1]))
+            elif op == ca.OP_OUTPUT:
+                program.append(("out", ins[0], outs[0], outs[1]))
+            elif op == ca.OP_CONST:
+                program.append(("const", outs[0], float(fn.instruction_constant(i))))
+            elif op in _OPS:
+                arity, f = _OPS[op]
+                program.append(("op", outs[0], f, tuple(ins[:arity])))
+            else:
+                return None
+        shapes, nzs = [], []
+        for j in range(fn.n_out()):
+            sp = fn.sparsity_out(j)
+            shapes.append((sp.size1(), sp.size2()))
+            nzs.append((np.asarray(sp.row(), dtype=int), np.asarray(sp.get_col(), dtype=int)))
+        return cls(fn, program, shapes, nzs)
+
+    def __call__(self, n: int, *args):
+        """args: arrays (n, rows_i) or scalars; returns a list of dense (n, rows, cols) arrays."""
+        cols = [np.asarray(arg, dtype=float) for arg in args]
+        work = {}
+        outs = [np.zeros((n,) + shape) for shape in self.out_shapes]
+        for instr in self.program:
+            kind = instr[0]
+            if kind == "op":
+                _, w, f, ins = instr
+                work[w] = f(*(work[i] for i in ins))
+            elif kind == "in":
+                _, w, j, nz = instr
+                work[w] = cols[j] if cols[j].ndim == 0 else cols[j][:, nz]
+            elif kind == "const":
+                work[instr[1]] = instr[2]
+            else:
+                _, w, j, nz = instr
+                rows, cs = self.out_nz[j]
+                outs[j][:, rows[nz], cs[nz]] = work[w]
+        return outs
