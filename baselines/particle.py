@@ -123,8 +123,9 @@ class _NumpyForm:
 
 
 #: Default S: on the robot example at N = 4 a particle step then takes about as long as a
-#: step of the hybrid-density tree search (stochastic-tree, L = 25); see docs and the report.
-DEFAULT_PARTICLES = 200
+#: step of the hybrid-density tree search (stochastic-tree, L = 25): measured medians over
+#: closed-loop steps, S = 200: 9.2 ms, S = 400: 17.4 ms, stochastic-tree: 13.4 ms (same run).
+DEFAULT_PARTICLES = 250
 
 
 @register_controller("particle")
