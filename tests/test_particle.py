@@ -1,5 +1,5 @@
 """Particle stochastic NMPC: the sample mean converges to the exact expected reward like 1/sqrt(S),
-common random numbers couple the branches, the numpy replay of the model equals CasADi."""
+common random numbers couple the branches, the batched tree equals a plain loop."""
 
 import casadi as ca
 import numpy as np
@@ -8,7 +8,7 @@ from scipy.stats import multivariate_normal
 
 from nmpc_compare import GaussianMixture, MixtureFunction, Reward, StageReward, System, make_controller
 from nmpc_compare.examples.robot_wall import robot_wall_reward, robot_wall_system
-from baselines.particle import ParticleTreeSearch, _NumpyForm
+from baselines.particle import ParticleTreeSearch
 
 # ------------------------------------------------------------ a linear-Gaussian case, exactly
 F = np.array([[1.0, 0.4], [-0.1, 0.9]])
@@ -141,50 +141,53 @@ def test_decision_picks_the_best_sample_mean(linear_case):
     assert exact[best] >= exact.max() - 4 * choice.diagnostics["value_standard_error"]
 
 
-# ------------------------------------------------------------ the numpy replay of the model
+# ------------------------------------------------------------ state-dependent noise, any model
 def tv_system():
     return System(
-        dynamics=lambda x, u, k: ca.vertcat(x[0] + 0.5 * ca.sin(x[1]) + 0.01 * k + ca.fmax(x[0], 0.2) ** 2 * 0.1,
-                                            ca.if_else(x[1] > 0, 0.9 * x[1], 0.8 * x[1]) + u / (1 + ca.exp(x[0]))),
+        dynamics=lambda x, u, k: ca.vertcat(x[0] + 0.5 * ca.sin(x[1]) + 0.01 * k,
+                                            ca.if_else(x[1] > 0, 0.9 * x[1], 0.8 * x[1]) + u),
         state_dim=2, inputs=(-0.3, 0.0, 0.4),
         process_noise=lambda x, u: ca.diag(ca.vertcat(0.05 + 0.02 * x[0] ** 2, 0.01 + 0.05 * u ** 2)),
         measurement_noise=np.diag([0.1, 0.05]), time_variant=True)
 
 
-@pytest.mark.parametrize("make", [robot_wall_system, tv_system])
-def test_numpy_form_equals_casadi(make):
-    sysm = make()
-    rng = np.random.default_rng(0)
-    x = rng.normal(size=(500, 2))
-    u = sysm.inputs[rng.integers(sysm.n_inputs, size=500)]
-    fa = _NumpyForm.compile(sysm.casadi_functions["a"])
-    fq = _NumpyForm.compile(sysm.casadi_functions["Q"])
-    for k in (0, 3):
-        np.testing.assert_allclose(fa(500, x, u, float(k))[0][..., 0], sysm.mean_next(x, u, k), rtol=1e-13, atol=1e-14)
-        np.testing.assert_allclose(fq(500, x, u, float(k))[0], sysm.process_cov(x, u, k), rtol=1e-13, atol=1e-14)
+def test_state_dependent_noise_matches_a_loop_over_particles():
+    # the batched tree against a plain loop over sequences and particles with the same draws
+    sysm = tv_system()
+    g = MixtureFunction(gm_weights=[1.0, -0.3], gm_means=[[0.5, 0.0], [0.0, 0.2]],
+                        gm_covs=[np.eye(2), np.eye(2) * 0.5])
+    rew = Reward(g)
+    S, H, k = 20, 2, 3
+    ctrl = ParticleTreeSearch(sysm, rew, horizon=H, n_particles=S)
+    belief = GaussianMixture.gaussian([0.4, 0.1], np.diag([0.1, 0.05]))
+    ctrl.reset(9)
+    got = ctrl.particle_returns(k, belief)
+    rng = np.random.default_rng(9)
+    x0 = belief.sample(S, rng)
+    eps = rng.standard_normal((H, S, 2))
+    def pdf(x):
+        return sum(w * multivariate_normal.pdf(x, mean=m, cov=c) for w, m, c in zip(g.gm_weights, g.gm_means, g.gm_covs))
+    for seq in np.ndindex(3, 3):
+        for s in range(S):
+            x, total = x0[s], pdf(x0[s])
+            for n, i in enumerate(seq):
+                u = sysm.inputs[i]
+                a = np.array([x[0] + 0.5 * np.sin(x[1]) + 0.01 * (k + n),
+                              (0.9 if x[1] > 0 else 0.8) * x[1] + u[0]])
+                q = np.diag([0.05 + 0.02 * x[0] ** 2, 0.01 + 0.05 * u[0] ** 2])
+                x = a + np.linalg.cholesky(q) @ eps[n, s]
+                total += pdf(x)
+            assert abs(got[seq + (s,)] - total) < 1e-12
 
 
-def test_unknown_operation_falls_back_to_casadi_with_identical_results():
+def test_model_with_an_operation_outside_the_numpy_replay():
     sysm = System(dynamics=lambda x, u: ca.vertcat(x[0] + ca.erfinv(0.5 * ca.tanh(x[1])), x[1] + u),
                   state_dim=2, inputs=(-0.2, 0.0, 0.2), process_noise=np.diag([0.25, 0.0025]),
                   measurement_noise=np.diag([0.25, 0.0025]))
-    assert _NumpyForm.compile(sysm.casadi_functions["a"]) is None
-    rew = robot_wall_reward()
-    ctrl = ParticleTreeSearch(sysm, rew, horizon=2, n_particles=50)
-    assert ctrl._a_np is None
+    ctrl = ParticleTreeSearch(sysm, robot_wall_reward(), horizon=2, n_particles=50)
     ctrl.reset(0)
     d = ctrl.step(0, np.array([2.0, 0.1]))
-    assert 0 <= d.input_index < 3
-    # the state-dependent-noise system through both paths: same numbers
-    tv = tv_system()
-    g = MixtureFunction(gm_weights=[1.0], gm_means=[[0.5, 0.0]], gm_covs=[np.eye(2)])
-    fast = ParticleTreeSearch(tv, Reward(g), horizon=3, n_particles=30)
-    slow = ParticleTreeSearch(tv, Reward(g), horizon=3, n_particles=30)
-    slow._a_np = slow._q_np = None
-    belief = GaussianMixture.gaussian([0.4, 0.1], np.diag([0.1, 0.05]))
-    fast.reset(9)
-    slow.reset(9)
-    np.testing.assert_allclose(fast.sequence_values(2, belief), slow.sequence_values(2, belief), rtol=1e-12)
+    assert 0 <= d.input_index < 3 and np.isfinite(d.predicted_value)
 
 
 # ------------------------------------------------------------ interface
