@@ -153,3 +153,31 @@ def gm_moments(w, m, c):
     dev = m - mean[..., None, :]
     cov = np.einsum("...l,...lij->...ij", w, c) + np.einsum("...l,...li,...lj->...ij", w, dev, dev)
     return mean, 0.5 * (cov + np.swapaxes(cov, -1, -2))
+
+
+class SharedCovarianceKernel:
+    """sum_i W[i, :] N(p_i; m, Q) for many means m and one fixed covariance Q.
+
+    With Q shared, the Mahalanobis distances of all (mean, point) pairs are one matrix
+    product in whitened coordinates, |P'|^2 + |M'|^2 - 2 M' P'^T, and the weighted sum is a
+    second one. points (G, d), weights (G, K); ``__call__(means (..., d)) -> (..., K)``.
+    Each row is shifted by its largest log kernel before exponentiating.
+    """
+
+    def __init__(self, points: np.ndarray, weights: np.ndarray, cov: np.ndarray):
+        inv, logdet = _chol_inv_logdet(np.asarray(cov, dtype=float))
+        self._inv_t = np.ascontiguousarray(inv.T)
+        self._pt = np.ascontiguousarray(points @ self._inv_t)            # (G, d) whitened
+        self._sq_p = np.einsum("gi,gi->g", self._pt, self._pt)
+        self._weights = np.ascontiguousarray(weights)
+        self._log_c = -0.5 * (logdet + points.shape[-1] * _LOG_2PI)
+
+    def __call__(self, means: np.ndarray) -> np.ndarray:
+        batch = means.shape[:-1]
+        mt = means.reshape(-1, means.shape[-1]) @ self._inv_t              # (B, d)
+        sq_m = np.einsum("bi,bi->b", mt, mt)
+        logk = (mt @ self._pt.T) - 0.5 * self._sq_p                        # (B, G), without -|m|^2/2
+        shift = logk.max(axis=1, keepdims=True)
+        vals = np.exp(logk - shift) @ self._weights                        # (B, K)
+        scale = np.exp(shift[:, 0] - 0.5 * sq_m + self._log_c)
+        return (vals * scale[:, None]).reshape(batch + (self._weights.shape[1],))

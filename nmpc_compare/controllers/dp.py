@@ -168,6 +168,30 @@ class ValueFunction:
         return self.J(n).expect_under_gm(one, means[..., None, :], covs[..., None, :, :])
 
 
+class _ExpectationUnderQ:
+    """E{J(x')} for x' ~ N(m, Q) at many means m (..., d), for one fixed Q (constant noise).
+
+    GM part: sum_j v_j N(m; n_j, D_j + Q), the GM smoothed by Q. DM part: sum_i u_i N(p_i; m, Q),
+    one ``SharedCovarianceKernel``; ``extra`` (K-1 more weight vectors over the DM points) is
+    evaluated in the same pass. Returns (..., K); column 0 is E{J}.
+    """
+
+    def __init__(self, J: MixtureFunction, Q: np.ndarray, extra: np.ndarray | None = None):
+        self._gm = MixtureFunction(gm_weights=J.gm_weights, gm_means=J.gm_means, gm_covs=J.gm_covs + Q,
+                                   dim=J.dim, validate=False)
+        weights = J.dm_weights[:, None] if extra is None else np.column_stack([J.dm_weights, extra])
+        self._dm = kernels.SharedCovarianceKernel(J.dm_points, weights, Q) if J.n_dm else None
+        self._k = weights.shape[1]
+
+    def __call__(self, means: np.ndarray) -> np.ndarray:
+        if self._dm is None:
+            out = np.zeros(means.shape[:-1] + (self._k,))
+        else:
+            out = self._dm(means)
+        out[..., 0] += self._gm.evaluate_gm(means)
+        return out
+
+
 def build_value_function(system: System, reward: Reward, horizon: int, grid=None, *, k0: int = 0) -> ValueFunction:
     """Dynamic programming J_N … J_1 on a fixed grid (``k0``: the time of stage 0)."""
     import time
@@ -186,9 +210,12 @@ def build_value_function(system: System, reward: Reward, horizon: int, grid=None
     us = system.inputs[:, None, :]
     for n in range(horizon - 1, 0, -1):
         means = system.mean_next(pts, us, k0 + n)                       # (|U|, L, d)
-        covs = system.process_cov(pts, us, k0 + n)                      # (|U|, L, d, d)
-        one = np.ones(means.shape[:-1] + (1,))
-        z = J.expect_under_gm(one, means[..., None, :], covs[..., None, :, :])     # (|U|, L)
+        if system.has_constant_noise:
+            z = _ExpectationUnderQ(J, system.process_noise)(means)[..., 0]      # (|U|, L)
+        else:
+            covs = system.process_cov(pts, us, k0 + n)                  # (|U|, L, d, d)
+            one = np.ones(means.shape[:-1] + (1,))
+            z = J.expect_under_gm(one, means[..., None, :], covs[..., None, :, :])
         stage = reward.stage(n)
         best = np.max(stage.input_values(nu)[:, None] + z, axis=0)     # (L,)
         J = stage.state + MixtureFunction(dm_weights=omega * best, dm_points=mu, validate=False,
@@ -236,6 +263,10 @@ class DynamicProgrammingController(Controller):
                 raise ValueError("value function's J_1 does not end with its grid's Dirac part")
             self._rest = self.reward.stage(1).state
             self._grid_weights = J1.dm_weights[-G:]
+            self._fast = None
+            if system.has_constant_noise:
+                mass_weights = np.concatenate([np.zeros(J1.n_dm - G), self.grid.weights])
+                self._fast = _ExpectationUnderQ(J1, system.process_noise, mass_weights)
         self._fallback = StochasticTreeSearch(system, reward, horizon=self.horizon,
                                               points_per_axis=points_per_axis, spread=spread)
 
@@ -251,6 +282,10 @@ class DynamicProgrammingController(Controller):
         now = stage.state.expect_under_gm(w, m, c) + stage.input_values(sys.n_inputs)
         if self.horizon == 1:
             return now + self.reward.terminal.expect_under_gm(pw, pred.means, pred.covs), np.ones(sys.n_inputs)
+        if self._fast is not None:   # constant Q: every predicted component has covariance Q
+            both = self._fast(pred.means)                                   # (|U|, L, 2)
+            sums = np.einsum("ul,ulk->uk", pw, both)
+            return now + sums[:, 0], sums[:, 1]
         logk = kernels.log_normal_pairwise(self.grid.points, pred.means, pred.covs)   # (|U|, L, G)
         grid_part = kernels.signed_weighted_sum_exp(
             logk, pw[..., None] * self._grid_weights, axis=(-2, -1))
