@@ -62,10 +62,27 @@ def scipy_gm_value(weights, means, covs, x) -> np.ndarray:
     return sum(w * multivariate_normal(m, c).pdf(x).reshape(len(x)) for w, m, c in zip(weights, means, covs))
 
 
+def numpy_gm_value(weights, means, covs, x) -> np.ndarray:
+    """sum_j w_j N(x; m_j, C_j) by the textbook formula with an explicit inverse (fast for 10^6 points)."""
+    out = np.zeros(len(x))
+    for w, m, c in zip(weights, means, covs):
+        diff = x - m
+        maha = np.einsum("ni,ij,nj->n", diff, np.linalg.inv(c), diff)
+        out += w * np.exp(-0.5 * maha) / np.sqrt(np.linalg.det(2 * np.pi * c))
+    return out
+
+
+def test_numpy_reference_agrees_with_scipy():
+    rng = np.random.default_rng(3)
+    v, n, dcov = random_gm_function(rng, 3, 3)
+    x = rng.uniform(-3, 3, size=(100, 3))
+    np.testing.assert_allclose(numpy_gm_value(v, n, dcov, x), scipy_gm_value(v, n, dcov, x), rtol=1e-10)
+
+
 def mc_expectation(density, v, n, dcov, rng):
     """Monte Carlo estimate of E_f{sum_j v_j N(x; n_j, D_j)} and its standard error."""
     x = sample_gm(density, N_MC, rng)
-    g = scipy_gm_value(v, n, dcov, x)
+    g = numpy_gm_value(v, n, dcov, x)
     return g.mean(), g.std(ddof=1) / np.sqrt(N_MC)
 
 

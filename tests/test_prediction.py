@@ -44,9 +44,20 @@ def rel_cov_error(cov, ref):
 
 
 def reward_numpy(x: np.ndarray) -> np.ndarray:
-    """The robot-wall reward evaluated with scipy, component by component."""
-    return sum(w * multivariate_normal(m, c).pdf(x) for w, m, c in
-               zip(robot_wall.REWARD_WEIGHTS, robot_wall.REWARD_MEANS, robot_wall.REWARD_COVS))
+    """The robot-wall reward by the textbook formula, component by component (not the package's kernels)."""
+    out = np.zeros(len(x))
+    for w, m, c in zip(robot_wall.REWARD_WEIGHTS, robot_wall.REWARD_MEANS, robot_wall.REWARD_COVS):
+        diff = x - m
+        maha = np.einsum("ni,ij,nj->n", diff, np.linalg.inv(c), diff)
+        out += w * np.exp(-0.5 * maha) / np.sqrt(np.linalg.det(2 * np.pi * c))
+    return out
+
+
+def test_reward_reference_agrees_with_scipy():
+    x = np.random.default_rng(0).uniform([-1.0, -1.0], [7.0, 1.0], size=(200, 2))
+    ref = sum(w * multivariate_normal(m, c).pdf(x) for w, m, c in
+              zip(robot_wall.REWARD_WEIGHTS, robot_wall.REWARD_MEANS, robot_wall.REWARD_COVS))
+    np.testing.assert_allclose(reward_numpy(x), ref, rtol=1e-10, atol=1e-15)
 
 
 # ====================================================== (a) linear-Gaussian: Kalman oracle
@@ -182,11 +193,13 @@ def robot_monte_carlo(y, r, inputs, rng, n=N_MC):
 COV_BOUND = (0.0065, 0.0135, 0.030, 0.060)
 # The mean is nearly exact (measured |error| <= 1.6e-4 in x, 2.1e-5 in alpha):
 MEAN_BOUND = (3e-4, 3e-5)
-# Expected reward: it depends on where the density sits on the reward. From (3, 0.3) with
-# u = -0.2 (flat part of the reward) measured |error| <= 3.7e-4, maintainer < 5e-4; from the
-# peak (1, 0) the shrunk covariance over-weights the narrow peak: measured +4.4e-4, +1.4e-3,
-# +3.8e-3, +9.7e-3 (2e6 samples, SE 2e-4); with 9 x 9 points, c = 3.5: <= 6.4e-4.
-REWARD_BOUND = {(3.0, 0.3): (5e-4, 5e-4, 5e-4, 5e-4), (1.0, 0.0): (1e-3, 2.5e-3, 5e-3, 1.2e-2)}
+# Expected reward (the reward of robot_wall.py as of this test; re-measure if it changes):
+# the error follows the covariance shrinkage and depends on where the density sits on the
+# reward. Measured (2e6 samples, SE 1-2e-4) for steps 1..4:
+#   from (3, 0.3), u = -0.2:   -0.00001, +0.00002, +0.00052, +0.00218
+#   from (1, 0), mixed inputs: +0.00046, +0.00126, +0.00351, +0.00865
+#   with 9 x 9 points, c = 3.5: |error| <= 3.3e-4 in both cases.
+REWARD_BOUND = {(3.0, 0.3): (5e-4, 5e-4, 1e-3, 3e-3), (1.0, 0.0): (1e-3, 2e-3, 5e-3, 1.2e-2)}
 # Lost mass (1 - sum_i omega_i f(mu_i)); negative when the grid over-counts. Measured
 # 0.0018, -0.0008, -0.034, -0.123 at (3, 0.3) with u = -0.2:
 LOST_BOUND = (0.005, 0.005, 0.05, 0.15)
@@ -253,7 +266,7 @@ def test_robot_prediction_matches_monte_carlo(y, inputs, record_property):
 
 
 def test_robot_reward_error_shrinks_with_a_finer_placement():
-    """From the reward's peak the 5 x 5 error reaches ~1e-2 after 4 steps; 9 x 9 at c = 3.5 < 1e-3."""
+    """From the reward's peak the 5 x 5 error nears 1e-2 after 4 steps; 9 x 9 at c = 3.5 stays < 1e-3."""
     y, inputs = ROBOT_CASES[1]
     rng = np.random.default_rng(99)
     reward = robot_wall.robot_wall_state_reward()

@@ -1,0 +1,104 @@
+"""Plots of rewards and value functions (matplotlib, Agg backend; no display needed).
+
+``plot_reward`` draws the GM part of a ``MixtureFunction`` over a planar region (filled
+contours or a surface) or, for a one-dimensional function, as a curve. Dirac components, if
+any, have no pointwise value and are marked by their positions. The defaults are the
+robot-wall region of the paper's Fig. 3: x in [-1, 7], alpha in [-1, 1].
+"""
+
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from .mixtures import GaussianMixture, MixtureFunction  # noqa: E402
+
+__all__ = ["plot_reward"]
+
+
+def _as_function(function) -> MixtureFunction:
+    if isinstance(function, GaussianMixture):
+        return function.as_function()
+    if not isinstance(function, MixtureFunction):
+        raise TypeError(f"function must be a MixtureFunction or GaussianMixture, got {type(function).__name__}")
+    return function
+
+
+def _check_range(value, name: str) -> tuple[float, float]:
+    lo, hi = (float(v) for v in value)
+    if not (np.isfinite(lo) and np.isfinite(hi) and hi > lo):
+        raise ValueError(f"{name} must be (low, high) with finite low < high, got {value!r}")
+    return lo, hi
+
+
+def plot_reward(function, ax=None, x_range=(-1.0, 7.0), alpha_range=(-1.0, 1.0), *,
+                kind: str = "contour", resolution: int = 161, levels: int = 25,
+                labels=("x (distance to the wall)", "alpha (orientation)"), title: str | None = None,
+                mark_max: bool = True, wall: float | None = None):
+    """Plot a (signed) mixture function; returns the matplotlib Figure.
+
+    function : MixtureFunction (or GaussianMixture) of dimension 1 or 2.
+    ax : an Axes to draw into (for ``kind="surface"`` it must be a 3-D Axes); a new figure if None.
+    x_range, alpha_range : the plotted region of the first and second coordinate.
+    kind : ``"contour"`` (filled contours, zero level dashed) or ``"surface"`` (2-D only).
+    mark_max : mark the largest value on the plotting grid.
+    wall : draw a vertical line at this first coordinate (the robot's wall: 0.0).
+    """
+    g = _as_function(function)
+    if g.dim not in (1, 2):
+        raise ValueError(f"plot_reward draws functions of dimension 1 or 2, got {g.dim}")
+    if kind not in ("contour", "surface"):
+        raise ValueError(f"kind must be 'contour' or 'surface', got {kind!r}")
+    x_lo, x_hi = _check_range(x_range, "x_range")
+    xs = np.linspace(x_lo, x_hi, resolution)
+
+    if g.dim == 1:
+        if ax is None:
+            fig, ax = plt.subplots(figsize=(6.0, 3.5))
+        values = g.evaluate_gm(xs[:, None])
+        ax.plot(xs, values)
+        ax.axhline(0.0, color="0.5", lw=0.8, ls="--")
+        if g.n_dm:
+            ax.plot(g.dm_points[:, 0], np.zeros(g.n_dm), "k|", ms=8, label="Dirac positions")
+        if mark_max:
+            i = int(np.argmax(values))
+            ax.plot(xs[i], values[i], "r*", ms=10)
+        ax.set_xlabel(labels[0])
+        ax.set_title(title or "reward")
+        return ax.figure
+
+    a_lo, a_hi = _check_range(alpha_range, "alpha_range")
+    alphas = np.linspace(a_lo, a_hi, resolution)
+    X, A = np.meshgrid(xs, alphas)
+    Z = g.evaluate_gm(np.stack([X.ravel(), A.ravel()], axis=-1)).reshape(X.shape)
+    if ax is None:
+        fig = plt.figure(figsize=(7.0, 4.8))
+        ax = fig.add_subplot(projection="3d" if kind == "surface" else None)
+    fig = ax.figure
+    i, j = np.unravel_index(int(np.argmax(Z)), Z.shape)
+    if kind == "surface":
+        surf = ax.plot_surface(X, A, Z, cmap="viridis", linewidth=0, antialiased=True, rcount=80, ccount=80)
+        fig.colorbar(surf, ax=ax, shrink=0.6, pad=0.1)
+        ax.set_zlabel("g(x, alpha)")
+        if mark_max:
+            ax.scatter([X[i, j]], [A[i, j]], [Z[i, j]], color="r", marker="*", s=80, depthshade=False)
+    else:
+        filled = ax.contourf(X, A, Z, levels=levels, cmap="viridis")
+        fig.colorbar(filled, ax=ax, label="g(x, alpha)")
+        if Z.min() < 0 < Z.max():
+            ax.contour(X, A, Z, levels=[0.0], colors="w", linestyles="--", linewidths=1.0)
+        if wall is not None:
+            ax.axvline(wall, color="k", lw=1.5)
+        if g.n_dm:
+            ax.plot(g.dm_points[:, 0], g.dm_points[:, 1], "k.", ms=2, label="Dirac positions")
+        if mark_max:
+            ax.plot(X[i, j], A[i, j], "r*", ms=12, label=f"max {Z[i, j]:.3f} at ({X[i, j]:.2f}, {A[i, j]:.2f})")
+            ax.legend(loc="upper right", fontsize=8)
+    ax.set_xlabel(labels[0])
+    ax.set_ylabel(labels[1])
+    ax.set_title(title or "reward g(x, alpha)")
+    return fig
