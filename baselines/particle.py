@@ -29,9 +29,10 @@ from nmpc_compare.mixtures import GaussianMixture
 __all__ = ["ParticleTreeSearch", "DEFAULT_PARTICLES"]
 
 #: Default S: on the robot example at N = 4 a particle step then takes about as long as a
-#: step of the hybrid-density tree search (stochastic-tree, L = 25): measured medians over
-#: closed-loop steps, S = 200: 9.2 ms, S = 400: 17.4 ms, stochastic-tree: 13.4 ms (same run).
-DEFAULT_PARTICLES = 250
+#: step of the hybrid-density tree search (stochastic-tree, L = 25). Measured (medians of 300
+#: interleaved steps, 2-core machine): stochastic-tree 5.5 ms; S = 150: 4.5 ms, S = 200: 5.8 ms,
+#: S = 250: 7.3 ms, S = 400: 13.2 ms.
+DEFAULT_PARTICLES = 200
 
 
 @register_controller("particle")
