@@ -215,7 +215,6 @@ class _EKFNMPCBase(Controller):
         self._p_sym = ca.vertcat(self._m_sym, ca.vec(self._P_sym), self._k_sym)
         self.solver_constructions = 0
         x, f, g = self._formulate()
-        self._x_sym = x
         self._objective_fn = ca.Function(self.name.replace("-", "_") + "_objective", [x, self._p_sym], [f])
         self._solver = self._build_solver(x, f, g)
         self._warm = None
@@ -277,7 +276,7 @@ class _EKFNMPCBase(Controller):
             seq = np.array(np.unravel_index(flat, values.shape))
             how = "exhaustive search over U^N"
         else:
-            prev = getattr(self, "_previous_plan", None)
+            prev = self._previous_plan
             seq = np.zeros(N, dtype=int) if prev is None else np.concatenate([prev[1:], prev[-1:]])
             how = "previous plan shifted" if prev is not None else "first input of U"
         value = ekf_objective(self.system, self.reward, m, P, k, seq)
