@@ -181,3 +181,31 @@ class SharedCovarianceKernel:
         vals = np.exp(logk - shift) @ self._weights                        # (B, K)
         scale = np.exp(shift[:, 0] - 0.5 * sq_m + self._log_c)
         return (vals * scale[:, None]).reshape(batch + (self._weights.shape[1],))
+
+
+class SeparableGridKernel:
+    """sum_i W[i, :] N(p_i; m, Q) for points p_i on a tensor grid and a diagonal Q.
+
+    N(p; m, Q) factorises over the axes, so the kernel of B means against the n_0 x n_1 x ...
+    grid needs only B (n_0 + n_1 + ...) one-dimensional kernels, contracted with the weights
+    reshaped to (n_0, n_1, ..., K): far fewer exponentials than the B x G pairs.
+    axes: tuple of d coordinate arrays; weights (G, K) in the grid's 'ij' point order.
+    """
+
+    def __init__(self, axes, weights: np.ndarray, cov: np.ndarray):
+        var = np.diag(np.asarray(cov, dtype=float))
+        self._axes = [np.asarray(a, dtype=float) for a in axes]
+        self._inv_var = 1.0 / var
+        self._log_c = -0.5 * np.log(2 * np.pi * var)
+        self._k = weights.shape[1]
+        self._weights = np.ascontiguousarray(weights.reshape(tuple(a.size for a in self._axes) + (self._k,)))
+
+    def __call__(self, means: np.ndarray) -> np.ndarray:
+        batch = means.shape[:-1]
+        m = means.reshape(-1, means.shape[-1])
+        factors = [np.exp(self._log_c[j] - 0.5 * self._inv_var[j] * (a[None, :] - m[:, j, None]) ** 2)
+                   for j, a in enumerate(self._axes)]                         # (B, n_j) each
+        t = np.tensordot(factors[0], self._weights, axes=(1, 0))              # (B, n_1, ..., K)
+        for f in factors[1:]:
+            t = np.einsum("bi,bi...->b...", f, t)
+        return t.reshape(batch + (self._k,))

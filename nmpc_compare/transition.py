@@ -137,6 +137,15 @@ class FixedGrid:
         return np.array([(hi - lo) / (n - 1) if n > 1 else hi - lo
                          for lo, hi, n in zip(self.lower, self.upper, counts)])
 
+    @property
+    def axes(self) -> tuple | None:
+        """The per-axis coordinates of a tensor (box) grid whose points are their 'ij' product, else None."""
+        axes = tuple(np.unique(self.points[:, j]) for j in range(self.dim))
+        if int(np.prod([a.size for a in axes])) != self.n_points:
+            return None
+        mesh = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, self.dim)
+        return axes if np.array_equal(mesh, self.points) else None
+
     def mass(self, means: np.ndarray, covs: np.ndarray) -> np.ndarray:
         """sum_i omega_i N(mu_i; m, C) for Gaussians means (..., d), covs (..., d, d) -> (...,).
 

@@ -176,18 +176,27 @@ class _ExpectationUnderQ:
     evaluated in the same pass. Returns (..., K); column 0 is E{J}.
     """
 
-    def __init__(self, J: MixtureFunction, Q: np.ndarray, extra: np.ndarray | None = None):
+    def __init__(self, J: MixtureFunction, Q: np.ndarray, extra: np.ndarray | None = None,
+                 grid: FixedGrid | None = None):
         self._gm = MixtureFunction(gm_weights=J.gm_weights, gm_means=J.gm_means, gm_covs=J.gm_covs + Q,
                                    dim=J.dim, validate=False)
         weights = J.dm_weights[:, None] if extra is None else np.column_stack([J.dm_weights, extra])
-        self._dm = kernels.SharedCovarianceKernel(J.dm_points, weights, Q) if J.n_dm else None
         self._k = weights.shape[1]
+        self._parts = []
+        n_rest = J.n_dm
+        axes = grid.axes if grid is not None else None
+        if axes is not None and np.count_nonzero(Q - np.diag(np.diag(Q))) == 0 \
+                and J.n_dm >= grid.n_points and np.array_equal(J.dm_points[-grid.n_points:], grid.points):
+            # the grid part (last, by construction) factorises over the axes
+            n_rest = J.n_dm - grid.n_points
+            self._parts.append(kernels.SeparableGridKernel(axes, weights[n_rest:], Q))
+        if n_rest:
+            self._parts.append(kernels.SharedCovarianceKernel(J.dm_points[:n_rest], weights[:n_rest], Q))
 
     def __call__(self, means: np.ndarray) -> np.ndarray:
-        if self._dm is None:
-            out = np.zeros(means.shape[:-1] + (self._k,))
-        else:
-            out = self._dm(means)
+        out = np.zeros(means.shape[:-1] + (self._k,))
+        for part in self._parts:
+            out += part(means)
         out[..., 0] += self._gm.evaluate_gm(means)
         return out
 
@@ -211,7 +220,7 @@ def build_value_function(system: System, reward: Reward, horizon: int, grid=None
     for n in range(horizon - 1, 0, -1):
         means = system.mean_next(pts, us, k0 + n)                       # (|U|, L, d)
         if system.has_constant_noise:
-            z = _ExpectationUnderQ(J, system.process_noise)(means)[..., 0]      # (|U|, L)
+            z = _ExpectationUnderQ(J, system.process_noise, grid=grid)(means)[..., 0]      # (|U|, L)
         else:
             covs = system.process_cov(pts, us, k0 + n)                  # (|U|, L, d, d)
             one = np.ones(means.shape[:-1] + (1,))
@@ -266,7 +275,7 @@ class DynamicProgrammingController(Controller):
             self._fast = None
             if system.has_constant_noise:
                 mass_weights = np.concatenate([np.zeros(J1.n_dm - G), self.grid.weights])
-                self._fast = _ExpectationUnderQ(J1, system.process_noise, mass_weights)
+                self._fast = _ExpectationUnderQ(J1, system.process_noise, mass_weights, self.grid)
         self._fallback = StochasticTreeSearch(system, reward, horizon=self.horizon,
                                               points_per_axis=points_per_axis, spread=spread)
 
