@@ -28,8 +28,25 @@ __all__ = [
 _LOG_2PI = np.log(2.0 * np.pi)
 
 
+def _compact(arr: np.ndarray, core: int) -> np.ndarray:
+    """View of ``arr`` with its broadcast (zero-stride) leading axes cut to length 1.
+
+    A constant process noise arrives as ``np.broadcast_to(Q, ...)``; factorising the one
+    distinct matrix instead of every copy is the whole saving, and the results broadcast back.
+    """
+    lead = arr.ndim - core
+    if lead <= 0 or not any(st == 0 and n > 1 for st, n in zip(arr.strides[:lead], arr.shape[:lead])):
+        return arr
+    index = tuple(slice(0, 1) if st == 0 else slice(None) for st in arr.strides[:lead])
+    return arr[index]
+
+
 def _chol_inv_logdet(cov: np.ndarray):
-    """Inverse Cholesky factor and log-determinant of a stack of SPD matrices (..., d, d)."""
+    """Inverse Cholesky factor and log-determinant of a stack of SPD matrices (..., d, d).
+
+    Broadcast copies are factorised once (see ``_compact``); results broadcast like ``cov``.
+    """
+    cov = _compact(cov, 2)
     d = cov.shape[-1]
     if d == 1:
         var = cov[..., 0, 0]
@@ -95,7 +112,7 @@ def log_normal_pairwise(points: np.ndarray, means: np.ndarray, covs: np.ndarray)
 def log_normal_product_pairwise(means_a, covs_a, means_b, covs_b) -> np.ndarray:
     """log ∫ N(x; a_i, A_i) N(x; b_j, B_j) dx = log N(a_i; b_j, A_i + B_j), as (..., L, M)."""
     diff = means_a[..., :, None, :] - means_b[..., None, :, :]       # (..., L, M, d)
-    cov = covs_a[..., :, None, :, :] + covs_b[..., None, :, :, :]     # (..., L, M, d, d)
+    cov = _compact(covs_a, 2)[..., :, None, :, :] + covs_b[..., None, :, :, :]     # (..., L, M, d, d)
     return log_normal(diff, cov)
 
 
