@@ -4,6 +4,7 @@
                      [--scheduler ADDRESS] [--controllers a,b,...] [--out DIR] [--fail-fast]
     nmpc-compare report DIR
     nmpc-compare list
+    nmpc-compare bench [--quick] [--json FILE]
 
 EXPERIMENT is a registered name (``nmpc-compare list``) or the path of a Python file that
 defines a module-level ``study`` or ``make_study()``. Bad arguments exit with status 2 and
@@ -68,6 +69,9 @@ def _parser() -> argparse.ArgumentParser:
     rep = sub.add_parser("report", help="rebuild the report from the stored results in DIR")
     rep.add_argument("dir")
     sub.add_parser("list", help="list the registered experiments and controllers")
+    b = sub.add_parser("bench", help="measure step times, horizon scaling, accuracy and study wall time")
+    b.add_argument("--quick", action="store_true", help="fewer repetitions, no study wall time")
+    b.add_argument("--json", default=None, help="also write the figures to this JSON file")
     return p
 
 
@@ -138,13 +142,18 @@ def _list(args) -> int:
     return 0
 
 
+def _bench(args) -> int:
+    from .bench import main as bench_main
+    return bench_main(quick=args.quick, json_path=args.json)
+
+
 def main(argv=None) -> int:
     from .study import StudyError
     try:
         argv = list(sys.argv[1:] if argv is None else argv)
         args = _parser().parse_args(argv)
         args.argv = argv
-        return {"run": _run, "report": _report, "list": _list}[args.command](args)
+        return {"run": _run, "report": _report, "list": _list, "bench": _bench}[args.command](args)
     except (_UsageError, StudyError) as exc:
         print(f"nmpc-compare: error: {exc}", file=sys.stderr)
         return 2
