@@ -226,3 +226,33 @@ class SeparableGridKernel:
         for f in factors[1:]:
             t = np.einsum("bi,bi...->b...", f, t)
         return t.reshape(batch + (self._k,))
+
+
+class GMEvaluator:
+    """A signed GM sum_j v_j N(x; n_j, D_j) with its Cholesky factors computed once.
+
+    weights (M,), means (M, d), covs (M, d, d); ``__call__(points (..., d)) -> (...,)``.
+    """
+
+    def __init__(self, weights: np.ndarray, means: np.ndarray, covs: np.ndarray):
+        self._inv, logdet = _chol_inv_logdet(np.asarray(covs, dtype=float))
+        self._means = np.asarray(means, dtype=float)
+        d = self._means.shape[-1]
+        self._log_c = -0.5 * (logdet + d * _LOG_2PI)                       # (M,)
+        self._weights = np.asarray(weights, dtype=float)
+
+    def __call__(self, points: np.ndarray) -> np.ndarray:
+        # component axis first: the reductions over it then run vectorised along the points
+        extra = (1,) * (points.ndim - 1)
+        M, d = self._means.shape
+        diff = points[None] - self._means.reshape((M,) + extra + (d,))      # (M, ..., d)
+        inv = self._inv.reshape((M,) + extra + (d, d))
+        logk = self._log_c.reshape((M,) + extra) - 0.5 * _maha(inv, diff)   # (M, ...)
+        return signed_weighted_sum_exp(logk, self._weights.reshape((M,) + extra), axis=0)
+
+
+def shared_cov(c: np.ndarray) -> np.ndarray | None:
+    """The one covariance (d, d) if every matrix of the stack c (..., d, d) is the same broadcast copy."""
+    if c.ndim > 2 and all(st == 0 for st in c.strides[:-2]):
+        return c[(0,) * (c.ndim - 2)]
+    return None

@@ -248,13 +248,41 @@ class MixtureFunction:
         """Value of the GM part at points (..., M, d) -> (..., M); no validation (hot path)."""
         if self.n_gm == 0:
             return np.zeros(points.shape[:-1])
-        return kernels.gm_pdf(self.gm_weights, self.gm_means, self.gm_covs, points)
+        evaluator = self.__dict__.get("_evaluator")
+        if evaluator is None:       # built once: the factors of the component covariances
+            evaluator = kernels.GMEvaluator(self.gm_weights, self.gm_means, self.gm_covs)
+            object.__setattr__(self, "_evaluator", evaluator)
+        return evaluator(points)
+
+    def _smoothed(self, cov: np.ndarray):
+        """Evaluators of E{g(x)} for x ~ N(m, cov) as functions of m, cached per cov."""
+        cache = self.__dict__.get("_smoothed_cache")
+        if cache is None:
+            cache = {}
+            object.__setattr__(self, "_smoothed_cache", cache)
+        key = np.ascontiguousarray(cov).tobytes()
+        if key not in cache:
+            gm = kernels.GMEvaluator(self.gm_weights, self.gm_means, self.gm_covs + cov) if self.n_gm else None
+            dm = kernels.SharedCovarianceKernel(self.dm_points, self.dm_weights[:, None], cov) if self.n_dm else None
+            if len(cache) > 64:
+                cache.clear()
+            cache[key] = (gm, dm)
+        return cache[key]
 
     def expect_under_gm(self, w, m, c) -> np.ndarray:
         """E_f{g} for a batch of GM densities w (..., L), m (..., L, d), c (..., L, d, d) -> (...,).
 
-        No validation: this is the hot path used by the controllers.
+        No validation: this is the hot path used by the controllers. When every component
+        has the same covariance C (a broadcast copy, as with constant process noise), E{g}
+        under N(m, C) is the GM smoothed by C evaluated at m, with factors computed once per C.
         """
+        q = kernels.shared_cov(c)
+        if q is not None:
+            gm, dm = self._smoothed(q)
+            per = np.zeros(m.shape[:-1]) if gm is None else gm(m)
+            if dm is not None:
+                per = per + dm(m)[..., 0]
+            return np.einsum("...l,...l->...", w, per)
         out = kernels.gm_expect_gm(w, m, c, self.gm_weights, self.gm_means, self.gm_covs)
         if self.n_dm:
             out = out + kernels.gm_expect_dm(w, m, c, self.dm_weights, self.dm_points)

@@ -34,7 +34,7 @@ from ._validation import as_float_array, check_positive_float, check_positive_in
 from .mixtures import GaussianMixture
 from .systems import System
 
-__all__ = ["OnlinePlacement", "FixedGrid", "PredictionBatch", "Prediction", "predict_batch",
+__all__ = ["OnlinePlacement", "FixedGrid", "PredictionBatch", "Prediction", "predict_batch", "predict_gaussian",
            "HybridTransition"]
 
 
@@ -56,7 +56,30 @@ class OnlinePlacement:
         return self.points_per_axis ** dim
 
     def unit_grid(self, dim: int):
-        """Grid in standard-normal coordinates (L, d) and its spacing h."""
+        """Grid in standard-normal coordinates (L, d) and its spacing h (cached per dim)."""
+        cache = self.__dict__.setdefault("_grid_cache", {})
+        if dim not in cache:
+            cache[dim] = self._make_unit_grid(dim)
+        return cache[dim]
+
+    def gaussian_weights(self, dim: int):
+        """Normalised weights (L,) and lost mass of the hybrid prediction of a single Gaussian.
+
+        On its own principal-axis grid, omega_i N(mu_i; m, C) = h^d N(z_i; 0, I) whatever m
+        and C are, so these are fixed numbers of the placement.
+        """
+        cache = self.__dict__.setdefault("_weight_cache", {})
+        if dim not in cache:
+            grid, h = self.unit_grid(dim)
+            if h is None:
+                cache[dim] = (np.ones(1), 0.0)
+            else:
+                phi = np.exp(-0.5 * np.sum(grid ** 2, axis=1) - 0.5 * dim * np.log(2 * np.pi))
+                mass = h ** dim * phi.sum()
+                cache[dim] = (phi / phi.sum(), 1.0 - mass)
+        return cache[dim]
+
+    def _make_unit_grid(self, dim: int):
         n = self.points_per_axis
         if n == 1:
             return np.zeros((1, dim)), None
@@ -207,6 +230,22 @@ def predict_batch(system: System, w, m, c, points, log_omega, inputs, k: int = 0
     means = system.mean_next(pts, us, k)
     covs = system.process_cov(np.broadcast_to(pts, means.shape), us, k)
     return PredictionBatch(weights, means, covs, 1.0 - np.exp(log_mass))
+
+
+def predict_gaussian(system: System, placement: OnlinePlacement, mean, cov, inputs, k: int = 0) -> PredictionBatch:
+    """``predict_batch`` for single Gaussians N(mean (..., d), cov (..., d, d)) on their own online grid.
+
+    The weights are the placement's fixed ``gaussian_weights``; only the points move.
+    """
+    points, _ = placement.place(mean, cov)
+    weights, lost = placement.gaussian_weights(mean.shape[-1])
+    pts = points[..., None, :, :]
+    us = inputs[:, None, :]
+    means = system.mean_next(pts, us, k)
+    covs = system.process_cov(np.broadcast_to(pts, means.shape), us, k)
+    batch = mean.shape[:-1]
+    return PredictionBatch(np.broadcast_to(weights, batch + weights.shape), means, covs,
+                           np.full(batch, lost))
 
 
 @dataclass(frozen=True)

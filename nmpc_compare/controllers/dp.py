@@ -33,7 +33,7 @@ from ..interface import Choice, Controller, register_controller
 from ..mixtures import MixtureFunction
 from ..rewards import Reward
 from ..systems import System
-from ..transition import FixedGrid, OnlinePlacement, predict_batch
+from ..transition import FixedGrid, OnlinePlacement, predict_batch, predict_gaussian
 from .tree_search import StochasticTreeSearch
 
 __all__ = ["ValueFunction", "build_value_function", "default_grid", "DynamicProgrammingController"]
@@ -283,9 +283,12 @@ class DynamicProgrammingController(Controller):
         """V(u) over U (|U|,) and the predicted mass on the grid per input (|U|,)."""
         sys = self.system
         w, m, c = belief.weights, belief.means, belief.covs
-        mean, cov = kernels.gm_moments(w, m, c)
-        points, log_omega = self.placement.place(mean, cov)
-        pred = predict_batch(sys, w, m, c, points, log_omega, sys.inputs, k)
+        if w.shape[0] == 1:
+            pred = predict_gaussian(sys, self.placement, m[0], c[0], sys.inputs, k)
+        else:
+            mean, cov = kernels.gm_moments(w, m, c)
+            points, log_omega = self.placement.place(mean, cov)
+            pred = predict_batch(sys, w, m, c, points, log_omega, sys.inputs, k)
         pw = np.broadcast_to(pred.weights, pred.means.shape[:-1])         # (|U|, L)
         stage = self.reward.stage(0)
         now = stage.state.expect_under_gm(w, m, c) + stage.input_values(sys.n_inputs)
