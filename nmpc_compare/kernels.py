@@ -211,20 +211,25 @@ class SeparableGridKernel:
 
     def __init__(self, axes, weights: np.ndarray, cov: np.ndarray):
         var = np.diag(np.asarray(cov, dtype=float))
-        self._axes = [np.asarray(a, dtype=float) for a in axes]
-        self._inv_var = 1.0 / var
-        self._log_c = -0.5 * np.log(2 * np.pi * var)
+        axes = [np.asarray(a, dtype=float) for a in axes]
+        self._sizes = [a.size for a in axes]
+        self._split = np.cumsum(self._sizes)[:-1]
+        # all axes side by side, so that one exp serves every factor
+        self._coords = np.concatenate(axes)
+        self._which = np.repeat(np.arange(len(axes)), self._sizes)
+        self._half_inv_var = np.repeat(0.5 / var, self._sizes)
+        self._log_c = np.repeat(-0.5 * np.log(2 * np.pi * var), self._sizes)
         self._k = weights.shape[1]
-        self._weights = np.ascontiguousarray(weights.reshape(tuple(a.size for a in self._axes) + (self._k,)))
+        self._weights = np.ascontiguousarray(weights.reshape(self._sizes[0], -1))   # (n_0, n_1 ... K)
 
     def __call__(self, means: np.ndarray) -> np.ndarray:
         batch = means.shape[:-1]
         m = means.reshape(-1, means.shape[-1])
-        factors = [np.exp(self._log_c[j] - 0.5 * self._inv_var[j] * (a[None, :] - m[:, j, None]) ** 2)
-                   for j, a in enumerate(self._axes)]                         # (B, n_j) each
-        t = np.tensordot(factors[0], self._weights, axes=(1, 0))              # (B, n_1, ..., K)
+        diff = self._coords - m[:, self._which]                               # (B, n_0 + n_1 + ...)
+        factors = np.split(np.exp(self._log_c - self._half_inv_var * diff * diff), self._split, axis=1)
+        t = (factors[0] @ self._weights).reshape((m.shape[0],) + tuple(self._sizes[1:]) + (self._k,))
         for f in factors[1:]:
-            t = np.einsum("bi,bi...->b...", f, t)
+            t = np.matmul(f[:, None, :], t.reshape(t.shape[0], f.shape[1], -1))[:, 0]
         return t.reshape(batch + (self._k,))
 
 
@@ -247,12 +252,14 @@ class GMEvaluator:
         M, d = self._means.shape
         diff = points[None] - self._means.reshape((M,) + extra + (d,))      # (M, ..., d)
         inv = self._inv.reshape((M,) + extra + (d, d))
-        logk = self._log_c.reshape((M,) + extra) - 0.5 * _maha(inv, diff)   # (M, ...)
-        return signed_weighted_sum_exp(logk, self._weights.reshape((M,) + extra), axis=0)
+        logk = self._log_c.reshape((M,) + extra) - 0.5 * _maha(inv, diff)   # (M, ...), finite
+        shift = logk.max(axis=0)
+        terms = np.exp(logk - shift) * self._weights.reshape((M,) + extra)
+        return terms.sum(axis=0) * np.exp(shift)
 
 
 def shared_cov(c: np.ndarray) -> np.ndarray | None:
     """The one covariance (d, d) if every matrix of the stack c (..., d, d) is the same broadcast copy."""
-    if c.ndim > 2 and all(st == 0 for st in c.strides[:-2]):
+    if c.ndim > 2 and all(st == 0 or n == 1 for st, n in zip(c.strides[:-2], c.shape[:-2])):
         return c[(0,) * (c.ndim - 2)]
     return None

@@ -13,6 +13,7 @@ Shapes: a state is (d,), an input (m,), a measurement (p,); batch axes lead and 
 from __future__ import annotations
 
 import inspect
+import math
 from dataclasses import dataclass, field
 
 import casadi as ca
@@ -195,10 +196,11 @@ class System:
         """Evaluate function ``key`` at broadcast (x, u): returns (n, rows, cols), batch shape."""
         x = np.asarray(x, dtype=float)
         u = np.asarray(u, dtype=float)
-        batch = np.broadcast_shapes(x.shape[:-1], u.shape[:-1])
-        n = int(np.prod(batch, dtype=int))
-        X = np.broadcast_to(x, batch + x.shape[-1:]).reshape(n, -1)
-        Uu = np.broadcast_to(u, batch + u.shape[-1:]).reshape(n, -1)
+        bx, bu = x.shape[:-1], u.shape[:-1]
+        batch = bx if bx == bu else np.broadcast_shapes(bx, bu)
+        n = math.prod(batch)
+        X = (x if bx == batch else np.broadcast_to(x, batch + x.shape[-1:])).reshape(n, x.shape[-1])
+        Uu = (u if bu == batch else np.broadcast_to(u, batch + u.shape[-1:])).reshape(n, u.shape[-1])
         replay = self._fns["np"][key]
         if replay is not None:
             return replay(n, X, Uu, float(k))[0], batch

@@ -79,6 +79,21 @@ class OnlinePlacement:
                 cache[dim] = (phi / phi.sum(), 1.0 - mass)
         return cache[dim]
 
+    def _transform(self, cov: np.ndarray):
+        """Principal-axis map V sqrt(Lambda) (..., d, d) and 0.5 log det C; the last one is cached
+        (a filter-free belief N(y, R) has the same covariance at every step)."""
+        key = cov.tobytes() if cov.ndim == 2 else None
+        last = self.__dict__.get("_last_transform")
+        if key is not None and last is not None and last[0] == key:
+            return last[1], last[2]
+        evals, evecs = np.linalg.eigh(cov)
+        evals = np.maximum(evals, 1e-300)
+        transform = evecs * np.sqrt(evals)[..., None, :]
+        half_logdet = 0.5 * np.log(evals).sum(axis=-1)
+        if key is not None:
+            self.__dict__["_last_transform"] = (key, transform, half_logdet)
+        return transform, half_logdet
+
     def _make_unit_grid(self, dim: int):
         n = self.points_per_axis
         if n == 1:
@@ -91,11 +106,8 @@ class OnlinePlacement:
         """Points (..., L, d) and log quadrature weight (...,) for densities of mean (..., d), cov (..., d, d)."""
         d = mean.shape[-1]
         grid, h = self.unit_grid(d)
-        evals, evecs = np.linalg.eigh(cov)
-        evals = np.maximum(evals, 1e-300)
-        transform = evecs * np.sqrt(evals)[..., None, :]                     # (..., d, d)
-        points = mean[..., None, :] + np.einsum("...ij,lj->...li", transform, grid)
-        half_logdet = 0.5 * np.log(evals).sum(axis=-1)
+        transform, half_logdet = self._transform(cov)
+        points = mean[..., None, :] + np.matmul(grid, np.swapaxes(transform, -1, -2))
         if h is None:   # one point at the mean: omega makes omega * N(mean; mean, C) = 1
             log_omega = 0.5 * d * np.log(2 * np.pi) + half_logdet
         else:

@@ -194,9 +194,11 @@ class _ExpectationUnderQ:
             self._parts.append(kernels.SharedCovarianceKernel(J.dm_points[:n_rest], weights[:n_rest], Q))
 
     def __call__(self, means: np.ndarray) -> np.ndarray:
-        out = np.zeros(means.shape[:-1] + (self._k,))
+        out = None
         for part in self._parts:
-            out += part(means)
+            out = part(means) if out is None else out + part(means)
+        if out is None:
+            out = np.zeros(means.shape[:-1] + (self._k,))
         out[..., 0] += self._gm.evaluate_gm(means)
         return out
 
@@ -266,13 +268,13 @@ class DynamicProgrammingController(Controller):
         self.grid = self.value_function.grid
         # J_1 = g_1^x + sum_i omega_i b_i delta(x - mu_i): the grid part is appended last, so one
         # kernel against the grid serves both E{J_1} and the predicted mass on the grid.
+        self._fast = None
         if self.horizon > 1:
             J1, G = self.value_function.J(1), self.grid.n_points
             if not np.array_equal(J1.dm_points[-G:], self.grid.points):
                 raise ValueError("value function's J_1 does not end with its grid's Dirac part")
             self._rest = self.reward.stage(1).state
             self._grid_weights = J1.dm_weights[-G:]
-            self._fast = None
             if system.has_constant_noise:
                 mass_weights = np.concatenate([np.zeros(J1.n_dm - G), self.grid.weights])
                 self._fast = _ExpectationUnderQ(J1, system.process_noise, mass_weights, self.grid)
@@ -283,6 +285,16 @@ class DynamicProgrammingController(Controller):
         """V(u) over U (|U|,) and the predicted mass on the grid per input (|U|,)."""
         sys = self.system
         w, m, c = belief.weights, belief.means, belief.covs
+        stage = self.reward.stage(0)
+        now = stage.state.expect_under_gm(w, m, c) + stage.input_values(sys.n_inputs)
+        if w.shape[0] == 1 and self._fast is not None:
+            # the common case, kept lean: a single Gaussian belief and constant noise, so the
+            # prediction's weights are fixed and only a(points, u) is computed
+            points, _ = self.placement.place(m[0], c[0])
+            pw, _ = self.placement.gaussian_weights(sys.state_dim)
+            means = sys.mean_next(points[None], sys.inputs[:, None, :], k)      # (|U|, L, d)
+            sums = np.matmul(pw, self._fast(means))                            # (|U|, 2)
+            return now + sums[:, 0], sums[:, 1]
         if w.shape[0] == 1:
             pred = predict_gaussian(sys, self.placement, m[0], c[0], sys.inputs, k)
         else:
@@ -290,8 +302,6 @@ class DynamicProgrammingController(Controller):
             points, log_omega = self.placement.place(mean, cov)
             pred = predict_batch(sys, w, m, c, points, log_omega, sys.inputs, k)
         pw = np.broadcast_to(pred.weights, pred.means.shape[:-1])         # (|U|, L)
-        stage = self.reward.stage(0)
-        now = stage.state.expect_under_gm(w, m, c) + stage.input_values(sys.n_inputs)
         if self.horizon == 1:
             return now + self.reward.terminal.expect_under_gm(pw, pred.means, pred.covs), np.ones(sys.n_inputs)
         if self._fast is not None:   # constant Q: every predicted component has covariance Q
