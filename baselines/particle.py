@@ -29,10 +29,10 @@ from nmpc_compare.mixtures import GaussianMixture
 __all__ = ["ParticleTreeSearch", "DEFAULT_PARTICLES"]
 
 #: Default S: on the robot example at N = 4 a particle step then takes about as long as a
-#: step of the hybrid-density tree search (stochastic-tree, L = 25). Measured (medians of 300
-#: interleaved steps, 2-core machine): stochastic-tree 5.5 ms; S = 150: 4.5 ms, S = 200: 5.8 ms,
-#: S = 250: 7.3 ms, S = 400: 13.2 ms.
-DEFAULT_PARTICLES = 200
+#: step of the hybrid-density tree search (stochastic-tree, L = 25). Re-measured after the
+#: tree search got faster (medians of 120 steps each, 2-core machine, same run): stochastic-tree
+#: 3.4 ms; S = 100: 2.9 ms, S = 130: 3.3 ms, S = 160: 3.8 ms. (Before: tree 5.5 ms, S = 200: 5.8 ms.)
+DEFAULT_PARTICLES = 140
 
 
 @register_controller("particle")
