@@ -29,7 +29,7 @@ from .rewards import Reward
 from .systems import System
 
 __all__ = ["Decision", "Choice", "Controller", "register_controller", "make_controller",
-           "controller_names", "as_generator"]
+           "controller_names", "as_generator", "make_estimator"]
 
 
 @dataclass(frozen=True)
@@ -78,8 +78,9 @@ class Controller(abc.ABC):
 
     Subclasses set ``name`` and implement ``_decide(k, belief) -> Choice``; they may override
     ``_reset`` for per-run state. ``estimator`` is any object with ``reset(rng)``,
-    ``update(k, y) -> GaussianMixture`` and ``applied(k, u)`` (see ``nmpc_compare.estimators``);
-    the default is the paper's belief N(y_k, R).
+    ``update(k, y) -> GaussianMixture`` and ``applied(k, u)`` (see ``nmpc_compare.estimators``),
+    or one of the names ``"measurement"`` (the paper's belief N(y_k, R), the default), ``"ekf"``
+    and ``"ukf"`` — names keep a study's controller settings plain data.
     """
 
     name: str = "controller"
@@ -93,9 +94,8 @@ class Controller(abc.ABC):
         reward.check(system.state_dim, system.n_inputs, self.horizon)
         self.system = system
         self.reward = reward
-        if estimator is None:
-            from .estimators import MeasurementBelief
-            estimator = MeasurementBelief(system)
+        if estimator is None or isinstance(estimator, str):
+            estimator = make_estimator("measurement" if estimator is None else estimator, system)
         for method in ("reset", "update", "applied"):
             if not callable(getattr(estimator, method, None)):
                 raise TypeError(f"estimator must have a {method}() method, got {type(estimator).__name__}")
@@ -134,6 +134,16 @@ class Controller(abc.ABC):
     @abc.abstractmethod
     def _decide(self, k: int, belief) -> Choice:
         """Choose an input index from the belief (a GaussianMixture)."""
+
+
+def make_estimator(name: str, system: System):
+    """The estimator registered as ``name``: "measurement", "ekf" or "ukf" (defaults of each)."""
+    from .estimators import MeasurementBelief
+    from .kalman import EKFEstimator, UKFEstimator
+    known = {"measurement": MeasurementBelief, "ekf": EKFEstimator, "ukf": UKFEstimator}
+    if name not in known:
+        raise ValueError(f"unknown estimator {name!r}; known: {', '.join(known)}")
+    return known[name](system)
 
 
 _REGISTRY: dict[str, Callable[..., Controller]] = {}

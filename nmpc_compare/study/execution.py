@@ -41,6 +41,19 @@ def check_controllers(study: Study) -> None:
         raise StudyError(f"unknown controller(s) {', '.join(unknown)}; registered: {', '.join(known)}")
 
 
+def preflight(study: Study) -> None:
+    """Build every controller once here, so that bad settings, and a DP grid that covers none
+    of the study's initial states, are refused with a clear message before any run starts."""
+    for spec in study.controllers:
+        try:
+            ctrl = _controller(study, spec)
+            check = getattr(ctrl, "check_initial_states", None)
+            if check is not None and hasattr(study.initial, "low"):
+                check(study.initial.low, study.initial.high)
+        except (ValueError, TypeError) as exc:
+            raise StudyError(f"controller {spec.label!r}: {exc}") from None
+
+
 # ------------------------------------------------------------- per-process controller cache
 _CONTROLLERS: dict = {}
 
@@ -226,6 +239,7 @@ def run_study(study: Study, out, *, workers: int | None = None, scheduler=None, 
         workers = os.cpu_count() or 1
     if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
         raise StudyError(f"workers must be a positive integer, got {workers!r}")
+    preflight(study)
     store = ResultStore(out)
     store.open(study, command)
     todo = [(label, r) for r in range(study.runs) for label in study.labels

@@ -1,0 +1,54 @@
+"""Any controller plans from any estimator: chosen by name, also inside a study."""
+
+import numpy as np
+import pytest
+
+from nmpc_compare import make_controller
+from nmpc_compare.examples.robot_wall import robot_wall_reward, robot_wall_system
+from nmpc_compare.kalman import EKFEstimator
+from nmpc_compare.study import ControllerSpec, StudyError, load_experiment, run_study
+
+SYSTEM, REWARD = robot_wall_system(), robot_wall_reward()
+
+
+def test_tree_search_plans_from_the_ekf_belief():
+    ctrl = make_controller("stochastic-tree", SYSTEM, REWARD, horizon=2, estimator="ekf")
+    assert isinstance(ctrl.estimator, EKFEstimator)
+    reference = EKFEstimator(SYSTEM)                 # the same filter, fed the same data by hand
+    ctrl.reset(0)
+    reference.reset(np.random.default_rng(0))
+    rng = np.random.default_rng(5)
+    for k in range(4):
+        y = np.array([2.0, 0.1]) + rng.standard_normal(2) * [0.5, 0.05]
+        d = ctrl.step(k, y)
+        belief = reference.update(k, y)
+        tree = make_controller("stochastic-tree", SYSTEM, REWARD, horizon=2)
+        values = tree.sequence_values(k, belief)
+        assert d.input_index == np.unravel_index(np.argmax(values), values.shape)[0]
+        assert d.predicted_value == pytest.approx(values.max(), rel=1e-12)
+        reference.applied(k, d.input)
+    # after a few steps the filtered belief is narrower than the measurement's N(y, R)
+    assert np.all(np.diag(belief.cov()) < np.diag(SYSTEM.measurement_noise))
+
+
+def test_unknown_estimator_name_is_refused():
+    with pytest.raises(ValueError, match="unknown estimator 'kalman'"):
+        make_controller("stochastic-dp", SYSTEM, REWARD, horizon=2, estimator="kalman")
+
+
+def test_a_study_pairs_the_dp_controller_with_the_ekf(tmp_path):
+    study = load_experiment("robot-wall").replace(
+        runs=2, steps=3, horizon=2,
+        controllers=["deterministic", ControllerSpec("stochastic-dp", {"estimator": "ekf"}, "dp+ekf")])
+    run_study(study, tmp_path / "out", workers=1)
+    runs = list((tmp_path / "out" / "runs").iterdir())
+    assert sorted(p.name.split("-")[0] for p in runs) == ["deterministic", "dp+ekf"]
+
+
+def test_a_dp_grid_covering_no_initial_state_is_refused_before_any_run(tmp_path):
+    study = load_experiment("robot-wall").replace(
+        runs=2, steps=3, horizon=2,
+        controllers=["deterministic", ("stochastic-dp", {"grid": [[20.0, -1.0], [30.0, 1.0], [11, 21]]})])
+    with pytest.raises(StudyError, match="covers none of the initial states"):
+        run_study(study, tmp_path / "out", workers=1)
+    assert not (tmp_path / "out" / "runs").exists() or not any((tmp_path / "out" / "runs").iterdir())
