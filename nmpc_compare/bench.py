@@ -149,7 +149,18 @@ def run_bench(quick: bool = False, progress=print) -> dict:
         out["dp_offline_s"][str(N)] = _median_call(lambda: build_value_function(system, reward, N),
                                                    1 if quick else 5)
         dps[N] = DynamicProgrammingController(system, reward, horizon=N)
-        out["dp_online_s"][str(N)] = _median_step(dps[N], ys, rounds)
+    # online steps interleaved over N, so that drift of a shared machine hits every N alike
+    times = {N: [] for N in dps}
+    for N, ctrl in dps.items():
+        _median_step(ctrl, ys[:3], 1)
+    for _ in range(rounds):
+        for y in ys:
+            for N, ctrl in dps.items():
+                t0 = time.perf_counter()
+                ctrl.step(1, y)
+                times[N].append(time.perf_counter() - t0)
+    for N in dps:
+        out["dp_online_s"][str(N)] = float(np.median(times[N]))
 
     progress("kernel_floor_s ...")
     belief = GaussianMixture.gaussian(ys[0], system.measurement_noise)
