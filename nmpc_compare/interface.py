@@ -123,6 +123,9 @@ class Controller(abc.ABC):
         t0 = time.perf_counter()
         belief = self.estimator.update(int(k), y)
         choice = self._decide(int(k), belief)
+        if not np.isfinite(choice.predicted_value):
+            raise FloatingPointError(f"{self.name}: the predicted value at step {k} is not finite "
+                                     f"({choice.predicted_value}); check the model, noise and reward")
         u = self.system.inputs[choice.input_index]
         self.estimator.applied(int(k), u)
         wall = time.perf_counter() - t0

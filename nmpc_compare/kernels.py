@@ -184,14 +184,16 @@ class SharedCovarianceKernel:
     def __init__(self, points: np.ndarray, weights: np.ndarray, cov: np.ndarray):
         inv, logdet = _chol_inv_logdet(np.asarray(cov, dtype=float))
         self._inv_t = np.ascontiguousarray(inv.T)
-        self._pt = np.ascontiguousarray(points @ self._inv_t)            # (G, d) whitened
+        # centred first: the expanded quadratic form loses precision far from the origin
+        self._centre = points.mean(axis=0)
+        self._pt = np.ascontiguousarray((points - self._centre) @ self._inv_t)   # (G, d) whitened
         self._sq_p = np.einsum("gi,gi->g", self._pt, self._pt)
         self._weights = np.ascontiguousarray(weights)
         self._log_c = -0.5 * (logdet + points.shape[-1] * _LOG_2PI)
 
     def __call__(self, means: np.ndarray) -> np.ndarray:
         batch = means.shape[:-1]
-        mt = means.reshape(-1, means.shape[-1]) @ self._inv_t              # (B, d)
+        mt = (means.reshape(-1, means.shape[-1]) - self._centre) @ self._inv_t   # (B, d)
         sq_m = np.einsum("bi,bi->b", mt, mt)
         logk = (mt @ self._pt.T) - 0.5 * self._sq_p                        # (B, G), without -|m|^2/2
         shift = logk.max(axis=1, keepdims=True)
@@ -240,7 +242,7 @@ class GMEvaluator:
     """
 
     def __init__(self, weights: np.ndarray, means: np.ndarray, covs: np.ndarray):
-        self._inv, logdet = _chol_inv_logdet(np.asarray(covs, dtype=float))
+        self._inv, logdet = _chol_inv_logdet(np.array(covs, dtype=float))     # a copy: one factor each
         self._means = np.asarray(means, dtype=float)
         d = self._means.shape[-1]
         self._log_c = -0.5 * (logdet + d * _LOG_2PI)                       # (M,)

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import kernels
-from ._validation import as_float_array, check_spd
+from ._validation import as_float_array, check_positive_int, check_spd
 
 __all__ = ["GaussianMixture", "DiracMixture", "MixtureFunction", "expectation"]
 
@@ -110,6 +110,7 @@ class GaussianMixture:
         """n samples (n, d), drawn with the given generator."""
         if not isinstance(rng, np.random.Generator):
             raise TypeError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+        check_positive_int(n, "n")
         idx = rng.choice(self.n_components, size=n, p=self.weights)
         chol = np.linalg.cholesky(self.covs)
         eps = rng.standard_normal((n, self.dim))
@@ -193,6 +194,10 @@ class MixtureFunction:
                     raise ValueError(f"dm_points must have {dim} columns, matching gm_means; got {dd}")
             if dim is None:
                 raise ValueError("a MixtureFunction needs a GM part, a DM part, or dim")
+            n_gm = 0 if gm_weights is None else np.size(gm_weights)
+            n_dm = 0 if dm_weights is None else np.size(dm_weights)
+            if n_gm + n_dm == 0:
+                raise ValueError("a MixtureFunction needs at least one component (its GM and DM parts are both empty)")
         if not has_gm:
             gm_weights, gm_means, gm_covs = np.zeros(0), np.zeros((0, dim)), np.zeros((0, dim, dim))
         if not has_dm:
@@ -228,6 +233,8 @@ class MixtureFunction:
 
     def scaled(self, factor: float) -> "MixtureFunction":
         """factor * g."""
+        if not np.isfinite(factor):
+            raise ValueError(f"factor must be a finite number, got {factor}")
         return MixtureFunction(gm_weights=factor * self.gm_weights, gm_means=self.gm_means,
                                gm_covs=self.gm_covs, dm_weights=factor * self.dm_weights,
                                dm_points=self.dm_points, dim=self.dim, validate=False)

@@ -55,6 +55,25 @@ def _validate_inputs(inputs) -> np.ndarray:
     return arr
 
 
+def _check_noise_batch(q: np.ndarray, x, u, k) -> None:
+    """Refuse process-noise matrices (..., d, d) from a callable that are not positive definite."""
+    d = q.shape[-1]
+    if d == 1:
+        ok = q[..., 0, 0] > 0
+    elif d == 2:
+        a, b, c = q[..., 0, 0], 0.5 * (q[..., 0, 1] + q[..., 1, 0]), q[..., 1, 1]
+        ok = (a > 0) & (a * c - b * b > 0)
+    else:
+        ok = np.linalg.eigvalsh(0.5 * (q + np.swapaxes(q, -1, -2)))[..., 0] > 0
+    ok = ok & np.all(np.isfinite(q), axis=(-1, -2))
+    if not np.all(ok):
+        bad = np.unravel_index(int(np.argmin(ok)), ok.shape) if np.ndim(ok) else ()
+        xb = np.broadcast_to(np.asarray(x, dtype=float), ok.shape + np.shape(x)[-1:])[bad]
+        ub = np.broadcast_to(np.asarray(u, dtype=float), ok.shape + np.shape(u)[-1:])[bad]
+        raise ValueError(f"process_noise(x, u, k) is not positive definite at x={xb.tolist()}, "
+                         f"u={ub.tolist()}, k={k}: {q[bad].tolist()}")
+
+
 @dataclass(frozen=True, eq=False)
 class System:
     """A noisy nonlinear system with a finite input set U.
@@ -223,7 +242,9 @@ class System:
         if self.has_constant_noise:
             batch = np.broadcast_shapes(np.shape(x)[:-1], np.shape(u)[:-1])
             return np.broadcast_to(self._fns["Q_const"], batch + self._fns["Q_const"].shape)
-        return self._matrix_eval("Q", x, u, k)
+        q = self._matrix_eval("Q", x, u, k)
+        _check_noise_batch(q, x, u, k)
+        return q
 
     def jacobian_x(self, x, u, k: int = 0) -> np.ndarray:
         """da_k/dx at (x, u), x (..., d), u (..., m) -> (..., d, d)."""

@@ -79,7 +79,7 @@ def test_a_real_dask_cluster_gives_the_serial_results(tmp_path):
 
     study = STUDY.replace(runs=3)
     run_study(study, tmp_path / "serial", workers=1)
-    with distributed.LocalCluster(n_workers=2, processes=True, threads_per_worker=1,
+    with distributed.LocalCluster(n_workers=2, processes=True, threads_per_worker=2,
                                   dashboard_address=None) as cluster:
         outcome = run_study(study, tmp_path / "dask", scheduler=cluster.scheduler_address)
     assert outcome.computed == 6

@@ -79,7 +79,9 @@ def _fingerprint(system: System, reward: Reward, grid: FixedGrid, horizon: int) 
     def digest(arrays):
         h = hashlib.sha256()
         for a in arrays:
-            h.update(np.round(np.ascontiguousarray(a, dtype=float), 10).tobytes())
+            a = np.ascontiguousarray(a, dtype=float)
+            h.update(repr(a.shape).encode())
+            h.update(np.round(a, 10).tobytes())
         return h.hexdigest()[:16]
 
     rparts = []
@@ -87,7 +89,8 @@ def _fingerprint(system: System, reward: Reward, grid: FixedGrid, horizon: int) 
         st = reward.stage(n)
         rparts += [st.state.gm_weights, st.state.gm_means, st.state.gm_covs, st.state.dm_weights,
                    st.state.dm_points, st.input_values(system.n_inputs)]
-    rparts += [reward.terminal.gm_weights, reward.terminal.gm_means, reward.terminal.gm_covs]
+    t = reward.terminal
+    rparts += [t.gm_weights, t.gm_means, t.gm_covs, t.dm_weights, t.dm_points]
     return {"system": digest(parts), "reward": digest(rparts),
             "grid": digest([grid.points, grid.weights]), "horizon": int(horizon)}
 
@@ -306,10 +309,15 @@ class DynamicProgrammingController(Controller):
             raise ValueError("stochastic-dp builds its value function once for stages k0 + n; a "
                              "time-variant system needs one per start time: use stochastic-tree")
         self.min_grid_mass = check_positive_float(min_grid_mass, "min_grid_mass")
+        if self.min_grid_mass > 1.0:
+            raise ValueError(f"min_grid_mass must be in (0, 1] (a share of probability mass), got {min_grid_mass}")
         self.placement = OnlinePlacement(points_per_axis, spread)
         if value_function is None:
             self.value_function = build_value_function(system, reward, self.horizon, grid)
         else:
+            if not isinstance(value_function, (ValueFunction, str, os.PathLike)):
+                raise TypeError("value_function must be a ValueFunction or the path of a saved one, "
+                                f"got {type(value_function).__name__}")
             if not isinstance(value_function, ValueFunction):
                 value_function = ValueFunction.load(value_function)
             g = _as_grid(grid, system) if grid is not None else value_function.grid

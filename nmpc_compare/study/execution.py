@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import multiprocessing
 import os
+import threading
 import sys
 import time
 import traceback
@@ -60,7 +61,9 @@ _CONTROLLERS: dict = {}
 
 def _controller(study: Study, spec: ControllerSpec):
     from ..interface import make_controller
-    key = (study.identity, spec.name, json.dumps(dict(spec.settings), sort_keys=True))
+    # per thread as well: a Dask worker runs several tasks at once in threads, and a controller
+    # carries per-run state (generator, filter, warm start) between reset and the last step
+    key = (study.identity, spec.name, json.dumps(dict(spec.settings), sort_keys=True), threading.get_ident())
     ctrl = _CONTROLLERS.get(key)
     if ctrl is None:
         system, reward = study.problem
