@@ -84,11 +84,15 @@ class NumpyForm:
             nzs.append((np.asarray(sp.row(), dtype=int), np.asarray(sp.get_col(), dtype=int)))
         return cls(fn, program, shapes, nzs)
 
-    def __call__(self, n: int, *args):
-        """args: arrays (n, rows_i) or scalars; returns a list of dense (n, rows, cols) arrays."""
+    def __call__(self, batch: tuple, *args):
+        """args: arrays (..., rows_i) broadcastable to ``batch``, or scalars.
+
+        Returns a list of dense (*batch, rows, cols) arrays. Inputs are not broadcast up
+        front: every instruction is a ufunc, so numpy broadcasts them as it goes.
+        """
         cols = [np.asarray(arg, dtype=float) for arg in args]
         work = {}
-        outs = [np.zeros((n,) + shape) for shape in self.out_shapes]
+        outs = [np.zeros(tuple(batch) + shape) for shape in self.out_shapes]
         for instr in self.program:
             kind = instr[0]
             if kind == "op":
@@ -96,11 +100,11 @@ class NumpyForm:
                 work[w] = f(*(work[i] for i in ins))
             elif kind == "in":
                 _, w, j, nz = instr
-                work[w] = cols[j] if cols[j].ndim == 0 else cols[j][:, nz]
+                work[w] = cols[j] if cols[j].ndim == 0 else cols[j][..., nz]
             elif kind == "const":
                 work[instr[1]] = instr[2]
             else:
                 _, w, j, nz = instr
                 rows, cs = self.out_nz[j]
-                outs[j][:, rows[nz], cs[nz]] = work[w]
+                outs[j][..., rows[nz], cs[nz]] = work[w]
         return outs

@@ -212,55 +212,47 @@ class System:
 
     # ------------------------------------------------------- batched numeric forms
     def _eval(self, key, x, u, k):
-        """Evaluate function ``key`` at broadcast (x, u): returns (n, rows, cols), batch shape."""
+        """Evaluate function ``key`` at broadcast (x, u) -> (*batch, rows, cols)."""
         x = np.asarray(x, dtype=float)
         u = np.asarray(u, dtype=float)
         bx, bu = x.shape[:-1], u.shape[:-1]
         batch = bx if bx == bu else np.broadcast_shapes(bx, bu)
-        n = math.prod(batch)
-        X = (x if bx == batch else np.broadcast_to(x, batch + x.shape[-1:])).reshape(n, x.shape[-1])
-        Uu = (u if bu == batch else np.broadcast_to(u, batch + u.shape[-1:])).reshape(n, u.shape[-1])
         replay = self._fns["np"][key]
-        if replay is not None:
-            return replay(n, X, Uu, float(k))[0], batch
+        if replay is not None:               # broadcasts inside, without copies
+            return replay(batch, x, u, float(k))[0]
+        n = math.prod(batch)
+        X = np.broadcast_to(x, batch + x.shape[-1:]).reshape(n, x.shape[-1])
+        Uu = np.broadcast_to(u, batch + u.shape[-1:]).reshape(n, u.shape[-1])
         fn = self._fns[key]
         out = np.asarray(fn(X.T, Uu.T, float(k)))                  # (rows, n * cols)
         rows, cols = fn.size_out(0)
-        return out.reshape(rows, n, cols).transpose(1, 0, 2), batch
+        return out.reshape(rows, n, cols).transpose(1, 0, 2).reshape(batch + (rows, cols))
 
     def mean_next(self, x, u, k: int = 0) -> np.ndarray:
         """a_k(x, u) for x (..., d), u (..., m), broadcast -> (..., d)."""
-        out, batch = self._eval("a", x, u, k)
-        return out[..., 0].reshape(batch + (self.state_dim,))
-
-    def _matrix_eval(self, key, x, u, k):
-        out, batch = self._eval(key, x, u, k)
-        return out.reshape(batch + out.shape[1:])
+        return self._eval("a", x, u, k)[..., 0]
 
     def process_cov(self, x, u, k: int = 0) -> np.ndarray:
         """Q_k(x, u) for x (..., d), u (..., m), broadcast -> (..., d, d)."""
         if self.has_constant_noise:
             batch = np.broadcast_shapes(np.shape(x)[:-1], np.shape(u)[:-1])
             return np.broadcast_to(self._fns["Q_const"], batch + self._fns["Q_const"].shape)
-        q = self._matrix_eval("Q", x, u, k)
+        q = self._eval("Q", x, u, k)
         _check_noise_batch(q, x, u, k)
         return q
 
     def jacobian_x(self, x, u, k: int = 0) -> np.ndarray:
         """da_k/dx at (x, u), x (..., d), u (..., m) -> (..., d, d)."""
-        return self._matrix_eval("A", x, u, k)
+        return self._eval("A", x, u, k)
 
     def measure_mean(self, x, k: int = 0) -> np.ndarray:
         """h_k(x) for x (..., d) -> (..., p)."""
         x = np.asarray(x, dtype=float)
         batch = x.shape[:-1]
-        n = int(np.prod(batch, dtype=int))
-        X = x.reshape(n, -1)
         replay = self._fns["np"]["h"]
         if replay is not None:
-            out = replay(n, X, float(k))[0][..., 0]
-        else:
-            out = np.asarray(self._fns["h"](X.T, float(k))).T
+            return replay(batch, x, float(k))[0][..., 0]
+        out = np.asarray(self._fns["h"](x.reshape(-1, x.shape[-1]).T, float(k))).T
         return out.reshape(batch + (self.measurement_dim,))
 
     def measurement_jacobian(self, x, k: int = 0) -> np.ndarray:

@@ -186,7 +186,7 @@ def test_bad_dp_settings_are_refused():
 
 
 def test_fast_paths_agree_with_the_general_computation(dp4):
-    """The lean, constant-noise and general code paths of the online step and the offline build.
+    """The constant-noise and general code paths of the online step and the offline build.
 
     A system whose process noise is a *callable* returning the same constant Q takes the
     general path everywhere (per-component covariances); it must give the same numbers.
@@ -197,23 +197,14 @@ def test_fast_paths_agree_with_the_general_computation(dp4):
                          region=SYSTEM.region)
     assert not general_sys.has_constant_noise
     general = DynamicProgrammingController(general_sys, REWARD, horizon=4, grid=dp4.grid)
-    assert general._lean is None and general._fast is None
+    assert general._fast is None and dp4._fast is not None
     for J_fast, J_gen in zip(dp4.value_function.stages, general.value_function.stages):
         np.testing.assert_allclose(J_fast.dm_weights, J_gen.dm_weights, rtol=1e-9, atol=1e-15)
-    lean = dp4._lean
-    try:
-        for b in beliefs():
-            v_lean, m_lean = dp4.input_values(0, b)
-            dp4._lean = None
-            v_fast, m_fast = dp4.input_values(0, b)
-            dp4._lean = lean
-            v_gen, m_gen = general.input_values(0, b)
-            np.testing.assert_allclose(v_lean, v_gen, rtol=1e-9)
-            np.testing.assert_allclose(v_fast, v_gen, rtol=1e-9)
-            np.testing.assert_allclose(m_lean, m_gen, rtol=1e-9)
-            np.testing.assert_allclose(m_fast, m_gen, rtol=1e-9)
-    finally:
-        dp4._lean = lean
+    for b in beliefs():
+        v_fast, m_fast = dp4.input_values(0, b)
+        v_gen, m_gen = general.input_values(0, b)
+        np.testing.assert_allclose(v_fast, v_gen, rtol=1e-9)
+        np.testing.assert_allclose(m_fast, m_gen, rtol=1e-9)
     # a two-component belief takes the general prediction even with constant noise
     two = GaussianMixture([0.5, 0.5], [[3.0, 0.3], [3.5, 0.2]], [SYSTEM.measurement_noise] * 2)
     np.testing.assert_allclose(dp4.input_values(0, two)[0], general.input_values(0, two)[0], rtol=1e-9)

@@ -92,15 +92,16 @@ def _reference_values(ctrl, belief):
 
 
 @pytest.mark.parametrize("noise, path", [
-    (np.diag([0.25, 0.0025]), "_lean"),                                     # diagonal constant Q
-    (np.array([[0.25, 0.02], [0.02, 0.0025]]), "_fast"),                   # full constant Q
+    (np.diag([0.25, 0.0025]), kernels.SeparableGridKernel),                 # diagonal constant Q
+    (np.array([[0.25, 0.02], [0.02, 0.0025]]), kernels.SharedCovarianceKernel),   # full constant Q
     (lambda x, u: ca.diag(ca.vertcat(0.25 * (1 + 0.1 * x[1] ** 2), 0.0025)), None),   # state-dependent
 ])
 def test_every_dp_path_against_an_independent_reference(noise, path):
     s = System(_dyn, 2, [-0.2, 0.0, 0.2], noise, R, region=(np.array([-3.0, -1.6]), np.array([9.0, 1.6])))
     ctrl = make_controller("stochastic-dp", s, REWARD, horizon=3, grid=(s.region[0], s.region[1], [25, 25]))
-    assert ctrl._lean is not None if path == "_lean" else ctrl._lean is None
     assert (ctrl._fast is not None) == (path is not None)
+    if path is not None:       # the grid kernel the constant-noise path chose
+        assert [type(p) for p in ctrl._fast._parts] == [path]
     beliefs = [GaussianMixture.gaussian([2.0, 0.3], R),
                GaussianMixture([0.3, 0.7], [[2.0, 0.3], [3.0, -0.1]], [R, [[0.3, 0.01], [0.01, 0.004]]])]
     for b in beliefs:

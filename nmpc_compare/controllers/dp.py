@@ -206,56 +206,6 @@ class _ExpectationUnderQ:
         return out
 
 
-class _LeanOnlineStep:
-    """The DP online step for the common case, with every constant hoisted out of the step.
-
-    Applies when the belief is one Gaussian, Q is constant and diagonal, and J_1's Dirac part is
-    exactly the tensor grid: then the prediction's weights are fixed, the grid kernel is
-    separable, and V(u) - E{g_0^x} - g_0^u(u) and the grid mass for every u come from
-    ``P @ [K_grid(means) + (E{GM part of J_1}, 0)]`` with a fixed block matrix P of the
-    prediction weights. ``build`` returns None when the case does not apply.
-    """
-
-    @classmethod
-    def build(cls, ctrl) -> "_LeanOnlineStep | None":
-        sys_, grid = ctrl.system, ctrl.grid
-        if not sys_.has_constant_noise or ctrl.horizon < 2 or grid.axes is None:
-            return None
-        Q = sys_.process_noise
-        J1 = ctrl.value_function.J(1)
-        if np.count_nonzero(Q - np.diag(np.diag(Q))) or J1.n_dm != grid.n_points \
-                or not np.array_equal(J1.dm_points, grid.points) or sys_._fns["np"]["a"] is None:
-            return None
-        return cls(ctrl, J1, Q)
-
-    def __init__(self, ctrl, J1: MixtureFunction, Q: np.ndarray):
-        sys_ = ctrl.system
-        d, nu = sys_.state_dim, sys_.n_inputs
-        self._placement = ctrl.placement
-        self._z_t = np.ascontiguousarray(ctrl.placement.unit_grid(d)[0].T)       # (d, L)
-        pw, _ = ctrl.placement.gaussian_weights(d)
-        L = pw.shape[0]
-        self._n = nu * L
-        self._inputs = np.repeat(sys_.inputs, L, axis=0)                          # (|U| L, m), input-major
-        self._nu = nu
-        self._replay = sys_._fns["np"]["a"]
-        self._grid = kernels.SeparableGridKernel(ctrl.grid.axes, np.column_stack([J1.dm_weights,
-                                                                                 ctrl.grid.weights]), Q)
-        self._gm = kernels.GMEvaluator(J1.gm_weights, J1.gm_means, J1.gm_covs + Q) if J1.n_gm else None
-        self._blocks = np.kron(np.eye(nu), pw[None, :])                            # (|U|, |U| L)
-
-    def __call__(self, mean: np.ndarray, cov: np.ndarray, k: int) -> np.ndarray:
-        """(|U|, 2): E{J_1} under each input's prediction, and the prediction's mass on the grid."""
-        transform, _ = self._placement._transform(cov)
-        points = mean[:, None] + transform @ self._z_t                            # (d, L)
-        x = np.tile(points.T, (self._nu, 1))                                        # (|U| L, d)
-        means = self._replay(self._n, x, self._inputs, float(k))[0][..., 0]       # (|U| L, d)
-        vals = self._grid(means)                                                    # (|U| L, 2)
-        if self._gm is not None:
-            vals[:, 0] += self._gm(means)
-        return self._blocks @ vals
-
-
 def build_value_function(system: System, reward: Reward, horizon: int, grid=None, *, k0: int = 0) -> ValueFunction:
     """Dynamic programming J_N … J_1 on a fixed grid (``k0``: the time of stage 0)."""
     import time
@@ -336,7 +286,6 @@ class DynamicProgrammingController(Controller):
             if system.has_constant_noise:
                 mass_weights = np.concatenate([np.zeros(J1.n_dm - G), self.grid.weights])
                 self._fast = _ExpectationUnderQ(J1, system.process_noise, mass_weights, self.grid)
-        self._lean = _LeanOnlineStep.build(self)
         self._fallback = StochasticTreeSearch(system, reward, horizon=self.horizon,
                                               points_per_axis=points_per_axis, spread=spread)
 
@@ -346,9 +295,6 @@ class DynamicProgrammingController(Controller):
         w, m, c = belief.weights, belief.means, belief.covs
         stage = self.reward.stage(0)
         now = stage.state.expect_under_gm(w, m, c) + stage.input_values(sys.n_inputs)
-        if w.shape[0] == 1 and self._lean is not None:
-            sums = self._lean(m[0], c[0], k)
-            return now + sums[:, 0], sums[:, 1]
         if w.shape[0] == 1 and self._fast is not None:
             # a single Gaussian belief and constant noise: the prediction's weights are fixed
             points, _ = self.placement.place(m[0], c[0])
