@@ -30,7 +30,6 @@ import time
 
 import numpy as np
 
-from . import kernels
 from .controllers import DynamicProgrammingController, StochasticTreeSearch, build_value_function
 from .examples.robot_wall import (INITIAL_STATE_HIGH, INITIAL_STATE_LOW, robot_wall_reward,
                                   robot_wall_system)

@@ -234,9 +234,10 @@ class System:
 
     def process_cov(self, x, u, k: int = 0) -> np.ndarray:
         """Q_k(x, u) for x (..., d), u (..., m), broadcast -> (..., d, d)."""
-        if self.has_constant_noise:
-            batch = np.broadcast_shapes(np.shape(x)[:-1], np.shape(u)[:-1])
-            return np.broadcast_to(self._fns["Q_const"], batch + self._fns["Q_const"].shape)
+        q = self._fns["Q_const"]
+        if q is not None:
+            bx, bu = np.shape(x)[:-1], np.shape(u)[:-1]
+            return np.broadcast_to(q, (bx if bx == bu else np.broadcast_shapes(bx, bu)) + q.shape)
         q = self._eval("Q", x, u, k)
         _check_noise_batch(q, x, u, k)
         return q

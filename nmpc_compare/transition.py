@@ -35,6 +35,7 @@ from .mixtures import GaussianMixture
 from .systems import System
 
 __all__ = ["OnlinePlacement", "FixedGrid", "PredictionBatch", "Prediction", "predict_batch", "predict_gaussian",
+           "predict_online",
            "HybridTransition"]
 
 
@@ -237,11 +238,15 @@ def predict_batch(system: System, w, m, c, points, log_omega, inputs, k: int = 0
     log_alpha = log_f + (log_omega if log_omega.ndim == log_f.ndim else log_omega[..., None])
     log_mass = kernels.log_weighted_sum_exp(log_alpha, 0.0, axis=-1)
     weights = np.exp(log_alpha - log_mass[..., None])
+    means, covs = _propagate(system, points, inputs, k)
+    return PredictionBatch(weights, means, covs, 1.0 - np.exp(log_mass))
+
+
+def _propagate(system: System, points, inputs, k):
+    """The Gaussian factors N(a(mu_i, u), Q(mu_i, u)) of points (..., L, d) for every input."""
     pts = points[..., None, :, :]
     us = inputs[:, None, :]
-    means = system.mean_next(pts, us, k)
-    covs = system.process_cov(np.broadcast_to(pts, means.shape), us, k)
-    return PredictionBatch(weights, means, covs, 1.0 - np.exp(log_mass))
+    return system.mean_next(pts, us, k), system.process_cov(pts, us, k)      # (..., |U|, L, d[, d])
 
 
 def predict_gaussian(system: System, placement: OnlinePlacement, mean, cov, inputs, k: int = 0) -> PredictionBatch:
@@ -251,13 +256,21 @@ def predict_gaussian(system: System, placement: OnlinePlacement, mean, cov, inpu
     """
     points, _ = placement.place(mean, cov)
     weights, lost = placement.gaussian_weights(mean.shape[-1])
-    pts = points[..., None, :, :]
-    us = inputs[:, None, :]
-    means = system.mean_next(pts, us, k)
-    covs = system.process_cov(np.broadcast_to(pts, means.shape), us, k)
+    means, covs = _propagate(system, points, inputs, k)
     batch = mean.shape[:-1]
-    return PredictionBatch(np.broadcast_to(weights, batch + weights.shape), means, covs,
-                           np.full(batch, lost))
+    if batch:
+        weights = np.broadcast_to(weights, batch + weights.shape)
+    return PredictionBatch(weights, means, covs, np.full(batch, lost))
+
+
+def predict_online(system: System, placement: OnlinePlacement, w, m, c, inputs, k: int = 0) -> PredictionBatch:
+    """Hybrid prediction of GM densities w (..., K), m (..., K, d), c (..., K, d, d) on their own
+    online grids (placed on each density's moments) for every input."""
+    if w.shape[-1] == 1:
+        return predict_gaussian(system, placement, m[..., 0, :], c[..., 0, :, :], inputs, k)
+    mean, cov = kernels.gm_moments(w, m, c)
+    points, log_omega = placement.place(mean, cov)
+    return predict_batch(system, w, m, c, points, log_omega, inputs, k)
 
 
 @dataclass(frozen=True)

@@ -33,7 +33,7 @@ from ..interface import Choice, Controller, register_controller
 from ..mixtures import MixtureFunction
 from ..rewards import Reward
 from ..systems import System
-from ..transition import FixedGrid, OnlinePlacement, predict_batch, predict_gaussian
+from ..transition import FixedGrid, OnlinePlacement, predict_online
 from .tree_search import StochasticTreeSearch
 
 __all__ = ["ValueFunction", "build_value_function", "default_grid", "DynamicProgrammingController"]
@@ -295,26 +295,14 @@ class DynamicProgrammingController(Controller):
         w, m, c = belief.weights, belief.means, belief.covs
         stage = self.reward.stage(0)
         now = stage.state.expect_under_gm(w, m, c) + stage.input_values(sys.n_inputs)
-        if w.shape[0] == 1 and self._fast is not None:
-            # a single Gaussian belief and constant noise: the prediction's weights are fixed
-            points, _ = self.placement.place(m[0], c[0])
-            pw, _ = self.placement.gaussian_weights(sys.state_dim)
-            means = sys.mean_next(points[None], sys.inputs[:, None, :], k)      # (|U|, L, d)
-            sums = np.matmul(pw, self._fast(means))                            # (|U|, 2)
-            return now + sums[:, 0], sums[:, 1]
-        if w.shape[0] == 1:
-            pred = predict_gaussian(sys, self.placement, m[0], c[0], sys.inputs, k)
-        else:
-            mean, cov = kernels.gm_moments(w, m, c)
-            points, log_omega = self.placement.place(mean, cov)
-            pred = predict_batch(sys, w, m, c, points, log_omega, sys.inputs, k)
-        pw = np.broadcast_to(pred.weights, pred.means.shape[:-1])         # (|U|, L)
+        pred = predict_online(sys, self.placement, w, m, c, sys.inputs, k)
         if self.horizon == 1:
+            pw = np.broadcast_to(pred.weights, pred.means.shape[:-1])
             return now + self.reward.terminal.expect_under_gm(pw, pred.means, pred.covs), np.ones(sys.n_inputs)
         if self._fast is not None:   # constant Q: every predicted component has covariance Q
-            both = self._fast(pred.means)                                   # (|U|, L, 2)
-            sums = np.einsum("ul,ulk->uk", pw, both)
+            sums = np.einsum("l,ulk->uk", pred.weights, self._fast(pred.means))      # (|U|, 2)
             return now + sums[:, 0], sums[:, 1]
+        pw = np.broadcast_to(pred.weights, pred.means.shape[:-1])         # (|U|, L)
         logk = kernels.log_normal_pairwise(self.grid.points, pred.means, pred.covs)   # (|U|, L, G)
         grid_part = kernels.signed_weighted_sum_exp(
             logk, pw[..., None] * self._grid_weights, axis=(-2, -1))

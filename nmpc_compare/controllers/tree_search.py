@@ -12,8 +12,7 @@ import numpy as np
 
 from ..interface import Choice, Controller, register_controller
 from ..mixtures import GaussianMixture
-from ..kernels import gm_moments
-from ..transition import OnlinePlacement, predict_batch, predict_gaussian
+from ..transition import OnlinePlacement, predict_online
 
 __all__ = ["StochasticTreeSearch", "expand_level"]
 
@@ -24,12 +23,7 @@ def expand_level(system, placement: OnlinePlacement, w, m, c, k: int):
     Returns children w (B*|U|, L), m (B*|U|, L, d), c (B*|U|, L, d, d), node-major (the
     children of node b are rows b*|U| … b*|U| + |U| - 1), and the lost mass per parent (B,).
     """
-    if w.shape[-1] == 1:      # single Gaussians: the weights are fixed numbers of the placement
-        pred = predict_gaussian(system, placement, m[:, 0], c[:, 0], system.inputs, k)
-    else:
-        mean, cov = gm_moments(w, m, c)
-        points, log_omega = placement.place(mean, cov)
-        pred = predict_batch(system, w, m, c, points, log_omega, system.inputs, k)
+    pred = predict_online(system, placement, w, m, c, system.inputs, k)
     B, nu, L, d = pred.means.shape
     cw = np.broadcast_to(pred.weights[:, None, :], (B, nu, L)).reshape(B * nu, L)
     cm = pred.means.reshape(B * nu, L, d)

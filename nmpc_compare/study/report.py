@@ -17,7 +17,7 @@ import os
 
 import numpy as np
 
-from .definition import ControllerSpec, StudyError
+from .definition import ControllerSpec
 from .statistics import StudyStatistics, study_statistics
 from .store import ResultStore, atomic_write_text
 
