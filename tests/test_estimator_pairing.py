@@ -6,7 +6,7 @@ import pytest
 from nmpc_compare import make_controller
 from nmpc_compare.examples.robot_wall import robot_wall_reward, robot_wall_system
 from nmpc_compare.kalman import EKFEstimator
-from nmpc_compare.study import ControllerSpec, StudyError, load_experiment, run_study
+from nmpc_compare.study import ControllerSpec, ResultStore, StudyError, load_experiment, run_study
 
 SYSTEM, REWARD = robot_wall_system(), robot_wall_reward()
 
@@ -38,11 +38,23 @@ def test_unknown_estimator_name_is_refused():
 
 def test_a_study_pairs_the_dp_controller_with_the_ekf(tmp_path):
     study = load_experiment("robot-wall").replace(
-        runs=2, steps=3, horizon=2,
+        runs=2, steps=10, horizon=2,
         controllers=["deterministic", ControllerSpec("stochastic-dp", {"estimator": "ekf"}, "dp+ekf")])
     run_study(study, tmp_path / "out", workers=1)
-    runs = list((tmp_path / "out" / "runs").iterdir())
-    assert sorted(p.name.split("-")[0] for p in runs) == ["deterministic", "dp+ekf"]
+    store = ResultStore(tmp_path / "out")
+    rec = store.read(study.spec("dp+ekf").key, 1)
+    assert rec.ok and rec.steps_done == 10
+    # the stored decisions are those of a DP controller planning from an EKF fed the same
+    # measurements, and not those of one planning from N(y_k, R)
+    def replay(estimator):
+        ctrl = make_controller("stochastic-dp", SYSTEM, REWARD, horizon=2, estimator=estimator)
+        ctrl.reset(0)
+        out = []
+        for k in range(10):
+            out.append(ctrl.step(k, rec.measurements[k]).input_index)
+        return out
+    assert replay("ekf") == rec.input_indices.tolist()
+    assert replay("measurement") != rec.input_indices.tolist()
 
 
 def test_a_dp_grid_covering_no_initial_state_is_refused_before_any_run(tmp_path):

@@ -96,15 +96,19 @@ def linear_system() -> System:
 
 
 # ------------------------------------------------------------------ reference filters
+def _start(model, prior, y0):
+    """The filters' state before the first update: N(y_0, R) without a prior (identity h)."""
+    if prior is None:
+        return y0.copy(), model.R.copy()
+    return prior[0].copy(), prior[1].copy()
+
+
 def ekf_reference(model, prior, ys, us):
     """Textbook EKF; prior None means N(y_0, R) at k = 0 (identity h)."""
     out = []
     for k, y in enumerate(ys):
         if k == 0:
-            if prior is None:
-                m, P = y.copy(), model.R.copy()
-            else:
-                m, P = prior[0].copy(), prior[1].copy()
+            m, P = _start(model, prior, y)
         if k > 0 or prior is not None:
             H = model.H(m, k)
             S = H @ P @ H.T + model.R
@@ -141,10 +145,7 @@ def ukf_reference(model, prior, ys, us, alpha=1.0, beta=2.0, kappa=0.0):
     lam, wm, wc = merwe(n, alpha, beta, kappa)
     for k, y in enumerate(ys):
         if k == 0:
-            if prior is None:
-                m, P = y.copy(), model.R.copy()
-            else:
-                m, P = prior[0].copy(), prior[1].copy()
+            m, P = _start(model, prior, y)
         if k > 0 or prior is not None:
             X = sigma_points(m, P, lam)
             Z = np.array([model.h(x, k) for x in X])
