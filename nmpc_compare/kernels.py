@@ -23,6 +23,10 @@ __all__ = [
     "gm_expect_gm",
     "gm_expect_dm",
     "gm_moments",
+    "shared_cov",
+    "SharedCovarianceKernel",
+    "SeparableGridKernel",
+    "GMEvaluator",
 ]
 
 _LOG_2PI = np.log(2.0 * np.pi)
