@@ -228,11 +228,22 @@ class SeparableGridKernel:
         self._k = weights.shape[1]
         self._weights = np.ascontiguousarray(weights.reshape(self._sizes[0], -1))   # (n_0, n_1 ... K)
 
+    def _factors(self, m: np.ndarray) -> list:
+        diff = self._coords - m[:, self._which]                               # (B, n_0 + n_1 + ...)
+        return np.split(np.exp(self._log_c - self._half_inv_var * diff * diff), self._split, axis=1)
+
+    def matrix(self, means: np.ndarray) -> np.ndarray:
+        """The kernels N(p_i; m, Q) themselves, (B, G) for means (B, d): outer products of the factors."""
+        factors = self._factors(means)
+        out = factors[0]
+        for f in factors[1:]:
+            out = (out[:, :, None] * f[:, None, :]).reshape(out.shape[0], -1)
+        return out
+
     def __call__(self, means: np.ndarray) -> np.ndarray:
         batch = means.shape[:-1]
         m = means.reshape(-1, means.shape[-1])
-        diff = self._coords - m[:, self._which]                               # (B, n_0 + n_1 + ...)
-        factors = np.split(np.exp(self._log_c - self._half_inv_var * diff * diff), self._split, axis=1)
+        factors = self._factors(m)
         t = (factors[0] @ self._weights).reshape((m.shape[0],) + tuple(self._sizes[1:]) + (self._k,))
         for f in factors[1:]:
             t = np.matmul(f[:, None, :], t.reshape(t.shape[0], f.shape[1], -1))[:, 0]

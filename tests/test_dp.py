@@ -208,3 +208,49 @@ def test_fast_paths_agree_with_the_general_computation(dp4):
     # a two-component belief takes the general prediction even with constant noise
     two = GaussianMixture([0.5, 0.5], [[3.0, 0.3], [3.5, 0.2]], [SYSTEM.measurement_noise] * 2)
     np.testing.assert_allclose(dp4.input_values(0, two)[0], general.input_values(0, two)[0], rtol=1e-9)
+
+
+def _reference_backups(system, reward, grid, horizon):
+    """J_n's grid weights by a scalar loop over grid points and inputs with scipy densities:
+    b_n(mu_i) = max_u g^u + E{g_{n+1}^x(x')} + sum_j omega_j b_{n+1}(mu_j) N(mu_j; a(mu_i, u), Q(mu_i, u)).
+    """
+    from scipy.stats import multivariate_normal as mvn
+
+    g = reward.terminal
+    mu, omega = grid.points, grid.weights
+    best_next = None
+    out = []
+    for n in range(horizon - 1, 0, -1):
+        J_gm = reward.stage(n + 1).state if best_next is not None else g
+        best = np.empty(len(mu))
+        for i, x in enumerate(mu):
+            vals = []
+            for ui, u in enumerate(system.inputs):
+                m = system.mean_next(x, u)
+                q = system.process_cov(x, u)
+                z = sum(v * mvn(c_mean, c_cov + q).pdf(m)
+                        for v, c_mean, c_cov in zip(J_gm.gm_weights, J_gm.gm_means, J_gm.gm_covs))
+                if best_next is not None:
+                    z += np.sum(omega * best_next * mvn(m, q).pdf(mu))
+                vals.append(reward.stage(n).input_values(system.n_inputs)[ui] + z)
+            best[i] = max(vals)
+        out.append(best)
+        best_next = best
+    return out[::-1]          # b_1 … b_{N-1}
+
+
+@pytest.mark.parametrize("noise", ["diagonal", "correlated", "state-dependent"])
+def test_markov_chain_build_equals_a_scalar_reference(noise):
+    """The build's stored grid transition matrix (one matrix-vector product per backup) against
+    a scalar loop with scipy densities, for the separable, the general constant and the
+    state-dependent kernel."""
+    q = SYSTEM.process_noise
+    noise_arg = {"diagonal": q, "correlated": np.array([[0.25, 0.006], [0.006, 0.0025]]),
+                 "state-dependent": lambda x, u: ca.diag(ca.vertcat(0.2 + 0.02 * x[0] ** 2, 0.0025))}[noise]
+    system = System(dynamics=SYSTEM.dynamics, state_dim=2, inputs=SYSTEM.inputs, process_noise=noise_arg,
+                    measurement_noise=SYSTEM.measurement_noise, region=SYSTEM.region)
+    grid = FixedGrid.box([-1.0, -0.8], [6.0, 0.8], [8, 12])
+    reward = Reward(StageReward(REWARD.terminal, input_table=[-0.01, 0.0, -0.02]))
+    vf = build_value_function(system, reward, 4, grid)
+    for n, ref in enumerate(_reference_backups(system, reward, grid, 4), start=1):
+        np.testing.assert_allclose(vf.J(n).dm_weights[-grid.n_points:], grid.weights * ref, rtol=1e-9, atol=1e-14)

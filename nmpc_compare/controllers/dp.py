@@ -206,8 +206,31 @@ class _ExpectationUnderQ:
         return out
 
 
+#: Above this many entries (|U| G^2) the grid transition matrix is not stored (8 bytes each).
+MAX_TRANSITION_ENTRIES = 25_000_000
+
+
+def _grid_kernel_matrix(grid: FixedGrid, means: np.ndarray, covs: np.ndarray) -> np.ndarray:
+    """N(mu_j; means_b, covs_b) for every grid point j: (B, G), for means (B, d), covs (B, d, d).
+
+    A constant diagonal covariance on a tensor grid factorises over the axes (one outer
+    product of 1-D kernels); otherwise the pairwise log kernels are exponentiated.
+    """
+    q = kernels.shared_cov(covs)
+    if q is not None and grid.axes is not None and np.count_nonzero(q - np.diag(np.diag(q))) == 0:
+        return kernels.SeparableGridKernel(grid.axes, np.eye(1, grid.n_points), q).matrix(means)
+    return np.exp(kernels.log_normal_pairwise(grid.points, means, covs))
+
+
 def build_value_function(system: System, reward: Reward, horizon: int, grid=None, *, k0: int = 0) -> ValueFunction:
-    """Dynamic programming J_N … J_1 on a fixed grid (``k0``: the time of stage 0)."""
+    """Dynamic programming J_N … J_1 on a fixed grid (``k0``: the time of stage 0).
+
+    For a time-invariant system the grid is a finite Markov chain: the kernel matrix
+    T_u[i, j] = N(mu_j; a(mu_i, u), Q(mu_i, u)) and the expected stage rewards are computed
+    once, and every backup against a J_{n+1} with a grid part is one matrix-vector product,
+    z_u = E{g_{n+1}^x} + T_u (omega * b_{n+1}). Time-variant systems (or grids too large for
+    T) integrate each backup afresh.
+    """
     import time
 
     horizon = check_positive_int(horizon, "horizon")
@@ -217,21 +240,42 @@ def build_value_function(system: System, reward: Reward, horizon: int, grid=None
         raise ValueError(f"grid has dimension {grid.dim} but the system's state has {system.state_dim}")
     t0 = time.perf_counter()
     mu, omega = grid.points, grid.weights
-    J = reward.terminal
-    stages = [J]
-    nu = system.n_inputs
+    nu, G = system.n_inputs, grid.n_points
     pts = np.broadcast_to(mu, (nu,) + mu.shape)
     us = system.inputs[:, None, :]
-    for n in range(horizon - 1, 0, -1):
-        means = system.mean_next(pts, us, k0 + n)                       # (|U|, L, d)
-        if system.has_constant_noise:
-            z = _ExpectationUnderQ(J, system.process_noise, grid=grid)(means)[..., 0]      # (|U|, L)
+    fixed = not system.time_variant
+    if fixed:
+        means = system.mean_next(pts, us, k0)                          # (|U|, G, d)
+        covs = system.process_cov(pts, us, k0)                         # (|U|, G, d, d)
+    T = None
+    if fixed and horizon > 2 and nu * G * G <= MAX_TRANSITION_ENTRIES:
+        T = _grid_kernel_matrix(grid, means.reshape(nu * G, -1),
+                                covs.reshape((nu * G,) + covs.shape[-2:])).reshape(nu, G, G)
+    expected_state = {}     # id(MixtureFunction) -> E{g^x(x')} at every (u, mu_i): (|U|, G)
+
+    def expect(J, n):
+        if not fixed:
+            m, c = system.mean_next(pts, us, k0 + n), system.process_cov(pts, us, k0 + n)
         else:
-            covs = system.process_cov(pts, us, k0 + n)                  # (|U|, L, d, d)
-            one = np.ones(means.shape[:-1] + (1,))
-            z = J.expect_under_gm(one, means[..., None, :], covs[..., None, :, :])
+            m, c = means, covs
+        if system.has_constant_noise:
+            return _ExpectationUnderQ(J, system.process_noise, grid=grid)(m)[..., 0]
+        one = np.ones(m.shape[:-1] + (1,))
+        return J.expect_under_gm(one, m[..., None, :], c[..., None, :, :])
+
+    J = reward.terminal
+    stages = [J]
+    best = None
+    for n in range(horizon - 1, 0, -1):
+        if T is not None and best is not None:          # J_{n+1} = g_{n+1}^x + grid part
+            g_next = reward.stage(n + 1).state
+            if id(g_next) not in expected_state:
+                expected_state[id(g_next)] = expect(g_next, n)
+            z = expected_state[id(g_next)] + T @ (omega * best)                # (|U|, G)
+        else:
+            z = expect(J, n)                                                   # (|U|, G)
         stage = reward.stage(n)
-        best = np.max(stage.input_values(nu)[:, None] + z, axis=0)     # (L,)
+        best = np.max(stage.input_values(nu)[:, None] + z, axis=0)     # (G,)
         J = stage.state + MixtureFunction(dm_weights=omega * best, dm_points=mu, validate=False,
                                           dim=system.state_dim)
         stages.append(J)
