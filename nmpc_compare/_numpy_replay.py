@@ -57,6 +57,36 @@ class NumpyForm:
 
     def __init__(self, fn: ca.Function, program, out_shapes, out_nz):
         self.fn, self.program, self.out_shapes, self.out_nz = fn, program, out_shapes, out_nz
+        self._run = self._straight_line()
+
+    def _straight_line(self):
+        """The program as one generated Python function of numpy calls (no per-instruction dispatch)."""
+        env = {"_asarray": np.asarray, "_zeros": np.zeros, "_float": float}
+        n_in = self.fn.n_in()
+        lines = [f"def _run(batch, {', '.join(f'a{j}' for j in range(n_in))}):"]
+        for j in range(n_in):
+            lines.append(f"    a{j} = _asarray(a{j}, dtype=_float)")
+        for j, shape in enumerate(self.out_shapes):
+            lines.append(f"    o{j} = _zeros(tuple(batch) + {tuple(shape)!r})")
+        for instr in self.program:
+            kind = instr[0]
+            if kind == "op":
+                _, w, f, ins = instr
+                name = f"_f{id(f)}"
+                env[name] = f
+                lines.append(f"    w{w} = {name}({', '.join(f'w{i}' for i in ins)})")
+            elif kind == "in":
+                _, w, j, nz = instr
+                lines.append(f"    w{w} = a{j}[..., {int(nz)}] if a{j}.ndim else a{j}")
+            elif kind == "const":
+                lines.append(f"    w{instr[1]} = {instr[2]!r}")
+            else:
+                _, w, j, nz = instr
+                rows, cols = self.out_nz[j]
+                lines.append(f"    o{j}[..., {int(rows[nz])}, {int(cols[nz])}] = w{w}")
+        lines.append(f"    return [{', '.join(f'o{j}' for j in range(len(self.out_shapes)))}]")
+        exec(compile("\n".join(lines), f"<numpy replay of {self.fn.name()}>", "exec"), env)
+        return env["_run"]
 
     @classmethod
     def compile(cls, fn: ca.Function):
@@ -90,21 +120,4 @@ class NumpyForm:
         Returns a list of dense (*batch, rows, cols) arrays. Inputs are not broadcast up
         front: every instruction is a ufunc, so numpy broadcasts them as it goes.
         """
-        cols = [np.asarray(arg, dtype=float) for arg in args]
-        work = {}
-        outs = [np.zeros(tuple(batch) + shape) for shape in self.out_shapes]
-        for instr in self.program:
-            kind = instr[0]
-            if kind == "op":
-                _, w, f, ins = instr
-                work[w] = f(*(work[i] for i in ins))
-            elif kind == "in":
-                _, w, j, nz = instr
-                work[w] = cols[j] if cols[j].ndim == 0 else cols[j][..., nz]
-            elif kind == "const":
-                work[instr[1]] = instr[2]
-            else:
-                _, w, j, nz = instr
-                rows, cs = self.out_nz[j]
-                outs[j][..., rows[nz], cs[nz]] = work[w]
-        return outs
+        return self._run(batch, *args)

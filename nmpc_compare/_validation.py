@@ -45,7 +45,7 @@ def as_float_array(value, name: str, *, ndim: int | None = None, shape: tuple | 
 
 def check_finite(arr: np.ndarray, name: str) -> None:
     """Refuse NaN and infinity."""
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise ValueError(f"{name} must be finite, got NaN or inf")
 
 

@@ -48,7 +48,10 @@ class MeasurementBelief(Estimator):
         if not system.has_identity_measurement:
             raise ValueError("MeasurementBelief needs the identity measurement y = x + v; "
                              "use an EKF or UKF estimator for a general h(x)")
-        self._cov = np.array(system.measurement_noise)[None]
+        self._cov = np.array(system.measurement_noise, dtype=float)[None].copy()   # owns its data
+        self._cov.setflags(write=False)
+        self._one = np.ones(1)
+        self._one.setflags(write=False)
 
     def update(self, k: int, y: np.ndarray) -> GaussianMixture:
-        return GaussianMixture(np.ones(1), np.asarray(y, dtype=float)[None], self._cov, validate=False)
+        return GaussianMixture(self._one, np.asarray(y, dtype=float)[None], self._cov, validate=False)

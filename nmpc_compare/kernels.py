@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import _compiled
+
 __all__ = [
     "log_normal",
     "log_normal_pairwise",
@@ -227,6 +229,16 @@ class SeparableGridKernel:
         self._log_c = np.repeat(-0.5 * np.log(2 * np.pi * var), self._sizes)
         self._k = weights.shape[1]
         self._weights = np.ascontiguousarray(weights.reshape(self._sizes[0], -1))   # (n_0, n_1 ... K)
+        # the compiled sum needs uniform axes (as FixedGrid.box makes); others use ``reference``
+        self._first = np.array([a[0] for a in axes])
+        self._spacing = np.array([(a[-1] - a[0]) / (a.size - 1) if a.size > 1 else 1.0 for a in axes])
+        self._uniform = all(a.size == 1 or np.allclose(np.diff(a), sp, rtol=1e-9, atol=0)
+                            for a, sp in zip(axes, self._spacing)) and np.all(self._spacing > 0)
+        self._sizes_arr = np.array(self._sizes, dtype=np.int64)
+        self._axis_half_inv_var = 0.5 / var
+        self._total_log_c = float(-0.5 * np.log(2 * np.pi * var).sum())
+        self._weights_gk = np.ascontiguousarray(weights, dtype=float)
+        self._window = _compiled.WINDOW_STD * np.sqrt(var)
 
     def _factors(self, m: np.ndarray) -> list:
         diff = self._coords - m[:, self._which]                               # (B, n_0 + n_1 + ...)
@@ -242,12 +254,21 @@ class SeparableGridKernel:
 
     def __call__(self, means: np.ndarray) -> np.ndarray:
         batch = means.shape[:-1]
+        m = np.ascontiguousarray(means.reshape(-1, means.shape[-1]), dtype=float)
+        if self._uniform:
+            out = _compiled.grid_sum(m, self._first, self._spacing, self._sizes_arr, self._axis_half_inv_var,
+                                     self._total_log_c, self._weights_gk, self._window)
+            return out.reshape(batch + (self._k,))
+        return self.reference(m).reshape(batch + (self._k,))
+
+    def reference(self, means: np.ndarray) -> np.ndarray:
+        """The same sum in plain numpy, over every grid point (no window): (B, K) for means (B, d)."""
         m = means.reshape(-1, means.shape[-1])
         factors = self._factors(m)
         t = (factors[0] @ self._weights).reshape((m.shape[0],) + tuple(self._sizes[1:]) + (self._k,))
         for f in factors[1:]:
             t = np.matmul(f[:, None, :], t.reshape(t.shape[0], f.shape[1], -1))[:, 0]
-        return t.reshape(batch + (self._k,))
+        return t.reshape(m.shape[0], self._k)
 
 
 class GMEvaluator:
@@ -258,13 +279,19 @@ class GMEvaluator:
 
     def __init__(self, weights: np.ndarray, means: np.ndarray, covs: np.ndarray):
         self._inv, logdet = _chol_inv_logdet(np.array(covs, dtype=float))     # a copy: one factor each
-        self._means = np.asarray(means, dtype=float)
+        self._inv = np.ascontiguousarray(np.tril(self._inv))
+        self._means = np.ascontiguousarray(means, dtype=float)
         d = self._means.shape[-1]
         self._log_c = -0.5 * (logdet + d * _LOG_2PI)                       # (M,)
-        self._weights = np.asarray(weights, dtype=float)
+        self._weights = np.ascontiguousarray(weights, dtype=float)
 
     def __call__(self, points: np.ndarray) -> np.ndarray:
-        # component axis first: the reductions over it then run vectorised along the points
+        d = self._means.shape[-1]
+        flat = np.ascontiguousarray(points.reshape(-1, d), dtype=float)
+        return _compiled.gm_sum(flat, self._means, self._inv, self._log_c, self._weights).reshape(points.shape[:-1])
+
+    def reference(self, points: np.ndarray) -> np.ndarray:
+        """The same sum in plain numpy (component axis first, vectorised along the points)."""
         extra = (1,) * (points.ndim - 1)
         M, d = self._means.shape
         diff = points[None] - self._means.reshape((M,) + extra + (d,))      # (M, ..., d)

@@ -25,6 +25,10 @@ _WEIGHT_SUM_TOL = 1e-8
 
 
 def _frozen(arr: np.ndarray) -> np.ndarray:
+    """A read-only float copy; an array that is already read-only and owns its data is shared."""
+    if isinstance(arr, np.ndarray) and arr.dtype == np.float64 and arr.flags.owndata \
+            and not arr.flags.writeable:
+        return arr
     arr = np.array(arr, dtype=float, copy=True)
     arr.setflags(write=False)
     return arr

@@ -55,6 +55,20 @@ def _validate_inputs(inputs) -> np.ndarray:
     return arr
 
 
+def _broadcast_shape(a: tuple, b: tuple) -> tuple:
+    """np.broadcast_shapes for two shapes, without its overhead on the hot path."""
+    if a == b:
+        return a
+    n = max(len(a), len(b))
+    a, b = (1,) * (n - len(a)) + a, (1,) * (n - len(b)) + b
+    out = []
+    for i, j in zip(a, b):
+        if i != j and i != 1 and j != 1:
+            raise ValueError(f"x and u batch shapes {a} and {b} do not broadcast")
+        out.append(j if i == 1 else i)
+    return tuple(out)
+
+
 def _check_noise_batch(q: np.ndarray, x, u, k) -> None:
     """Refuse process-noise matrices (..., d, d) from a callable that are not positive definite."""
     d = q.shape[-1]
@@ -144,6 +158,7 @@ class System:
             object.__setattr__(self, "process_noise", q)
             fns["Q"] = ca.Function("Q", [x, u, k], [ca.SX(ca.DM(q))], ["x", "u", "k"], ["Q"])
             fns["Q_const"] = q
+            fns["Q_views"] = {}
 
         if self.measurement is None:
             h_expr = x
@@ -189,6 +204,13 @@ class System:
     def measurement_dim(self) -> int:
         return self.measurement_noise.shape[0]
 
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        fns = state["_fns"] = dict(state["_fns"])
+        if "Q_views" in fns:       # a cache of broadcast views: rebuilt on demand, not shipped
+            fns["Q_views"] = {}
+        return state
+
     @property
     def has_constant_noise(self) -> bool:
         return self._fns["Q_const"] is not None
@@ -216,7 +238,7 @@ class System:
         x = np.asarray(x, dtype=float)
         u = np.asarray(u, dtype=float)
         bx, bu = x.shape[:-1], u.shape[:-1]
-        batch = bx if bx == bu else np.broadcast_shapes(bx, bu)
+        batch = _broadcast_shape(bx, bu)
         replay = self._fns["np"][key]
         if replay is not None:               # broadcasts inside, without copies
             return replay(batch, x, u, float(k))[0]
@@ -235,9 +257,15 @@ class System:
     def process_cov(self, x, u, k: int = 0) -> np.ndarray:
         """Q_k(x, u) for x (..., d), u (..., m), broadcast -> (..., d, d)."""
         q = self._fns["Q_const"]
-        if q is not None:
-            bx, bu = np.shape(x)[:-1], np.shape(u)[:-1]
-            return np.broadcast_to(q, (bx if bx == bu else np.broadcast_shapes(bx, bu)) + q.shape)
+        if q is not None:   # one read-only broadcast view per batch shape, made once
+            batch = _broadcast_shape(np.shape(x)[:-1], np.shape(u)[:-1])
+            views = self._fns["Q_views"]
+            view = views.get(batch)
+            if view is None:
+                if len(views) > 64:
+                    views.clear()
+                view = views[batch] = np.broadcast_to(q, batch + q.shape)
+            return view
         q = self._eval("Q", x, u, k)
         _check_noise_batch(q, x, u, k)
         return q

@@ -344,7 +344,7 @@ class DynamicProgrammingController(Controller):
             pw = np.broadcast_to(pred.weights, pred.means.shape[:-1])
             return now + self.reward.terminal.expect_under_gm(pw, pred.means, pred.covs), np.ones(sys.n_inputs)
         if self._fast is not None:   # constant Q: every predicted component has covariance Q
-            sums = np.einsum("l,ulk->uk", pred.weights, self._fast(pred.means))      # (|U|, 2)
+            sums = pred.weights @ self._fast(pred.means)                            # (|U|, 2)
             return now + sums[:, 0], sums[:, 1]
         pw = np.broadcast_to(pred.weights, pred.means.shape[:-1])         # (|U|, L)
         logk = kernels.log_normal_pairwise(self.grid.points, pred.means, pred.covs)   # (|U|, L, G)
@@ -356,7 +356,7 @@ class DynamicProgrammingController(Controller):
 
     def _decide(self, k, belief) -> Choice:
         values, mass = self.input_values(k, belief)
-        if self.horizon > 1 and np.min(mass) < self.min_grid_mass:
+        if self.horizon > 1 and mass.min() < self.min_grid_mass:
             seq = self._fallback.sequence_values(k, belief)
             flat = int(np.argmax(seq))
             first = int(np.unravel_index(flat, seq.shape)[0])

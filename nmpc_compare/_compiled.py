@@ -1,0 +1,157 @@
+"""Compiled (numba) loops for the two Gaussian-kernel sums on the online hot path.
+
+On small batches, as in one controller step (75 predicted means against a few hundred
+kernels), numpy spends most of its time between calls rather than in arithmetic; these
+fused loops do each sum in one pass with no temporaries. ``kernels.GMEvaluator`` and
+``kernels.SeparableGridKernel`` call them; the numpy forms in ``kernels`` remain the
+reference they are tested against. Compiled once, then cached on disk by numba.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+__all__ = ["gm_sum", "grid_sum"]
+
+#: Grid kernels beyond this many standard deviations along an axis are left out of the
+#: separable sum: each such factor is below exp(-8^2 / 2) = 1.3e-14 of its peak.
+WINDOW_STD = 8.0
+
+
+@njit(cache=True, nogil=True)
+def gm_sum(points, means, inv, log_c, weights):  # pragma: no cover - compiled
+    """sum_j weights_j exp(log_c_j - |inv_j (x - means_j)|^2 / 2) for each x in points (B, d) -> (B,).
+
+    inv (M, d, d) lower-triangular inverse Cholesky factors. Each point's sum is shifted by
+    its largest log kernel, so far from every component it keeps its relative precision.
+    """
+    B, d = points.shape
+    M = means.shape[0]
+    out = np.empty(B)
+    logk = np.empty(M)
+    z = np.empty(d)
+    for b in range(B):
+        top = -np.inf
+        for j in range(M):
+            q = 0.0
+            for r in range(d):
+                s = 0.0
+                for c in range(r + 1):
+                    s += inv[j, r, c] * (points[b, c] - means[j, c])
+                z[r] = s
+                q += s * s
+            lk = log_c[j] - 0.5 * q
+            logk[j] = lk
+            if lk > top:
+                top = lk
+        acc = 0.0
+        for j in range(M):
+            acc += weights[j] * math.exp(logk[j] - top)
+        out[b] = acc * math.exp(top) if M else 0.0
+    return out
+
+
+@njit(cache=True, nogil=True)
+def grid_sum(means, first, spacing, sizes, half_inv_var, log_c, weights, window):  # pragma: no cover
+    """sum_i weights[i, k] N(p_i; m, diag(var)) over a uniform tensor grid, per m in means (B, d) -> (B, K).
+
+    Axis a has ``sizes[a]`` nodes first[a] + j spacing[a]; ``weights`` (G, K) in C order over
+    the axes; ``half_inv_var`` (d,) = 1 / (2 var); ``log_c`` the log normalising constant;
+    ``window`` (d,) the half-width kept per axis. The kernel factorises over the axes, and on
+    a uniform axis the factors exp(-h t_j^2) follow from the one at the nearest node by the
+    recurrence f_{j+1} = f_j r_j, r_{j+1} = r_j exp(-2 h spacing^2): three exponentials per
+    axis, then one multiply-add per grid point and weight column within the window.
+    """
+    B, d = means.shape
+    K = weights.shape[1]
+    out = np.zeros((B, K))
+    offsets = np.zeros(d + 1, np.int64)
+    for a in range(d):
+        offsets[a + 1] = offsets[a] + sizes[a]
+    f = np.empty(offsets[d])
+    lo = np.empty(d, np.int64)
+    hi = np.empty(d, np.int64)
+    stride = np.empty(d, np.int64)
+    idx = np.empty(d, np.int64)
+    pre = np.empty(d + 1)
+    kappa = np.empty(d)
+    step = 1
+    for a in range(d - 1, -1, -1):
+        stride[a] = step
+        step *= sizes[a]
+        kappa[a] = math.exp(-2.0 * half_inv_var[a] * spacing[a] * spacing[a])
+    last = d - 1
+    for b in range(B):
+        empty = False
+        for a in range(d):
+            n = sizes[a]
+            h = half_inv_var[a]
+            delta = spacing[a]
+            u = (means[b, a] - first[a]) / delta
+            lo[a] = max(0, int(math.ceil(u - window[a] / delta)))
+            hi[a] = min(n, int(math.floor(u + window[a] / delta)) + 1)
+            if lo[a] >= hi[a]:
+                empty = True
+                break
+            c = int(math.floor(u + 0.5))                   # the nearest node within the window
+            c = lo[a] if c < lo[a] else (hi[a] - 1 if c > hi[a] - 1 else c)
+            t = first[a] + c * delta - means[b, a]
+            o = offsets[a]
+            fc = math.exp(-h * t * t)
+            f[o + c] = fc
+            r = math.exp(-h * (2.0 * t * delta + delta * delta))      # f_{c+1} / f_c
+            v = fc
+            for j in range(c + 1, hi[a]):
+                v *= r
+                f[o + j] = v
+                r *= kappa[a]
+            r = math.exp(-h * (-2.0 * t * delta + delta * delta))     # f_{c-1} / f_c
+            v = fc
+            for j in range(c - 1, lo[a] - 1, -1):
+                v *= r
+                f[o + j] = v
+                r *= kappa[a]
+        if empty:
+            continue
+        # odometer over the window's outer axes; the last axis is the inner contiguous loop
+        for a in range(last):
+            idx[a] = lo[a]
+        pre[0] = math.exp(log_c)
+        for a in range(last):
+            pre[a + 1] = pre[a] * f[offsets[a] + idx[a]]
+        ol = offsets[last]
+        while True:
+            base = 0
+            for a in range(last):
+                base += idx[a] * stride[a]
+            p = pre[last]
+            if K == 2:          # the DP's case (value and mass): accumulators in registers
+                s0 = 0.0
+                s1 = 0.0
+                for i in range(lo[last], hi[last]):
+                    fi = f[ol + i]
+                    s0 += fi * weights[base + i, 0]
+                    s1 += fi * weights[base + i, 1]
+                out[b, 0] += p * s0
+                out[b, 1] += p * s1
+            else:
+                for k in range(K):
+                    s0 = 0.0
+                    for i in range(lo[last], hi[last]):
+                        s0 += f[ol + i] * weights[base + i, k]
+                    out[b, k] += p * s0
+            a = last - 1
+            while a >= 0:
+                idx[a] += 1
+                if idx[a] < hi[a]:
+                    break
+                idx[a] = lo[a]
+                a -= 1
+            if a < 0:
+                break
+            for e in range(a, last):
+                pre[e + 1] = pre[e] * f[offsets[e] + idx[e]]
+    return out

@@ -1,0 +1,70 @@
+"""The compiled kernel sums against scipy densities, summed point by point."""
+
+import numpy as np
+import pytest
+from scipy.stats import multivariate_normal as mvn
+
+from nmpc_compare import kernels
+
+
+def _brute_grid(axes, weights, var, means):
+    pts = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, len(axes))
+    dens = np.array([[mvn(m, np.diag(var)).pdf(p) for p in pts] for m in means])     # (B, G)
+    return dens @ weights
+
+
+@pytest.mark.parametrize("sizes", [[17], [9, 13], [5, 6, 7]])
+def test_separable_grid_sum_equals_the_pointwise_sum(sizes):
+    rng = np.random.default_rng(len(sizes))
+    d = len(sizes)
+    axes = [np.linspace(-2.0, 1.0 + a, n) for a, n in enumerate(sizes)]
+    var = rng.uniform(0.02, 0.3, d)
+    weights = rng.normal(size=(int(np.prod(sizes)), 2))
+    # inside, near the edges, beyond them within reach, and far away (no kernel left)
+    means = np.concatenate([rng.uniform(-2.5, 2.5, (30, d)), [[-2.0 - 0.5] * d, [30.0] * d]])
+    kern = kernels.SeparableGridKernel(axes, weights, np.diag(var))
+    got = kern(means)
+    want = _brute_grid(axes, weights, var, means)
+    scale = np.abs(weights).sum() * mvn(np.zeros(d), np.diag(var)).pdf(np.zeros(d))
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-13 * scale)
+    assert np.all(got[-1] == 0.0)
+    np.testing.assert_allclose(kern.reference(means), want, rtol=0, atol=1e-13 * scale)
+
+
+def test_separable_grid_sum_with_one_weight_column_and_a_non_uniform_axis():
+    rng = np.random.default_rng(3)
+    axes = [np.array([-1.0, -0.2, 0.1, 0.9, 2.0]), np.linspace(0, 1, 4)]
+    var = np.array([0.4, 0.05])
+    w = rng.normal(size=(20, 1))
+    means = rng.uniform(-1, 2, (12, 2))
+    kern = kernels.SeparableGridKernel(axes, w, np.diag(var))
+    scale = np.abs(w).sum() * mvn(np.zeros(2), np.diag(var)).pdf(np.zeros(2))
+    assert not kern._uniform                      # takes the numpy form
+    np.testing.assert_allclose(kern(means), _brute_grid(axes, w, var, means), rtol=0, atol=1e-13 * scale)
+    axes[0] = np.linspace(-1, 2, 5)
+    kern = kernels.SeparableGridKernel(axes, w, np.diag(var))
+    assert kern._uniform
+    np.testing.assert_allclose(kern(means), _brute_grid(axes, w, var, means), rtol=0, atol=1e-13 * scale)
+
+
+@pytest.mark.parametrize("d", [1, 2, 3, 5])
+def test_gm_evaluator_equals_scipy_including_far_from_every_component(d):
+    rng = np.random.default_rng(d)
+    M = 7
+    means = rng.normal(size=(M, d))
+    a = rng.normal(size=(M, d, d))
+    covs = a @ np.swapaxes(a, 1, 2) + 0.2 * np.eye(d)
+    w = rng.normal(size=M)
+    ev = kernels.GMEvaluator(w, means, covs)
+    pts = rng.normal(size=(4, 5, d)) * 2
+    want = sum(w[j] * mvn(means[j], covs[j]).pdf(pts.reshape(-1, d)) for j in range(M)).reshape(4, 5)
+    np.testing.assert_allclose(ev(pts), want, rtol=1e-10, atol=1e-14)
+    # far out (densities around 1e-100 and below): the shifted sum keeps its relative precision
+    v = np.ones(d) / np.sqrt(d)
+    curv = min(v @ np.linalg.solve(c, v) for c in covs)
+    far = means[0] + np.sqrt(2 * np.array([50.0, 100.0, 200.0, 300.0]) / curv)[:, None] * v
+    logs = np.array([[mvn(means[j], covs[j]).logpdf(p) for j in range(M)] for p in far])   # (6, M)
+    top = logs.max(axis=1)
+    want = np.exp(top) * (np.exp(logs - top[:, None]) @ w)
+    assert np.all(np.abs(want) > 0) and np.all(np.abs(want) < 1e-15)
+    np.testing.assert_allclose(ev(far), want, rtol=1e-9)
