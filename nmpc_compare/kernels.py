@@ -304,6 +304,8 @@ class GMEvaluator:
 
 def shared_cov(c: np.ndarray) -> np.ndarray | None:
     """The one covariance (d, d) if every matrix of the stack c (..., d, d) is the same broadcast copy."""
+    if c.ndim == 3 and c.shape[0] == 1:
+        return c[0]
     if c.ndim > 2 and all(st == 0 or n == 1 for st, n in zip(c.strides[:-2], c.shape[:-2])):
         return c[(0,) * (c.ndim - 2)]
     return None

@@ -293,7 +293,7 @@ class MixtureFunction:
             per = np.zeros(m.shape[:-1]) if gm is None else gm(m)
             if dm is not None:
                 per = per + dm(m)[..., 0]
-            return np.einsum("...l,...l->...", w, per)
+            return np.dot(w, per) if w.ndim == 1 else np.einsum("...l,...l->...", w, per)
         out = kernels.gm_expect_gm(w, m, c, self.gm_weights, self.gm_means, self.gm_covs)
         if self.n_dm:
             out = out + kernels.gm_expect_dm(w, m, c, self.dm_weights, self.dm_points)

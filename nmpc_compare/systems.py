@@ -230,6 +230,9 @@ class System:
 
     def check_measurement(self, y, name: str = "measurement") -> np.ndarray:
         """Validate one measurement (p,)."""
+        if type(y) is np.ndarray and y.dtype == np.float64 and y.shape == self.measurement_noise.shape[:1] \
+                and np.isfinite(y).all():
+            return y            # the common case, checked without the general conversion
         return as_float_array(y, name, shape=(self.measurement_dim,))
 
     # ------------------------------------------------------- batched numeric forms

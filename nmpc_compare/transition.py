@@ -25,6 +25,7 @@ Two placements of the Dirac points:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,6 +34,8 @@ from . import kernels
 from ._validation import as_float_array, check_positive_float, check_positive_int, check_spd
 from .mixtures import GaussianMixture
 from .systems import System
+
+_LOG_2PI = math.log(2.0 * math.pi)
 
 __all__ = ["OnlinePlacement", "FixedGrid", "PredictionBatch", "Prediction", "predict_batch", "predict_gaussian",
            "predict_online",
@@ -106,14 +109,27 @@ class OnlinePlacement:
     def place(self, mean: np.ndarray, cov: np.ndarray):
         """Points (..., L, d) and log quadrature weight (...,) for densities of mean (..., d), cov (..., d, d)."""
         d = mean.shape[-1]
+        if cov.ndim == 2:       # one density: the offsets from its mean are cached per covariance
+            key = cov.tobytes()
+            last = self.__dict__.get("_last_offsets")
+            if last is None or last[0] != key:
+                offsets, log_omega = self._offsets(cov)
+                last = self.__dict__["_last_offsets"] = (key, offsets, log_omega)
+            return mean[..., None, :] + last[1], last[2]
+        offsets, log_omega = self._offsets(cov)
+        return mean[..., None, :] + offsets, log_omega
+
+    def _offsets(self, cov: np.ndarray):
+        """Points relative to the mean (..., L, d) and the log quadrature weight (...,)."""
+        d = cov.shape[-1]
         grid, h = self.unit_grid(d)
         transform, half_logdet = self._transform(cov)
-        points = mean[..., None, :] + np.matmul(grid, np.swapaxes(transform, -1, -2))
+        offsets = np.matmul(grid, np.swapaxes(transform, -1, -2))
         if h is None:   # one point at the mean: omega makes omega * N(mean; mean, C) = 1
-            log_omega = 0.5 * d * np.log(2 * np.pi) + half_logdet
+            log_omega = 0.5 * d * _LOG_2PI + half_logdet
         else:
-            log_omega = d * np.log(h) + half_logdet
-        return points, log_omega
+            log_omega = d * math.log(h) + half_logdet
+        return offsets, log_omega
 
 
 @dataclass(frozen=True, eq=False)
@@ -260,7 +276,7 @@ def predict_gaussian(system: System, placement: OnlinePlacement, mean, cov, inpu
     batch = mean.shape[:-1]
     if batch:
         weights = np.broadcast_to(weights, batch + weights.shape)
-    return PredictionBatch(weights, means, covs, np.full(batch, lost))
+    return PredictionBatch(weights, means, covs, np.full(batch, lost) if batch else np.float64(lost))
 
 
 def predict_online(system: System, placement: OnlinePlacement, w, m, c, inputs, k: int = 0) -> PredictionBatch:

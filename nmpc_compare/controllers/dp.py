@@ -364,7 +364,7 @@ class DynamicProgrammingController(Controller):
                           fallback_reason=f"belief off the DP grid: predicted mass on grid "
                                           f"{float(np.min(mass)):.3f} < {self.min_grid_mass}; used the tree search",
                           diagnostics={"grid_mass": mass.tolist()})
-        best = int(np.argmax(values))
+        best = int(values.argmax())
         return Choice(input_index=best, predicted_value=float(values[best]),
                       diagnostics={"grid_mass": mass.tolist(), "values": values.tolist()})
 
