@@ -42,46 +42,74 @@ __all__ = ["OnlinePlacement", "FixedGrid", "PredictionBatch", "Prediction", "pre
            "HybridTransition"]
 
 
+PLACEMENT_RULES = ("gauss-hermite", "grid")
+
+
 @dataclass(frozen=True)
 class OnlinePlacement:
-    """Dirac points on a grid of ±``spread`` standard deviations along the principal axes.
+    """L = n^d Dirac points along the principal axes of the density they are placed on.
 
-    ``points_per_axis`` n gives L = n^d points.
+    ``rule="gauss-hermite"`` (default): the tensor Gauss-Hermite nodes of n points per axis,
+    so that for a single Gaussian the weights omega_i N(mu_i; m, C) are the Gauss-Hermite
+    weights and the hybrid prediction integrates polynomials up to degree 2n - 1 exactly
+    (mean and covariance of a linear map are exact). ``rule="grid"``: the paper's plain grid of
+    n equally spaced points within ±``spread`` standard deviations (its covariance shrinks by
+    the grid's truncation, about 1.2 % per axis and step at n = 5, spread = 2.5).
+    ``spread`` is used by the grid only.
     """
 
     points_per_axis: int = 5
     spread: float = 2.5
+    rule: str = "gauss-hermite"
 
     def __post_init__(self):
         check_positive_int(self.points_per_axis, "points_per_axis")
         check_positive_float(self.spread, "spread")
+        if self.rule not in PLACEMENT_RULES:
+            raise ValueError(f"rule must be one of {', '.join(map(repr, PLACEMENT_RULES))}, got {self.rule!r}")
 
     def n_points(self, dim: int) -> int:
         return self.points_per_axis ** dim
 
-    def unit_grid(self, dim: int):
-        """Grid in standard-normal coordinates (L, d) and its spacing h (cached per dim)."""
-        cache = self.__dict__.setdefault("_grid_cache", {})
+    def unit_rule(self, dim: int):
+        """Nodes in standard-normal coordinates z_i (L, d) and log quadrature weights (L,) there.
+
+        log_omega_i is such that exp(log_omega_i) N(z_i; 0, I) is the weight of node i for a
+        standard normal; a density with principal-axis map T gets log_omega_i + log|det T|.
+        Cached per dim.
+        """
+        cache = self.__dict__.setdefault("_rule_cache", {})
         if dim not in cache:
-            cache[dim] = self._make_unit_grid(dim)
+            cache[dim] = self._make_unit_rule(dim)
         return cache[dim]
 
     def gaussian_weights(self, dim: int):
         """Normalised weights (L,) and lost mass of the hybrid prediction of a single Gaussian.
 
-        On its own principal-axis grid, omega_i N(mu_i; m, C) = h^d N(z_i; 0, I) whatever m
-        and C are, so these are fixed numbers of the placement.
+        On its own principal-axis nodes, omega_i N(mu_i; m, C) = exp(log_omega_i) N(z_i; 0, I)
+        whatever m and C are, so these are fixed numbers of the placement.
         """
         cache = self.__dict__.setdefault("_weight_cache", {})
         if dim not in cache:
-            grid, h = self.unit_grid(dim)
-            if h is None:
-                cache[dim] = (np.ones(1), 0.0)
-            else:
-                phi = np.exp(-0.5 * np.sum(grid ** 2, axis=1) - 0.5 * dim * np.log(2 * np.pi))
-                mass = h ** dim * phi.sum()
-                cache[dim] = (phi / phi.sum(), 1.0 - mass)
+            grid, log_omega = self.unit_rule(dim)
+            alpha = np.exp(log_omega - 0.5 * np.sum(grid ** 2, axis=1) - 0.5 * dim * _LOG_2PI)
+            cache[dim] = (alpha / alpha.sum(), 1.0 - float(alpha.sum()))
         return cache[dim]
+
+    def _make_unit_rule(self, dim: int):
+        n = self.points_per_axis
+        if n == 1:      # one point at the mean: omega N(mean; mean, C) = 1
+            return np.zeros((1, dim)), np.full(1, 0.5 * dim * _LOG_2PI)
+        if self.rule == "grid":
+            axis = np.linspace(-self.spread, self.spread, n)
+            log_w = np.full(n, math.log(axis[1] - axis[0]))
+        else:
+            axis, w = np.polynomial.hermite_e.hermegauss(n)        # for exp(-z^2 / 2)
+            log_w = np.log(w / w.sum()) + 0.5 * axis ** 2 + 0.5 * _LOG_2PI
+        mesh = np.meshgrid(*([axis] * dim), indexing="ij")
+        grid = np.stack(mesh, axis=-1).reshape(-1, dim)
+        log_omega = sum(m.ravel() for m in np.meshgrid(*([log_w] * dim), indexing="ij"))
+        return grid, np.asarray(log_omega, dtype=float)
 
     def _transform(self, cov: np.ndarray):
         """Principal-axis map V sqrt(Lambda) (..., d, d) and 0.5 log det C; the last one is cached
@@ -98,17 +126,8 @@ class OnlinePlacement:
             self.__dict__["_last_transform"] = (key, transform, half_logdet)
         return transform, half_logdet
 
-    def _make_unit_grid(self, dim: int):
-        n = self.points_per_axis
-        if n == 1:
-            return np.zeros((1, dim)), None
-        axis = np.linspace(-self.spread, self.spread, n)
-        grid = np.stack(np.meshgrid(*([axis] * dim), indexing="ij"), axis=-1).reshape(-1, dim)
-        return grid, axis[1] - axis[0]
-
     def place(self, mean: np.ndarray, cov: np.ndarray):
-        """Points (..., L, d) and log quadrature weight (...,) for densities of mean (..., d), cov (..., d, d)."""
-        d = mean.shape[-1]
+        """Points (..., L, d) and log quadrature weights (..., L) for densities of mean (..., d), cov (..., d, d)."""
         if cov.ndim == 2:       # one density: the offsets from its mean are cached per covariance
             key = cov.tobytes()
             last = self.__dict__.get("_last_offsets")
@@ -120,16 +139,11 @@ class OnlinePlacement:
         return mean[..., None, :] + offsets, log_omega
 
     def _offsets(self, cov: np.ndarray):
-        """Points relative to the mean (..., L, d) and the log quadrature weight (...,)."""
-        d = cov.shape[-1]
-        grid, h = self.unit_grid(d)
+        """Points relative to the mean (..., L, d) and the log quadrature weights (..., L)."""
+        grid, log_omega = self.unit_rule(cov.shape[-1])
         transform, half_logdet = self._transform(cov)
         offsets = np.matmul(grid, np.swapaxes(transform, -1, -2))
-        if h is None:   # one point at the mean: omega makes omega * N(mean; mean, C) = 1
-            log_omega = 0.5 * d * _LOG_2PI + half_logdet
-        else:
-            log_omega = d * math.log(h) + half_logdet
-        return offsets, log_omega
+        return offsets, log_omega + np.asarray(half_logdet)[..., None]
 
 
 @dataclass(frozen=True, eq=False)
@@ -250,8 +264,7 @@ def predict_batch(system: System, w, m, c, points, log_omega, inputs, k: int = 0
     logk = kernels.log_normal_pairwise(points, m, c)                         # (..., K, L)
     with np.errstate(divide="ignore"):
         log_f = kernels.log_weighted_sum_exp(logk, np.log(w)[..., :, None], axis=-2)   # (..., L)
-    log_omega = np.asarray(log_omega)
-    log_alpha = log_f + (log_omega if log_omega.ndim == log_f.ndim else log_omega[..., None])
+    log_alpha = log_f + log_omega
     log_mass = kernels.log_weighted_sum_exp(log_alpha, 0.0, axis=-1)
     weights = np.exp(log_alpha - log_mass[..., None])
     means, covs = _propagate(system, points, inputs, k)

@@ -86,8 +86,8 @@ def grid_variance(n: int, c: float) -> float:
     return float((w * t**2).sum() / w.sum())
 
 
-def kalman_errors(n: int, c: float, u: float = 1.0):
-    tr = HybridTransition(linear_system(), OnlinePlacement(points_per_axis=n, spread=c))
+def kalman_errors(n: int, c: float, u: float = 1.0, rule: str = "grid"):
+    tr = HybridTransition(linear_system(), OnlinePlacement(points_per_axis=n, spread=c, rule=rule))
     pred = tr.predict(GaussianMixture.gaussian(M0, P0), [u])
     m_k = A_LIN @ M0 + B_LIN[:, 0] * u
     p_k = A_LIN @ P0 @ A_LIN.T + Q_LIN
@@ -120,8 +120,18 @@ def test_linear_prediction_equals_kalman_with_grid_covariance(n, c):
     np.testing.assert_allclose(pred.density.cov(), g * A_LIN @ P0 @ A_LIN.T + Q_LIN, rtol=1e-10)
 
 
-def test_default_placement_is_close_to_kalman_at_L25():
-    """Default 5 x 5 at +-2.5 std: the grid variance is 0.988 of the true one; stated tolerance 1.5 %."""
+@pytest.mark.parametrize("n", [2, 3, 5, 7])
+def test_gauss_hermite_linear_prediction_is_exactly_kalman(n):
+    """n Gauss-Hermite nodes per axis integrate polynomials of degree 2n - 1: mean and covariance
+    of a linear map are exact (the Kalman prediction), and no mass is lost."""
+    pred, mean_err, cov_err = kalman_errors(n, 2.5, rule="gauss-hermite")
+    assert pred.density.n_components == n ** 2
+    assert mean_err < 1e-12 and cov_err < 1e-12
+    assert abs(pred.lost_mass) < 1e-12
+
+
+def test_grid_placement_is_close_to_kalman_at_L25():
+    """5 x 5 grid at +-2.5 std: the grid variance is 0.988 of the true one; stated tolerance 1.5 %."""
     pred, mean_err, cov_err = kalman_errors(5, OnlinePlacement().spread)
     assert pred.density.n_components == 25
     assert mean_err < 1e-12
@@ -187,12 +197,18 @@ def robot_monte_carlo(y, r, inputs, rng, n=N_MC):
     return out
 
 
-# Known approximation error of the default 5 x 5 placement (c = 2.5) after k = 1..4 steps,
-# from the exact moments (measured: -0.59 %, -1.22 %, -2.79 %, -5.71 % on the x variance;
-# -0.59 %, -1.20 %, -2.57 %, -4.99 % on the alpha variance). Bounds rounded up:
-COV_BOUND = (0.0065, 0.0135, 0.030, 0.060)
-# The mean is nearly exact (measured |error| <= 1.6e-4 in x, 2.1e-5 in alpha):
+GRID5 = OnlinePlacement(5, 2.5, rule="grid")
+GH5 = OnlinePlacement(5, rule="gauss-hermite")
+# Known approximation error of the 5 x 5 placements after k = 1..4 steps, from the exact
+# moments. Grid (c = 2.5), measured: -0.59 %, -1.22 %, -2.79 %, -5.71 % on the x variance;
+# -0.59 %, -1.20 %, -2.57 %, -4.99 % on the alpha variance. Gauss-Hermite (the default),
+# measured: 0.00 %, -0.27 %, -1.37 %, -3.01 % (x); 0.00 %, -0.26 %, -1.17 %, -2.51 % (alpha).
+# Bounds rounded up:
+COV_BOUND = {GRID5: (0.0065, 0.0135, 0.030, 0.060), GH5: (5e-4, 0.004, 0.016, 0.033)}
+# The mean is nearly exact (measured |error| <= 1.6e-4 in x, 2.1e-5 in alpha; Gauss-Hermite
+# 1.2e-4 and 3.9e-5):
 MEAN_BOUND = (3e-4, 3e-5)
+MEAN_BOUND_GH = (3e-4, 6e-5)
 # Expected reward (the reward of robot_wall.py as of this test; re-measure if it changes):
 # the error follows the covariance shrinkage and depends on where the density sits on the
 # reward. Measured (2e6 samples, SE 1-2e-4) for steps 1..4:
@@ -200,9 +216,10 @@ MEAN_BOUND = (3e-4, 3e-5)
 #   from (1, 0), mixed inputs: +0.00046, +0.00126, +0.00351, +0.00865
 #   with 9 x 9 points, c = 3.5: |error| <= 3.3e-4 in both cases.
 REWARD_BOUND = {(3.0, 0.3): (5e-4, 5e-4, 1e-3, 3e-3), (1.0, 0.0): (1e-3, 2e-3, 5e-3, 1.2e-2)}
-# Lost mass (1 - sum_i omega_i f(mu_i)); negative when the grid over-counts. Measured
-# 0.0018, -0.0008, -0.034, -0.123 at (3, 0.3) with u = -0.2:
-LOST_BOUND = (0.005, 0.005, 0.05, 0.15)
+# Lost mass (1 - sum_i omega_i f(mu_i)); negative when the points over-count. Measured
+# at (3, 0.3) with u = -0.2: grid 0.0018, -0.0008, -0.034, -0.123; Gauss-Hermite 0 (exact for
+# the single Gaussian), -0.007, -0.079, -0.233:
+LOST_BOUND = {GRID5: (0.005, 0.005, 0.05, 0.15), GH5: (1e-12, 0.01, 0.1, 0.3)}
 
 ROBOT_CASES = [
     ((3.0, 0.3), (-0.2, -0.2, -0.2, -0.2)),     # the maintainer's case
@@ -223,39 +240,47 @@ def robot_predictions(y, inputs, placement=None):
     return out
 
 
+@pytest.mark.parametrize("placement", [GRID5, GH5], ids=["grid", "gauss-hermite"])
 @pytest.mark.parametrize("y, inputs", ROBOT_CASES)
-def test_robot_moments_match_exact_moments(y, inputs):
+def test_robot_moments_match_exact_moments(y, inputs, placement):
     r = np.square(robot_wall.MEASUREMENT_STD)
     exact = robot_exact_moments(np.array(y), r, inputs)
-    for k, (pred, (m, c)) in enumerate(zip(robot_predictions(y, inputs), exact)):
+    for k, (pred, (m, c)) in enumerate(zip(robot_predictions(y, inputs, placement), exact)):
         err_m = np.abs(pred.density.mean() - m)
-        assert np.all(err_m <= MEAN_BOUND), (k + 1, err_m)
+        assert np.all(err_m <= (MEAN_BOUND if placement is GRID5 else MEAN_BOUND_GH)), (k + 1, err_m)
         rel = rel_cov_error(pred.density.cov(), c)
-        assert np.all(np.abs(np.diag(rel)) <= COV_BOUND[k]), (k + 1, rel)
-        assert abs(rel[0, 1]) <= COV_BOUND[k], (k + 1, rel)
-        assert np.all(np.diag(rel) < 0)      # the truncated grid shrinks the covariance
-        assert abs(pred.lost_mass) <= LOST_BOUND[k], (k + 1, pred.lost_mass)
+        assert np.all(np.abs(np.diag(rel)) <= COV_BOUND[placement][k]), (k + 1, rel)
+        assert abs(rel[0, 1]) <= COV_BOUND[placement][k], (k + 1, rel)
+        if placement is GRID5:
+            assert np.all(np.diag(rel) < 0)      # the truncated grid shrinks the covariance
+        assert abs(pred.lost_mass) <= LOST_BOUND[placement][k], (k + 1, pred.lost_mass)
+    if placement is GH5:       # better than the grid at every step
+        grid = robot_predictions(y, inputs, GRID5)
+        for k, (a, b, (m, c)) in enumerate(zip(robot_predictions(y, inputs, GH5), grid, exact)):
+            assert np.all(np.abs(np.diag(rel_cov_error(a.density.cov(), c)))
+                          < np.abs(np.diag(rel_cov_error(b.density.cov(), c)))), k + 1
 
 
+@pytest.mark.parametrize("placement", [GRID5, GH5], ids=["grid", "gauss-hermite"])
 @pytest.mark.parametrize("y, inputs", ROBOT_CASES[:2])
-def test_robot_prediction_matches_monte_carlo(y, inputs, record_property):
+def test_robot_prediction_matches_monte_carlo(y, inputs, placement, record_property):
     rng = np.random.default_rng(20240601)
     r = np.square(robot_wall.MEASUREMENT_STD)
     reward = robot_wall.robot_wall_state_reward()
     samples = robot_monte_carlo(y, r, inputs, rng)
     exact = robot_exact_moments(np.array(y), r, inputs)
     report = []
-    for k, (pred, x, (m_ex, c_ex)) in enumerate(zip(robot_predictions(y, inputs), samples, exact)):
+    for k, (pred, x, (m_ex, c_ex)) in enumerate(zip(robot_predictions(y, inputs, placement), samples, exact)):
         mean, cov, se_mean, se_cov = mc_moments(x)
         # the Monte Carlo oracle itself agrees with the exact moments
         assert np.all(np.abs(mean - m_ex) <= N_SE * se_mean)
         assert np.all(np.abs(cov - c_ex) <= N_SE * se_cov)
         # closed form vs Monte Carlo: MC error plus the known approximation error
         d = pred.density
-        assert np.all(np.abs(d.mean() - mean) <= N_SE * se_mean + MEAN_BOUND)
+        assert np.all(np.abs(d.mean() - mean) <= N_SE * se_mean + (MEAN_BOUND if placement is GRID5 else MEAN_BOUND_GH))
         scale = np.outer(np.sqrt(np.diag(cov)), np.sqrt(np.diag(cov)))
         rel = (d.cov() - cov) / scale
-        assert np.all(np.abs(rel) <= N_SE * se_cov / scale + COV_BOUND[k]), (k + 1, rel)
+        assert np.all(np.abs(rel) <= N_SE * se_cov / scale + COV_BOUND[placement][k]), (k + 1, rel)
         g = reward_numpy(x)
         g_mc, g_se = g.mean(), g.std(ddof=1) / np.sqrt(len(g))
         g_cf = expectation(d, reward)
@@ -271,7 +296,7 @@ def test_robot_reward_error_shrinks_with_a_finer_placement():
     rng = np.random.default_rng(99)
     reward = robot_wall.robot_wall_state_reward()
     samples = robot_monte_carlo(y, np.square(robot_wall.MEASUREMENT_STD), inputs, rng)
-    for k, (pred, x) in enumerate(zip(robot_predictions(y, inputs, OnlinePlacement(9, 3.5)), samples)):
+    for k, (pred, x) in enumerate(zip(robot_predictions(y, inputs, OnlinePlacement(9, 3.5, rule="grid")), samples)):
         g = reward_numpy(x)
         err = expectation(pred.density, reward) - g.mean()
         assert abs(err) <= N_SE * g.std(ddof=1) / np.sqrt(len(g)) + 1e-3, (k + 1, err)
@@ -321,8 +346,8 @@ def sdn_numpy(x, u):
 
 PRIOR_MEAN = np.array([0.4, 0.2])
 PRIOR_COV = np.array([[0.09, 0.02], [0.02, 0.06]])
-DEFAULT = OnlinePlacement()
-FINE = OnlinePlacement(points_per_axis=9, spread=3.5)
+DEFAULT = GRID5
+FINE = OnlinePlacement(points_per_axis=9, spread=3.5, rule="grid")
 
 # Known approximation errors (vs 2e6 MC samples) for steps 1, 2. Covariance entries relative
 # to the standard deviations, mean errors in standard deviations. The second step starts
@@ -330,11 +355,16 @@ FINE = OnlinePlacement(points_per_axis=9, spread=3.5)
 #   time-variant, 5 x 5:  cov -0.9 %, -1.5 %;  mean <= 0.2 %
 #   state noise,  5 x 5:  cov -0.6 %, -4.9 %;  mean 0.1 %, -3.1 %
 #   both,         9 x 9:  cov <= 0.2 %, 0.3 %;  mean <= 0.2 %
+#   time-variant, Gauss-Hermite 5 x 5: cov -0.16 %, -0.36 %; mean <= 0.12 %
+#   state noise,  Gauss-Hermite 5 x 5: cov -0.31 %, -3.7 %; mean 0.1 %, -4.9 % (the second step
+#                 from a mixture of narrow components is where the grid does better on the mean)
 BOUNDS = {
     ("tv", DEFAULT): dict(cov=(0.012, 0.02), mean=(0.003, 0.003)),
     ("sdn", DEFAULT): dict(cov=(0.01, 0.06), mean=(0.003, 0.04)),
     ("tv", FINE): dict(cov=(0.003, 0.004), mean=(0.003, 0.003)),
     ("sdn", FINE): dict(cov=(0.003, 0.004), mean=(0.003, 0.003)),
+    ("tv", GH5): dict(cov=(0.003, 0.006), mean=(0.003, 0.003)),
+    ("sdn", GH5): dict(cov=(0.005, 0.045), mean=(0.003, 0.06)),
 }
 
 
@@ -369,7 +399,7 @@ def predictions(tr, inputs, k_start=0):
     return out
 
 
-@pytest.mark.parametrize("placement", [DEFAULT, FINE], ids=["5x5", "9x9"])
+@pytest.mark.parametrize("placement", [DEFAULT, FINE, GH5], ids=["5x5", "9x9", "gauss-hermite"])
 def test_time_variant_system_matches_monte_carlo(placement):
     system = System(dynamics=tv_dynamics, state_dim=2, inputs=[-0.5, 0.0, 0.5], process_noise=TV_Q,
                     measurement_noise=np.eye(2), time_variant=True)
@@ -383,7 +413,7 @@ def test_time_variant_system_matches_monte_carlo(placement):
     assert not ok_wrong
 
 
-@pytest.mark.parametrize("placement", [DEFAULT, FINE], ids=["5x5", "9x9"])
+@pytest.mark.parametrize("placement", [DEFAULT, FINE, GH5], ids=["5x5", "9x9", "gauss-hermite"])
 def test_state_dependent_noise_system_matches_monte_carlo(placement):
     system = System(dynamics=sdn_dynamics, state_dim=2, inputs=[-0.5, 0.0, 0.5], process_noise=sdn_noise,
                     measurement_noise=np.eye(2))

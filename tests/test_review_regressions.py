@@ -71,12 +71,18 @@ def _reference_values(ctrl, belief):
                        zip(st.state.gm_weights, st.state.gm_means, st.state.gm_covs))
               for wi, mi, C in zip(belief.weights, belief.means, belief.covs))
     ev, V = np.linalg.eigh(belief.cov())
-    ax = np.linspace(-pl.spread, pl.spread, pl.points_per_axis)
+    if pl.rule == "grid":      # equally spaced within +-spread, equal quadrature weights
+        ax = np.linspace(-pl.spread, pl.spread, pl.points_per_axis)
+        aw = np.ones_like(ax)
+    else:                      # Gauss-Hermite nodes; weight / standard normal density = omega
+        ax, aw = np.polynomial.hermite_e.hermegauss(pl.points_per_axis)
+        aw = aw / np.exp(-0.5 * ax ** 2)
     Z = np.array([[a, b] for a in ax for b in ax])
+    omega = np.array([wa * wb for wa in aw for wb in aw])
     P = belief.mean() + Z @ (V * np.sqrt(ev)).T
     f = np.array([sum(wi * mvn(mi, C).pdf(p) for wi, mi, C in zip(belief.weights, belief.means, belief.covs))
                   for p in P])
-    pw = f / f.sum()
+    pw = omega * f / (omega * f).sum()
     values, mass = [], []
     for u in sysm.inputs:
         tot = ms = 0.0
@@ -96,9 +102,11 @@ def _reference_values(ctrl, belief):
     (np.array([[0.25, 0.02], [0.02, 0.0025]]), kernels.SharedCovarianceKernel),   # full constant Q
     (lambda x, u: ca.diag(ca.vertcat(0.25 * (1 + 0.1 * x[1] ** 2), 0.0025)), None),   # state-dependent
 ])
-def test_every_dp_path_against_an_independent_reference(noise, path):
+@pytest.mark.parametrize("placement", ["gauss-hermite", "grid"])
+def test_every_dp_path_against_an_independent_reference(noise, path, placement):
     s = System(_dyn, 2, [-0.2, 0.0, 0.2], noise, R, region=(np.array([-3.0, -1.6]), np.array([9.0, 1.6])))
-    ctrl = make_controller("stochastic-dp", s, REWARD, horizon=3, grid=(s.region[0], s.region[1], [25, 25]))
+    ctrl = make_controller("stochastic-dp", s, REWARD, horizon=3, grid=(s.region[0], s.region[1], [25, 25]),
+                           placement=placement)
     assert (ctrl._fast is not None) == (path is not None)
     if path is not None:       # the grid kernel the constant-noise path chose
         assert [type(p) for p in ctrl._fast._parts] == [path]

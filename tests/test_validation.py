@@ -160,6 +160,7 @@ def test_signed_function_weights_are_allowed():
     (lambda: OnlinePlacement(points_per_axis=True), TypeError, "points_per_axis must be an integer"),
     (lambda: OnlinePlacement(spread=0.0), ValueError, "spread must be a positive"),
     (lambda: OnlinePlacement(spread=-1.0), ValueError, "spread must be a positive"),
+    (lambda: OnlinePlacement(rule="sigma"), ValueError, "rule must be one of 'gauss-hermite', 'grid', got 'sigma'"),
     (lambda: Reward([]), ValueError, "stage must hold at least one stage reward"),
 ])
 def test_empty_or_duplicated_sets_and_empty_grids_are_refused(make, exc, match):

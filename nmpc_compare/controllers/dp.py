@@ -291,13 +291,14 @@ class DynamicProgrammingController(Controller):
     value_function : a ValueFunction, a path to a saved one, or None to build it here.
     grid : the DP grid (FixedGrid, (lower, upper, counts), or None for ``default_grid``).
     min_grid_mass : below this predicted mass on the grid the step falls back to the tree search.
+    points_per_axis, placement, spread : the online Dirac placement, as for stochastic-tree.
     """
 
     name = "stochastic-dp"
 
     def __init__(self, system, reward, *, horizon: int = 4, estimator=None, grid=None,
-                 value_function=None, points_per_axis: int = 5, spread: float = 2.5,
-                 min_grid_mass: float = 0.9):
+                 value_function=None, points_per_axis: int = 5, placement: str = "gauss-hermite",
+                 spread: float = 2.5, min_grid_mass: float = 0.9):
         super().__init__(system, reward, horizon=horizon, estimator=estimator)
         if system.time_variant:
             raise ValueError("stochastic-dp builds its value function once for stages k0 + n; a "
@@ -305,7 +306,7 @@ class DynamicProgrammingController(Controller):
         self.min_grid_mass = check_positive_float(min_grid_mass, "min_grid_mass")
         if self.min_grid_mass > 1.0:
             raise ValueError(f"min_grid_mass must be in (0, 1] (a share of probability mass), got {min_grid_mass}")
-        self.placement = OnlinePlacement(points_per_axis, spread)
+        self.placement = OnlinePlacement(points_per_axis, spread, placement)
         if value_function is None:
             self.value_function = build_value_function(system, reward, self.horizon, grid)
         else:
@@ -331,7 +332,8 @@ class DynamicProgrammingController(Controller):
                 mass_weights = np.concatenate([np.zeros(J1.n_dm - G), self.grid.weights])
                 self._fast = _ExpectationUnderQ(J1, system.process_noise, mass_weights, self.grid)
         self._fallback = StochasticTreeSearch(system, reward, horizon=self.horizon,
-                                              points_per_axis=points_per_axis, spread=spread)
+                                              points_per_axis=points_per_axis, placement=placement,
+                                              spread=spread)
 
     def input_values(self, k: int, belief) -> tuple[np.ndarray, np.ndarray]:
         """V(u) over U (|U|,) and the predicted mass on the grid per input (|U|,)."""

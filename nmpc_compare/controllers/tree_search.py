@@ -35,15 +35,16 @@ def expand_level(system, placement: OnlinePlacement, w, m, c, k: int):
 class StochasticTreeSearch(Controller):
     """Exhaustive tree search over U^N with closed-form GM prediction and expected rewards.
 
-    points_per_axis, spread : the online Dirac placement (L = points_per_axis ** d).
+    points_per_axis, placement, spread : the online Dirac placement (L = points_per_axis ** d;
+    placement "gauss-hermite" or the paper's plain "grid" of ±spread standard deviations).
     """
 
     name = "stochastic-tree"
 
     def __init__(self, system, reward, *, horizon: int = 4, estimator=None,
-                 points_per_axis: int = 5, spread: float = 2.5):
+                 points_per_axis: int = 5, placement: str = "gauss-hermite", spread: float = 2.5):
         super().__init__(system, reward, horizon=horizon, estimator=estimator)
-        self.placement = OnlinePlacement(points_per_axis, spread)
+        self.placement = OnlinePlacement(points_per_axis, spread, placement)
 
     def sequence_values(self, k: int, belief: GaussianMixture) -> np.ndarray:
         """Closed-form expected total reward of every sequence in U^N, as (|U|,)*N."""
