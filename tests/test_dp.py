@@ -205,6 +205,10 @@ def test_fast_paths_agree_with_the_general_computation(dp4):
         v_gen, m_gen = general.input_values(0, b)
         np.testing.assert_allclose(v_fast, v_gen, rtol=1e-9)
         np.testing.assert_allclose(m_fast, m_gen, rtol=1e-9)
+    # the state-known Q-values (report figure, J_0 checks): separable kernel vs general path
+    X = np.array([[0.5, 0.1], [3.0, -0.4], [6.0, 0.7], [-1.5, 1.1]])
+    for n in (0, 1, 2):
+        np.testing.assert_allclose(dp4.state_values(X, n), general.state_values(X, n), rtol=1e-9, atol=1e-14)
     # a two-component belief takes the general prediction even with constant noise
     two = GaussianMixture([0.5, 0.5], [[3.0, 0.3], [3.5, 0.2]], [SYSTEM.measurement_noise] * 2)
     np.testing.assert_allclose(dp4.input_values(0, two)[0], general.input_values(0, two)[0], rtol=1e-9)

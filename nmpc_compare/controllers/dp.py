@@ -388,7 +388,13 @@ class DynamicProgrammingController(Controller):
         sys = self.system
         x = np.atleast_2d(np.asarray(x, dtype=float))
         means = sys.mean_next(x[:, None, :], sys.inputs[None], k + n)      # (B, |U|, d)
-        covs = sys.process_cov(x[:, None, :], sys.inputs[None], k + n)
-        z = self.value_function.expected_next(n + 1, means, covs)          # (B, |U|)
+        if sys.has_constant_noise:     # the separable grid kernel, built once per stage
+            cache = self.__dict__.setdefault("_state_value_kernels", {})
+            if n + 1 not in cache:
+                cache[n + 1] = _ExpectationUnderQ(self.value_function.J(n + 1), sys.process_noise, grid=self.grid)
+            z = cache[n + 1](means)[..., 0]                                 # (B, |U|)
+        else:
+            covs = sys.process_cov(x[:, None, :], sys.inputs[None], k + n)
+            z = self.value_function.expected_next(n + 1, means, covs)
         stage = self.reward.stage(n)
         return stage.state.evaluate_gm(x)[:, None] + stage.input_values(sys.n_inputs)[None] + z
