@@ -16,7 +16,7 @@ from nmpc_compare import GaussianMixture, HybridTransition, OnlinePlacement, exp
 from nmpc_compare.examples import robot_wall
 
 Y, U, STEPS, N_MC = np.array([3.0, 0.3]), -0.2, 4, 2_000_000
-CASES = [(5, 3.0), (5, 2.5), (5, 2.2), (5, 2.0), (7, 3.0), (9, 3.5)]
+CASES = [(5, 3.0), (5, 2.5), (5, 2.2), (5, 2.0), (7, 3.0), (9, 3.5), (5, None), (7, None), (9, None)]   # None: Gauss-Hermite
 
 
 def exact_moments(y, r, inputs, qx=0.25, qa=0.0025):
@@ -53,14 +53,16 @@ def main():
     print(f"after {STEPS} steps at u = {U} from N({Y.tolist()}, R); MC reward {g_mc:.5f} +- {g_se:.5f}")
     print("placement    cov error x   cov error alpha   lost mass (steps 1..4)             reward error")
     for n, c in CASES:
-        tr = HybridTransition(system, OnlinePlacement(points_per_axis=n, spread=c))
+        rule = "gauss-hermite" if c is None else "grid"
+        tr = HybridTransition(system, OnlinePlacement(points_per_axis=n, spread=c or 2.5, rule=rule))
         d, lost = GaussianMixture.gaussian(Y, system.measurement_noise), []
         for _ in range(STEPS):
             p = tr.predict(d, [U])
             d = p.density
             lost.append(p.lost_mass)
         rel = (np.diag(d.cov()) - np.diag(c_ex)) / np.diag(c_ex)
-        print(f"{n}x{n} c={c:<4}  {100 * rel[0]:+8.2f} %   {100 * rel[1]:+10.2f} %     "
+        name = f"{n}x{n} " + ("GH    " if c is None else f"c={c:<4}")
+        print(f"{name}  {100 * rel[0]:+8.2f} %   {100 * rel[1]:+10.2f} %     "
               f"{' '.join(f'{v:+.4f}' for v in lost)}   {expectation(d, reward) - g_mc:+.5f}")
 
 

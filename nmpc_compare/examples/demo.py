@@ -3,7 +3,7 @@
     python -m nmpc_compare.examples.demo
 
 From the belief N(y, R) (a measurement y and its noise covariance R), the hybrid transition
-density (5 x 5 Dirac points at +-2.5 standard deviations) predicts four steps in closed form;
+density (5 x 5 Dirac points on the Gauss-Hermite nodes) predicts four steps in closed form;
 each step's mean, covariance and expected reward are printed next to a Monte Carlo
 simulation of the true nonlinear system.
 """
