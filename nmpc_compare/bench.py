@@ -10,7 +10,8 @@ Every figure is a median over many repetitions after warm-up, on the robot-wall 
 - ``kernel_floor_s``: the bare kernel arithmetic of one DP online step (the same number of
   Gaussian-kernel evaluations, |U| L x (grid + GM components), done once in the fastest plain
   numpy form: whitened coordinates, one matrix product, one exp, one weighted sum), and
-  ``dp_overhead_ratio`` = DP online step / kernel floor;
+  ``dp_overhead_ratio`` = DP online step / kernel floor (below 1 when the DP's separable,
+  windowed grid sum skips most of those evaluations, as it does on the robot);
 - ``accuracy``: closed-form expected reward of a few input sequences against a 10^6-sample
   Monte Carlo simulation of the true system (relative error), and the particle controller's
   agreement with the exhaustive closed-form choice at (about) equal step time;
