@@ -252,7 +252,16 @@ class _EKFNMPCBase(Controller):
         nlp = {"x": x, "p": self._p_sym, "f": -f}
         if g is not None:
             nlp["g"] = g
-        solver = ca.nlpsol(self.name.replace("-", "_") + "_solver", plugin, nlp, opts)
+        try:
+            solver = ca.nlpsol(self.name.replace("-", "_") + "_solver", plugin, nlp, opts)
+        except RuntimeError as exc:     # an option CasADi or the solver does not know
+            msg = str(exc)
+            reason = next((line.split(": ", 1)[-1] for line in msg.splitlines()
+                           if "Unknown option" in line or "No such" in line), None)
+            if reason is None:
+                raise
+            raise ValueError(f"solver_options: {plugin} refused an option ({reason.strip()}); "
+                             f"given: {sorted(self._extra_options)}") from None
         self.solver_constructions += 1
         type(self).total_solver_constructions += 1
         return solver

@@ -165,6 +165,10 @@ class FixedGrid:
         w = as_float_array(self.weights, "weights", shape=(pts.shape[0],))
         if np.any(w <= 0):
             raise ValueError("weights (quadrature weights) of a grid must be positive")
+        n_unique = np.unique(pts, axis=0).shape[0]
+        if n_unique < pts.shape[0]:
+            raise ValueError(f"points of a grid must be distinct: {pts.shape[0] - n_unique} duplicated "
+                             "point(s) would count their mass twice")
         for name, arr in (("points", pts), ("weights", w)):
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)

@@ -155,6 +155,8 @@ def test_signed_function_weights_are_allowed():
     (lambda: FixedGrid.box([0.0, 0.0], [1.0, 1.0], [2.5, 3]), ValueError, "counts must be 2 positive integers"),
     (lambda: FixedGrid.box([0.0, 0.0], [1.0, -1.0], [3, 3]), ValueError, "upper must exceed lower"),
     (lambda: FixedGrid(np.array([[0.0, 0.0], [1.0, 1.0]]), [1.0, -1.0]), ValueError, "must be positive"),
+    (lambda: FixedGrid(np.array([[0.0, 0.0], [1.0, 1.0], [0.0, 0.0]]), np.ones(3)), ValueError,
+     "points of a grid must be distinct: 1 duplicated"),
     (lambda: OnlinePlacement(points_per_axis=0), ValueError, "points_per_axis must be an integer >= 1"),
     (lambda: OnlinePlacement(points_per_axis=2.5), TypeError, "points_per_axis must be an integer >= 1"),
     (lambda: OnlinePlacement(points_per_axis=True), TypeError, "points_per_axis must be an integer"),
@@ -250,3 +252,18 @@ def test_undefined_operations_are_refused():
         FixedGrid(np.array([[0.0, 0.0]]), [1.0]).aliasing(I2)
     with pytest.raises(ValueError, match="too small for this covariance"):
         FixedGrid.box([0.0, 0.0], [1.0, 1.0], [5, 5]).aliasing(I2)
+
+
+@pytest.mark.parametrize("name, options, reason", [
+    ("ekf-ipopt", {"ipopt.no_such_option": 1}, "No such IPOPT option"),
+    ("ekf-ipopt", {"no_such_option": 1}, "Unknown option"),
+    ("ekf-bonmin", {"no_such_option": 1}, "Unknown option"),
+])
+def test_unknown_solver_options_name_the_argument(name, options, reason):
+    # (an unknown "bonmin.*" option is only refused by Bonmin at the first solve, which then
+    # falls back to the exhaustive search and says so in the decision)
+    from nmpc_compare import make_controller
+    from nmpc_compare.examples.robot_wall import robot_wall_reward, robot_wall_system
+
+    with pytest.raises(ValueError, match=f"solver_options: .* refused an option \\({reason}"):
+        make_controller(name, robot_wall_system(), robot_wall_reward(), horizon=2, solver_options=options)
