@@ -16,12 +16,23 @@ from numba import njit
 
 __all__ = ["gm_sum", "grid_sum"]
 
+def _jit(**options):
+    """numba.njit with an on-disk cache where one can be written (next to this file or in the
+    user's cache directory), and without one otherwise (compiled again in every process)."""
+    def wrap(fn):
+        try:
+            return njit(cache=True, **options)(fn)
+        except RuntimeError:       # numba: "cannot cache function ...: no locator available"
+            return njit(cache=False, **options)(fn)
+    return wrap
+
+
 #: Grid kernels beyond this many standard deviations along an axis are left out of the
 #: separable sum: each such factor is below exp(-8^2 / 2) = 1.3e-14 of its peak.
 WINDOW_STD = 8.0
 
 
-@njit(cache=True, nogil=True)
+@_jit(nogil=True)
 def gm_sum(points, means, inv, log_c, weights):  # pragma: no cover - compiled
     """sum_j weights_j exp(log_c_j - |inv_j (x - means_j)|^2 / 2) for each x in points (B, d) -> (B,).
 
@@ -54,7 +65,7 @@ def gm_sum(points, means, inv, log_c, weights):  # pragma: no cover - compiled
     return out
 
 
-@njit(cache=True, nogil=True)
+@_jit(nogil=True)
 def grid_sum(means, first, spacing, sizes, half_inv_var, log_c, weights, window):  # pragma: no cover
     """sum_i weights[i, k] N(p_i; m, diag(var)) over a uniform tensor grid, per m in means (B, d) -> (B, K).
 
