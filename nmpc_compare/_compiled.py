@@ -28,7 +28,9 @@ def _jit(**options):
 
 
 #: Grid kernels beyond this many standard deviations along an axis are left out of the
-#: separable sum: each such factor is below exp(-8^2 / 2) = 1.3e-14 of its peak.
+#: separable sum: each such factor is below exp(-8^2 / 2) = 1.3e-14 of its peak. The bound is
+#: absolute (relative to the kernel's peak value): a mean t standard deviations outside the
+#: grid keeps a relative precision of about exp(t^2 / 2 - 32), and beyond 8 the sum is 0.
 WINDOW_STD = 8.0
 
 
@@ -102,6 +104,11 @@ def grid_sum(means, first, spacing, sizes, half_inv_var, log_c, weights, window)
             h = half_inv_var[a]
             delta = spacing[a]
             u = (means[b, a] - first[a]) / delta
+            if math.isnan(u):               # a NaN mean gives NaN, not "no grid point nearby"
+                for k in range(K):
+                    out[b, k] = math.nan
+                empty = True
+                break
             lo[a] = max(0, int(math.ceil(u - window[a] / delta)))
             hi[a] = min(n, int(math.floor(u + window[a] / delta)) + 1)
             if lo[a] >= hi[a]:

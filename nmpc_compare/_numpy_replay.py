@@ -16,23 +16,64 @@ from scipy import special
 __all__ = ["NumpyForm"]
 
 
+def _identity(a):
+    return a
+
+
+def _twice(a):
+    return 2.0 * a
+
+
+def _inv(a):
+    return 1.0 / a
+
+
+def _not(a):
+    return (a == 0).astype(float)
+
+
+def _lt(a, b):
+    return (a < b).astype(float)
+
+
+def _le(a, b):
+    return (a <= b).astype(float)
+
+
+def _eq(a, b):
+    return (a == b).astype(float)
+
+
+def _ne(a, b):
+    return (a != b).astype(float)
+
+
+def _and(a, b):
+    return ((a != 0) & (b != 0)).astype(float)
+
+
+def _or(a, b):
+    return ((a != 0) | (b != 0)).astype(float)
+
+
+def _if_else_zero(c, a):
+    return np.where(c != 0, a, 0.0)
+
+
 def _op_table() -> dict:
-    """CasADi SX operation codes -> numpy functions, for the ones a model is likely to use."""
-    unary = {"ASSIGN": lambda a: a, "NEG": np.negative, "SQ": np.square, "TWICE": lambda a: 2.0 * a,
-             "INV": lambda a: 1.0 / a, "SQRT": np.sqrt, "EXP": np.exp, "LOG": np.log, "SIN": np.sin,
+    """CasADi SX operation codes -> numpy functions (module-level, so forms pickle), for the
+    ones a model is likely to use."""
+    unary = {"ASSIGN": _identity, "NEG": np.negative, "SQ": np.square, "TWICE": _twice,
+             "INV": _inv, "SQRT": np.sqrt, "EXP": np.exp, "LOG": np.log, "SIN": np.sin,
              "COS": np.cos, "TAN": np.tan, "ASIN": np.arcsin, "ACOS": np.arccos, "ATAN": np.arctan,
              "SINH": np.sinh, "COSH": np.cosh, "TANH": np.tanh, "ASINH": np.arcsinh, "ACOSH": np.arccosh,
              "ATANH": np.arctanh, "FABS": np.abs, "SIGN": np.sign, "FLOOR": np.floor, "CEIL": np.ceil,
-             "ERF": special.erf, "LOG1P": np.log1p, "EXPM1": np.expm1,
-             "NOT": lambda a: (a == 0).astype(float)}
+             "ERF": special.erf, "LOG1P": np.log1p, "EXPM1": np.expm1, "NOT": _not}
     binary = {"ADD": np.add, "SUB": np.subtract, "MUL": np.multiply, "DIV": np.divide, "POW": np.power,
               "CONSTPOW": np.power, "FMIN": np.fmin, "FMAX": np.fmax, "ATAN2": np.arctan2,
               "HYPOT": np.hypot, "COPYSIGN": np.copysign, "FMOD": np.fmod,
-              "LT": lambda a, b: (a < b).astype(float), "LE": lambda a, b: (a <= b).astype(float),
-              "EQ": lambda a, b: (a == b).astype(float), "NE": lambda a, b: (a != b).astype(float),
-              "AND": lambda a, b: ((a != 0) & (b != 0)).astype(float),
-              "OR": lambda a, b: ((a != 0) | (b != 0)).astype(float),
-              "IF_ELSE_ZERO": lambda c, a: np.where(c != 0, a, 0.0)}
+              "LT": _lt, "LE": _le, "EQ": _eq, "NE": _ne, "AND": _and, "OR": _or,
+              "IF_ELSE_ZERO": _if_else_zero}
     table = {}
     for names, arity in ((unary, 1), (binary, 2)):
         for name, fn in names.items():
@@ -59,6 +100,15 @@ class NumpyForm:
         self.fn, self.program, self.out_shapes, self.out_nz = fn, program, out_shapes, out_nz
         self._run = self._straight_line()
 
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        del state["_run"]             # generated code: rebuilt from the program on unpickling
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._run = self._straight_line()
+
     def _straight_line(self):
         """The program as one generated Python function of numpy calls (no per-instruction dispatch)."""
         env = {"_asarray": np.asarray, "_zeros": np.zeros, "_float": float}
@@ -78,8 +128,10 @@ class NumpyForm:
             elif kind == "in":
                 _, w, j, nz = instr
                 lines.append(f"    w{w} = a{j}[..., {int(nz)}] if a{j}.ndim else a{j}")
-            elif kind == "const":
-                lines.append(f"    w{instr[1]} = {instr[2]!r}")
+            elif kind == "const":            # bound by name: inf and nan have no literal
+                name = f"_c{len(env)}"
+                env[name] = float(instr[2])
+                lines.append(f"    w{instr[1]} = {name}")
             else:
                 _, w, j, nz = instr
                 rows, cols = self.out_nz[j]

@@ -12,7 +12,7 @@ import abc
 
 import numpy as np
 
-from .mixtures import GaussianMixture
+from .mixtures import GaussianMixture, _frozen
 from .systems import System
 
 __all__ = ["Estimator", "MeasurementBelief"]
@@ -48,10 +48,8 @@ class MeasurementBelief(Estimator):
         if not system.has_identity_measurement:
             raise ValueError("MeasurementBelief needs the identity measurement y = x + v; "
                              "use an EKF or UKF estimator for a general h(x)")
-        self._cov = np.array(system.measurement_noise, dtype=float)[None].copy()   # owns its data
-        self._cov.setflags(write=False)
-        self._one = np.ones(1)
-        self._one.setflags(write=False)
+        self._cov = _frozen(np.array(system.measurement_noise, dtype=float)[None])   # shared, read-only
+        self._one = _frozen(np.ones(1))
 
     def update(self, k: int, y: np.ndarray) -> GaussianMixture:
         return GaussianMixture(self._one, np.asarray(y, dtype=float)[None], self._cov, validate=False)

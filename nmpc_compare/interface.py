@@ -16,6 +16,7 @@ and wraps everything into a ``Decision`` with the wall time spent.
 from __future__ import annotations
 
 import abc
+import inspect
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -28,7 +29,7 @@ from ._validation import check_positive_int
 from .rewards import Reward
 from .systems import System
 
-__all__ = ["Decision", "Choice", "Controller", "register_controller", "make_controller",
+__all__ = ["Decision", "Choice", "Controller", "register_controller", "make_controller", "resolved_settings",
            "controller_names", "as_generator", "make_estimator"]
 
 
@@ -178,6 +179,31 @@ def controller_names() -> list[str]:
     """Names of every registered controller."""
     _load_builtin()
     return sorted(_REGISTRY)
+
+
+def resolved_settings(name: str, settings: Mapping[str, Any]) -> dict:
+    """``settings`` completed with the defaults of the keyword arguments the controller
+    registered as ``name`` takes, except the horizon a study sets itself (JSON-ready: other
+    defaults appear as their repr).
+
+    What a run's result means depends on these, so a study keys its stored results on them:
+    a changed default is then another set of runs, not a silent mix. An unknown name gives
+    the settings unchanged.
+    """
+    _load_builtin()
+    factory = _REGISTRY.get(name)
+    out = {}
+    if factory is not None:
+        try:
+            params = inspect.signature(factory).parameters.values()
+        except (TypeError, ValueError):   # pragma: no cover - a builtin without a signature
+            params = ()
+        for p in params:
+            if p.kind is p.KEYWORD_ONLY and p.default is not p.empty and p.name != "horizon":
+                d = p.default
+                out[p.name] = d if d is None or isinstance(d, (bool, int, float, str)) else repr(d)
+    out.update(settings)
+    return out
 
 
 def make_controller(name: str, system: System, reward: Reward, **settings) -> Controller:

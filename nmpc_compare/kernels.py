@@ -254,6 +254,9 @@ class SeparableGridKernel:
 
     def __call__(self, means: np.ndarray) -> np.ndarray:
         batch = means.shape[:-1]
+        if means.shape[-1] != len(self._sizes):
+            raise ValueError(f"means must have {len(self._sizes)} coordinates (the grid's dimension), "
+                             f"got shape {means.shape}")
         m = np.ascontiguousarray(means.reshape(-1, means.shape[-1]), dtype=float)
         if self._uniform:
             out = _compiled.grid_sum(m, self._first, self._spacing, self._sizes_arr, self._axis_half_inv_var,

@@ -12,6 +12,7 @@ Every operation returns a new object; the arrays are stored read-only.
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -24,13 +25,18 @@ __all__ = ["GaussianMixture", "DiracMixture", "MixtureFunction", "expectation"]
 _WEIGHT_SUM_TOL = 1e-8
 
 
+#: Arrays made by ``_frozen`` (by id, held weakly): only these are shared without a copy, since
+#: nobody else holds a writeable view of them.
+_FROZEN: "weakref.WeakValueDictionary[int, np.ndarray]" = weakref.WeakValueDictionary()
+
+
 def _frozen(arr: np.ndarray) -> np.ndarray:
-    """A read-only float copy; an array that is already read-only and owns its data is shared."""
-    if isinstance(arr, np.ndarray) and arr.dtype == np.float64 and arr.flags.owndata \
-            and not arr.flags.writeable:
+    """A read-only float copy; an array this function made before is shared as it is."""
+    if _FROZEN.get(id(arr)) is arr:
         return arr
     arr = np.array(arr, dtype=float, copy=True)
     arr.setflags(write=False)
+    _FROZEN[id(arr)] = arr
     return arr
 
 
@@ -272,13 +278,14 @@ class MixtureFunction:
             cache = {}
             object.__setattr__(self, "_smoothed_cache", cache)
         key = np.ascontiguousarray(cov).tobytes()
-        if key not in cache:
+        hit = cache.get(key)           # one lookup: another thread may clear the cache meanwhile
+        if hit is None:
             gm = kernels.GMEvaluator(self.gm_weights, self.gm_means, self.gm_covs + cov) if self.n_gm else None
             dm = kernels.SharedCovarianceKernel(self.dm_points, self.dm_weights[:, None], cov) if self.n_dm else None
             if len(cache) > 64:
                 cache.clear()
-            cache[key] = (gm, dm)
-        return cache[key]
+            hit = cache[key] = (gm, dm)
+        return hit
 
     def expect_under_gm(self, w, m, c) -> np.ndarray:
         """E_f{g} for a batch of GM densities w (..., L), m (..., L, d), c (..., L, d, d) -> (...,).
@@ -293,7 +300,7 @@ class MixtureFunction:
             per = np.zeros(m.shape[:-1]) if gm is None else gm(m)
             if dm is not None:
                 per = per + dm(m)[..., 0]
-            return np.dot(w, per) if w.ndim == 1 else np.einsum("...l,...l->...", w, per)
+            return np.dot(w, per) if w.ndim == per.ndim == 1 else np.einsum("...l,...l->...", w, per)
         out = kernels.gm_expect_gm(w, m, c, self.gm_weights, self.gm_means, self.gm_covs)
         if self.n_dm:
             out = out + kernels.gm_expect_dm(w, m, c, self.dm_weights, self.dm_points)

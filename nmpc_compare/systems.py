@@ -117,7 +117,7 @@ class System:
     name: str = "system"
     state_names: tuple = ()
     region: tuple | None = None
-    _fns: dict = field(default_factory=dict, repr=False, compare=False)
+    _fns: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self):
         d = self.state_dim

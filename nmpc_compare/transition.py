@@ -10,13 +10,14 @@ renormalised; the lost mass 1 - sum_i omega_i f(mu_i) is reported.
 
 Two placements of the Dirac points:
 
-- ``OnlinePlacement``: an n^d grid along the principal axes of the current density's
-  covariance, spanning ±c standard deviations (default 5 x 5 = 25 points in 2-D, c = 2.5).
-  omega_i = h^d sqrt(det C) for spacing h (in standard deviations): the cell volume
-  carried through the affine map. The choice of c trades truncation (small c loses the
-  tails and shrinks the covariance) against aliasing (large c spaces the points wider than
-  the narrow components of a predicted GM, which then are sampled unevenly); on the robot
-  example c = 2.5 is the best of a scan, see docs/hybrid_densities.md.
+- ``OnlinePlacement``: n^d points along the principal axes of the current density's
+  covariance (default n = 5, L = 25 in 2-D). ``rule="gauss-hermite"`` (default): the tensor
+  Gauss-Hermite nodes, omega_i = W_i / N(z_i; 0, I) sqrt(det C), so that for a Gaussian the
+  weights are the Gauss-Hermite weights and mean and covariance of a linear map are exact.
+  ``rule="grid"``: the paper's plain grid spanning ±c standard deviations, omega_i =
+  h^d sqrt(det C) for spacing h; c trades truncation (small c loses the tails and shrinks
+  the covariance) against aliasing (large c spaces the points wider than the narrow
+  components of a predicted GM). See docs/hybrid_densities.md for both, measured.
 - ``FixedGrid``: a regular grid over a box, shared by every input, for dynamic programming.
   omega_i = cell volume. ``FixedGrid.aliasing`` measures how far sum_i omega_i N(mu_i; m, C)
   strays from 1 as m moves between grid points (METHOD.md §4): keep the spacing below about
@@ -43,6 +44,12 @@ __all__ = ["OnlinePlacement", "FixedGrid", "PredictionBatch", "Prediction", "pre
 
 
 PLACEMENT_RULES = ("gauss-hermite", "grid")
+
+
+def _read_only(arr: np.ndarray) -> np.ndarray:
+    arr = np.asarray(arr)
+    arr.setflags(write=False)
+    return arr
 
 
 @dataclass(frozen=True)
@@ -80,7 +87,7 @@ class OnlinePlacement:
         """
         cache = self.__dict__.setdefault("_rule_cache", {})
         if dim not in cache:
-            cache[dim] = self._make_unit_rule(dim)
+            cache[dim] = tuple(_read_only(a) for a in self._make_unit_rule(dim))
         return cache[dim]
 
     def gaussian_weights(self, dim: int):
@@ -93,7 +100,7 @@ class OnlinePlacement:
         if dim not in cache:
             grid, log_omega = self.unit_rule(dim)
             alpha = np.exp(log_omega - 0.5 * np.sum(grid ** 2, axis=1) - 0.5 * dim * _LOG_2PI)
-            cache[dim] = (alpha / alpha.sum(), 1.0 - float(alpha.sum()))
+            cache[dim] = (_read_only(alpha / alpha.sum()), 1.0 - float(alpha.sum()))
         return cache[dim]
 
     def _make_unit_rule(self, dim: int):
@@ -114,7 +121,7 @@ class OnlinePlacement:
     def _transform(self, cov: np.ndarray):
         """Principal-axis map V sqrt(Lambda) (..., d, d) and 0.5 log det C; the last one is cached
         (a filter-free belief N(y, R) has the same covariance at every step)."""
-        key = cov.tobytes() if cov.ndim == 2 else None
+        key = (cov.dtype.str, cov.shape, cov.tobytes()) if cov.ndim == 2 else None
         last = self.__dict__.get("_last_transform")
         if key is not None and last is not None and last[0] == key:
             return last[1], last[2]
@@ -123,17 +130,17 @@ class OnlinePlacement:
         transform = evecs * np.sqrt(evals)[..., None, :]
         half_logdet = 0.5 * np.log(evals).sum(axis=-1)
         if key is not None:
-            self.__dict__["_last_transform"] = (key, transform, half_logdet)
+            self.__dict__["_last_transform"] = (key, _read_only(transform), half_logdet)
         return transform, half_logdet
 
     def place(self, mean: np.ndarray, cov: np.ndarray):
         """Points (..., L, d) and log quadrature weights (..., L) for densities of mean (..., d), cov (..., d, d)."""
         if cov.ndim == 2:       # one density: the offsets from its mean are cached per covariance
-            key = cov.tobytes()
+            key = (cov.dtype.str, cov.shape, cov.tobytes())
             last = self.__dict__.get("_last_offsets")
             if last is None or last[0] != key:
                 offsets, log_omega = self._offsets(cov)
-                last = self.__dict__["_last_offsets"] = (key, offsets, log_omega)
+                last = self.__dict__["_last_offsets"] = (key, _read_only(offsets), _read_only(log_omega))
             return mean[..., None, :] + last[1], last[2]
         offsets, log_omega = self._offsets(cov)
         return mean[..., None, :] + offsets, log_omega
@@ -262,12 +269,17 @@ class PredictionBatch:
 def predict_batch(system: System, w, m, c, points, log_omega, inputs, k: int = 0) -> PredictionBatch:
     """Closed-form hybrid prediction of GM densities w (..., K), m (..., K, d), c (..., K, d, d).
 
-    points (..., L, d) and log_omega (..., L) or (...,) are the Dirac positions and log
-    quadrature weights per density; inputs (U, m). No validation: this is the hot path.
+    points (..., L, d) are the Dirac positions and log_omega (..., L) their log quadrature
+    weights (points (L, d) and log_omega (L,) for one set of points, as on a FixedGrid); inputs (U, m).
+    Only the shape of log_omega is checked: this is the hot path.
     """
     logk = kernels.log_normal_pairwise(points, m, c)                         # (..., K, L)
     with np.errstate(divide="ignore"):
         log_f = kernels.log_weighted_sum_exp(logk, np.log(w)[..., :, None], axis=-2)   # (..., L)
+    log_omega = np.asarray(log_omega)
+    if log_omega.shape != points.shape[:-1]:
+        raise ValueError(f"log_omega must have the points' shape without their last axis, "
+                         f"{points.shape[:-1]}, got {log_omega.shape}")
     log_alpha = log_f + log_omega
     log_mass = kernels.log_weighted_sum_exp(log_alpha, 0.0, axis=-1)
     weights = np.exp(log_alpha - log_mass[..., None])

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 from scipy.stats import multivariate_normal as mvn
 
-from nmpc_compare import FixedGrid, GaussianMixture, MixtureFunction, Reward, System, kernels, make_controller
+from nmpc_compare import (FixedGrid, GaussianMixture, MixtureFunction, OnlinePlacement, Reward, System, kernels,
+                          make_controller)
 from nmpc_compare.controllers import DynamicProgrammingController, build_value_function
 from nmpc_compare.examples.robot_wall import robot_wall_reward, robot_wall_system
 from nmpc_compare.study import load_experiment, run_closed_loop
@@ -131,3 +132,85 @@ def test_small_argument_checks():
         REWARD.terminal.scaled(float("nan"))
     with pytest.raises(ValueError, match="n must be"):
         GaussianMixture.gaussian([0.0], [[1.0]]).sample(-1, np.random.default_rng(0))
+
+
+# ---------------------------------------------- second review (compiled kernels, replay, caches)
+def test_replayed_model_with_infinite_constants_equals_casadi():
+    lo = -np.inf
+    dyn = lambda x, u: ca.vertcat(ca.if_else(x[0] + u < lo, lo, ca.fmin(x[0] + u, np.inf)), 0.5 * x[1])  # noqa: E731
+    s = System(dyn, 2, [-0.2, 0.0, 0.2], 0.1 * np.eye(2), 0.1 * np.eye(2))
+    assert s._fns["np"]["a"] is not None                 # the replay, not CasADi's own evaluation
+    x = np.array([[1.0, 0.4], [-3.0, 2.0], [0.0, 0.0]])
+    want = np.array([np.asarray(s.casadi_functions["a"](xi, s.inputs[2], 0.0)).ravel() for xi in x])
+    np.testing.assert_array_equal(s.mean_next(x, s.inputs[2]), want)
+
+
+def _pickle_dyn(x, u):
+    return ca.vertcat(x[0] + 2 * ca.sin(x[1]) / (1 + x[0] ** 2), ca.if_else(x[1] < 0, -x[1], x[1]) + u)
+
+
+def test_a_system_pickles_with_the_standard_module():
+    import pickle
+
+    s = System(_pickle_dyn, 2, [-0.2, 0.0, 0.2], 0.1 * np.eye(2), 0.1 * np.eye(2))
+    x = np.random.default_rng(0).normal(size=(5, 2))
+    s.process_cov(x, s.inputs[0])                        # fills the cache of broadcast views
+    t = pickle.loads(pickle.dumps(s))
+    np.testing.assert_array_equal(t.mean_next(x, s.inputs[1]), s.mean_next(x, s.inputs[1]))
+    assert t._fns["Q_views"] == {}
+
+
+def test_expectation_of_one_weight_vector_over_a_batch_of_means():
+    g = REWARD.terminal
+    w = np.array([0.2, 0.3, 0.5])
+    m = np.random.default_rng(1).normal(size=(3, 3, 2)) + [2.0, 0.0]
+    shared = np.broadcast_to(R, (3, 3, 2, 2))
+    per = [sum(wl * g.expect_under_gm(np.ones(1), m[b, l][None], R[None]) for l, wl in enumerate(w))
+           for b in range(3)]
+    np.testing.assert_allclose(g.expect_under_gm(w, m, shared), np.ravel(per), rtol=1e-12)
+
+
+def test_per_density_log_weights_are_refused_by_predict_batch():
+    from nmpc_compare.transition import predict_batch
+
+    s = robot_wall_system()
+    pl = OnlinePlacement(5, 2.5, rule="grid")
+    m = np.random.default_rng(2).normal(size=(25, 2, 2)) + [2.0, 0.0]
+    c = np.broadcast_to(R, (25, 2, 2, 2))
+    w = np.full((25, 2), 0.5)
+    points, log_omega = pl.place(m.mean(axis=1), np.broadcast_to(R, (25, 2, 2)))
+    assert log_omega.shape == (25, 25)
+    predict_batch(s, w, m, c, points, log_omega, s.inputs)
+    with pytest.raises(ValueError, match="log_omega must have the points' shape"):
+        predict_batch(s, w, m, c, points, log_omega[:, 0], s.inputs)
+
+
+def test_compiled_grid_sum_keeps_nan_and_refuses_a_wrong_dimension():
+    kern = kernels.SeparableGridKernel([np.linspace(0, 10, 12)], np.ones((12, 1)), np.array([[0.25]]))
+    out = kern(np.array([[np.nan], [5.0]]))
+    assert np.isnan(out[0, 0]) and np.isfinite(out[1, 0])
+    two = kernels.SeparableGridKernel([np.linspace(0, 1, 3), np.linspace(0, 1, 4)], np.ones((12, 1)), np.eye(2))
+    with pytest.raises(ValueError, match="means must have 2 coordinates"):
+        two(np.zeros((3, 1)))
+
+
+def test_placement_caches_are_read_only_and_mixtures_snapshot_foreign_arrays():
+    pl = OnlinePlacement()
+    _, log_omega = pl.place(np.zeros(2), R)
+    with pytest.raises(ValueError):
+        log_omega[0] = 0.0
+    covs = np.array([np.eye(2)])
+    alias = covs[:]
+    covs.setflags(write=False)
+    g = GaussianMixture(np.ones(1), np.zeros((1, 2)), covs)
+    alias[0, 0, 0] = 50.0
+    assert g.covs[0, 0, 0] == 1.0
+
+
+def test_replacing_a_system_field_leaves_the_original_alone():
+    import dataclasses
+
+    s = robot_wall_system()
+    t = dataclasses.replace(s, process_noise=np.eye(2))
+    np.testing.assert_array_equal(s.process_cov(np.zeros(2), s.inputs[0]), s.process_noise)
+    np.testing.assert_array_equal(t.process_cov(np.zeros(2), s.inputs[0]), np.eye(2))

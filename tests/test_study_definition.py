@@ -137,3 +137,14 @@ def test_robot_wall_is_the_papers_study():
     assert s.initial.low == (0.0, -np.pi / 4) and s.initial.high == (6.0, np.pi / 4)
     from nmpc_compare.interface import controller_names
     assert set(s.labels) <= set(controller_names()) and "deterministic" in s.labels
+
+
+def test_result_keys_cover_the_controllers_defaults():
+    # An explicit default is the same configuration; another value is another set of runs.
+    from nmpc_compare.study.definition import ControllerSpec
+
+    implicit = ControllerSpec("stochastic-tree", {})
+    explicit = ControllerSpec("stochastic-tree", {"placement": "gauss-hermite", "points_per_axis": 5})
+    other = ControllerSpec("stochastic-tree", {"placement": "grid"})
+    assert implicit.key == explicit.key != other.key
+    assert ControllerSpec("particle", {}).key == ControllerSpec("particle", {"n_particles": 140}).key

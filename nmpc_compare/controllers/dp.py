@@ -206,8 +206,9 @@ class _ExpectationUnderQ:
         return out
 
 
-#: Above this many entries (|U| G^2) the grid transition matrix is not stored (8 bytes each).
-MAX_TRANSITION_ENTRIES = 25_000_000
+#: Above this many entries (|U| G^2) the grid transition matrix is not stored (8 bytes each,
+#: 32 MB here; its build needs a few times that): larger grids integrate each backup afresh.
+MAX_TRANSITION_ENTRIES = 4_000_000
 
 
 def _grid_kernel_matrix(grid: FixedGrid, means: np.ndarray, covs: np.ndarray) -> np.ndarray:

@@ -97,8 +97,12 @@ class ControllerSpec:
 
     @property
     def key(self) -> str:
-        """Directory key of its results: the label and a hash of (name, settings)."""
-        return f"{self.label}-{_short_hash(_json_canonical([self.name, dict(self.settings)]), 10)}"
+        """Directory key of its results: the label and a hash of (name, settings with the
+        controller's defaults filled in), so that a changed default does not reuse old runs."""
+        from ..interface import resolved_settings
+
+        full = resolved_settings(self.name, self.settings)
+        return f"{self.label}-{_short_hash(_json_canonical([self.name, full]), 10)}"
 
     def describe(self) -> dict:
         return {"label": self.label, "name": self.name, "settings": dict(self.settings)}
