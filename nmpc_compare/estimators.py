@@ -52,4 +52,4 @@ class MeasurementBelief(Estimator):
         self._one = _frozen(np.ones(1))
 
     def update(self, k: int, y: np.ndarray) -> GaussianMixture:
-        return GaussianMixture(self._one, np.asarray(y, dtype=float)[None], self._cov, validate=False)
+        return GaussianMixture._trusted(self._one, _frozen(np.asarray(y, dtype=float)[None]), self._cov)

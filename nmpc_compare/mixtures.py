@@ -12,7 +12,6 @@ Every operation returns a new object; the arrays are stored read-only.
 
 from __future__ import annotations
 
-import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -25,18 +24,10 @@ __all__ = ["GaussianMixture", "DiracMixture", "MixtureFunction", "expectation"]
 _WEIGHT_SUM_TOL = 1e-8
 
 
-#: Arrays made by ``_frozen`` (by id, held weakly): only these are shared without a copy, since
-#: nobody else holds a writeable view of them.
-_FROZEN: "weakref.WeakValueDictionary[int, np.ndarray]" = weakref.WeakValueDictionary()
-
-
 def _frozen(arr: np.ndarray) -> np.ndarray:
-    """A read-only float copy; an array this function made before is shared as it is."""
-    if _FROZEN.get(id(arr)) is arr:
-        return arr
+    """A read-only float copy (a private snapshot: no caller can change it afterwards)."""
     arr = np.array(arr, dtype=float, copy=True)
     arr.setflags(write=False)
-    _FROZEN[id(arr)] = arr
     return arr
 
 
@@ -79,6 +70,16 @@ class GaussianMixture:
         object.__setattr__(self, "weights", _frozen(weights))
         object.__setattr__(self, "means", _frozen(means))
         object.__setattr__(self, "covs", _frozen(covs))
+
+    @classmethod
+    def _trusted(cls, weights, means, covs) -> "GaussianMixture":
+        """For the package's hot paths: arrays that are already private read-only snapshots
+        (made by ``_frozen``) are taken as they are, without checks or copies."""
+        gm = object.__new__(cls)
+        object.__setattr__(gm, "weights", weights)
+        object.__setattr__(gm, "means", means)
+        object.__setattr__(gm, "covs", covs)
+        return gm
 
     @classmethod
     def gaussian(cls, mean, cov) -> "GaussianMixture":
