@@ -258,3 +258,42 @@ def test_markov_chain_build_equals_a_scalar_reference(noise):
     vf = build_value_function(system, reward, 4, grid)
     for n, ref in enumerate(_reference_backups(system, reward, grid, 4), start=1):
         np.testing.assert_allclose(vf.J(n).dm_weights[-grid.n_points:], grid.weights * ref, rtol=1e-9, atol=1e-14)
+
+
+def tv_integrator(std):
+    """x' = x + b_k u with a gain b_k = 1 + 0.5 sin(0.9 k) that changes with the time step."""
+    system = System(dynamics=lambda x, u, k: x + (1.0 + 0.5 * ca.sin(0.9 * k)) * u, state_dim=1,
+                    inputs=[-0.5, 0.0, 0.5], process_noise=[[std ** 2]], measurement_noise=[[1e-6]],
+                    time_variant=True)
+    reward = Reward(MixtureFunction(gm_weights=[1.0], gm_means=[[2.0]], gm_covs=[[[0.6 ** 2]]]))
+    grid = FixedGrid.box([-2.0], [5.0], [int(7 / (1.5 * std)) + 1])
+    return system, reward, grid
+
+
+def test_time_variant_dp_builds_one_value_function_per_start_time():
+    # As for the time-invariant integrator: nearly noise-free, the DP equals the open-loop tree.
+    # The gain differs between start times (b_0 = 1, b_3 = 1.21, b_7 = 1.03), and so do the
+    # best sequences; a DP that reused the k = 0 value function would miss it at k = 3.
+    std = 0.002
+    system, reward, grid = tv_integrator(std)
+    dp = DynamicProgrammingController(system, reward, horizon=3, grid=grid)
+    tree = StochasticTreeSearch(system, reward, horizon=3)
+    for k in (0, 3, 7):
+        for x0 in (-1.0, 0.3, 1.9):
+            b = GaussianMixture.gaussian([x0], [[std ** 2]])
+            v_dp, v_tree = dp.input_values(k, b)[0], tree.sequence_values(k, b)
+            assert v_dp.max() == pytest.approx(v_tree.max(), rel=1e-3), (k, x0)
+            assert np.argmax(v_dp) == np.unravel_index(np.argmax(v_tree), v_tree.shape)[0]
+    assert sorted(dp._tables) == [0, 3, 7]
+    assert not np.allclose(dp.value_function_at(3).J(1).dm_weights, dp.value_function_at(0).J(1).dm_weights)
+    with pytest.raises(ValueError, match="value_function: a saved value function serves one start time"):
+        DynamicProgrammingController(system, reward, horizon=3, grid=grid, value_function=dp.value_function)
+
+
+def test_time_variant_dp_with_horizon_one_equals_the_tree():
+    system, reward, grid = tv_integrator(0.3)
+    dp = DynamicProgrammingController(system, reward, horizon=1, grid=grid)
+    tree = StochasticTreeSearch(system, reward, horizon=1)
+    for k in (0, 2, 5):
+        b = GaussianMixture.gaussian([0.7], [[0.2]])
+        np.testing.assert_allclose(dp.input_values(k, b)[0], tree.sequence_values(k, b), rtol=1e-12)

@@ -290,27 +290,31 @@ class DynamicProgrammingController(Controller):
     """Online step from an offline value function: one hybrid prediction per input against J_1.
 
     value_function : a ValueFunction, a path to a saved one, or None to build it here.
+        A time-variant system (a_k, Q_k) needs one per start time k: they are built on first use
+        of each k (value_function must then be None) and kept, up to ``MAX_START_TIMES``.
     grid : the DP grid (FixedGrid, (lower, upper, counts), or None for ``default_grid``).
     min_grid_mass : below this predicted mass on the grid the step falls back to the tree search.
     points_per_axis, placement, spread : the online Dirac placement, as for stochastic-tree.
     """
 
     name = "stochastic-dp"
+    MAX_START_TIMES = 4096
 
     def __init__(self, system, reward, *, horizon: int = 4, estimator=None, grid=None,
                  value_function=None, points_per_axis: int = 5, placement: str = "gauss-hermite",
                  spread: float = 2.5, min_grid_mass: float = 0.9):
         super().__init__(system, reward, horizon=horizon, estimator=estimator)
-        if system.time_variant:
-            raise ValueError("stochastic-dp builds its value function once for stages k0 + n; a "
-                             "time-variant system needs one per start time: use stochastic-tree")
         self.min_grid_mass = check_positive_float(min_grid_mass, "min_grid_mass")
         if self.min_grid_mass > 1.0:
             raise ValueError(f"min_grid_mass must be in (0, 1] (a share of probability mass), got {min_grid_mass}")
         self.placement = OnlinePlacement(points_per_axis, spread, placement)
         if value_function is None:
+            grid = _as_grid(grid, system)
             self.value_function = build_value_function(system, reward, self.horizon, grid)
         else:
+            if system.time_variant:
+                raise ValueError("value_function: a saved value function serves one start time, and a "
+                                 "time-variant system needs one per start time; pass None to build them")
             if not isinstance(value_function, (ValueFunction, str, os.PathLike)):
                 raise TypeError("value_function must be a ValueFunction or the path of a saved one, "
                                 f"got {type(value_function).__name__}")
@@ -320,25 +324,50 @@ class DynamicProgrammingController(Controller):
             value_function.check_matches(system, reward, g, self.horizon)
             self.value_function = value_function
         self.grid = self.value_function.grid
-        # J_1 = g_1^x + sum_i omega_i b_i delta(x - mu_i): the grid part is appended last, so one
-        # kernel against the grid serves both E{J_1} and the predicted mass on the grid.
-        self._fast = None
-        if self.horizon > 1:
-            J1, G = self.value_function.J(1), self.grid.n_points
-            if not np.array_equal(J1.dm_points[-G:], self.grid.points):
-                raise ValueError("value function's J_1 does not end with its grid's Dirac part")
-            self._rest = self.reward.stage(1).state
-            self._grid_weights = J1.dm_weights[-G:]
-            if system.has_constant_noise:
-                mass_weights = np.concatenate([np.zeros(J1.n_dm - G), self.grid.weights])
-                self._fast = _ExpectationUnderQ(J1, system.process_noise, mass_weights, self.grid)
+        self._tables = {0: self._online_tables(self.value_function)}
         self._fallback = StochasticTreeSearch(system, reward, horizon=self.horizon,
                                               points_per_axis=points_per_axis, placement=placement,
                                               spread=spread)
 
+    def _online_tables(self, vf: ValueFunction) -> tuple:
+        """(value function, constant-noise fast path or None, g_1^x, grid weights of J_1)."""
+        if self.horizon == 1:
+            return vf, None, None, None
+        # J_1 = g_1^x + sum_i omega_i b_i delta(x - mu_i): the grid part is appended last, so one
+        # kernel against the grid serves both E{J_1} and the predicted mass on the grid.
+        J1, G = vf.J(1), self.grid.n_points
+        if not np.array_equal(J1.dm_points[-G:], self.grid.points):
+            raise ValueError("value function's J_1 does not end with its grid's Dirac part")
+        fast = None
+        if self.system.has_constant_noise:
+            mass_weights = np.concatenate([np.zeros(J1.n_dm - G), self.grid.weights])
+            fast = _ExpectationUnderQ(J1, self.system.process_noise, mass_weights, self.grid)
+        return vf, fast, self.reward.stage(1).state, J1.dm_weights[-G:]
+
+    def value_function_at(self, k: int) -> ValueFunction:
+        """The value functions J_1 … J_N of the plan that starts at time k."""
+        return self._tables_at(k)[0]
+
+    def _tables_at(self, k: int) -> tuple:
+        if not self.system.time_variant:
+            return self._tables[0]
+        hit = self._tables.get(k)
+        if hit is None:
+            if len(self._tables) >= self.MAX_START_TIMES:
+                self._tables = {0: self._tables[0]}
+            vf = build_value_function(self.system, self.reward, self.horizon, self.grid, k0=k)
+            hit = self._tables[k] = self._online_tables(vf)
+        return hit
+
+    @property
+    def _fast(self):
+        """The constant-noise fast path of start time 0 (for introspection and tests)."""
+        return self._tables[0][1]
+
     def input_values(self, k: int, belief) -> tuple[np.ndarray, np.ndarray]:
         """V(u) over U (|U|,) and the predicted mass on the grid per input (|U|,)."""
         sys = self.system
+        vf, fast, rest, grid_weights = self._tables_at(k)
         w, m, c = belief.weights, belief.means, belief.covs
         stage = self.reward.stage(0)
         now = stage.state.expect_under_gm(w, m, c) + stage.input_values(sys.n_inputs)
@@ -346,15 +375,15 @@ class DynamicProgrammingController(Controller):
         if self.horizon == 1:
             pw = np.broadcast_to(pred.weights, pred.means.shape[:-1])
             return now + self.reward.terminal.expect_under_gm(pw, pred.means, pred.covs), np.ones(sys.n_inputs)
-        if self._fast is not None:   # constant Q: every predicted component has covariance Q
-            sums = pred.weights @ self._fast(pred.means)                            # (|U|, 2)
+        if fast is not None:   # constant Q: every predicted component has covariance Q
+            sums = pred.weights @ fast(pred.means)                                  # (|U|, 2)
             return now + sums[:, 0], sums[:, 1]
         pw = np.broadcast_to(pred.weights, pred.means.shape[:-1])         # (|U|, L)
         logk = kernels.log_normal_pairwise(self.grid.points, pred.means, pred.covs)   # (|U|, L, G)
         grid_part = kernels.signed_weighted_sum_exp(
-            logk, pw[..., None] * self._grid_weights, axis=(-2, -1))
+            logk, pw[..., None] * grid_weights, axis=(-2, -1))
         mass = kernels.signed_weighted_sum_exp(logk, pw[..., None] * self.grid.weights, axis=(-2, -1))
-        values = now + self._rest.expect_under_gm(pw, pred.means, pred.covs) + grid_part
+        values = now + rest.expect_under_gm(pw, pred.means, pred.covs) + grid_part
         return values, mass
 
     def _decide(self, k, belief) -> Choice:
@@ -388,14 +417,15 @@ class DynamicProgrammingController(Controller):
         """
         sys = self.system
         x = np.atleast_2d(np.asarray(x, dtype=float))
+        vf = self.value_function_at(k)
         means = sys.mean_next(x[:, None, :], sys.inputs[None], k + n)      # (B, |U|, d)
-        if sys.has_constant_noise:     # the separable grid kernel, built once per stage
+        if sys.has_constant_noise and not sys.time_variant:   # the separable grid kernel, once per stage
             cache = self.__dict__.setdefault("_state_value_kernels", {})
             if n + 1 not in cache:
-                cache[n + 1] = _ExpectationUnderQ(self.value_function.J(n + 1), sys.process_noise, grid=self.grid)
+                cache[n + 1] = _ExpectationUnderQ(vf.J(n + 1), sys.process_noise, grid=self.grid)
             z = cache[n + 1](means)[..., 0]                                 # (B, |U|)
         else:
             covs = sys.process_cov(x[:, None, :], sys.inputs[None], k + n)
-            z = self.value_function.expected_next(n + 1, means, covs)
+            z = vf.expected_next(n + 1, means, covs)
         stage = self.reward.stage(n)
         return stage.state.evaluate_gm(x)[:, None] + stage.input_values(sys.n_inputs)[None] + z
