@@ -108,7 +108,10 @@ def _run(args) -> int:
     command = "nmpc-compare " + " ".join(shlex.quote(a) for a in args.argv)
     outcome = run_study(study, out, workers=args.workers, scheduler=args.scheduler,
                         fail_fast=args.fail_fast, progress=not args.no_progress, command=command)
-    stats = write_report(out, study=study)
+    # the figures in the local pool's processes too (its fork server is up after a study ran)
+    workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
+    drew_here = args.scheduler or outcome.computed < 2 or workers < 2
+    stats = write_report(out, study=study, workers=1 if drew_here else workers)
     total = study.runs * len(study.controllers)
     print(f"{study.experiment}: {outcome.computed} run(s) computed, {outcome.skipped} already stored, "
           f"{outcome.failed} failed now, in {outcome.wall_time_s:.1f} s; report: "

@@ -105,3 +105,22 @@ def test_the_console_script_runs_the_documented_example(tmp_path):
                          timeout=180, env=env)
     assert res.returncode == 0, res.stderr
     assert "(2," in res.stdout
+
+
+def test_figures_drawn_in_worker_processes_equal_those_drawn_here(tmp_path):
+    from nmpc_compare.study import load_experiment, run_study, write_report
+
+    study = load_experiment("robot-wall").replace(runs=3, steps=4, horizon=2,
+                                                  controllers=["deterministic", "stochastic-dp"])
+    out = str(tmp_path / "s")
+    run_study(study, out, workers=2)
+    pngs = ("trajectories.png", "step_reward.png", "differences.png", "reward.png", "value_function.png")
+    write_report(out, study=study, workers=1)
+    here = {f: open(os.path.join(out, f), "rb").read() for f in pngs}
+    report = open(os.path.join(out, "report.md")).read()
+    for f in pngs:
+        os.remove(os.path.join(out, f))
+    write_report(out, study=study, workers=2)
+    assert open(os.path.join(out, "report.md")).read() == report
+    for f in pngs:          # same figure, drawn by another process (Agg is deterministic)
+        assert open(os.path.join(out, f), "rb").read() == here[f], f

@@ -139,6 +139,7 @@ def _fig_trajectories(path, records, run, state_names):
     axes[0, 0].set_title(f"true states of run {run}")
     axes[0, 0].legend(fontsize=8)
     fig.savefig(path, dpi=110)
+    return True
 
 
 def _fig_step_reward(path, records, run):
@@ -157,6 +158,7 @@ def _fig_step_reward(path, records, run):
         ax.grid(alpha=0.3)
     axes[0, 0].legend(fontsize=8)
     fig.savefig(path, dpi=110)
+    return True
 
 
 def _fig_differences(path, records, baseline, stats):
@@ -185,6 +187,7 @@ def _fig_differences(path, records, baseline, stats):
     ax.set_title("paired differences (> 0: better than the baseline)")
     ax.grid(alpha=0.3, axis="x")
     fig.savefig(path, dpi=110)
+    return True
 
 
 def _plot_region(system, definition):
@@ -209,7 +212,8 @@ def _contour(ax, fn, lo, hi, names, title, n=120, levels=30):
     ax.set_title(title)
 
 
-def _fig_reward(path, system, reward, definition) -> bool:
+def _fig_reward(path, study, definition) -> bool:
+    system, reward = study.problem
     fn = reward.stage(0).state
     if fn.dim > 2:
         return False
@@ -266,11 +270,39 @@ def _fig_value_function(path, study, definition) -> bool:
 
 
 # ------------------------------------------------------------------------- public
-def write_report(out, *, study=None, command: str | None = None) -> StudyStatistics:
+def _draw_value_function(path, study, definition) -> bool:
+    try:
+        return _fig_value_function(path, study, definition)
+    except Exception:   # a figure is not worth failing the report for
+        return False
+
+
+def _draw(jobs, workers: int) -> list[bool]:
+    """Run the figure jobs (fn, args) -> bool, in up to ``workers`` processes when > 1."""
+    if workers <= 1 or len(jobs) <= 1:
+        return [bool(fn(*args)) for fn, args in jobs]
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    # the same fork server as the study's pool (already running after a study: no re-import)
+    ctx = multiprocessing.get_context("forkserver")
+    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx) as ex:
+        futures = [ex.submit(fn, *args) for fn, args in jobs]
+        done = []
+        for (fn, args), f in zip(jobs, futures):
+            try:
+                done.append(bool(f.result()))
+            except Exception:   # e.g. a model that does not pickle: draw it here instead
+                done.append(bool(fn(*args)))
+        return done
+
+
+def write_report(out, *, study=None, command: str | None = None, workers: int = 1) -> StudyStatistics:
     """Write report.md, summary.json and the figures into ``out`` from its stored runs.
 
     ``study``: the Study (for the reward and value-function figures); default: re-loaded from
     the source in the manifest, and those figures are left out if that is not possible.
+    ``workers``: processes that draw the figures (1: in this process).
     """
     definition, records, stats = load_results(out)
     root = ResultStore(out).root
@@ -292,23 +324,19 @@ def write_report(out, *, study=None, command: str | None = None) -> StudyStatist
         except Exception:
             study = None
     state_names = list(system.state_names) if system is not None else None
-    figures = []
+    jobs = []       # (file, function, arguments); each function returns whether it drew
     run = _example_run(records, definition["runs"])
     if run is not None:
-        _fig_trajectories(os.path.join(root, "trajectories.png"), records, run, state_names)
-        _fig_step_reward(os.path.join(root, "step_reward.png"), records, run)
-        figures += ["trajectories.png", "step_reward.png"]
+        jobs.append(("trajectories.png", _fig_trajectories, (records, run, state_names)))
+        jobs.append(("step_reward.png", _fig_step_reward, (records, run)))
     if stats.comparisons:
-        _fig_differences(os.path.join(root, "differences.png"), records, definition["baseline"], stats)
-        figures.append("differences.png")
-    if system is not None and _fig_reward(os.path.join(root, "reward.png"), system, reward, definition):
-        figures.append("reward.png")
+        jobs.append(("differences.png", _fig_differences, (records, definition["baseline"], stats)))
+    if system is not None:
+        jobs.append(("reward.png", _fig_reward, (study, definition)))
     if study is not None:
-        try:
-            if _fig_value_function(os.path.join(root, "value_function.png"), study, definition):
-                figures.append("value_function.png")
-        except Exception:   # a figure is not worth failing the report for
-            pass
+        jobs.append(("value_function.png", _draw_value_function, (study, definition)))
+    drawn = _draw([(fn, (os.path.join(root, name),) + args) for name, fn, args in jobs], workers)
+    figures = [name for (name, _, _), ok in zip(jobs, drawn) if ok]
     text = _markdown(definition, stats, figures, command)
     atomic_write_text(os.path.join(root, "report.md"), text + "\n")
     return stats
