@@ -219,7 +219,7 @@ def _grid_kernel_matrix(grid: FixedGrid, means: np.ndarray, covs: np.ndarray) ->
     """
     q = kernels.shared_cov(covs)
     if q is not None and grid.axes is not None and np.count_nonzero(q - np.diag(np.diag(q))) == 0:
-        return kernels.SeparableGridKernel(grid.axes, np.eye(1, grid.n_points), q).matrix(means)
+        return kernels.SeparableGridKernel(grid.axes, np.zeros((grid.n_points, 1)), q).matrix(means)   # weights unused
     return np.exp(kernels.log_normal_pairwise(grid.points, means, covs))
 
 
