@@ -114,6 +114,10 @@ class Controller(abc.ABC):
     def _reset(self) -> None:
         """Per-run state of a subclass (none by default)."""
 
+    def _prepare(self, k: int) -> None:
+        """Offline work a subclass needs before deciding at time k (none by default); it is
+        done before the step's clock starts."""
+
     def step(self, k: int, measurement) -> Decision:
         """Decide the input at time step k from the new measurement y_k (p,)."""
         if not self._reset_called:
@@ -121,6 +125,7 @@ class Controller(abc.ABC):
         if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0:
             raise ValueError(f"k must be a non-negative integer time step, got {k!r}")
         y = self.system.check_measurement(measurement)
+        self._prepare(int(k))                  # offline work for time k: not part of the step time
         t0 = time.perf_counter()
         belief = self.estimator.update(int(k), y)
         choice = self._decide(int(k), belief)
@@ -181,27 +186,45 @@ def controller_names() -> list[str]:
     return sorted(_REGISTRY)
 
 
+def _describe_default(value):
+    """A JSON value that names a default the same way in every process."""
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    if isinstance(value, (list, tuple)):
+        return [_describe_default(v) for v in value]
+    if isinstance(value, (set, frozenset)):
+        return sorted((_describe_default(v) for v in value), key=repr)
+    if isinstance(value, Mapping):
+        return {str(k): _describe_default(v) for k, v in sorted(value.items(), key=lambda kv: repr(kv[0]))}
+    name = getattr(value, "__qualname__", None)
+    if name is not None:                      # a function or a class
+        return f"{getattr(value, '__module__', '?')}.{name}"
+    cls = type(value)
+    if cls.__repr__ is not object.__repr__:   # a repr of its own: assumed to show the value
+        return f"{cls.__module__}.{cls.__qualname__}: {value!r}"
+    return f"{cls.__module__}.{cls.__qualname__} instance"
+
+
 def resolved_settings(name: str, settings: Mapping[str, Any]) -> dict:
     """``settings`` completed with the defaults of the keyword arguments the controller
-    registered as ``name`` takes, except the horizon a study sets itself (JSON-ready: other
-    defaults appear as their repr).
+    registered as ``name`` takes (but for system, reward and the horizon a study sets itself).
 
-    What a run's result means depends on these, so a study keys its stored results on them:
-    a changed default is then another set of runs, not a silent mix. An unknown name gives
-    the settings unchanged.
+    Defaults are described the same way in every process (functions and classes by their
+    qualified name, sets sorted), so a study can record them and notice when they change. An
+    unknown name gives the settings unchanged.
     """
     _load_builtin()
     factory = _REGISTRY.get(name)
     out = {}
     if factory is not None:
         try:
-            params = inspect.signature(factory).parameters.values()
+            params = list(inspect.signature(factory).parameters.values())
         except (TypeError, ValueError):   # pragma: no cover - a builtin without a signature
-            params = ()
-        for p in params:
-            if p.kind is p.KEYWORD_ONLY and p.default is not p.empty and p.name != "horizon":
-                d = p.default
-                out[p.name] = d if d is None or isinstance(d, (bool, int, float, str)) else repr(d)
+            params = []
+        for i, p in enumerate(params):
+            keyword = p.kind is p.KEYWORD_ONLY or (p.kind is p.POSITIONAL_OR_KEYWORD and i >= 2)
+            if keyword and p.default is not p.empty and p.name != "horizon":
+                out[p.name] = _describe_default(p.default)
     out.update(settings)
     return out
 

@@ -297,3 +297,21 @@ def test_time_variant_dp_with_horizon_one_equals_the_tree():
     for k in (0, 2, 5):
         b = GaussianMixture.gaussian([0.7], [[0.2]])
         np.testing.assert_allclose(dp.input_values(k, b)[0], tree.sequence_values(k, b), rtol=1e-12)
+
+
+def test_time_variant_value_functions_are_built_outside_the_step_time():
+    # Controller.step times _decide; the value functions of time k must exist before it starts.
+    system, reward, grid = tv_integrator(0.05)
+    dp = DynamicProgrammingController(system, reward, horizon=3, grid=grid)
+    ready = []
+    decide = dp._decide
+
+    def watched(k, belief):
+        ready.append(k in dp._tables)
+        return decide(k, belief)
+
+    dp._decide = watched
+    dp.reset(0)
+    for k in range(1, 6):
+        dp.step(k, np.array([0.5]))
+    assert ready == [True] * 5 and sorted(dp._tables) == [0, 1, 2, 3, 4, 5]

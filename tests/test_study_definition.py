@@ -139,12 +139,39 @@ def test_robot_wall_is_the_papers_study():
     assert set(s.labels) <= set(controller_names()) and "deterministic" in s.labels
 
 
-def test_result_keys_cover_the_controllers_defaults():
-    # An explicit default is the same configuration; another value is another set of runs.
+def test_result_keys_do_not_depend_on_the_registry_and_changed_defaults_are_refused(tmp_path):
+    import json
+
+    from nmpc_compare.interface import _describe_default, register_controller
+    from nmpc_compare.study import ResultStore, run_study
     from nmpc_compare.study.definition import ControllerSpec
 
-    implicit = ControllerSpec("stochastic-tree", {})
-    explicit = ControllerSpec("stochastic-tree", {"placement": "gauss-hermite", "points_per_axis": 5})
-    other = ControllerSpec("stochastic-tree", {"placement": "grid"})
-    assert implicit.key == explicit.key != other.key
-    assert ControllerSpec("particle", {}).key == ControllerSpec("particle", {"n_particles": 140}).key
+    # the key is the same before and after the controller is registered (a report in a fresh
+    # process reads the runs before the study file has registered its controllers)
+    from nmpc_compare.interface import _REGISTRY
+
+    spec = ControllerSpec("keys-test-controller", {"n": 3})
+    before = spec.key
+    register_controller("keys-test-controller", lambda system, reward, *, horizon=4, n=1, tags=frozenset("ba"): None)
+    try:
+        assert spec.key == before
+        assert spec.defaults() == {"tags": ["a", "b"]}             # sets sorted: the same in every process
+    finally:
+        _REGISTRY.pop("keys-test-controller")
+    assert _describe_default(np.tanh) == "numpy.tanh"
+
+    # runs stored with other defaults than the code's current ones are not mixed with new runs
+    study = load_experiment("robot-wall").replace(runs=2, steps=2, horizon=1, controllers=["deterministic", "stochastic-tree"])
+    out = str(tmp_path / "s")
+    run_study(study, out, workers=1)
+    store = ResultStore(out)
+    manifest = store.manifest()
+    tree_key = study.spec("stochastic-tree").key
+    assert manifest["defaults"][tree_key]["placement"] == "gauss-hermite"
+    manifest["defaults"][tree_key]["placement"] = "grid"           # as if stored by older code
+    with open(store.manifest_path, "w") as fh:
+        json.dump(manifest, fh)
+    with pytest.raises(StudyError, match=r"defaults of controller 'stochastic-tree' changed .*placement: 'grid' -> 'gauss-hermite'"):
+        run_study(study, out, workers=1)
+    # giving the old value as a setting is another result key: it runs, next to the stored ones
+    run_study(study.replace(controllers=["deterministic", ("stochastic-tree", {"placement": "grid"})]), out, workers=1)

@@ -291,7 +291,8 @@ class DynamicProgrammingController(Controller):
 
     value_function : a ValueFunction, a path to a saved one, or None to build it here.
         A time-variant system (a_k, Q_k) needs one per start time k: they are built on first use
-        of each k (value_function must then be None) and kept, up to ``MAX_START_TIMES``.
+        of each k, before the step's clock starts (value_function must then be None), and kept,
+        up to ``MAX_START_TIMES``.
     grid : the DP grid (FixedGrid, (lower, upper, counts), or None for ``default_grid``).
     min_grid_mass : below this predicted mass on the grid the step falls back to the tree search.
     points_per_axis, placement, spread : the online Dirac placement, as for stochastic-tree.
@@ -358,6 +359,9 @@ class DynamicProgrammingController(Controller):
             vf = build_value_function(self.system, self.reward, self.horizon, self.grid, k0=k)
             hit = self._tables[k] = self._online_tables(vf)
         return hit
+
+    def _prepare(self, k: int) -> None:
+        self._tables_at(k)         # a time-variant system's value functions for start time k
 
     @property
     def _fast(self):

@@ -97,12 +97,16 @@ class ControllerSpec:
 
     @property
     def key(self) -> str:
-        """Directory key of its results: the label and a hash of (name, settings with the
-        controller's defaults filled in), so that a changed default does not reuse old runs."""
+        """Directory key of its results: the label and a hash of (name, settings). It depends
+        on nothing else (not on the registry, nor on the process), so every process finds the
+        same runs; the controller's defaults are checked through the manifest instead."""
+        return f"{self.label}-{_short_hash(_json_canonical([self.name, dict(self.settings)]), 10)}"
+
+    def defaults(self) -> dict:
+        """The keyword defaults of the registered controller that its settings leave in force."""
         from ..interface import resolved_settings
 
-        full = resolved_settings(self.name, self.settings)
-        return f"{self.label}-{_short_hash(_json_canonical([self.name, full]), 10)}"
+        return {k: v for k, v in resolved_settings(self.name, self.settings).items() if k not in self.settings}
 
     def describe(self) -> dict:
         return {"label": self.label, "name": self.name, "settings": dict(self.settings)}

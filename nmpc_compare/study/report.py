@@ -302,7 +302,8 @@ def write_report(out, *, study=None, command: str | None = None, workers: int = 
 
     ``study``: the Study (for the reward and value-function figures); default: re-loaded from
     the source in the manifest, and those figures are left out if that is not possible.
-    ``workers``: processes that draw the figures (1: in this process).
+    ``workers``: processes that draw the figures (1: in this process). As with any
+    multiprocessing, a script that passes more than 1 needs ``if __name__ == "__main__":``.
     """
     definition, records, stats = load_results(out)
     root = ResultStore(out).root

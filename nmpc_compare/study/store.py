@@ -129,22 +129,44 @@ class ResultStore:
         except json.JSONDecodeError as exc:
             raise StudyError(f"{self.manifest_path} is not a valid manifest ({exc})") from None
 
+    def _check_defaults(self, stored: dict | None, study: Study) -> None:
+        """Refuse to add runs next to stored ones that were made with other controller defaults."""
+        for spec in study.controllers:
+            before = (stored or {}).get(spec.key)
+            current = spec.defaults()
+            if before is None or before == current:
+                continue
+            folder = os.path.join(self.runs_dir, spec.key)
+            if os.path.isdir(folder) and any(n.endswith(".json") for n in os.listdir(folder)):
+                changed = sorted(k for k in set(before) | set(current) if before.get(k) != current.get(k))
+                what = ", ".join(f"{k}: {before.get(k)!r} -> {current.get(k)!r}" for k in changed)
+                raise StudyError(f"{self.root}: the defaults of controller {spec.label!r} changed since "
+                                 f"its runs were stored ({what}); choose another --out, or give the old "
+                                 f"values as its settings")
+
     def open(self, study: Study, command: str | None = None) -> None:
-        """Create the directory for ``study``, or check that it holds results of the same study."""
+        """Create the directory for ``study``, or check that it holds results of the same study
+        made with the same controller defaults."""
+        stored = None
         if os.path.exists(self.manifest_path):
             stored = self.manifest()
             if stored.get("identity") != study.identity:
                 raise StudyError(f"{self.root} holds the results of another study "
                                  f"({stored.get('definition', {}).get('experiment', '?')}, identity "
                                  f"{stored.get('identity')} != {study.identity}); choose another --out")
+            self._check_defaults(stored.get("defaults"), study)
         elif os.path.isdir(self.root) and os.listdir(self.root):
             raise StudyError(f"{self.root} is not empty and holds no study; choose another --out")
         os.makedirs(self.runs_dir, exist_ok=True)
         for spec in study.controllers:
             os.makedirs(os.path.join(self.runs_dir, spec.key), exist_ok=True)
             self._clean(os.path.join(self.runs_dir, spec.key))
+        # the defaults each result key's runs were made with (a manifest from before this
+        # record has none: those runs cannot be checked)
+        defaults = dict((stored or {}).get("defaults", {}))
+        defaults.update({spec.key: spec.defaults() for spec in study.controllers})
         manifest = {"format": FORMAT, "identity": study.identity, "definition": study.describe(),
-                    "command": command}
+                    "command": command, "defaults": defaults}
         atomic_write_text(self.manifest_path, json.dumps(manifest, indent=2) + "\n")
 
     @staticmethod
