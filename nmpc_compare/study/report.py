@@ -256,8 +256,9 @@ def _fig_value_function(path, study, definition) -> bool:
     def policy(x):
         return system.inputs[np.argmax(ctrl.state_values(x, n=0), axis=1), 0]
 
+    when = " (plan starting at k = 0)" if system.time_variant else ""
     _contour(axes[0, 0], J1, lo, hi, system.state_names,
-             "DP value function J_1(x) = max_u Q_1(x, u)")
+             "DP value function J_1(x) = max_u Q_1(x, u)" + when)
     grid = getattr(ctrl, "grid", None)
     if grid is not None:
         axes[0, 0].scatter(grid.points[:, 0], grid.points[:, 1], s=3, c="w", alpha=0.6)
