@@ -16,6 +16,7 @@ from numba import njit
 
 __all__ = ["gm_sum", "grid_sum"]
 
+
 def _jit(**options):
     """numba.njit with an on-disk cache where one can be written (next to this file or in the
     user's cache directory), and without one otherwise (compiled again in every process)."""
@@ -45,7 +46,6 @@ def gm_sum(points, means, inv, log_c, weights):  # pragma: no cover - compiled
     M = means.shape[0]
     out = np.empty(B)
     logk = np.empty(M)
-    z = np.empty(d)
     for b in range(B):
         top = -np.inf
         for j in range(M):
@@ -54,7 +54,6 @@ def gm_sum(points, means, inv, log_c, weights):  # pragma: no cover - compiled
                 s = 0.0
                 for c in range(r + 1):
                     s += inv[j, r, c] * (points[b, c] - means[j, c])
-                z[r] = s
                 q += s * s
             lk = log_c[j] - 0.5 * q
             logk[j] = lk

@@ -1,4 +1,4 @@
-"""CasADi SX functions replayed instruction by instruction on numpy arrays.
+"""CasADi SX functions replayed on numpy arrays.
 
 CasADi's own numeric evaluation of a function over n points (a wide argument) costs about a
 microsecond per point plus a fixed call overhead of tens of microseconds; replaying the
@@ -87,7 +87,7 @@ _OPS = _op_table()
 
 
 class NumpyForm:
-    """A CasADi SX function replayed instruction by instruction on numpy arrays.
+    """A CasADi SX function replayed on numpy arrays, its instructions as one generated function.
 
     Every value is a vector over a batch of n points, so one pass evaluates the whole batch at
     numpy speed (CasADi's own evaluation of a wide argument costs about a microsecond per

@@ -29,7 +29,7 @@ from ._validation import check_positive_int
 from .rewards import Reward
 from .systems import System
 
-__all__ = ["Decision", "Choice", "Controller", "register_controller", "make_controller", "resolved_settings",
+__all__ = ["Decision", "Choice", "Controller", "register_controller", "make_controller", "controller_defaults",
            "controller_names", "as_generator", "make_estimator"]
 
 
@@ -205,27 +205,26 @@ def _describe_default(value):
     return f"{cls.__module__}.{cls.__qualname__} instance"
 
 
-def resolved_settings(name: str, settings: Mapping[str, Any]) -> dict:
-    """``settings`` completed with the defaults of the keyword arguments the controller
-    registered as ``name`` takes (but for system, reward and the horizon a study sets itself).
+def controller_defaults(name: str) -> dict:
+    """The keyword defaults of the controller registered as ``name`` (but for system, reward
+    and the horizon a study sets itself), {} for an unknown name.
 
     Defaults are described the same way in every process (functions and classes by their
-    qualified name, sets sorted), so a study can record them and notice when they change. An
-    unknown name gives the settings unchanged.
+    qualified name, sets sorted), so a study can record them and notice when they change.
     """
     _load_builtin()
     factory = _REGISTRY.get(name)
+    if factory is None:
+        return {}
+    try:
+        params = list(inspect.signature(factory).parameters.values())
+    except (TypeError, ValueError):   # pragma: no cover - a builtin without a signature
+        return {}
     out = {}
-    if factory is not None:
-        try:
-            params = list(inspect.signature(factory).parameters.values())
-        except (TypeError, ValueError):   # pragma: no cover - a builtin without a signature
-            params = []
-        for i, p in enumerate(params):
-            keyword = p.kind is p.KEYWORD_ONLY or (p.kind is p.POSITIONAL_OR_KEYWORD and i >= 2)
-            if keyword and p.default is not p.empty and p.name != "horizon":
-                out[p.name] = _describe_default(p.default)
-    out.update(settings)
+    for i, p in enumerate(params):
+        keyword = p.kind is p.KEYWORD_ONLY or (p.kind is p.POSITIONAL_OR_KEYWORD and i >= 2)
+        if keyword and p.default is not p.empty and p.name != "horizon":
+            out[p.name] = _describe_default(p.default)
     return out
 
 

@@ -119,23 +119,16 @@ class OnlinePlacement:
         return grid, np.asarray(log_omega, dtype=float)
 
     def _transform(self, cov: np.ndarray):
-        """Principal-axis map V sqrt(Lambda) (..., d, d) and 0.5 log det C; the last one is cached
-        (a filter-free belief N(y, R) has the same covariance at every step)."""
-        key = (cov.dtype.str, cov.shape, cov.tobytes()) if cov.ndim == 2 else None
-        last = self.__dict__.get("_last_transform")
-        if key is not None and last is not None and last[0] == key:
-            return last[1], last[2]
+        """Principal-axis map V sqrt(Lambda) (..., d, d) and 0.5 log det C."""
         evals, evecs = np.linalg.eigh(cov)
         evals = np.maximum(evals, 1e-300)
         transform = evecs * np.sqrt(evals)[..., None, :]
-        half_logdet = 0.5 * np.log(evals).sum(axis=-1)
-        if key is not None:
-            self.__dict__["_last_transform"] = (key, _read_only(transform), half_logdet)
-        return transform, half_logdet
+        return transform, 0.5 * np.log(evals).sum(axis=-1)
 
     def place(self, mean: np.ndarray, cov: np.ndarray):
         """Points (..., L, d) and log quadrature weights (..., L) for densities of mean (..., d), cov (..., d, d)."""
         if cov.ndim == 2:       # one density: the offsets from its mean are cached per covariance
+            # (a filter-free belief N(y, R) has the same covariance at every step)
             key = (cov.dtype.str, cov.shape, cov.tobytes())
             last = self.__dict__.get("_last_offsets")
             if last is None or last[0] != key:

@@ -171,6 +171,11 @@ class ValueFunction:
         return self.J(n).expect_under_gm(one, means[..., None, :], covs[..., None, :, :])
 
 
+def _separable(grid: FixedGrid | None, q: np.ndarray) -> bool:
+    """Whether N(mu_i; m, q) over the grid factorises over its axes: a tensor grid, q diagonal."""
+    return grid is not None and grid.axes is not None and np.count_nonzero(q - np.diag(np.diag(q))) == 0
+
+
 class _ExpectationUnderQ:
     """E{J(x')} for x' ~ N(m, Q) at many means m (..., d), for one fixed Q (constant noise).
 
@@ -187,12 +192,11 @@ class _ExpectationUnderQ:
         self._k = weights.shape[1]
         self._parts = []
         n_rest = J.n_dm
-        axes = grid.axes if grid is not None else None
-        if axes is not None and np.count_nonzero(Q - np.diag(np.diag(Q))) == 0 \
-                and J.n_dm >= grid.n_points and np.array_equal(J.dm_points[-grid.n_points:], grid.points):
+        if _separable(grid, Q) and J.n_dm >= grid.n_points \
+                and np.array_equal(J.dm_points[-grid.n_points:], grid.points):
             # the grid part (last, by construction) factorises over the axes
             n_rest = J.n_dm - grid.n_points
-            self._parts.append(kernels.SeparableGridKernel(axes, weights[n_rest:], Q))
+            self._parts.append(kernels.SeparableGridKernel(grid.axes, weights[n_rest:], Q))
         if n_rest:
             self._parts.append(kernels.SharedCovarianceKernel(J.dm_points[:n_rest], weights[:n_rest], Q))
 
@@ -218,7 +222,7 @@ def _grid_kernel_matrix(grid: FixedGrid, means: np.ndarray, covs: np.ndarray) ->
     product of 1-D kernels); otherwise the pairwise log kernels are exponentiated.
     """
     q = kernels.shared_cov(covs)
-    if q is not None and grid.axes is not None and np.count_nonzero(q - np.diag(np.diag(q))) == 0:
+    if q is not None and _separable(grid, q):
         return kernels.SeparableGridKernel(grid.axes, np.zeros((grid.n_points, 1)), q).matrix(means)   # weights unused
     return np.exp(kernels.log_normal_pairwise(grid.points, means, covs))
 

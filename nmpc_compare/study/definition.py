@@ -104,9 +104,9 @@ class ControllerSpec:
 
     def defaults(self) -> dict:
         """The keyword defaults of the registered controller that its settings leave in force."""
-        from ..interface import resolved_settings
+        from ..interface import controller_defaults
 
-        return {k: v for k, v in resolved_settings(self.name, self.settings).items() if k not in self.settings}
+        return {k: v for k, v in controller_defaults(self.name).items() if k not in self.settings}
 
     def describe(self) -> dict:
         return {"label": self.label, "name": self.name, "settings": dict(self.settings)}
