@@ -6,4 +6,5 @@ Each entry maps a name to a module that defines a module-level ``study`` or a
 
 EXPERIMENTS = {
     "robot-wall": "experiments.robot_wall",
+    "robot-wall-no-trough": "experiments.robot_wall_no_trough",
 }
