@@ -1,5 +1,7 @@
 """Dynamic-programming value functions: consistency with the tree search and with simulation."""
 
+import json
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -7,6 +9,7 @@ import pytest
 from nmpc_compare import FixedGrid, GaussianMixture, MixtureFunction, Reward, StageReward, System
 from nmpc_compare.controllers import (DynamicProgrammingController, StochasticTreeSearch, ValueFunction,
                                       build_value_function)
+from nmpc_compare.controllers import dp as dp_module
 from nmpc_compare.examples.robot_wall import robot_wall_reward, robot_wall_system
 
 SYSTEM, REWARD = robot_wall_system(), robot_wall_reward()
@@ -286,8 +289,13 @@ def test_time_variant_dp_builds_one_value_function_per_start_time():
             assert np.argmax(v_dp) == np.unravel_index(np.argmax(v_tree), v_tree.shape)[0]
     assert sorted(dp._tables) == [0, 3, 7]
     assert not np.allclose(dp.value_function_at(3).J(1).dm_weights, dp.value_function_at(0).J(1).dm_weights)
-    with pytest.raises(ValueError, match="value_function: a saved value function serves one start time"):
-        DynamicProgrammingController(system, reward, horizon=3, grid=grid, value_function=dp.value_function)
+    # a value function records its start time: the one of k = 0 serves k = 0 (and only k = 0)
+    assert dp.value_function.start_time == 0 and dp.value_function_at(3).start_time == 3
+    reused = DynamicProgrammingController(system, reward, horizon=3, grid=grid, value_function=dp.value_function)
+    assert reused.value_function is dp.value_function
+    with pytest.raises(ValueError, match=r"value_function\[3\]: value function was built for start time "
+                                         r"k = 0, not k = 3"):
+        DynamicProgrammingController(system, reward, horizon=3, grid=grid, value_function={3: dp.value_function})
 
 
 def test_time_variant_dp_with_horizon_one_equals_the_tree():
@@ -315,3 +323,256 @@ def test_time_variant_value_functions_are_built_outside_the_step_time():
     for k in range(1, 6):
         dp.step(k, np.array([0.5]))
     assert ready == [True] * 5 and sorted(dp._tables) == [0, 1, 2, 3, 4, 5]
+
+
+# ------------------------------------------------- saved value functions of a time-variant system
+def tv_noise_integrator(std):
+    """As ``tv_integrator``, and the process noise changes with k too: std_k = std (1 + 0.3 sin(0.7 k))."""
+    system = System(dynamics=lambda x, u, k: x + (1.0 + 0.5 * ca.sin(0.9 * k)) * u, state_dim=1,
+                    inputs=[-0.5, 0.0, 0.5], measurement_noise=[[1e-6]], time_variant=True,
+                    process_noise=lambda x, u, k: (std * (1.0 + 0.3 * ca.sin(0.7 * k))) ** 2)
+    return (system,) + tv_integrator(std)[1:]
+
+
+def _rewrite_header(src, dst, **changes):
+    """Copy a value-function file with header entries changed (None: removed)."""
+    with np.load(src) as data:
+        arrays = {key: data[key] for key in data.files}
+    header = json.loads(bytes(arrays["header"]).decode())
+    for key, value in changes.items():
+        if value is None:
+            header.pop(key, None)
+        else:
+            header[key] = value
+    arrays["header"] = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
+    with open(dst, "wb") as fh:
+        np.savez(fh, **arrays)
+
+
+TV_BELIEFS = [GaussianMixture.gaussian([x0], [[0.05 ** 2]]) for x0 in (-1.0, 0.3, 1.9, 3.2)]
+
+
+@pytest.mark.parametrize("make", [tv_integrator, tv_noise_integrator])
+def test_time_variant_value_functions_saved_and_loaded_give_identical_decisions(tmp_path, monkeypatch, make):
+    system, reward, grid = make(0.05)
+    assert system.has_constant_noise == (make is tv_integrator)       # the fast and the general path
+    fresh = DynamicProgrammingController(system, reward, horizon=3, grid=grid)
+    for k in (3, 7):
+        fresh.value_function_at(k)
+    paths = fresh.save_value_functions(tmp_path / "vf")
+    assert [p.name for p in paths] == ["value_function_k0.npz", "value_function_k3.npz", "value_function_k7.npz"]
+    loaded_vfs = {k: ValueFunction.load(tmp_path / "vf" / f"value_function_k{k}.npz", system, reward)
+                  for k in (0, 3, 7)}
+    assert [vf.start_time for vf in loaded_vfs.values()] == [0, 3, 7]
+    # the start times give different value functions, so reusing one at another k would show
+    assert not np.allclose(loaded_vfs[3].J(1).dm_weights, loaded_vfs[0].J(1).dm_weights)
+    forms = {"folder": str(tmp_path / "vf"), "folder path": tmp_path / "vf",
+             "mapping of paths": {k: str(tmp_path / "vf" / f"value_function_k{k}.npz") for k in (0, 3, 7)},
+             "mapping of objects": loaded_vfs,
+             "mapping after JSON": {"3": str(tmp_path / "vf" / "value_function_k3.npz")},
+             "one file": tmp_path / "vf" / "value_function_k7.npz"}
+    want_ks = {"mapping after JSON": [3], "one file": [7]}
+
+    def no_build(*args, **kwargs):
+        raise AssertionError("a supplied value function was built again")
+
+    for form, value_function in forms.items():
+        with monkeypatch.context() as mp:
+            mp.setattr(dp_module, "build_value_function", no_build)
+            loaded = DynamicProgrammingController(system, reward, horizon=3, value_function=value_function)
+            ks = want_ks.get(form, [0, 3, 7])
+            assert sorted(loaded._tables) == ks, form
+            for k in ks:
+                for b in TV_BELIEFS:
+                    np.testing.assert_array_equal(loaded.input_values(k, b)[0], fresh.input_values(k, b)[0])
+                    np.testing.assert_array_equal(loaded.input_values(k, b)[1], fresh.input_values(k, b)[1])
+            loaded.reset(0)
+            fresh.reset(0)
+            for k in ks:
+                for y in (-1.0, 0.3, 1.9):
+                    d_new, d_old = loaded.step(k, np.array([y])), fresh.step(k, np.array([y]))
+                    assert (d_new.input_index, d_new.predicted_value) == (d_old.input_index, d_old.predicted_value)
+        # a start time that was not supplied is built on first use, as without saved ones
+        b = TV_BELIEFS[1]
+        np.testing.assert_array_equal(loaded.input_values(5, b)[0], fresh.input_values(5, b)[0])
+        assert 5 in loaded._tables
+
+
+def test_time_variant_value_function_at_the_wrong_start_time_is_refused(tmp_path):
+    system, reward, grid = tv_integrator(0.05)
+    vf3 = build_value_function(system, reward, 3, grid, k0=3)
+    assert vf3.start_time == 3 and vf3.meta["start_time"] == 3
+    path = tmp_path / "vf3.npz"
+    vf3.save(path)
+    for given in (vf3, path, str(path)):
+        with pytest.raises(ValueError, match=r"value_function\[5\]: value function was built for start "
+                                             r"time k = 3, not k = 5"):
+            DynamicProgrammingController(system, reward, horizon=3, value_function={5: given})
+    with pytest.raises(ValueError, match="built for start time k = 3, not k = 5"):
+        vf3.check_matches(system, reward, grid, 3, k0=5)
+    with pytest.raises(ValueError, match="built for start time k = 3, not k = 5"):
+        ValueFunction.load(path, system, reward, k0=5)
+    assert ValueFunction.load(path, system, reward).start_time == 3     # checked at the time it records
+    # one value function on its own is placed at the start time it records
+    alone = DynamicProgrammingController(system, reward, horizon=3, value_function=path)
+    assert sorted(alone._tables) == [3]
+    np.testing.assert_array_equal(alone.value_function_at(3).J(1).dm_weights, vf3.J(1).dm_weights)
+    # a file whose recorded start time was edited is caught by the probes of a_k at k0 … k0 + N - 1
+    edited = tmp_path / "edited.npz"
+    _rewrite_header(path, edited, start_time=5)
+    with pytest.raises(ValueError, match=r"value_function\[5\]: value function was built for another system"):
+        DynamicProgrammingController(system, reward, horizon=3, value_function={5: edited})
+    # a time-variant value function for a time-invariant system, and the other way round
+    ti_system, ti_reward, ti_grid = integrator(0.05)
+    with pytest.raises(ValueError, match="built for start time k = 3 of a time-variant system, but the "
+                                         "system is time-invariant"):
+        DynamicProgrammingController(ti_system, ti_reward, horizon=3, grid=grid, value_function=path)
+    ti_vf = build_value_function(ti_system, ti_reward, 3, grid, k0=3)
+    assert ti_vf.start_time is None                     # serves every k
+    with pytest.raises(ValueError, match="value_function: value function records no start time"):
+        DynamicProgrammingController(system, reward, horizon=3, value_function=ti_vf)
+
+
+def test_value_function_files_without_a_start_time_are_time_invariant_ones(tmp_path, dp4):
+    """Files saved before start times were recorded have no "start_time" in their header."""
+    new = tmp_path / "new.npz"
+    dp4.value_function.save(new)
+    old = tmp_path / "old.npz"
+    _rewrite_header(new, old, start_time=None)
+    with np.load(old) as data:
+        assert "start_time" not in json.loads(bytes(data["header"]).decode())
+    vf = ValueFunction.load(old, SYSTEM, REWARD)
+    assert vf.start_time is None
+    loaded = DynamicProgrammingController(SYSTEM, REWARD, horizon=4, value_function=old)
+    for b in beliefs():
+        np.testing.assert_array_equal(loaded.input_values(0, b)[0], dp4.input_values(0, b)[0])
+        np.testing.assert_array_equal(loaded.input_values(9, b)[0], dp4.input_values(9, b)[0])
+    system, reward, grid = tv_integrator(0.05)
+    tv_new, tv_old = tmp_path / "tv.npz", tmp_path / "tv_old.npz"
+    build_value_function(system, reward, 3, grid).save(tv_new)
+    _rewrite_header(tv_new, tv_old, start_time=None)
+    with pytest.raises(ValueError, match="value_function: value function records no start time"):
+        DynamicProgrammingController(system, reward, horizon=3, value_function=tv_old)
+    with pytest.raises(ValueError, match="records no start time"):
+        DynamicProgrammingController(system, reward, horizon=3, value_function={0: tv_old})
+
+
+def test_time_variant_corrupt_or_mismatched_value_function_files_are_refused(tmp_path):
+    system, reward, grid = tv_integrator(0.05)
+    dp = DynamicProgrammingController(system, reward, horizon=3, grid=grid)
+    dp.value_function_at(3)
+    folder = tmp_path / "vf"
+    dp.save_value_functions(folder)
+    DynamicProgrammingController(system, reward, horizon=3, value_function=folder)       # as saved: fine
+
+    def variant(name, make_bad):
+        bad = tmp_path / name
+        bad.mkdir()
+        for f in folder.iterdir():
+            (bad / f.name).write_bytes(f.read_bytes())
+        make_bad(bad)
+        return bad
+
+    corrupt = variant("corrupt", lambda d: (d / "value_function_k3.npz").write_bytes(b"not a value function"))
+    with pytest.raises(ValueError, match=r"value_function: .*value_function_k3.npz' is not a readable "
+                                         r"value-function file"):
+        DynamicProgrammingController(system, reward, horizon=3, value_function=corrupt)
+    truncated = variant("truncated", lambda d: (d / "value_function_k3.npz").write_bytes(
+        (folder / "value_function_k3.npz").read_bytes()[:600]))
+    with pytest.raises(ValueError, match="not a readable value-function file"):
+        DynamicProgrammingController(system, reward, horizon=3, value_function=truncated)
+    with pytest.raises(ValueError, match="not a readable value-function file"):
+        DynamicProgrammingController(system, reward, horizon=3,
+                                     value_function={3: truncated / "value_function_k3.npz"})
+    bad_start = variant("bad_start", lambda d: _rewrite_header(folder / "value_function_k3.npz",
+                                                               d / "value_function_k3.npz", start_time=-3))
+    with pytest.raises(ValueError, match="not a readable value-function file"):
+        DynamicProgrammingController(system, reward, horizon=3, value_function=bad_start)
+    twice = variant("twice", lambda d: (d / "copy.npz").write_bytes((folder / "value_function_k3.npz").read_bytes()))
+    with pytest.raises(ValueError, match="both hold start time k = 3"):
+        DynamicProgrammingController(system, reward, horizon=3, value_function=twice)
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ValueError, match="holds no .npz value-function files"):
+        DynamicProgrammingController(system, reward, horizon=3, value_function=tmp_path / "empty")
+    # systems that agree with this one at k = 0 and differ later, in a_k or in Q_k: the
+    # fingerprint probes every time the plan covers, so even the k = 0 value function is refused
+    later_gain = System(dynamics=lambda x, u, k: x + (1.0 + 0.5 * ca.sin(0.8 * k)) * u, state_dim=1,
+                        inputs=[-0.5, 0.0, 0.5], process_noise=[[0.05 ** 2]], measurement_noise=[[1e-6]],
+                        time_variant=True)
+    later_noise = tv_noise_integrator(0.05)[0]
+    for other in (later_gain, later_noise):
+        for given in (folder, {0: folder / "value_function_k0.npz"}):
+            with pytest.raises(ValueError, match="value function was built for another system"):
+                DynamicProgrammingController(other, reward, horizon=3, value_function=given)
+    other_reward = Reward(MixtureFunction(gm_weights=[1.0], gm_means=[[2.5]], gm_covs=[[[0.6 ** 2]]]))
+    with pytest.raises(ValueError, match="another reward"):
+        DynamicProgrammingController(system, other_reward, horizon=3, value_function=folder)
+    with pytest.raises(ValueError, match="another grid"):
+        DynamicProgrammingController(system, reward, horizon=3, value_function=folder,
+                                     grid=FixedGrid.box([-2.0], [5.0], [50]))
+    with pytest.raises(ValueError, match="another horizon"):
+        DynamicProgrammingController(system, reward, horizon=2, value_function=folder)
+    with pytest.raises(ValueError, match="another horizon"):
+        DynamicProgrammingController(system, reward, horizon=4, value_function={3: folder / "value_function_k3.npz"})
+
+
+def test_time_invariant_value_functions_save_to_a_folder_too(tmp_path, dp4):
+    paths = dp4.save_value_functions(tmp_path / "vf")
+    assert [p.name for p in paths] == ["value_function.npz"]
+    loaded = DynamicProgrammingController(SYSTEM, REWARD, horizon=4, value_function=tmp_path / "vf")
+    for b in beliefs():
+        np.testing.assert_array_equal(loaded.input_values(0, b)[0], dp4.input_values(0, b)[0])
+    (tmp_path / "vf" / "second.npz").write_bytes(paths[0].read_bytes())
+    with pytest.raises(ValueError, match="holds 2 value-function files .* a time-invariant system uses one"):
+        DynamicProgrammingController(SYSTEM, REWARD, horizon=4, value_function=tmp_path / "vf")
+
+
+def test_supplied_value_functions_are_kept_when_the_start_time_cap_is_reached():
+    system, reward, grid = tv_integrator(0.05)
+    vf3 = build_value_function(system, reward, 3, grid, k0=3)
+    dp = DynamicProgrammingController(system, reward, horizon=3, value_function={3: vf3})
+    dp.MAX_START_TIMES = 3
+    for k in (0, 1, 2, 4, 5, 6):
+        dp.value_function_at(k)
+        assert dp.value_function_at(3) is vf3 and len(dp._tables) <= 3
+
+
+def test_bad_value_function_arguments_are_refused(tmp_path):
+    system, reward, grid = tv_integrator(0.05)
+    vf3 = build_value_function(system, reward, 3, grid, k0=3)
+    path = tmp_path / "vf3.npz"
+    vf3.save(path)
+    for key in (-1, True, "x", 2.0):
+        with pytest.raises(ValueError, match=r"value_function: the mapping's keys must be start times k "
+                                             r"\(non-negative integers\), got"):
+            DynamicProgrammingController(system, reward, horizon=3, value_function={key: vf3})
+    with pytest.raises(ValueError, match=r"value_function: the mapping \{k: ValueFunction or path\} is empty"):
+        DynamicProgrammingController(system, reward, horizon=3, value_function={})
+    with pytest.raises(TypeError, match=r"value_function\[3\] must be a ValueFunction or the path of a saved "
+                                        r".npz file, got int"):
+        DynamicProgrammingController(system, reward, horizon=3, value_function={3: 3})
+    with pytest.raises(ValueError, match=r"value_function\[3\]: .* is a folder"):
+        DynamicProgrammingController(system, reward, horizon=3, value_function={3: tmp_path})
+    with pytest.raises(ValueError, match=r"value_function\['3'\]: start time k = 3 is given twice"):
+        DynamicProgrammingController(system, reward, horizon=3, value_function={3: vf3, "3": vf3})
+    with pytest.raises(TypeError, match="value_function must be a ValueFunction, the path of a saved one, the "
+                                        "path of a folder"):
+        DynamicProgrammingController(system, reward, horizon=3, value_function=[vf3])
+    with pytest.raises(FileNotFoundError):
+        DynamicProgrammingController(system, reward, horizon=3, value_function=tmp_path / "missing.npz")
+    with pytest.raises(ValueError, match="value_function: a time-invariant system's value function serves "
+                                         "every start time; pass one ValueFunction or the path of one, not a mapping"):
+        DynamicProgrammingController(SYSTEM, REWARD, horizon=2, value_function={0: tmp_path / "x.npz"})
+    with pytest.raises(ValueError, match="k0 must be a non-negative integer start time, got -1"):
+        build_value_function(system, reward, 3, grid, k0=-1)
+    with pytest.raises(ValueError, match="k0 must be a non-negative integer start time, got 1.5"):
+        vf3.check_matches(system, reward, grid, 3, k0=1.5)
+    dp = DynamicProgrammingController(system, reward, horizon=3, value_function=vf3)
+    with pytest.raises(ValueError, match="k must be a non-negative integer start time, got -2"):
+        dp.value_function_at(-2)
+    with pytest.raises(TypeError, match="folder must be a path"):
+        dp.save_value_functions(3)
+    with pytest.raises(ValueError, match="folder: .* exists and is not a folder"):
+        dp.save_value_functions(path)
+    with pytest.raises(TypeError, match="reward must be given with system"):
+        ValueFunction.load(path, system)

@@ -15,6 +15,11 @@ Online, from the belief f: one closed-form hybrid prediction f_u per input and
 so that the online cost does not depend on N. A belief whose predictions have little mass
 on the grid sees only the GM part of J_1; it is detected and the step falls back to the
 tree search, with the reason in the decision.
+
+A time-variant system (a_k, Q_k) needs one value function per start time k: each records the
+k it was built for (``ValueFunction.start_time``; None for a time-invariant system, whose one
+serves every k), and the fingerprint that refuses a value function built for something else
+probes a_k and Q_k at every time its plan covers.
 """
 
 from __future__ import annotations
@@ -22,7 +27,9 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import pathlib
 import tempfile
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -39,6 +46,15 @@ from .tree_search import StochasticTreeSearch
 __all__ = ["ValueFunction", "build_value_function", "default_grid", "DynamicProgrammingController"]
 
 _FORMAT = "nmpc-compare/value-function/1"
+#: What a value function's fingerprint identifies (``ValueFunction.meta``). Files written before
+#: start times were recorded have no "start_time": they are read as time-invariant ones (None).
+_META_KEYS = ("system", "reward", "grid", "horizon", "start_time")
+
+
+def _check_start_time(k, name: str) -> int:
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0:
+        raise ValueError(f"{name} must be a non-negative integer start time, got {k!r}")
+    return int(k)
 
 
 def default_grid(system: System, spacing_std: float = 1.8) -> FixedGrid:
@@ -68,13 +84,22 @@ def _as_grid(grid, system: System) -> FixedGrid:
     raise TypeError("grid must be a FixedGrid, a (lower, upper, counts) triple, or None for the default")
 
 
-def _fingerprint(system: System, reward: Reward, grid: FixedGrid, horizon: int) -> dict:
-    """Hashes identifying what a value function was built for."""
+def _fingerprint(system: System, reward: Reward, grid: FixedGrid, horizon: int, k0: int = 0, *,
+                 probe_horizon: int | None = None) -> dict:
+    """Hashes identifying what a value function was built for.
+
+    A time-invariant system is probed at k = 0, and its value function serves every start time
+    (``start_time`` None); a time-variant one at every time k0 … k0 + N - 1 of the plan that
+    starts at k0 (``start_time`` k0; N is ``probe_horizon``, by default ``horizon``).
+    """
     rng = np.random.default_rng(20070709)
     lo, hi = grid.points.min(axis=0), grid.points.max(axis=0)
     probe = rng.uniform(lo, hi, size=(16, system.state_dim))
     u = system.inputs[rng.integers(system.n_inputs, size=16)]
-    parts = [system.inputs, system.mean_next(probe, u, 0), system.process_cov(probe, u, 0)]
+    parts = [system.inputs]
+    n_probe = horizon if probe_horizon is None else probe_horizon
+    for t in (range(k0, k0 + n_probe) if system.time_variant else (0,)):
+        parts += [system.mean_next(probe, u, t), system.process_cov(probe, u, t)]
 
     def digest(arrays):
         h = hashlib.sha256()
@@ -92,7 +117,8 @@ def _fingerprint(system: System, reward: Reward, grid: FixedGrid, horizon: int) 
     t = reward.terminal
     rparts += [t.gm_weights, t.gm_means, t.gm_covs, t.dm_weights, t.dm_points]
     return {"system": digest(parts), "reward": digest(rparts),
-            "grid": digest([grid.points, grid.weights]), "horizon": int(horizon)}
+            "grid": digest([grid.points, grid.weights]), "horizon": int(horizon),
+            "start_time": int(k0) if system.time_variant else None}
 
 
 @dataclass(frozen=True, eq=False)
@@ -100,7 +126,8 @@ class ValueFunction:
     """The offline value functions J_1 … J_N of one horizon on one grid.
 
     ``stages[n - 1]`` is J_n as a MixtureFunction (GM part: g_n^x; DM part: the grid).
-    ``build_time_s`` is the offline wall time; ``meta`` identifies system, reward, grid, N.
+    ``build_time_s`` is the offline wall time; ``meta`` identifies system, reward, grid, N and
+    the start time (``start_time``).
     """
 
     stages: tuple
@@ -108,6 +135,12 @@ class ValueFunction:
     horizon: int
     meta: dict
     build_time_s: float = 0.0
+
+    @property
+    def start_time(self) -> int | None:
+        """The time k of stage 0 of the plan this serves (a time-variant system's), or None: a
+        time-invariant system's, which serves every k."""
+        return self.meta.get("start_time")
 
     def J(self, n: int) -> MixtureFunction:
         if not 1 <= n <= self.horizon:
@@ -133,14 +166,24 @@ class ValueFunction:
 
     @classmethod
     def load(cls, path, system: System | None = None, reward: Reward | None = None,
-             grid: FixedGrid | None = None, horizon: int | None = None) -> "ValueFunction":
-        """Read a saved value function; refuse a corrupt file or one built for something else."""
+             grid: FixedGrid | None = None, horizon: int | None = None, *,
+             k0: int | None = None) -> "ValueFunction":
+        """Read a saved value function; refuse a corrupt file or one built for something else.
+
+        With ``system`` and ``reward`` given, as ``check_matches`` (grid, horizon: the file's
+        own by default; ``k0``: the start time it is to serve, by default the one it records).
+        """
+        if system is not None and reward is None:
+            raise TypeError("reward must be given with system: the fingerprint covers both")
         try:
             with np.load(os.fspath(path), allow_pickle=False) as data:
                 header = json.loads(bytes(data["header"]).decode())
                 if header.get("format") != _FORMAT:
                     raise ValueError("format")
                 N = int(header["horizon"])
+                start = header.get("start_time")
+                if start is not None and (not isinstance(start, int) or isinstance(start, bool) or start < 0):
+                    raise ValueError(f"start_time {start!r}")
                 g = FixedGrid(data["grid_points"], data["grid_weights"],
                               data["grid_lower"] if "grid_lower" in data else None,
                               data["grid_upper"] if "grid_upper" in data else None)
@@ -152,15 +195,39 @@ class ValueFunction:
         except Exception as exc:  # any decoding problem means the file is not a value function
             raise ValueError(f"{os.fspath(path)!r} is not a readable value-function file ({exc})") from None
         meta = {key: header[key] for key in ("system", "reward", "grid", "horizon")}
+        meta["start_time"] = start
         vf = cls(stages, g, N, meta, float(header.get("build_time_s", 0.0)))
         if system is not None:
-            vf.check_matches(system, reward, grid if grid is not None else g, horizon if horizon else N)
+            vf.check_matches(system, reward, grid if grid is not None else g, horizon if horizon else N, k0=k0)
         return vf
 
-    def check_matches(self, system: System, reward: Reward, grid: FixedGrid, horizon: int) -> None:
-        """Refuse this value function for another system, reward, grid or horizon."""
-        want = _fingerprint(system, reward, grid, horizon)
-        wrong = [key for key in ("system", "reward", "grid", "horizon") if want[key] != self.meta[key]]
+    def check_matches(self, system: System, reward: Reward, grid: FixedGrid, horizon: int, *,
+                      k0: int | None = None) -> None:
+        """Refuse this value function for another system, reward, grid, horizon or start time.
+
+        ``k0``: the start time it is to serve. A time-variant system's value function serves
+        only the one it was built for; None checks it against the one it records. A
+        time-invariant system's serves every k0.
+        """
+        if k0 is not None:
+            k0 = _check_start_time(k0, "k0")
+        if system.time_variant:
+            if self.start_time is None:
+                raise ValueError("value function records no start time (it was built for a time-invariant "
+                                 "system, or saved before start times were recorded), but the system is "
+                                 "time-variant and needs the one built for its start time k: "
+                                 "build_value_function(..., k0=k)")
+            if k0 is not None and k0 != self.start_time:
+                raise ValueError(f"value function was built for start time k = {self.start_time}, not "
+                                 f"k = {k0}; a time-variant system needs the one of each start time")
+            k0 = self.start_time
+        elif self.start_time is not None:
+            raise ValueError(f"value function was built for start time k = {self.start_time} of a "
+                             "time-variant system, but the system is time-invariant")
+        # the system is probed at the times this value function covers, so that another horizon
+        # is reported as that alone
+        want = _fingerprint(system, reward, grid, horizon, k0 or 0, probe_horizon=self.horizon)
+        wrong = [key for key in _META_KEYS if want[key] != self.meta.get(key)]
         if wrong:
             raise ValueError(f"value function was built for another {', '.join(wrong)} "
                              f"(file: {self.meta}, expected: {want})")
@@ -230,6 +297,9 @@ def _grid_kernel_matrix(grid: FixedGrid, means: np.ndarray, covs: np.ndarray) ->
 def build_value_function(system: System, reward: Reward, horizon: int, grid=None, *, k0: int = 0) -> ValueFunction:
     """Dynamic programming J_N … J_1 on a fixed grid (``k0``: the time of stage 0).
 
+    The result records ``start_time = k0`` for a time-variant system, and None for a
+    time-invariant one (whose value function serves every start time).
+
     For a time-invariant system the grid is a finite Markov chain: the kernel matrix
     T_u[i, j] = N(mu_j; a(mu_i, u), Q(mu_i, u)) and the expected stage rewards are computed
     once, and every backup against a J_{n+1} with a grid part is one matrix-vector product,
@@ -239,6 +309,7 @@ def build_value_function(system: System, reward: Reward, horizon: int, grid=None
     import time
 
     horizon = check_positive_int(horizon, "horizon")
+    k0 = _check_start_time(k0, "k0")
     reward.check(system.state_dim, system.n_inputs, horizon)
     grid = _as_grid(grid, system)
     if grid.dim != system.state_dim:
@@ -285,21 +356,88 @@ def build_value_function(system: System, reward: Reward, horizon: int, grid=None
                                           dim=system.state_dim)
         stages.append(J)
     stages.reverse()
-    meta = _fingerprint(system, reward, grid, horizon)
+    meta = _fingerprint(system, reward, grid, horizon, k0)
     return ValueFunction(tuple(stages), grid, horizon, meta, time.perf_counter() - t0)
+
+
+_KINDS = ("a ValueFunction, the path of a saved one, the path of a folder of saved ones, or "
+          "(time-variant system) a mapping {k: ValueFunction or path}")
+
+
+def _one_value_function(item, label: str, kinds: str = "a ValueFunction or the path of a saved .npz file"):
+    """A ValueFunction from one ValueFunction or path; errors name ``label``."""
+    if isinstance(item, ValueFunction):
+        return item
+    if not isinstance(item, (str, os.PathLike)):
+        raise TypeError(f"{label} must be {kinds}, got {type(item).__name__}")
+    if os.path.isdir(item):
+        raise ValueError(f"{label}: {os.fspath(item)!r} is a folder; expected {kinds}")
+    try:
+        return ValueFunction.load(item)
+    except ValueError as exc:
+        raise ValueError(f"{label}: {exc}") from None
+
+
+def _mapping_start_time(key) -> int:
+    """A start time from a mapping key: an int k >= 0, or its decimal string (as after JSON)."""
+    if isinstance(key, str) and key.isdecimal():
+        return int(key)
+    if isinstance(key, bool) or not isinstance(key, (int, np.integer)) or key < 0:
+        raise ValueError(f"value_function: the mapping's keys must be start times k (non-negative "
+                         f"integers), got {key!r}")
+    return int(key)
+
+
+def _value_function_folder(folder, time_variant: bool) -> dict:
+    """{recorded start time: (ValueFunction, label)} from every .npz in ``folder``."""
+    folder = os.fspath(folder)
+    names = sorted(n for n in os.listdir(folder) if n.endswith(".npz"))
+    if not names:
+        raise ValueError(f"value_function: the folder {folder!r} holds no .npz value-function files")
+    if not time_variant and len(names) > 1:
+        raise ValueError(f"value_function: the folder {folder!r} holds {len(names)} value-function files "
+                         f"({', '.join(names)}), but a time-invariant system uses one for every start time")
+    out, where = {}, {}
+    for name in names:
+        path = os.path.join(folder, name)
+        label = f"value_function: {path!r}"
+        vf = _one_value_function(path, "value_function")
+        k = vf.start_time
+        if k is not None and k in out:      # (None, a time-variant system: refused by the check)
+            raise ValueError(f"value_function: {where[k]!r} and {path!r} both hold start time k = {k}")
+        out[k], where[k] = (vf, label), path
+    return out
 
 
 @register_controller("stochastic-dp")
 class DynamicProgrammingController(Controller):
     """Online step from an offline value function: one hybrid prediction per input against J_1.
 
-    value_function : a ValueFunction, a path to a saved one, or None to build it here.
-        A time-variant system (a_k, Q_k) needs one per start time k: they are built on first use
-        of each k, before the step's clock starts (value_function must then be None), and kept,
-        up to ``MAX_START_TIMES``.
-    grid : the DP grid (FixedGrid, (lower, upper, counts), or None for ``default_grid``).
+    value_function : None to build the value function here, or the offline work of an earlier
+        build (each one checked against system, reward, grid, horizon and start time):
+
+        - a ``ValueFunction``, or the path of one saved by ``ValueFunction.save``;
+        - the path of a folder of them, as written by ``save_value_functions`` (every ``*.npz``
+          in it is read; each file is placed at the start time it records);
+        - for a time-variant system, a mapping {k: ValueFunction or path} by start time k.
+
+        A time-invariant system's value function serves every k. A time-variant system
+        (a_k, Q_k) needs one per start time k: those not supplied are built on first use of
+        each k, before the step's clock starts, and kept, up to ``MAX_START_TIMES`` (supplied
+        ones are always kept). ``value_function_at(k)`` returns (and if need be builds) the
+        one of start time k; ``save_value_functions(folder)`` saves all that are held.
+    grid : the DP grid (FixedGrid, (lower, upper, counts), or None for ``default_grid``, or
+        the supplied value functions' grid).
     min_grid_mass : below this predicted mass on the grid the step falls back to the tree search.
     points_per_axis, placement, spread : the online Dirac placement, as for stochastic-tree.
+
+    Offline once, then reuse (time-variant system)::
+
+        dp = DynamicProgrammingController(system, reward, horizon=4)
+        for k in range(T):
+            dp.value_function_at(k)               # builds the value function of start time k
+        dp.save_value_functions("vf")             # vf/value_function_k0.npz, ...
+        dp = DynamicProgrammingController(system, reward, horizon=4, value_function="vf")
     """
 
     name = "stochastic-dp"
@@ -314,25 +452,73 @@ class DynamicProgrammingController(Controller):
             raise ValueError(f"min_grid_mass must be in (0, 1] (a share of probability mass), got {min_grid_mass}")
         self.placement = OnlinePlacement(points_per_axis, spread, placement)
         if value_function is None:
-            grid = _as_grid(grid, system)
-            self.value_function = build_value_function(system, reward, self.horizon, grid)
+            vf = build_value_function(system, reward, self.horizon, _as_grid(grid, system))
+            self.grid = vf.grid
+            self._tables = {0: self._online_tables(vf)}
         else:
-            if system.time_variant:
-                raise ValueError("value_function: a saved value function serves one start time, and a "
-                                 "time-variant system needs one per start time; pass None to build them")
-            if not isinstance(value_function, (ValueFunction, str, os.PathLike)):
-                raise TypeError("value_function must be a ValueFunction or the path of a saved one, "
-                                f"got {type(value_function).__name__}")
-            if not isinstance(value_function, ValueFunction):
-                value_function = ValueFunction.load(value_function)
-            g = _as_grid(grid, system) if grid is not None else value_function.grid
-            value_function.check_matches(system, reward, g, self.horizon)
-            self.value_function = value_function
-        self.grid = self.value_function.grid
-        self._tables = {0: self._online_tables(self.value_function)}
+            given = self._given_value_functions(value_function)       # {start time: (vf, label)}
+            first = next(iter(given.values()))[0]
+            g = _as_grid(grid, system) if grid is not None else first.grid
+            for k, (vf, label) in given.items():
+                try:
+                    vf.check_matches(system, reward, g, self.horizon, k0=k)
+                except ValueError as exc:
+                    raise ValueError(f"{label}: {exc}") from None
+            self.grid = first.grid
+            self._tables = {(k or 0): self._online_tables(vf) for k, (vf, _) in sorted(given.items())}
+        self._kept = dict(self._tables)          # never dropped when MAX_START_TIMES is reached
         self._fallback = StochasticTreeSearch(system, reward, horizon=self.horizon,
                                               points_per_axis=points_per_axis, placement=placement,
                                               spread=spread)
+
+    # ------------------------------------------------------------ supplied value functions
+    def _given_value_functions(self, value_function) -> dict:
+        """{start time (None: time-invariant): (ValueFunction, label for errors)} from the argument."""
+        tv = self.system.time_variant
+        if isinstance(value_function, Mapping):
+            if not tv:
+                raise ValueError("value_function: a time-invariant system's value function serves every "
+                                 "start time; pass one ValueFunction or the path of one, not a mapping")
+            if not value_function:
+                raise ValueError("value_function: the mapping {k: ValueFunction or path} is empty; "
+                                 "pass None to build the value functions here")
+            out = {}
+            for key, item in value_function.items():
+                label = f"value_function[{key!r}]"
+                k = _mapping_start_time(key)
+                if k in out:
+                    raise ValueError(f"{label}: start time k = {k} is given twice")
+                out[k] = (_one_value_function(item, label), label)
+            return out
+        if isinstance(value_function, (str, os.PathLike)) and os.path.isdir(value_function):
+            return _value_function_folder(value_function, tv)
+        vf = _one_value_function(value_function, "value_function", kinds=_KINDS)
+        return {vf.start_time if tv else None: (vf, "value_function")}
+
+    def save_value_functions(self, folder) -> list[pathlib.Path]:
+        """Save every value function held (built or supplied) into ``folder``, created if missing.
+
+        One .npz per start time, ``value_function_k{k}.npz``, for a time-variant system; one
+        ``value_function.npz`` for a time-invariant one. Pass the folder as ``value_function=``
+        to reuse them: every ``*.npz`` in it is read back, so give it a folder of its own.
+        Returns the paths written, by start time.
+        """
+        if not isinstance(folder, (str, os.PathLike)):
+            raise TypeError(f"folder must be a path (str or os.PathLike), got {type(folder).__name__}")
+        folder = pathlib.Path(folder)
+        if folder.exists() and not folder.is_dir():
+            raise ValueError(f"folder: {os.fspath(folder)!r} exists and is not a folder")
+        folder.mkdir(parents=True, exist_ok=True)
+        if not self.system.time_variant:
+            path = folder / "value_function.npz"
+            self._tables[0][0].save(path)
+            return [path]
+        paths = []
+        for k in sorted(self._tables):
+            path = folder / f"value_function_k{k}.npz"
+            self._tables[k][0].save(path)
+            paths.append(path)
+        return paths
 
     def _online_tables(self, vf: ValueFunction) -> tuple:
         """(value function, constant-noise fast path or None, g_1^x, grid weights of J_1)."""
@@ -349,9 +535,14 @@ class DynamicProgrammingController(Controller):
             fast = _ExpectationUnderQ(J1, self.system.process_noise, mass_weights, self.grid)
         return vf, fast, self.reward.stage(1).state, J1.dm_weights[-G:]
 
+    @property
+    def value_function(self) -> ValueFunction:
+        """The value functions of the plan that starts at k = 0 (at every k, time-invariant system)."""
+        return self._tables_at(0)[0]
+
     def value_function_at(self, k: int) -> ValueFunction:
-        """The value functions J_1 … J_N of the plan that starts at time k."""
-        return self._tables_at(k)[0]
+        """The value functions J_1 … J_N of the plan that starts at time k (built if not held)."""
+        return self._tables_at(_check_start_time(k, "k"))[0]
 
     def _tables_at(self, k: int) -> tuple:
         if not self.system.time_variant:
@@ -359,7 +550,7 @@ class DynamicProgrammingController(Controller):
         hit = self._tables.get(k)
         if hit is None:
             if len(self._tables) >= self.MAX_START_TIMES:
-                self._tables = {0: self._tables[0]}
+                self._tables = dict(self._kept)
             vf = build_value_function(self.system, self.reward, self.horizon, self.grid, k0=k)
             hit = self._tables[k] = self._online_tables(vf)
         return hit
@@ -370,7 +561,7 @@ class DynamicProgrammingController(Controller):
     @property
     def _fast(self):
         """The constant-noise fast path of start time 0 (for introspection and tests)."""
-        return self._tables[0][1]
+        return self._tables_at(0)[1]
 
     def input_values(self, k: int, belief) -> tuple[np.ndarray, np.ndarray]:
         """V(u) over U (|U|,) and the predicted mass on the grid per input (|U|,)."""

@@ -64,12 +64,18 @@ def _fmt_p(p) -> str:
     return f"{p:.2g}" if p >= 1e-300 else "< 1e-300"
 
 
+def _initial_text(initial: dict) -> str:
+    if initial.get("type") == "uniform":
+        box = " x ".join(f"[{lo:.4g}, {hi:.4g}]" for lo, hi in zip(initial["low"], initial["high"]))
+        return f"initial states uniform on {box}"
+    return f"initial states {initial}"
+
+
 def _markdown(definition, stats: StudyStatistics, figures: list[str], command: str | None) -> str:
     base = definition["baseline"]
     lines = [f"# Study `{definition['experiment']}`", ""]
     lines += [f"{definition['runs']} runs of {definition['steps']} steps, horizon N = {definition['horizon']}, "
-              f"seed {definition['seed']}, baseline `{base}`; initial states "
-              f"U[{definition['initial']['low']}, {definition['initial']['high']}].", ""]
+              f"seed {definition['seed']}, baseline `{base}`; {_initial_text(definition['initial'])}.", ""]
     if command:
         lines += ["Command:", "", f"    {command}", ""]
     lines += ["**Average step reward** of a run: the mean over k = 0 … T-1 of the stage reward "
