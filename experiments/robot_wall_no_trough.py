@@ -25,7 +25,7 @@ from nmpc_compare.mixtures import MixtureFunction
 from nmpc_compare.rewards import Reward
 from nmpc_compare.study import Study, UniformBox
 
-from .robot_wall import CONTROLLERS
+from experiments.robot_wall import CONTROLLERS
 
 #: Components 1-5 of the reconstruction; weights divided by 1.000513 (the maximum of their sum
 #: with the peak at 0.8126), the peak mean moved from 0.8115 to 0.8126 (found by root-finding on

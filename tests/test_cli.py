@@ -9,6 +9,7 @@ import sys
 import pytest
 
 from nmpc_compare.cli import main
+from nmpc_compare.study import StudyError
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -124,3 +125,37 @@ def test_figures_drawn_in_worker_processes_equal_those_drawn_here(tmp_path):
     assert open(os.path.join(out, "report.md")).read() == report
     for f in pngs:          # same figure, drawn by another process (Agg is deterministic)
         assert open(os.path.join(out, f), "rb").read() == here[f], f
+
+
+def test_a_missing_saved_value_function_exits_2_with_one_line(capsys, tmp_path):
+    study = tmp_path / "missing_vf.py"
+    study.write_text(
+        "from experiments.robot_wall import make_study\n"
+        "study = make_study().replace(runs=2, steps=2, controllers=[\n"
+        "    ('deterministic', {}), ('stochastic-dp', {'value_function': 'no/such/vf.npz'})])\n")
+    assert main(["run", str(study), "--out", str(tmp_path / "o"), "--workers", "1", "--no-progress"]) == 2
+    line = one_line_error(capsys)
+    assert "stochastic-dp" in line and "value_function: no such file or folder 'no/such/vf.npz'" in line
+
+
+def test_a_study_file_building_on_a_registered_experiment_runs_its_own_study(tmp_path):
+    from nmpc_compare.study import load_experiment
+    own = tmp_path / "own.py"
+    own.write_text("from experiments.robot_wall import make_study\n"
+                   "study = make_study().replace(runs=3, steps=5)\n")
+    s = load_experiment(str(own))
+    assert (s.runs, s.steps) == (3, 5)          # the file's study, not the imported make_study()
+    both = tmp_path / "both.py"
+    both.write_text("from experiments.robot_wall import make_study as _m\n"
+                    "study = _m()\n"
+                    "def make_study():\n    return _m()\n")
+    with pytest.raises(StudyError, match="defines both a module-level 'study' and a 'make_study\\(\\)'"):
+        load_experiment(str(both))
+
+
+def test_a_study_file_that_fails_to_load_exits_2_with_one_line(capsys, tmp_path):
+    bad = tmp_path / "bad.py"
+    bad.write_text("import numpy as np\n\nfrom .robot_wall import CONTROLLERS\n")
+    assert main(["run", str(bad), "--out", str(tmp_path / "o")]) == 2
+    line = one_line_error(capsys)
+    assert "failed to load (line 3): ImportError: attempted relative import" in line

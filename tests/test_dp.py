@@ -531,10 +531,11 @@ def test_supplied_value_functions_are_kept_when_the_start_time_cap_is_reached():
     system, reward, grid = tv_integrator(0.05)
     vf3 = build_value_function(system, reward, 3, grid, k0=3)
     dp = DynamicProgrammingController(system, reward, horizon=3, value_function={3: vf3})
-    dp.MAX_START_TIMES = 3
+    dp.MAX_START_TIMES = 3                   # built ones kept besides the supplied ones
     for k in (0, 1, 2, 4, 5, 6):
         dp.value_function_at(k)
-        assert dp.value_function_at(3) is vf3 and len(dp._tables) <= 3
+        assert dp.value_function_at(3) is vf3 and len(dp._tables) <= 1 + 3
+    assert 6 in dp._tables                   # the latest built one is held after the reset
 
 
 def test_bad_value_function_arguments_are_refused(tmp_path):
@@ -558,8 +559,14 @@ def test_bad_value_function_arguments_are_refused(tmp_path):
     with pytest.raises(TypeError, match="value_function must be a ValueFunction, the path of a saved one, the "
                                         "path of a folder"):
         DynamicProgrammingController(system, reward, horizon=3, value_function=[vf3])
-    with pytest.raises(FileNotFoundError):
+    with pytest.raises(FileNotFoundError, match=r"value_function: no such file or folder .*missing.npz"):
         DynamicProgrammingController(system, reward, horizon=3, value_function=tmp_path / "missing.npz")
+    with pytest.raises(FileNotFoundError, match=r"value_function\[4\]: no such file or folder .*missing.npz"):
+        DynamicProgrammingController(system, reward, horizon=3, value_function={4: tmp_path / "missing.npz"})
+    with pytest.raises(ValueError, match="k0 must be a non-negative integer start time, got -7"):
+        ValueFunction.load(path, k0=-7)
+    with pytest.raises(TypeError, match="k0 is checked against a system"):
+        ValueFunction.load(path, k0=3)
     with pytest.raises(ValueError, match="value_function: a time-invariant system's value function serves "
                                          "every start time; pass one ValueFunction or the path of one, not a mapping"):
         DynamicProgrammingController(SYSTEM, REWARD, horizon=2, value_function={0: tmp_path / "x.npz"})

@@ -20,7 +20,11 @@ def _state_reward(study):
 
 
 def _maximum(g):
-    res = minimize(lambda z: -g(z)[0], x0=[1.0, 0.0], method="Nelder-Mead",
+    """The global maximum: a scan of the plotted region, refined by Nelder-Mead from its best point."""
+    X, A = np.meshgrid(np.linspace(-3.0, 9.0, 1201), np.linspace(-1.3, 1.3, 261))
+    Z = g(np.column_stack([X.ravel(), A.ravel()]))
+    start = [X.ravel()[np.argmax(Z)], A.ravel()[np.argmax(Z)]]
+    res = minimize(lambda z: -g(z)[0], x0=start, method="Nelder-Mead",
                    options=dict(xatol=1e-10, fatol=1e-14, maxiter=4000))
     return res.x, -res.fun
 
@@ -55,11 +59,12 @@ def test_the_reconstruction_has_a_trough_behind_the_wall_that_rises_again():
     assert v[i] < -0.05 and -2.0 < BEHIND[i] < 0.0 and v[0] > v[i] + 0.05
 
 
-def test_the_variant_without_trough_is_nonnegative_and_rises_towards_the_wall():
+def test_the_variant_without_trough_rises_from_behind_the_wall_to_the_peak():
     g = _state_reward(load_experiment("robot-wall-no-trough"))
+    assert np.all(g.gm_weights > 0) and g.n_dm == 0      # hence g >= 0
     for alpha in ALPHAS:
         v = _along_x(g, alpha, np.linspace(-10.0, 1.0, 1101))
-        assert v.min() >= 0.0 and np.all(np.diff(v) >= -1e-12), alpha
+        assert np.all(np.diff(v) >= -1e-12), alpha
     # and it is the reconstruction's five positive components, otherwise unchanged
     full = robot_wall.robot_wall_state_reward()
     pts = np.array(list(itertools.product([2.5, 4.0, 6.0], [-0.3, 0.0, 0.3])))

@@ -1,8 +1,11 @@
 """Where the robot-wall comparison's paired differences come from: runs that cross the wall.
 
-    python docs/results/wall_crossings.py out/robot-wall [out/robot-wall-no-trough ...]
+    python docs/results/wall_crossings.py [out/robot-wall out/robot-wall-no-trough ...]
 
-For each stored study (an output directory of ``nmpc-compare run``) and controller: the runs
+First, the mechanism, on both rewards (no stored runs needed): the noise-free 4-step plan
+values of the deterministic controller at a state just behind the wall, heading into it, the
+input each controller applies there from that measurement, and the deterministic controller's
+noise-free closed loop from (0.3, -0.6). Then, for each stored study (an output directory of ``nmpc-compare run``) and controller: the runs
 whose true distance x ever falls below -2 (through the wall and on), the share of all steps
 spent behind the wall (x < 0); and for each controller against the baseline, the mean paired
 difference of the average step reward in the baseline's crossing runs and in the others, and
@@ -12,13 +15,55 @@ crossing runs carry. docs/results/robot_wall.md quotes these figures.
 
 from __future__ import annotations
 
+import itertools
 import sys
 
 import numpy as np
 
+from experiments.robot_wall_no_trough import reward_without_trough
+from nmpc_compare import make_controller
+from nmpc_compare.examples.robot_wall import robot_wall_reward, robot_wall_system
 from nmpc_compare.study.store import ResultStore
 
 THROUGH = -2.0      # "through the wall and on": below the reward's trough (x = -0.8) by 2.4 sd
+
+
+def _plan_value(g, x, alpha, inputs) -> float:
+    """Sum of g over the four noise-free predicted states (g at the current state left out)."""
+    total = 0.0
+    for u in inputs:
+        x, alpha = x + np.sin(alpha), alpha + u
+        total += g([x, alpha])[0]
+    return total
+
+
+def mechanism() -> None:
+    system = robot_wall_system()
+    for label, reward in (("with the trough (robot-wall)", robot_wall_reward()),
+                          ("without it (robot-wall-no-trough)", reward_without_trough())):
+        g = reward.stage(0).state
+        at = (-0.26, -0.4)
+        values = {seq: _plan_value(g, *at, seq) for seq in itertools.product(system.inputs[:, 0].tolist(), repeat=4)}
+        best = max(values, key=values.get)
+        back = max((s for s in values if s[0] > 0), key=values.get)
+        print(f"## reward {label}")
+        print(f"at (x, alpha) = {at}: best plan {best} scores {values[best]:+.3f}; the best that starts "
+              f"by turning back {back} {values[back]:+.3f}; four turns back {values[(0.2,) * 4]:+.3f}")
+        applied = {}
+        for name in ("deterministic", "stochastic-tree", "stochastic-dp", "particle"):
+            c = make_controller(name, system, reward, horizon=4)
+            c.reset(np.random.default_rng(0))
+            applied[name] = float(c.step(0, np.array(at)).input[0])
+        print("applied there from that measurement: " + ", ".join(f"{n} {u:+.1f}" for n, u in applied.items()))
+        c = make_controller("deterministic", system, reward, horizon=4)
+        c.reset(np.random.default_rng(0))
+        state, xs = np.array([0.3, -0.6]), [0.3]
+        for k in range(40):
+            u = c.step(k, state).input[0]
+            state = np.array([state[0] + np.sin(state[1]), state[1] + u])
+            xs.append(state[0])
+        print(f"deterministic, noise-free closed loop from (0.3, -0.6): lowest x {min(xs):.2f}, "
+              f"x after 40 steps {xs[-1]:.2f}\n")
 
 
 def describe(out: str) -> None:
@@ -52,7 +97,6 @@ def describe(out: str) -> None:
 
 
 if __name__ == "__main__":
-    if len(sys.argv) < 2:
-        raise SystemExit(__doc__)
+    mechanism()
     for out in sys.argv[1:]:
         describe(out)

@@ -175,6 +175,10 @@ class ValueFunction:
         """
         if system is not None and reward is None:
             raise TypeError("reward must be given with system: the fingerprint covers both")
+        if k0 is not None:
+            k0 = _check_start_time(k0, "k0")
+            if system is None:
+                raise TypeError("k0 is checked against a system: give system and reward with it")
         try:
             with np.load(os.fspath(path), allow_pickle=False) as data:
                 header = json.loads(bytes(data["header"]).decode())
@@ -372,6 +376,8 @@ def _one_value_function(item, label: str, kinds: str = "a ValueFunction or the p
         raise TypeError(f"{label} must be {kinds}, got {type(item).__name__}")
     if os.path.isdir(item):
         raise ValueError(f"{label}: {os.fspath(item)!r} is a folder; expected {kinds}")
+    if not os.path.exists(item):
+        raise FileNotFoundError(f"{label}: no such file or folder {os.fspath(item)!r}; expected {kinds}")
     try:
         return ValueFunction.load(item)
     except ValueError as exc:
@@ -441,6 +447,7 @@ class DynamicProgrammingController(Controller):
     """
 
     name = "stochastic-dp"
+    #: Built value functions held besides the supplied ones; beyond it the built ones are dropped.
     MAX_START_TIMES = 4096
 
     def __init__(self, system, reward, *, horizon: int = 4, estimator=None, grid=None,
@@ -537,7 +544,10 @@ class DynamicProgrammingController(Controller):
 
     @property
     def value_function(self) -> ValueFunction:
-        """The value functions of the plan that starts at k = 0 (at every k, time-invariant system)."""
+        """The value functions of the plan that starts at k = 0 (at every k, time-invariant system).
+
+        A time-variant controller given value functions without k = 0 builds that one here, on
+        first access (an offline DP build, as ``value_function_at(0)``)."""
         return self._tables_at(0)[0]
 
     def value_function_at(self, k: int) -> ValueFunction:
@@ -549,7 +559,7 @@ class DynamicProgrammingController(Controller):
             return self._tables[0]
         hit = self._tables.get(k)
         if hit is None:
-            if len(self._tables) >= self.MAX_START_TIMES:
+            if len(self._tables) - len(self._kept) >= self.MAX_START_TIMES:
                 self._tables = dict(self._kept)
             vf = build_value_function(self.system, self.reward, self.horizon, self.grid, k0=k)
             hit = self._tables[k] = self._online_tables(vf)

@@ -51,7 +51,7 @@ def preflight(study: Study) -> None:
             check = getattr(ctrl, "check_initial_states", None)
             if check is not None and hasattr(study.initial, "low"):
                 check(study.initial.low, study.initial.high)
-        except (ValueError, TypeError) as exc:
+        except (ValueError, TypeError, OSError) as exc:   # OSError: e.g. a saved file not found
             raise StudyError(f"controller {spec.label!r}: {exc}") from None
 
 

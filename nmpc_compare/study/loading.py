@@ -12,6 +12,7 @@ import importlib
 import importlib.util
 import os
 import sys
+import traceback
 
 from .definition import Study, StudyError
 
@@ -28,10 +29,16 @@ def experiment_names() -> list[str]:
 
 
 def _study_from_module(module, where: str) -> Study:
-    if hasattr(module, "make_study"):
-        study = module.make_study()
-    elif hasattr(module, "study"):
+    # A make_study imported from elsewhere (say, to build on a registered experiment) does not
+    # hide the file's own ``study``; a file that defines both is ambiguous.
+    make = getattr(module, "make_study", None)
+    own_make = make is not None and getattr(make, "__module__", None) == module.__name__
+    if own_make and hasattr(module, "study"):
+        raise StudyError(f"{where} defines both a module-level 'study' and a 'make_study()' function; keep one")
+    if hasattr(module, "study"):
         study = module.study
+    elif make is not None:
+        study = make()
     else:
         raise StudyError(f"{where} defines neither a module-level 'study' nor a 'make_study()' function")
     if not isinstance(study, Study):
@@ -53,6 +60,12 @@ def _import_file(path: str):
     sys.modules[name] = module
     try:
         spec.loader.exec_module(module)
+    except Exception as exc:
+        del sys.modules[name]
+        # one line for the command line: the error and where in the study file it arose
+        where = [f for f in traceback.extract_tb(exc.__traceback__) if os.path.abspath(f.filename) == path]
+        at = f" (line {where[-1].lineno})" if where else ""
+        raise StudyError(f"the study file {path} failed to load{at}: {type(exc).__name__}: {exc}") from exc
     except BaseException:
         del sys.modules[name]
         raise
