@@ -23,10 +23,20 @@ parameters), warm-started from its previous solution shifted by one stage:
   (the enclosing values per component; for scalar U the one or two bracketing values), the one
   whose sequence — the rest of the relaxed plan rounded to the nearest members of U — scores
   best on the same objective, evaluated numerically.
-- ``ekf-bonmin``: binary one-hot variables b_{n,i} per stage with sum_i b_{n,i} = 1,
-  u_n = sum_i b_{n,i} U_i and g^u_n = sum_i b_{n,i} g^u_n(U_i) (vector inputs work alike).
-  ``algorithm`` chooses Bonmin's B-BB (NLP branch and bound, default) or B-Hyb. The objective
-  is not concave, so Bonmin is a heuristic here; tests compare it with exhaustive search.
+- ``ekf-bonmin``: the inputs stay discrete. With B-BB, if U is an evenly spaced scalar grid
+  and every g^u is affine over it (the robot example), one integer z_n in {0, ..., |U|-1} per
+  stage indexes the sorted U: u_n = U_(0) + z_n dU and g^u_n is affine in z_n, so that a branch
+  z_n <= j / z_n >= j+1 splits the input interval (the relaxation is ekf-ipopt's box).
+  Otherwise (and always with B-Hyb) binary one-hot variables b_{n,i} per stage with
+  sum_i b_{n,i} = 1, u_n = sum_i b_{n,i} U_i and g^u_n = sum_i b_{n,i} g^u_n(U_i) (vector inputs
+  work alike). ``algorithm`` chooses Bonmin's B-BB (NLP branch and bound, default) or B-Hyb;
+  B-BB runs with ``BBB_OPTIONS`` (simple branching, children warm-started from the parent's
+  optimum, no diving heuristic, no cutoff decrement; docs/baselines.md). The objective is not
+  concave, so Bonmin is a heuristic here; tests compare it with exhaustive search. Bonmin's
+  options (``solver_options`` keys ``"bonmin.*"`` or a ``"bonmin"`` dict) are tried at
+  construction on a one-variable MINLP, so that an unknown or invalid one raises ValueError
+  there (Bonmin itself reads them only when it solves); settings that crash or hang this
+  Bonmin build are refused outright (``BONMIN_REFUSED``).
 
 Solver failure is not a crash: the decision's ``fell_back``/``fallback_reason`` carry the
 solver status and the input comes from an exhaustive numpy search over U^N of the same
@@ -42,6 +52,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import io
 import os
 import sys
 import threading
@@ -54,10 +65,29 @@ from nmpc_compare._validation import as_float_array
 from nmpc_compare.interface import Choice, Controller, register_controller
 from nmpc_compare.kalman import EKFEstimator
 
-__all__ = ["EKFIpoptNMPC", "EKFBonminNMPC", "ekf_objective", "ekf_sequence_values", "EXHAUSTIVE_LIMIT"]
+__all__ = ["EKFIpoptNMPC", "EKFBonminNMPC", "ekf_objective", "ekf_sequence_values", "EXHAUSTIVE_LIMIT",
+           "BBB_OPTIONS", "BONMIN_REFUSED"]
 
 #: Largest |U|^N for which the fallback enumerates every sequence.
 EXHAUSTIVE_LIMIT = 200_000
+
+#: Bonmin options ekf-bonmin sets for B-BB (``solver_options`` override them): simple branching
+#: instead of NLP strong branching, children warm-started from the parent's optimum, no diving
+#: heuristic (measured in docs/baselines.md), and no cutoff decrement, so that a sequence
+#: better than the incumbent by less than Bonmin's default 1e-5 is not pruned.
+BBB_OPTIONS = {"variable_selection": "osi-simple", "warm_start": "optimum",
+               "heuristic_dive_MIP_fractional": "no", "cutoff_decr": 0.0}
+
+#: Settings refused at construction because they crash or hang this CasADi/Bonmin build on the
+#: robot example: (option, values or None for any value, algorithms, what happens).
+BONMIN_REFUSED = (
+    ("bonmin.variable_selection", ("most-fractional", "strong-branching", "reliability-branching"),
+     ("B-BB",), "segmentation fault at the first branching"),
+    ("sos1_groups", None, ("B-BB", "B-Hyb"),
+     "B-BB hangs or corrupts the heap, B-Hyb fails every solve (and the variable layout is internal)"),
+    ("sos1_weights", None, ("B-BB", "B-Hyb"), "see sos1_groups"),
+    ("sos1_priorities", None, ("B-BB", "B-Hyb"), "see sos1_groups"),
+)
 
 _LOG_2PI = float(np.log(2.0 * np.pi))
 _STDOUT_LOCK = threading.Lock()
@@ -171,8 +201,11 @@ def _piecewise_linear(knots: np.ndarray, values: np.ndarray):
 
 
 @contextlib.contextmanager
-def _stdout_silenced():
-    """Send the process's stdout (fd 1 and sys.stdout) to /dev/null; for native solver logs."""
+def _stdout_silenced(capture=None):
+    """Send the process's stdout (fd 1 and sys.stdout) to /dev/null; for native solver logs.
+
+    ``capture``: a text stream that receives what CasADi routes through ``sys.stdout`` instead.
+    """
     with _STDOUT_LOCK:
         try:
             sys.stdout.flush()
@@ -183,7 +216,9 @@ def _stdout_silenced():
         try:
             _flush_c_stdout()
             os.dup2(devnull, 1)
-            with open(os.devnull, "w") as sink, contextlib.redirect_stdout(sink):
+            with contextlib.ExitStack() as stack:
+                sink = capture if capture is not None else stack.enter_context(open(os.devnull, "w"))
+                stack.enter_context(contextlib.redirect_stdout(sink))
                 yield          # CasADi routes some native logs through Python's sys.stdout
         finally:
             _flush_c_stdout()          # the solver's buffered lines go to /dev/null, not later to fd 1
@@ -246,9 +281,13 @@ class _EKFNMPCBase(Controller):
             J = J + _expected_reward_sym(g, m, P)
         return J
 
+    def _merged_options(self, opts: dict) -> dict:
+        """The plugin's options with ``solver_options`` on top."""
+        return {**opts, **self._extra_options}
+
     def _build_solver(self, x, f, g):
         plugin, opts = self._solver_plugin_and_options()
-        opts.update(self._extra_options)
+        opts = self._merged_options(opts)
         nlp = {"x": x, "p": self._p_sym, "f": -f}
         if g is not None:
             nlp["g"] = g
@@ -421,12 +460,55 @@ class EKFIpoptNMPC(_EKFNMPCBase):
         return Choice(input_index=int(seq[0]), predicted_value=scores[best], diagnostics=diagnostics)
 
 
+def _bonmin_options(options: Mapping) -> tuple[dict, dict]:
+    """Split nlpsol options into (the rest, Bonmin's own options merged from "bonmin.*" keys
+    and a "bonmin" dict)."""
+    rest, bonmin = {}, {}
+    for key, value in options.items():
+        if key == "bonmin":
+            if not isinstance(value, Mapping):
+                raise TypeError(f"solver_options: 'bonmin' must be a mapping of Bonmin options, "
+                                f"got {type(value).__name__}")
+            bonmin.update(value)
+        elif isinstance(key, str) and key.startswith("bonmin."):
+            bonmin[key[len("bonmin."):]] = value
+        else:
+            rest[key] = value
+    return rest, bonmin
+
+
+def _bonmin_refusal(bonmin: Mapping) -> str | None:
+    """Bonmin's reason for refusing the options ``bonmin`` on a one-variable MINLP, or None.
+
+    Bonmin reads its options at every solve, before it looks at the problem, and raises on an
+    unknown name, an invalid value or a wrong type; a solve that merely fails is no refusal.
+    """
+    x = ca.SX.sym("x")
+    probe = ca.nlpsol("ekf_bonmin_option_probe", "bonmin", {"x": x, "f": (x - 0.4) ** 2},
+                      {"discrete": [True], "print_time": False, "error_on_fail": False, "bonmin": dict(bonmin)})
+    log = io.StringIO()
+    try:
+        with _stdout_silenced(capture=log):
+            probe(x0=0.0, lbx=0.0, ubx=1.0)
+    except RuntimeError as exc:
+        last = str(exc).strip().splitlines()[-1].strip()
+        reason = last.split(": ", 1)[-1] if ".cpp:" in last else last
+        detail = next((line.strip() for line in log.getvalue().splitlines() if "Option:" in line), None)
+        return f"{reason} {detail}" if detail else reason
+    return None
+
+
 @register_controller("ekf-bonmin")
 class EKFBonminNMPC(_EKFNMPCBase):
-    """EKF-linearised NMPC over the discrete inputs, one-hot binaries per stage, solved by Bonmin.
+    """EKF-linearised NMPC over the discrete inputs, solved by Bonmin as a MINLP.
+
+    With B-BB, one integer index per stage when U is an evenly spaced scalar grid with g^u affine
+    over it; otherwise one-hot binaries per stage (``formulation`` says which; module docstring).
 
     Settings: ``horizon``, ``estimator`` (default EKFEstimator), ``algorithm`` ("B-BB" or
-    "B-Hyb"), ``solver_options`` (extra nlpsol/Bonmin options, e.g. {"bonmin.time_limit": 5}).
+    "B-Hyb"), ``solver_options`` (extra nlpsol/Bonmin options, e.g. {"bonmin.time_limit": 5};
+    for B-BB they override ``BBB_OPTIONS``). An unknown or invalid Bonmin option raises
+    ValueError at construction.
     """
 
     name = "ekf-bonmin"
@@ -439,52 +521,121 @@ class EKFBonminNMPC(_EKFNMPCBase):
         self.algorithm = algorithm
         super().__init__(system, reward, horizon=horizon, estimator=estimator, solver_options=solver_options)
 
+    # formulation ---------------------------------------------------------------------
+    def _ordinal_inputs(self) -> bool:
+        """Whether U is an evenly spaced scalar grid and every stage's g^u is affine over it."""
+        U = self.system.inputs
+        if U.shape[1] != 1 or U.shape[0] < 2:
+            return False
+        ranks = np.arange(U.shape[0])
+        order = np.argsort(U[:, 0], kind="stable")
+        rows = [U[order, 0]] + [self.reward.stage(n).input_values(U.shape[0])[order] for n in range(self.horizon)]
+        for v in rows:
+            affine = v[0] + (v[-1] - v[0]) / (v.size - 1) * ranks
+            if not np.allclose(v, affine, rtol=0.0, atol=1e-12 * (float(np.abs(v).max()) or 1.0)):
+                return False
+        return bool(np.all(np.diff(rows[0]) > 0))
+
     def _formulate(self):
         sysm, N = self.system, self.horizon
         nu = sysm.n_inputs
+        if self.algorithm == "B-BB" and self._ordinal_inputs():   # B-Hyb: one-hot, as before
+            self.formulation = "index"
+            self._order = np.argsort(sysm.inputs[:, 0], kind="stable")     # z -> index into U
+            self._rank = np.argsort(self._order)                           # index into U -> z
+            s = sysm.inputs[self._order, 0]
+            du = (s[-1] - s[0]) / (nu - 1)
+            tables = [self.reward.stage(n).input_values(nu)[self._order] for n in range(N)]
+            slopes = [(t[-1] - t[0]) / (nu - 1) for t in tables]
+            z = ca.SX.sym("z", N)
+            J = self._objective_sym(lambda n: float(s[0]) + du * z[n],
+                                    lambda n: float(tables[n][0]) + float(slopes[n]) * z[n])
+            self._n_discrete = N
+            self._cold_x0 = np.full(N, 0.5 * (nu - 1))
+            self._bounds = {"lbx": 0.0, "ubx": float(nu - 1)}
+            return z, J, None
+        self.formulation = "one-hot"
         b = ca.SX.sym("b", nu, N)
         U = ca.DM(sysm.inputs)                                        # (nu, m)
         tables = [ca.DM(self.reward.stage(n).input_values(nu)) for n in range(N)]
         J = self._objective_sym(lambda n: ca.mtimes(U.T, b[:, n]), lambda n: ca.dot(tables[n], b[:, n]))
         g = ca.sum1(b).T                                              # (N,): one input per stage
-        self._nb = nu * N
+        self._n_discrete = nu * N
+        self._cold_x0 = np.full(nu * N, 1.0 / nu)
+        self._bounds = {"lbx": 0.0, "ubx": 1.0, "lbg": 1.0, "ubg": 1.0}
         return ca.vec(b), J, g
 
-    def _solver_plugin_and_options(self):
-        quiet = {f"bonmin.{key}": 0 for key in ("print_level", "bb_log_level", "nlp_log_level", "oa_log_level",
-                                                 "milp_log_level", "lp_log_level", "fp_log_level",
-                                                 "oa_cuts_log_level")}
-        return "bonmin", {"discrete": [True] * self._nb, "print_time": False, "error_on_fail": False,
-                          "bonmin.algorithm": self.algorithm, "bonmin.sb": "yes", **quiet}
-
-    def _quiet(self):
-        return _stdout_silenced()
-
-    def _warm_from_sequence(self, seq):
-        return self._decision_from_sequence(seq)
-
     def _decision_from_sequence(self, idx):
+        if self.formulation == "index":
+            return self._rank[np.asarray(idx, dtype=int)].astype(float)
         onehot = np.zeros((self.system.n_inputs, self.horizon))
         onehot[idx, np.arange(self.horizon)] = 1.0
         return onehot.reshape(-1, order="F")
 
+    def _sequence_from_decision(self, x: np.ndarray) -> np.ndarray:
+        if self.formulation == "index":
+            return self._order[np.round(x).astype(int)]
+        return np.argmax(x.reshape(self.horizon, self.system.n_inputs), axis=1).astype(int)
+
+    def _warm_from_sequence(self, seq):
+        return self._decision_from_sequence(seq)
+
+    # options -------------------------------------------------------------------------
+    def _solver_plugin_and_options(self):
+        quiet = {key: 0 for key in ("print_level", "bb_log_level", "nlp_log_level", "oa_log_level",
+                                    "milp_log_level", "lp_log_level", "fp_log_level", "oa_cuts_log_level")}
+        bonmin = {"algorithm": self.algorithm, "sb": "yes", **quiet,
+                  **(BBB_OPTIONS if self.algorithm == "B-BB" else {})}
+        return "bonmin", {"discrete": [True] * self._n_discrete, "print_time": False, "error_on_fail": False,
+                          "bonmin": bonmin}
+
+    def _merged_options(self, opts: dict) -> dict:
+        rest, user = _bonmin_options(self._extra_options)
+        given = {**rest, **{f"bonmin.{key}": value for key, value in user.items()}}
+        for key, values, algorithms, what in BONMIN_REFUSED:
+            if key in given and self.algorithm in algorithms and (values is None or given[key] in values):
+                shown = key if values is None else f"{key}={given[key]!r}"
+                raise ValueError(f"solver_options: {shown} is refused with {self.algorithm} ({what})")
+        self._bonmin_own, self._bonmin_user = opts["bonmin"], user
+        return {**opts, **rest, "bonmin": {**opts["bonmin"], **user}}
+
+    def _build_solver(self, x, f, g):
+        solver = super()._build_solver(x, f, g)
+        self._check_bonmin_options()
+        return solver
+
+    def _check_bonmin_options(self) -> None:
+        """Raise ValueError naming the ``solver_options`` key(s) Bonmin refuses (one probe solve
+        of a one-variable MINLP; one more per Bonmin option given only if that one fails)."""
+        own, user = self._bonmin_own, self._bonmin_user
+        reason = _bonmin_refusal({**own, **user})
+        if reason is None:
+            return
+        if not user:
+            raise RuntimeError(f"ekf-bonmin: this Bonmin build refuses the controller's own options ({reason})")
+        culprits = [key for key, value in user.items() if _bonmin_refusal({**own, key: value}) is not None]
+        names = ", ".join(repr(f"bonmin.{key}") for key in (culprits or user))
+        raise ValueError(f"solver_options: Bonmin refused {names} ({reason})")
+
+    def _quiet(self):
+        return _stdout_silenced()
+
+    # step ----------------------------------------------------------------------------
     def _decide_gaussian(self, k, m, P) -> Choice:
-        nu, N = self.system.n_inputs, self.horizon
+        N = self.horizon
         params = self._params(k, m, P)
         if self._warm is None:
-            x0 = np.full(nu * N, 1.0 / nu)
+            x0 = self._cold_x0
         else:
-            x0 = self._shift(self._warm.reshape(N, nu).T).T.reshape(-1)
-        bounds = {"lbx": 0.0, "ubx": 1.0, "lbg": 1.0, "ubg": 1.0}
-        x, status, success, stats = self._solve(x0, params, bounds)
+            x0 = self._shift(self._warm.reshape(N, -1).T).T.reshape(-1)
+        x, status, success, stats = self._solve(x0, params, self._bounds)
         diagnostics = {"solver_status": status, "solver_constructions": self.solver_constructions,
-                       "algorithm": self.algorithm}
+                       "algorithm": self.algorithm, "formulation": self.formulation}
         if not success or x is None or not np.all(np.isfinite(x)):
             return self._fallback(k, m, P, f"Bonmin failed ({status})", diagnostics)
-        b = x.reshape(N, nu)                      # row n: the one-hot of stage n
-        if np.max(np.abs(b - np.round(b))) > 1e-6:
+        if np.max(np.abs(x - np.round(x))) > 1e-6:
             return self._fallback(k, m, P, f"Bonmin returned a non-integral point ({status})", diagnostics)
-        seq = np.argmax(b, axis=1).astype(int)
+        seq = self._sequence_from_decision(x)
         value = float(self._objective_fn(self._decision_from_sequence(seq), params))
         self._remember(seq)
         diagnostics.update(sequence=[int(i) for i in seq])

@@ -171,7 +171,8 @@ def test_casadi_objective_equals_numpy_reference(case):
     sysm, rew, ref = make_sys(), make_rew(), Ref()
     N = 3
     rng = np.random.default_rng(11)
-    ctrls = [EKFBonminNMPC(sysm, rew, horizon=N)]
+    ctrls = [EKFBonminNMPC(sysm, rew, horizon=N), EKFBonminNMPC(sysm, rew, horizon=N, algorithm="B-Hyb")]
+    assert ctrls[1].formulation == "one-hot"
     if sysm.input_dim == 1:
         ctrls.append(EKFIpoptNMPC(sysm, rew, horizon=N))
     for trial in range(4):
@@ -186,7 +187,7 @@ def test_casadi_objective_equals_numpy_reference(case):
                 got = c.objective(k, m, P, seq)
                 assert abs(got - want) <= 1e-9 * max(1.0, abs(want)), (type(c).__name__, seq, got, want)
         if sysm.input_dim == 1:        # the relaxed objective between the members of U too
-            ipopt = ctrls[1]
+            ipopt = ctrls[2]
             lo, hi = sysm.inputs.min(), sysm.inputs.max()
             for _ in range(10):
                 u = rng.uniform(lo, hi, size=(N, 1))
@@ -218,11 +219,23 @@ def robot_states(n, seed):
     return [random_gaussian(rng, [0.0, -np.pi / 4], [6.0, np.pi / 4], np.array([0.5, 0.05])) for _ in range(n)]
 
 
+class OneHotBonmin(EKFBonminNMPC):
+    """B-BB on one-hot binaries even where the index formulation applies."""
+
+    def _ordinal_inputs(self):
+        return False
+
+
 def test_bonmin_matches_exhaustive_search_on_random_states():
     sysm, rew, N = robot_wall_system(), robot_wall_reward(), 3
     states = robot_states(30, seed=21)
     bb = EKFBonminNMPC(sysm, rew, horizon=N, algorithm="B-BB")
+    assert bb.formulation == "index"
     share_bb, worse_bb = bonmin_vs_exhaustive(bb, states, sysm, rew, N)
+    onehot = OneHotBonmin(sysm, rew, horizon=N)
+    assert onehot.formulation == "one-hot"
+    share_onehot, worse_onehot = bonmin_vs_exhaustive(onehot, states, sysm, rew, N)
+    assert share_onehot == 1.0, worse_onehot
     hyb = EKFBonminNMPC(sysm, rew, horizon=N, algorithm="B-Hyb")
     share_hyb, worse_hyb = bonmin_vs_exhaustive(hyb, states, sysm, rew, N)
     print(f"\nBonmin B-BB matches the exhaustive optimum on {share_bb:.0%} of {len(states)} states "
@@ -231,7 +244,7 @@ def test_bonmin_matches_exhaustive_search_on_random_states():
     # B-BB branches on NLP relaxations and copes with the non-concave objective; B-Hyb's outer
     # approximation cuts assume convexity and may cut off the optimum (it stays feasible, though:
     # bonmin_vs_exhaustive checks that every answer is a valid sequence no better than the optimum)
-    assert share_bb >= 0.9
+    assert share_bb == 1.0, worse_bb
     assert share_bb >= share_hyb
 
 
@@ -242,6 +255,37 @@ def test_bonmin_with_vector_inputs_matches_exhaustive_search():
     share, worse = bonmin_vs_exhaustive(EKFBonminNMPC(sysm, rew, horizon=N), states, sysm, rew, N)
     print(f"\nBonmin (vector input) matches exhaustive search on {share:.0%}; worse: {worse}")
     assert share >= 0.9
+
+
+def test_bonmin_one_hot_matches_exhaustive_search_on_the_time_variant_case():
+    # uneven U and non-affine input tables: one-hot binaries, with B-BB's speed options
+    sysm, rew, N = tv_system(), tv_reward(), 3
+    ctrl = EKFBonminNMPC(sysm, rew, horizon=N)
+    assert ctrl.formulation == "one-hot"
+    rng = np.random.default_rng(8)
+    states = [random_gaussian(rng, [-0.5, -0.5], [1.5, 0.5], np.array([0.4, 0.3])) for _ in range(15)]
+    share, worse = bonmin_vs_exhaustive(ctrl, states, sysm, rew, N)
+    assert share == 1.0, worse
+
+
+def test_index_formulation_maps_unsorted_inputs_and_affine_tables():
+    # U unsorted (its sorting permutation is not its own inverse) and an input table affine over
+    # the sorted U: one integer per stage, whose values must map back to the right members of U
+    sysm = System(dynamics=lambda x, u: ca.vertcat(x[0] + ca.sin(x[1]), x[1] + u), state_dim=2,
+                  inputs=(0.0, 0.2, -0.2), process_noise=np.diag([0.25, 0.0025]),
+                  measurement_noise=np.diag([0.25, 0.0025]))
+    rew = Reward(StageReward(robot_wall_reward().terminal, input_table=[0.02, 0.04, 0.0]))
+    N = 3
+    ctrl = EKFBonminNMPC(sysm, rew, horizon=N)
+    assert ctrl.formulation == "index"
+    not_affine = Reward(StageReward(rew.terminal, input_table=[0.0, 0.04, 0.02]))
+    assert EKFBonminNMPC(sysm, not_affine, horizon=N).formulation == "one-hot"
+    m, P = np.array([1.5, 0.1]), np.diag([0.25, 0.0025])
+    values = ekf_sequence_values(sysm, rew, m, P, 0, N)
+    for seq in itertools.product(range(3), repeat=N):
+        assert abs(ctrl.objective(0, m, P, seq) - values[seq]) <= 1e-12
+    share, worse = bonmin_vs_exhaustive(ctrl, robot_states(10, seed=4), sysm, rew, N)
+    assert share == 1.0, worse
 
 
 def test_relaxed_variant_applies_a_member_of_U_and_reports_its_share():
@@ -348,6 +392,39 @@ def test_solvers_are_silent(capfd):
     closed_loop(hyb, sysm, 3, seed=1)
     out, err = capfd.readouterr()
     assert out == "" and err == ""
+
+
+@pytest.mark.parametrize("options, key, reason", [
+    ({"bonmin.no_such_option": 1}, "bonmin.no_such_option", "No such BONMIN option"),
+    ({"bonmin.time_limit": 5, "bonmin.node_comparison": "bogus"}, "bonmin.node_comparison", "not a valid setting"),
+    ({"bonmin": {"max_iter": "many"}}, "bonmin.max_iter", "type mismatch"),
+    ({"bonmin.tol": -1.0}, "bonmin.tol", "not a valid setting"),
+])
+def test_bad_bonmin_options_are_refused_at_construction(capfd, options, key, reason):
+    # Bonmin reads its options only when it solves; without the construction-time check the
+    # controller would be built and every step would silently fall back to exhaustive search
+    sysm, rew = robot_wall_system(), robot_wall_reward()
+    with pytest.raises(ValueError) as info:
+        make_controller("ekf-bonmin", sysm, rew, horizon=2, solver_options=options)
+    msg = str(info.value)
+    assert msg.startswith("solver_options: ") and repr(key) in msg and reason in msg, msg
+    assert "bonmin.time_limit" not in msg                 # the valid option is not blamed
+    out, err = capfd.readouterr()
+    assert out == "" and err == ""
+
+
+def test_bonmin_settings_that_crash_bonmin_are_refused():
+    sysm, rew = robot_wall_system(), robot_wall_reward()
+    with pytest.raises(ValueError, match="solver_options: bonmin.variable_selection='strong-branching'"):
+        make_controller("ekf-bonmin", sysm, rew, horizon=2,
+                        solver_options={"bonmin.variable_selection": "strong-branching"})
+    with pytest.raises(ValueError, match="solver_options: sos1_groups"):
+        make_controller("ekf-bonmin", sysm, rew, horizon=2, solver_options={"sos1_groups": [[0, 1, 2]]})
+    # valid options are accepted, including ones that only make a solve fail (a fallback then)
+    ctrl = make_controller("ekf-bonmin", sysm, rew, horizon=2, algorithm="B-Hyb",
+                           solver_options={"bonmin.variable_selection": "strong-branching",
+                                           "bonmin.node_limit": 0})
+    assert ctrl.solver_constructions == 1
 
 
 def test_bad_settings_are_refused():

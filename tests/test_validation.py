@@ -260,8 +260,7 @@ def test_undefined_operations_are_refused():
     ("ekf-bonmin", {"no_such_option": 1}, "Unknown option"),
 ])
 def test_unknown_solver_options_name_the_argument(name, options, reason):
-    # (an unknown "bonmin.*" option is only refused by Bonmin at the first solve, which then
-    # falls back to the exhaustive search and says so in the decision)
+    # (unknown "bonmin.*" options are refused at construction too: tests/test_ekf_nmpc.py)
     from nmpc_compare import make_controller
     from nmpc_compare.examples.robot_wall import robot_wall_reward, robot_wall_system
 
