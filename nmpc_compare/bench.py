@@ -129,12 +129,8 @@ def run_bench(quick: bool = False, progress=print) -> dict:
     progress("step_time_s (N = 4) ...")
     out["step_time_s"] = {}
     for name in controller_names():
-        if quick and name == "ekf-bonmin":
-            ctrl = make_controller(name, system, reward, horizon=4)
-            out["step_time_s"][name] = _median_step(ctrl, ys[:4], 1)
-            continue
         ctrl = make_controller(name, system, reward, horizon=4)
-        out["step_time_s"][name] = _median_step(ctrl, ys if name != "ekf-bonmin" else ys[:10], rounds)
+        out["step_time_s"][name] = _median_step(ctrl, ys, rounds)
 
     progress("tree_step_s (N = 1..6) ...")
     out["tree_step_s"] = {}
