@@ -402,8 +402,9 @@ class EKFIpoptNMPC(_EKFNMPCBase):
         return ca.vec(u), J, None
 
     def _solver_plugin_and_options(self):
-        return "ipopt", {"ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": False,
-                         "error_on_fail": False}
+        # option_file_name "": IPOPT would otherwise read an ipopt.opt in the working directory
+        return "ipopt", {"ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.option_file_name": "",
+                         "print_time": False, "error_on_fail": False}
 
     def _warm_from_sequence(self, seq):
         return self.system.inputs[seq].T.reshape(-1, order="F")
@@ -458,6 +459,18 @@ class EKFIpoptNMPC(_EKFNMPCBase):
                            candidates=[int(i) for i in cands], candidate_values=scores,
                            sequence=[int(i) for i in seq])
         return Choice(input_index=int(seq[0]), predicted_value=scores[best], diagnostics=diagnostics)
+
+
+#: Bonmin reads this file in the working directory at every solve (CasADi gives no way to turn
+#: that off); its settings would override the controller's, and an invalid line aborts the process.
+BONMIN_OPTIONS_FILE = "bonmin.opt"
+
+
+def _refuse_bonmin_options_file() -> None:
+    if os.path.exists(BONMIN_OPTIONS_FILE):
+        raise FileExistsError(f"ekf-bonmin: {os.path.abspath(BONMIN_OPTIONS_FILE)} exists, and Bonmin reads it at "
+                              "every solve, where its settings would override this controller's (an invalid "
+                              "line aborts the process); rename it, or run from another directory")
 
 
 def _bonmin_options(options: Mapping) -> tuple[dict, dict]:
@@ -600,9 +613,14 @@ class EKFBonminNMPC(_EKFNMPCBase):
         return {**opts, **rest, "bonmin": {**opts["bonmin"], **user}}
 
     def _build_solver(self, x, f, g):
+        _refuse_bonmin_options_file()          # before the option probe, which would read it
         solver = super()._build_solver(x, f, g)
         self._check_bonmin_options()
         return solver
+
+    def _solve(self, x0, params, bounds: dict):
+        _refuse_bonmin_options_file()          # the working directory may have changed since
+        return super()._solve(x0, params, bounds)
 
     def _check_bonmin_options(self) -> None:
         """Raise ValueError naming the ``solver_options`` key(s) Bonmin refuses (one probe solve

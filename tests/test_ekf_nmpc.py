@@ -440,3 +440,29 @@ def test_bad_settings_are_refused():
         ctrl.objective(0, [1.0, 0.0], np.eye(2), [0, 5])
     with pytest.raises(ValueError, match="input_indices"):
         ekf_objective(sysm, rew, [1.0, 0.0], np.eye(2), 0, [0.5])
+
+
+def test_solver_option_files_in_the_working_directory_do_not_steer_the_controllers(tmp_path, monkeypatch):
+    """IPOPT and Bonmin read ipopt.opt / bonmin.opt from the working directory: ekf-ipopt turns
+    that off; for Bonmin it cannot be turned off, so ekf-bonmin refuses to run next to one
+    (an invalid line there would abort the whole process)."""
+    sysm, rew = robot_wall_system(), robot_wall_reward()
+    y = np.array([3.0, 0.3])
+    clean = make_controller("ekf-ipopt", sysm, rew, horizon=3)
+    clean.reset(np.random.default_rng(0))
+    expected = clean.step(0, y)
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "ipopt.opt").write_text("no_such_option 3\nmax_iter 0\n")
+    ipopt = make_controller("ekf-ipopt", sysm, rew, horizon=3)
+    ipopt.reset(np.random.default_rng(0))
+    got = ipopt.step(0, y)
+    assert not got.fell_back and got.input_index == expected.input_index
+    assert got.predicted_value == pytest.approx(expected.predicted_value, rel=1e-9)
+
+    bonmin = make_controller("ekf-bonmin", sysm, rew, horizon=2)     # built before the file exists
+    (tmp_path / "bonmin.opt").write_text("bonmin.no_such_option 3\n")
+    with pytest.raises(FileExistsError, match=r"ekf-bonmin: .*bonmin.opt exists, and Bonmin reads it at every solve"):
+        make_controller("ekf-bonmin", sysm, rew, horizon=2)
+    bonmin.reset(np.random.default_rng(0))
+    with pytest.raises(FileExistsError, match="rename it, or run from another directory"):
+        bonmin.step(0, y)
