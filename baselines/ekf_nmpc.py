@@ -79,8 +79,12 @@ BBB_OPTIONS = {"variable_selection": "osi-simple", "warm_start": "optimum",
                "heuristic_dive_MIP_fractional": "no", "cutoff_decr": 0.0}
 
 #: Settings refused at construction because they crash or hang this CasADi/Bonmin build on the
-#: robot example: (option, values or None for any value, algorithms, what happens).
+#: robot example, or would run another algorithm than ``algorithm``: (option, values (lower case)
+#: or None for any value, algorithms, why). Bonmin takes string values in any case.
 BONMIN_REFUSED = (
+    ("bonmin.algorithm", None, ("B-BB", "B-Hyb"),
+     "choose it with the algorithm= setting, which also chooses the formulation and the B-BB options"),
+    ("bonmin.nlp_solver", ("filtersqp", "all"), ("B-BB", "B-Hyb"), "aborts the process in this Bonmin build"),
     ("bonmin.variable_selection", ("most-fractional", "strong-branching", "reliability-branching"),
      ("B-BB",), "segmentation fault at the first branching"),
     ("sos1_groups", None, ("B-BB", "B-Hyb"),
@@ -490,6 +494,14 @@ def _bonmin_options(options: Mapping) -> tuple[dict, dict]:
     return rest, bonmin
 
 
+#: Seconds one step's Bonmin solve may take before it stops (and the step falls back to the
+#: exhaustive search); ``solver_options={"bonmin.time_limit": ...}`` overrides it.
+SOLVE_TIME_LIMIT_S = 60.0
+
+#: Seconds a construction-time option probe may take (its problem has one variable).
+PROBE_TIME_LIMIT_S = 2.0
+
+
 def _bonmin_refusal(bonmin: Mapping) -> str | None:
     """Bonmin's reason for refusing the options ``bonmin`` on a one-variable MINLP, or None.
 
@@ -497,8 +509,11 @@ def _bonmin_refusal(bonmin: Mapping) -> str | None:
     unknown name, an invalid value or a wrong type; a solve that merely fails is no refusal.
     """
     x = ca.SX.sym("x")
+    # a short time limit, so that a setting that makes Bonmin search for long (it reads all
+    # options before it starts) does not hold up the construction
     probe = ca.nlpsol("ekf_bonmin_option_probe", "bonmin", {"x": x, "f": (x - 0.4) ** 2},
-                      {"discrete": [True], "print_time": False, "error_on_fail": False, "bonmin": dict(bonmin)})
+                      {"discrete": [True], "print_time": False, "error_on_fail": False,
+                       "bonmin": {**dict(bonmin), "time_limit": PROBE_TIME_LIMIT_S}})
     log = io.StringIO()
     try:
         with _stdout_silenced(capture=log):
@@ -597,7 +612,7 @@ class EKFBonminNMPC(_EKFNMPCBase):
     def _solver_plugin_and_options(self):
         quiet = {key: 0 for key in ("print_level", "bb_log_level", "nlp_log_level", "oa_log_level",
                                     "milp_log_level", "lp_log_level", "fp_log_level", "oa_cuts_log_level")}
-        bonmin = {"algorithm": self.algorithm, "sb": "yes", **quiet,
+        bonmin = {"algorithm": self.algorithm, "sb": "yes", "time_limit": SOLVE_TIME_LIMIT_S, **quiet,
                   **(BBB_OPTIONS if self.algorithm == "B-BB" else {})}
         return "bonmin", {"discrete": [True] * self._n_discrete, "print_time": False, "error_on_fail": False,
                           "bonmin": bonmin}
@@ -606,7 +621,10 @@ class EKFBonminNMPC(_EKFNMPCBase):
         rest, user = _bonmin_options(self._extra_options)
         given = {**rest, **{f"bonmin.{key}": value for key, value in user.items()}}
         for key, values, algorithms, what in BONMIN_REFUSED:
-            if key in given and self.algorithm in algorithms and (values is None or given[key] in values):
+            value = given.get(key)
+            if isinstance(value, str):
+                value = value.strip().lower()
+            if key in given and self.algorithm in algorithms and (values is None or value in values):
                 shown = key if values is None else f"{key}={given[key]!r}"
                 raise ValueError(f"solver_options: {shown} is refused with {self.algorithm} ({what})")
         self._bonmin_own, self._bonmin_user = opts["bonmin"], user

@@ -420,6 +420,17 @@ def test_bonmin_settings_that_crash_bonmin_are_refused():
                         solver_options={"bonmin.variable_selection": "strong-branching"})
     with pytest.raises(ValueError, match="solver_options: sos1_groups"):
         make_controller("ekf-bonmin", sysm, rew, horizon=2, solver_options={"sos1_groups": [[0, 1, 2]]})
+    # Bonmin takes string values in any case, and in either spelling of the options
+    for options in ({"bonmin.variable_selection": " Strong-Branching"},
+                    {"bonmin": {"variable_selection": "RELIABILITY-BRANCHING"}}):
+        with pytest.raises(ValueError, match="solver_options: bonmin.variable_selection=.* is refused with B-BB"):
+            make_controller("ekf-bonmin", sysm, rew, horizon=2, solver_options=options)
+    # the algorithm is the setting's (which also picks the formulation), not an option's
+    for options in ({"bonmin.algorithm": "B-Hyb"}, {"bonmin": {"algorithm": "B-BB"}}):
+        with pytest.raises(ValueError, match="solver_options: bonmin.algorithm is refused .*algorithm= setting"):
+            make_controller("ekf-bonmin", sysm, rew, horizon=2, algorithm="B-Hyb", solver_options=options)
+    with pytest.raises(ValueError, match="solver_options: bonmin.nlp_solver='filterSQP' is refused"):
+        make_controller("ekf-bonmin", sysm, rew, horizon=2, solver_options={"bonmin.nlp_solver": "filterSQP"})
     # valid options are accepted, including ones that only make a solve fail (a fallback then)
     ctrl = make_controller("ekf-bonmin", sysm, rew, horizon=2, algorithm="B-Hyb",
                            solver_options={"bonmin.variable_selection": "strong-branching",
