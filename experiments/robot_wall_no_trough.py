@@ -18,14 +18,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from nmpc_compare.examples.robot_wall import (INITIAL_STATE_HIGH, INITIAL_STATE_LOW, REWARD_COVS,
-                                              REWARD_MEANS, robot_wall_system)
-from nmpc_compare.interface import controller_names
+from experiments import robot_wall
+from nmpc_compare.examples.robot_wall import REWARD_COVS, REWARD_MEANS
 from nmpc_compare.mixtures import MixtureFunction
 from nmpc_compare.rewards import Reward
-from nmpc_compare.study import Study, UniformBox
-
-from experiments.robot_wall import CONTROLLERS
+from nmpc_compare.study import Study
 
 #: Components 1-5 of the reconstruction; weights divided by 1.000513 (the maximum of their sum
 #: with the peak at 0.8126), the peak mean moved from 0.8115 to 0.8126 (found by root-finding on
@@ -41,13 +38,5 @@ def reward_without_trough() -> Reward:
 
 
 def make_study() -> Study:
-    known = set(controller_names())
-    return Study(
-        experiment="robot-wall-no-trough",
-        system=robot_wall_system,
-        reward=reward_without_trough,
-        initial=UniformBox(INITIAL_STATE_LOW, INITIAL_STATE_HIGH),
-        controllers=[c for c in CONTROLLERS if c[0] in known],
-        baseline="deterministic",
-        runs=100, steps=40, seed=2024, horizon=4,
-    )
+    """The robot-wall study (same protocol and controllers) on the reward without the trough."""
+    return robot_wall.make_study().replace(experiment="robot-wall-no-trough", reward=reward_without_trough)
