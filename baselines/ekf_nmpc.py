@@ -481,14 +481,25 @@ def _bonmin_options(options: Mapping) -> tuple[dict, dict]:
     """Split nlpsol options into (the rest, Bonmin's own options merged from "bonmin.*" keys
     and a "bonmin" dict)."""
     rest, bonmin = {}, {}
+
+    def put(name, value, given_as):
+        if name in bonmin and bonmin[name] != value:
+            raise ValueError(f"solver_options: Bonmin option {name!r} is given twice with different values "
+                             f"({bonmin[name]!r}, and {value!r} as {given_as})")
+        bonmin[name] = value
+
     for key, value in options.items():
         if key == "bonmin":
             if not isinstance(value, Mapping):
                 raise TypeError(f"solver_options: 'bonmin' must be a mapping of Bonmin options, "
                                 f"got {type(value).__name__}")
-            bonmin.update(value)
+            for name, v in value.items():
+                put(name, v, f"'bonmin'[{name!r}]")
         elif isinstance(key, str) and key.startswith("bonmin."):
-            bonmin[key[len("bonmin."):]] = value
+            put(key[len("bonmin."):], value, repr(key))
+        elif isinstance(key, str) and key.startswith("ipopt."):
+            raise ValueError(f"solver_options: {key!r}: ekf-bonmin's NLP solves are IPOPT inside Bonmin, which "
+                             f"takes IPOPT's options among its own: give it as 'bonmin.{key[len('ipopt.'):]}'")
         else:
             rest[key] = value
     return rest, bonmin

@@ -413,6 +413,19 @@ def test_bad_bonmin_options_are_refused_at_construction(capfd, options, key, rea
     assert out == "" and err == ""
 
 
+def test_bonmin_option_spellings_are_checked():
+    sysm, rew = robot_wall_system(), robot_wall_reward()
+    with pytest.raises(ValueError, match=r"solver_options: 'ipopt.tol': .* give it as 'bonmin.tol'"):
+        make_controller("ekf-bonmin", sysm, rew, horizon=2, solver_options={"ipopt.tol": 1e-6})
+    with pytest.raises(ValueError, match="Bonmin option 'node_limit' is given twice with different values"):
+        make_controller("ekf-bonmin", sysm, rew, horizon=2,
+                        solver_options={"bonmin.node_limit": 5, "bonmin": {"node_limit": 7}})
+    # the same value in both spellings, and IPOPT's options as Bonmin's, are fine
+    ctrl = make_controller("ekf-bonmin", sysm, rew, horizon=2,
+                           solver_options={"bonmin.node_limit": 50, "bonmin": {"node_limit": 50, "tol": 1e-7}})
+    assert ctrl.solver_constructions == 1
+
+
 def test_bonmin_settings_that_crash_bonmin_are_refused():
     sysm, rew = robot_wall_system(), robot_wall_reward()
     with pytest.raises(ValueError, match="solver_options: bonmin.variable_selection='strong-branching'"):
