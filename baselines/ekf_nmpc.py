@@ -638,7 +638,6 @@ class EKFBonminNMPC(_EKFNMPCBase):
             if key in given and self.algorithm in algorithms and (values is None or value in values):
                 shown = key if values is None else f"{key}={given[key]!r}"
                 raise ValueError(f"solver_options: {shown} is refused with {self.algorithm} ({what})")
-        self._bonmin_own, self._bonmin_user = opts["bonmin"], user
         return {**opts, **rest, "bonmin": {**opts["bonmin"], **user}}
 
     def _build_solver(self, x, f, g):
@@ -654,7 +653,8 @@ class EKFBonminNMPC(_EKFNMPCBase):
     def _check_bonmin_options(self) -> None:
         """Raise ValueError naming the ``solver_options`` key(s) Bonmin refuses (one probe solve
         of a one-variable MINLP; one more per Bonmin option given only if that one fails)."""
-        own, user = self._bonmin_own, self._bonmin_user
+        own = self._solver_plugin_and_options()[1]["bonmin"]
+        user = _bonmin_options(self._extra_options)[1]
         reason = _bonmin_refusal({**own, **user})
         if reason is None:
             return

@@ -186,8 +186,8 @@ class ValueFunction:
                     raise ValueError("format")
                 N = int(header["horizon"])
                 start = header.get("start_time")
-                if start is not None and (not isinstance(start, int) or isinstance(start, bool) or start < 0):
-                    raise ValueError(f"start_time {start!r}")
+                if start is not None:
+                    start = _check_start_time(start, "start_time")
                 g = FixedGrid(data["grid_points"], data["grid_weights"],
                               data["grid_lower"] if "grid_lower" in data else None,
                               data["grid_upper"] if "grid_upper" in data else None)
