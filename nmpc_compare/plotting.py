@@ -38,7 +38,7 @@ def _check_range(value, name: str) -> tuple[float, float]:
 def plot_reward(function, ax=None, x_range=(-1.0, 7.0), alpha_range=(-1.0, 1.0), *,
                 kind: str = "contour", resolution: int = 161, levels: int = 25,
                 labels=("x (distance to the wall)", "alpha (orientation)"), title: str | None = None,
-                mark_max: bool = True, wall: float | None = None):
+                mark_max: bool = True, wall: float | None = None, value_label: str | None = None):
     """Plot a (signed) mixture function; returns the matplotlib Figure.
 
     function : MixtureFunction (or GaussianMixture) of dimension 1 or 2.
@@ -47,12 +47,16 @@ def plot_reward(function, ax=None, x_range=(-1.0, 7.0), alpha_range=(-1.0, 1.0),
     kind : ``"contour"`` (filled contours, zero level dashed) or ``"surface"`` (2-D only).
     mark_max : mark the largest value on the plotting grid.
     wall : draw a vertical line at this first coordinate (the robot's wall: 0.0).
+    labels, value_label : the axes' names and the function value's (colour bar, z axis, 1-D y axis;
+        default "g(x)" in 1-D, "g(x, alpha)" in 2-D).
     """
     g = _as_function(function)
     if g.dim not in (1, 2):
         raise ValueError(f"plot_reward draws functions of dimension 1 or 2, got {g.dim}")
     if kind not in ("contour", "surface"):
         raise ValueError(f"kind must be 'contour' or 'surface', got {kind!r}")
+    if value_label is None:
+        value_label = "g(x)" if g.dim == 1 else "g(x, alpha)"
     x_lo, x_hi = _check_range(x_range, "x_range")
     xs = np.linspace(x_lo, x_hi, resolution)
 
@@ -68,6 +72,7 @@ def plot_reward(function, ax=None, x_range=(-1.0, 7.0), alpha_range=(-1.0, 1.0),
             i = int(np.argmax(values))
             ax.plot(xs[i], values[i], "r*", ms=10)
         ax.set_xlabel(labels[0])
+        ax.set_ylabel(value_label)
         ax.set_title(title or "reward")
         return ax.figure
 
@@ -83,12 +88,12 @@ def plot_reward(function, ax=None, x_range=(-1.0, 7.0), alpha_range=(-1.0, 1.0),
     if kind == "surface":
         surf = ax.plot_surface(X, A, Z, cmap="viridis", linewidth=0, antialiased=True, rcount=80, ccount=80)
         fig.colorbar(surf, ax=ax, shrink=0.6, pad=0.1)
-        ax.set_zlabel("g(x, alpha)")
+        ax.set_zlabel(value_label)
         if mark_max:
             ax.scatter([X[i, j]], [A[i, j]], [Z[i, j]], color="r", marker="*", s=80, depthshade=False)
     else:
         filled = ax.contourf(X, A, Z, levels=levels, cmap="viridis")
-        fig.colorbar(filled, ax=ax, label="g(x, alpha)")
+        fig.colorbar(filled, ax=ax, label=value_label)
         if Z.min() < 0 < Z.max():
             ax.contour(X, A, Z, levels=[0.0], colors="w", linestyles="--", linewidths=1.0)
         if wall is not None:

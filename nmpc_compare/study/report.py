@@ -166,32 +166,54 @@ def _example_run(records: dict, runs: int) -> int | None:
     return None
 
 
-def _fig_trajectories(path, records, run, state_names):
+def _colours(labels) -> dict:
+    """One colour per controller, the same in every figure (matplotlib's cycle, in report order)."""
+    return {label: f"C{i % 10}" for i, label in enumerate(labels)}
+
+
+def _widths(n: int) -> list:
+    """Line widths from 3.2 down to 1.0 in drawing order, so that coinciding trajectories stay
+    visible as nested lines instead of the last one hiding the others."""
+    return [1.0 + 2.2 * (n - 1 - i) / max(n - 1, 1) for i in range(n)]
+
+
+def _saved(path, fig) -> bool:
+    if fig is None:
+        return False
+    fig.savefig(path, dpi=110)
+    return True
+
+
+def trajectories_figure(records: dict, run: int, state_names=None):
+    """Run ``run``'s true states of every controller over the steps, one panel per state (Fig. 4a)."""
     d = next(iter(records.values()))[run].states.shape[1]
     fig, axes = _figure(1, d, (7.0, 2.6 * d))
-    for label, recs in records.items():
+    colours, widths = _colours(records), _widths(len(records))
+    for (label, recs), lw in zip(records.items(), widths):
         rec = recs[run]
         k = np.arange(rec.states.shape[0])
         for i in range(d):
-            axes[i, 0].plot(k, rec.states[:, i], marker=".", label=label)
+            axes[i, 0].plot(k, rec.states[:, i], marker=".", ms=2 + lw, lw=lw, color=colours[label], label=label)
     for i in range(d):
         axes[i, 0].set_ylabel(state_names[i] if state_names else f"x{i}")
         axes[i, 0].grid(alpha=0.3)
     axes[-1, 0].set_xlabel("step k")
     axes[0, 0].set_title(f"true states of run {run}")
     axes[0, 0].legend(fontsize=8)
-    fig.savefig(path, dpi=110)
-    return True
+    return fig
 
 
-def _fig_step_reward(path, records, run):
+def step_reward_figure(records: dict, run: int):
+    """Stage reward per step: run ``run`` (Fig. 4b) and the mean over the completed runs."""
     fig, axes = _figure(2, 1, (10.0, 3.8))
-    for label, recs in records.items():
+    colours, widths = _colours(records), _widths(len(records))
+    for (label, recs), lw in zip(records.items(), widths):
         rec = recs[run]
-        axes[0, 0].plot(np.arange(rec.rewards.size), rec.rewards, marker=".", label=label)
+        axes[0, 0].plot(np.arange(rec.rewards.size), rec.rewards, marker=".", ms=2 + lw, lw=lw,
+                        color=colours[label], label=label)
         ok = [r.rewards for r in recs if r is not None and r.ok]
         if ok:
-            axes[0, 1].plot(np.arange(ok[0].size), np.mean(ok, axis=0), label=label)
+            axes[0, 1].plot(np.arange(ok[0].size), np.mean(ok, axis=0), lw=lw, color=colours[label], label=label)
     axes[0, 0].set_title(f"reward per step, run {run}")
     axes[0, 1].set_title("mean reward per step over the runs")
     for ax in axes[0]:
@@ -199,12 +221,13 @@ def _fig_step_reward(path, records, run):
         ax.set_ylabel("g_0(x_k, u_k)")
         ax.grid(alpha=0.3)
     axes[0, 0].legend(fontsize=8)
-    fig.savefig(path, dpi=110)
-    return True
+    return fig
 
 
-def _fig_differences(path, records, baseline, stats):
+def differences_figure(records: dict, baseline: str, stats):
+    """Per-run paired differences to the baseline, each controller's points and box."""
     others = [c.a for c in stats.comparisons]
+    colours = _colours(records)
     fig, axes = _figure(1, 1, (7.0, 1.0 + 0.7 * max(1, len(others))))
     ax = axes[0, 0]
     base = records[baseline]
@@ -215,7 +238,7 @@ def _fig_differences(path, records, baseline, stats):
                           if a is not None and b is not None and a.ok and b.ok])
         data.append(diffs)
         if diffs.size:
-            ax.scatter(diffs, i + rng.uniform(-0.15, 0.15, diffs.size), s=9, alpha=0.6)
+            ax.scatter(diffs, i + rng.uniform(-0.15, 0.15, diffs.size), s=9, alpha=0.6, color=colours[label])
     nonempty = [i for i, d in enumerate(data) if d.size]
     if nonempty:
         import matplotlib
@@ -228,11 +251,24 @@ def _fig_differences(path, records, baseline, stats):
     ax.set_xlabel(f"average step reward minus {baseline}'s, per run")
     ax.set_title("paired differences (> 0: better than the baseline)")
     ax.grid(alpha=0.3, axis="x")
-    fig.savefig(path, dpi=110)
-    return True
+    return fig
+
+
+def _fig_trajectories(path, records, run, state_names):
+    return _saved(path, trajectories_figure(records, run, state_names))
+
+
+def _fig_step_reward(path, records, run):
+    return _saved(path, step_reward_figure(records, run))
+
+
+def _fig_differences(path, records, baseline, stats):
+    return _saved(path, differences_figure(records, baseline, stats))
 
 
 def _plot_region(system, definition):
+    """The box the reward and value-function figures show: the system's region, else the
+    initial box widened by a quarter of its size on each side."""
     if getattr(system, "region", None) is not None:
         lo, hi = (np.asarray(v, dtype=float) for v in system.region)
     else:
@@ -241,6 +277,11 @@ def _plot_region(system, definition):
         pad = 0.25 * np.maximum(hi - lo, 1e-6)
         lo, hi = lo - pad, hi + pad
     return lo, hi
+
+
+def _state_names(system) -> list:
+    names = list(getattr(system, "state_names", None) or [])
+    return names if len(names) == system.state_dim else [f"x{i}" for i in range(system.state_dim)]
 
 
 def _contour(ax, fn, lo, hi, names, title, n=120, levels=30):
@@ -254,62 +295,79 @@ def _contour(ax, fn, lo, hi, names, title, n=120, levels=30):
     ax.set_title(title)
 
 
-def _fig_reward(path, study, definition) -> bool:
+def reward_figure(study, definition):
+    """The stage reward g_0^x over the plotted region (Fig. 3), labelled with the system's state
+    names; None for more than two state dimensions."""
     system, reward = study.problem
     fn = reward.stage(0).state
     if fn.dim > 2:
-        return False
+        return None
+    from ..plotting import plot_reward
     fig, axes = _figure(1, 1, (6.5, 4.5))
-    ax = axes[0, 0]
     lo, hi = _plot_region(system, definition)
-    try:
-        from ..plotting import plot_reward
-    except ImportError:
-        plot_reward = None
-    if plot_reward is not None:
-        plot_reward(fn, ax=ax)
-    elif fn.dim == 2:
-        _contour(ax, fn.evaluate_gm, lo, hi, system.state_names, "stage reward g^x")
-    else:
-        xs = np.linspace(lo[0], hi[0], 400)
-        ax.plot(xs, fn.evaluate_gm(xs[:, None]))
-        ax.set_xlabel(system.state_names[0])
-        ax.set_title("stage reward g^x")
-    fig.savefig(path, dpi=110)
-    return True
+    names = _state_names(system)
+    plot_reward(fn, ax=axes[0, 0], x_range=(lo[0], hi[0]), alpha_range=(lo[-1], hi[-1]),
+                labels=(names[0], names[-1]), title="stage reward g_0^x(x)", value_label="g_0^x")
+    return fig
 
 
-def _fig_value_function(path, study, definition) -> bool:
+def _fig_reward(path, study, definition) -> bool:
+    return _saved(path, reward_figure(study, definition))
+
+
+def _input_text(u: np.ndarray) -> str:
+    return f"{u[0]:g}" if u.size == 1 else "(" + ", ".join(f"{v:g}" for v in u) + ")"
+
+
+def value_function_figure(study, definition):
+    """The DP controller's J_1 over the plotted region, with its grid, and its stage-0 input for a
+    known state, one colour per member of U; None without a DP controller or for d != 2."""
+    from matplotlib.colors import BoundaryNorm, ListedColormap
     specs = [ControllerSpec(c["name"], c["settings"], c["label"]) for c in definition["controllers"]]
     spec = next((s for s in specs if s.name == "stochastic-dp"), None)
     if spec is None or definition["horizon"] < 2:
-        return False
+        return None
     from .execution import _controller
     ctrl = _controller(study, spec)
     if not callable(getattr(ctrl, "state_values", None)) or ctrl.system.state_dim != 2:
-        return False
+        return None
     system = ctrl.system
     lo, hi = _plot_region(system, definition)
+    names = _state_names(system)
     fig, axes = _figure(2, 1, (11.0, 4.5))
 
     def J1(x):
         return np.max(ctrl.state_values(x, n=1), axis=1)
 
-    def policy(x):
-        return system.inputs[np.argmax(ctrl.state_values(x, n=0), axis=1), 0]
-
     when = " (plan starting at k = 0)" if system.time_variant else ""
-    _contour(axes[0, 0], J1, lo, hi, system.state_names,
-             "DP value function J_1(x) = max_u Q_1(x, u)" + when)
+    _contour(axes[0, 0], J1, lo, hi, names, "DP value function J_1(x) = max_u Q_1(x, u)" + when)
     grid = getattr(ctrl, "grid", None)
     if grid is not None:
         axes[0, 0].scatter(grid.points[:, 0], grid.points[:, 1], s=3, c="w", alpha=0.6)
-    u = np.sort(system.inputs[:, 0])
-    edges = np.concatenate([[u[0] - 1], 0.5 * (u[1:] + u[:-1]), [u[-1] + 1]]) if u.size > 1 else [u[0] - 1, u[0] + 1]
-    _contour(axes[0, 1], policy, lo, hi, system.state_names, "DP input u at stage 0 (state known)",
-             n=120, levels=edges)
-    fig.savefig(path, dpi=110)
-    return True
+    # the policy is categorical: colour by the index of the chosen member of U
+    ax, n_u, n = axes[0, 1], system.n_inputs, 160
+    xs, ys = np.linspace(lo[0], hi[0], n), np.linspace(lo[1], hi[1], n)
+    X, Y = np.meshgrid(xs, ys)
+    choice = np.argmax(ctrl.state_values(np.stack([X.ravel(), Y.ravel()], axis=-1), n=0), axis=1).reshape(X.shape)
+    cmap = ListedColormap([_category_colour(i, n_u) for i in range(n_u)])
+    mesh = ax.pcolormesh(X, Y, choice, cmap=cmap, norm=BoundaryNorm(np.arange(n_u + 1) - 0.5, n_u),
+                         shading="nearest", rasterized=True)
+    bar = fig.colorbar(mesh, ax=ax, ticks=np.arange(n_u), label="u")
+    bar.ax.set_yticklabels([_input_text(u) for u in system.inputs])
+    ax.set_xlabel(names[0])
+    ax.set_ylabel(names[1])
+    ax.set_title("DP input u at stage 0 (state known)" + when)
+    return fig
+
+
+def _category_colour(i: int, n: int):
+    """Colour ``i`` of ``n`` evenly spaced over viridis (the policy's categories)."""
+    from matplotlib import colormaps
+    return colormaps["viridis"](i / max(n - 1, 1))
+
+
+def _fig_value_function(path, study, definition) -> bool:
+    return _saved(path, value_function_figure(study, definition))
 
 
 # ------------------------------------------------------------------------- public
