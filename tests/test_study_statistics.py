@@ -219,3 +219,44 @@ def test_the_most_frequent_kind_of_fallback_is_reported():
     assert s.controller("a").top_fallback == "3 of 4: off the grid: mass 0.71 < 0.9"
     assert s.controller("base").top_fallback is None
     assert s.controller("a").fallback_share == pytest.approx(4 / 6)
+
+
+def test_pairwise_comparisons_between_the_other_controllers():
+    from nmpc_compare.study.report import _markdown
+    rng = np.random.default_rng(11)
+    base = rng.uniform(0.2, 0.3, (9, 3))
+    x = {"a": base + 0.05 + rng.normal(0, 0.01, base.shape),
+         "b": base + 0.04 + rng.normal(0, 0.01, base.shape),
+         "c": base + rng.normal(0, 0.01, base.shape)}
+    records = {"base": [_record("base", r, base[r]) for r in range(9)]}
+    for label, v in x.items():          # b fails run 4, c has run 7 missing
+        records[label] = [None if (label, r) == ("c", 7) else
+                          _record(label, r, v[r], status="failed" if (label, r) == ("b", 4) else "ok")
+                          for r in range(9)]
+    s = study_statistics(records, "base")
+    assert [(p.a, p.b) for p in s.pairwise] == [("a", "b"), ("a", "c"), ("b", "c")]
+    keep = {("a", "b"): [r for r in range(9) if r != 4], ("a", "c"): [r for r in range(9) if r != 7],
+            ("b", "c"): [r for r in range(9) if r not in (4, 7)]}
+    raw = {"ttest": [], "wilcoxon": [], "sign": []}
+    for (a, b), rows in keep.items():
+        p = s.pair(a, b)
+        xa, xb = x[a][rows].mean(1), x[b][rows].mean(1)
+        assert p.n_pairs == len(rows)
+        assert p.mean_difference == pytest.approx(np.mean(xa - xb), rel=1e-12)
+        raw["ttest"].append(stats.ttest_rel(xa, xb).pvalue)
+        raw["wilcoxon"].append(stats.wilcoxon(xa, xb).pvalue)
+        raw["sign"].append(stats.binomtest(int(np.sum(xa > xb)), int(np.sum(xa != xb))).pvalue)
+    for test, ref in raw.items():       # Holm across the three pairs, apart from the baseline family
+        got = [getattr(p, test) for p in s.pairwise]
+        assert [t.pvalue for t in got] == pytest.approx(ref, rel=1e-12)
+        assert [t.pvalue_holm for t in got] == pytest.approx(list(holm(ref)), rel=1e-12)
+    assert s.pair("a", "base") is s.comparison("a")
+    with pytest.raises(KeyError, match="ordered as in the study"):
+        s.pair("b", "a")
+    assert len(s.comparisons_frame(pairwise=True)) == 9
+    definition = {"experiment": "x", "runs": 9, "steps": 3, "seed": 0, "baseline": "base", "horizon": 2,
+                  "initial": {"type": "uniform", "low": [0.0], "high": [1.0]}}
+    text = _markdown(definition, s, [], None)
+    row = next(line for line in text.splitlines() if line.startswith("| `a` | `c` |"))
+    p = s.pair("a", "c")
+    assert f"| 8 | {p.mean_difference:+.4f} |" in row and f"{p.wins} / {p.ties} / {p.losses}" in row

@@ -81,6 +81,26 @@ def _initial_text(initial: dict) -> str:
     return f"initial states {initial}"
 
 
+def _pairwise_lines(stats: StudyStatistics) -> list:
+    """The table of every pair of the controllers other than the baseline (a minus b)."""
+    if not stats.pairwise:
+        return []
+    lines = ["## Between the other controllers", "",
+             "Each pair paired on the runs both completed, a minus b; p-values Holm-adjusted per test "
+             "across these pairs (a family of its own).", "",
+             "| a | b | pairs | mean difference a - b | paired 95 % CI | a wins / ties / b wins "
+             "| p t-test (Holm) | p Wilcoxon (Holm) | p sign (Holm) | d_z |",
+             "|" + "|".join(["---"] * 10) + "|"]
+    for p in stats.pairwise:
+        diff = f"{p.mean_difference:+.4f}" if math.isfinite(p.mean_difference) else "–"
+        ci = (f"[{p.ci95_difference[0]:+.4f}, {p.ci95_difference[1]:+.4f}]"
+              if math.isfinite(p.ci95_difference[0]) else "–")
+        tests = " | ".join(f"{_fmt_p(t.pvalue)} ({_fmt_p(t.pvalue_holm)})" for t in p.tests())
+        lines.append(f"| `{p.a}` | `{p.b}` | {p.n_pairs} | {diff} | {ci} | {p.wins} / {p.ties} / {p.losses} "
+                     f"| {tests} | {_fmt_dz(p.cohen_dz)} |")
+    return lines + [""]
+
+
 def _markdown(definition, stats: StudyStatistics, figures: list[str], command: str | None) -> str:
     base = definition["baseline"]
     lines = [f"# Study `{definition['experiment']}`", ""]
@@ -146,6 +166,7 @@ def _markdown(definition, stats: StudyStatistics, figures: list[str], command: s
     lines += ["", "win rate: share of paired runs with a strictly larger average step reward than the "
               "baseline; d_z: Cohen's effect size of the paired differences (mean / standard deviation); "
               "fallbacks: share of steps where the controller used its fallback.", ""]
+    lines += _pairwise_lines(stats)
     for f in figures:
         lines += [f"![{f}]({f})", ""]
     return "\n".join(lines)

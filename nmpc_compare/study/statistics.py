@@ -10,6 +10,10 @@ runs with a strictly larger reward), and the effect size Cohen's d_z = mean(diff
 Holm's step-down correction is applied per test across the controllers compared with the
 baseline (each test is one family of hypotheses).
 
+Between the other controllers, ``pairwise`` compares every pair (a before b in the study's
+order) the same way on the runs both completed, with Holm per test across those pairs (a
+second family: a reviewer asking "is DP as good as the tree search?" asks it there).
+
 Differences whose standard deviation is below 1e-12 of the largest reward (a constant shift
 up to rounding) count as constant: no t statistic (p NaN), d_z = ±inf, a zero-width interval.
 """
@@ -173,6 +177,7 @@ class StudyStatistics:
     baseline: str
     controllers: tuple          # ControllerStats, in the study's order
     comparisons: tuple          # PairedComparison for every controller but the baseline
+    pairwise: tuple = ()        # PairedComparison a vs b for every pair of the other controllers
 
     def controller(self, label: str) -> ControllerStats:
         return next(c for c in self.controllers if c.label == label)
@@ -200,11 +205,21 @@ class StudyStatistics:
             rows.append(row)
         return pd.DataFrame(rows).set_index("label")
 
-    def comparisons_frame(self):
-        """One row per (controller, test)."""
+    def comparisons_frame(self, pairwise: bool = False):
+        """One row per (comparison, test): against the baseline, or with ``pairwise`` between the
+        other controllers (Holm within each family)."""
         import pandas as pd
-        rows = [{"a": p.a, "b": p.b, **asdict(t)} for p in self.comparisons for t in p.tests()]
+        rows = [{"a": p.a, "b": p.b, **asdict(t)} for p in (self.pairwise if pairwise else self.comparisons)
+                for t in p.tests()]
         return pd.DataFrame(rows, columns=["a", "b", "test", "statistic", "pvalue", "pvalue_holm"])
+
+    def pair(self, a: str, b: str) -> PairedComparison:
+        """The comparison of ``a`` with ``b`` (either order among ``pairwise``, or b the baseline)."""
+        for p in self.comparisons + self.pairwise:
+            if (p.a, p.b) == (a, b):
+                return p
+        raise KeyError(f"no comparison of {a!r} with {b!r}; pairwise ones are ordered as in the study: "
+                       f"{[(p.a, p.b) for p in self.pairwise]}")
 
 
 def controller_stats(label: str, records: list, normalized: float) -> ControllerStats:
@@ -241,6 +256,23 @@ def _top_fallback(records) -> str | None:
     return f"{count} of {len(reasons)}: {example}"
 
 
+def _paired(a: str, b: str, ra: list, rb: list) -> PairedComparison:
+    pairs = [(x.average_reward, y.average_reward) for x, y in zip(ra, rb)
+             if x is not None and y is not None and x.ok and y.ok]
+    return paired_comparison(a, b, np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs]))
+
+
+def _with_holm(comps: list) -> tuple:
+    """The comparisons with Holm-adjusted p-values per test, across them (one family)."""
+    adjusted = {t: holm([getattr(c, _attr(t)).pvalue for c in comps]) for t in TESTS}
+    final = []
+    for i, c in enumerate(comps):
+        upd = {_attr(t): TestResult(t, getattr(c, _attr(t)).statistic, getattr(c, _attr(t)).pvalue,
+                                    float(adjusted[t][i])) for t in TESTS}
+        final.append(PairedComparison(**{**asdict_shallow(c), **upd}))
+    return tuple(final)
+
+
 def study_statistics(records: dict, baseline: str) -> StudyStatistics:
     """Statistics from {label: [RunRecord or None] * runs} with ``baseline`` among the labels."""
     if baseline not in records:
@@ -248,26 +280,14 @@ def study_statistics(records: dict, baseline: str) -> StudyStatistics:
     base = records[baseline]
     base_ok = [r for r in base if r is not None and r.ok]
     base_mean = float(np.mean([r.average_reward for r in base_ok])) if base_ok else float("nan")
-    comps = []
-    for label, recs in records.items():
-        if label == baseline:
-            continue
-        pairs = [(a.average_reward, b.average_reward) for a, b in zip(recs, base)
-                 if a is not None and b is not None and a.ok and b.ok]
-        xa = np.array([p[0] for p in pairs])
-        xb = np.array([p[1] for p in pairs])
-        comps.append(paired_comparison(label, baseline, xa, xb))
+    others = [label for label in records if label != baseline]
+    comps = [_paired(label, baseline, records[label], base) for label in others]
     by_label = {c.a: c.normalized for c in comps}
     per = tuple(controller_stats(label, recs, 1.0 if base_mean > 0 else float("nan")) if label == baseline
                 else controller_stats(label, recs, by_label[label]) for label, recs in records.items())
-    # Holm per test, across the controllers compared with the baseline
-    adjusted = {t: holm([getattr(c, _attr(t)).pvalue for c in comps]) for t in TESTS}
-    final = []
-    for i, c in enumerate(comps):
-        upd = {_attr(t): TestResult(t, getattr(c, _attr(t)).statistic, getattr(c, _attr(t)).pvalue,
-                                    float(adjusted[t][i])) for t in TESTS}
-        final.append(PairedComparison(**{**asdict_shallow(c), **upd}))
-    return StudyStatistics(baseline=baseline, controllers=per, comparisons=tuple(final))
+    pairwise = [_paired(a, b, records[a], records[b]) for i, a in enumerate(others) for b in others[i + 1:]]
+    return StudyStatistics(baseline=baseline, controllers=per, comparisons=_with_holm(comps),
+                           pairwise=_with_holm(pairwise))
 
 
 def _attr(test: str) -> str:
