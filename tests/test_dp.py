@@ -98,6 +98,24 @@ def test_default_grid_keeps_aliasing_within_two_percent(dp4):
     assert dp4.grid.aliasing(SYSTEM.process_noise) < 0.02
 
 
+def test_default_grid_values_are_converged_against_a_grid_more_than_twice_as_fine(dp4):
+    # the DP's first-step values over the beliefs a robot study visits, against a grid spaced
+    # 0.5 noise std (5145 points); the old default (1.8 std, 450 points) was off by a median
+    # 2.5e-3 and changed 0.35 % of these decisions (2.3 % on the study's own beliefs)
+    rng = np.random.default_rng(5)
+    ys = np.column_stack([rng.uniform(-1, 7, 300), rng.uniform(-0.8, 0.8, 300)])
+    ref = DynamicProgrammingController(SYSTEM, REWARD, horizon=4, grid=default_grid_of(SYSTEM, 0.5))
+    for c in (dp4, ref):
+        c.reset(np.random.default_rng(0))
+    got = [dp4.step(0, y) for y in ys]
+    want = [ref.step(0, y) for y in ys]
+    both = [i for i in range(len(ys)) if not (got[i].fell_back or want[i].fell_back)]
+    assert len(both) > 280
+    err = np.array([got[i].predicted_value - want[i].predicted_value for i in both])
+    assert np.median(np.abs(err)) < 5e-4
+    assert all(got[i].input_index == want[i].input_index for i in both)
+
+
 def test_input_and_stage_dependent_rewards_are_honoured():
     from nmpc_compare import HybridTransition, expectation
 

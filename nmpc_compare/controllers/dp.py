@@ -49,10 +49,14 @@ _FORMAT = "nmpc-compare/value-function/1"
 #: The fallback tree search (belief off the grid) covers as many steps N' <= N as keep
 #: |U|^N' at most this many sequences: the whole horizon for the paper's N = 4 (81).
 FALLBACK_SEQUENCES = 20_000
-#: Version of the rules for the default grid and the grid-mass check. 2: the default grid is
-#: spaced for the smallest noise std over the region and the inputs (1: at the region's centre
-#: and the first input), and a step falls back on a grid mass above 2 - min_grid_mass as well.
-GRID_RULES = 2
+#: Version of the rules for the default grid and the grid-mass check. 3: the default grid is
+#: spaced 1.2 noise std per axis (before: 1.8, whose quadrature error changed 2.3 % of the
+#: robot study's DP decisions against a converged grid; docs/hybrid_densities.md). 2: spaced
+#: for the smallest noise std over the region and the inputs (1: at the region's centre and the
+#: first input), and a step falls back on a grid mass above 2 - min_grid_mass as well.
+GRID_RULES = 3
+#: The default grid's spacing in process-noise standard deviations per axis.
+DEFAULT_SPACING_STD = 1.2
 #: What a value function's fingerprint identifies (``ValueFunction.meta``). Files written before
 #: start times were recorded have no "start_time": they are read as time-invariant ones (None).
 _META_KEYS = ("system", "reward", "grid", "horizon", "start_time")
@@ -67,13 +71,16 @@ def _check_start_time(k, name: str) -> int:
     return int(k)
 
 
-def default_grid(system: System, spacing_std: float = 1.8) -> FixedGrid:
+def default_grid(system: System, spacing_std: float = DEFAULT_SPACING_STD) -> FixedGrid:
     """A box grid over ``system.region`` whose spacing is ``spacing_std`` process-noise std per axis
     (for noise that varies with x and u, the smallest std over the region and the inputs).
 
-    At 1.8 standard deviations the aliasing error sum_i omega_i N(mu_i; m, Q) - 1 stays
-    below 2 exp(-2 pi^2 / 1.8^2) ≈ 0.5 % per axis (Poisson summation).
+    At 1.2 standard deviations the aliasing error sum_i omega_i N(mu_i; m, Q) - 1 stays below
+    2 exp(-2 pi^2 / 1.2^2) ≈ 2e-6 per axis (Poisson summation), and on the robot study the
+    DP's values are within 1.5e-4 (median) of a grid twice as fine and more, its decisions
+    unchanged (at 1.8: 0.5 % aliasing, values off by 2.5e-3, 2.3 % of the decisions changed).
     """
+    spacing_std = check_positive_float(spacing_std, "spacing_std")
     if system.region is None:
         raise ValueError("the system has no region: pass grid=FixedGrid.box(lower, upper, counts) "
                          "or grid=(lower, upper, counts)")
