@@ -719,3 +719,50 @@ def test_a_prediction_that_leaves_the_grid_is_told_from_a_coarse_grid(dp4):
     assert d.fell_back and d.fallback_reason.startswith("the prediction leaves the DP grid: "), d.fallback_reason
     grid_mass, in_box = (float(v) for v in re.findall(r"(\d\.\d+)", d.fallback_reason)[:2])
     assert abs(grid_mass - in_box) < 0.05 and grid_mass < 0.9
+
+
+def _shrinking_noise_system():
+    # q_k = 0.1 * 0.5^k: at k = 5 the noise std is 0.056, a third of a grid spaced for k = 0
+    return System(dynamics=lambda x, u, k: x + u, state_dim=1, inputs=[-0.5, 0.0, 0.5],
+                  process_noise=lambda x, u, k: 0.1 * 0.5 ** k, measurement_noise=[[0.05]],
+                  time_variant=True, region=([-4.0], [4.0]))
+
+
+def _exact_open_loop_best(m, P, k, reward_mean, reward_var, weight, table, horizon=3):
+    # linear-Gaussian: x_n ~ N(m + sum u, P + sum q), E{w N(x; c, s)} = w N(mean; c, s + var)
+    import itertools
+    U = np.array([-0.5, 0.0, 0.5])
+    best = -np.inf
+    for seq in itertools.product(range(3), repeat=horizon):
+        mean, var, total = m, P, 0.0
+        for n, i in enumerate(seq):
+            total += weight * np.exp(-0.5 * (mean - reward_mean) ** 2 / (reward_var + var)) / np.sqrt(
+                2 * np.pi * (reward_var + var)) + table[i]
+            mean, var = mean + U[i], var + 0.1 * 0.5 ** (k + n)
+        total += weight * np.exp(-0.5 * (mean - reward_mean) ** 2 / (reward_var + var)) / np.sqrt(
+            2 * np.pi * (reward_var + var))
+        best = max(best, total)
+    return best
+
+
+def test_a_time_variant_grid_too_coarse_for_later_noise_falls_back_or_is_refused():
+    system = _shrinking_noise_system()
+    table = -0.4 * np.array([-0.5, 0.0, 0.5]) ** 2
+    reward = Reward(StageReward(MixtureFunction(gm_weights=[3.0], gm_means=[[1.0]], gm_covs=[[[0.5]]]), table))
+    dp = DynamicProgrammingController(system, reward, horizon=3)
+    # the default grid is spaced for the first plan's narrowest noise (k = 2), not k = 0's
+    assert dp.grid.spacing[0] <= 1.2 * np.sqrt(0.1 * 0.25) + 1e-12
+    dp.reset(0)
+    for k in (0, 3):                       # its noise is resolved: the DP decides
+        assert not dp.step(k, np.array([0.35])).fell_back
+    # at k = 4 the plan integrates against the grid at k = 5, spaced 3.3 noise std there: before,
+    # the DP answered 8.17 (a closed-loop reference: 5.84) and did not fall back; now the tree
+    # search answers, whose value is this linear system's exact open-loop optimum up to the
+    # 5-point placement's error from its second step on (0.13 % here)
+    d = dp.step(4, np.array([0.35]))
+    assert d.fell_back and "too coarse for the process noise at k = 5" in d.fallback_reason
+    exact = _exact_open_loop_best(0.35, 0.05, 4, 1.0, 0.5, 3.0, table)
+    assert d.predicted_value == pytest.approx(exact, rel=3e-3)
+    # a grid too coarse for the first plan is refused when the controller is made
+    with pytest.raises(ValueError, match=r"grid: .*too coarse for the process noise at k = 1"):
+        DynamicProgrammingController(system, reward, horizon=3, grid=FixedGrid.box([-4.0], [4.0], [12]))

@@ -57,6 +57,14 @@ FALLBACK_SEQUENCES = 20_000
 GRID_RULES = 3
 #: The default grid's spacing in process-noise standard deviations per axis.
 DEFAULT_SPACING_STD = 1.2
+#: For a time-variant system, a box grid spaced wider than this many process-noise std on some
+#: axis (the smallest std over the grid and the inputs), at a time of a plan where the DP
+#: integrates against the grid, aliases by more than 8 % (Poisson bound 2 exp(-2 pi^2 / 2.5^2)),
+#: which the online mass check, made with the noise of the plan's first time, does not see.
+#: It is refused at construction (start time 0); a later start time's plans fall back to the
+#: tree search. (A time-invariant system's noise is the same at every stage: the mass check
+#: sees it where the belief is.)
+MAX_SPACING_STD = 2.5
 #: What a value function's fingerprint identifies (``ValueFunction.meta``). Files written before
 #: start times were recorded have no "start_time": they are read as time-invariant ones (None).
 _META_KEYS = ("system", "reward", "grid", "horizon", "start_time")
@@ -71,9 +79,23 @@ def _check_start_time(k, name: str) -> int:
     return int(k)
 
 
-def default_grid(system: System, spacing_std: float = DEFAULT_SPACING_STD) -> FixedGrid:
+def _smallest_noise_std(system: System, points: np.ndarray, times) -> np.ndarray:
+    """The smallest process-noise std per axis over ``points`` (P, d), every input and ``times`` (d,)."""
+    if system.has_constant_noise:
+        return np.sqrt(np.diag(system.process_noise))
+    d = system.state_dim
+    points = points[::max(1, -(-points.shape[0] // 4096))]          # at most 4096 of them
+    smallest = np.full(d, np.inf)
+    for t in times:
+        q = system.process_cov(points[:, None, :], system.inputs[None, :, :], t)     # (P, |U|, d, d)
+        smallest = np.minimum(smallest, np.min(np.diagonal(q, axis1=-2, axis2=-1).reshape(-1, d), axis=0))
+    return np.sqrt(smallest)
+
+
+def default_grid(system: System, spacing_std: float = DEFAULT_SPACING_STD, horizon: int = 1) -> FixedGrid:
     """A box grid over ``system.region`` whose spacing is ``spacing_std`` process-noise std per axis
-    (for noise that varies with x and u, the smallest std over the region and the inputs).
+    (for noise that varies with x, u or k, the smallest std over the region, the inputs and, for
+    a time-variant system, the times 0 … ``horizon`` - 1 of the first plan).
 
     At 1.2 standard deviations the aliasing error sum_i omega_i N(mu_i; m, Q) - 1 stays below
     2 exp(-2 pi^2 / 1.2^2) ≈ 2e-6 per axis (Poisson summation), and on the robot study the
@@ -85,15 +107,12 @@ def default_grid(system: System, spacing_std: float = DEFAULT_SPACING_STD) -> Fi
         raise ValueError("the system has no region: pass grid=FixedGrid.box(lower, upper, counts) "
                          "or grid=(lower, upper, counts)")
     lo, hi = system.region
-    if system.has_constant_noise:
-        std = np.sqrt(np.diag(system.process_noise))
-    else:   # the smallest std per axis over a lattice of about 4096 points of the region, every input
-        d = system.state_dim
-        n = max(2, min(65, int(round(4096 ** (1.0 / d)))))
-        per_axis = [np.linspace(lo[j], hi[j], n) for j in range(d)]
-        probe = np.stack(np.meshgrid(*per_axis, indexing="ij"), axis=-1).reshape(-1, d)
-        q = system.process_cov(probe[:, None, :], system.inputs[None, :, :], 0)        # (P, |U|, d, d)
-        std = np.sqrt(np.min(np.diagonal(q, axis1=-2, axis2=-1).reshape(-1, d), axis=0))
+    d = system.state_dim
+    # for varying noise, the smallest std over a lattice of about 4096 points of the region
+    n = max(2, min(65, int(round(4096 ** (1.0 / d)))))
+    per_axis = [np.linspace(lo[j], hi[j], n) for j in range(d)]
+    probe = np.stack(np.meshgrid(*per_axis, indexing="ij"), axis=-1).reshape(-1, d)
+    std = _smallest_noise_std(system, probe, range(horizon) if system.time_variant else (0,))
     counts = np.ceil((hi - lo) / (spacing_std * std)).astype(int) + 1
     total = int(np.prod([int(n) for n in counts]))
     if total > MAX_GRID_POINTS:
@@ -104,9 +123,9 @@ def default_grid(system: System, spacing_std: float = DEFAULT_SPACING_STD) -> Fi
     return FixedGrid.box(lo, hi, counts)
 
 
-def _as_grid(grid, system: System) -> FixedGrid:
+def _as_grid(grid, system: System, horizon: int = 1) -> FixedGrid:
     if grid is None:
-        return default_grid(system)
+        return default_grid(system, horizon=horizon)
     if isinstance(grid, FixedGrid):
         return grid
     if isinstance(grid, (tuple, list)) and len(grid) == 3:
@@ -360,7 +379,7 @@ def build_value_function(system: System, reward: Reward, horizon: int, grid=None
     horizon = check_positive_int(horizon, "horizon")
     k0 = _check_start_time(k0, "k0")
     reward.check(system.state_dim, system.n_inputs, horizon)
-    grid = _as_grid(grid, system)
+    grid = _as_grid(grid, system, horizon)
     if grid.dim != system.state_dim:
         raise ValueError(f"grid has dimension {grid.dim} but the system's state has {system.state_dim}")
     t0 = time.perf_counter()
@@ -533,13 +552,13 @@ class DynamicProgrammingController(Controller):
             raise ValueError(f"min_grid_mass must be in (0, 1] (a share of probability mass), got {min_grid_mass}")
         self.placement = OnlinePlacement(points_per_axis, spread, placement)
         if value_function is None:
-            vf = build_value_function(system, reward, self.horizon, _as_grid(grid, system))
+            vf = build_value_function(system, reward, self.horizon, _as_grid(grid, system, self.horizon))
             self.grid = vf.grid
             self._tables = {0: self._online_tables(vf)}
         else:
             given = self._given_value_functions(value_function)       # {start time: (vf, label)}
             first = next(iter(given.values()))[0]
-            g = _as_grid(grid, system) if grid is not None else first.grid
+            g = _as_grid(grid, system, self.horizon) if grid is not None else first.grid
             for k, (vf, label) in given.items():
                 try:
                     vf.check_matches(system, reward, g, self.horizon, k0=k)
@@ -613,10 +632,30 @@ class DynamicProgrammingController(Controller):
             paths.append(path)
         return paths
 
+    def _too_coarse(self, k0: int) -> str | None:
+        """Why the box grid is too coarse for a time-variant system's plans that start at ``k0``,
+        or None (``MAX_SPACING_STD``): at k0 … k0 + N - 2 the DP integrates against the grid."""
+        spacing = self.grid.spacing
+        if spacing is None or self.horizon == 1 or not self.system.time_variant:
+            return None
+        for t in range(k0, k0 + self.horizon - 1):
+            ratio = spacing / _smallest_noise_std(self.system, self.grid.points, (t,))
+            j = int(np.argmax(ratio))
+            if ratio[j] > MAX_SPACING_STD:
+                return (f"the DP grid is too coarse for the process noise at k = {t}: its spacing on axis {j} "
+                        f"is {ratio[j]:.3g} noise std (at most MAX_SPACING_STD = {MAX_SPACING_STD})")
+        return None
+
     def _online_tables(self, vf: ValueFunction) -> tuple:
-        """(value function, constant-noise fast path or None, g_1^x, grid weights of J_1)."""
+        """(value function, constant-noise fast path or None, g_1^x, grid weights of J_1, the
+        reason the grid is too coarse for its plans or None)."""
+        k0 = vf.start_time or 0
+        coarse = self._too_coarse(k0)
+        if coarse is not None and k0 == 0:
+            raise ValueError(f"grid: {coarse}; pass a finer grid= (default_grid spaces it "
+                             f"{DEFAULT_SPACING_STD} std)")
         if self.horizon == 1:
-            return vf, None, None, None
+            return vf, None, None, None, None
         # J_1 = g_1^x + sum_i omega_i b_i delta(x - mu_i): the grid part is appended last, so one
         # kernel against the grid serves both E{J_1} and the predicted mass on the grid.
         J1, G = vf.J(1), self.grid.n_points
@@ -626,7 +665,7 @@ class DynamicProgrammingController(Controller):
         if self.system.has_constant_noise:
             mass_weights = np.concatenate([np.zeros(J1.n_dm - G), self.grid.weights])
             fast = _ExpectationUnderQ(J1, self.system.process_noise, mass_weights, self.grid)
-        return vf, fast, self.reward.stage(1).state, J1.dm_weights[-G:]
+        return vf, fast, self.reward.stage(1).state, J1.dm_weights[-G:], coarse
 
     @property
     def value_function(self) -> ValueFunction:
@@ -662,7 +701,7 @@ class DynamicProgrammingController(Controller):
     def input_values(self, k: int, belief) -> tuple[np.ndarray, np.ndarray]:
         """V(u) over U (|U|,) and the predicted mass on the grid per input (|U|,)."""
         sys = self.system
-        vf, fast, rest, grid_weights = self._tables_at(k)
+        vf, fast, rest, grid_weights, _ = self._tables_at(k)
         w, m, c = belief.weights, belief.means, belief.covs
         stage = self.reward.stage(0)
         now = stage.state.expect_under_gm(w, m, c) + stage.input_values(sys.n_inputs)
@@ -705,24 +744,30 @@ class DynamicProgrammingController(Controller):
         return "the DP grid is too coarse here: " + text
 
     def _decide(self, k, belief) -> Choice:
+        coarse = self._tables_at(k)[4]
+        if coarse is not None:          # a later start time whose noise the grid cannot resolve
+            return self._fall_back(k, belief, coarse, {})
         values, mass = self.input_values(k, belief)
         # the grid's quadrature of a predicted density should carry its mass, ~1; off it, the
         # step falls back, and _why_off tells why
         masses = mass.tolist()             # (a few inputs: Python's min/max beat numpy's dispatch)
         low, high = min(masses), max(masses)
         if self.horizon > 1 and (low < self.min_grid_mass or high > 2.0 - self.min_grid_mass):
-            why = self._why_off(k, belief, masses)
-            seq = self._fallback.sequence_values(k, belief)
-            flat = int(np.argmax(seq))
-            first = int(np.unravel_index(flat, seq.shape)[0])
-            return Choice(input_index=first, predicted_value=float(seq.flat[flat]), fell_back=True,
-                          fallback_reason=why + "; used the tree search"
-                                          + ("" if self._fallback.horizon == self.horizon else
-                                             f" over the first {self._fallback.horizon} of the {self.horizon} steps"),
-                          diagnostics={"grid_mass": masses})
+            return self._fall_back(k, belief, self._why_off(k, belief, masses), {"grid_mass": masses})
         best = int(values.argmax())
         return Choice(input_index=best, predicted_value=float(values[best]),
                       diagnostics={"grid_mass": masses, "values": values.tolist()})
+
+    def _fall_back(self, k, belief, why: str, diagnostics: dict) -> Choice:
+        """The fallback tree search's choice, with ``why`` as the step's reason."""
+        seq = self._fallback.sequence_values(k, belief)
+        flat = int(np.argmax(seq))
+        first = int(np.unravel_index(flat, seq.shape)[0])
+        return Choice(input_index=first, predicted_value=float(seq.flat[flat]), fell_back=True,
+                      fallback_reason=why + "; used the tree search"
+                                      + ("" if self._fallback.horizon == self.horizon else
+                                         f" over the first {self._fallback.horizon} of the {self.horizon} steps"),
+                      diagnostics=diagnostics)
 
     def check_initial_states(self, lower, upper) -> None:
         """Refuse a grid whose box covers none of the initial states in [lower, upper]."""
