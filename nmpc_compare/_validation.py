@@ -79,3 +79,13 @@ def check_positive_float(value, name: str, *, strict: bool = True) -> float:
     if not np.isfinite(value) or value < 0 or (strict and value == 0):
         raise ValueError(f"{name} must be a {'positive' if strict else 'non-negative'} finite number, got {value}")
     return value
+
+
+def check_belief(belief, state_dim: int, name: str = "belief") -> None:
+    """Refuse a belief that is not a GaussianMixture over the system's d-dimensional state."""
+    from .mixtures import GaussianMixture
+    if not isinstance(belief, GaussianMixture):
+        raise TypeError(f"{name} must be a GaussianMixture, got {type(belief).__name__}")
+    if belief.dim != state_dim:
+        raise ValueError(f"{name} is a density over {belief.dim} dimension(s), but the system's state has "
+                         f"{state_dim}")

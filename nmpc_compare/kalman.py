@@ -166,10 +166,12 @@ class UKFEstimator(_KalmanEstimator):
                  initial_mean=None, initial_cov=None):
         super().__init__(system, initial_mean, initial_cov)
         self.alpha = check_positive_float(alpha, "alpha")
-        if isinstance(beta, bool) or not np.isfinite(beta):
+        if isinstance(beta, bool) or not isinstance(beta, (int, float, np.integer, np.floating)) \
+                or not np.isfinite(beta):
             raise ValueError(f"beta must be a finite number, got {beta!r}")
         d = system.state_dim
-        if isinstance(kappa, bool) or not np.isfinite(kappa) or d + kappa <= 0:
+        if isinstance(kappa, bool) or not isinstance(kappa, (int, float, np.integer, np.floating)) \
+                or not np.isfinite(kappa) or d + kappa <= 0:
             raise ValueError(f"kappa must be a finite number with state_dim + kappa > 0, got {kappa!r}")
         self.beta, self.kappa = float(beta), float(kappa)
         self._points = MerweScaledSigmaPoints(d, alpha=self.alpha, beta=self.beta, kappa=self.kappa)

@@ -77,8 +77,20 @@ def _broadcast_shape(a: tuple, b: tuple) -> tuple:
 
 
 def _check_noise_batch(q: np.ndarray, x, u, k) -> None:
-    """Refuse process-noise matrices (..., d, d) from a callable that are not positive definite."""
+    """Refuse process-noise matrices (..., d, d) from a callable that are not symmetric positive
+    definite (the kernels read one triangle, the EKF the symmetric part: an asymmetric Q would
+    mean different things to different controllers)."""
     d = q.shape[-1]
+    if d > 1:
+        qt = np.swapaxes(q, -1, -2)
+        gap = np.max(np.abs(q - qt), axis=(-1, -2))
+        asym = gap > 1e-9 * np.max(np.abs(q), axis=(-1, -2))
+        if np.any(asym):
+            bad = np.unravel_index(int(np.argmax(asym)), asym.shape) if np.ndim(asym) else ()
+            xb = np.broadcast_to(np.asarray(x, dtype=float), asym.shape + np.shape(x)[-1:])[bad]
+            ub = np.broadcast_to(np.asarray(u, dtype=float), asym.shape + np.shape(u)[-1:])[bad]
+            raise ValueError(f"process_noise(x, u, k) is not symmetric at x={xb.tolist()}, u={ub.tolist()}, "
+                             f"k={k}: {q[bad].tolist()}")
     if d == 1:
         ok = q[..., 0, 0] > 0
     elif d == 2:

@@ -245,3 +245,24 @@ def test_a_default_dp_grid_too_large_names_the_grid_argument():
     r = Reward(MixtureFunction(gm_weights=[1.0], gm_means=[[0.0, 0.0]], gm_covs=[np.eye(2)]))
     with pytest.raises(ValueError, match=r"grid: the default grid over the system's region.*pass grid=FixedGrid.box"):
         make_controller("stochastic-dp", s, r, horizon=3)
+
+
+def test_public_planning_methods_name_a_wrong_belief_or_state():
+    from nmpc_compare import GaussianMixture, make_controller
+    from nmpc_compare.examples.robot_wall import robot_wall_reward, robot_wall_system
+    from nmpc_compare.kalman import UKFEstimator
+    s, r = robot_wall_system(), robot_wall_reward()
+    tree = make_controller("stochastic-tree", s, r, horizon=2)
+    dp = make_controller("stochastic-dp", s, r, horizon=2)
+    one_d = GaussianMixture.gaussian([1.0], [[0.1]])
+    for call in (lambda: tree.sequence_values(0, one_d), lambda: dp.input_values(0, one_d)):
+        with pytest.raises(ValueError, match=r"belief is a density over 1 dimension\(s\), but the system's state has 2"):
+            call()
+    with pytest.raises(TypeError, match="belief must be a GaussianMixture"):
+        tree.sequence_values(0, [1.0, 0.0])
+    with pytest.raises(ValueError, match="x must be finite states of shape"):
+        dp.state_values([[np.nan, 0.0]])
+    with pytest.raises(ValueError, match=r"n must be a stage 0..1 of the plan, got 2"):
+        dp.state_values([[1.0, 0.0]], n=2)
+    with pytest.raises(ValueError, match="beta must be a finite number, got 'x'"):
+        UKFEstimator(s, beta="x")

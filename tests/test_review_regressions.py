@@ -52,6 +52,21 @@ def test_indefinite_state_dependent_noise_is_refused_not_a_silent_nan():
             c.step(0, np.array([2.0, 1.3]))
 
 
+def test_asymmetric_state_dependent_noise_is_refused():
+    # the kernels read the lower triangle and the EKF the symmetric part: [[1, .9], [0, 1]] and
+    # its transpose gave tree values 0.121 and 0.105 for "the same" noise
+    from nmpc_compare import GaussianMixture
+    s = System(_dyn, 2, [-0.2, 0.0, 0.2], lambda x, u: 0.01 * ca.DM([[1.0, 0.9], [0.0, 1.0]]), R)
+    with pytest.raises(ValueError, match=r"process_noise.*not symmetric at x="):
+        s.process_cov(np.array([1.0, 0.0]), np.array([0.0]))
+    tree = make_controller("stochastic-tree", s, REWARD, horizon=1)
+    with pytest.raises(ValueError, match=r"not symmetric"):
+        tree.sequence_values(0, GaussianMixture.gaussian([1.0, 0.0], R))
+    # symmetric up to rounding stays accepted
+    ok = System(_dyn, 2, [-0.2, 0.0, 0.2], lambda x, u: ca.DM([[1.0, 0.3 + 1e-13], [0.3, 1.0]]) * 0.01, R)
+    assert ok.process_cov(np.array([1.0, 0.0]), np.array([0.0])).shape == (2, 2)
+
+
 def test_shared_covariance_kernel_keeps_precision_far_from_the_origin():
     rng = np.random.default_rng(0)
     q = 1e-4 * np.eye(2)

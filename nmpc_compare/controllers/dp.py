@@ -35,6 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .. import kernels
+from .._validation import check_belief as _check_belief
 from .._validation import check_positive_float, check_positive_int
 from ..interface import Choice, Controller, register_controller, search_fits
 from ..mixtures import MixtureFunction
@@ -701,6 +702,7 @@ class DynamicProgrammingController(Controller):
     def input_values(self, k: int, belief) -> tuple[np.ndarray, np.ndarray]:
         """V(u) over U (|U|,) and the predicted mass on the grid per input (|U|,)."""
         sys = self.system
+        _check_belief(belief, sys.state_dim)
         vf, fast, rest, grid_weights, _ = self._tables_at(k)
         w, m, c = belief.weights, belief.means, belief.covs
         stage = self.reward.stage(0)
@@ -786,6 +788,11 @@ class DynamicProgrammingController(Controller):
         """
         sys = self.system
         x = np.atleast_2d(np.asarray(x, dtype=float))
+        if x.ndim != 2 or x.shape[1] != sys.state_dim or not np.all(np.isfinite(x)):
+            raise ValueError(f"x must be finite states of shape (B, {sys.state_dim}), got shape {x.shape}"
+                             + ("" if np.all(np.isfinite(x)) else " with NaN or inf"))
+        if not 0 <= n < self.horizon:
+            raise ValueError(f"n must be a stage 0..{self.horizon - 1} of the plan, got {n!r}")
         vf = self.value_function_at(k)
         means = sys.mean_next(x[:, None, :], sys.inputs[None], k + n)      # (B, |U|, d)
         if sys.has_constant_noise and not sys.time_variant:   # the separable grid kernel, once per stage

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .._validation import check_belief as _check_belief
 from ..interface import Choice, Controller, register_controller
 from ..mixtures import GaussianMixture
 from ..transition import OnlinePlacement, predict_online
@@ -57,6 +58,7 @@ class StochasticTreeSearch(Controller):
     def sequence_values(self, k: int, belief: GaussianMixture) -> np.ndarray:
         """Closed-form expected total reward of every sequence in U^N, as (|U|,)*N."""
         nu = self.system.n_inputs
+        _check_belief(belief, self.system.state_dim)
         w, m, c = belief.weights[None], belief.means[None], belief.covs[None]
         value = self.reward.stage(0).state.expect_under_gm(w, m, c)        # (1,)
         self._max_lost = 0.0
