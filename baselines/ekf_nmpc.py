@@ -69,6 +69,7 @@ import io
 import itertools
 import os
 import re
+import signal
 import sys
 import threading
 from collections.abc import Mapping
@@ -257,6 +258,40 @@ def _stdout_silenced(capture=None):
             os.dup2(saved, 1)
             os.close(devnull)
             os.close(saved)
+
+
+#: Solver statuses that mean the solve was stopped by Ctrl-C (Bonmin handles SIGINT itself).
+INTERRUPTED_STATUSES = ("USER_INTERRUPT",)
+
+
+@contextlib.contextmanager
+def _interrupt_after_solve():
+    """Raise KeyboardInterrupt when a solver returns that Ctrl-C (SIGINT) stopped.
+
+    Otherwise IPOPT (through CasADi) catches the interrupt and the step falls back as if the
+    solve had failed, and Bonmin installs its own SIGINT handler, which stops every later solve
+    with USER_INTERRUPT: a study would store the damaged runs as completed. Restoring Python's
+    handler after the solve also undoes Bonmin's. (Only in the main thread, where signal
+    handlers live; elsewhere the solve runs as it is.)
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    held = []
+
+    def interrupt(signum, frame):
+        held.append(signum)
+        raise KeyboardInterrupt          # CasADi stops IPOPT on it (and reports a failed solve)
+
+    previous = signal.getsignal(signal.SIGINT)
+    signal.signal(signal.SIGINT, interrupt)
+    try:
+        yield
+    finally:
+        # None: the handler was not set from Python (e.g. Bonmin's); Python's default then
+        signal.signal(signal.SIGINT, previous if previous is not None else signal.default_int_handler)
+    if held:
+        raise KeyboardInterrupt
 
 
 def spread_members(inputs, count: int) -> list[int]:
@@ -457,10 +492,12 @@ class _EKFNMPCBase(Controller):
     def _solve(self, x0, params, bounds: dict):
         """Call the solver; returns (x, status, success, stats)."""
         try:
-            with self._quiet():
+            with _interrupt_after_solve(), self._quiet():
                 out = self._solver(x0=x0, p=params, **bounds)
             stats = self._solver.stats()
             status = str(stats.get("return_status", "unknown"))
+            if status in INTERRUPTED_STATUSES:
+                raise KeyboardInterrupt
             success = bool(stats.get("success", False))
             return np.asarray(out["x"]).reshape(-1), status, success, stats
         except RuntimeError as exc:   # CasADi raises on evaluation errors inside the solver
@@ -710,7 +747,7 @@ def _bonmin_refusal(bonmin: Mapping) -> str | None:
                        "bonmin": {**dict(bonmin), "time_limit": PROBE_TIME_LIMIT_S}})
     log = io.StringIO()
     try:
-        with _stdout_silenced(capture=log):
+        with _interrupt_after_solve(), _stdout_silenced(capture=log):
             probe(x0=0.0, lbx=0.0, ubx=1.0)
     except RuntimeError as exc:
         last = str(exc).strip().splitlines()[-1].strip()

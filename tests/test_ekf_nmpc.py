@@ -672,3 +672,28 @@ def test_bracket_rounding_is_never_worse_than_nearest_and_finds_the_robots_optim
 def test_bad_rounding_is_refused(kwargs, error, message):
     with pytest.raises(error, match=message):
         EKFIpoptNMPC(robot_wall_system(), robot_wall_reward(), **{"horizon": 3, **kwargs})
+
+
+@pytest.mark.parametrize("name", ["ekf-ipopt", "ekf-bonmin"])
+def test_ctrl_c_during_the_steps_interrupts_instead_of_falling_back(name):
+    import os
+    import signal
+    import threading
+    ctrl = make_controller(name, robot_wall_system(), robot_wall_reward(), horizon=4)
+    # building ekf-bonmin ran a Bonmin probe solve, which installs Bonmin's own SIGINT handler:
+    # Ctrl-C must still reach Python afterwards (before, it only set Bonmin's flag)
+    with pytest.raises(KeyboardInterrupt):
+        os.kill(os.getpid(), signal.SIGINT)
+        for _ in range(100):          # the handler runs at the next bytecode boundary
+            pass
+    ctrl.reset(0)
+    ctrl.step(0, np.array([3.0, 0.3]))
+    # a Ctrl-C while the steps run, most likely inside a solve: before, IPOPT's solve ended
+    # with NonIpopt_Exception_Thrown and Bonmin's with USER_INTERRUPT, and the step fell back
+    # as if the solver had failed (a study stored such runs as completed)
+    threading.Timer(0.05, os.kill, (os.getpid(), signal.SIGINT)).start()
+    with pytest.raises(KeyboardInterrupt):
+        for k in range(1, 100_000):
+            d = ctrl.step(k % 40, np.array([3.0 - 0.01 * (k % 300), 0.3]))
+            assert not d.fell_back, d.fallback_reason
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
