@@ -161,3 +161,73 @@ def test_fail_fast_stops_at_the_first_failure(tmp_path, raising_controller):
     outcome = run_study(study, tmp_path, workers=1, fail_fast=True)
     assert outcome.stopped_early and outcome.failed == 1 and outcome.computed < 8
     assert len(os.listdir(tmp_path / "runs" / study.controllers[0].key)) == outcome.computed
+
+
+def test_results_do_not_depend_on_the_blas_thread_count(tmp_path):
+    # Dask workers set OPENBLAS_NUM_THREADS=1; a multi-threaded BLAS sums the DP's offline
+    # products in another order, which changed a predicted value in its last bit (8 runs x 15)
+    import subprocess
+    import sys
+    script = tmp_path / "blas.py"
+    script.write_text(
+        "import sys, json\n"
+        "from nmpc_compare.study import load_experiment, run_closed_loop\n"
+        "study = load_experiment('robot-wall').replace(runs=8, steps=15, controllers=['deterministic', 'stochastic-dp'])\n"
+        "out = [run_closed_loop(study, 'stochastic-dp', r).predicted_values.tolist() for r in range(8)]\n"
+        "json.dump(out, open(sys.argv[1], 'w'))\n")
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    found = []
+    for threads in ("1", "2"):
+        env = {**os.environ, "OPENBLAS_NUM_THREADS": threads, "OMP_NUM_THREADS": threads,
+               "PYTHONPATH": root + os.pathsep + os.environ.get("PYTHONPATH", "")}
+        target = tmp_path / f"t{threads}.json"
+        res = subprocess.run([sys.executable, str(script), str(target)], env=env, capture_output=True,
+                             text=True, timeout=300)
+        assert res.returncode == 0, res.stderr
+        found.append(json.loads(target.read_text()))
+    assert found[0] == found[1]
+
+
+def test_a_first_execution_killed_before_its_manifest_can_be_resumed(tmp_path):
+    # ResultStore.open makes runs/<key>/ before it writes study.json: a kill in between left a
+    # directory that was refused for good as "not empty and holds no study"
+    study = STUDY.replace(runs=2)
+    out = tmp_path / "s"
+    for spec in study.controllers:
+        (out / "runs" / spec.key).mkdir(parents=True)
+    (out / "runs" / study.controllers[0].key / ".tmp-abc.part").write_text("{")
+    run_study(study, out, workers=1)
+    assert len(ResultStore(out).records()[study.labels[0]]) == 2
+    # a directory with any other file is still someone else's
+    other = tmp_path / "other"
+    (other / "runs").mkdir(parents=True)
+    (other / "runs" / "notes.txt").write_text("mine")
+    with pytest.raises(StudyError, match="not empty and holds no study"):
+        run_study(study, other, workers=1)
+    assert not (other / ".lock").exists()
+
+
+def test_a_second_execution_into_the_same_directory_is_refused_while_the_first_runs(tmp_path):
+    study = STUDY.replace(runs=1)
+    store = ResultStore(tmp_path / "s")
+    with store.lock():              # as a first execution holds it
+        with pytest.raises(StudyError, match="being written by another run of a study right now"):
+            run_study(study, tmp_path / "s", workers=1)
+    outcome = run_study(study, tmp_path / "s", workers=1)       # released: it runs
+    assert outcome.computed == len(study.labels)
+
+
+def test_a_damaged_run_file_is_named_with_its_repair(tmp_path):
+    from nmpc_compare.study import write_report
+    study = STUDY.replace(runs=2)
+    run_study(study, tmp_path, workers=1)
+    key = study.spec(study.labels[1]).key
+    path = ResultStore(tmp_path).path(key, 1)
+    good, before = open(path).read(), ResultStore(tmp_path).read(key, 1)
+    with open(path, "w") as fh:
+        fh.write(good[:500])                          # truncated from outside
+    with pytest.raises(StudyError, match=r"the run file .*r00001\.json is damaged .*delete it"):
+        write_report(tmp_path)
+    os.remove(path)
+    run_study(study, tmp_path, workers=1)             # the repair the message gives
+    assert ResultStore(tmp_path).read(key, 1).same_result(before)

@@ -65,6 +65,15 @@ def preflight(study: Study) -> None:
 _CONTROLLERS: dict = {}
 
 
+def _one_blas_thread():
+    """BLAS on one thread while a controller is built or a run computed: a multi-threaded BLAS
+    sums in an order that depends on its thread count (Dask workers set OPENBLAS_NUM_THREADS=1,
+    batch systems others), and a study's results must not depend on where they were computed.
+    The study's parallelism is over runs, not inside them."""
+    from threadpoolctl import threadpool_limits
+    return threadpool_limits(limits=1, user_api="blas")
+
+
 def _controller(study: Study, spec: ControllerSpec):
     from ..interface import make_controller
     # per thread as well: a Dask worker runs several tasks at once in threads, and a controller
@@ -74,7 +83,8 @@ def _controller(study: Study, spec: ControllerSpec):
     if ctrl is None:
         system, reward = study.problem
         settings = {"horizon": study.horizon, **dict(spec.settings)}
-        ctrl = make_controller(spec.name, system, reward, **settings)
+        with _one_blas_thread():          # the DP's offline build is BLAS-heavy
+            ctrl = make_controller(spec.name, system, reward, **settings)
         _CONTROLLERS[key] = ctrl
     return ctrl
 
@@ -130,30 +140,31 @@ def run_closed_loop(study: Study, label: str, run: int) -> RunRecord:
     diagnostics: list = [None] * T
     status, error, done = "ok", None, 0
     try:
-        ctrl = _controller(study, spec)
-        ctrl.reset(np.random.default_rng(noise.controller_seed))
-        x = noise.x0
-        for k in range(T):
-            y = system.simulate_measurement(x, k, noise.measurement[k])
-            measurements[k] = y
-            decision = ctrl.step(k, y)
-            u = np.asarray(decision.input, dtype=float)
-            idx = int(decision.input_index)
-            inputs[k], indices[k] = u, idx
-            rewards[k] = float(stage.state(x[None])[0]) + float(input_reward[idx])
-            if not np.isfinite(rewards[k]):
-                raise FloatingPointError(f"the stage reward is non-finite ({rewards[k]}) at step {k}")
-            times[k] = decision.wall_time_s
-            predicted[k] = decision.predicted_value
-            fell_back[k] = decision.fell_back
-            reasons[k] = decision.fallback_reason
-            diag = _jsonable(decision.diagnostics)
-            diagnostics[k] = None if diag is _SKIP else diag
-            x = system.simulate_step(x, u, k, noise.process[k])
-            if not np.all(np.isfinite(x)):
-                raise FloatingPointError(f"the state became non-finite at step {k + 1}")
-            states[k + 1] = x
-            done = k + 1
+        with _one_blas_thread():
+            ctrl = _controller(study, spec)
+            ctrl.reset(np.random.default_rng(noise.controller_seed))
+            x = noise.x0
+            for k in range(T):
+                y = system.simulate_measurement(x, k, noise.measurement[k])
+                measurements[k] = y
+                decision = ctrl.step(k, y)
+                u = np.asarray(decision.input, dtype=float)
+                idx = int(decision.input_index)
+                inputs[k], indices[k] = u, idx
+                rewards[k] = float(stage.state(x[None])[0]) + float(input_reward[idx])
+                if not np.isfinite(rewards[k]):
+                    raise FloatingPointError(f"the stage reward is non-finite ({rewards[k]}) at step {k}")
+                times[k] = decision.wall_time_s
+                predicted[k] = decision.predicted_value
+                fell_back[k] = decision.fell_back
+                reasons[k] = decision.fallback_reason
+                diag = _jsonable(decision.diagnostics)
+                diagnostics[k] = None if diag is _SKIP else diag
+                x = system.simulate_step(x, u, k, noise.process[k])
+                if not np.all(np.isfinite(x)):
+                    raise FloatingPointError(f"the state became non-finite at step {k + 1}")
+                states[k + 1] = x
+                done = k + 1
     except Exception as exc:  # a failed run is data, not a crash of the study
         status = "failed"
         error = f"{type(exc).__name__}: {exc}"
@@ -300,6 +311,14 @@ def run_study(study: Study, out, *, workers: int | None = None, scheduler=None, 
 def _execute(study, out, *, workers, client, fail_fast, progress, command) -> StudyOutcome:
     preflight(study)
     store = ResultStore(out)
+    if os.path.exists(store.root) and not os.path.isdir(store.root):
+        raise StudyError(f"{store.root} is a file, not a directory; choose another --out")
+    with store.lock():
+        return _execute_locked(study, store, workers=workers, client=client, fail_fast=fail_fast,
+                               progress=progress, command=command)
+
+
+def _execute_locked(study, store, *, workers, client, fail_fast, progress, command) -> StudyOutcome:
     store.open(study, command)
     todo = [(label, r) for r in range(study.runs) for label in study.labels
             if not store.has(study.spec(label).key, r)]

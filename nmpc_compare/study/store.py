@@ -13,6 +13,7 @@ stored run reads back bit for bit.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import tempfile
@@ -25,6 +26,8 @@ from .definition import Study, StudyError
 __all__ = ["RunRecord", "ResultStore", "MANIFEST", "FORMAT"]
 
 MANIFEST = "study.json"
+#: Held (flock) by the execution that writes the directory.
+LOCK = ".lock"
 FORMAT = 1
 
 _ARRAYS = {"states": float, "inputs": float, "input_indices": int, "measurements": float,
@@ -207,8 +210,8 @@ class ResultStore:
                                  f"choose another --out")
             self._check_defaults(stored.get("defaults"), study)
             self._check_constants(stored.get("constants"), study)
-        elif os.path.isdir(self.root) and os.listdir(self.root):
-            raise StudyError(f"{self.root} is not empty and holds no study; choose another --out")
+        else:
+            self._refuse_foreign()
         try:
             os.makedirs(self.runs_dir, exist_ok=True)
             for spec in study.controllers:
@@ -226,6 +229,46 @@ class ResultStore:
         manifest = {"format": FORMAT, "identity": study.identity, "definition": study.describe(),
                     "command": command, "defaults": defaults, "constants": constants}
         atomic_write_text(self.manifest_path, json.dumps(manifest, indent=2) + "\n")
+
+    def _refuse_foreign(self) -> None:
+        """Refuse a directory that holds files but no study (it is someone else's)."""
+        if os.path.isdir(self.root) and not os.path.exists(self.manifest_path) and not self._holds_nothing():
+            raise StudyError(f"{self.root} is not empty and holds no study; choose another --out")
+
+    def _holds_nothing(self) -> bool:
+        """Whether the directory holds no file but the lock and temporary ones, in any folder:
+        what a first execution killed before its manifest was written leaves (runs/<key>/)."""
+        for _, _, files in os.walk(self.root):
+            if any(not (name.startswith(".tmp-") or name == LOCK) for name in files):
+                return False
+        return True
+
+    @contextlib.contextmanager
+    def lock(self):
+        """Hold the directory for one execution at a time: a second one at the same time is
+        refused (it would delete the first one's files in flight and compute its pairs again)."""
+        self._refuse_foreign()            # before the lock file is put into it
+        try:
+            os.makedirs(self.root, exist_ok=True)
+            fh = open(os.path.join(self.root, LOCK), "a+")
+        except OSError as exc:
+            raise StudyError(f"cannot create the output directory {self.root} "
+                             f"({exc.strerror or exc}); choose another --out") from None
+        try:
+            try:
+                import fcntl
+            except ImportError:  # pragma: no cover - not POSIX: no lock
+                fcntl = None
+            if fcntl is not None:
+                try:
+                    fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                except BlockingIOError:
+                    raise StudyError(f"{self.root} is being written by another run of a study right now; "
+                                     f"wait for it to finish (then re-run to complete), or choose another --out"
+                                     ) from None
+            yield
+        finally:
+            fh.close()          # releases the lock
 
     @staticmethod
     def _clean(directory: str) -> None:
@@ -249,11 +292,16 @@ class ResultStore:
         atomic_write_text(self.path(record.key, record.run), json.dumps(record.to_json()))
 
     def read(self, key: str, run: int) -> RunRecord | None:
+        path = self.path(key, run)
         try:
-            with open(self.path(key, run)) as fh:
+            with open(path) as fh:
                 return RunRecord.from_json(json.load(fh))
         except FileNotFoundError:
             return None
+        except (ValueError, KeyError, TypeError) as exc:    # JSONDecodeError is a ValueError
+            # written atomically, so damaged from outside: say which file, and how to repair it
+            raise StudyError(f"the run file {path} is damaged ({type(exc).__name__}: {exc}); delete it and "
+                             f"run the study's command again to compute that run anew") from None
 
     def records(self, definition: dict | None = None) -> dict[str, list]:
         """{label: [RunRecord or None for a missing run] * runs} for the stored (or given) definition."""
