@@ -231,3 +231,22 @@ def test_a_damaged_run_file_is_named_with_its_repair(tmp_path):
     os.remove(path)
     run_study(study, tmp_path, workers=1)             # the repair the message gives
     assert ResultStore(tmp_path).read(key, 1).same_result(before)
+
+
+def test_stored_files_are_as_readable_as_plainly_written_ones(tmp_path):
+    # mkstemp makes files 0600: summary.json, study.json and the run files were private to
+    # their owner while the figures were not
+    import stat
+    from nmpc_compare.study import write_report
+    run_study(STUDY.replace(runs=1), tmp_path / "s", workers=1)
+    write_report(tmp_path / "s")
+    plain = tmp_path / "plain.txt"
+    plain.write_text("x")
+    want = stat.S_IMODE(os.stat(plain).st_mode)
+    key = STUDY.spec(STUDY.labels[0]).key
+    for name in ("summary.json", "study.json", "report.md", os.path.join("runs", key, "r00000.json")):
+        assert stat.S_IMODE(os.stat(tmp_path / "s" / name).st_mode) == want, name
+    dp = make_controller("stochastic-dp", rw.robot_wall_system(), rw.robot_wall_reward(), horizon=2)
+    dp.value_function.save(str(tmp_path / "vf.npz"))
+    assert stat.S_IMODE(os.stat(tmp_path / "vf.npz").st_mode) == want
+    assert not [n for n in os.listdir(tmp_path) if n.startswith(".tmp-")]

@@ -28,13 +28,14 @@ import hashlib
 import json
 import os
 import pathlib
-import tempfile
+import io
 from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
 
 from .. import kernels
+from .._files import atomic_write
 from .._validation import check_belief as _check_belief
 from .._validation import check_positive_float, check_positive_int
 from ..interface import Choice, Controller, register_controller, search_fits
@@ -217,10 +218,9 @@ class ValueFunction:
         arrays["header"] = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
         path = os.fspath(path)
         folder = os.path.dirname(os.path.abspath(path))
-        fd, tmp = tempfile.mkstemp(dir=folder, suffix=".npz.tmp")
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **arrays)
-        os.replace(tmp, path)
+        buffer = io.BytesIO()
+        np.savez(buffer, **arrays)
+        atomic_write(os.path.join(folder, os.path.basename(path)), buffer.getvalue(), suffix=".npz.part")
 
     @classmethod
     def load(cls, path, system: System | None = None, reward: Reward | None = None,

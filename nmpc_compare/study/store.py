@@ -16,10 +16,11 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import tempfile
 from dataclasses import dataclass, fields
 
 import numpy as np
+
+from .._files import atomic_write
 
 from .definition import Study, StudyError
 
@@ -94,20 +95,7 @@ class RunRecord:
 
 def atomic_write_text(path: str, text: str) -> None:
     """Write ``text`` to ``path`` so that ``path`` is either absent/old or complete."""
-    directory = os.path.dirname(path) or "."
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".part", dir=directory)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    atomic_write(path, text)
 
 
 # the fields of a study's definition that fix its identity (with the system and reward)

@@ -1,0 +1,38 @@
+"""Atomic file writes shared by the results store and the saved value functions."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+
+__all__ = ["atomic_write"]
+
+
+def _plain_mode() -> int:
+    mask = os.umask(0)          # read the umask (once, at import)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+#: The mode a plain ``open(path, "w")`` would give (mkstemp's own is 0600: private files).
+_MODE = _plain_mode()
+
+
+def atomic_write(path: str, data: bytes | str, *, suffix: str = ".part") -> None:
+    """Write ``data`` to ``path`` so that ``path`` is either absent/old or complete, with the
+    permissions a plain write would give. The temporary file (``.tmp-*``) is removed on error."""
+    directory = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=suffix, dir=directory)
+    try:
+        os.fchmod(fd, _MODE)
+        with os.fdopen(fd, "wb" if isinstance(data, bytes) else "w") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
