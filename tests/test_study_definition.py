@@ -280,3 +280,35 @@ def test_a_vanished_setting_whose_default_was_none_is_a_change(tmp_path):
     _edit_manifest(store, lambda m: m["defaults"][key].update(was_none=None))
     with pytest.raises(StudyError, match=r"defaults of controller 'stochastic-tree' changed .*was_none"):
         run_study(study.replace(runs=3), out, workers=1)
+
+
+def _drifting(drift_from):
+    import casadi as ca
+    from nmpc_compare import System
+    return System(dynamics=lambda x, u, k: x + u + 0.1 * ca.if_else(k >= drift_from, 1.0, 0.0), state_dim=1,
+                  inputs=[-0.5, 0.0, 0.5], process_noise=[[0.1]], measurement_noise=[[0.1]], time_variant=True)
+
+
+def drifting_late():
+    return _drifting(3)
+
+
+def drifting_never():
+    return _drifting(10 ** 6)
+
+
+def one_d_reward():
+    from nmpc_compare import MixtureFunction, Reward
+    return Reward(MixtureFunction(gm_weights=[1.0], gm_means=[[0.0]], gm_covs=[[[1.0]]]))
+
+
+def test_a_time_variant_system_is_identified_at_every_time_its_study_reaches():
+    from nmpc_compare.study import Study, UniformBox
+    make = lambda system, steps: Study(experiment="tv", system=system, reward=one_d_reward,  # noqa: E731
+                                       initial=UniformBox([-1.0], [1.0]), controllers=["deterministic"],
+                                       runs=2, steps=steps, seed=0, horizon=2)
+    # the dynamics differ from k = 3 on: before, only k = 0 entered the identity, and runs of
+    # the two systems were stored as one study
+    assert make(drifting_late, 5).identity != make(drifting_never, 5).identity
+    # a study that never reaches k = 3 (steps 2, horizon 2: k = 0 … 2) cannot tell them apart
+    assert make(drifting_late, 2).identity == make(drifting_never, 2).identity

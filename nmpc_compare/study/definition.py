@@ -244,7 +244,9 @@ class Study:
         """
         d = self.describe()
         core = {k: d[k] for k in ("experiment", "initial", "steps", "seed", "horizon", "baseline")}
-        core["problem"] = _problem_fingerprint(*self.problem, box=(self.initial.low, self.initial.high))
+        # a time-variant system at every time a run or its plans reach: 0 … T + N - 2
+        core["problem"] = _problem_fingerprint(*self.problem, box=(self.initial.low, self.initial.high),
+                                               times=range(self.steps + self.horizon - 1))
         return _short_hash(_json_canonical(core), 24)
 
     def __reduce__(self):
@@ -315,22 +317,27 @@ def _build_problem(system_factory, reward_factory, where: str = "the study"):
     return system, reward
 
 
-def _system_parts(system, pts) -> list:
-    nexts = system.mean_next(pts[:, None, :], system.inputs[None, :, :], 0)
-    return [system.inputs, np.asarray(system.measurement_noise), nexts,
-            system.process_cov(pts[:, None, :], system.inputs[None, :, :], 0),
-            system.measure_mean(pts, 0)]
+def _system_parts(system, pts, times=(0,)) -> list:
+    """The system's numbers at ``pts`` (P, d) under every input, at each time of ``times``."""
+    parts = [system.inputs, np.asarray(system.measurement_noise)]
+    for k in times:
+        parts += [system.mean_next(pts[:, None, :], system.inputs[None, :, :], k),
+                  system.process_cov(pts[:, None, :], system.inputs[None, :, :], k),
+                  system.measure_mean(pts, k)]
+    return parts
 
 
-def _problem_fingerprint(system, reward, box=None) -> str:
+def _problem_fingerprint(system, reward, box=None, times=(0,)) -> str:
     """A hash of the reward's numbers and of the system evaluated at fixed points: 8 standard
     normal points x 2 or, for a system not defined there (a noise covariance that is positive
     definite only on its domain, say), 8 points inside its region, else inside ``box`` (the
-    initial states' (lower, upper)). Studies keep the first where it works: their identity."""
+    initial states' (lower, upper)). Studies keep the first where it works: their identity.
+    A time-variant system is evaluated at each time of ``times`` (those its study reaches)."""
     rng = np.random.default_rng(12345)
     pts = rng.standard_normal((8, system.state_dim)) * 2.0
+    times = tuple(times) if system.time_variant else (0,)
     try:
-        parts = _system_parts(system, pts)
+        parts = _system_parts(system, pts, times)
     except (ValueError, ArithmeticError) as exc:
         domain = system.region if system.region is not None else box
         if domain is None:
@@ -339,7 +346,7 @@ def _problem_fingerprint(system, reward, box=None) -> str:
         lo, hi = (np.asarray(b, dtype=float) for b in domain)
         inside = lo + (hi - lo) * np.random.default_rng(12345).uniform(size=(8, system.state_dim))
         try:
-            parts = _system_parts(system, inside)
+            parts = _system_parts(system, inside, times)
         except (ValueError, ArithmeticError) as exc2:
             raise StudyError(f"the system cannot be evaluated inside its region {lo.tolist()} .. {hi.tolist()}, "
                              f"where a study identifies it: {exc2}") from None
