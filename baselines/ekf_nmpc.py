@@ -284,7 +284,8 @@ def _interrupt_after_solve():
         raise KeyboardInterrupt          # CasADi stops IPOPT on it (and reports a failed solve)
 
     previous = signal.getsignal(signal.SIGINT)
-    signal.signal(signal.SIGINT, interrupt)
+    if previous is not signal.SIG_IGN:        # ignored (a background job): it stays ignored
+        signal.signal(signal.SIGINT, interrupt)
     try:
         yield
     finally:

@@ -679,6 +679,18 @@ def test_ctrl_c_during_the_steps_interrupts_instead_of_falling_back(name):
     import os
     import signal
     import threading
+    # a background job (CI) starts with SIGINT ignored: give it Python's handler, as a terminal has
+    outer = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        _ctrl_c_during_the_steps(name)
+    finally:
+        signal.signal(signal.SIGINT, outer)
+
+
+def _ctrl_c_during_the_steps(name):
+    import os
+    import signal
+    import threading
     ctrl = make_controller(name, robot_wall_system(), robot_wall_reward(), horizon=4)
     # building ekf-bonmin ran a Bonmin probe solve, which installs Bonmin's own SIGINT handler:
     # Ctrl-C must still reach Python afterwards (before, it only set Bonmin's flag)
