@@ -250,3 +250,53 @@ def test_stored_files_are_as_readable_as_plainly_written_ones(tmp_path):
     dp.value_function.save(str(tmp_path / "vf.npz"))
     assert stat.S_IMODE(os.stat(tmp_path / "vf.npz").st_mode) == want
     assert not [n for n in os.listdir(tmp_path) if n.startswith(".tmp-")]
+
+
+CRASHING_STUDY = '''
+import os
+import numpy as np
+from nmpc_compare.interface import Choice, Controller, register_controller
+from experiments.robot_wall import make_study
+
+
+@register_controller("crashes-in-run-1")
+class CrashesInRun1(Controller):
+    """Input 0, but its process dies (as in a segfault of native code) in the run whose x_0 is given."""
+    name = "crashes-in-run-1"
+
+    def __init__(self, system, reward, *, horizon=4, estimator=None, crash_x0=None):
+        super().__init__(system, reward, horizon=horizon, estimator=estimator)
+        self.crash_x0, self.first = crash_x0, None
+
+    def _reset(self):
+        self.first = None
+
+    def _decide(self, k, belief):
+        if k == 0:
+            self.first = float(belief.mean()[0])
+        if k == 1 and self.crash_x0 is not None and abs(self.first - self.crash_x0) < 1e-9:
+            os._exit(3)
+        return Choice(input_index=0, predicted_value=0.0)
+
+
+study = make_study().replace(experiment="crash", runs=4, steps=3, horizon=1,
+                             controllers=["deterministic", ("crashes-in-run-1", {"crash_x0": CRASH_X0})])
+'''
+
+
+def test_a_pair_whose_worker_dies_is_recorded_as_failed_and_the_study_goes_on(tmp_path):
+    # before, every execution stopped with BrokenProcessPool at the same pair, for good
+    from nmpc_compare.study import load_experiment
+    probe = load_experiment("robot-wall").replace(runs=4, steps=3)
+    system = probe.problem[0]
+    y1 = system.simulate_measurement(run_noise(probe, 1, 2, 2).x0, 0, run_noise(probe, 1, 2, 2).measurement[0])
+    path = tmp_path / "crash_study.py"
+    path.write_text(CRASHING_STUDY.replace("CRASH_X0", repr(float(y1[0]))))
+    study = load_experiment(str(path))
+    outcome = run_study(study, tmp_path / "out", workers=2)
+    assert outcome.computed == 8 and outcome.failed == 1
+    records = ResultStore(tmp_path / "out").records()
+    crashed = records["crashes-in-run-1"][1]
+    assert crashed.status == "failed" and "worker process died computing this pair" in crashed.error
+    assert all(r.ok for label, recs in records.items() for r in recs if r is not crashed)
+    assert run_study(study, tmp_path / "out", workers=2).computed == 0          # nothing left to do

@@ -127,17 +127,11 @@ def run_closed_loop(study: Study, label: str, run: int) -> RunRecord:
     noise = run_noise(study, run, d, p)
     stage = reward.stage(0)
     input_reward = stage.input_values(system.n_inputs)
-    states = np.full((T + 1, d), np.nan)
-    states[0] = noise.x0
-    inputs = np.full((T, system.input_dim), np.nan)
-    indices = np.full(T, -1, dtype=int)
-    measurements = np.full((T, p), np.nan)
-    rewards = np.full(T, np.nan)
-    times = np.full(T, np.nan)
-    predicted = np.full(T, np.nan)
-    fell_back = np.zeros(T, dtype=bool)
-    reasons: list = [None] * T
-    diagnostics: list = [None] * T
+    blank = _blank(study, system, noise.x0)
+    states, inputs, indices, measurements = (blank[k] for k in ("states", "inputs", "input_indices", "measurements"))
+    rewards, times, predicted, fell_back = (blank[k] for k in ("rewards", "step_times", "predicted_values",
+                                                               "fell_back"))
+    reasons, diagnostics = blank["fallback_reasons"], blank["diagnostics"]
     status, error, done = "ok", None, 0
     try:
         with _one_blas_thread():
@@ -178,9 +172,38 @@ def run_closed_loop(study: Study, label: str, run: int) -> RunRecord:
                      fallback_reasons=reasons, diagnostics=diagnostics)
 
 
-def _task(study: Study, label: str, run: int) -> RunRecord:
-    # Module-level, so that process pools and Dask workers can import it.
-    return run_closed_loop(study, label, run)
+def _blank(study: Study, system, x0) -> dict:
+    """A run's arrays before its first step (NaN, index -1; states[0] = x0)."""
+    T = study.steps
+    states = np.full((T + 1, system.state_dim), np.nan)
+    states[0] = x0
+    return {"states": states, "inputs": np.full((T, system.input_dim), np.nan),
+            "input_indices": np.full(T, -1, dtype=int), "measurements": np.full((T, system.measurement_dim), np.nan),
+            "rewards": np.full(T, np.nan), "step_times": np.full(T, np.nan), "predicted_values": np.full(T, np.nan),
+            "fell_back": np.zeros(T, dtype=bool), "fallback_reasons": [None] * T, "diagnostics": [None] * T}
+
+
+def _died_record(study: Study, label: str, run: int, why: str) -> RunRecord:
+    """The failed record of a pair whose worker process died computing it (a crash in native code)."""
+    spec = study.spec(label)
+    system, _ = study.problem
+    x0 = run_noise(study, run, system.state_dim, system.measurement_dim).x0
+    return RunRecord(label=label, key=spec.key, name=spec.name, settings=dict(spec.settings), run=run,
+                     status="failed", error=why, traceback=None, steps_done=0, **_blank(study, system, x0))
+
+
+def _task(study: Study, label: str, run: int, running: str | None = None) -> RunRecord:
+    """One (controller, run) closed loop; module-level, so that process pools and Dask workers can
+    import it. ``running``: a folder where the pair is marked while it is computed (process
+    pools: which pairs were in flight when a worker died)."""
+    if running is None:
+        return run_closed_loop(study, label, run)
+    marker = os.path.join(running, f"{study.spec(label).key}.r{run}")
+    open(marker, "w").close()
+    try:
+        return run_closed_loop(study, label, run)
+    finally:
+        os.unlink(marker)
 
 
 # ------------------------------------------------------------------------- executors
@@ -218,25 +241,52 @@ _GUARD_HINT = ('put the code that calls run_study or write_report under `if __na
                'the script (worker processes re-import the main script)')
 
 
-def _pool(study, todo, workers):
+def _pool(study, todo, workers, running: str):
+    """Yield the pairs' records from a pool of ``workers`` processes. When a worker dies (a crash
+    in native code), the pairs it and the others were computing are run again one at a time in
+    a pool of their own: the one that kills its worker again is recorded as failed, with why;
+    the study goes on with the rest in a new pool."""
+    left = dict.fromkeys(todo)                   # ordered
+    while left:
+        try:
+            for record in _pool_pass(study, list(left), workers, running):
+                del left[(record.label, record.run)]
+                yield record
+        except BrokenProcessPool as exc:
+            keys = {study.spec(label).key: label for label in study.labels}
+            in_flight = [(keys[key], int(run)) for key, _, run in
+                         (name.rpartition(".r") for name in os.listdir(running)) if key in keys]
+            in_flight = [pair for pair in in_flight if pair in left]
+            if not in_flight:       # died before computing anything: a start-up problem
+                hint = f"; if the script has no guard, {_GUARD_HINT}" if _main_is_reimported() else ""
+                raise BrokenProcessPool(f"a worker process of the study died ({exc}){hint}") from exc
+            for pair in sorted(in_flight, key=lambda p: (p[1], study.labels.index(p[0]))):
+                try:
+                    record = next(_pool_pass(study, [pair], 1, running))
+                except BrokenProcessPool as alone:
+                    record = _died_record(study, *pair, f"the worker process died computing this pair "
+                                                        f"(BrokenProcessPool: {alone}); a crash in native code?")
+                del left[pair]
+                yield record
+
+
+def _pool_pass(study, todo, workers, running: str):
     # A fork server imports the package (CasADi, scipy) once; each worker forks from it ready.
     # (Plain fork would copy this process's threads' locks; spawn would re-import per worker.)
     ctx = multiprocessing.get_context("forkserver")
     ctx.set_forkserver_preload(["nmpc_compare.study.execution", "nmpc_compare.controllers", "baselines"])
-    try:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as ex:
-            pending = {ex.submit(_task, study, label, run) for label, run in todo}
-            try:
-                while pending:
-                    finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-                    for fut in finished:
-                        yield fut.result()
-            finally:
-                for fut in pending:
-                    fut.cancel()
-    except BrokenProcessPool as exc:
-        hint = f"; if the script has no guard, {_GUARD_HINT}" if _main_is_reimported() else ""
-        raise BrokenProcessPool(f"a worker process of the study died ({exc}){hint}") from exc
+    for name in os.listdir(running):                 # markers of a pass that broke
+        os.unlink(os.path.join(running, name))
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as ex:
+        pending = {ex.submit(_task, study, label, run, running) for label, run in todo}
+        try:
+            while pending:
+                finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in finished:
+                    yield fut.result()
+        finally:
+            for fut in pending:
+                fut.cancel()
 
 
 def _connect(address):
@@ -331,7 +381,9 @@ def _execute_locked(study, store, *, workers, client, fail_fast, progress, comma
     elif workers == 1 or len(todo) == 1:
         source = _serial(study, todo)
     else:
-        source = _pool(study, todo, int(min(workers, len(todo))))
+        running = os.path.join(store.root, ".running")
+        os.makedirs(running, exist_ok=True)
+        source = _pool(study, todo, int(min(workers, len(todo))), running)
     bar = None
     if progress:
         from tqdm import tqdm
