@@ -166,8 +166,22 @@ def _bench(args) -> int:
     return bench_main(quick=args.quick, json_path=args.json)
 
 
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM (a timeout, ``docker stop``, a batch system's kill), handled as Ctrl-C is."""
+
+
+def _terminate(signum, frame):
+    raise _Terminated
+
+
 def main(argv=None) -> int:
     from .study import StudyError
+    import signal
+    import threading
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        # so that the pool and its workers shut down and the finished runs stay stored
+        previous = signal.signal(signal.SIGTERM, _terminate)
     try:
         argv = list(sys.argv[1:] if argv is None else argv)
         args = _parser().parse_args(argv)
@@ -176,9 +190,13 @@ def main(argv=None) -> int:
     except (_UsageError, StudyError) as exc:
         print(f"nmpc-compare: error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("nmpc-compare: interrupted; re-run the same command to continue", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        what = "terminated" if isinstance(exc, _Terminated) else "interrupted"
+        print(f"nmpc-compare: {what}; re-run the same command to continue", file=sys.stderr)
+        return 143 if isinstance(exc, _Terminated) else 130
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

@@ -52,3 +52,67 @@ def test_sigkill_and_rerun_equals_an_uninterrupted_run(tmp_path):
         for r in range(16):
             assert a.read(spec.key, r).same_result(b.read(spec.key, r)), (spec.label, r)
     assert os.path.exists(os.path.join(out, "report.md"))
+
+
+def _processes_with(marker: str) -> list:
+    """Pids of the processes whose environment holds ``marker`` (the study's, its fork server
+    and pool workers inherit it)."""
+    found = []
+    for pid in os.listdir("/proc"):
+        if pid.isdigit():
+            try:
+                with open(f"/proc/{pid}/environ", "rb") as fh:
+                    if marker.encode() in fh.read():
+                        found.append(int(pid))
+            except OSError:
+                pass
+    return found
+
+
+def _start(tmp_path, name):
+    out = str(tmp_path / name)
+    marker = f"NMPC_COMPARE_TEST_MARKER={name}-{os.getpid()}"
+    env = {**os.environ, marker.split("=")[0]: marker.split("=")[1]}
+    cmd = [sys.executable, "-m", "nmpc_compare.cli", "run", "robot-wall", *ARGS, "--out", out]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
+    deadline = time.monotonic() + 120
+    while count_runs(out) < 4 and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert proc.poll() is None, proc.stderr.read().decode()
+    return proc, out, marker
+
+
+def _gone_within(marker, seconds) -> list:
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        left = _processes_with(marker)
+        if not left:
+            return []
+        time.sleep(0.2)
+    return _processes_with(marker)
+
+
+def test_sigkill_of_the_main_process_alone_leaves_no_workers_behind(tmp_path):
+    # before, the fork server and the pool workers waited for work forever, holding the
+    # caller's stdout and stderr (so that `| tee` or capture_output never ended)
+    proc, out, marker = _start(tmp_path, "alone")
+    os.kill(proc.pid, signal.SIGKILL)              # the main process only, not its group
+    proc.wait(30)
+    left = _gone_within(marker, 20)
+    for pid in left:
+        os.kill(pid, signal.SIGKILL)
+    assert not left, f"processes left behind: {left}"
+
+
+def test_sigterm_ends_the_study_cleanly_and_it_resumes(tmp_path):
+    proc, out, marker = _start(tmp_path, "term")
+    proc.send_signal(signal.SIGTERM)
+    proc.wait(60)
+    assert proc.returncode == 143
+    assert "terminated; re-run the same command to continue" in proc.stderr.read().decode()
+    assert not _gone_within(marker, 20)
+    done = count_runs(out)
+    cmd = [sys.executable, "-m", "nmpc_compare.cli", "run", "robot-wall", *ARGS, "--out", out]
+    rerun = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert rerun.returncode == 0, rerun.stderr
+    assert f"{32 - done} (controller, run) pairs computed, {done} already stored" in rerun.stderr

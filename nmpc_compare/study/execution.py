@@ -241,6 +241,21 @@ _GUARD_HINT = ('put the code that calls run_study or write_report under `if __na
                'the script (worker processes re-import the main script)')
 
 
+def _watch_parent(pid: int) -> None:
+    """In a pool worker: exit when the study's process ``pid`` is gone (killed with SIGKILL, it
+    cannot stop its workers, which would otherwise wait for work forever, holding its stdout)."""
+    def watch():
+        while True:
+            time.sleep(1.0)
+            try:
+                os.kill(pid, 0)
+            except ProcessLookupError:
+                os._exit(1)
+            except PermissionError:   # pragma: no cover - the pid was reused by another user
+                os._exit(1)
+    threading.Thread(target=watch, daemon=True, name="nmpc-compare-parent-watch").start()
+
+
 def _pool(study, todo, workers, running: str):
     """Yield the pairs' records from a pool of ``workers`` processes. When a worker dies (a crash
     in native code), the pairs it and the others were computing are run again one at a time in
@@ -277,7 +292,8 @@ def _pool_pass(study, todo, workers, running: str):
     ctx.set_forkserver_preload(["nmpc_compare.study.execution", "nmpc_compare.controllers", "baselines"])
     for name in os.listdir(running):                 # markers of a pass that broke
         os.unlink(os.path.join(running, name))
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as ex:
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_watch_parent,
+                             initargs=(os.getpid(),)) as ex:
         pending = {ex.submit(_task, study, label, run, running) for label, run in todo}
         try:
             while pending:
