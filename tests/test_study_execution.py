@@ -300,3 +300,43 @@ def test_a_pair_whose_worker_dies_is_recorded_as_failed_and_the_study_goes_on(tm
     assert crashed.status == "failed" and "worker process died computing this pair" in crashed.error
     assert all(r.ok for label, recs in records.items() for r in recs if r is not crashed)
     assert run_study(study, tmp_path / "out", workers=2).computed == 0          # nothing left to do
+
+
+def test_a_malformed_manifest_is_a_named_error(tmp_path):
+    from nmpc_compare.study import write_report
+    run_study(STUDY.replace(runs=1), tmp_path, workers=1)
+    path = tmp_path / "study.json"
+    for text in ("[]", '{"identity": "x"}', '{"identity": "x", "definition": {"runs": 1}}'):
+        path.write_text(text)
+        with pytest.raises(StudyError, match=r"study\.json is not a valid manifest"):
+            write_report(tmp_path)
+
+
+def test_the_report_does_not_draw_an_edited_study_files_reward_next_to_the_stored_runs(tmp_path):
+    import subprocess
+    import sys
+    source = tmp_path / "mine.py"
+    text = ("from experiments.robot_wall import make_study\n"
+            "study = make_study().replace(experiment='mine', runs=1, steps=2, horizon=1, "
+            "controllers=['deterministic'])\n")
+    source.write_text(text)
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = {**os.environ, "PYTHONPATH": root + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    out = tmp_path / "out"
+
+    def cli(*args):      # a new process, as a user's next command: the file is read afresh
+        res = subprocess.run([sys.executable, "-m", "nmpc_compare.cli", *args], capture_output=True, text=True,
+                             env=env, timeout=300)
+        assert res.returncode == 0, res.stderr
+
+    cli("run", str(source), "--out", str(out), "--workers", "1", "--no-progress")
+    assert (out / "reward.png").exists()
+    os.remove(out / "reward.png")
+    source.write_text(text + "from nmpc_compare import Reward\n"                # its reward edited
+                             "from nmpc_compare.examples.robot_wall import robot_wall_reward\n"
+                             "def doubled():\n    return Reward(robot_wall_reward().terminal.scaled(2.0))\n"
+                             "study = study.replace(reward=doubled)\n")
+    cli("report", str(out))
+    assert not (out / "reward.png").exists()
+    report = open(out / "report.md").read()
+    assert "![reward.png]" not in report and "figures left out" in report

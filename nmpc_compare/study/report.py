@@ -432,6 +432,7 @@ def write_report(out, *, study=None, command: str | None = None, workers: int = 
         from .execution import _GUARD_HINT     # a worker re-importing the main script
         raise RuntimeError(f"write_report was called while a worker process was starting: {_GUARD_HINT}")
     definition, records, stats = load_results(out)
+    edited = None
     root = ResultStore(out).root
     if command is None:
         command = ResultStore(out).manifest().get("command")
@@ -444,6 +445,9 @@ def write_report(out, *, study=None, command: str | None = None, workers: int = 
             study = study.replace(**{k: definition[k] for k in ("runs", "steps", "seed", "horizon")})
         except Exception:   # the report of the stored runs does not need it
             study = None
+        # a study file edited since its runs were stored would draw another reward next to them
+        if study is not None and study.identity != ResultStore(out).manifest().get("identity"):
+            study, edited = None, definition["source"]
     system = reward = None
     if study is not None:
         try:
@@ -465,5 +469,8 @@ def write_report(out, *, study=None, command: str | None = None, workers: int = 
     drawn = _draw([(fn, (os.path.join(root, name),) + args) for name, fn, args in jobs], workers)
     figures = [name for (name, _, _), ok in zip(jobs, drawn) if ok]
     text = _markdown(definition, stats, figures, command)
+    if edited:
+        text += (f"\n**Reward and value-function figures left out:** {edited} defines another study now "
+                 "than the one these runs were stored for.\n")
     atomic_write_text(os.path.join(root, "report.md"), text + "\n")
     return stats

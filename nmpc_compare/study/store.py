@@ -120,6 +120,13 @@ def _differences(stored: dict, study: Study) -> str:
     return f"{name}, stored != now: " + "; ".join(changed)
 
 
+def _is_manifest(m) -> bool:
+    d = m.get("definition") if isinstance(m, dict) else None
+    return (isinstance(d, dict) and "identity" in m and isinstance(d.get("runs"), int)
+            and isinstance(d.get("controllers"), list) and isinstance(d.get("baseline"), str)
+            and all(isinstance(c, dict) and {"name", "settings", "label"} <= set(c) for c in d["controllers"]))
+
+
 class ResultStore:
     """The runs of one study in one output directory."""
 
@@ -138,7 +145,7 @@ class ResultStore:
         """The stored manifest; StudyError if the directory holds no study."""
         try:
             with open(self.manifest_path) as fh:
-                return json.load(fh)
+                manifest = json.load(fh)
         except FileNotFoundError:
             raise StudyError(f"{self.root} holds no study results (no {MANIFEST})") from None
         except NotADirectoryError:
@@ -147,6 +154,10 @@ class ResultStore:
             raise StudyError(f"cannot read {self.manifest_path}: {exc.strerror or exc}") from None
         except json.JSONDecodeError as exc:
             raise StudyError(f"{self.manifest_path} is not a valid manifest ({exc})") from None
+        if not _is_manifest(manifest):
+            raise StudyError(f"{self.manifest_path} is not a valid manifest (a study's has an identity and a "
+                             f"definition with its runs, controllers and baseline)")
+        return manifest
 
     def _check_defaults(self, stored: dict | None, study: Study) -> None:
         """Refuse to add runs next to stored ones that were made with other controller defaults."""
