@@ -111,16 +111,34 @@ class ControllerSpec:
         return {k: v for k, v in controller_defaults(self.name).items() if k not in self.settings}
 
     def constants(self) -> dict:
-        """The package constants that shape the registered controller's results."""
+        """The package constants that shape the registered controller's results, and the content
+        (a hash) of every file or folder a setting names, such as a saved DP value function: the
+        setting is only its path, and the file can be rebuilt under it."""
         from ..interface import controller_constants
 
-        return controller_constants(self.name)
+        found = controller_constants(self.name)
+        for k, v in sorted(self.settings.items()):
+            if isinstance(v, str) and v and os.path.exists(v):
+                found[f"content of setting {k!r}"] = _content_hash(v)
+        return found
 
     def describe(self) -> dict:
         return {"label": self.label, "name": self.name, "settings": dict(self.settings)}
 
     def __reduce__(self):
         return (ControllerSpec, (self.name, dict(self.settings), self.label))
+
+
+def _content_hash(path: str) -> str:
+    """A hash of a file's bytes, or of a folder's files (names and bytes, in sorted order)."""
+    h = hashlib.sha256()
+    files = [path] if os.path.isfile(path) else sorted(
+        os.path.join(root, name) for root, _, names in os.walk(path) for name in names)
+    for f in files:
+        h.update(os.path.relpath(f, path).encode())
+        with open(f, "rb") as fh:
+            h.update(fh.read())
+    return h.hexdigest()[:16]
 
 
 def _as_spec(c) -> ControllerSpec:
