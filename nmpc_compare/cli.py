@@ -190,6 +190,11 @@ def main(argv=None) -> int:
     except (_UsageError, StudyError) as exc:
         print(f"nmpc-compare: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:      # an output directory that cannot be written, a full disk, ...
+        where = f" ({exc.filename})" if exc.filename else ""
+        print(f"nmpc-compare: error: {exc.strerror or exc}{where}; the runs stored before it are kept",
+              file=sys.stderr)
+        return 2
     except KeyboardInterrupt as exc:
         what = "terminated" if isinstance(exc, _Terminated) else "interrupted"
         print(f"nmpc-compare: {what}; re-run the same command to continue", file=sys.stderr)

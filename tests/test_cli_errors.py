@@ -287,3 +287,38 @@ def test_a_study_folder_module_that_collides_with_an_imported_one_is_refused(tmp
             load(str(tmp_path / "c" / "study.py"))
     finally:
         sys.modules.pop("model", None)
+
+
+def test_an_output_directory_that_cannot_be_written_is_one_line(tmp_path, capsys):
+    import os
+    import stat
+    from nmpc_compare.cli import main
+    if os.geteuid() == 0:        # root writes anywhere: use a path under a file instead of a mode
+        (tmp_path / "file").write_text("x")
+        out = tmp_path / "file" / "out"
+    else:
+        locked = tmp_path / "locked"
+        locked.mkdir()
+        os.chmod(locked, stat.S_IRUSR | stat.S_IXUSR)
+        out = locked / "out"
+    argv = ["run", "robot-wall", "--runs", "1", "--steps", "2", "--controllers", "deterministic",
+            "--workers", "1", "--no-progress", "--out", str(out)]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("nmpc-compare: error:"), err
+
+
+def test_a_full_disk_while_storing_runs_is_one_line(tmp_path, capsys, monkeypatch):
+    import errno
+    from nmpc_compare.cli import main
+    from nmpc_compare.study import store
+
+    def full(self, record):
+        raise OSError(errno.ENOSPC, "No space left on device", self.path(record.key, record.run))
+
+    monkeypatch.setattr(store.ResultStore, "write", full)
+    argv = ["run", "robot-wall", "--runs", "1", "--steps", "2", "--controllers", "deterministic",
+            "--workers", "1", "--no-progress", "--out", str(tmp_path / "out")]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "No space left on device" in err[0] and "r00000.json" in err[0], err

@@ -326,12 +326,21 @@ def _connect(address):
 
 def _dask(study, todo, client):
     from distributed import as_completed
+    from distributed.comm.core import CommClosedError
     futures = [client.submit(_task, study, label, run, pure=False) for label, run in todo]
     try:
         for fut in as_completed(futures):
-            yield fut.result()
+            try:
+                record = fut.result()
+            except (CommClosedError, TimeoutError) as exc:
+                raise StudyError(f"lost the connection to the Dask scheduler ({type(exc).__name__}: {exc}); "
+                                 f"the runs stored so far are kept: re-run the same command to continue") from None
+            yield record
     finally:
-        client.cancel([f for f in futures if not f.done()])
+        try:
+            client.cancel([f for f in futures if not f.done()])
+        except (CommClosedError, TimeoutError):  # the scheduler is gone: nothing to cancel there
+            pass
 
 
 def run_study(study: Study, out, *, workers: int | None = None, scheduler=None, fail_fast: bool = False,

@@ -201,7 +201,11 @@ def _widths(n: int) -> list:
 def _saved(path, fig) -> bool:
     if fig is None:
         return False
-    fig.savefig(path, dpi=110)
+    import io
+    from .._files import atomic_write
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=110)
+    atomic_write(path, buffer.getvalue())      # a kill mid-way leaves the old figure, not half a new one
     return True
 
 
