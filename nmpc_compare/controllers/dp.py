@@ -25,10 +25,10 @@ probes a_k and Q_k at every time its plan covers.
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import os
 import pathlib
-import io
 from collections.abc import Mapping
 from dataclasses import dataclass
 

@@ -14,6 +14,7 @@ worker process (cached by study, name and settings) and ``reset`` with run r's c
 
 from __future__ import annotations
 
+import contextlib
 import json
 import multiprocessing
 import os
@@ -277,7 +278,8 @@ def _pool(study, todo, workers, running: str):
                 raise BrokenProcessPool(f"a worker process of the study died ({exc}){hint}") from exc
             for pair in sorted(in_flight, key=lambda p: (p[1], study.labels.index(p[0]))):
                 try:
-                    record = next(_pool_pass(study, [pair], 1, running))
+                    with contextlib.closing(_pool_pass(study, [pair], 1, running)) as alone_pass:
+                        record = next(alone_pass)            # (closing: its pool shuts down here)
                 except BrokenProcessPool as alone:
                     record = _died_record(study, *pair, f"the worker process died computing this pair "
                                                         f"(BrokenProcessPool: {alone}); a crash in native code?")
