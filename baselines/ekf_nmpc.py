@@ -266,33 +266,40 @@ INTERRUPTED_STATUSES = ("USER_INTERRUPT",)
 
 @contextlib.contextmanager
 def _interrupt_after_solve():
-    """Raise KeyboardInterrupt when a solver returns that Ctrl-C (SIGINT) stopped.
+    """Re-raise, when a solver returns, what a Python signal handler raised during the solve
+    (Ctrl-C's KeyboardInterrupt; the CLI's SIGTERM, a KeyboardInterrupt too).
 
-    Otherwise IPOPT (through CasADi) catches the interrupt and the step falls back as if the
+    Otherwise IPOPT (through CasADi) catches the exception and the step falls back as if the
     solve had failed, and Bonmin installs its own SIGINT handler, which stops every later solve
-    with USER_INTERRUPT: a study would store the damaged runs as completed. Restoring Python's
-    handler after the solve also undoes Bonmin's. (Only in the main thread, where signal
+    with USER_INTERRUPT: a study would store the damaged runs as completed. Restoring the
+    handlers after the solve also undoes Bonmin's. (Only in the main thread, where signal
     handlers live; elsewhere the solve runs as it is.)
     """
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    held = []
-
-    def interrupt(signum, frame):
-        held.append(signum)
-        raise KeyboardInterrupt          # CasADi stops IPOPT on it (and reports a failed solve)
-
-    previous = signal.getsignal(signal.SIGINT)
-    if previous is not signal.SIG_IGN:        # ignored (a background job): it stays ignored
-        signal.signal(signal.SIGINT, interrupt)
+    raised = []
+    saved = {}
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        previous = signal.getsignal(sig)
+        saved[sig] = previous
+        if callable(previous):         # a Python handler (not SIG_IGN, SIG_DFL or a C one)
+            def relay(signum, frame, handler=previous):
+                try:
+                    handler(signum, frame)
+                except BaseException as exc:     # CasADi stops IPOPT on it and swallows it
+                    raised.append(exc)
+                    raise
+            signal.signal(sig, relay)
     try:
         yield
     finally:
-        # None: the handler was not set from Python (e.g. Bonmin's); Python's default then
-        signal.signal(signal.SIGINT, previous if previous is not None else signal.default_int_handler)
-    if held:
-        raise KeyboardInterrupt
+        for sig, previous in saved.items():
+            # None: not set from Python (e.g. Bonmin's C handler); Python's default for SIGINT then
+            fallback = signal.default_int_handler if sig == signal.SIGINT else signal.SIG_DFL
+            signal.signal(sig, previous if previous is not None else fallback)
+        if raised:
+            raise raised[0]
 
 
 def spread_members(inputs, count: int) -> list[int]:

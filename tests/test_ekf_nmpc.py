@@ -674,38 +674,59 @@ def test_bad_rounding_is_refused(kwargs, error, message):
         EKFIpoptNMPC(robot_wall_system(), robot_wall_reward(), **{"horizon": 3, **kwargs})
 
 
-@pytest.mark.parametrize("name", ["ekf-ipopt", "ekf-bonmin"])
-def test_ctrl_c_during_the_steps_interrupts_instead_of_falling_back(name):
-    import os
-    import signal
-    import threading
-    # a background job (CI) starts with SIGINT ignored: give it Python's handler, as a terminal has
-    outer = signal.signal(signal.SIGINT, signal.default_int_handler)
-    try:
-        _ctrl_c_during_the_steps(name)
-    finally:
-        signal.signal(signal.SIGINT, outer)
-
-
-def _ctrl_c_during_the_steps(name):
-    import os
-    import signal
-    import threading
-    ctrl = make_controller(name, robot_wall_system(), robot_wall_reward(), horizon=4)
+_SIGNAL_SCRIPT = """
+import os, signal, sys, threading
+import numpy as np
+from nmpc_compare import make_controller
+from nmpc_compare.cli import _terminate, _Terminated
+from nmpc_compare.examples.robot_wall import robot_wall_reward, robot_wall_system
+name, which = sys.argv[1], sys.argv[2]
+# a background job (CI) starts with SIGINT ignored: give it Python's handler, as a terminal has
+signal.signal(signal.SIGINT, signal.default_int_handler)
+signal.signal(signal.SIGTERM, _terminate)                  # as the CLI does
+ctrl = make_controller(name, robot_wall_system(), robot_wall_reward(), horizon=4)
+if which == "SIGINT":
     # building ekf-bonmin ran a Bonmin probe solve, which installs Bonmin's own SIGINT handler:
     # Ctrl-C must still reach Python afterwards (before, it only set Bonmin's flag)
-    with pytest.raises(KeyboardInterrupt):
+    try:
         os.kill(os.getpid(), signal.SIGINT)
-        for _ in range(100):          # the handler runs at the next bytecode boundary
+        for _ in range(100):
             pass
-    ctrl.reset(0)
-    ctrl.step(0, np.array([3.0, 0.3]))
-    # a Ctrl-C while the steps run, most likely inside a solve: before, IPOPT's solve ended
-    # with NonIpopt_Exception_Thrown and Bonmin's with USER_INTERRUPT, and the step fell back
-    # as if the solver had failed (a study stored such runs as completed)
-    threading.Timer(0.05, os.kill, (os.getpid(), signal.SIGINT)).start()
-    with pytest.raises(KeyboardInterrupt):
-        for k in range(1, 100_000):
-            d = ctrl.step(k % 40, np.array([3.0 - 0.01 * (k % 300), 0.3]))
-            assert not d.fell_back, d.fallback_reason
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+        sys.exit("no KeyboardInterrupt after the build")
+    except KeyboardInterrupt:
+        pass
+ctrl.reset(0)
+ctrl.step(0, np.array([3.0, 0.3]))
+sig = getattr(signal, which)
+threading.Timer(0.05, os.kill, (os.getpid(), sig)).start()
+want = _Terminated if which == "SIGTERM" else KeyboardInterrupt
+try:
+    for k in range(1, 100_000):
+        d = ctrl.step(k % 40, np.array([3.0 - 0.01 * (k % 300), 0.3]))
+        if d.fell_back:
+            sys.exit("fell back: " + d.fallback_reason)
+    sys.exit("the signal never arrived")
+except want:
+    pass
+handler = signal.getsignal(sig)
+if handler is not (_terminate if which == "SIGTERM" else signal.default_int_handler):
+    sys.exit(f"handler not restored: {handler!r}")
+print("OK")
+"""
+
+
+@pytest.mark.parametrize("which", ["SIGINT", "SIGTERM"])
+@pytest.mark.parametrize("name", ["ekf-ipopt", "ekf-bonmin"])
+def test_a_signal_during_the_steps_interrupts_instead_of_falling_back(name, which):
+    # Ctrl-C (SIGINT) or the CLI's SIGTERM while the steps run, most likely inside a solve:
+    # before, IPOPT's solve ended with NonIpopt_Exception_Thrown and Bonmin's with USER_INTERRUPT,
+    # and the step fell back as if the solver had failed (a study stored such runs as completed).
+    # In a process of its own: a Ctrl-C leaves Bonmin's internal flag set for good.
+    import os
+    import subprocess
+    import sys
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = {**os.environ, "PYTHONPATH": root + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    res = subprocess.run([sys.executable, "-c", _SIGNAL_SCRIPT, name, which], capture_output=True, text=True,
+                         env=env, timeout=120)
+    assert res.returncode == 0 and res.stdout.strip().endswith("OK"), (res.stdout, res.stderr[-2000:])
