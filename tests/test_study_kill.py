@@ -97,8 +97,12 @@ def test_sigkill_of_the_main_process_alone_leaves_no_workers_behind(tmp_path):
     # caller's stdout and stderr (so that `| tee` or capture_output never ended)
     proc, out, marker = _start(tmp_path, "alone")
     os.kill(proc.pid, signal.SIGKILL)              # the main process only, not its group
+    # not reaped yet (a zombie), as while communicate() or capture_output still read its pipes
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline and [p for p in _processes_with(marker) if p != proc.pid]:
+        time.sleep(0.2)
+    left = [p for p in _processes_with(marker) if p != proc.pid]
     proc.wait(30)
-    left = _gone_within(marker, 20)
     for pid in left:
         os.kill(pid, signal.SIGKILL)
     assert not left, f"processes left behind: {left}"

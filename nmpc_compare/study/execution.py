@@ -245,14 +245,21 @@ _GUARD_HINT = ('put the code that calls run_study or write_report under `if __na
 def _watch_parent(pid: int) -> None:
     """In a pool worker: exit when the study's process ``pid`` is gone (killed with SIGKILL, it
     cannot stop its workers, which would otherwise wait for work forever, holding its stdout)."""
+    def gone() -> bool:
+        try:
+            os.kill(pid, 0)
+        except (ProcessLookupError, PermissionError):   # PermissionError: the pid was reused
+            return True
+        try:           # killed but not yet reaped by its own parent (a zombie) is gone too
+            with open(f"/proc/{pid}/stat") as fh:
+                return fh.read().rsplit(")", 1)[1].split()[0] in ("Z", "X")
+        except (OSError, IndexError):      # no /proc (not Linux): os.kill is all there is
+            return False
+
     def watch():
         while True:
             time.sleep(1.0)
-            try:
-                os.kill(pid, 0)
-            except ProcessLookupError:
-                os._exit(1)
-            except PermissionError:   # pragma: no cover - the pid was reused by another user
+            if gone():
                 os._exit(1)
     threading.Thread(target=watch, daemon=True, name="nmpc-compare-parent-watch").start()
 
