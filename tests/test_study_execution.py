@@ -354,3 +354,16 @@ def test_a_saved_value_function_rebuilt_under_the_same_path_is_another_result(tm
     make_controller("stochastic-dp", system, reward, horizon=2, grid=coarse).value_function.save(path)
     with pytest.raises(StudyError, match=r"content of setting 'value_function'"):
         run_study(study.replace(runs=2), tmp_path / "out", workers=1)
+
+
+def test_the_report_draws_the_figures_of_a_study_derived_with_another_name_and_box(tmp_path):
+    # the edited-file check compared whole identities: a study made with .replace(experiment=...,
+    # initial=...) from a registered one lost its reward and value-function figures
+    from nmpc_compare.study import UniformBox, write_report
+    study = load_experiment("robot-wall").replace(experiment="rw-narrow", runs=1, steps=2, horizon=2,
+                                                  initial=UniformBox([1.0, -0.2], [2.0, 0.2]),
+                                                  controllers=["deterministic", "stochastic-dp"])
+    run_study(study, tmp_path, workers=1)
+    write_report(tmp_path)
+    assert (tmp_path / "reward.png").exists() and (tmp_path / "value_function.png").exists()
+    assert "figures left out" not in open(tmp_path / "report.md").read()

@@ -423,6 +423,17 @@ def _draw(jobs, workers: int) -> list[bool]:
         return done
 
 
+def _same_problem(manifest: dict, study) -> bool:
+    """Whether ``study`` has the system and reward the stored runs were made with: the stored
+    identity is the hash of the definition's identity fields and the problem's fingerprint."""
+    from .definition import _json_canonical, _problem_fingerprint, _short_hash
+    d = manifest.get("definition") or {}
+    core = {k: d.get(k) for k in ("experiment", "initial", "steps", "seed", "horizon", "baseline")}
+    core["problem"] = _problem_fingerprint(*study.problem, box=(study.initial.low, study.initial.high),
+                                           times=range(study.steps + study.horizon - 1))
+    return _short_hash(_json_canonical(core), 24) == manifest.get("identity")
+
+
 def write_report(out, *, study=None, command: str | None = None, workers: int = 1) -> StudyStatistics:
     """Write report.md, summary.json and the figures into ``out`` from its stored runs.
 
@@ -447,11 +458,13 @@ def write_report(out, *, study=None, command: str | None = None, workers: int = 
             from .loading import load_experiment
             study = load_experiment(definition["source"])
             study = study.replace(**{k: definition[k] for k in ("runs", "steps", "seed", "horizon")})
+            # a study file edited since its runs were stored would draw another reward or system
+            # next to them: the figures need the same problem (the other identity fields can
+            # differ, e.g. a study made with .replace(experiment=...) from the file's)
+            if not _same_problem(ResultStore(out).manifest(), study):
+                study, edited = None, definition["source"]
         except Exception:   # the report of the stored runs does not need it
             study = None
-        # a study file edited since its runs were stored would draw another reward next to them
-        if study is not None and study.identity != ResultStore(out).manifest().get("identity"):
-            study, edited = None, definition["source"]
     system = reward = None
     if study is not None:
         try:
