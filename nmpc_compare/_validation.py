@@ -81,10 +81,15 @@ def check_positive_float(value, name: str, *, strict: bool = True) -> float:
     return value
 
 
+_GAUSSIAN_MIXTURE = []      # the class, once imported (mixtures imports this module)
+
+
 def check_belief(belief, state_dim: int, name: str = "belief") -> None:
     """Refuse a belief that is not a GaussianMixture over the system's d-dimensional state."""
-    from .mixtures import GaussianMixture
-    if not isinstance(belief, GaussianMixture):
+    if not _GAUSSIAN_MIXTURE:
+        from .mixtures import GaussianMixture
+        _GAUSSIAN_MIXTURE.append(GaussianMixture)
+    if not isinstance(belief, _GAUSSIAN_MIXTURE[0]):
         raise TypeError(f"{name} must be a GaussianMixture, got {type(belief).__name__}")
     if belief.dim != state_dim:
         raise ValueError(f"{name} is a density over {belief.dim} dimension(s), but the system's state has "

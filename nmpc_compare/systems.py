@@ -82,9 +82,12 @@ def _check_noise_batch(q: np.ndarray, x, u, k) -> None:
     mean different things to different controllers)."""
     d = q.shape[-1]
     if d > 1:
-        qt = np.swapaxes(q, -1, -2)
-        gap = np.max(np.abs(q - qt), axis=(-1, -2))
-        asym = gap > 1e-9 * np.max(np.abs(q), axis=(-1, -2))
+        if d == 2:      # the one pair of off-diagonal entries (a hot path for state-dependent noise)
+            gap, scale = np.abs(q[..., 0, 1] - q[..., 1, 0]), np.maximum(np.abs(q[..., 0, 0]), np.abs(q[..., 1, 1]))
+        else:
+            gap = np.max(np.abs(q - np.swapaxes(q, -1, -2)), axis=(-1, -2))
+            scale = np.max(np.abs(q), axis=(-1, -2))
+        asym = gap > 1e-9 * scale
         if np.any(asym):
             bad = np.unravel_index(int(np.argmax(asym)), asym.shape) if np.ndim(asym) else ()
             xb = np.broadcast_to(np.asarray(x, dtype=float), asym.shape + np.shape(x)[-1:])[bad]

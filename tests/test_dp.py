@@ -745,24 +745,30 @@ def _exact_open_loop_best(m, P, k, reward_mean, reward_var, weight, table, horiz
     return best
 
 
-def test_a_time_variant_grid_too_coarse_for_later_noise_falls_back_or_is_refused():
+def test_a_time_variant_grid_too_coarse_for_later_noise_falls_back_or_is_refused(tmp_path):
     system = _shrinking_noise_system()
     table = -0.4 * np.array([-0.5, 0.0, 0.5]) ** 2
     reward = Reward(StageReward(MixtureFunction(gm_weights=[3.0], gm_means=[[1.0]], gm_covs=[[[0.5]]]), table))
     dp = DynamicProgrammingController(system, reward, horizon=3)
-    # the default grid is spaced for the first plan's narrowest noise (k = 2), not k = 0's
-    assert dp.grid.spacing[0] <= 1.2 * np.sqrt(0.1 * 0.25) + 1e-12
+    # the default grid is spaced for the narrowest noise the first plan integrates against the
+    # grid with (k = 1 for N = 3: the plan's times 0 and 1), not k = 0's
+    assert dp.grid.spacing[0] <= 1.2 * np.sqrt(0.1 * 0.5) + 1e-12
     dp.reset(0)
-    for k in (0, 3):                       # its noise is resolved: the DP decides
+    for k in (0, 2):                       # its noise is resolved: the DP decides
         assert not dp.step(k, np.array([0.35])).fell_back
-    # at k = 4 the plan integrates against the grid at k = 5, spaced 3.3 noise std there: before,
-    # the DP answered 8.17 (a closed-loop reference: 5.84) and did not fall back; now the tree
-    # search answers, whose value is this linear system's exact open-loop optimum up to the
-    # 5-point placement's error from its second step on (0.13 % here)
-    d = dp.step(4, np.array([0.35]))
-    assert d.fell_back and "too coarse for the process noise at k = 5" in d.fallback_reason
-    exact = _exact_open_loop_best(0.35, 0.05, 4, 1.0, 0.5, 3.0, table)
+    # at k = 3 the plan integrates against the grid at k = 4, spaced 3.4 noise std there: before,
+    # the DP's values there were 40 % too high (8.17 against a closed-loop reference of 5.84 at
+    # k = 4) and it did not fall back; now the tree search answers, whose value is this linear
+    # system's exact open-loop optimum up to the 5-point placement's error from its second step on
+    d = dp.step(3, np.array([0.35]))
+    assert d.fell_back and "too coarse for the process noise at k = 4" in d.fallback_reason
+    exact = _exact_open_loop_best(0.35, 0.05, 3, 1.0, 0.5, 3.0, table)
     assert d.predicted_value == pytest.approx(exact, rel=3e-3)
+    # a start time whose plans fall back builds no value function (it would be for nothing)
+    with pytest.raises(ValueError, match="no value function for start time 3"):
+        dp.value_function_at(3)
+    assert [p.name for p in dp.save_value_functions(tmp_path / "vf")] == [
+        "value_function_k0.npz", "value_function_k2.npz"]
     # a grid too coarse for the first plan is refused when the controller is made
     with pytest.raises(ValueError, match=r"grid: .*too coarse for the process noise at k = 1"):
         DynamicProgrammingController(system, reward, horizon=3, grid=FixedGrid.box([-4.0], [4.0], [12]))

@@ -367,3 +367,18 @@ def test_the_report_draws_the_figures_of_a_study_derived_with_another_name_and_b
     write_report(tmp_path)
     assert (tmp_path / "reward.png").exists() and (tmp_path / "value_function.png").exists()
     assert "figures left out" not in open(tmp_path / "report.md").read()
+
+
+def test_the_content_record_covers_mapped_files_and_only_a_folders_value_functions(tmp_path):
+    from nmpc_compare.study import ControllerSpec
+    a, b = tmp_path / "a.npz", tmp_path / "b.npz"
+    a.write_bytes(b"one")
+    b.write_bytes(b"two")
+    mapped = ControllerSpec("stochastic-dp", {"value_function": {"0": str(a), "1": str(b)}})
+    before = mapped.constants()["content of setting 'value_function'"]
+    b.write_bytes(b"three")                                  # rebuilt under the same name
+    assert mapped.constants()["content of setting 'value_function'"] != before
+    folder = ControllerSpec("stochastic-dp", {"value_function": str(tmp_path)})
+    before = folder.constants()["content of setting 'value_function'"]
+    (tmp_path / "README.txt").write_text("notes")            # not read by the controller
+    assert folder.constants()["content of setting 'value_function'"] == before

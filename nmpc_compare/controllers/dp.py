@@ -51,9 +51,12 @@ _FORMAT = "nmpc-compare/value-function/1"
 #: The fallback tree search (belief off the grid) covers as many steps N' <= N as keep
 #: |U|^N' at most this many sequences: the whole horizon for the paper's N = 4 (81).
 FALLBACK_SEQUENCES = 20_000
-#: Version of the rules for the default grid and the grid-mass check. 3: the default grid is
-#: spaced 1.2 noise std per axis (before: 1.8, whose quadrature error changed 2.3 % of the
-#: robot study's DP decisions against a converged grid; docs/hybrid_densities.md). 2: spaced
+#: Version of the rules for the default grid and the grid-mass check (bump it when one of them,
+#: or DEFAULT_SPACING_STD or MAX_SPACING_STD, changes). 3: the default grid is spaced 1.2 noise
+#: std per axis (before: 1.8, whose quadrature error changed 2.3 % of the robot study's DP
+#: decisions against a converged grid; docs/hybrid_densities.md), for a time-variant system at
+#: the first plan's narrowest noise, and plans meeting noise narrower than MAX_SPACING_STD
+#: allows fall back (a time-variant system's). 2: spaced
 #: for the smallest noise std over the region and the inputs (1: at the region's centre and the
 #: first input), and a step falls back on a grid mass above 2 - min_grid_mass as well.
 GRID_RULES = 3
@@ -97,7 +100,7 @@ def _smallest_noise_std(system: System, points: np.ndarray, times) -> np.ndarray
 def default_grid(system: System, spacing_std: float = DEFAULT_SPACING_STD, horizon: int = 1) -> FixedGrid:
     """A box grid over ``system.region`` whose spacing is ``spacing_std`` process-noise std per axis
     (for noise that varies with x, u or k, the smallest std over the region, the inputs and, for
-    a time-variant system, the times 0 … ``horizon`` - 1 of the first plan).
+    a time-variant system, the times 0 … ``horizon`` - 2 where the first plan integrates against it).
 
     At 1.2 standard deviations the aliasing error sum_i omega_i N(mu_i; m, Q) - 1 stays below
     2 exp(-2 pi^2 / 1.2^2) ≈ 2e-6 per axis (Poisson summation), and on the robot study the
@@ -114,7 +117,9 @@ def default_grid(system: System, spacing_std: float = DEFAULT_SPACING_STD, horiz
     n = max(2, min(65, int(round(4096 ** (1.0 / d)))))
     per_axis = [np.linspace(lo[j], hi[j], n) for j in range(d)]
     probe = np.stack(np.meshgrid(*per_axis, indexing="ij"), axis=-1).reshape(-1, d)
-    std = _smallest_noise_std(system, probe, range(horizon) if system.time_variant else (0,))
+    horizon = check_positive_int(horizon, "horizon")
+    # a time-variant system: the times 0 … N - 2 where the first plan integrates against the grid
+    std = _smallest_noise_std(system, probe, range(max(horizon - 1, 1)) if system.time_variant else (0,))
     counts = np.ceil((hi - lo) / (spacing_std * std)).astype(int) + 1
     total = int(np.prod([int(n) for n in counts]))
     if total > MAX_GRID_POINTS:
@@ -216,11 +221,9 @@ class ValueFunction:
                 arrays[f"J{n}_{key}"] = getattr(J, key)
         header = dict(self.meta, format=_FORMAT, build_time_s=self.build_time_s)
         arrays["header"] = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
-        path = os.fspath(path)
-        folder = os.path.dirname(os.path.abspath(path))
         buffer = io.BytesIO()
         np.savez(buffer, **arrays)
-        atomic_write(os.path.join(folder, os.path.basename(path)), buffer.getvalue(), suffix=".npz.part")
+        atomic_write(os.fspath(path), buffer.getvalue(), suffix=".npz.part")
 
     @classmethod
     def load(cls, path, system: System | None = None, reward: Reward | None = None,
@@ -553,7 +556,9 @@ class DynamicProgrammingController(Controller):
             raise ValueError(f"min_grid_mass must be in (0, 1] (a share of probability mass), got {min_grid_mass}")
         self.placement = OnlinePlacement(points_per_axis, spread, placement)
         if value_function is None:
-            vf = build_value_function(system, reward, self.horizon, _as_grid(grid, system, self.horizon))
+            self.grid = _as_grid(grid, system, self.horizon)
+            self._refuse_coarse(0)                # before the build, which would be for nothing
+            vf = build_value_function(system, reward, self.horizon, self.grid)
             self.grid = vf.grid
             self._tables = {0: self._online_tables(vf)}
         else:
@@ -628,6 +633,8 @@ class DynamicProgrammingController(Controller):
             return [path]
         paths = []
         for k in sorted(self._tables):
+            if self._tables[k][0] is None:       # a start time whose plans fall back: none built
+                continue
             path = folder / f"value_function_k{k}.npz"
             self._tables[k][0].save(path)
             paths.append(path)
@@ -637,7 +644,8 @@ class DynamicProgrammingController(Controller):
         """Why the box grid is too coarse for a time-variant system's plans that start at ``k0``,
         or None (``MAX_SPACING_STD``): at k0 … k0 + N - 2 the DP integrates against the grid."""
         spacing = self.grid.spacing
-        if spacing is None or self.horizon == 1 or not self.system.time_variant:
+        if (spacing is None or self.horizon == 1 or not self.system.time_variant
+                or self.system.has_constant_noise):      # the same noise at every k: the mass check sees it
             return None
         for t in range(k0, k0 + self.horizon - 1):
             ratio = spacing / _smallest_noise_std(self.system, self.grid.points, (t,))
@@ -647,14 +655,19 @@ class DynamicProgrammingController(Controller):
                         f"is {ratio[j]:.3g} noise std (at most MAX_SPACING_STD = {MAX_SPACING_STD})")
         return None
 
-    def _online_tables(self, vf: ValueFunction) -> tuple:
-        """(value function, constant-noise fast path or None, g_1^x, grid weights of J_1, the
-        reason the grid is too coarse for its plans or None)."""
-        k0 = vf.start_time or 0
+    def _refuse_coarse(self, k0: int) -> str | None:
+        """``_too_coarse(k0)``, refused with ValueError for the first plan (k0 = 0)."""
         coarse = self._too_coarse(k0)
         if coarse is not None and k0 == 0:
             raise ValueError(f"grid: {coarse}; pass a finer grid= (default_grid spaces it "
                              f"{DEFAULT_SPACING_STD} std)")
+        return coarse
+
+    def _online_tables(self, vf: ValueFunction) -> tuple:
+        """(value function, constant-noise fast path or None, g_1^x, grid weights of J_1, the
+        reason the grid is too coarse for its plans or None)."""
+        k0 = vf.start_time or 0
+        coarse = self._refuse_coarse(k0)
         if self.horizon == 1:
             return vf, None, None, None, None
         # J_1 = g_1^x + sum_i omega_i b_i delta(x - mu_i): the grid part is appended last, so one
@@ -678,7 +691,10 @@ class DynamicProgrammingController(Controller):
 
     def value_function_at(self, k: int) -> ValueFunction:
         """The value functions J_1 … J_N of the plan that starts at time k (built if not held)."""
-        return self._tables_at(_check_start_time(k, "k"))[0]
+        vf, *_, coarse = self._tables_at(_check_start_time(k, "k"))
+        if vf is None:
+            raise ValueError(f"k: no value function for start time {k}, whose plans fall back ({coarse})")
+        return vf
 
     def _tables_at(self, k: int) -> tuple:
         if not self.system.time_variant:
@@ -687,8 +703,12 @@ class DynamicProgrammingController(Controller):
         if hit is None:
             if len(self._tables) - len(self._kept) >= self.MAX_START_TIMES:
                 self._tables = dict(self._kept)
-            vf = build_value_function(self.system, self.reward, self.horizon, self.grid, k0=k)
-            hit = self._tables[k] = self._online_tables(vf)
+            coarse = self._too_coarse(k)
+            if coarse is not None and k > 0:   # its plans fall back: no value function to build
+                hit = self._tables[k] = (None, None, None, None, coarse)
+            else:
+                vf = build_value_function(self.system, self.reward, self.horizon, self.grid, k0=k)
+                hit = self._tables[k] = self._online_tables(vf)
         return hit
 
     def _prepare(self, k: int) -> None:

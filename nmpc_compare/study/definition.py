@@ -118,8 +118,11 @@ class ControllerSpec:
 
         found = controller_constants(self.name)
         for k, v in sorted(self.settings.items()):
-            if isinstance(v, str) and v and os.path.exists(v):
-                found[f"content of setting {k!r}"] = _content_hash(v)
+            paths = [v] if isinstance(v, str) else [p for p in v.values() if isinstance(p, str)] \
+                if isinstance(v, Mapping) else []          # a mapping: e.g. {start time: file}
+            paths = [p for p in paths if p and os.path.exists(p)]
+            if paths:
+                found[f"content of setting {k!r}"] = "/".join(_content_hash(p) for p in paths)
         return found
 
     def describe(self) -> dict:
@@ -130,10 +133,14 @@ class ControllerSpec:
 
 
 def _content_hash(path: str) -> str:
-    """A hash of a file's bytes, or of a folder's files (names and bytes, in sorted order)."""
+    """A hash of a file's bytes, or of a folder's files (names and bytes, in sorted order): its
+    ``*.npz`` files if it has any (what a DP controller reads from a folder), else all of them."""
     h = hashlib.sha256()
-    files = [path] if os.path.isfile(path) else sorted(
-        os.path.join(root, name) for root, _, names in os.walk(path) for name in names)
+    if os.path.isfile(path):
+        files = [path]
+    else:
+        names = sorted(n for n in os.listdir(path) if os.path.isfile(os.path.join(path, n)))
+        files = [os.path.join(path, n) for n in ([n for n in names if n.endswith(".npz")] or names)]
     for f in files:
         h.update(os.path.relpath(f, path).encode())
         with open(f, "rb") as fh:

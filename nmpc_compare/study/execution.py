@@ -70,9 +70,15 @@ def _one_blas_thread():
     """BLAS on one thread while a controller is built or a run computed: a multi-threaded BLAS
     sums in an order that depends on its thread count (Dask workers set OPENBLAS_NUM_THREADS=1,
     batch systems others), and a study's results must not depend on where they were computed.
-    The study's parallelism is over runs, not inside them."""
-    from threadpoolctl import threadpool_limits
-    return threadpool_limits(limits=1, user_api="blas")
+    The study's parallelism is over runs, not inside them. (The libraries are found once per
+    process: 0.03 ms a run instead of 1.7.)"""
+    if not _BLAS:
+        from threadpoolctl import ThreadpoolController
+        _BLAS.append(ThreadpoolController())
+    return _BLAS[0].limit(limits=1, user_api="blas")
+
+
+_BLAS: list = []      # this process's ThreadpoolController
 
 
 def _controller(study: Study, spec: ControllerSpec):
