@@ -214,7 +214,7 @@ class StudyStatistics:
         return pd.DataFrame(rows, columns=["a", "b", "test", "statistic", "pvalue", "pvalue_holm"])
 
     def pair(self, a: str, b: str) -> PairedComparison:
-        """The comparison of ``a`` with ``b`` (either order among ``pairwise``, or b the baseline)."""
+        """The comparison of ``a`` with ``b``: b the baseline, or a before b in the study's order (``pairwise``)."""
         for p in self.comparisons + self.pairwise:
             if (p.a, p.b) == (a, b):
                 return p
