@@ -312,3 +312,20 @@ def test_a_time_variant_system_is_identified_at_every_time_its_study_reaches():
     assert make(drifting_late, 5).identity != make(drifting_never, 5).identity
     # a study that never reaches k = 3 (steps 2, horizon 2: k = 0 … 2) cannot tell them apart
     assert make(drifting_late, 2).identity == make(drifting_never, 2).identity
+
+
+def test_a_pickled_study_carries_its_identity_to_the_workers(monkeypatch):
+    from nmpc_compare.study import definition
+    study = Study(experiment="tv", system=drifting_late, reward=one_d_reward, initial=UniformBox([-1.0], [1.0]),
+                  controllers=["deterministic"], runs=2, steps=40, seed=0, horizon=4)
+    known = study.identity
+    copy = pickle.loads(pickle.dumps(study))
+
+    def no(*args, **kwargs):
+        raise AssertionError("the identity was computed again")
+
+    monkeypatch.setattr(definition, "_problem_fingerprint", no)
+    assert copy.identity == known          # carried, not recomputed (4 ms a task at T = 40)
+    fresh = pickle.loads(pickle.dumps(study.replace(seed=1)))       # never computed: nothing carried
+    with pytest.raises(AssertionError, match="computed again"):
+        fresh.identity

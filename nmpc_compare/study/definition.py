@@ -279,13 +279,22 @@ class Study:
         # process (its factories may live in a module the worker cannot import by name).
         fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
                   if f.name not in ("system", "reward")}
+        # the identity, once computed, travels along: a worker would recompute it for every
+        # task (it evaluates a time-variant system at every time of the study)
+        identity = self.__dict__.get("identity")
         if self.source is not None:
-            return (_rebuild_from_source, (self.source, fields))
-        return (_rebuild, (self.system, self.reward, fields))
+            return (_rebuild_from_source, (self.source, fields, identity))
+        return (_rebuild, (self.system, self.reward, fields, identity))
 
 
-def _rebuild(system, reward, fields):
-    return Study(system=system, reward=reward, **fields)
+def _with_identity(study: "Study", identity: str | None) -> "Study":
+    if identity is not None:
+        study.__dict__["identity"] = identity          # the cached_property's own slot
+    return study
+
+
+def _rebuild(system, reward, fields, identity=None):
+    return _with_identity(Study(system=system, reward=reward, **fields), identity)
 
 
 @functools.lru_cache(maxsize=32)
@@ -294,9 +303,9 @@ def _loaded(source: str) -> Study:
     return load_experiment(source)
 
 
-def _rebuild_from_source(source, fields):
+def _rebuild_from_source(source, fields, identity=None):
     base = _loaded(source)
-    return Study(system=base.system, reward=base.reward, **fields)
+    return _with_identity(Study(system=base.system, reward=base.reward, **fields), identity)
 
 
 _PROBLEMS: dict = {}
