@@ -382,3 +382,25 @@ def test_the_content_record_covers_mapped_files_and_only_a_folders_value_functio
     before = folder.constants()["content of setting 'value_function'"]
     (tmp_path / "README.txt").write_text("notes")            # not read by the controller
     assert folder.constants()["content of setting 'value_function'"] == before
+
+
+def test_a_pair_that_kills_its_dask_workers_is_recorded_as_failed(tmp_path):
+    # a real local Dask cluster: the scheduler retries the pair on a new worker, then gives up
+    # with KilledWorker, which stopped the study at that pair for good
+    import distributed
+    from nmpc_compare.study import load_experiment
+    probe = load_experiment("robot-wall").replace(runs=4, steps=3)
+    system = probe.problem[0]
+    noise = run_noise(probe, 1, 2, 2)
+    y1 = system.simulate_measurement(noise.x0, 0, noise.measurement[0])
+    path = tmp_path / "crash_study.py"
+    path.write_text(CRASHING_STUDY.replace("CRASH_X0", repr(float(y1[0]))))
+    study = load_experiment(str(path))
+    import dask
+    with dask.config.set({"distributed.scheduler.allowed-failures": 1}), \
+            distributed.LocalCluster(n_workers=2, processes=True, threads_per_worker=1,
+                                     dashboard_address=":0") as cluster:
+        outcome = run_study(study, tmp_path / "out", scheduler=cluster.scheduler_address)
+    assert outcome.computed == 8 and outcome.failed == 1
+    crashed = ResultStore(tmp_path / "out").records()["crashes-in-run-1"][1]
+    assert crashed.status == "failed" and "Dask workers died computing this pair" in crashed.error

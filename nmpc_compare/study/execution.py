@@ -340,13 +340,16 @@ def _connect(address):
 
 
 def _dask(study, todo, client):
-    from distributed import as_completed
+    from distributed import KilledWorker, as_completed
     from distributed.comm.core import CommClosedError
-    futures = [client.submit(_task, study, label, run, pure=False) for label, run in todo]
+    futures = {client.submit(_task, study, label, run, pure=False): (label, run) for label, run in todo}
     try:
-        for fut in as_completed(futures):
+        for fut in as_completed(list(futures)):
             try:
                 record = fut.result()
+            except KilledWorker as exc:   # its workers died computing it, as often as the scheduler allows
+                record = _died_record(study, *futures[fut], f"the Dask workers died computing this pair "
+                                                           f"(KilledWorker: {exc}); a crash in native code?")
             except (CommClosedError, TimeoutError) as exc:
                 raise StudyError(f"lost the connection to the Dask scheduler ({type(exc).__name__}: {exc}); "
                                  f"the runs stored so far are kept: re-run the same command to continue") from None
