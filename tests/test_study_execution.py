@@ -401,6 +401,8 @@ def test_a_pair_that_kills_its_dask_workers_is_recorded_as_failed(tmp_path):
             distributed.LocalCluster(n_workers=2, processes=True, threads_per_worker=1,
                                      dashboard_address=":0") as cluster:
         outcome = run_study(study, tmp_path / "out", scheduler=cluster.scheduler_address)
-    assert outcome.computed == 8 and outcome.failed == 1
-    crashed = ResultStore(tmp_path / "out").records()["crashes-in-run-1"][1]
+    records = ResultStore(tmp_path / "out").records()
+    failures = [(label, r.run, r.error) for label, recs in records.items() for r in recs if not r.ok]
+    assert outcome.computed == 8 and outcome.failed == 1, failures       # (the failures, if it does not hold)
+    crashed = records["crashes-in-run-1"][1]
     assert crashed.status == "failed" and "Dask workers died computing this pair" in crashed.error

@@ -267,12 +267,13 @@ class Study:
         else is another study. The system and reward enter through a fingerprint of their
         numbers and of the dynamics evaluated at fixed points, so that editing them changes it.
         """
-        d = self.describe()
-        core = {k: d[k] for k in ("experiment", "initial", "steps", "seed", "horizon", "baseline")}
-        # a time-variant system at every time a run or its plans reach: 0 … T + N - 2
-        core["problem"] = _problem_fingerprint(*self.problem, box=(self.initial.low, self.initial.high),
-                                               times=range(self.steps + self.horizon - 1))
-        return _short_hash(_json_canonical(core), 24)
+        return identity_of(self.describe(), self.problem_fingerprint())
+
+    def problem_fingerprint(self) -> str:
+        """The fingerprint of its system and reward (``_problem_fingerprint``); a time-variant
+        system at every time a run or its plans reach: 0 … T + N - 2."""
+        return _problem_fingerprint(*self.problem, box=(self.initial.low, self.initial.high),
+                                    times=range(self.steps + self.horizon - 1))
 
     def __reduce__(self):
         # A study loaded from a registered name or a file is re-loaded from there in a worker
@@ -291,6 +292,18 @@ def _with_identity(study: "Study", identity: str | None) -> "Study":
     if identity is not None:
         study.__dict__["identity"] = identity          # the cached_property's own slot
     return study
+
+
+def identity_of(definition: dict, problem: str) -> str:
+    """A study's identity from its definition (``Study.describe()``, as stored) and its problem
+    fingerprint: the hash of the fields that fix the meaning of run r."""
+    core = {k: definition.get(k) for k in _IDENTITY_FIELDS}
+    core["problem"] = problem
+    return _short_hash(_json_canonical(core), 24)
+
+
+#: The fields of a study's definition that fix its identity (with the system and reward).
+_IDENTITY_FIELDS = ("experiment", "initial", "steps", "seed", "horizon", "baseline")
 
 
 def _rebuild(system, reward, fields, identity=None):

@@ -404,8 +404,6 @@ def run_study(study: Study, out, *, workers: int | None = None, scheduler=None, 
 def _execute(study, out, *, workers, client, fail_fast, progress, command) -> StudyOutcome:
     preflight(study)
     store = ResultStore(out)
-    if os.path.exists(store.root) and not os.path.isdir(store.root):
-        raise StudyError(f"{store.root} is a file, not a directory; choose another --out")
     with store.lock():
         return _execute_locked(study, store, workers=workers, client=client, fail_fast=fail_fast,
                                progress=progress, command=command)

@@ -425,13 +425,9 @@ def _draw(jobs, workers: int) -> list[bool]:
 
 def _same_problem(manifest: dict, study) -> bool:
     """Whether ``study`` has the system and reward the stored runs were made with: the stored
-    identity is the hash of the definition's identity fields and the problem's fingerprint."""
-    from .definition import _json_canonical, _problem_fingerprint, _short_hash
-    d = manifest.get("definition") or {}
-    core = {k: d.get(k) for k in ("experiment", "initial", "steps", "seed", "horizon", "baseline")}
-    core["problem"] = _problem_fingerprint(*study.problem, box=(study.initial.low, study.initial.high),
-                                           times=range(study.steps + study.horizon - 1))
-    return _short_hash(_json_canonical(core), 24) == manifest.get("identity")
+    identity is that of the stored definition and the problem's fingerprint."""
+    from .definition import identity_of
+    return identity_of(manifest.get("definition") or {}, study.problem_fingerprint()) == manifest.get("identity")
 
 
 def write_report(out, *, study=None, command: str | None = None, workers: int = 1) -> StudyStatistics:

@@ -22,7 +22,7 @@ import numpy as np
 
 from .._files import atomic_write
 
-from .definition import Study, StudyError
+from .definition import _IDENTITY_FIELDS, Study, StudyError
 
 __all__ = ["RunRecord", "ResultStore", "MANIFEST", "FORMAT"]
 
@@ -98,8 +98,6 @@ def atomic_write_text(path: str, text: str) -> None:
     atomic_write(path, text)
 
 
-# the fields of a study's definition that fix its identity (with the system and reward)
-_IDENTITY_FIELDS = ("experiment", "initial", "steps", "seed", "horizon", "baseline")
 
 
 def _show(field: str, value) -> str:
@@ -199,8 +197,7 @@ class ResultStore:
         """Create the directory for ``study``, or check that it holds results of the same study
         made with the same controller defaults."""
         stored = None
-        if os.path.exists(self.root) and not os.path.isdir(self.root):
-            raise StudyError(f"{self.root} is a file, not a directory; choose another --out")
+        self._refuse_file()
         if os.path.exists(self.manifest_path):
             stored = self.manifest()
             if stored.get("identity") != study.identity:
@@ -229,6 +226,10 @@ class ResultStore:
                     "command": command, "defaults": defaults, "constants": constants}
         atomic_write_text(self.manifest_path, json.dumps(manifest, indent=2) + "\n")
 
+    def _refuse_file(self) -> None:
+        if os.path.exists(self.root) and not os.path.isdir(self.root):
+            raise StudyError(f"{self.root} is a file, not a directory; choose another --out")
+
     def _refuse_foreign(self) -> None:
         """Refuse a directory that holds files but no study (it is someone else's)."""
         if os.path.isdir(self.root) and not os.path.exists(self.manifest_path) and not self._holds_nothing():
@@ -246,6 +247,7 @@ class ResultStore:
     def lock(self):
         """Hold the directory for one execution at a time: a second one at the same time is
         refused (it would delete the first one's files in flight and compute its pairs again)."""
+        self._refuse_file()
         self._refuse_foreign()            # before the lock file is put into it
         try:
             os.makedirs(self.root, exist_ok=True)
