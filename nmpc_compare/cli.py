@@ -75,6 +75,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="comma-separated controller labels or registered names (the baseline is always included)")
     r.add_argument("--out", default=None, help="output directory (default: out/<experiment>)")
     r.add_argument("--fail-fast", action="store_true", help="stop at the first failed run")
+    r.add_argument("--retry-failed", action="store_true",
+                   help="compute the runs stored as failed again (otherwise a failed run is kept)")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
     rep = sub.add_parser("report", help="rebuild the report from the stored results in DIR")
     rep.add_argument("dir")
@@ -117,14 +119,16 @@ def _run(args) -> int:
     out = args.out or os.path.join("out", study.experiment)
     command = "nmpc-compare " + " ".join(shlex.quote(a) for a in args.argv)
     outcome = run_study(study, out, workers=args.workers, scheduler=args.scheduler,
-                        fail_fast=args.fail_fast, progress=not args.no_progress, command=command)
+                        fail_fast=args.fail_fast, retry_failed=args.retry_failed,
+                        progress=not args.no_progress, command=command)
     # the figures in the local pool's processes too (its fork server is up after a study ran)
     workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
     drew_here = args.scheduler or outcome.computed < 2 or workers < 2
     stats = write_report(out, study=study, workers=1 if drew_here else workers)
     total = study.runs * len(study.controllers)
     # counted as the progress bar counts: one closed loop of one controller in one run
-    print(f"{study.experiment}: {outcome.computed} (controller, run) pairs computed, "
+    again = f" ({outcome.retried} of them stored as failed before)" if outcome.retried else ""
+    print(f"{study.experiment}: {outcome.computed} (controller, run) pairs computed{again}, "
           f"{outcome.skipped} already stored, "
           f"{outcome.failed} failed now, in {outcome.wall_time_s:.1f} s; report: "
           f"{os.path.join(out, 'report.md')}", file=sys.stderr)
@@ -134,6 +138,8 @@ def _run(args) -> int:
               file=sys.stderr)
         if c.first_error:
             print(f"  {'':<20} first failure: {c.first_error}", file=sys.stderr)
+    if any(c.n_failed for c in stats.controllers) and not args.retry_failed:
+        print("  failed runs are kept as they are; --retry-failed computes them again", file=sys.stderr)
     if outcome.stopped_early:
         print(f"nmpc-compare: stopped at the first failed run (--fail-fast); "
               f"{total - outcome.skipped - outcome.computed} (controller, run) pairs not computed",

@@ -406,3 +406,64 @@ def test_a_pair_that_kills_its_dask_workers_is_recorded_as_failed(tmp_path):
     assert outcome.computed == 8 and outcome.failed == 1, failures       # (the failures, if it does not hold)
     crashed = records["crashes-in-run-1"][1]
     assert crashed.status == "failed" and "Dask workers died computing this pair" in crashed.error
+
+
+
+FLAGGED_STUDY = """
+import os
+from experiments.robot_wall import make_study
+from nmpc_compare.interface import make_controller, register_controller
+
+
+@register_controller("test-transient")
+class FailsWhileFlagged:
+    # the deterministic controller, which raises at step 1 while the environment variable `flag` is set
+    def __init__(self, system, reward, horizon=4, flag=""):
+        self.inner, self.flag = make_controller("deterministic", system, reward, horizon=horizon), flag
+
+    def reset(self, rng):
+        self.inner.reset(rng)
+
+    def step(self, k, y):
+        if k == 1 and os.environ.get(self.flag):
+            raise MemoryError("transient: the flag is set")
+        return self.inner.step(k, y)
+
+
+study = make_study().replace(experiment="flagged", runs=3, steps=4, horizon=2,
+                             controllers=["deterministic", ("test-transient", {"flag": "NMPC_TEST_FLAG"})])
+"""
+
+
+def test_retry_failed_computes_the_failed_runs_again_and_only_those(tmp_path, capsys, monkeypatch):
+    from nmpc_compare.cli import main
+    monkeypatch.setenv("NMPC_TEST_FLAG", "1")
+    path = tmp_path / "flagged.py"
+    path.write_text(FLAGGED_STUDY)
+    out = tmp_path / "out"
+    argv = ["run", str(path), "--workers", "1", "--no-progress", "--out", str(out)]
+    try:
+        assert main(argv) == 0
+        err = capsys.readouterr().err
+        assert "6 (controller, run) pairs computed, 0 already stored, 3 failed now" in err
+        assert "--retry-failed computes them again" in err
+        study = load_experiment(str(path))
+        det, flagged = (s.key for s in study.controllers)
+        store = ResultStore(out)
+        stamps = [os.stat(store.path(det, r)).st_mtime_ns for r in range(3)]
+        assert all(not store.read(flagged, r).ok for r in range(3))
+        monkeypatch.delenv("NMPC_TEST_FLAG")            # the cause is gone
+        plain = run_study(study, out, workers=1)        # a failed run is final unless asked
+        assert (plain.computed, plain.skipped) == (0, 6) and not store.read(flagged, 0).ok
+        assert main(argv + ["--retry-failed"]) == 0
+        err = capsys.readouterr().err
+        assert "3 (controller, run) pairs computed (3 of them stored as failed before), 3 already stored" in err
+        assert "--retry-failed computes" not in err
+        # the baseline's runs were not touched; the retried ones are what a run without the flag gives
+        assert [os.stat(store.path(det, r)).st_mtime_ns for r in range(3)] == stamps
+        for r in range(3):
+            rec, base = store.read(flagged, r), store.read(det, r)
+            assert rec.ok and np.array_equal(rec.states, base.states) and np.array_equal(rec.inputs, base.inputs)
+        assert run_study(study, out, workers=1, retry_failed=True).computed == 0   # nothing left to retry
+    finally:
+        _REGISTRY.pop("test-transient", None)

@@ -217,13 +217,15 @@ def _task(study: Study, label: str, run: int, running: str | None = None) -> Run
 @dataclass(frozen=True)
 class StudyOutcome:
     """What ``run_study`` did, counted in (controller, run) pairs: computed now, found done,
-    failed among those computed now; and whether it stopped early (``fail_fast``)."""
+    failed among those computed now; and whether it stopped early (``fail_fast``).
+    ``retried`` of the computed ones had been stored as failed (``retry_failed``)."""
 
     computed: int
     skipped: int
     failed: int
     stopped_early: bool
     wall_time_s: float
+    retried: int = 0
 
 
 def _serial(study, todo):
@@ -362,12 +364,15 @@ def _dask(study, todo, client):
 
 
 def run_study(study: Study, out, *, workers: int | None = None, scheduler=None, fail_fast: bool = False,
-              progress: bool = False, command: str | None = None) -> StudyOutcome:
+              retry_failed: bool = False, progress: bool = False, command: str | None = None) -> StudyOutcome:
     """Run every (controller, run) of ``study`` not yet stored in ``out``; store each as it finishes.
 
     workers : local processes (default: the number of CPUs); 1 runs in this process.
     scheduler : a Dask scheduler address (or a ``distributed.Client``); overrides ``workers``.
     fail_fast : stop at the first failed run (the others stay stored).
+    retry_failed : compute the runs stored as failed again (a failed run is otherwise final);
+        each one's new record replaces the old. A run is computed from its own random numbers,
+        so a retry that succeeds gives what an uninterrupted study would have stored.
     progress : a tqdm bar on stderr.
     command : the command line, kept in the manifest for the report.
 
@@ -395,24 +400,37 @@ def run_study(study: Study, out, *, workers: int | None = None, scheduler=None, 
     client, own_client = _connect(scheduler) if scheduler is not None else (None, False)
     try:
         return _execute(study, out, workers=workers, client=client, fail_fast=fail_fast,
-                        progress=progress, command=command)
+                        retry_failed=bool(retry_failed), progress=progress, command=command)
     finally:
         if own_client:
             client.close()
 
 
-def _execute(study, out, *, workers, client, fail_fast, progress, command) -> StudyOutcome:
+def _execute(study, out, *, workers, client, fail_fast, retry_failed, progress, command) -> StudyOutcome:
     preflight(study)
     store = ResultStore(out)
     with store.lock():
         return _execute_locked(study, store, workers=workers, client=client, fail_fast=fail_fast,
-                               progress=progress, command=command)
+                               retry_failed=retry_failed, progress=progress, command=command)
 
 
-def _execute_locked(study, store, *, workers, client, fail_fast, progress, command) -> StudyOutcome:
+def _to_do(study, store, retry_failed: bool) -> tuple[list, set]:
+    """The (label, run) pairs to compute, in run order; and the set of those stored as failed."""
+    todo, again = [], set()
+    for r in range(study.runs):
+        for label in study.labels:
+            key = study.spec(label).key
+            if not store.has(key, r):
+                todo.append((label, r))
+            elif retry_failed and not store.read(key, r).ok:
+                todo.append((label, r))
+                again.add((label, r))
+    return todo, again
+
+
+def _execute_locked(study, store, *, workers, client, fail_fast, retry_failed, progress, command) -> StudyOutcome:
     store.open(study, command)
-    todo = [(label, r) for r in range(study.runs) for label in study.labels
-            if not store.has(study.spec(label).key, r)]
+    todo, again = _to_do(study, store, retry_failed)
     skipped = study.runs * len(study.labels) - len(todo)
     t0 = time.perf_counter()
     if not todo:
@@ -430,12 +448,13 @@ def _execute_locked(study, store, *, workers, client, fail_fast, progress, comma
         from tqdm import tqdm
         bar = tqdm(total=len(todo), file=sys.stderr, unit="pair", desc=f"{study.experiment} (controller, run)",
                    dynamic_ncols=True)
-    computed = failed = 0
+    computed = failed = retried = 0
     stopped = False
     try:
         for record in source:
             store.write(record)
             computed += 1
+            retried += (record.label, record.run) in again
             if bar is not None:
                 bar.update(1)
             if record.status != "ok":
@@ -451,4 +470,4 @@ def _execute_locked(study, store, *, workers, client, fail_fast, progress, comma
         if bar is not None:
             bar.close()
     return StudyOutcome(computed=computed, skipped=skipped, failed=failed, stopped_early=stopped,
-                        wall_time_s=time.perf_counter() - t0)
+                        wall_time_s=time.perf_counter() - t0, retried=retried)
