@@ -1,11 +1,30 @@
-"""Atomic file writes shared by the results store and the saved value functions."""
+"""Atomic file writes shared by the results store and the saved value functions; strict JSON."""
 
 from __future__ import annotations
 
+import json
+import math
 import os
 import tempfile
 
-__all__ = ["atomic_write"]
+__all__ = ["atomic_write", "strict_json", "dumps_strict"]
+
+
+def strict_json(value):
+    """A copy of a JSON-able value with every NaN or infinity replaced by None (JSON's null):
+    JSON has no NaN, and Python's ``NaN`` token breaks strict readers (jq, JavaScript, serde)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: strict_json(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [strict_json(v) for v in value]
+    return value
+
+
+def dumps_strict(value, **kwargs) -> str:
+    """``json.dumps`` of ``strict_json(value)``, refusing anything non-finite that is left."""
+    return json.dumps(strict_json(value), allow_nan=False, **kwargs)
 
 
 def _plain_mode() -> int:

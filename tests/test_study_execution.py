@@ -154,6 +154,26 @@ def test_a_failing_run_is_recorded_and_the_study_goes_on(tmp_path, raising_contr
     write_report(tmp_path)
     report = (tmp_path / "report.md").read_text()
     assert f"- `{raising_controller}`: {len(far)} failed; run {far[0]}: " in report and "deliberate failure" in report
+    # strict JSON, readable outside Python: NaN (the steps after the failure) is stored as null
+    def no_constants(token):
+        raise AssertionError(f"{token} in a stored JSON file")
+    raw = json.loads((tmp_path / "runs" / study.spec(raising_controller).key / f"r{far[0]:05d}.json").read_text(),
+                     parse_constant=no_constants)
+    assert raw["states"][-1] == [None, None] and raw["states"][0] == recs[("deterministic", far[0])].states[0].tolist()
+    json.loads((tmp_path / "summary.json").read_text(), parse_constant=no_constants)
+
+
+def test_summary_json_is_strict_json_when_a_statistic_is_undefined(tmp_path):
+    from nmpc_compare.study import ControllerSpec, write_report
+    twin = STUDY.replace(runs=3, controllers=["deterministic", ControllerSpec("deterministic", {}, "twin")])
+    run_study(twin, tmp_path, workers=1)
+    write_report(tmp_path)
+    text = (tmp_path / "summary.json").read_text()
+    assert "NaN" not in text and "Infinity" not in text
+    tests = {c["test"]: c for c in json.loads(text)["comparisons"]}
+    # the twin equals the baseline in every run: no t or Wilcoxon statistic (null), p = 1
+    assert tests["ttest_rel"]["statistic"] is None and tests["wilcoxon"]["statistic"] is None
+    assert tests["ttest_rel"]["pvalue"] == 1.0 and tests["sign"]["statistic"] == 0.0
 
 
 def test_fail_fast_stops_at_the_first_failure(tmp_path, raising_controller):

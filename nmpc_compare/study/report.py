@@ -19,6 +19,7 @@ import numpy as np
 
 from .definition import ControllerSpec
 from .statistics import StudyStatistics, study_statistics
+from .._files import dumps_strict
 from .store import ResultStore, atomic_write_text
 
 __all__ = ["write_report", "summary_dict", "load_results"]
@@ -448,7 +449,7 @@ def write_report(out, *, study=None, command: str | None = None, workers: int = 
     if command is None:
         command = ResultStore(out).manifest().get("command")
     summary = summary_dict(definition, stats)
-    atomic_write_text(os.path.join(root, "summary.json"), json.dumps(summary, indent=2) + "\n")
+    atomic_write_text(os.path.join(root, "summary.json"), dumps_strict(summary, indent=2) + "\n")
     if study is None and definition.get("source"):
         try:
             from .loading import load_experiment

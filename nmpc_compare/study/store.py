@@ -20,7 +20,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from .._files import atomic_write
+from .._files import atomic_write, dumps_strict
 
 from .definition import _IDENTITY_FIELDS, Study, StudyError
 
@@ -90,7 +90,7 @@ class RunRecord:
         a, b = self.to_json(), other.to_json()
         a.pop("step_times"), b.pop("step_times")
         a.pop("traceback"), b.pop("traceback")
-        return json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
+        return dumps_strict(a, sort_keys=True) == dumps_strict(b, sort_keys=True)   # NaN as stored: null
 
 
 def atomic_write_text(path: str, text: str) -> None:
@@ -290,7 +290,7 @@ class ResultStore:
 
     def write(self, record: RunRecord) -> None:
         os.makedirs(os.path.join(self.runs_dir, record.key), exist_ok=True)
-        atomic_write_text(self.path(record.key, record.run), json.dumps(record.to_json()))
+        atomic_write_text(self.path(record.key, record.run), dumps_strict(record.to_json()))
 
     def read(self, key: str, run: int) -> RunRecord | None:
         path = self.path(key, run)
