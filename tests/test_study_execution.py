@@ -417,15 +417,24 @@ def test_a_pair_that_kills_its_dask_workers_is_recorded_as_failed(tmp_path):
     path.write_text(CRASHING_STUDY.replace("CRASH_X0", repr(float(y1[0]))))
     study = load_experiment(str(path))
     import dask
-    with dask.config.set({"distributed.scheduler.allowed-failures": 1}), \
-            distributed.LocalCluster(n_workers=2, processes=True, threads_per_worker=1,
+    # one worker, which is sent every task at once: its death is also counted against the
+    # innocent pairs queued on it, and with no allowed failures they all fail with KilledWorker
+    with dask.config.set({"distributed.scheduler.allowed-failures": 0,
+                          "distributed.scheduler.worker-saturation": "inf"}), \
+            distributed.LocalCluster(n_workers=1, processes=True, threads_per_worker=1,
                                      dashboard_address=":0") as cluster:
         outcome = run_study(study, tmp_path / "out", scheduler=cluster.scheduler_address)
     records = ResultStore(tmp_path / "out").records()
     failures = [(label, r.run, r.error) for label, recs in records.items() for r in recs if not r.ok]
-    assert outcome.computed == 8 and outcome.failed == 1, failures       # (the failures, if it does not hold)
+    # the suspects are computed again one at a time: only the culprit fails
+    assert outcome.computed == 8 and outcome.failed == 1, failures
     crashed = records["crashes-in-run-1"][1]
     assert crashed.status == "failed" and "Dask workers died computing this pair" in crashed.error
+    serial = run_study(study.replace(controllers=["deterministic"]), tmp_path / "serial", workers=1)
+    assert serial.computed == 4
+    for r in range(4):
+        assert records["deterministic"][r].same_result(ResultStore(tmp_path / "serial").read(
+            study.spec("deterministic").key, r))
 
 
 

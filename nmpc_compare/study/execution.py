@@ -342,20 +342,43 @@ def _connect(address):
 
 
 def _dask(study, todo, client):
+    """Records of the pairs in ``todo`` computed on a Dask cluster, as they finish.
+
+    A pair whose workers die (``KilledWorker``, once the scheduler's allowed failures are used
+    up) may be innocent: the scheduler also counts a death against the pairs queued on that
+    worker. So those pairs are computed again one at a time, as the local pool does; a pair
+    whose workers die alone is recorded as failed, with why."""
     from distributed import KilledWorker, as_completed
     from distributed.comm.core import CommClosedError
-    futures = {client.submit(_task, study, label, run, pure=False): (label, run) for label, run in todo}
+    futures = {}
+
+    def submit(label, run):
+        fut = client.submit(_task, study, label, run, pure=False)
+        futures[fut] = (label, run)
+        return fut
+
+    def outcome(fut, alone: bool):
+        try:
+            return fut.result()
+        except KilledWorker as exc:   # its workers died computing it, as often as the scheduler allows
+            if not alone:
+                return None
+            return _died_record(study, *futures[fut], f"the Dask workers died computing this pair "
+                                                      f"(KilledWorker: {exc}); a crash in native code?")
+        except (CommClosedError, TimeoutError) as exc:
+            raise StudyError(f"lost the connection to the Dask scheduler ({type(exc).__name__}: {exc}); "
+                             f"the runs stored so far are kept: re-run the same command to continue") from None
+
     try:
-        for fut in as_completed(list(futures)):
-            try:
-                record = fut.result()
-            except KilledWorker as exc:   # its workers died computing it, as often as the scheduler allows
-                record = _died_record(study, *futures[fut], f"the Dask workers died computing this pair "
-                                                           f"(KilledWorker: {exc}); a crash in native code?")
-            except (CommClosedError, TimeoutError) as exc:
-                raise StudyError(f"lost the connection to the Dask scheduler ({type(exc).__name__}: {exc}); "
-                                 f"the runs stored so far are kept: re-run the same command to continue") from None
-            yield record
+        suspects = []
+        for fut in as_completed([submit(label, run) for label, run in todo]):
+            record = outcome(fut, alone=False)
+            if record is None:
+                suspects.append(futures[fut])
+            else:
+                yield record
+        for label, run in suspects:
+            yield outcome(submit(label, run), alone=True)
     finally:
         try:
             client.cancel([f for f in futures if not f.done()])
