@@ -306,13 +306,7 @@ study = make_study().replace(experiment="crash", runs=4, steps=3, horizon=1,
 
 def test_a_pair_whose_worker_dies_is_recorded_as_failed_and_the_study_goes_on(tmp_path):
     # before, every execution stopped with BrokenProcessPool at the same pair, for good
-    from nmpc_compare.study import load_experiment
-    probe = load_experiment("robot-wall").replace(runs=4, steps=3)
-    system = probe.problem[0]
-    y1 = system.simulate_measurement(run_noise(probe, 1, 2, 2).x0, 0, run_noise(probe, 1, 2, 2).measurement[0])
-    path = tmp_path / "crash_study.py"
-    path.write_text(CRASHING_STUDY.replace("CRASH_X0", repr(float(y1[0]))))
-    study = load_experiment(str(path))
+    study = load_experiment(str(_crash_study(tmp_path)))
     outcome = run_study(study, tmp_path / "out", workers=2)
     assert outcome.computed == 8 and outcome.failed == 1
     records = ResultStore(tmp_path / "out").records()
@@ -320,6 +314,46 @@ def test_a_pair_whose_worker_dies_is_recorded_as_failed_and_the_study_goes_on(tm
     assert crashed.status == "failed" and "worker process died computing this pair" in crashed.error
     assert all(r.ok for label, recs in records.items() for r in recs if r is not crashed)
     assert run_study(study, tmp_path / "out", workers=2).computed == 0          # nothing left to do
+
+
+def _crash_study(tmp_path):
+    from nmpc_compare.study import load_experiment
+    probe = load_experiment("robot-wall").replace(runs=4, steps=3)
+    noise = run_noise(probe, 1, 2, 2)
+    y1 = probe.problem[0].simulate_measurement(noise.x0, 0, noise.measurement[0])
+    path = tmp_path / "crash_study.py"
+    path.write_text(CRASHING_STUDY.replace("CRASH_X0", repr(float(y1[0]))))
+    return path
+
+
+def test_a_serial_execution_that_a_crash_ended_records_the_pair_as_failed_when_run_again(tmp_path):
+    # --workers 1 computes in the CLI's own process, which the crash ends; before, every later
+    # execution ended at the same pair
+    import subprocess
+    import sys
+    path, out = _crash_study(tmp_path), tmp_path / "out"
+    argv = [sys.executable, "-m", "nmpc_compare.cli", "run", str(path), "--out", str(out), "--no-progress"]
+    first = subprocess.run(argv + ["--workers", "1"], capture_output=True, text=True, timeout=300)
+    assert first.returncode == 3, first.stderr                   # the controller's os._exit(3)
+    store = ResultStore(out)
+    study = load_experiment(str(path))
+    crash_key = study.spec("crashes-in-run-1").key
+    assert not store.has(crash_key, 1) and store.has(crash_key, 0)
+    again = subprocess.run(argv + ["--workers", "1"], capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0, again.stderr
+    assert "pairs computed, 3 already stored, 1 failed now" in again.stderr
+    records = store.records()
+    crashed = records["crashes-in-run-1"][1]
+    assert not crashed.ok and "worker process died computing this pair" in crashed.error
+    assert all(r.ok for recs in records.values() for r in recs if r is not crashed)
+    # retried, alone: in a child process with --workers 1 and with more workers alike
+    for workers in ("1", "2"):
+        retry = subprocess.run(argv + ["--workers", workers, "--retry-failed"], capture_output=True, text=True,
+                               timeout=300)
+        assert retry.returncode == 0, retry.stderr
+        assert "1 (controller, run) pairs computed (1 of them stored as failed before), 7 already stored, " \
+               "1 failed now" in retry.stderr
+    assert not store.read(crash_key, 1).ok
 
 
 def test_a_malformed_manifest_is_a_named_error(tmp_path):
@@ -408,14 +442,7 @@ def test_a_pair_that_kills_its_dask_workers_is_recorded_as_failed(tmp_path):
     # a real local Dask cluster: the scheduler retries the pair on a new worker, then gives up
     # with KilledWorker, which stopped the study at that pair for good
     import distributed
-    from nmpc_compare.study import load_experiment
-    probe = load_experiment("robot-wall").replace(runs=4, steps=3)
-    system = probe.problem[0]
-    noise = run_noise(probe, 1, 2, 2)
-    y1 = system.simulate_measurement(noise.x0, 0, noise.measurement[0])
-    path = tmp_path / "crash_study.py"
-    path.write_text(CRASHING_STUDY.replace("CRASH_X0", repr(float(y1[0]))))
-    study = load_experiment(str(path))
+    study = load_experiment(str(_crash_study(tmp_path)))
     import dask
     # one worker, which is sent every task at once: its death is also counted against the
     # innocent pairs queued on it, and with no allowed failures they all fail with KilledWorker

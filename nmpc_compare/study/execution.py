@@ -190,6 +190,10 @@ def _blank(study: Study, system, x0) -> dict:
             "fell_back": np.zeros(T, dtype=bool), "fallback_reasons": [None] * T, "diagnostics": [None] * T}
 
 
+#: In the error of a pair whose process died computing it.
+_DIED = "died computing this pair"
+
+
 def _died_record(study: Study, label: str, run: int, why: str) -> RunRecord:
     """The failed record of a pair whose worker process died computing it (a crash in native code)."""
     spec = study.spec(label)
@@ -228,9 +232,31 @@ class StudyOutcome:
     retried: int = 0
 
 
-def _serial(study, todo):
+def _serial(study, todo, running: str, suspects: set):
+    """Compute the pairs here, one after the other, each marked in ``running`` while it runs.
+    A pair in ``suspects`` was in flight when an earlier serial execution died (killed, or a
+    crash in native code that took this process with it): it runs alone in a child process,
+    so that a crash is recorded as failed instead of ending every execution at that pair."""
     for label, run in todo:
-        yield _task(study, label, run)
+        yield _alone(study, (label, run), running) if (label, run) in suspects else _task(study, label, run, running)
+
+
+def _in_flight(study, running: str) -> list:
+    """The (label, run) pairs marked in ``running``, in run order."""
+    keys = {study.spec(label).key: label for label in study.labels}
+    pairs = [(keys[key], int(run)) for key, _, run in
+             (name.rpartition(".r") for name in os.listdir(running)) if key in keys and run.isdigit()]
+    return sorted(pairs, key=lambda p: (p[1], study.labels.index(p[0])))
+
+
+def _alone(study, pair, running: str) -> RunRecord:
+    """The record of ``pair`` computed alone in a child process; failed, with why, if it dies."""
+    try:
+        with contextlib.closing(_pool_pass(study, [pair], 1, running)) as alone_pass:
+            return next(alone_pass)                  # (closing: its pool shuts down here)
+    except BrokenProcessPool as exc:
+        return _died_record(study, *pair, f"the worker process {_DIED} "
+                                          f"(BrokenProcessPool: {exc}); a crash in native code?")
 
 
 def _main_is_reimported() -> bool:
@@ -284,20 +310,12 @@ def _pool(study, todo, workers, running: str):
                 del left[(record.label, record.run)]
                 yield record
         except BrokenProcessPool as exc:
-            keys = {study.spec(label).key: label for label in study.labels}
-            in_flight = [(keys[key], int(run)) for key, _, run in
-                         (name.rpartition(".r") for name in os.listdir(running)) if key in keys]
-            in_flight = [pair for pair in in_flight if pair in left]
+            in_flight = [pair for pair in _in_flight(study, running) if pair in left]
             if not in_flight:       # died before computing anything: a start-up problem
                 hint = f"; if the script has no guard, {_GUARD_HINT}" if _main_is_reimported() else ""
                 raise BrokenProcessPool(f"a worker process of the study died ({exc}){hint}") from exc
-            for pair in sorted(in_flight, key=lambda p: (p[1], study.labels.index(p[0]))):
-                try:
-                    with contextlib.closing(_pool_pass(study, [pair], 1, running)) as alone_pass:
-                        record = next(alone_pass)            # (closing: its pool shuts down here)
-                except BrokenProcessPool as alone:
-                    record = _died_record(study, *pair, f"the worker process died computing this pair "
-                                                        f"(BrokenProcessPool: {alone}); a crash in native code?")
+            for pair in in_flight:
+                record = _alone(study, pair, running)
                 del left[pair]
                 yield record
 
@@ -363,7 +381,7 @@ def _dask(study, todo, client):
         except KilledWorker as exc:   # its workers died computing it, as often as the scheduler allows
             if not alone:
                 return None
-            return _died_record(study, *futures[fut], f"the Dask workers died computing this pair "
+            return _died_record(study, *futures[fut], f"the Dask workers {_DIED} "
                                                       f"(KilledWorker: {exc}); a crash in native code?")
         except (CommClosedError, TimeoutError) as exc:
             raise StudyError(f"lost the connection to the Dask scheduler ({type(exc).__name__}: {exc}); "
@@ -390,7 +408,9 @@ def run_study(study: Study, out, *, workers: int | None = None, scheduler=None, 
               retry_failed: bool = False, progress: bool = False, command: str | None = None) -> StudyOutcome:
     """Run every (controller, run) of ``study`` not yet stored in ``out``; store each as it finishes.
 
-    workers : local processes (default: the number of CPUs); 1 runs in this process.
+    workers : local processes (default: the number of CPUs). 1 runs the pairs in this process,
+        except one that was in flight when an earlier execution died, or that is retried after
+        its process died: it runs in a child process, so that a crash is recorded as failed.
     scheduler : a Dask scheduler address (or a ``distributed.Client``); overrides ``workers``.
     fail_fast : stop at the first failed run (the others stay stored).
     retry_failed : compute the runs stored as failed again (a failed run is otherwise final);
@@ -460,12 +480,14 @@ def _execute_locked(study, store, *, workers, client, fail_fast, retry_failed, p
         source: Iterable = iter(())
     elif client is not None:
         source = _dask(study, todo, client)
-    elif workers == 1 or len(todo) == 1:
-        source = _serial(study, todo)
     else:
         running = os.path.join(store.root, ".running")
         os.makedirs(running, exist_ok=True)
-        source = _pool(study, todo, int(min(workers, len(todo))), running)
+        if workers == 1:      # here, in this process (a debugger sees it); suspects in a child
+            died = {pair for pair in again if _DIED in (store.read(study.spec(pair[0]).key, pair[1]).error or "")}
+            source = _serial(study, todo, running, set(_in_flight(study, running)) | died)
+        else:                 # child processes, even for one pair: a crash never ends the study
+            source = _pool(study, todo, int(min(workers, len(todo))), running)
     bar = None
     if progress:
         from tqdm import tqdm
