@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import inspect
 import math
+import warnings
 from dataclasses import dataclass, field
 
 import casadi as ca
@@ -38,6 +39,26 @@ def _call_sym(fn, *args):
     return fn(*args[: _arity(fn)])
 
 
+def _symbolic(fn, *args):
+    """``_call_sym`` with CasADi's notice about numpy functions on symbols silenced: numpy.sin
+    and the like give the CasADi expression, which is what a model is written with."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=r"\s*casadi: a numpy function was called on a casadi value",
+                                category=FutureWarning)
+        return _call_sym(fn, *args)
+
+
+def _refuse_nan_constant(expr, name: str) -> None:
+    """Refuse an expression holding a NaN constant: ``math.sin(x[0])`` and the other ``math``
+    functions convert a CasADi symbol with float(), which gives NaN, so the model would be NaN."""
+    fn = ca.Function("probe", ca.symvar(expr), [expr])
+    for i in range(fn.n_instructions()):
+        if fn.instruction_id(i) == ca.OP_CONST and math.isnan(fn.instruction_constant(i)):
+            raise ValueError(f"{name} holds the constant NaN: a function of the math module (math.sin, "
+                             f"math.exp, ...) turns a CasADi symbol into NaN; use numpy's (np.sin) or "
+                             f"CasADi's (casadi.sin) instead")
+
+
 def _validate_inputs(inputs) -> np.ndarray:
     if isinstance(inputs, (str, bytes)) or inputs is None:
         raise TypeError(f"inputs must be an array of input values (|U|,) or (|U|, m), got {type(inputs).__name__}")
@@ -52,6 +73,10 @@ def _validate_inputs(inputs) -> np.ndarray:
     arr = as_float_array(arr, "inputs", allow_empty=True)
     if arr.shape[0] == 0 or arr.shape[1] == 0:
         raise ValueError("inputs must hold at least one input value (the input set U is empty)")
+    if arr.shape[0] == 1 and arr.shape[1] > 1:
+        raise ValueError(f"inputs has shape {arr.shape}: one input value of dimension {arr.shape[1]}, "
+                         f"so there would be nothing to choose; for {arr.shape[1]} scalar inputs give a flat "
+                         f"list {arr[0].tolist()}, for vector inputs one row per member")
     if np.unique(arr, axis=0).shape[0] != arr.shape[0]:
         raise ValueError("inputs must not contain duplicated input values")
     arr.setflags(write=False)
@@ -163,21 +188,25 @@ class System:
         k = ca.SX.sym("k")
         u_arg = u if m > 1 else u[0]
         try:
-            out = _call_sym(self.dynamics, x, u_arg, k)
+            out = _symbolic(self.dynamics, x, u_arg, k)
         except Exception as exc:  # e.g. CasADi's out-of-bounds index when u or x has too few entries
             raise ValueError(f"dynamics could not be evaluated with a state of size {d} and an input of "
                              f"size {m}: {exc}") from exc
         a_expr = ca.vertcat(*out) if isinstance(out, (list, tuple)) else ca.SX(out)
         if a_expr.shape != (d, 1):
-            raise ValueError(f"dynamics must return {d} values (state_dim), got shape {a_expr.shape}")
+            raise ValueError(f"dynamics must return {d} values (state_dim), got shape {a_expr.shape} "
+                             f"(called with a state of size {d} and an input of size {m}, "
+                             f"{'a scalar' if m == 1 else 'a vector'})")
+        _refuse_nan_constant(a_expr, "dynamics")
         fns = self._fns
         fns["batches"] = {}      # (x shape, u shape) -> batch shape, for pairs already checked
         fns["a"] = ca.Function("a", [x, u, k], [a_expr], ["x", "u", "k"], ["x_next"])
         fns["A"] = ca.Function("A", [x, u, k], [ca.jacobian(a_expr, x)], ["x", "u", "k"], ["A"])
 
         if callable(self.process_noise):
-            q_expr = _call_sym(self.process_noise, x, u_arg, k)
+            q_expr = _symbolic(self.process_noise, x, u_arg, k)
             q_expr = ca.SX(q_expr) if not isinstance(q_expr, ca.SX) else q_expr
+            _refuse_nan_constant(q_expr, "process_noise")
             if q_expr.shape != (d, d):
                 raise ValueError(f"process_noise must return a ({d}, {d}) matrix, got {q_expr.shape}")
             fns["Q"] = ca.Function("Q", [x, u, k], [q_expr], ["x", "u", "k"], ["Q"])
@@ -197,8 +226,9 @@ class System:
         else:
             if not callable(self.measurement):
                 raise TypeError("measurement must be a callable (x[, k]) returning a CasADi expression")
-            out = _call_sym(self.measurement, x, k)
+            out = _symbolic(self.measurement, x, k)
             h_expr = ca.vertcat(*out) if isinstance(out, (list, tuple)) else ca.SX(out)
+            _refuse_nan_constant(h_expr, "measurement")
         if h_expr.shape[1] != 1:
             raise ValueError(f"measurement must return a column of values, got shape {h_expr.shape}")
         p = h_expr.shape[0]
