@@ -65,9 +65,11 @@ def reward_figure(path: Path) -> None:
     g = robot_wall.robot_wall_state_reward()
     fig = plt.figure(figsize=(13.0, 4.8))
     ax1 = fig.add_subplot(1, 2, 1)
-    plot_reward(g, ax=ax1, wall=0.0, title="reconstructed reward g(x, alpha): contours (wall at x = 0)")
+    plot_reward(g, ax=ax1, x_range=(-1, 7), alpha_range=(-1, 1),
+                labels=("x (distance to the wall)", "alpha (orientation)"), value_label="g(x, alpha)", wall=0.0, title="reconstructed reward g(x, alpha): contours (wall at x = 0)")
     ax2 = fig.add_subplot(1, 2, 2, projection="3d")
-    plot_reward(g, ax=ax2, kind="surface", title="surface (Fig. 3 counterpart)")
+    plot_reward(g, ax=ax2, kind="surface", x_range=(-1, 7), alpha_range=(-1, 1),
+                labels=("x (distance to the wall)", "alpha (orientation)"), value_label="g(x, alpha)", title="surface (Fig. 3 counterpart)")
     ax2.view_init(elev=30, azim=-125)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

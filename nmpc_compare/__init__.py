@@ -15,13 +15,14 @@ from .mixtures import DiracMixture, GaussianMixture, MixtureFunction, expectatio
 from .rewards import Reward, StageReward
 from .systems import System
 from .transition import FixedGrid, HybridTransition, OnlinePlacement, Prediction
-from .interface import Controller, Decision, controller_names, make_controller, register_controller
+from .interface import (Controller, Decision, controller_names, controller_settings, make_controller,
+                        register_controller)
 
 __all__ = [
     "DiracMixture", "GaussianMixture", "MixtureFunction", "expectation",
     "Reward", "StageReward", "System",
     "FixedGrid", "HybridTransition", "OnlinePlacement", "Prediction",
-    "Controller", "Decision", "controller_names", "make_controller", "register_controller",
+    "Controller", "Decision", "controller_names", "controller_settings", "make_controller", "register_controller",
 ]
 
 __version__ = "0.1.0"

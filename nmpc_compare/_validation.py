@@ -49,17 +49,46 @@ def check_finite(arr: np.ndarray, name: str) -> None:
         raise ValueError(f"{name} must be finite, got NaN or inf")
 
 
+def _which(name: str, index: tuple) -> str:
+    """``name`` of one matrix of a stack: "covs[1]" ("covs[1, 0]" for two leading axes)."""
+    return f"{name}[{', '.join(map(str, index))}]"
+
+
 def check_spd(covs: np.ndarray, name: str, *, rtol: float = 1e-9) -> None:
-    """Refuse covariances (..., d, d) that are not symmetric positive definite."""
+    """Refuse covariances (..., d, d) that are not symmetric positive definite.
+
+    For a stack of matrices the message names the first bad one by its index (and, when it is
+    not positive definite, its smallest eigenvalue): "covs must be positive definite; covs[1]
+    is not (smallest eigenvalue -1)".
+    """
     if covs.ndim < 2 or covs.shape[-1] != covs.shape[-2]:
         raise ValueError(f"{name} must be square matrices (..., d, d), got shape {covs.shape}")
     scale = np.maximum(np.abs(covs).max(axis=(-1, -2), keepdims=True), 1e-300)
-    if not np.all(np.abs(covs - np.swapaxes(covs, -1, -2)) <= rtol * scale + 1e-15):
-        raise ValueError(f"{name} must be symmetric")
+    gap = np.abs(covs - np.swapaxes(covs, -1, -2))
+    symmetric = np.all(gap <= rtol * scale + 1e-15, axis=(-1, -2))
+    if not np.all(symmetric):
+        if covs.ndim == 2:
+            raise ValueError(f"{name} must be symmetric (largest |C - C^T| {gap.max():.3g})")
+        bad = np.unravel_index(int(np.argmin(symmetric)), symmetric.shape)
+        raise ValueError(f"{name} must be symmetric; {_which(name, bad)} is not "
+                         f"(largest |C - C^T| {gap[bad].max():.3g})")
     try:
         np.linalg.cholesky(covs)
     except np.linalg.LinAlgError:
-        raise ValueError(f"{name} must be positive definite") from None
+        pass
+    else:
+        return
+    # only on failure: find the first matrix Cholesky refuses (one at a time) and its eigenvalue
+    for index in np.ndindex(covs.shape[:-2]):
+        try:
+            np.linalg.cholesky(covs[index])
+        except np.linalg.LinAlgError:
+            smallest = np.linalg.eigvalsh(covs[index])[0]
+            if covs.ndim == 2:
+                raise ValueError(f"{name} must be positive definite (smallest eigenvalue {smallest:.3g})") from None
+            raise ValueError(f"{name} must be positive definite; {_which(name, index)} is not "
+                             f"(smallest eigenvalue {smallest:.3g})") from None
+    raise ValueError(f"{name} must be positive definite")      # pragma: no cover - batched != one by one
 
 
 def check_positive_int(value, name: str, *, minimum: int = 1) -> int:

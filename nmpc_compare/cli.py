@@ -156,14 +156,14 @@ def _report(args) -> int:
 
 
 def _list(args) -> int:
-    from .interface import controller_names
+    from .interface import controller_names, controller_settings
     from .study import experiment_names
     print("experiments:")
     for name in experiment_names():
         print(f"  {name}")
     print("controllers:")
-    for name in controller_names():
-        print(f"  {name}")
+    for name in controller_names():      # with their settings and defaults (--controllers, a study's settings)
+        print(f"  {name}: " + ", ".join(f"{k}={v!r}" for k, v in controller_settings(name).items()))
     return 0
 
 

@@ -31,7 +31,7 @@ from .rewards import Reward
 from .systems import System
 
 __all__ = ["Decision", "Choice", "Controller", "register_controller", "make_controller", "controller_defaults",
-           "controller_constants",
+           "controller_constants", "controller_settings",
            "controller_names", "as_generator", "make_estimator", "EXHAUSTIVE_MEMORY_LIMIT"]
 
 #: The most memory (bytes) an exhaustive search over U^N may need for its deepest level; larger
@@ -52,7 +52,24 @@ class Decision:
 
     input : the applied input value (m,), always a member of U.
     input_index : its index in ``system.inputs``.
-    predicted_value : the controller's own estimate of the value of its choice.
+    predicted_value : the controller's own estimate, by its own model, of the N-step reward of its
+        plan from the belief f_k at time k (the number it maximised, not a measured reward):
+        E{ sum_{n=0}^{N-1} [g_n^x(x_{k+n}) + g_n^u(u_{k+n})] + g_N(x_{k+N}) }, stage n counted
+        from k and g_N the terminal reward. It includes E{g_0^x(x_k)} under the belief, which
+        no input changes. Per controller:
+
+        - stochastic-tree: the closed-form value (hybrid-density prediction) of the best
+          open-loop sequence of U^N.
+        - stochastic-dp: E{g_0^x} + g_0^u(u) + E{J_1} for the chosen u, J_1 being the offline
+          value function on its grid (a feedback value: later inputs adapt to the state); on a
+          fallback, the tree search's value (over the fallback's horizon, which may be shorter).
+        - particle: the sample mean of its S particles' totals for the best sequence (its
+          standard error is ``diagnostics["value_standard_error"]``).
+        - deterministic: the noise-free total along the best sequence from the belief's mean
+          (g^x evaluated at points, no expectations).
+        - ekf-ipopt, ekf-bonmin: the EKF-linearised objective (belief collapsed to N(mean, cov))
+          of the applied sequence of U^N, with g^u from the exact table: the best the solver's
+          rounded or integer solutions reached (on a fallback, that of the fallback's sequence).
     wall_time_s : wall-clock seconds spent in the step (estimation included).
     fell_back, fallback_reason : whether the controller used its fallback, and why.
     diagnostics : free, read-only mapping of controller-specific figures.
@@ -117,6 +134,9 @@ class Controller(abc.ABC):
             raise TypeError(f"system must be a System, got {type(system).__name__}")
         if not isinstance(reward, Reward):
             raise TypeError(f"reward must be a Reward, got {type(reward).__name__}")
+        if system.n_inputs < 2:
+            raise ValueError(f"system: its input set U has the single member {system.inputs[0].tolist()}, so a "
+                             f"controller has nothing to choose; give the system at least two inputs")
         self.horizon = check_positive_int(horizon, "horizon")
         reward.check(system.state_dim, system.n_inputs, self.horizon)
         self.system = system
@@ -157,7 +177,7 @@ class Controller(abc.ABC):
         choice = self._decide(int(k), belief)
         if not np.isfinite(choice.predicted_value):
             raise FloatingPointError(f"{self.name}: the predicted value at step {k} is not finite "
-                                     f"({choice.predicted_value}); check the model, noise and reward")
+                                     f"({choice.predicted_value}); {_where_not_finite(self.system, k, belief)}")
         u = self.system.inputs[choice.input_index]
         self.estimator.applied(int(k), u)
         wall = time.perf_counter() - t0
@@ -169,6 +189,24 @@ class Controller(abc.ABC):
     @abc.abstractmethod
     def _decide(self, k: int, belief) -> Choice:
         """Choose an input index from the belief (a GaussianMixture)."""
+
+
+def _where_not_finite(system: System, k: int, belief) -> str:
+    """Where a non-finite prediction comes from, as far as the belief's mean tells (error path)."""
+    try:
+        x = np.asarray(belief.mean(), dtype=float)
+    except Exception:             # an estimator's own belief type without a mean
+        return "check the model, noise and reward"
+    if not np.all(np.isfinite(x)):
+        return f"the belief's mean is {x.tolist()} (the estimator diverged?)"
+    for u in system.inputs:
+        with np.errstate(all="ignore"):
+            a, q = system.mean_next(x, u, k), system.process_cov(x, u, k)
+        for what, value in (("a(x, u)", a), ("Q(x, u)", q)):
+            if not np.all(np.isfinite(value)):
+                return f"the system's {what} is {value.tolist()} at x = {x.tolist()} (the belief's mean), u = {u.tolist()}"
+    return (f"a(x, u) and Q(x, u) are finite at the belief's mean x = {x.tolist()} for every u, so it arises "
+            f"further along the horizon: check where the model, noise and reward are defined")
 
 
 def make_estimator(spec, system: System):
@@ -283,8 +321,28 @@ def _setting_parameters(factory) -> list | None:
             or (p.kind is p.POSITIONAL_OR_KEYWORD and i >= 2)]
 
 
+def controller_settings(name: str) -> dict:
+    """The settings of the controller registered as ``name`` with their defaults, in the order of
+    its signature: {"horizon": 4, "estimator": None, "points_per_axis": 5, ...} — what
+    ``make_controller(name, system, reward, **settings)`` accepts. A setting without a default
+    maps to ``inspect.Parameter.empty``; a factory taking ``**kwargs`` accepts more than it
+    lists. An unknown name raises ValueError. (``controller_defaults`` is the record a study
+    stores: defaults described as JSON, horizon left out, {} for an unknown name.)
+    """
+    _load_builtin()
+    if name not in _REGISTRY:
+        raise ValueError(f"unknown controller {name!r}; registered: {', '.join(sorted(_REGISTRY))}")
+    params = _setting_parameters(_REGISTRY[name]) or []
+    return {p.name: p.default for p in params if p.kind is not p.VAR_KEYWORD}
+
+
 def make_controller(name: str, system: System, reward: Reward, **settings) -> Controller:
-    """Build the controller registered as ``name``; unknown settings raise TypeError."""
+    """Build the controller registered as ``name`` with keyword ``settings``.
+
+    An unknown name raises ValueError, an unknown setting TypeError (naming the accepted ones).
+    ``controller_settings(name)`` lists a controller's settings with their defaults; the
+    controller's class docstring says what each one does.
+    """
     _load_builtin()
     if name not in _REGISTRY:
         raise ValueError(f"unknown controller {name!r}; registered: {', '.join(sorted(_REGISTRY))}")

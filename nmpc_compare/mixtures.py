@@ -24,6 +24,10 @@ __all__ = ["GaussianMixture", "DiracMixture", "MixtureFunction", "expectation"]
 
 _WEIGHT_SUM_TOL = 1e-8
 
+_NO_COMPONENT = ("a MixtureFunction needs at least one component: a GM part (gm_weights, gm_means, "
+                 "gm_covs) or a DM part (dm_weights, dm_points) with one or more entries; dim alone "
+                 "is not enough")
+
 
 def _frozen(arr: np.ndarray) -> np.ndarray:
     """A read-only float copy (a private snapshot: no caller can change it afterwards)."""
@@ -63,7 +67,10 @@ def _check_points(points, dim: int, name: str) -> np.ndarray:
 class GaussianMixture:
     """A Gaussian-mixture density sum_i w_i N(x; m_i, C_i).
 
-    weights (L,), means (L, d), covs (L, d, d).
+    weights (L,), means (L, d), covs (L, d, d). The weights must be >= 0 and sum to 1 within
+    1e-8 (``|sum - 1| <= 1e-8``; they are stored as given, not renormalised: pass
+    ``w / w.sum()`` for weights such as ``[0.3333333] * 3``); every cov must be symmetric positive
+    definite. L >= 1 and d >= 1.
     """
 
     weights: np.ndarray
@@ -103,25 +110,30 @@ class GaussianMixture:
 
     @property
     def dim(self) -> int:
+        """d, the dimension of the state (an int)."""
         return self.means.shape[1]
 
     @property
     def n_components(self) -> int:
+        """L, the number of Gaussian components (an int)."""
         return self.weights.shape[0]
 
     def mean(self) -> np.ndarray:
+        """The mixture's mean sum_i w_i m_i, shape (d,)."""
         return kernels.gm_moments(self.weights, self.means, self.covs)[0]
 
     def cov(self) -> np.ndarray:
+        """The mixture's covariance sum_i w_i (C_i + (m_i - mean)(m_i - mean)^T), shape (d, d)."""
         return kernels.gm_moments(self.weights, self.means, self.covs)[1]
 
     def pdf(self, points) -> np.ndarray:
-        """Density at points (M, d) -> (M,)."""
+        """Density at one point (d,) -> (1,), or at a batch of points (M, d) -> (M,)."""
         pts = _check_points(points, self.dim, "points")
         return kernels.gm_pdf(self.weights, self.means, self.covs, pts)
 
     def logpdf(self, points) -> np.ndarray:
-        """Log density at points (M, d) -> (M,), accurate far in the tails."""
+        """Log density at one point (d,) -> (1,), or at a batch (M, d) -> (M,); accurate far in
+        the tails (where ``pdf`` underflows to 0, this stays finite)."""
         pts = _check_points(points, self.dim, "points")
         logk = kernels.log_normal_pairwise(pts, self.means, self.covs)
         with np.errstate(divide="ignore"):
@@ -180,7 +192,8 @@ class MixtureFunction:
     """A signed function g(x) = sum_j v_j N(x; n_j, D_j) + sum_j u_j delta(x - p_j).
 
     gm_weights (M,), gm_means (M, d), gm_covs (M, d, d); dm_weights (K,), dm_points (K, d).
-    Weights may be negative. Either part may be empty (but not both).
+    Weights may be negative. Either part may be empty or left out, but not both: at least one
+    component is needed. ``dim``, if given, is checked against the parts' columns.
     """
 
     gm_weights: np.ndarray
@@ -218,12 +231,10 @@ class MixtureFunction:
                 if dd != dim:
                     match = "matching gm_means" if has_gm else "the given dim"
                     raise ValueError(f"dm_points must have {dim} columns, {match}; got {dd}")
-            if dim is None:
-                raise ValueError("a MixtureFunction needs a GM part, a DM part, or dim")
             n_gm = 0 if gm_weights is None else np.size(gm_weights)
             n_dm = 0 if dm_weights is None else np.size(dm_weights)
-            if n_gm + n_dm == 0:
-                raise ValueError("a MixtureFunction needs at least one component (its GM and DM parts are both empty)")
+            if n_gm + n_dm == 0:        # also without any part (then dim is None): dim alone is no function
+                raise ValueError(_NO_COMPONENT)
         if not has_gm:
             gm_weights, gm_means, gm_covs = np.zeros(0), np.zeros((0, dim)), np.zeros((0, dim, dim))
         if not has_dm:

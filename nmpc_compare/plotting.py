@@ -2,8 +2,9 @@
 
 ``plot_reward`` draws the GM part of a ``MixtureFunction`` over a planar region (filled
 contours or a surface) or, for a one-dimensional function, as a curve. Dirac components, if
-any, have no pointwise value and are marked by their positions. The defaults are the
-robot-wall region of the paper's Fig. 3: x in [-1, 7], alpha in [-1, 1].
+any, have no pointwise value and are marked by their positions. By default the axes are named
+x_1 (and x_2) and the plotted region is derived from the function's components
+(``default_range``); the robot-wall figure passes its own (x in [-1, 7], alpha in [-1, 1]).
 """
 
 from __future__ import annotations
@@ -17,7 +18,10 @@ import numpy as np  # noqa: E402
 
 from .mixtures import GaussianMixture, MixtureFunction  # noqa: E402
 
-__all__ = ["plot_reward"]
+__all__ = ["plot_reward", "default_range"]
+
+#: How many standard deviations of each Gaussian component the default plotting range covers.
+RANGE_STDS = 3.0
 
 
 def _as_function(function) -> MixtureFunction:
@@ -35,20 +39,44 @@ def _check_range(value, name: str) -> tuple[float, float]:
     return lo, hi
 
 
-def plot_reward(function, ax=None, x_range=(-1.0, 7.0), alpha_range=(-1.0, 1.0), *,
+def default_range(function, axis: int) -> tuple[float, float]:
+    """The default plotting range of coordinate ``axis`` of a MixtureFunction (or GaussianMixture):
+    from the lowest to the highest of its Gaussian components' means -/+ ``RANGE_STDS`` (3)
+    standard deviations along that axis and of its Dirac points, whatever the weights' signs.
+    A range of zero width (a single Dirac point) is widened to +-1 around it."""
+    g = _as_function(function)
+    if isinstance(axis, bool) or not isinstance(axis, (int, np.integer)) or not 0 <= axis < g.dim:
+        raise ValueError(f"axis must be an integer in 0 .. {g.dim - 1}, got {axis!r}")
+    std = np.sqrt(g.gm_covs[:, axis, axis])
+    ends = np.concatenate([g.gm_means[:, axis] - RANGE_STDS * std, g.gm_means[:, axis] + RANGE_STDS * std,
+                           g.dm_points[:, axis]])
+    lo, hi = float(ends.min()), float(ends.max())
+    if hi - lo <= 1e-12 * max(1.0, abs(lo)):
+        lo, hi = lo - 1.0, hi + 1.0
+    return lo, hi
+
+
+def plot_reward(function, ax=None, x_range=None, alpha_range=None, *,
                 kind: str = "contour", resolution: int = 161, levels: int = 25,
-                labels=("x (distance to the wall)", "alpha (orientation)"), title: str | None = None,
+                labels=None, title: str | None = None,
                 mark_max: bool = True, wall: float | None = None, value_label: str | None = None):
     """Plot a (signed) mixture function; returns the matplotlib Figure.
 
     function : MixtureFunction (or GaussianMixture) of dimension 1 or 2.
     ax : an Axes to draw into (for ``kind="surface"`` it must be a 3-D Axes); a new figure if None.
-    x_range, alpha_range : the plotted region of the first and second coordinate.
+    x_range, alpha_range : (low, high), the plotted range of the first and of the second
+        coordinate (the names are the robot's x and alpha; any function's first two
+        coordinates); None: ``default_range`` (its components' means +- 3 std and Dirac points).
     kind : ``"contour"`` (filled contours, zero level dashed) or ``"surface"`` (2-D only).
     mark_max : mark the largest value on the plotting grid.
-    wall : draw a vertical line at this first coordinate (the robot's wall: 0.0).
-    labels, value_label : the axes' names and the function value's (colour bar, z axis, 1-D y axis;
-        default "g(x)" in 1-D, "g(x, alpha)" in 2-D).
+    wall : draw a vertical line at this first coordinate (e.g. the robot's wall: 0.0); None: none.
+    labels : the axes' names, one per coordinate (more are ignored); default ("x_1", "x_2").
+    value_label : the function value's name (colour bar, z axis, 1-D y axis); default "g(x)".
+    title : default "reward" in 1-D, "reward g(x)" in 2-D.
+
+    The robot-wall figure of docs/robot_wall_reward.md is ``plot_reward(g, x_range=(-1, 7),
+    alpha_range=(-1, 1), labels=("x (distance to the wall)", "alpha (orientation)"),
+    value_label="g(x, alpha)", wall=0.0)``.
     """
     g = _as_function(function)
     if g.dim not in (1, 2):
@@ -56,8 +84,12 @@ def plot_reward(function, ax=None, x_range=(-1.0, 7.0), alpha_range=(-1.0, 1.0),
     if kind not in ("contour", "surface"):
         raise ValueError(f"kind must be 'contour' or 'surface', got {kind!r}")
     if value_label is None:
-        value_label = "g(x)" if g.dim == 1 else "g(x, alpha)"
-    x_lo, x_hi = _check_range(x_range, "x_range")
+        value_label = "g(x)"
+    if labels is None:
+        labels = tuple(f"x_{i + 1}" for i in range(g.dim))
+    elif isinstance(labels, str) or len(labels) < g.dim:
+        raise ValueError(f"labels must name each of the function's {g.dim} coordinate(s), got {labels!r}")
+    x_lo, x_hi = _check_range(default_range(g, 0) if x_range is None else x_range, "x_range")
     xs = np.linspace(x_lo, x_hi, resolution)
 
     if g.dim == 1:
@@ -76,7 +108,7 @@ def plot_reward(function, ax=None, x_range=(-1.0, 7.0), alpha_range=(-1.0, 1.0),
         ax.set_title(title or "reward")
         return ax.figure
 
-    a_lo, a_hi = _check_range(alpha_range, "alpha_range")
+    a_lo, a_hi = _check_range(default_range(g, 1) if alpha_range is None else alpha_range, "alpha_range")
     alphas = np.linspace(a_lo, a_hi, resolution)
     X, A = np.meshgrid(xs, alphas)
     Z = g.evaluate_gm(np.stack([X.ravel(), A.ravel()], axis=-1)).reshape(X.shape)
@@ -105,5 +137,5 @@ def plot_reward(function, ax=None, x_range=(-1.0, 7.0), alpha_range=(-1.0, 1.0),
             ax.legend(loc="upper right", fontsize=8)
     ax.set_xlabel(labels[0])
     ax.set_ylabel(labels[1])
-    ax.set_title(title or "reward g(x, alpha)")
+    ax.set_title(title or "reward g(x)")
     return fig

@@ -141,7 +141,10 @@ class System:
 
     Parameters
     ----------
-    dynamics : callable ``(x, u[, k]) -> casadi expression (d,)``; called once with symbols.
+    dynamics : callable ``(x, u[, k]) -> casadi expression (d,)``; called once with symbols:
+        ``x`` is a (d, 1) CasADi symbol, and ``u`` a scalar symbol for m = 1 (``u`` and ``u[0]``
+        are the same) or an (m, 1) column for m > 1 (there ``x[0] + u`` has m entries). Write it
+        with numpy (``np.sin``) or CasADi (``casadi.sin``) functions; ``math`` ones give NaN.
     state_dim : d.
     inputs : the finite input set, (|U|,) for scalar inputs or (|U|, m).
     process_noise : constant Q (d, d), or a callable ``(x, u[, k]) -> (d, d)`` CasADi expression

@@ -24,6 +24,8 @@ def test_list(capsys):
     assert main(["list"]) == 0
     out = capsys.readouterr().out
     assert "robot-wall" in out and "deterministic" in out
+    # each controller with its settings and their defaults
+    assert "  stochastic-tree: horizon=4, estimator=None, points_per_axis=5, placement='gauss-hermite'" in out
 
 
 @pytest.mark.parametrize("argv, message", [

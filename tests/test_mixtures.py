@@ -269,3 +269,49 @@ def test_mixtures_are_immutable_and_operations_return_new_objects():
     s = g + h
     assert s.n_gm == 2 and g.n_gm == 1
     np.testing.assert_allclose(s([[0.3, -0.2]]), 0.0, atol=1e-15)
+
+
+# ------------------------------------------------- what the docstrings promise (review L3, L5)
+def test_a_mixture_function_without_components_gets_one_message_whatever_is_given():
+    tries = [dict(), dict(dim=2), dict(gm_weights=[], gm_means=np.zeros((0, 2)), gm_covs=np.zeros((0, 2, 2))),
+             dict(dm_weights=[], dm_points=np.zeros((0, 1)), dim=1)]
+    messages = set()
+    for kwargs in tries:
+        with pytest.raises(ValueError) as err:
+            MixtureFunction(**kwargs)
+        messages.add(str(err.value))
+    assert len(messages) == 1          # MixtureFunction() used to suggest dim, which dim=2 then refused
+    (message,) = messages
+    assert "at least one component" in message and "dim alone is not enough" in message
+    assert "gm_weights, gm_means, gm_covs" in message and "dm_weights, dm_points" in message
+    # what the message asks for is accepted: one component of either part
+    assert MixtureFunction(dm_weights=[-1.0], dm_points=[[0.0, 1.0]], dim=2).n_dm == 1
+    assert MixtureFunction(gm_weights=[2.0], gm_means=[[0.0, 1.0]], gm_covs=[np.eye(2)]).n_gm == 1
+
+
+def test_density_weight_tolerance_is_the_documented_one():
+    from nmpc_compare import mixtures
+    import re
+    documented = re.search(r"sum to 1 within\s+([0-9.e+-]+)", GaussianMixture.__doc__)
+    assert documented and float(documented.group(1)) == mixtures._WEIGHT_SUM_TOL    # the docstring's number
+    means, covs = np.zeros((3, 1)), np.ones((3, 1, 1))
+    inside = 1.0 - 0.9 * mixtures._WEIGHT_SUM_TOL
+    GaussianMixture([inside / 3] * 3, means, covs)            # accepted as given
+    with pytest.raises(ValueError, match="must sum to 1, got 0.9999999"):
+        GaussianMixture([0.3333333] * 3, means, covs)
+    with pytest.raises(ValueError, match="must be non-negative"):
+        GaussianMixture([1.2, -0.2], np.zeros((2, 1)), np.ones((2, 1, 1)))
+
+
+def test_shapes_of_moments_and_densities_are_the_documented_ones():
+    gm = GaussianMixture([0.25, 0.75], [[0.0, 0.0, 1.0], [2.0, 0.0, -1.0]], [np.eye(3), 2 * np.eye(3)])
+    assert (gm.dim, gm.n_components) == (3, 2)
+    assert gm.mean().shape == (3,) and gm.cov().shape == (3, 3)
+    np.testing.assert_allclose(gm.mean(), [1.5, 0.0, -0.5])
+    dev = gm.means - gm.mean()
+    np.testing.assert_allclose(gm.cov(), 0.25 * np.eye(3) + 1.5 * np.eye(3) + (gm.weights[:, None] * dev).T @ dev)
+    one, batch = np.array([0.5, 0.1, 0.0]), np.array([[0.5, 0.1, 0.0], [3.0, -1.0, 2.0]])
+    assert gm.pdf(one).shape == (1,) and gm.logpdf(one).shape == (1,)
+    assert gm.pdf(batch).shape == (2,) and gm.logpdf(batch).shape == (2,)
+    np.testing.assert_allclose(gm.pdf(one), gm.pdf(batch)[:1])
+    np.testing.assert_allclose(gm.logpdf(batch), np.log(gm.pdf(batch)))

@@ -329,3 +329,59 @@ def test_a_pickled_study_carries_its_identity_to_the_workers(monkeypatch):
     fresh = pickle.loads(pickle.dumps(study.replace(seed=1)))       # never computed: nothing carried
     with pytest.raises(AssertionError, match="computed again"):
         fresh.identity
+
+
+# ------------------------------------------- one controller at two settings (review M5)
+def test_a_name_settings_label_triple_is_a_controller_spec():
+    s = make(controllers=["deterministic", ("stochastic-tree", {"points_per_axis": 3}, "tree-3"),
+                          ["stochastic-tree", {"points_per_axis": 5}, "tree-5"]])
+    assert s.labels == ["deterministic", "tree-3", "tree-5"]
+    assert s.spec("tree-5").settings == {"points_per_axis": 5}
+    # the triple is exactly the ControllerSpec: same label, same result key, same identity
+    spelled = make(controllers=["deterministic", ControllerSpec("stochastic-tree", {"points_per_axis": 3}, "tree-3"),
+                                ControllerSpec("stochastic-tree", {"points_per_axis": 5}, "tree-5")])
+    assert [c.key for c in s.controllers] == [c.key for c in spelled.controllers]
+    assert s.controllers == spelled.controllers and s.identity == spelled.identity
+    assert s.spec("tree-3").key.startswith("tree-3-") and s.spec("tree-3").key != s.spec("tree-5").key
+    t = pickle.loads(pickle.dumps(s))
+    assert t.labels == s.labels and t == s
+    # a pair keeps its name as the label; other lengths are still refused, naming the triple
+    assert make(controllers=[("stochastic-tree", {"points_per_axis": 3})]).labels == ["stochastic-tree"]
+    with pytest.raises(TypeError, match=r"a \(name, settings, label\) triple"):
+        make(controllers=[("stochastic-tree", {}, "a", "b")])
+    with pytest.raises(ValueError, match="controller label must be a non-empty string without '/'"):
+        make(controllers=[("stochastic-tree", {}, "a/b")])
+
+
+def test_duplicate_labels_say_how_to_label_them():
+    with pytest.raises(ValueError) as err:
+        make(controllers=[("stochastic-tree", {"points_per_axis": 5}), ("stochastic-tree", {"points_per_axis": 9}),
+                          "deterministic"])
+    message = str(err.value)
+    assert message.startswith("controller labels must be unique, got "
+                              "['stochastic-tree', 'stochastic-tree', 'deterministic']")
+    assert "labelled 'stochastic-tree' a label" in message and "'deterministic' a label" not in message
+    assert message.endswith("(name, settings, label) or ControllerSpec(name, settings, label)")
+
+
+def _other_reward():
+    """The robot-wall reward with its peak moved to x = 3: another problem than the file's."""
+    from nmpc_compare import MixtureFunction, Reward, StageReward
+    return Reward(StageReward(MixtureFunction(gm_weights=[1.0], gm_means=[[3.0, 0.0]],
+                                              gm_covs=[[[1.0, 0.0], [0.0, 0.1]]])))
+
+
+def test_a_loaded_study_given_another_reward_is_rebuilt_with_it_in_the_workers():
+    import pickle
+    loaded = load_experiment("robot-wall").replace(runs=2, steps=3)
+    other = loaded.replace(reward=_other_reward)
+    assert loaded.source == "robot-wall" and other.source is None
+    again = pickle.loads(pickle.dumps(other))            # what a worker process receives
+    assert again.reward is _other_reward
+    assert again.identity == other.identity != loaded.identity
+    # the scores follow the new reward: g at the peak (3, 0) is 1 / (2 pi sqrt(0.1))
+    g = again.problem[1].stage(0).state
+    assert float(g(np.array([[3.0, 0.0]]))[0]) == pytest.approx(1 / (2 * np.pi * np.sqrt(0.1)), rel=1e-12)
+    # changes that keep the problem keep the source
+    assert loaded.replace(runs=5).source == "robot-wall"
+    assert loaded.replace(reward=loaded.reward).source == "robot-wall"

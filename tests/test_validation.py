@@ -117,6 +117,24 @@ def test_non_spd_covariances_are_refused_everywhere(cov, match):
         FixedGrid.box([0.0, 0.0], [10.0, 10.0], [21, 21]).aliasing(cov)
 
 
+def test_a_bad_covariance_among_several_is_named_by_its_index_and_eigenvalue():
+    bad = np.array([[1.0, 0.0], [0.0, -0.25]])
+    with pytest.raises(ValueError) as err:
+        MixtureFunction(gm_weights=[1.0, -0.5, 0.2], gm_means=np.zeros((3, 2)), gm_covs=[I2, bad, [[1.0, 0.0], [0.0, 0.0]]])
+    assert str(err.value) == "gm_covs must be positive definite; gm_covs[1] is not (smallest eigenvalue -0.25)"
+    with pytest.raises(ValueError, match=r"^covs must be positive definite; covs\[2\] is not \(smallest eigenvalue -1\)$"):
+        GaussianMixture([0.25, 0.25, 0.5], np.zeros((3, 2)), [I2, I2, [[1.0, 2.0], [2.0, 1.0]]])
+    with pytest.raises(ValueError, match=r"^covs must be symmetric; covs\[1\] is not \(largest \|C - C\^T\| 0\.4\)$"):
+        GaussianMixture([0.5, 0.5], np.zeros((2, 2)), [I2, [[1.0, 0.5], [0.1, 1.0]]])
+    # one matrix: no index, but its smallest eigenvalue (the noise checks share this code)
+    with pytest.raises(ValueError, match=r"^process_noise must be positive definite \(smallest eigenvalue -1\)$"):
+        make_system(process_noise=[[-1.0, 0.0], [0.0, 1.0]])
+    with pytest.raises(ValueError, match=r"^measurement_noise must be positive definite \(smallest eigenvalue -2\)$"):
+        make_system(measurement_noise=[[1.0, 0.0], [0.0, -2.0]])
+    with pytest.raises(ValueError, match=r"^cov must be positive definite \(smallest eigenvalue 0\)$"):
+        GaussianMixture.gaussian([0.0, 0.0], np.zeros((2, 2)))
+
+
 # ------------------------------------------------------------------ density weights
 @pytest.mark.parametrize("weights, match", [
     ([1.5, -0.5], "must be non-negative"),
@@ -142,7 +160,10 @@ def test_signed_function_weights_are_allowed():
 @pytest.mark.parametrize("make, exc, match", [
     (lambda: GaussianMixture([], np.zeros((0, 2)), np.zeros((0, 2, 2))), ValueError, "means must not be empty"),
     (lambda: DiracMixture([], np.zeros((0, 1))), ValueError, "points must not be empty"),
-    (lambda: MixtureFunction(), ValueError, "needs a GM part, a DM part, or dim"),
+    (lambda: MixtureFunction(), ValueError, "needs at least one component: a GM part"),
+    (lambda: MixtureFunction(dim=2), ValueError, "needs at least one component: a GM part"),
+    (lambda: MixtureFunction(gm_weights=[], gm_means=np.zeros((0, 2)), gm_covs=np.zeros((0, 2, 2))), ValueError,
+     "needs at least one component: a GM part"),
     (lambda: MixtureFunction(gm_weights=[1.0], gm_means=[[0.0]]), ValueError, "needs gm_weights, gm_means and gm_covs"),
     (lambda: MixtureFunction(dm_weights=[1.0]), ValueError, "needs dm_weights and dm_points"),
     (lambda: make_system(inputs=[]), ValueError, "input set U is empty"),

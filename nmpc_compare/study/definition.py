@@ -153,9 +153,10 @@ def _as_spec(c) -> ControllerSpec:
         return c
     if isinstance(c, str):
         return ControllerSpec(c)
-    if isinstance(c, (tuple, list)) and len(c) == 2 and isinstance(c[0], str):
-        return ControllerSpec(c[0], c[1])
-    raise TypeError(f"each controller must be a name, a (name, settings) pair or a ControllerSpec, got {c!r}")
+    if isinstance(c, (tuple, list)) and len(c) in (2, 3) and isinstance(c[0], str):
+        return ControllerSpec(*c)          # (name, settings) or (name, settings, label)
+    raise TypeError(f"each controller must be a name, a (name, settings) pair, a (name, settings, label) "
+                    f"triple or a ControllerSpec, got {c!r}")
 
 
 def _reference(fn) -> str:
@@ -167,12 +168,21 @@ class Study:
     """A Monte Carlo comparison of controllers on one system.
 
     experiment : the study's name (reports, default output directory).
-    system, reward : zero-argument callables returning the ``System`` and the ``Reward``; module
-        level functions, so that worker processes can import them (a study loaded from a file
-        is re-loaded from that file in the workers).
+    system, reward : zero-argument callables returning the ``System`` and the ``Reward``. Each
+        worker process rebuilds them, in one of two ways. A study with a ``source`` (what
+        ``load_experiment`` and the CLI return for a registered name or a study file) is
+        re-loaded from there, and the worker uses the factories of the study it finds; any
+        callable then works, a lambda or closure included (``system=lambda: pendulum()``).
+        (``replace(system=...)`` or ``replace(reward=...)`` drops the source, so that the
+        workers use the new factories, not the file's.) A study without
+        a source is pickled, so its factories must be importable by name: module-level
+        functions of an importable module (or a ``functools.partial`` of one); a lambda then
+        fails when the study is sent to a worker.
     initial : the distribution of initial states (``UniformBox``).
-    controllers : names, (name, settings) pairs or ``ControllerSpec``; ``horizon`` is passed to
-        every controller unless its settings set their own.
+    controllers : names, (name, settings) pairs, (name, settings, label) triples or
+        ``ControllerSpec``; the label (default: the name) must be unique, so one controller at
+        two settings needs two labels: ``("stochastic-tree", {"points_per_axis": 9}, "tree-9")``.
+        ``horizon`` is passed to every controller unless its settings set their own.
     baseline : the label every other controller is compared with (default: the first).
     runs, steps, seed, horizon : R, T, the one seed of the study, N.
     """
@@ -198,13 +208,17 @@ class Study:
         if not isinstance(self.initial, UniformBox):
             raise TypeError(f"initial must be a UniformBox, got {type(self.initial).__name__}")
         if isinstance(self.controllers, (str, bytes)) or not hasattr(self.controllers, "__iter__"):
-            raise TypeError("controllers must be a sequence of names, (name, settings) pairs or ControllerSpecs")
+            raise TypeError("controllers must be a sequence of names, (name, settings) pairs, "
+                            "(name, settings, label) triples or ControllerSpecs")
         specs = tuple(_as_spec(c) for c in self.controllers)
         if not specs:
             raise ValueError("controllers must name at least one controller")
         labels = [s.label for s in specs]
         if len(set(labels)) != len(labels):
-            raise ValueError(f"controller labels must be unique, got {labels}")
+            repeated = sorted({label for label in labels if labels.count(label) > 1})
+            raise ValueError(f"controller labels must be unique, got {labels}; give each controller "
+                             f"labelled {' or '.join(map(repr, repeated))} a label of its own: "
+                             f"(name, settings, label) or ControllerSpec(name, settings, label)")
         object.__setattr__(self, "controllers", specs)
         baseline = labels[0] if self.baseline is None else self.baseline
         if baseline not in labels:
@@ -228,7 +242,14 @@ class Study:
         raise KeyError(label)
 
     def replace(self, **changes) -> "Study":
-        """A new study with some fields changed (validated again)."""
+        """A new study with some fields changed (validated again).
+
+        A new system or reward drops the ``source`` (unless one is given): worker processes
+        re-load a study from its source, which would give them the source's system and reward.
+        The new factories are then pickled, so they must be importable by name."""
+        if self.source is not None and "source" not in changes and any(
+                k in changes and changes[k] is not getattr(self, k) for k in ("system", "reward")):
+            changes["source"] = None
         return dataclasses.replace(self, **changes)
 
     @functools.cached_property
