@@ -104,3 +104,298 @@ def test_every_record_figure_gives_a_controller_the_same_colour(robot_out):
     # coinciding trajectories stay visible: each drawn line is narrower than the one before
     widths = [line.get_linewidth() for line in traj.axes[0].get_lines()]
     assert widths == sorted(widths, reverse=True) and len(set(widths)) == 3
+
+
+# ------------------------------------------------- report.md: what its columns and notes say
+def _record(label, run, rewards, status="ok", diagnostics=None):
+    from nmpc_compare.study.store import RunRecord
+    T = len(rewards)
+    return RunRecord(label=label, key=label, name=label, settings={}, run=run, status=status,
+                     error=None if status == "ok" else "boom", traceback=None, steps_done=T,
+                     states=np.zeros((T + 1, 2)), inputs=np.zeros((T, 1)), input_indices=np.zeros(T, int),
+                     measurements=np.zeros((T, 2)), rewards=np.asarray(rewards, float),
+                     step_times=np.full(T, 0.001), predicted_values=np.zeros(T), fell_back=np.zeros(T, bool),
+                     fallback_reasons=[None] * T, diagnostics=[None] * T if diagnostics is None else diagnostics)
+
+
+_DEFINITION = {"experiment": "x", "steps": 3, "seed": 0, "baseline": "base", "horizon": 2,
+               "initial": {"type": "uniform", "low": [0.0], "high": [1.0]}}
+
+
+def _column(text, header_start, column, row_start):
+    """The cell of ``column`` in the row starting with ``row_start`` of the table whose header
+    starts with ``header_start``."""
+    lines = text.splitlines()
+    h = next(i for i, line in enumerate(lines) if line.startswith(header_start))
+    names = [c.strip() for c in lines[h].strip("|").split("|")]
+    row = next(line for line in lines[h + 2:] if line.startswith(row_start))
+    return [c.strip() for c in row.strip("|").split("|")][names.index(column)]
+
+
+def _t_interval(d):
+    from scipy import stats
+    half = stats.t.ppf(0.975, d.size - 1) * np.std(d, ddof=1) / np.sqrt(d.size)
+    return np.mean(d) - half, np.mean(d) + half
+
+
+def test_each_interval_column_says_on_which_scale_it_is():
+    """M1: against the baseline the interval is normalised (100 % = equal); between the other
+    controllers it is the difference a - b in reward units. Checked against t-intervals by hand."""
+    from nmpc_compare.study import study_statistics
+    from nmpc_compare.study.report import _markdown
+    rng = np.random.default_rng(5)
+    base = rng.uniform(0.4, 0.6, 7)
+    a, b = base + 0.03 + rng.normal(0, 0.02, 7), base + 0.01 + rng.normal(0, 0.02, 7)
+    records = {label: [_record(label, r, [v[r]] * 3) for r in range(7)] for label, v in
+               (("base", base), ("a", a), ("b", b))}
+    text = _markdown({**_DEFINITION, "runs": 7}, study_statistics(records, "base"), [], None)
+    assert "paired 95 % CI" not in text                  # the header that meant two things
+    lo, hi = _t_interval(a - base)
+    assert _column(text, "| controller |", "normalised 95 % CI (100 % = equal)", "| `a` |") == \
+        f"[{100 * (1 + lo / base.mean()):.1f}, {100 * (1 + hi / base.mean()):.1f}] %"
+    lo, hi = _t_interval(a - b)
+    assert _column(text, "| a | b |", "95 % CI of a - b", "| `a` | `b` |") == f"[{lo:+.4f}, {hi:+.4f}]"
+
+
+def test_own_study_doc_describes_the_interval_columns_as_the_report_names_them():
+    import os
+    text = open(os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "docs",
+                             "own_study.md")).read()
+    flat = " ".join(text.split())
+    assert "normalised 95 % CI (100 % = equal)" in flat and "95 % CI of a - b" in flat
+    assert "interval of the difference, in % of the baseline's mean" not in flat     # the old, wrong wording
+
+
+def _report_line(text, start, section=None):
+    """The first line of report.md starting with ``start``, after the heading ``section`` if given."""
+    lines = text.splitlines()
+    first = 0 if section is None else lines.index(section)
+    return next(line for line in lines[first:] if line.startswith(start))
+
+
+def test_the_report_names_stored_controllers_the_last_command_left_out(tmp_path, capsys):
+    """M3: after a run with --controllers, report.md lists the other stored controllers with
+    their run counts and a command that includes them; that command computes nothing."""
+    import os
+    import shlex
+    from nmpc_compare.cli import main
+    out = str(tmp_path / "rw")
+    common = ["run", "robot-wall", "--steps", "3", "--workers", "1", "--out", out, "--no-progress"]
+    assert main(common + ["--runs", "3", "--controllers", "stochastic-tree"]) == 0
+    assert main(common + ["--runs", "2", "--controllers", "deterministic"]) == 0
+    os.makedirs(os.path.join(out, "runs", "particle-0123456789"))    # a killed execution's empty folder
+    capsys.readouterr()
+    assert main(["report", out]) == 0
+    text = open(os.path.join(out, "report.md")).read()
+    note = _report_line(text, "**Stored but not in this report:**")
+    assert "`stochastic-tree` (3 runs stored)" in note and "particle" not in note
+    assert "| `stochastic-tree` |" not in text           # the report itself still follows the last command
+    lines = text.splitlines()
+    again = lines[lines.index(note) + 2].strip()          # the command under the note
+    argv = shlex.split(again)
+    assert argv.count("--controllers") == 1 and argv[argv.index("--controllers") + 1] == \
+        "deterministic,stochastic-tree"
+    assert argv[argv.index("--runs") + 1] == "2" and argv[argv.index("--out") + 1] == out
+    assert main(argv[1:]) == 0
+    assert "0 (controller, run) pairs computed, 4 already stored" in capsys.readouterr().err
+    text = open(os.path.join(out, "report.md")).read()
+    assert "Stored but not in this report" not in text and "| `stochastic-tree` | 2 | 0 |" in text
+
+
+def test_a_stored_label_with_other_settings_is_listed_with_them(tmp_path):
+    from nmpc_compare.study.report import stored_elsewhere
+    study = load_experiment("robot-wall").replace(runs=1, steps=2, horizon=2)
+    out = str(tmp_path / "s")
+    run_study(study.replace(controllers=["deterministic", ("stochastic-tree", {"points_per_axis": 3})]), out,
+              workers=1, progress=False)
+    run_study(study.replace(controllers=["deterministic", "stochastic-tree"]), out, workers=1, progress=False)
+    definition, _, _ = load_results(out)
+    (found,) = stored_elsewhere(out, definition)
+    assert (found.label, found.settings, found.runs) == ("stochastic-tree", {"points_per_axis": 3}, 1)
+
+
+def test_lost_mass_is_summarised_per_controller_and_warned_above_the_threshold():
+    """M4, by hand: the median and max of |max_abs_lost_mass| over every stored step that records
+    it; controllers without the key (the DP's diagnostics) are left out."""
+    from nmpc_compare.study import study_statistics
+    from nmpc_compare.study.report import LOST_MASS_WARNING, _markdown, lost_mass_summary
+    lost = {"tree": [[-0.5, 0.1, 0.2], [0.05, -0.9, None]],          # a failed run: no 3rd step
+            "fine": [[0.01, 0.02, 0.03], [0.04, 0.05, 0.06]]}
+    records = {"base": [_record("base", r, [0.5] * 3) for r in range(2)],
+               "dp": [_record("dp", r, [0.5] * 3, diagnostics=[{"grid_mass": [1.0]}] * 3) for r in range(2)]}
+    for label, runs in lost.items():
+        records[label] = [_record(label, r, [0.6] * 3, status="ok" if None not in v else "failed",
+                                  diagnostics=[None if x is None else {"sequence": [0], "max_abs_lost_mass": x}
+                                               for x in v]) for r, v in enumerate(runs)]
+    summary = {s.label: s for s in lost_mass_summary(records)}
+    assert set(summary) == {"tree", "fine"}
+    assert (summary["tree"].steps, summary["tree"].median, summary["tree"].max) == (5, 0.2, 0.9)
+    assert summary["tree"].above == 2 and summary["fine"].above == 0 and LOST_MASS_WARNING == 0.3
+    text = _markdown({**_DEFINITION, "runs": 2}, study_statistics(records, "base"), [], None,
+                     approximation=tuple(summary.values()))
+    assert "## Approximation diagnostics" in text
+    section = "## Approximation diagnostics"
+    assert _report_line(text, "| `tree` |", section) == "| `tree` | 5 | 0.2 | 0.9 | 2 |"
+    assert _report_line(text, "| `fine` |", section) == "| `fine` | 6 | 0.035 | 0.06 | 0 |"
+    assert "| `dp` |" not in text[text.index(section):] and "| `base` |" not in text[text.index(section):]
+    warnings = [line for line in text.splitlines() if line.startswith("**Warning:")]
+    assert len(warnings) == 1 and "`tree`" in warnings[0] and "2 of its 5 steps" in warnings[0]
+
+
+def test_the_lost_mass_threshold_passes_the_robot_default_and_warns_for_the_rejected_spread(tmp_path):
+    """The robot-wall study's own tree search (5 x 5 Gauss-Hermite, N = 4) loses about 0.23, which
+    docs/hybrid_densities.md calls fine, and the paper's grid at c = 2.5 about 0.12; the 5 x 5 grid
+    at c = 3.0 loses about 0.37 there (11.6 % covariance error) and is warned about."""
+    from nmpc_compare.study import ControllerSpec, write_report
+    study = load_experiment("robot-wall").replace(runs=2, steps=3, controllers=[
+        "deterministic", "stochastic-tree",
+        ControllerSpec("stochastic-tree", {"placement": "grid", "spread": 2.5}, "grid-2.5"),
+        ControllerSpec("stochastic-tree", {"placement": "grid", "spread": 3.0}, "grid-3.0")])
+    out = str(tmp_path / "rw")
+    run_study(study, out, workers=1, progress=False)
+    write_report(out, study=study)
+    text = open(out + "/report.md").read()
+    section = "## Approximation diagnostics"
+    cells = {label: _report_line(text, f"| `{label}` | 6 |", section).split("|")[3:5]
+             for label in ("stochastic-tree", "grid-2.5", "grid-3.0")}
+    assert 0.2 < float(cells["stochastic-tree"][1]) < 0.3 and float(cells["grid-2.5"][1]) < 0.2
+    assert float(cells["grid-3.0"][0]) > 0.3
+    warnings = [line for line in text.splitlines() if line.startswith("**Warning:")]
+    assert len(warnings) == 1 and "`grid-3.0`" in warnings[0]
+    assert "| `deterministic` |" not in text[text.index(section):]     # no lost mass recorded
+
+
+# ------------------------------------------------------------------ value-function figure
+def tank_with_region():
+    return System(dynamics=lambda x, u: 0.9 * x + u, state_dim=1, inputs=[0.0, 2.0, 5.0],
+                  process_noise=[[1.0]], measurement_noise=[[1.0]], region=([20.0], [60.0]), name="tank",
+                  state_names=("level",))
+
+
+TANK_DP = Study(experiment="tank-dp", system=tank_with_region, reward=tank_reward,
+                initial=UniformBox([30.0], [50.0]), controllers=["deterministic", "stochastic-dp"],
+                runs=2, steps=3, seed=3, horizon=2)
+
+
+def _normal(x, m, v):
+    return np.exp(-0.5 * (x - m) ** 2 / v) / np.sqrt(2 * np.pi * v)
+
+
+def _tank_oracle_J1(x):
+    """J_1(x) = g(x) + max_u E[g(x')], x' ~ N(0.9 x + u, 1), in closed form for the GM g."""
+    m = 0.9 * np.asarray(x)[:, None] + np.array([0.0, 2.0, 5.0])[None]
+    expected = 2.0 * _normal(m, 40.0, 10.0) - _normal(m, 30.0, 26.0)
+    return 2.0 * _normal(x, 40.0, 9.0) - _normal(x, 30.0, 25.0) + expected.max(axis=1)
+
+
+def test_value_function_of_a_1d_system_is_a_curve_over_the_state_with_a_policy_strip():
+    """L1a: drawn for d = 1; J_1 and the stage-0 input against closed-form and quadrature oracles."""
+    fig = value_function_figure(TANK_DP, TANK_DP.describe())
+    assert fig is not None
+    curve_ax = next(a for a in fig.axes if a.get_title().startswith("DP value function"))
+    assert "Q" not in curve_ax.get_title()                   # Q is the process noise elsewhere
+    x, y = next(line for line in curve_ax.get_lines() if line.get_label() == "J_1").get_data()
+    assert (x[0], x[-1]) == pytest.approx((20.0, 60.0))          # the system's region
+    inner = (x > 27.0) & (x < 56.0)        # every predicted mean at least 4 std inside the grid
+    np.testing.assert_allclose(y[inner], _tank_oracle_J1(x[inner]), atol=2e-4)
+    strip_ax = next(a for a in fig.axes if a.get_title().startswith("DP input"))
+    assert strip_ax.get_xlabel() == "level"
+    choice = np.asarray(strip_ax.collections[0].get_array()).reshape(-1)
+    assert choice.size == x.size
+    # the stage-0 input by quadrature of the oracle J_1: argmax_u E[J_1(x')], x' ~ N(0.9 x + u, 1)
+    z, w = np.polynomial.hermite_e.hermegauss(60)
+    means = 0.9 * x[:, None] + np.array([0.0, 2.0, 5.0])[None]
+    q0 = np.stack([_tank_oracle_J1((means[:, j, None] + z[None]).ravel()).reshape(x.size, -1) @ (w / w.sum())
+                   for j in range(3)], axis=1)
+    clear = (np.sort(q0, axis=1)[:, -1] - np.sort(q0, axis=1)[:, -2] > 1e-3) & (x > 30.0) & (x < 56.0)
+    assert clear.sum() > 100 and len(set(choice[clear])) >= 2
+    np.testing.assert_array_equal(choice[clear], np.argmax(q0[clear], axis=1))
+    bar_ax = next(a for a in fig.axes if a.get_xlabel() == "u")
+    assert [t.get_text() for t in bar_ax.get_xticklabels()] == ["0", "2", "5"]
+
+
+def test_the_dp_grid_is_marked_faintly_or_only_by_its_box_when_large(robot_out, monkeypatch):
+    """L1b: 945 points of the robot's default grid as small faint dots; above GRID_DOTS_MAX the box."""
+    from matplotlib.patches import Rectangle
+    from nmpc_compare.study import report
+    study, out = robot_out
+    definition, _, _ = load_results(out)
+    ax = value_function_figure(study, definition).axes[0]
+    assert "Q" not in ax.get_title() and ax.get_title().startswith("DP value function J_1(x) = max_u")
+    (dots,) = [c for c in ax.collections if c.get_offsets().shape[0] == 945]
+    assert np.all(dots.get_sizes() <= 2.0) and dots.get_alpha() <= 0.5
+    monkeypatch.setattr(report, "GRID_DOTS_MAX", 900)
+    ax = value_function_figure(study, definition).axes[0]
+    assert not [c for c in ax.collections if c.get_offsets().shape[0] == 945]
+    (box,) = [p for p in ax.patches if isinstance(p, Rectangle)]
+    lo, hi = study.problem[0].region
+    assert (box.get_x(), box.get_y()) == pytest.approx(tuple(lo)) and \
+        (box.get_x() + box.get_width(), box.get_y() + box.get_height()) == pytest.approx(tuple(hi))
+    assert "945 points" in box.get_label()
+
+
+def _rw_with_dp(tmp_path, **changes):
+    study = load_experiment("robot-wall").replace(runs=1, steps=2, controllers=["deterministic", "stochastic-dp"],
+                                                  **changes)
+    out = str(tmp_path / "s")
+    run_study(study, out, workers=1, progress=False)
+    return study, out
+
+
+def test_report_says_why_the_value_function_figure_is_missing(tmp_path, monkeypatch):
+    """L1d: the figure stays optional, but report.md says in one line why it is left out; a
+    model's error is named, an unexpected one (a bug) also warns with its traceback."""
+    import os
+    from nmpc_compare.study import report, write_report
+    study, out = _rw_with_dp(tmp_path, horizon=1)
+    write_report(out, study=study)
+    text = open(os.path.join(out, "report.md")).read()
+    assert "value_function.png" not in text.replace("**value_function.png left out:**", "")
+    assert "**value_function.png left out:** J_1 needs a horizon of at least 2, and this study's is 1." in text
+
+    def raises(exc):
+        def draw(*args):
+            raise exc
+        return draw
+    study, out = _rw_with_dp(tmp_path / "h2", horizon=2)
+    write_report(out, study=study)
+    assert os.path.exists(os.path.join(out, "value_function.png"))     # drawn; stale once left out:
+    monkeypatch.setattr(report, "_value_function_2d", raises(ValueError("the grid\n is too large")))
+    write_report(out, study=study)
+    line = _report_line(open(os.path.join(out, "report.md")).read(), "**value_function.png left out:**")
+    assert "ValueError: the grid is too large" in line and "bug" not in line
+    assert not os.path.exists(os.path.join(out, "value_function.png"))
+    monkeypatch.setattr(report, "_value_function_2d", raises(TypeError("unsupported operand")))
+    with pytest.warns(RuntimeWarning, match="Traceback"):
+        write_report(out, study=study)
+    line = _report_line(open(os.path.join(out, "report.md")).read(), "**value_function.png left out:**")
+    assert "TypeError: unsupported operand" in line and "bug" in line
+    assert not os.path.exists(os.path.join(out, "value_function.png"))
+
+
+def plane():
+    return System(dynamics=lambda x, u: x + u, state_dim=2, inputs=[[0.0, 0.0], [0.1, 0.0]],
+                  process_noise=np.eye(2), measurement_noise=np.eye(2), region=([-3.0, -3.0], [3.0, 3.0]))
+
+
+def signed_reward():
+    return Reward(MixtureFunction(gm_weights=[1.0, -0.5], gm_means=[[0.0, 0.0], [1.5, 0.0]],
+                                  gm_covs=[np.eye(2) * 0.5, np.eye(2) * 0.3]))
+
+
+def positive_reward():
+    return Reward(MixtureFunction(gm_weights=[1.0], gm_means=[[0.0, 0.0]], gm_covs=[np.eye(2) * 0.5]))
+
+
+@pytest.mark.parametrize("reward, zero_entry", [(signed_reward, True), (positive_reward, False)])
+def test_the_zero_level_of_a_signed_reward_has_a_legend_entry(reward, zero_entry):
+    from matplotlib.colors import to_rgba
+    study = Study(experiment="plane", system=plane, reward=reward, initial=UniformBox([-1.0, -1.0], [1.0, 1.0]),
+                  controllers=["deterministic"], runs=1, steps=1)
+    ax = reward_figure(study, study.describe()).axes[0]
+    legend = ax.get_legend()
+    texts = [t.get_text() for t in legend.get_texts()]
+    assert ("g_0^x = 0" in texts) == zero_entry
+    if zero_entry:
+        handle = legend.legend_handles[texts.index("g_0^x = 0")]
+        assert to_rgba(handle.get_color()) == to_rgba("w") and handle.get_linestyle() == "--"

@@ -6,14 +6,25 @@ Figures (PNG, matplotlib's Agg canvas, no display needed):
 - ``step_reward.png``   that run's reward per step, and the mean per step over all runs (Fig. 4b)
 - ``differences.png``   distribution of the paired differences of the average step reward
 - ``reward.png``        the stage reward g_0^x (Fig. 3), when the study's system can be loaded
-- ``value_function.png`` the DP value function J_1, when a ``stochastic-dp`` controller takes part
+- ``value_function.png`` the DP value function J_1 and its stage-0 input, when a ``stochastic-dp``
+  controller takes part (a curve and a strip for a 1-D state, maps for 2-D; report.md says
+  why it is left out otherwise)
+
+report.md also lists the controllers stored in ``runs/`` that the last command left out of
+the study's definition (and how to include them), and, for controllers that record the
+diagnostic ``max_abs_lost_mass`` (the tree search), its median and maximum over the stored
+steps with a warning above ``LOST_MASS_WARNING``.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
+import re
+import shlex
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -22,7 +33,19 @@ from .statistics import StudyStatistics, study_statistics
 from .._files import dumps_strict
 from .store import ResultStore, atomic_write_text
 
-__all__ = ["write_report", "summary_dict", "load_results"]
+__all__ = ["write_report", "summary_dict", "load_results", "lost_mass_summary", "stored_elsewhere",
+           "LostMassSummary", "StoredController", "LOST_MASS_WARNING"]
+
+#: The per-step diagnostic of the closed-form prediction's lost mass (the tree search records it).
+LOST_MASS_KEY = "max_abs_lost_mass"
+#: Above this largest |lost mass| of a step the report warns that the closed-form prediction is
+#: unreliable. docs/hybrid_densities.md: on the robot the default 5 x 5 Gauss-Hermite placement
+#: loses 0.23 after four steps with a 3.0 % covariance error (the robot-wall study's steps stay
+#: at 0.23-0.25), and the 5 x 5 grid at c = 2.5, the paper's choice, 0.12 with 5.7 %; the 5 x 5
+#: grid at c = 3.0, which the page rejects, loses 0.37 with an 11.6 % error. 0.3 lies between.
+LOST_MASS_WARNING = 0.3
+#: A DP grid with more points than this is drawn as its box, not as dots (they would cover the map).
+GRID_DOTS_MAX = 2000
 
 
 def _num(x):
@@ -37,6 +60,98 @@ def load_results(out):
     definition = store.manifest()["definition"]
     records = store.records(definition)
     return definition, records, study_statistics(records, definition["baseline"])
+
+
+@dataclass(frozen=True)
+class StoredController:
+    """A controller with runs stored in ``runs/`` that the study's definition does not name:
+    its label, registry name and settings (from one of its run files), folder key, and the
+    number of its stored run files."""
+
+    label: str
+    name: str
+    settings: dict
+    key: str
+    runs: int
+
+
+_RUN_FILE = re.compile(r"r\d+\.json")
+
+
+def stored_elsewhere(out, definition: dict) -> tuple:
+    """The controllers of ``out/runs/`` that ``definition`` leaves out (StoredController, by label).
+
+    Every folder there belongs to this study (the store refuses another study's runs), so
+    these are the study's controllers that an earlier command ran and the last one did not
+    name; folders without a run file (made by an execution killed before its first run) are
+    not counted."""
+    store = ResultStore(out)
+    reported = {ControllerSpec(c["name"], c["settings"], c["label"]).key for c in definition["controllers"]}
+    try:
+        keys = sorted(os.listdir(store.runs_dir))
+    except OSError:             # no runs/ yet
+        return ()
+    found = []
+    for key in keys:
+        folder = os.path.join(store.runs_dir, key)
+        if key in reported or not os.path.isdir(folder):
+            continue
+        files = sorted(n for n in os.listdir(folder) if _RUN_FILE.fullmatch(n))
+        if not files:
+            continue
+        label, name, settings = key.rsplit("-", 1)[0], None, None     # the folder is <label>-<hash>
+        try:
+            with open(os.path.join(folder, files[0])) as fh:
+                data = json.load(fh)
+            label, name, settings = str(data["label"]), str(data["name"]), dict(data["settings"])
+        except (OSError, ValueError, KeyError, TypeError):     # a damaged file: the folder's name
+            pass
+        found.append(StoredController(label, name or label, settings or {}, key, len(files)))
+    return tuple(sorted(found, key=lambda c: (c.label, c.key)))
+
+
+@dataclass(frozen=True)
+class LostMassSummary:
+    """One controller's per-step ``max_abs_lost_mass`` over its stored steps that record it:
+    the number of such steps, the median and maximum of the finite values, how many exceed
+    ``threshold`` and how many are not finite."""
+
+    label: str
+    steps: int
+    median: float
+    max: float
+    above: int
+    non_finite: int
+    threshold: float = LOST_MASS_WARNING
+
+    @property
+    def unreliable(self) -> bool:
+        return self.above > 0 or self.non_finite > 0
+
+
+def lost_mass_summary(records: dict, threshold: float = LOST_MASS_WARNING) -> tuple:
+    """LostMassSummary of every controller of {label: [RunRecord or None]} whose stored per-step
+    diagnostics carry ``max_abs_lost_mass`` (others, such as the DP or the deterministic NMPC,
+    are left out); the steps of failed runs before their failure count too."""
+    out = []
+    for label, recs in records.items():
+        values = [d[LOST_MASS_KEY] for r in recs if r is not None for d in r.diagnostics
+                  if isinstance(d, dict) and LOST_MASS_KEY in d]
+        if not values:
+            continue
+        a = np.array([v if isinstance(v, (int, float)) and not isinstance(v, bool) else np.nan
+                      for v in values], dtype=float)
+        finite = np.abs(a[np.isfinite(a)])
+        out.append(LostMassSummary(label=label, steps=int(a.size),
+                                   median=float(np.median(finite)) if finite.size else float("nan"),
+                                   max=float(np.max(finite)) if finite.size else float("nan"),
+                                   above=int(np.count_nonzero(finite > threshold)),
+                                   non_finite=int(a.size - finite.size), threshold=float(threshold)))
+    return tuple(out)
+
+
+#: Every figure a report may draw.
+FIGURES = ("trajectories.png", "step_reward.png", "differences.png", "reward.png", "value_function.png")
 
 
 def summary_dict(definition: dict, stats: StudyStatistics) -> dict:
@@ -87,9 +202,10 @@ def _pairwise_lines(stats: StudyStatistics) -> list:
     if not stats.pairwise:
         return []
     lines = ["## Between the other controllers", "",
-             "Each pair paired on the runs both completed, a minus b; p-values Holm-adjusted per test "
-             "across these pairs (a family of its own).", "",
-             "| a | b | pairs | mean difference a - b | paired 95 % CI | a wins / ties / b wins "
+             "Each pair paired on the runs both completed, a minus b; the 95 % CI is the paired "
+             "t-interval of the difference a - b in reward units (0 = equal); p-values Holm-adjusted "
+             "per test across these pairs (a family of its own).", "",
+             "| a | b | pairs | mean difference a - b | 95 % CI of a - b | a wins / ties / b wins "
              "| p t-test (Holm) | p Wilcoxon (Holm) | p sign (Holm) | d_z |",
              "|" + "|".join(["---"] * 10) + "|"]
     for p in stats.pairwise:
@@ -102,23 +218,114 @@ def _pairwise_lines(stats: StudyStatistics) -> list:
     return lines + [""]
 
 
-def _markdown(definition, stats: StudyStatistics, figures: list[str], command: str | None) -> str:
+def _with_controllers(command: str | None, labels: list) -> str | None:
+    """``command`` (an ``nmpc-compare run`` command line) with ``--controllers`` naming ``labels``
+    instead of the controllers it named; None for any other command."""
+    try:
+        argv = shlex.split(command or "")
+    except ValueError:
+        return None
+    if argv[:2] != ["nmpc-compare", "run"]:
+        return None
+    kept, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+        elif a == "--controllers":
+            skip = True
+        elif not a.startswith("--controllers="):
+            kept.append(a)
+    return " ".join(shlex.quote(a) for a in kept + ["--controllers", ",".join(labels)])
+
+
+def _stored_elsewhere_lines(definition, stored: tuple, command: str | None) -> list:
+    """Which stored controllers this report leaves out, and the command that includes them."""
+    if not stored:
+        return []
+    labels = [c["label"] for c in definition["controllers"]]
+    by_label = [c for c in stored if c.label not in labels]          # --controllers can name these
+    other = [c for c in stored if c.label in labels]                 # a reported label, other settings
+
+    def runs(c):
+        return f"{c.runs} run{'s' if c.runs != 1 else ''} stored"
+    lines = ["**Stored but not in this report:** "
+             + "; ".join([f"`{c.label}` ({runs(c)})" for c in by_label]
+                         + [f"`{c.label}` with settings {json.dumps(c.settings, sort_keys=True)} ({runs(c)})"
+                            for c in other])
+             + ". This report covers the controllers that the last run on this directory named "
+               "(study.json records that run's definition)."]
+    if by_label:
+        wanted = labels + [c.label for c in by_label if c.label not in labels]
+        wanted = list(dict.fromkeys(wanted))
+        again = _with_controllers(command, wanted)
+        if again:
+            lines[0] += (" To include them, give the same command with `--controllers` naming them too "
+                         "(it computes no run that is already stored):")
+            lines += ["", f"    {again}"]
+        else:
+            lines[0] += (" To include them, run the study again with them among its controllers "
+                         f"(`study.replace(controllers=[...])` naming {', '.join(f'`{w}`' for w in wanted)}); "
+                         "no run already stored is computed again.")
+    if other:
+        lines += ["", "(A controller listed with its settings was stored under a label this report uses "
+                  "for other settings: give those settings back, e.g. under another label, to report it.)"]
+    return lines + [""]
+
+
+def _approximation_lines(summaries: tuple) -> list:
+    """The lost mass of the closed-form predictions per controller, with a warning above the threshold."""
+    if not summaries:
+        return []
+    threshold = summaries[0].threshold
+    lines = ["## Approximation diagnostics", "",
+             "Lost mass of the closed-form hybrid-density prediction (docs/hybrid_densities.md): 1 minus "
+             "the mass the Dirac points of a prediction capture (> 0: tails missed, < 0: over-counted); "
+             "per step the largest |lost mass| over the step's search tree. Near 0 the closed form is "
+             "accurate; on the robot-wall study the default 5 x 5 Gauss-Hermite placement stays near "
+             f"0.23 (a 3 % covariance error after four steps). Above {threshold:g} the predicted values "
+             "are unreliable.", "",
+             f"| controller | steps | median | max | steps above {threshold:g} |", "|---|---|---|---|---|"]
+
+    def num(x):
+        return f"{x:.3g}" if math.isfinite(x) else "–"
+    for c in summaries:
+        bad = f" ({c.non_finite} not finite)" if c.non_finite else ""
+        lines.append(f"| `{c.label}` | {c.steps} | {num(c.median)} | {num(c.max)} | {c.above}{bad} |")
+    for c in summaries:
+        if c.unreliable:
+            worst = f"max |lost mass| {num(c.max)} > {threshold:g}" if c.above else "non-finite lost mass"
+            lines += ["", f"**Warning: `{c.label}`'s closed-form prediction is unreliable** in "
+                      f"{c.above + c.non_finite} of its {c.steps} steps ({worst}): its predicted values, and "
+                      "possibly its decisions, are less accurate than on the robot (a 5 x 5 placement that "
+                      "lost 0.37 after four steps had an 11.6 % covariance error there). More points per "
+                      "axis (`points_per_axis`: 7 or 9) make the lost mass smaller."]
+    return lines + [""]
+
+
+def _markdown(definition, stats: StudyStatistics, figures: list[str], command: str | None, *,
+              stored: tuple = (), approximation: tuple = ()) -> str:
+    """report.md's text. ``stored``: the StoredController-s the definition leaves out;
+    ``approximation``: the LostMassSummary-s of the controllers that record lost mass."""
     base = definition["baseline"]
     lines = [f"# Study `{definition['experiment']}`", ""]
     lines += [f"{definition['runs']} runs of {definition['steps']} steps, horizon N = {definition['horizon']}, "
               f"seed {definition['seed']}, baseline `{base}`; {_initial_text(definition['initial'])}.", ""]
     if command:
         lines += ["Command:", "", f"    {command}", ""]
+    lines += _stored_elsewhere_lines(definition, stored, command)
     lines += ["**Average step reward** of a run: the mean over k = 0 … T-1 of the stage reward "
               "g_0(x_k, u_k) = g_0^x(x_k) + g_0^u(u_k) at the *true* state x_k and the applied input u_k. "
               "The table gives its mean over a controller's completed runs with a 95 % t-interval "
               "(in reward units). Everything from *normalised* on compares with the baseline, paired "
               "(the same initial state and noise in run r for every controller) on the runs both "
-              "completed: the mean normalised to the baseline's mean on those runs (100 %), the "
-              "paired 95 % interval of the difference in the same units, the win rate, and "
-              "two-sided p-values, Holm-adjusted per test across the controllers.", ""]
+              "completed: the mean normalised to the baseline's mean on those runs (100 %), its "
+              "normalised 95 % CI (100 % + the paired 95 % t-interval of the difference divided by "
+              "the baseline's mean: 100 % = equal, so an interval that contains 100 % shows no "
+              "significant difference), the win rate, and two-sided p-values, Holm-adjusted per test "
+              "across the controllers.", ""]
     head = ("| controller | runs ok | failed | avg step reward | 95 % CI (reward) | normalised "
-            "| paired 95 % CI | win rate | p t-test (Holm) | p Wilcoxon (Holm) | p sign (Holm) | d_z "
+            "| normalised 95 % CI (100 % = equal) | win rate | p t-test (Holm) | p Wilcoxon (Holm) "
+            "| p sign (Holm) | d_z "
             "| median step time | fallbacks |")
     lines += [head, "|" + "|".join(["---"] * 14) + "|"]
     for c in stats.controllers:
@@ -168,6 +375,7 @@ def _markdown(definition, stats: StudyStatistics, figures: list[str], command: s
               "baseline; d_z: Cohen's effect size of the paired differences (mean / standard deviation); "
               "fallbacks: share of steps where the controller used its fallback.", ""]
     lines += _pairwise_lines(stats)
+    lines += _approximation_lines(approximation)
     for f in figures:
         lines += [f"![{f}]({f})", ""]
     return "\n".join(lines)
@@ -332,9 +540,27 @@ def reward_figure(study, definition):
     fig, axes = _figure(1, 1, (6.5, 4.5))
     lo, hi = _plot_region(system, definition)
     names = _state_names(system)
-    plot_reward(fn, ax=axes[0, 0], x_range=(lo[0], hi[0]), alpha_range=(lo[-1], hi[-1]),
+    ax = axes[0, 0]
+    plot_reward(fn, ax=ax, x_range=(lo[0], hi[0]), alpha_range=(lo[-1], hi[-1]),
                 labels=(names[0], names[-1]), title="stage reward g_0^x(x)", value_label="g_0^x")
+    _label_zero_level(ax)
     return fig
+
+
+def _label_zero_level(ax) -> None:
+    """Give plot_reward's white dashed zero-level contour (drawn where a signed reward changes
+    sign) a legend entry; the legend is grey so that the white line shows in it."""
+    from matplotlib.contour import ContourSet
+    from matplotlib.lines import Line2D
+    zero = [c for c in ax.collections
+            if isinstance(c, ContourSet) and not c.filled and np.array_equal(c.levels, [0.0])]
+    if not zero:
+        return
+    handles, labels = ax.get_legend_handles_labels()
+    handles.append(Line2D([], [], color="w", ls="--", lw=1.2))
+    labels.append("g_0^x = 0")
+    legend = ax.legend(handles, labels, loc="upper right", fontsize=8, handlelength=3.0, framealpha=0.85)
+    legend.get_frame().set_facecolor("0.55")
 
 
 def _fig_reward(path, study, definition) -> bool:
@@ -345,39 +571,113 @@ def _input_text(u: np.ndarray) -> str:
     return f"{u[0]:g}" if u.size == 1 else "(" + ", ".join(f"{v:g}" for v in u) + ")"
 
 
-def value_function_figure(study, definition):
-    """The DP controller's J_1 over the plotted region, with its grid, and its stage-0 input for a
-    known state, one colour per member of U; None without a DP controller or for d != 2."""
-    from matplotlib.colors import BoundaryNorm, ListedColormap
+def _value_function_dp(study, definition):
+    """(the study's first DP controller, None), or (None, why there is no value-function figure:
+    None when no DP controller takes part, a sentence when one does)."""
     specs = [ControllerSpec(c["name"], c["settings"], c["label"]) for c in definition["controllers"]]
     spec = next((s for s in specs if s.name == "stochastic-dp"), None)
-    if spec is None or definition["horizon"] < 2:
-        return None
+    if spec is None:
+        return None, None
+    if definition["horizon"] < 2:
+        return None, f"J_1 needs a horizon of at least 2, and this study's is {definition['horizon']}"
     from .execution import _controller
     ctrl = _controller(study, spec)
-    if not callable(getattr(ctrl, "state_values", None)) or ctrl.system.state_dim != 2:
+    if not callable(getattr(ctrl, "state_values", None)):
+        return None, f"the DP controller `{spec.label}` has no state_values to draw"
+    if ctrl.system.state_dim > 2:
+        return None, f"the state has {ctrl.system.state_dim} dimensions; the figure shows 1 or 2"
+    return ctrl, None
+
+
+_J1_TITLE = "DP value function J_1(x) = max_u {g_1(x, u) + E[J_2(x') | x, u]}"
+
+
+def value_function_figure(study, definition):
+    """The DP controller's J_1 over the plotted region, with its grid, and its stage-0 input for a
+    known state, one colour per member of U: for a 1-D state a curve over the state above a
+    strip of the input, for 2-D two maps. None without a DP controller, for a horizon < 2 or
+    for d > 2."""
+    ctrl, _ = _value_function_dp(study, definition)
+    if ctrl is None:
         return None
     system = ctrl.system
     lo, hi = _plot_region(system, definition)
     names = _state_names(system)
+    when = " (plan starting at k = 0)" if system.time_variant else ""
+    draw = _value_function_1d if system.state_dim == 1 else _value_function_2d
+    return draw(ctrl, lo, hi, names, when)
+
+
+def _policy_colours(n_u: int):
+    from matplotlib.colors import BoundaryNorm, ListedColormap
+    cmap = ListedColormap([_category_colour(i, n_u) for i in range(n_u)])
+    return cmap, BoundaryNorm(np.arange(n_u + 1) - 0.5, n_u)
+
+
+def _value_function_1d(ctrl, lo, hi, names, when):
+    """J_1 as a curve over the one state (the DP grid's points as ticks along the axis), and
+    below it the stage-0 input as a categorical strip over the same axis."""
+    from matplotlib.figure import Figure
+    system, n_u, n = ctrl.system, ctrl.system.n_inputs, 400
+    fig = Figure(figsize=(7.0, 4.8), layout="constrained")
+    ax, strip = fig.subplots(2, 1, sharex=True, gridspec_kw={"height_ratios": [4, 1]})
+    xs = np.linspace(lo[0], hi[0], n)
+    ax.plot(xs, np.max(ctrl.state_values(xs[:, None], n=1), axis=1), color="C0", lw=1.6, label="J_1")
+    grid = getattr(ctrl, "grid", None)
+    if grid is not None:
+        g = grid.points[:, 0]
+        g = g[(g >= lo[0]) & (g <= hi[0])]
+        if g.size <= GRID_DOTS_MAX:
+            ax.plot(g, np.zeros_like(g), "|", color="C1", ms=6, transform=ax.get_xaxis_transform(),
+                    label=f"DP grid ({grid.points.shape[0]} points)")
+    ax.set_ylabel("J_1")
+    ax.set_title(_J1_TITLE + when, fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    edges = np.concatenate([[xs[0]], 0.5 * (xs[1:] + xs[:-1]), [xs[-1]]])
+    choice = np.argmax(ctrl.state_values(xs[:, None], n=0), axis=1)
+    cmap, norm = _policy_colours(n_u)
+    mesh = strip.pcolormesh(edges, [0.0, 1.0], choice[None, :], cmap=cmap, norm=norm, shading="flat",
+                            rasterized=True)
+    strip.set_yticks([])
+    strip.set_xlabel(names[0])
+    strip.set_title("DP input u at stage 0 (state known)" + when, fontsize=10)
+    bar = fig.colorbar(mesh, ax=strip, ticks=np.arange(n_u), location="bottom", label="u")
+    bar.ax.set_xticklabels([_input_text(u) for u in system.inputs])
+    return fig
+
+
+def _value_function_2d(ctrl, lo, hi, names, when):
+    """J_1 as a filled contour map (the DP grid as faint dots, or its box for a large grid), and
+    the stage-0 input as a categorical map."""
+    system = ctrl.system
     fig, axes = _figure(2, 1, (11.0, 4.5))
 
     def J1(x):
         return np.max(ctrl.state_values(x, n=1), axis=1)
 
-    when = " (plan starting at k = 0)" if system.time_variant else ""
-    _contour(axes[0, 0], J1, lo, hi, names, "DP value function J_1(x) = max_u Q_1(x, u)" + when)
+    _contour(axes[0, 0], J1, lo, hi, names, _J1_TITLE + when)
+    axes[0, 0].title.set_fontsize(10)
     grid = getattr(ctrl, "grid", None)
     if grid is not None:
-        axes[0, 0].scatter(grid.points[:, 0], grid.points[:, 1], s=3, c="w", alpha=0.6)
+        pts, count = grid.points, grid.points.shape[0]
+        if count <= GRID_DOTS_MAX:
+            axes[0, 0].scatter(pts[:, 0], pts[:, 1], s=1.0, c="w", alpha=0.4, linewidths=0,
+                               label=f"DP grid ({count} points)")
+        else:           # dots would cover the map in stripes: its box instead
+            from matplotlib.patches import Rectangle
+            (x0, y0), (x1, y1) = pts.min(axis=0), pts.max(axis=0)
+            axes[0, 0].add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, ec="w", ls=":", lw=1.0,
+                                           label=f"DP grid box ({count} points, not marked)"))
+        legend = axes[0, 0].legend(loc="upper right", fontsize=8, framealpha=0.6, markerscale=4)
+        legend.get_frame().set_facecolor("0.5")       # white marks show on it
     # the policy is categorical: colour by the index of the chosen member of U
     ax, n_u, n = axes[0, 1], system.n_inputs, 160
     xs, ys = np.linspace(lo[0], hi[0], n), np.linspace(lo[1], hi[1], n)
     X, Y = np.meshgrid(xs, ys)
     choice = np.argmax(ctrl.state_values(np.stack([X.ravel(), Y.ravel()], axis=-1), n=0), axis=1).reshape(X.shape)
-    cmap = ListedColormap([_category_colour(i, n_u) for i in range(n_u)])
-    mesh = ax.pcolormesh(X, Y, choice, cmap=cmap, norm=BoundaryNorm(np.arange(n_u + 1) - 0.5, n_u),
-                         shading="nearest", rasterized=True)
+    cmap, norm = _policy_colours(n_u)
+    mesh = ax.pcolormesh(X, Y, choice, cmap=cmap, norm=norm, shading="nearest", rasterized=True)
     bar = fig.colorbar(mesh, ax=ax, ticks=np.arange(n_u), label="u")
     bar.ax.set_yticklabels([_input_text(u) for u in system.inputs])
     ax.set_xlabel(names[0])
@@ -396,18 +696,42 @@ def _fig_value_function(path, study, definition) -> bool:
     return _saved(path, value_function_figure(study, definition))
 
 
+def _one_line(exc: BaseException, limit: int = 300) -> str:
+    text = f"{type(exc).__name__}: " + " ".join(str(exc).split())
+    return text if len(text) <= limit else text[:limit - 1] + "…"
+
+
+#: What building or evaluating the DP for the figure can raise for a model it cannot handle
+#: (a grid too large, a value-function file that does not fit, non-finite values, no memory).
+_EXPECTED_FIGURE_ERRORS = (ValueError, ArithmeticError, MemoryError, OSError)
+
+
 # ------------------------------------------------------------------------- public
-def _draw_value_function(path, study, definition) -> bool:
+def _draw_value_function(path, study, definition):
+    """True when drawn; else None (no DP controller) or the sentence report.md gives for its
+    absence. The figure is optional: an error does not fail the report, but is named there, and
+    an unexpected kind (a bug, not the model) also warns with its traceback."""
     try:
-        return _fig_value_function(path, study, definition)
-    except Exception:   # a figure is not worth failing the report for
-        return False
+        ctrl, why = _value_function_dp(study, definition)
+        if ctrl is None:
+            return why
+        return _fig_value_function(path, study, definition) or "nothing to draw"
+    except _EXPECTED_FIGURE_ERRORS as exc:
+        return f"building or evaluating the DP controller for it failed ({_one_line(exc)})"
+    except Exception as exc:
+        import traceback
+        import warnings
+        warnings.warn("value_function.png: drawing it raised an unexpected error:\n" + traceback.format_exc(),
+                      RuntimeWarning, stacklevel=2)
+        return (f"drawing it raised an unexpected error ({_one_line(exc)}), a bug in nmpc-compare; "
+                "its traceback was given as a RuntimeWarning")
 
 
-def _draw(jobs, workers: int) -> list[bool]:
-    """Run the figure jobs (fn, args) -> bool, in up to ``workers`` processes when > 1."""
+def _draw(jobs, workers: int) -> list:
+    """Run the figure jobs (fn, args) -> True (drawn), a falsy value (nothing to draw) or a str
+    (why it is left out), in up to ``workers`` processes when > 1."""
     if workers <= 1 or len(jobs) <= 1:
-        return [bool(fn(*args)) for fn, args in jobs]
+        return [fn(*args) for fn, args in jobs]
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
@@ -418,9 +742,9 @@ def _draw(jobs, workers: int) -> list[bool]:
         done = []
         for (fn, args), f in zip(jobs, futures):
             try:
-                done.append(bool(f.result()))
+                done.append(f.result())
             except Exception:   # e.g. a model that does not pickle: draw it here instead
-                done.append(bool(fn(*args)))
+                done.append(fn(*args))
         return done
 
 
@@ -444,7 +768,7 @@ def write_report(out, *, study=None, command: str | None = None, workers: int = 
         from .execution import _GUARD_HINT     # a worker re-importing the main script
         raise RuntimeError(f"write_report was called while a worker process was starting: {_GUARD_HINT}")
     definition, records, stats = load_results(out)
-    edited = None
+    edited = unloadable = None
     root = ResultStore(out).root
     if command is None:
         command = ResultStore(out).manifest().get("command")
@@ -460,16 +784,19 @@ def write_report(out, *, study=None, command: str | None = None, workers: int = 
             # differ, e.g. a study made with .replace(experiment=...) from the file's)
             if not _same_problem(ResultStore(out).manifest(), study):
                 study, edited = None, definition["source"]
-        except Exception:   # the report of the stored runs does not need it
-            study = None
+        except Exception as exc:   # the report of the stored runs does not need it, but says so
+            study, unloadable = None, f"{definition['source']} could not be loaded ({_one_line(exc)})"
+    elif study is None:
+        unloadable = ("the runs were stored from a Study made in Python, with no study file to load its "
+                      "system and reward from; `write_report(DIR, study=study)` draws them")
     system = reward = None
     if study is not None:
         try:
             system, reward = study.problem
-        except Exception:
-            study = None
+        except Exception as exc:
+            study, unloadable = None, f"the study's system or reward could not be built ({_one_line(exc)})"
     state_names = list(system.state_names) if system is not None else None
-    jobs = []       # (file, function, arguments); each function returns whether it drew
+    jobs = []       # (file, function, arguments); each returns True if it drew, else falsy or why not
     run = _example_run(records, definition["runs"])
     if run is not None:
         jobs.append(("trajectories.png", _fig_trajectories, (records, run, state_names)))
@@ -481,10 +808,20 @@ def write_report(out, *, study=None, command: str | None = None, workers: int = 
     if study is not None:
         jobs.append(("value_function.png", _draw_value_function, (study, definition)))
     drawn = _draw([(fn, (os.path.join(root, name),) + args) for name, fn, args in jobs], workers)
-    figures = [name for (name, _, _), ok in zip(jobs, drawn) if ok]
-    text = _markdown(definition, stats, figures, command)
+    figures = [name for (name, _, _), ok in zip(jobs, drawn) if ok is True]
+    for name in FIGURES:        # a figure of an earlier report that this one does not draw is stale
+        if name not in figures:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(os.path.join(root, name))
+    text = _markdown(definition, stats, figures, command, stored=stored_elsewhere(root, definition),
+                     approximation=lost_mass_summary(records))
     if edited:
         text += (f"\n**Reward and value-function figures left out:** {edited} defines another study now "
                  "than the one these runs were stored for.\n")
+    elif unloadable:
+        text += f"\n**Reward and value-function figures left out:** {unloadable}.\n"
+    for (name, _, _), why in zip(jobs, drawn):
+        if isinstance(why, str):
+            text += f"\n**{name} left out:** {why}.\n"
     atomic_write_text(os.path.join(root, "report.md"), text + "\n")
     return stats
