@@ -5,6 +5,7 @@
     nmpc-compare report DIR
     nmpc-compare list
     nmpc-compare bench [--quick] [--json FILE]
+    nmpc-compare accuracy EXPERIMENT [--beliefs K] [--samples S] [--controller LABEL] [--seed S] [--json FILE]
 
 EXPERIMENT is a registered name (``nmpc-compare list``) or the path of a Python file that
 defines a module-level ``study`` or ``make_study()``. Bad arguments exit with status 2 and
@@ -84,6 +85,16 @@ def _parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="measure step times, horizon scaling, accuracy and study wall time")
     b.add_argument("--quick", action="store_true", help="fewer repetitions, no study wall time")
     b.add_argument("--json", default=None, type=_json_file, help="also write the figures to this JSON file")
+    a = sub.add_parser("accuracy", help="the tree search's closed form against Monte Carlo, from the "
+                                        "beliefs a study's runs start from")
+    a.add_argument("experiment", help="registered experiment name or path of a Python file defining a study")
+    a.add_argument("--beliefs", type=_positive, default=20, help="beliefs: the first measurement of runs 0..K-1")
+    a.add_argument("--samples", type=_positive, default=20000, help="Monte Carlo samples per belief")
+    a.add_argument("--controller", default=None,
+                   help="label of one of the study's stochastic-tree controllers (default: the first, "
+                        "or the defaults)")
+    a.add_argument("--seed", type=_nonnegative, default=0, help="seed of the Monte Carlo samples")
+    a.add_argument("--json", default=None, type=_json_file, help="also write the figures to this JSON file")
     return p
 
 
@@ -167,6 +178,22 @@ def _list(args) -> int:
     return 0
 
 
+def _accuracy(args) -> int:
+    from ._files import atomic_write, dumps_strict
+    from .accuracy import check_accuracy
+    from .study import StudyError, load_experiment
+    study = load_experiment(args.experiment)
+    try:
+        result = check_accuracy(study, beliefs=args.beliefs, samples=args.samples, controller=args.controller,
+                                seed=args.seed)
+    except ValueError as exc:       # a setting of the check that does not fit this study
+        raise StudyError(str(exc)) from None
+    print(result.table())
+    if args.json:
+        atomic_write(args.json, dumps_strict(result.to_json(), indent=2) + "\n")
+    return 0
+
+
 def _bench(args) -> int:
     from .bench import main as bench_main
     return bench_main(quick=args.quick, json_path=args.json)
@@ -192,7 +219,8 @@ def main(argv=None) -> int:
         argv = list(sys.argv[1:] if argv is None else argv)
         args = _parser().parse_args(argv)
         args.argv = argv
-        return {"run": _run, "report": _report, "list": _list, "bench": _bench}[args.command](args)
+        return {"run": _run, "report": _report, "list": _list, "bench": _bench,
+                "accuracy": _accuracy}[args.command](args)
     except (_UsageError, StudyError) as exc:
         print(f"nmpc-compare: error: {exc}", file=sys.stderr)
         return 2

@@ -85,8 +85,9 @@ def test_controller_settings_lists_every_setting_with_its_default():
         assert str(err.value).endswith("its settings: " + ", ".join(settings)), name
         # and what a study records, but for the horizon
         assert set(interface.controller_defaults(name)) == set(settings) - {"horizon"}, name
-    with pytest.raises(ValueError, match="unknown controller 'stochastic-tre'; registered: deterministic"):
-        controller_settings("stochastic-tre")
+    with pytest.raises(ValueError, match="unknown controller 'stochastic-tre'; registered: ") as err:
+        controller_settings("stochastic-tre")      # (other tests may have registered theirs)
+    assert "deterministic, ekf-bonmin" in str(err.value)
 
 
 def test_controller_settings_of_a_factory_with_a_required_setting_and_kwargs(monkeypatch):

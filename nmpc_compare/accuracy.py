@@ -1,0 +1,250 @@
+"""How accurate is the closed form for *your* study? The tree search's closed-form values of
+every input sequence against Monte Carlo of the true noisy system, from the beliefs the study's
+runs start from.
+
+For K beliefs (run r = 0 … K-1 of the study: its initial state, its first measurement, the
+tree search's estimator), every open-loop sequence of U^N is scored twice:
+
+- **closed form**: ``StochasticTreeSearch.sequence_values`` with the study's settings (the
+  hybrid-density prediction, whose quality ``max_abs_lost_mass`` hints at);
+- **Monte Carlo**: S samples of the belief pushed through the true nonlinear system with its
+  process noise, the stage rewards averaged; common random numbers across the sequences, so
+  that differences between sequences are estimated far better than the values themselves.
+
+What matters for control is whether the approximation changes the decision, and what that
+costs: the *regret* of a belief is Monte Carlo's value of its best sequence minus Monte
+Carlo's value of the sequence the closed form picks (>= 0 up to sampling error, with a
+paired standard error). Value errors are also given relative to the spread of the values
+between sequences (the scale on which decisions are made).
+
+    nmpc-compare accuracy EXPERIMENT [--beliefs K] [--samples S] [--controller LABEL] [--json FILE]
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from ._validation import check_positive_int
+from .interface import make_controller
+from .mixtures import GaussianMixture
+
+__all__ = ["BeliefAccuracy", "AccuracyReport", "check_accuracy", "monte_carlo_sequence_values"]
+
+#: Largest number of float64 numbers of one Monte Carlo level (sequences x samples x d) held at
+#: once; above it the sequences are scored one first input at a time.
+MC_FLOATS_LIMIT = 2 * 10 ** 7
+
+
+@dataclass(frozen=True)
+class BeliefAccuracy:
+    """One belief: run ``run``'s first measurement y (p,), and the errors of the closed form.
+
+    error_at_choice : closed form - Monte Carlo for the sequence the closed form picks.
+    max_abs_error : the largest |closed form - Monte Carlo| over all sequences.
+    value_spread : Monte Carlo's best minus worst sequence value (the scale of decisions).
+    mc_se : Monte Carlo's standard error of one sequence value (the largest over sequences).
+    regret : Monte Carlo's best value - Monte Carlo's value of the closed form's choice, with its
+        paired standard error ``regret_se`` (0 when both pick the same sequence).
+    """
+
+    run: int
+    measurement: tuple
+    max_abs_lost_mass: float
+    error_at_choice: float
+    max_abs_error: float
+    value_spread: float
+    mc_se: float
+    first_input_closed_form: int
+    first_input_monte_carlo: int
+    regret: float
+    regret_se: float
+
+    @property
+    def same_first_input(self) -> bool:
+        return self.first_input_closed_form == self.first_input_monte_carlo
+
+
+@dataclass(frozen=True)
+class AccuracyReport:
+    """The closed form against Monte Carlo over ``beliefs`` (tuple of BeliefAccuracy)."""
+
+    experiment: str
+    controller: str
+    settings: dict
+    horizon: int
+    samples: int
+    seed: int
+    beliefs: tuple
+
+    @property
+    def agreement(self) -> float:
+        """Share of beliefs where the closed form and Monte Carlo pick the same first input."""
+        return float(np.mean([b.same_first_input for b in self.beliefs]))
+
+    @property
+    def significant_regrets(self) -> int:
+        """Beliefs whose regret exceeds 2 of its standard errors (a real loss, not sampling)."""
+        return int(sum(b.regret > 2 * b.regret_se for b in self.beliefs))
+
+    def summary(self) -> dict:
+        """The figures of the printed table, as a dict."""
+        col = {f: np.array([getattr(b, f) for b in self.beliefs], dtype=float)
+               for f in ("max_abs_lost_mass", "error_at_choice", "max_abs_error", "value_spread", "regret")}
+        rel = np.abs(col["error_at_choice"]) / np.maximum(col["value_spread"], 1e-300)
+        return {
+            "beliefs": len(self.beliefs), "samples": self.samples, "horizon": self.horizon,
+            "lost_mass_median": float(np.median(col["max_abs_lost_mass"])),
+            "lost_mass_max": float(np.max(col["max_abs_lost_mass"])),
+            "abs_error_at_choice_median": float(np.median(np.abs(col["error_at_choice"]))),
+            "abs_error_at_choice_max": float(np.max(np.abs(col["error_at_choice"]))),
+            "error_over_spread_median": float(np.median(rel)),
+            "same_first_input": self.agreement,
+            "regret_mean": float(np.mean(col["regret"])),
+            "regret_max": float(np.max(col["regret"])),
+            "significant_regrets": self.significant_regrets,
+        }
+
+    def to_json(self) -> dict:
+        return {"experiment": self.experiment, "controller": self.controller, "settings": self.settings,
+                "summary": self.summary(), "beliefs": [asdict(b) for b in self.beliefs]}
+
+    def to_frame(self):
+        """One row per belief (pandas DataFrame)."""
+        import pandas as pd
+        rows = [{**asdict(b), "same_first_input": b.same_first_input} for b in self.beliefs]
+        return pd.DataFrame(rows).set_index("run")
+
+    def table(self) -> str:
+        """The per-belief table and the summary, as text."""
+        s = self.summary()
+        lines = [f"{self.experiment}: {self.controller} {self.settings or ''} (horizon N = {self.horizon}), "
+                 f"closed form against {self.samples} Monte Carlo samples per belief",
+                 f"{'run':>4} {'lost mass':>10} {'err@choice':>11} {'max |err|':>10} {'spread':>9} "
+                 f"{'MC se':>8} {'u0 cf/mc':>9} {'regret':>9} {'± se':>8}"]
+        for b in self.beliefs:
+            lines.append(f"{b.run:>4} {b.max_abs_lost_mass:>10.3f} {b.error_at_choice:>+11.2e} "
+                         f"{b.max_abs_error:>10.2e} {b.value_spread:>9.3g} {b.mc_se:>8.1e} "
+                         f"{b.first_input_closed_form:>4}/{b.first_input_monte_carlo:<4} {b.regret:>9.2e} "
+                         f"{b.regret_se:>8.1e}")
+        lines += [
+            f"lost mass: median {s['lost_mass_median']:.3f}, max {s['lost_mass_max']:.3f}",
+            f"|closed form - MC| at the chosen sequence: median {s['abs_error_at_choice_median']:.2e}, "
+            f"max {s['abs_error_at_choice_max']:.2e} ({100 * s['error_over_spread_median']:.1f} % of the "
+            f"spread between sequences, median)",
+            f"same first input as Monte Carlo's best sequence: {100 * s['same_first_input']:.0f} % of "
+            f"{s['beliefs']} beliefs; regret mean {s['regret_mean']:.2e}, max {s['regret_max']:.2e}; "
+            f"{s['significant_regrets']} beliefs with a regret above 2 standard errors",
+        ]
+        return "\n".join(lines)
+
+
+def monte_carlo_sequence_values(system, reward, belief: GaussianMixture, horizon: int, k: int,
+                                samples: int, rng: np.random.Generator):
+    """Monte Carlo of E{g_0^x(x_0) + sum_n [g_n^u(u_n) + g_{n+1}^x(x_{n+1})]} (g_N the terminal
+    reward) for every sequence of U^N from x_0 ~ ``belief`` at time k: the objective of the
+    tree search, on the true system. Common random numbers across the sequences.
+
+    Returns ``(means, totals)``: means (|U|,)*N and, per sequence, the S sample totals
+    (|U|^N, S), from which paired differences and their standard errors follow.
+    """
+    nu, d = system.n_inputs, system.state_dim
+    x0 = belief.sample(samples, rng)                                        # (S, d)
+    eps = rng.standard_normal((horizon, samples, d))                        # shared by all sequences
+    inputs = system.inputs
+    per_first = nu ** horizon * samples * d > MC_FLOATS_LIMIT
+    if nu ** (horizon - 1) * samples * d > MC_FLOATS_LIMIT:
+        raise ValueError(f"samples: {nu}^{horizon - 1} sequences x {samples} samples x {d} states exceed "
+                         f"{MC_FLOATS_LIMIT:.0e} numbers (nmpc_compare.accuracy.MC_FLOATS_LIMIT); "
+                         f"give fewer samples or a shorter horizon")
+
+    def stage_state(n):
+        return reward.stage(n + 1).state if n + 1 < horizon else reward.terminal
+
+    def grow(x, total, n):
+        """From states (B, S, d) after n inputs to (B * |U|, S, d) after n + 1."""
+        u = inputs[None, :, None, :]                                        # (1, |U|, 1, m)
+        nxt = system.simulate_step(x[:, None], u, k + n, eps[n])            # (B, |U|, S, d)
+        g = stage_state(n).evaluate_gm(nxt.reshape(-1, samples, d))         # (B |U|, S)
+        u_reward = reward.stage(n).input_values(nu)                         # (|U|,)
+        total = (total[:, None] + u_reward[None, :, None]).reshape(-1, samples) + g
+        return nxt.reshape(-1, samples, d), total
+
+    x1, t1 = grow(x0[None], reward.stage(0).state.evaluate_gm(x0)[None], 0)     # (|U|, S, d), (|U|, S)
+    branches = [(x1[i:i + 1], t1[i:i + 1]) for i in range(nu)] if per_first else [(x1, t1)]
+    parts = []
+    for x, total in branches:   # one first input at a time if the whole tree is too large at once
+        for n in range(1, horizon):
+            x, total = grow(x, total, n)
+        parts.append(total)
+    totals = np.concatenate(parts, axis=0)
+    return totals.mean(axis=1).reshape((nu,) * horizon), totals
+
+
+def _tree_spec(study, label: str | None):
+    if label is not None:
+        try:
+            spec = study.spec(label)
+        except KeyError:
+            raise ValueError(f"controller: the study has no controller labelled {label!r}; "
+                             f"its controllers: {', '.join(study.labels)}") from None
+        if spec.name != "stochastic-tree":
+            raise ValueError(f"controller: {label!r} is {spec.name!r}; the check scores the closed form "
+                             f"of 'stochastic-tree' (give a label of one, or none for its defaults)")
+        return spec.label, dict(spec.settings)
+    specs = [s for s in study.controllers if s.name == "stochastic-tree"]
+    return ("stochastic-tree", dict(specs[0].settings)) if specs else ("stochastic-tree", {})
+
+
+def check_accuracy(study, *, beliefs: int = 20, samples: int = 20000, controller: str | None = None,
+                   seed: int = 0, progress=None) -> AccuracyReport:
+    """Score the closed form of the study's tree search (``controller``: the label of one of its
+    ``stochastic-tree`` controllers; default the first, or the defaults) against Monte Carlo
+    from the first beliefs of runs 0 … ``beliefs``-1, with ``samples`` samples each.
+
+    ``seed`` seeds the Monte Carlo samples (the beliefs are the study's own). ``progress``: an
+    optional callable given each finished BeliefAccuracy.
+    """
+    from .study.definition import Study, run_noise
+    if not isinstance(study, Study):
+        raise TypeError(f"study must be a Study (load_experiment gives one), got {type(study).__name__}")
+    beliefs = check_positive_int(beliefs, "beliefs")
+    samples = check_positive_int(samples, "samples", minimum=2)
+    seed = check_positive_int(seed, "seed", minimum=0)
+    system, reward = study.problem
+    for n, g in enumerate([reward.stage(n).state for n in range(study.horizon)] + [reward.terminal]):
+        if g.n_dm:
+            where = "the terminal reward" if n == study.horizon else f"the stage-{n} state reward"
+            raise ValueError(f"{where} has a Dirac part, which has no pointwise value to average over "
+                             f"samples: the Monte Carlo check needs Gaussian-mixture rewards")
+    label, settings = _tree_spec(study, controller)
+    tree = make_controller("stochastic-tree", system, reward, **{"horizon": study.horizon, **settings})
+    horizon = tree.horizon
+    rng = np.random.default_rng(seed)
+    rows = []
+    for r in range(beliefs):
+        noise = run_noise(study, r, system.state_dim, system.measurement_dim)
+        y = system.simulate_measurement(noise.x0, 0, noise.measurement[0])
+        tree.reset(np.random.default_rng(noise.controller_seed))
+        belief = tree.estimator.update(0, y)
+        closed = tree.sequence_values(0, belief)
+        lost = tree._max_lost
+        mc, totals = monte_carlo_sequence_values(system, reward, belief, horizon, 0, samples, rng)
+        pick, best = int(np.argmax(closed)), int(np.argmax(mc))
+        shape = closed.shape
+        diff = totals[best] - totals[pick]
+        rows.append(BeliefAccuracy(
+            run=r, measurement=tuple(float(v) for v in y), max_abs_lost_mass=float(lost),
+            error_at_choice=float(closed.flat[pick] - mc.flat[pick]),
+            max_abs_error=float(np.max(np.abs(closed - mc))),
+            value_spread=float(np.max(mc) - np.min(mc)),
+            mc_se=float(np.max(totals.std(axis=1, ddof=1)) / math.sqrt(samples)),
+            first_input_closed_form=int(np.unravel_index(pick, shape)[0]),
+            first_input_monte_carlo=int(np.unravel_index(best, shape)[0]),
+            regret=float(diff.mean()), regret_se=float(diff.std(ddof=1) / math.sqrt(samples))))
+        if progress is not None:
+            progress(rows[-1])
+    return AccuracyReport(experiment=study.experiment, controller=label, settings=settings, horizon=horizon,
+                          samples=samples, seed=seed, beliefs=tuple(rows))

@@ -1,0 +1,111 @@
+"""The closed-form accuracy check (`nmpc-compare accuracy`): its Monte Carlo against exact
+Gaussian values, its two evaluation paths against each other, and what it tells apart."""
+
+import itertools
+import json
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from nmpc_compare import MixtureFunction, Reward, StageReward, System
+from nmpc_compare import accuracy
+from nmpc_compare.accuracy import check_accuracy, monte_carlo_sequence_values
+from nmpc_compare.cli import main
+from nmpc_compare.mixtures import GaussianMixture
+from nmpc_compare.study import Study, UniformBox, load_experiment
+
+Q, P0 = 0.3, 0.5
+INPUTS = [-1.0, 0.0, 1.0]
+G = dict(w=[1.0, -0.4], mu=[1.0, -1.0], var=[0.8, 0.3])
+TABLE = [-0.05, 0.0, -0.02]
+TERMINAL = dict(w=[2.0], mu=[0.5], var=[1.5])
+
+
+def line():
+    return System(dynamics=lambda x, u: x + u, state_dim=1, inputs=INPUTS, process_noise=[[Q]],
+                  measurement_noise=[[P0]], region=([-6.0], [6.0]))
+
+
+def line_reward():
+    stage = StageReward(MixtureFunction(gm_weights=G["w"], gm_means=[[m] for m in G["mu"]],
+                                        gm_covs=[[[v]] for v in G["var"]]), input_table=TABLE)
+    terminal = MixtureFunction(gm_weights=TERMINAL["w"], gm_means=[[m] for m in TERMINAL["mu"]],
+                               gm_covs=[[[v]] for v in TERMINAL["var"]])
+    return Reward(stage, terminal=terminal)
+
+
+def expected_gm(g, mean, var):
+    """E{sum_j w_j N(x; mu_j, v_j)} for x ~ N(mean, var), by hand (scipy)."""
+    return sum(w * stats.norm(mu, np.sqrt(v + var)).pdf(mean) for w, mu, v in zip(g["w"], g["mu"], g["var"]))
+
+
+def test_the_monte_carlo_equals_the_exact_values_of_a_linear_gaussian_system():
+    system, reward, N = line(), line_reward(), 3
+    m0 = 0.4
+    belief = GaussianMixture.gaussian([m0], [[P0]])
+    mc, totals = monte_carlo_sequence_values(system, reward, belief, N, 0, 200_000, np.random.default_rng(1))
+    assert mc.shape == (3, 3, 3) and totals.shape == (27, 200_000)
+    se = totals.std(axis=1).reshape(mc.shape) / np.sqrt(200_000)
+    for seq in itertools.product(range(3), repeat=N):
+        mean, var = m0, P0
+        exact = expected_gm(G, mean, var)
+        for n, i in enumerate(seq):
+            mean, var = mean + INPUTS[i], var + Q
+            exact += TABLE[i] + expected_gm(TERMINAL if n == N - 1 else G, mean, var)
+        assert abs(mc[seq] - exact) < 4.5 * se[seq], (seq, mc[seq], exact, se[seq])
+
+
+def test_scoring_one_first_input_at_a_time_gives_the_same_values(monkeypatch):
+    system, reward = line(), line_reward()
+    belief = GaussianMixture.gaussian([0.4], [[P0]])
+    whole, _ = monte_carlo_sequence_values(system, reward, belief, 3, 0, 3000, np.random.default_rng(5))
+    monkeypatch.setattr(accuracy, "MC_FLOATS_LIMIT", 3 ** 3 * 3000 - 1)      # too large at once
+    split, _ = monte_carlo_sequence_values(system, reward, belief, 3, 0, 3000, np.random.default_rng(5))
+    assert np.array_equal(whole, split)
+
+
+def test_the_check_separates_a_good_placement_from_a_single_point():
+    rw = load_experiment("robot-wall")
+    good = check_accuracy(rw, beliefs=4, samples=20000)
+    one = check_accuracy(rw.replace(controllers=["deterministic", ("stochastic-tree", {"points_per_axis": 1})]),
+                         beliefs=4, samples=20000)
+    assert good.settings == {} and one.settings == {"points_per_axis": 1}
+    g, o = good.summary(), one.summary()
+    # the default placement is within a few hundredths of Monte Carlo (docs: 0.4 % relative), the
+    # single point (the belief's spread ignored) far from it, well beyond sampling error
+    assert g["abs_error_at_choice_max"] < 0.05 and good.agreement == 1.0
+    assert o["abs_error_at_choice_median"] > 5 * g["abs_error_at_choice_median"]
+    assert all(abs(b.error_at_choice) > 4 * b.mc_se for b in one.beliefs)
+    assert 0.2 < g["lost_mass_median"] < 0.3          # docs/hybrid_densities.md: about 0.23
+    # the beliefs are the study's own: run r's first measurement
+    from nmpc_compare.study import run_noise
+    noise = run_noise(rw, 2, 2, 2)
+    y = rw.problem[0].simulate_measurement(noise.x0, 0, noise.measurement[0])
+    assert good.beliefs[2].measurement == tuple(y)
+
+
+def test_a_dirac_reward_or_a_controller_that_is_not_a_tree_search_is_refused():
+    def dirac_reward():       # a Dirac terminal reward (g_0 needs pointwise values in any study)
+        return Reward(line_reward().stage(0), terminal=MixtureFunction(dm_weights=[1.0], dm_points=[[0.0]]))
+    study = Study(experiment="d", system=line, reward=dirac_reward, initial=UniformBox([-1.0], [1.0]),
+                  controllers=["deterministic"], baseline="deterministic", runs=2, steps=2, seed=0, horizon=2)
+    with pytest.raises(ValueError, match="the terminal reward has a Dirac part"):
+        check_accuracy(study, beliefs=1, samples=10)
+    with pytest.raises(ValueError, match="'deterministic' is 'deterministic'"):
+        check_accuracy(load_experiment("robot-wall"), controller="deterministic")
+    with pytest.raises(ValueError, match="no controller labelled 'tree-9'"):
+        check_accuracy(load_experiment("robot-wall"), controller="tree-9")
+
+
+def test_the_command_prints_the_table_and_writes_strict_json(tmp_path, capsys):
+    out = tmp_path / "acc.json"
+    assert main(["accuracy", "robot-wall", "--beliefs", "2", "--samples", "2000", "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "closed form against 2000 Monte Carlo samples per belief" in printed
+    assert "same first input as Monte Carlo's best sequence" in printed
+    data = json.loads(out.read_text(), parse_constant=lambda c: pytest.fail(c))
+    assert data["summary"]["beliefs"] == 2 and len(data["beliefs"]) == 2
+    assert main(["accuracy", "robot-wall", "--samples", "0"]) == 2
+    assert main(["accuracy", "robot-wall", "--controller", "particle"]) == 2
+    assert "the check scores the closed form of 'stochastic-tree'" in capsys.readouterr().err
