@@ -356,6 +356,54 @@ def test_a_serial_execution_that_a_crash_ended_records_the_pair_as_failed_when_r
     assert not store.read(crash_key, 1).ok
 
 
+def _kill_marker(out, study, label, run):
+    """What a kill -9 of a serial execution in the middle of (label, run) leaves: its marker, no run file."""
+    store = ResultStore(out)
+    os.unlink(store.path(study.spec(label).key, run))
+    os.makedirs(os.path.join(out, ".running"), exist_ok=True)
+    open(os.path.join(out, ".running", f"{study.spec(label).key}.r{run}"), "w").close()
+
+
+def test_a_suspect_no_child_can_compute_is_computed_here_not_stored_as_failed(tmp_path):
+    # the child of a script without the main guard dies starting; a study of lambdas does not
+    # pickle: in both the suspect was innocent (killed), and it was stored as "died computing"
+    import subprocess
+    import sys
+    script = tmp_path / "noguard.py"
+    script.write_text("from nmpc_compare.study import load_experiment, run_study\n"
+                      "study = load_experiment('robot-wall').replace(runs=2, steps=3, horizon=2, "
+                      "controllers=['deterministic'])\n"
+                      f"print(run_study(study, {str(tmp_path / 'out')!r}, workers=1).failed)\n")
+    first = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
+    assert first.returncode == 0 and first.stdout.split()[-1] == "0", first.stderr
+    study = load_experiment("robot-wall").replace(runs=2, steps=3, horizon=2, controllers=["deterministic"])
+    before = ResultStore(tmp_path / "out").read(study.spec("deterministic").key, 1)
+    _kill_marker(tmp_path / "out", study, "deterministic", 1)
+    again = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0 and again.stdout.split()[-1] == "0", again.stderr
+    assert ResultStore(tmp_path / "out").read(study.spec("deterministic").key, 1).same_result(before)
+
+    lambdas = study.replace(system=lambda: rw.robot_wall_system(), reward=lambda: rw.robot_wall_reward())
+    out = tmp_path / "lambdas"
+    run_study(lambdas, out, workers=1)
+    key = lambdas.spec("deterministic").key
+    before = ResultStore(out).read(key, 0)
+    _kill_marker(out, lambdas, "deterministic", 0)
+    outcome = run_study(lambdas, out, workers=1)
+    assert (outcome.computed, outcome.failed) == (1, 0) and ResultStore(out).read(key, 0).same_result(before)
+
+
+def test_computing_one_suspect_alone_keeps_the_other_suspects_markers(tmp_path):
+    from nmpc_compare.study import execution
+    study = STUDY.replace(runs=2, controllers=["deterministic"])
+    run_study(study, tmp_path, workers=1)
+    for r in (0, 1):
+        _kill_marker(tmp_path, study, "deterministic", r)
+    running = str(tmp_path / ".running")
+    record = execution._alone(study, ("deterministic", 0), running)
+    assert record.ok and execution._in_flight(study, running) == [("deterministic", 1)]
+
+
 def test_a_malformed_manifest_is_a_named_error(tmp_path):
     from nmpc_compare.study import write_report
     run_study(STUDY.replace(runs=1), tmp_path, workers=1)

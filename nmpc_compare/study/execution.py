@@ -18,6 +18,7 @@ import contextlib
 import json
 import multiprocessing
 import os
+import pickle
 import threading
 import sys
 import time
@@ -209,7 +210,7 @@ def _task(study: Study, label: str, run: int, running: str | None = None) -> Run
     pools: which pairs were in flight when a worker died)."""
     if running is None:
         return run_closed_loop(study, label, run)
-    marker = os.path.join(running, f"{study.spec(label).key}.r{run}")
+    marker = _marker(study, label, run, running)
     open(marker, "w").close()
     try:
         return run_closed_loop(study, label, run)
@@ -236,9 +237,27 @@ def _serial(study, todo, running: str, suspects: set):
     """Compute the pairs here, one after the other, each marked in ``running`` while it runs.
     A pair in ``suspects`` was in flight when an earlier serial execution died (killed, or a
     crash in native code that took this process with it): it runs alone in a child process,
-    so that a crash is recorded as failed instead of ending every execution at that pair."""
+    so that a crash is recorded as failed instead of ending every execution at that pair.
+    Where no child can compute it (a study that does not pickle, a script without the main
+    guard), it runs here as any other pair."""
+    isolate = True
     for label, run in todo:
-        yield _alone(study, (label, run), running) if (label, run) in suspects else _task(study, label, run, running)
+        record = None
+        if (label, run) in suspects and isolate:
+            try:
+                record = _alone(study, (label, run), running)
+            except _NoChild:
+                isolate = False
+        yield record if record is not None else _task(study, label, run, running)
+
+
+class _NoChild(Exception):
+    """A child process could not compute a pair at all (it did not start, or the study did not
+    pickle): nothing is known of the pair."""
+
+
+def _marker(study, label: str, run: int, running: str) -> str:
+    return os.path.join(running, f"{study.spec(label).key}.r{run}")
 
 
 def _in_flight(study, running: str) -> list:
@@ -250,11 +269,19 @@ def _in_flight(study, running: str) -> list:
 
 
 def _alone(study, pair, running: str) -> RunRecord:
-    """The record of ``pair`` computed alone in a child process; failed, with why, if it dies."""
+    """The record of ``pair`` computed alone in a child process; failed, with why, if the child
+    dies computing it. Raises ``_NoChild`` if the child never started on it."""
+    try:
+        pickle.dumps(study)
+    except Exception as exc:          # a lambda factory of a study made in Python, say
+        raise _NoChild(f"the study cannot be sent to a child process ({type(exc).__name__}: {exc})") from None
     try:
         with contextlib.closing(_pool_pass(study, [pair], 1, running)) as alone_pass:
             return next(alone_pass)                  # (closing: its pool shuts down here)
     except BrokenProcessPool as exc:
+        if not os.path.exists(_marker(study, *pair, running)):      # it died before starting on the pair
+            raise _NoChild(f"the child process died before computing the pair ({exc})") from None
+        os.unlink(_marker(study, *pair, running))
         return _died_record(study, *pair, f"the worker process {_DIED} "
                                           f"(BrokenProcessPool: {exc}); a crash in native code?")
 
@@ -315,7 +342,11 @@ def _pool(study, todo, workers, running: str):
                 hint = f"; if the script has no guard, {_GUARD_HINT}" if _main_is_reimported() else ""
                 raise BrokenProcessPool(f"a worker process of the study died ({exc}){hint}") from exc
             for pair in in_flight:
-                record = _alone(study, pair, running)
+                try:
+                    record = _alone(study, pair, running)
+                except _NoChild as alone:
+                    hint = f"; if the script has no guard, {_GUARD_HINT}" if _main_is_reimported() else ""
+                    raise BrokenProcessPool(f"a worker process of the study died ({alone}){hint}") from exc
                 del left[pair]
                 yield record
 
@@ -325,8 +356,9 @@ def _pool_pass(study, todo, workers, running: str):
     # (Plain fork would copy this process's threads' locks; spawn would re-import per worker.)
     ctx = multiprocessing.get_context("forkserver")
     ctx.set_forkserver_preload(["nmpc_compare.study.execution", "nmpc_compare.controllers", "baselines"])
-    for name in os.listdir(running):                 # markers of a pass that broke
-        os.unlink(os.path.join(running, name))
+    for label, run in todo:        # its pairs' markers of a pass that broke (no one else's)
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(_marker(study, label, run, running))
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_watch_parent,
                              initargs=(os.getpid(),)) as ex:
         pending = {ex.submit(_task, study, label, run, running) for label, run in todo}
@@ -359,13 +391,14 @@ def _connect(address):
         raise StudyError(f"cannot connect to the Dask scheduler (--scheduler) at {address!r}: {exc}") from None
 
 
-def _dask(study, todo, client):
+def _dask(study, todo, client, fail_fast: bool = False):
     """Records of the pairs in ``todo`` computed on a Dask cluster, as they finish.
 
     A pair whose workers die (``KilledWorker``, once the scheduler's allowed failures are used
     up) may be innocent: the scheduler also counts a death against the pairs queued on that
     worker. So those pairs are computed again one at a time, as the local pool does; a pair
-    whose workers die alone is recorded as failed, with why."""
+    whose workers die alone is recorded as failed, with why. With ``fail_fast`` a suspect is
+    computed again at once (not after the others), so that a study stops at its first crash."""
     from distributed import KilledWorker, as_completed
     from distributed.comm.core import CommClosedError
     futures = {}
@@ -391,10 +424,12 @@ def _dask(study, todo, client):
         suspects = []
         for fut in as_completed([submit(label, run) for label, run in todo]):
             record = outcome(fut, alone=False)
-            if record is None:
-                suspects.append(futures[fut])
-            else:
+            if record is not None:
                 yield record
+            elif fail_fast:
+                yield outcome(submit(*futures[fut]), alone=True)
+            else:
+                suspects.append(futures[fut])
         for label, run in suspects:
             yield outcome(submit(label, run), alone=True)
     finally:
@@ -479,7 +514,7 @@ def _execute_locked(study, store, *, workers, client, fail_fast, retry_failed, p
     if not todo:
         source: Iterable = iter(())
     elif client is not None:
-        source = _dask(study, todo, client)
+        source = _dask(study, todo, client, fail_fast)
     else:
         running = os.path.join(store.root, ".running")
         os.makedirs(running, exist_ok=True)
