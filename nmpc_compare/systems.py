@@ -54,9 +54,9 @@ def _refuse_nan_constant(expr, name: str) -> None:
     fn = ca.Function("probe", ca.symvar(expr), [expr])
     for i in range(fn.n_instructions()):
         if fn.instruction_id(i) == ca.OP_CONST and math.isnan(fn.instruction_constant(i)):
-            raise ValueError(f"{name} holds the constant NaN: a function of the math module (math.sin, "
-                             f"math.exp, ...) turns a CasADi symbol into NaN; use numpy's (np.sin) or "
-                             f"CasADi's (casadi.sin) instead")
+            raise ValueError(f"{name} holds the constant NaN, which makes the model NaN; most often a "
+                             f"function of the math module (math.sin, math.exp, ...) turned a CasADi "
+                             f"symbol into NaN: use numpy's (np.sin) or CasADi's (casadi.sin) instead")
 
 
 def _validate_inputs(inputs) -> np.ndarray:

@@ -35,7 +35,7 @@ def test_a_math_function_on_a_symbol_is_refused_naming_the_cause(where):
         kw["process_noise"] = lambda x, u: ca.diag(ca.vertcat(0.01, 0.01 * math.exp(x[0])))
     else:
         kw["measurement"] = lambda x: [math.atan(x[0]), x[1]]
-    with pytest.raises(ValueError, match=rf"^{where} holds the constant NaN: a function of the math module"):
+    with pytest.raises(ValueError, match=rf"^{where} holds the constant NaN, which makes the model NaN; most often a function of the math module"):
         System(**kw)
 
 

@@ -214,6 +214,57 @@ def test_a_stored_label_with_other_settings_is_listed_with_them(tmp_path):
     assert (found.label, found.settings, found.runs) == ("stochastic-tree", {"points_per_axis": 3}, 1)
 
 
+def test_a_stored_controller_the_study_file_no_longer_has_gets_no_command_that_recomputes_it(tmp_path, capsys):
+    """A label that --controllers would resolve to other settings (here the registered name's
+    defaults) must not be offered: that command would compute every run anew and still leave
+    the stored ones out. The report says to add the stored settings to the study instead."""
+    import os
+    from nmpc_compare.cli import main
+    path = tmp_path / "few.py"
+    text = ("from experiments.robot_wall import make_study\n"
+            "study = make_study().replace(experiment='few', runs=2, steps=3, horizon=2, "
+            "controllers=['deterministic', {extra}])\n")
+    path.write_text(text.format(extra="('particle', {'n_particles': 5})"))
+    out = str(tmp_path / "out")
+    argv = ["run", str(path), "--workers", "1", "--no-progress", "--out", out]
+    assert main(argv) == 0
+    path.write_text(text.format(extra="'stochastic-tree'"))        # particle dropped from the file
+    assert main(argv) == 0
+    capsys.readouterr()
+    report = open(os.path.join(out, "report.md")).read()
+    note = _report_line(report, "**Stored but not in this report:**")
+    assert '`particle` (`particle` with settings {"n_particles": 5}; 2 runs stored)' in note
+    assert "--controllers naming them" not in note and "`--controllers`" not in note
+    assert "add `(name, settings, label)` with those settings" in report
+
+
+def test_without_its_study_the_report_keeps_the_reward_figure_drawn_for_these_runs(tmp_path):
+    import os
+    import shutil
+    from nmpc_compare.study import write_report
+    path = tmp_path / "few.py"
+    path.write_text("from experiments.robot_wall import make_study\n"
+                    "study = make_study().replace(experiment='few', runs=2, steps=3, horizon=2, "
+                    "controllers=['deterministic', 'stochastic-dp'])\n")
+    out = tmp_path / "out"
+    run_study(load_experiment(str(path)), out, workers=1)
+    write_report(out)
+    assert (out / "reward.png").exists() and (out / "value_function.png").exists()
+    drawn = (out / "reward.png").read_bytes()
+    shutil.move(path, tmp_path / "away.py")                        # results copied without the file, say
+    write_report(out)
+    assert (out / "reward.png").read_bytes() == drawn and (out / "value_function.png").exists()
+    report = (out / "report.md").read_text()
+    assert "**Reward and value-function figures not redrawn:**" in report and "could not be loaded" in report
+    assert "![reward.png](reward.png)" in report
+    # a figure that no longer applies (no DP controller any more) is removed
+    shutil.move(tmp_path / "away.py", path)
+    path.write_text(path.read_text().replace(", 'stochastic-dp'", ""))
+    run_study(load_experiment(str(path)), out, workers=1)
+    write_report(out)
+    assert (out / "reward.png").exists() and not os.path.exists(out / "value_function.png")
+
+
 def test_lost_mass_is_summarised_per_controller_and_warned_above_the_threshold():
     """M4, by hand: the median and max of |max_abs_lost_mass| over every stored step that records
     it; controllers without the key (the DP's diagnostics) are left out."""

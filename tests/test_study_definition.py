@@ -385,3 +385,32 @@ def test_a_loaded_study_given_another_reward_is_rebuilt_with_it_in_the_workers()
     # changes that keep the problem keep the source
     assert loaded.replace(runs=5).source == "robot-wall"
     assert loaded.replace(reward=loaded.reward).source == "robot-wall"
+
+
+STUDY_FILE = """
+from experiments.robot_wall import make_study
+from nmpc_compare import MixtureFunction, Reward
+def reward():
+    return Reward(MixtureFunction(gm_weights=[1.0], gm_means=[[PEAK, 0.0]], gm_covs=[[[1.0, 0.0], [0.0, 0.1]]]))
+study = make_study().replace(experiment="edited", runs=2, steps=3, horizon=2, reward=reward,
+                             controllers=["deterministic"])
+"""
+
+
+def test_an_edited_study_file_is_loaded_anew_and_its_running_study_refuses_the_edit(tmp_path):
+    import pickle
+    from nmpc_compare.study import execution
+    path = tmp_path / "edited.py"
+    path.write_text(STUDY_FILE.replace("PEAK", "1.0"))
+    first = load_experiment(str(path))
+    first.identity                                      # computed, as run_study does
+    sent = pickle.dumps(first)                          # what a worker receives (identity included)
+    assert pickle.loads(sent).__dict__.get("stale") is None
+    path.write_text(STUDY_FILE.replace("PEAK", "3.0"))  # edited while the study runs
+    second = load_experiment(str(path))                 # this process sees the edit, as a new one would
+    g = second.problem[1].stage(0).state
+    assert float(g(np.array([[3.0, 0.0]]))[0]) == pytest.approx(1 / (2 * np.pi * np.sqrt(0.1)), rel=1e-12)
+    assert second.identity != first.identity
+    worker = pickle.loads(sent)                         # a worker rebuilding the first study now
+    with pytest.raises(StudyError, match="changed while its study ran"):
+        execution._task(worker, "deterministic", 0)

@@ -332,14 +332,41 @@ def _rebuild(system, reward, fields, identity=None):
 
 
 @functools.lru_cache(maxsize=32)
-def _loaded(source: str) -> Study:
+def _loaded(source: str, version) -> Study:
     from .loading import load_experiment
     return load_experiment(source)
 
 
+def _version(source: str):
+    """What tells an edited study file apart (its content's hash); None for a registered name.
+    A long-lived worker (Dask) must not keep the study of a file edited since."""
+    if not (source.endswith(".py") or os.sep in source):
+        return None
+    try:
+        with open(source, "rb") as fh:
+            return hashlib.sha256(fh.read()).hexdigest()
+    except OSError:
+        return None            # load_experiment says why
+
+
+_REBUILT_FINGERPRINTS: dict = {}
+
+
 def _rebuild_from_source(source, fields, identity=None):
-    base = _loaded(source)
-    return _with_identity(Study(system=base.system, reward=base.reward, **fields), identity)
+    version = _version(source)
+    base = _loaded(source, version)
+    study = Study(system=base.system, reward=base.reward, **fields)
+    if identity is not None and version is not None:
+        # a study file edited while its study runs would give the workers another problem than
+        # the one its runs are stored under: mark it, so that its tasks refuse to run
+        key = (source, version, study.steps, study.horizon, repr(study.initial.describe()))
+        if key not in _REBUILT_FINGERPRINTS:
+            _REBUILT_FINGERPRINTS[key] = study.problem_fingerprint()
+        if identity_of(study.describe(), _REBUILT_FINGERPRINTS[key]) != identity:
+            study.__dict__["stale"] = (f"the study file {source} changed while its study ran (its system, "
+                                       f"reward or definition differ from those the runs are stored under); "
+                                       f"the runs stored so far are kept: run the command again")
+    return _with_identity(study, identity)
 
 
 _PROBLEMS: dict = {}

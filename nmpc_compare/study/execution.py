@@ -208,6 +208,9 @@ def _task(study: Study, label: str, run: int, running: str | None = None) -> Run
     """One (controller, run) closed loop; module-level, so that process pools and Dask workers can
     import it. ``running``: a folder where the pair is marked while it is computed (process
     pools: which pairs were in flight when a worker died)."""
+    stale = study.__dict__.get("stale")          # its study file was edited while it ran
+    if stale:
+        raise StudyError(stale)
     if running is None:
         return run_closed_loop(study, label, run)
     marker = _marker(study, label, run, running)

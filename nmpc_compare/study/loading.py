@@ -85,23 +85,38 @@ def _import_file(path: str):
     digest = hashlib.sha256(path.encode()).hexdigest()[:12]
     name = f"_nmpc_study_{os.path.splitext(os.path.basename(path))[0]}_{digest}"
     name = "".join(ch if ch.isalnum() or ch == "_" else "_" for ch in name)
-    if name in sys.modules:
-        return sys.modules[name]
+    # The same file again is the module imported before, unless the file changed since: an
+    # edited study file is what the next load in this process sees (as a new process would).
+    try:
+        with open(path, "rb") as fh:
+            content = hashlib.sha256(fh.read()).hexdigest()
+    except OSError as exc:
+        raise StudyError(f"cannot read the study file {path}: {exc.strerror or exc}") from None
+    loaded = sys.modules.get(name)
+    if loaded is not None and getattr(loaded, "__nmpc_content__", None) == content:
+        return loaded
     spec = importlib.util.spec_from_file_location(name, path)
     if spec is None or spec.loader is None:
         raise StudyError(f"cannot import the study file {path}")
     module = importlib.util.module_from_spec(spec)
+    module.__nmpc_content__ = content
     sys.modules[name] = module
     try:
         spec.loader.exec_module(module)
     except Exception as exc:
-        del sys.modules[name]
+        if loaded is not None:
+            sys.modules[name] = loaded
+        else:
+            del sys.modules[name]
         # one line for the command line: the error and where in the study file it arose
         where = [f for f in traceback.extract_tb(exc.__traceback__) if os.path.abspath(f.filename) == path]
         at = f" (line {where[-1].lineno})" if where else ""
         raise StudyError(f"the study file {path} failed to load{at}: {type(exc).__name__}: {exc}") from exc
     except BaseException:
-        del sys.modules[name]
+        if loaded is not None:
+            sys.modules[name] = loaded
+        else:
+            del sys.modules[name]
         raise
     return module
 

@@ -75,6 +75,14 @@ class StoredController:
     runs: int
 
 
+def _nameable(study, c: StoredController) -> bool:
+    """Whether ``--controllers`` naming ``c.label`` gives back its stored runs (its key): the
+    study file's controller of that label, or else the registered name at its defaults."""
+    specs = {s.label: s for s in study.controllers} if study is not None else {}
+    spec = specs.get(c.label, ControllerSpec(c.label))
+    return spec.key == c.key
+
+
 _RUN_FILE = re.compile(r"r\d+\.json")
 
 
@@ -238,19 +246,20 @@ def _with_controllers(command: str | None, labels: list) -> str | None:
     return " ".join(shlex.quote(a) for a in kept + ["--controllers", ",".join(labels)])
 
 
-def _stored_elsewhere_lines(definition, stored: tuple, command: str | None) -> list:
+def _stored_elsewhere_lines(definition, stored: tuple, command: str | None, study=None) -> list:
     """Which stored controllers this report leaves out, and the command that includes them."""
     if not stored:
         return []
     labels = [c["label"] for c in definition["controllers"]]
-    by_label = [c for c in stored if c.label not in labels]          # --controllers can name these
-    other = [c for c in stored if c.label in labels]                 # a reported label, other settings
+    # --controllers can name these; the others need their settings back in the study
+    by_label = [c for c in stored if c.label not in labels and _nameable(study, c)]
+    other = [c for c in stored if c not in by_label]
 
     def runs(c):
         return f"{c.runs} run{'s' if c.runs != 1 else ''} stored"
     lines = ["**Stored but not in this report:** "
              + "; ".join([f"`{c.label}` ({runs(c)})" for c in by_label]
-                         + [f"`{c.label}` with settings {json.dumps(c.settings, sort_keys=True)} ({runs(c)})"
+                         + [f"`{c.label}` (`{c.name}` with settings {json.dumps(c.settings, sort_keys=True)}; {runs(c)})"
                             for c in other])
              + ". This report covers the controllers that the last run on this directory named "
                "(study.json records that run's definition)."]
@@ -267,8 +276,9 @@ def _stored_elsewhere_lines(definition, stored: tuple, command: str | None) -> l
                          f"(`study.replace(controllers=[...])` naming {', '.join(f'`{w}`' for w in wanted)}); "
                          "no run already stored is computed again.")
     if other:
-        lines += ["", "(A controller listed with its settings was stored under a label this report uses "
-                  "for other settings: give those settings back, e.g. under another label, to report it.)"]
+        lines += ["", "(A controller listed with its settings was stored under a label that the study "
+                  "now gives other settings, or none: to report it, add `(name, settings, label)` with "
+                  "those settings to the study's controllers.)"]
     return lines + [""]
 
 
@@ -303,7 +313,7 @@ def _approximation_lines(summaries: tuple) -> list:
 
 
 def _markdown(definition, stats: StudyStatistics, figures: list[str], command: str | None, *,
-              stored: tuple = (), approximation: tuple = ()) -> str:
+              stored: tuple = (), approximation: tuple = (), study=None) -> str:
     """report.md's text. ``stored``: the StoredController-s the definition leaves out;
     ``approximation``: the LostMassSummary-s of the controllers that record lost mass."""
     base = definition["baseline"]
@@ -312,7 +322,7 @@ def _markdown(definition, stats: StudyStatistics, figures: list[str], command: s
               f"seed {definition['seed']}, baseline `{base}`; {_initial_text(definition['initial'])}.", ""]
     if command:
         lines += ["Command:", "", f"    {command}", ""]
-    lines += _stored_elsewhere_lines(definition, stored, command)
+    lines += _stored_elsewhere_lines(definition, stored, command, study)
     lines += ["**Average step reward** of a run: the mean over k = 0 … T-1 of the stage reward "
               "g_0(x_k, u_k) = g_0^x(x_k) + g_0^u(u_k) at the *true* state x_k and the applied input u_k. "
               "The table gives its mean over a controller's completed runs with a 95 % t-interval "
@@ -809,17 +819,24 @@ def write_report(out, *, study=None, command: str | None = None, workers: int = 
         jobs.append(("value_function.png", _draw_value_function, (study, definition)))
     drawn = _draw([(fn, (os.path.join(root, name),) + args) for name, fn, args in jobs], workers)
     figures = [name for (name, _, _), ok in zip(jobs, drawn) if ok is True]
-    for name in FIGURES:        # a figure of an earlier report that this one does not draw is stale
-        if name not in figures:
+    # Without the study, the reward and value-function figures of an earlier report (drawn for
+    # these very runs: another problem is another study) are kept; any other figure this report
+    # does not draw is stale.
+    kept = [name for name in ("reward.png", "value_function.png")
+            if study is None and os.path.exists(os.path.join(root, name))]
+    for name in FIGURES:
+        if name not in figures and name not in kept:
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(os.path.join(root, name))
-    text = _markdown(definition, stats, figures, command, stored=stored_elsewhere(root, definition),
-                     approximation=lost_mass_summary(records))
-    if edited:
-        text += (f"\n**Reward and value-function figures left out:** {edited} defines another study now "
-                 "than the one these runs were stored for.\n")
-    elif unloadable:
-        text += f"\n**Reward and value-function figures left out:** {unloadable}.\n"
+    text = _markdown(definition, stats, figures + kept, command, stored=stored_elsewhere(root, definition),
+                     approximation=lost_mass_summary(records), study=study)
+    why = (f"{edited} defines another study now than the one these runs were stored for" if edited
+           else unloadable)
+    if why and kept:
+        text += (f"\n**Reward and value-function figures not redrawn:** {why}; "
+                 f"{' and '.join(kept)} {'is' if len(kept) == 1 else 'are'} kept from an earlier report of these runs.\n")
+    elif why:
+        text += f"\n**Reward and value-function figures left out:** {why}.\n"
     for (name, _, _), why in zip(jobs, drawn):
         if isinstance(why, str):
             text += f"\n**{name} left out:** {why}.\n"

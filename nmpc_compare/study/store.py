@@ -40,7 +40,10 @@ class RunRecord:
     """One closed loop: (T+1, d) states, (T, m) inputs, (T,) input indices, (T, p) measurements,
     (T,) rewards at the true states, (T,) step wall times, (T,) predicted values, (T,) fallback
     flags and reasons, per-step diagnostics (their JSON-serialisable part); status "ok" or
-    "failed" with the error message; ``steps_done`` steps completed before a failure."""
+    "failed" with the error message; ``steps_done`` steps completed before a failure.
+
+    Stored as strict JSON: a non-finite number is null, read back as NaN in the float arrays
+    and as None in the diagnostics (and +-inf reads back as NaN)."""
 
     label: str
     key: str
