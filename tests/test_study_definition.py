@@ -414,3 +414,22 @@ def test_an_edited_study_file_is_loaded_anew_and_its_running_study_refuses_the_e
     worker = pickle.loads(sent)                         # a worker rebuilding the first study now
     with pytest.raises(StudyError, match="changed while its study ran"):
         execution._task(worker, "deterministic", 0)
+
+
+def test_a_factory_from_a_study_file_given_by_replace_reaches_a_fresh_process(tmp_path):
+    # the file's module exists only where the file was loaded: a worker failed to unpickle it
+    import pickle
+    import subprocess
+    import sys
+    path = tmp_path / "two_rewards.py"
+    path.write_text(STUDY_FILE.replace("PEAK", "1.0") + "\n\ndef other_reward():\n    return reward()\n")
+    loaded = load_experiment(str(path))
+    other = loaded.replace(reward=loaded.reward.__globals__["other_reward"])
+    assert other.source is None
+    (tmp_path / "study.pkl").write_bytes(pickle.dumps(other))
+    code = ("import pickle, sys; s = pickle.load(open(sys.argv[1], 'rb')); "
+            "print(s.reward.__name__, s.reward.__module__.startswith('_nmpc_study_two_rewards'), s.identity)")
+    out = subprocess.run([sys.executable, "-c", code, str(tmp_path / "study.pkl")], capture_output=True,
+                         text=True, timeout=120, cwd=str(tmp_path))
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["other_reward", "True", other.identity]

@@ -20,6 +20,7 @@ import functools
 import hashlib
 import json
 import os
+import sys
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
@@ -306,7 +307,7 @@ class Study:
         identity = self.__dict__.get("identity")
         if self.source is not None:
             return (_rebuild_from_source, (self.source, fields, identity))
-        return (_rebuild, (self.system, self.reward, fields, identity))
+        return (_rebuild, (_portable(self.system), _portable(self.reward), fields, identity))
 
 
 def _with_identity(study: "Study", identity: str | None) -> "Study":
@@ -327,8 +328,33 @@ def identity_of(definition: dict, problem: str) -> str:
 _IDENTITY_FIELDS = ("experiment", "initial", "steps", "seed", "horizon", "baseline")
 
 
+def _portable(fn):
+    """A factory defined in a study file, by the file's path and the factory's name: the file's
+    module (``_nmpc_study_*``) exists only where the file was loaded, so a worker could not
+    unpickle a plain reference to it. Anything else is pickled as it is."""
+    module = sys.modules.get(getattr(fn, "__module__", None) or "")
+    qualname = getattr(fn, "__qualname__", "")
+    if (module is not None and module.__name__.startswith("_nmpc_study_") and getattr(module, "__file__", None)
+            and "<" not in qualname):
+        return (_FROM_STUDY_FILE, module.__file__, qualname)
+    return fn
+
+
+_FROM_STUDY_FILE = "nmpc-compare: a factory of a study file"
+
+
+def _resolved(ref):
+    if isinstance(ref, tuple) and len(ref) == 3 and ref[0] == _FROM_STUDY_FILE:
+        from .loading import _import_file
+        obj = _import_file(ref[1])
+        for part in ref[2].split("."):
+            obj = getattr(obj, part)
+        return obj
+    return ref
+
+
 def _rebuild(system, reward, fields, identity=None):
-    return _with_identity(Study(system=system, reward=reward, **fields), identity)
+    return _with_identity(Study(system=_resolved(system), reward=_resolved(reward), **fields), identity)
 
 
 @functools.lru_cache(maxsize=32)
