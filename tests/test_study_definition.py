@@ -364,7 +364,7 @@ def test_duplicate_labels_say_how_to_label_them():
     assert message.endswith("(name, settings, label) or ControllerSpec(name, settings, label)")
 
 
-def _other_reward():
+def _peak_at_3_reward():
     """The robot-wall reward with its peak moved to x = 3: another problem than the file's."""
     from nmpc_compare import MixtureFunction, Reward, StageReward
     return Reward(StageReward(MixtureFunction(gm_weights=[1.0], gm_means=[[3.0, 0.0]],
@@ -374,10 +374,10 @@ def _other_reward():
 def test_a_loaded_study_given_another_reward_is_rebuilt_with_it_in_the_workers():
     import pickle
     loaded = load_experiment("robot-wall").replace(runs=2, steps=3)
-    other = loaded.replace(reward=_other_reward)
+    other = loaded.replace(reward=_peak_at_3_reward)
     assert loaded.source == "robot-wall" and other.source is None
     again = pickle.loads(pickle.dumps(other))            # what a worker process receives
-    assert again.reward is _other_reward
+    assert again.reward is _peak_at_3_reward
     assert again.identity == other.identity != loaded.identity
     # the scores follow the new reward: g at the peak (3, 0) is 1 / (2 pi sqrt(0.1))
     g = again.problem[1].stage(0).state
