@@ -135,8 +135,10 @@ class AccuracyReport:
             f"max {s['abs_error_at_choice_max']:.2e} ({100 * s['error_over_spread_median']:.1f} % of the "
             f"spread between sequences, median)",
             f"same first input as Monte Carlo's best sequence: {100 * s['same_first_input']:.0f} % of "
-            f"{s['beliefs']} beliefs; regret mean {s['regret_mean']:.2e}, max {s['regret_max']:.2e}; "
-            f"{s['significant_regrets']} beliefs with a regret above 2 standard errors",
+            f"{s['beliefs']} beliefs (sequences tied within sampling error count as different); regret "
+            f"mean {s['regret_mean']:.2e}, max {s['regret_max']:.2e} (against Monte Carlo's own best, so "
+            f"biased up by its sampling error); {s['significant_regrets']} beliefs with a regret above 2 "
+            f"standard errors",
         ]
         return "\n".join(lines)
 
@@ -213,15 +215,18 @@ def check_accuracy(study, *, beliefs: int = 20, samples: int = 20000, controller
     beliefs = check_positive_int(beliefs, "beliefs")
     samples = check_positive_int(samples, "samples", minimum=2)
     seed = check_positive_int(seed, "seed", minimum=0)
+    if beliefs > study.runs:
+        raise ValueError(f"beliefs: the study has {study.runs} runs, whose first beliefs are the ones "
+                         f"checked; got {beliefs} (give at most {study.runs}, or more runs to the study)")
     system, reward = study.problem
-    for n, g in enumerate([reward.stage(n).state for n in range(study.horizon)] + [reward.terminal]):
-        if g.n_dm:
-            where = "the terminal reward" if n == study.horizon else f"the stage-{n} state reward"
-            raise ValueError(f"{where} has a Dirac part, which has no pointwise value to average over "
-                             f"samples: the Monte Carlo check needs Gaussian-mixture rewards")
     label, settings = _tree_spec(study, controller)
     tree = make_controller("stochastic-tree", system, reward, **{"horizon": study.horizon, **settings})
-    horizon = tree.horizon
+    horizon = tree.horizon                    # a setting may give the tree its own horizon
+    for n, g in enumerate([reward.stage(n).state for n in range(horizon)] + [reward.terminal]):
+        if g.n_dm:
+            where = "the terminal reward" if n == horizon else f"the stage-{n} state reward"
+            raise ValueError(f"{where} has a Dirac part, which has no pointwise value to average over "
+                             f"samples: the Monte Carlo check needs Gaussian-mixture rewards")
     rng = np.random.default_rng(seed)
     rows = []
     for r in range(beliefs):

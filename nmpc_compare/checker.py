@@ -33,26 +33,47 @@ class ControllerCheckError(AssertionError):
     """A controller does not fit the interface; the message names the property and the step."""
 
 
-def _closed_loop(ctrl, system, seed: int, steps: int, name: str) -> list:
-    """Decisions of one short closed loop on the true system, from a state drawn in its region."""
+def _closed_loop(ctrl, system, box, seed: int, steps: int, name: str) -> list:
+    """Decisions of one short closed loop on the true system, from a state drawn in ``box``."""
     rng = np.random.default_rng(seed)
-    if system.region is not None:
-        lo, hi = system.region
-        x = lo + (hi - lo) * (0.25 + 0.5 * rng.random(system.state_dim))   # the middle half of the region
-    else:
-        x = rng.standard_normal(system.state_dim)
+    lo, hi = box
+    x = lo + (hi - lo) * rng.random(system.state_dim)
     ctrl.reset(np.random.default_rng(seed + 1000))
     decisions = []
     for k in range(steps):
-        y = system.simulate_measurement(x, k, rng.standard_normal(system.measurement_dim))
+        try:
+            y = system.simulate_measurement(x, k, rng.standard_normal(system.measurement_dim))
+        except Exception as exc:
+            raise ControllerCheckError(f"{name}: the check could not simulate the system's measurement at "
+                                       f"x = {x.tolist()} ({type(exc).__name__}: {exc}); give initial=") from exc
         try:
             d = ctrl.step(k, y)
         except Exception as exc:
             raise ControllerCheckError(f"{name}: step {k} raised {type(exc).__name__}: {exc}") from exc
         _check_decision(d, system, name, k)
         decisions.append(d)
-        x = system.simulate_step(x, np.asarray(d.input, dtype=float), k, rng.standard_normal(system.state_dim))
+        try:
+            x = system.simulate_step(x, np.asarray(d.input, dtype=float), k, rng.standard_normal(system.state_dim))
+        except Exception as exc:
+            raise ControllerCheckError(f"{name}: the check could not simulate the system at x = {x.tolist()} "
+                                       f"({type(exc).__name__}: {exc}); give initial= states where it is "
+                                       f"defined") from exc
     return decisions
+
+
+def _box(system, initial):
+    """(lower (d,), upper (d,)) the check's initial states are drawn from (uniformly)."""
+    if initial is not None:
+        low, high = (initial.low, initial.high) if hasattr(initial, "low") else initial
+        low, high = np.asarray(low, dtype=float), np.asarray(high, dtype=float)
+        if low.shape != (system.state_dim,) or high.shape != (system.state_dim,) or np.any(high < low):
+            raise ValueError(f"initial must be a UniformBox or (low, high) of {system.state_dim} values each, "
+                             f"low <= high, got {initial!r}")
+        return low, high
+    if system.region is not None:
+        lo, hi = system.region
+        return lo + 0.25 * (hi - lo), hi - 0.25 * (hi - lo)      # the middle half of the region
+    return -np.ones(system.state_dim), np.ones(system.state_dim)
 
 
 def _check_decision(d, system, name: str, k: int) -> None:
@@ -93,33 +114,60 @@ def _first_difference(a: list, b: list) -> int:
 
 
 def check_controller(name: str, system=None, reward=None, *, settings: Mapping | None = None,
-                     horizon: int = 3, steps: int = 5, seeds: tuple = (7, 8)) -> None:
+                     horizon: int = 3, steps: int = 5, seeds: tuple = (7, 8), initial=None) -> None:
     """Check the controller registered as ``name`` (see the module's docstring); raise
     ControllerCheckError at the first property that fails. ``system``, ``reward``: default the
-    robot-wall example's; ``settings``: keyword settings for ``make_controller``."""
+    robot-wall example's; ``settings``: keyword settings for ``make_controller``; ``initial``: a
+    ``UniformBox`` or (low, high) of the initial states (default: the middle half of the
+    system's region, else [-1, 1]^d), where the system and the controller are meant to work.
+
+    Also refused: a controller that changes the system or the reward it is given (a study
+    shares them between its controllers), and a check where every step fell back (the
+    controller's own decisions would not have been checked). Not checked: decisions that depend
+    on the wall clock or on Python's string hashing (``PYTHONHASHSEED``), which a study's
+    worker processes do not share."""
     if system is None or reward is None:
         from .examples.robot_wall import robot_wall_reward, robot_wall_system
         system = robot_wall_system() if system is None else system
         reward = robot_wall_reward() if reward is None else reward
     settings = dict(settings or {})
+    box = _box(system, initial)
+    from .study.definition import StudyError, _problem_fingerprint
+
+    def fingerprint():
+        try:
+            return _problem_fingerprint(system, reward, box=box)
+        except StudyError as exc:
+            raise ControllerCheckError(f"{name}: the check could not evaluate the system ({exc}); give "
+                                       f"initial= states where it is defined") from None
+    before = fingerprint()
 
     def build():
-        ctrl = make_controller(name, system, reward, **{"horizon": horizon, **settings})
+        try:
+            ctrl = make_controller(name, system, reward, **{"horizon": horizon, **settings})
+        except Exception as exc:
+            raise ControllerCheckError(f"{name}: it does not build with make_controller ({type(exc).__name__}: "
+                                       f"{exc})") from exc
         for method in ("reset", "step"):
             if not callable(getattr(ctrl, method, None)):
                 raise ControllerCheckError(f"{name}: the controller has no {method}() method")
         return ctrl
 
     ctrl = build()
-    first = _signature(_closed_loop(ctrl, system, seeds[0], steps, name))
-    fresh = _signature(_closed_loop(build(), system, seeds[0], steps, name))
+    decisions = _closed_loop(ctrl, system, box, seeds[0], steps, name)
+    first = _signature(decisions)
+    if all(d.fell_back for d in decisions):
+        raise ControllerCheckError(f"{name}: every step of the check fell back ({decisions[0].fallback_reason}), "
+                                   f"so its own decisions were not checked; check it where it does not "
+                                   f"fall back (initial=, settings=)")
+    fresh = _signature(_closed_loop(build(), system, box, seeds[0], steps, name))
     if fresh != first:
         k = _first_difference(first, fresh)
         raise ControllerCheckError(f"{name}: two fresh instances gave other decisions for the same seed (step "
                                    f"{k}: {first[k]} then {fresh[k]}): randomness must come only from the "
                                    f"generator given to reset()")
-    _closed_loop(ctrl, system, seeds[1], steps, name)              # another run in between
-    after = _signature(_closed_loop(ctrl, system, seeds[0], steps, name))
+    _closed_loop(ctrl, system, box, seeds[1], steps, name)         # another run in between
+    after = _signature(_closed_loop(ctrl, system, box, seeds[0], steps, name))
     if after != first:
         k = _first_difference(first, after)
         raise ControllerCheckError(f"{name}: the same seed gave other decisions after another run of the same "
@@ -138,3 +186,7 @@ def check_controller(name: str, system=None, reward=None, *, settings: Mapping |
                                        f"not ValueError") from None
         raise ControllerCheckError(f"{name}: a measurement {what} was accepted; step must refuse it "
                                    f"with a ValueError (Controller.step does)")
+    if fingerprint() != before:
+        raise ControllerCheckError(f"{name}: the system or the reward changed while it was built or ran; a "
+                                   f"study shares them between its controllers, so a controller must not "
+                                   f"change them (work on a copy)")

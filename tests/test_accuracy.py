@@ -96,6 +96,16 @@ def test_a_dirac_reward_or_a_controller_that_is_not_a_tree_search_is_refused():
         check_accuracy(load_experiment("robot-wall"), controller="deterministic")
     with pytest.raises(ValueError, match="no controller labelled 'tree-9'"):
         check_accuracy(load_experiment("robot-wall"), controller="tree-9")
+    with pytest.raises(ValueError, match="beliefs: the study has 2 runs"):
+        check_accuracy(load_experiment("robot-wall").replace(runs=2), beliefs=3)
+    # the tree's own horizon decides which stages are scored: a Dirac stage within it is refused
+    def late_dirac():
+        gm = line_reward().stage(0)
+        return Reward([gm, gm, StageReward(MixtureFunction(dm_weights=[1.0], dm_points=[[0.0]]))],
+                      terminal=gm.state)
+    late = study.replace(reward=late_dirac, controllers=["deterministic", ("stochastic-tree", {"horizon": 3})])
+    with pytest.raises(ValueError, match="the stage-2 state reward has a Dirac part"):
+        check_accuracy(late, beliefs=1, samples=10)
 
 
 def test_the_command_prints_the_table_and_writes_strict_json(tmp_path, capsys):

@@ -54,9 +54,25 @@ class Loose:
         return d
 
 
+class Mutates(Controller):
+    """Rescales the terminal reward it was given: every other controller of a study would see it."""
+    def __init__(self, system, reward, **kw):
+        super().__init__(system, reward, **kw)
+        reward.terminal = reward.stage(0).state.scaled(5.0)
+
+    def _decide(self, k, belief):
+        return Choice(input_index=0, predicted_value=0.0)
+
+
+class AlwaysFallsBack(Controller):
+    def _decide(self, k, belief):
+        return Choice(input_index=0, predicted_value=0.0, fell_back=True, fallback_reason="off its grid")
+
+
 @pytest.fixture
 def registered():
-    added = {"t-global": GlobalRandom, "t-leaky": Leaky, "t-nan": WrongValue, "t-loose": Loose}
+    added = {"t-global": GlobalRandom, "t-leaky": Leaky, "t-nan": WrongValue, "t-loose": Loose,
+             "t-mutates": Mutates, "t-falls-back": AlwaysFallsBack}
     _REGISTRY.update(added)
     yield
     for name in added:
@@ -70,6 +86,9 @@ def registered():
     ("t-loose", {"lie": "input"}, r"t-loose: step 1: input \[.*\] is not inputs\[\d\]"),
     ("t-loose", {"lie": "reason"}, r"t-loose: step 0: fallback_reason must be a str exactly when fell_back"),
     ("t-loose", {"lie": "accepts"}, r"t-loose: a measurement of the wrong shape was accepted"),
+    ("t-mutates", {}, r"t-mutates: the system or the reward changed while it was built or ran"),
+    ("t-falls-back", {}, r"t-falls-back: every step of the check fell back \(off its grid\)"),
+    ("t-loose", {"no_such": 1}, r"t-loose: it does not build with make_controller \(TypeError"),
 ])
 def test_each_broken_property_is_named(registered, name, settings, message):
     with pytest.raises(ControllerCheckError, match=message):
@@ -78,6 +97,19 @@ def test_each_broken_property_is_named(registered, name, settings, message):
 
 def test_an_honest_duck_typed_controller_passes(registered):
     check_controller("t-loose")
+
+
+def test_the_check_runs_where_the_system_is_defined():
+    # a heater whose noise variance 0.005 x is positive only for x > 0, and no region: from the
+    # default box [-1, 1] the check cannot simulate it and says so; from the study's box it passes
+    from nmpc_compare import MixtureFunction, Reward, System
+    heater = System(dynamics=lambda x, u: x + 0.1 * (10.0 - x) + u, state_dim=1, inputs=[0.0, 1.0, 2.0],
+                    process_noise=lambda x, u: 0.005 * x[0], measurement_noise=[[0.25]])
+    comfort = Reward(MixtureFunction(gm_weights=[1.0], gm_means=[[21.0]], gm_covs=[[[1.0]]]))
+    with pytest.raises(ControllerCheckError, match=r"give initial="):
+        check_controller("deterministic", heater, comfort)
+    for name in ("deterministic", "stochastic-tree", "particle", "ekf-ipopt"):
+        check_controller(name, heater, comfort, initial=([15.0], [24.0]))
 
 
 def test_the_documented_controller_passes_the_check_and_runs_in_a_study(tmp_path):

@@ -412,7 +412,7 @@ def test_an_edited_study_file_is_loaded_anew_and_its_running_study_refuses_the_e
     assert float(g(np.array([[3.0, 0.0]]))[0]) == pytest.approx(1 / (2 * np.pi * np.sqrt(0.1)), rel=1e-12)
     assert second.identity != first.identity
     worker = pickle.loads(sent)                         # a worker rebuilding the first study now
-    with pytest.raises(StudyError, match="changed while its study ran"):
+    with pytest.raises(StudyError, match="is not the one the runs are stored under: the file"):
         execution._task(worker, "deterministic", 0)
 
 
@@ -433,3 +433,54 @@ def test_a_factory_from_a_study_file_given_by_replace_reaches_a_fresh_process(tm
                          text=True, timeout=120, cwd=str(tmp_path))
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["other_reward", "True", other.identity]
+
+
+def _unpickle_elsewhere(tmp_path, study, code: str):
+    """Unpickle ``study`` in a fresh interpreter started in another folder; run ``code`` on it (s)."""
+    import pickle
+    import subprocess
+    import sys
+    (tmp_path / "study.pkl").write_bytes(pickle.dumps(study))
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir(exist_ok=True)
+    prog = f"import pickle, sys; s = pickle.load(open({str(tmp_path / 'study.pkl')!r}, 'rb')); {code}"
+    return subprocess.run([sys.executable, "-c", prog], capture_output=True, text=True, timeout=120,
+                          cwd=str(elsewhere))
+
+
+def test_partials_and_sibling_module_factories_reach_a_fresh_process_and_instances_are_refused(tmp_path):
+    import functools
+    import pickle
+    folder = tmp_path / "study"
+    folder.mkdir()
+    (folder / "plants.py").write_text(
+        "from nmpc_compare.examples.robot_wall import robot_wall_system\n"
+        "def plant():\n    return robot_wall_system()\n")
+    path = folder / "s.py"
+    path.write_text(STUDY_FILE.replace("PEAK", "1.0") + "\n\ndef scaled(factor):\n    return reward()\n"
+                    "\n\nclass Maker:\n    def __call__(self):\n        return reward()\n")
+    loaded = load_experiment(str(path))
+    module = loaded.reward.__globals__
+    import plants                                  # beside the study file: its folder is on sys.path here
+    study = loaded.replace(reward=functools.partial(module["scaled"], 2.0), system=plants.plant)
+    out = _unpickle_elsewhere(tmp_path, study, "print(s.reward.args, s.system.__module__, s.identity)")
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["(2.0,)", "plants", study.identity]
+    with pytest.raises(StudyError, match=r"cannot be sent to worker processes: give a module-level function"):
+        pickle.dumps(loaded.replace(reward=module["Maker"]()))
+
+
+def test_a_factory_file_edited_after_the_study_started_is_refused_in_the_worker(tmp_path):
+    from nmpc_compare.study import execution
+    path = tmp_path / "f.py"
+    path.write_text(STUDY_FILE.replace("PEAK", "1.0") + "\n\ndef other():\n    return reward()\n")
+    loaded = load_experiment(str(path))
+    study = loaded.replace(reward=loaded.reward.__globals__["other"])
+    study.identity
+    path.write_text(STUDY_FILE.replace("PEAK", "2.0") + "\n\ndef other():\n    return reward()\n")
+    out = _unpickle_elsewhere(tmp_path, study, "print(s.__dict__.get('stale', 'fresh'))")
+    assert out.returncode == 0, out.stderr
+    assert "is not the one the runs are stored under" in out.stdout
+    path.write_text(STUDY_FILE.replace("PEAK", "1.0") + "\n\ndef other():\n    return reward()\n")
+    out = _unpickle_elsewhere(tmp_path, study, "print(s.__dict__.get('stale', 'fresh'))")
+    assert out.stdout.strip() == "fresh"

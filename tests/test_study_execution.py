@@ -571,3 +571,32 @@ def test_retry_failed_computes_the_failed_runs_again_and_only_those(tmp_path, ca
         assert run_study(study, out, workers=1, retry_failed=True).computed == 0   # nothing left to retry
     finally:
         _REGISTRY.pop("test-transient", None)
+
+
+PICKING_STUDY = """
+from experiments.robot_wall import make_study
+from nmpc_compare.interface import Choice, Controller, register_controller
+
+
+@register_controller("test-fixed-pick")
+class FixedPick(Controller):
+    def _decide(self, k, belief):
+        return Choice(input_index=PICK, predicted_value=0.0)
+
+
+study = make_study().replace(experiment="pick", runs=1, steps=3, horizon=2, controllers=["test-fixed-pick"],
+                             baseline="test-fixed-pick")
+"""
+
+
+def test_a_controller_edited_in_a_study_file_loaded_anew_is_the_one_that_runs(tmp_path):
+    path = tmp_path / "pick.py"
+    try:
+        for pick in (0, 2):
+            path.write_text(PICKING_STUDY.replace("PICK", str(pick)))
+            study = load_experiment(str(path))
+            run_study(study, tmp_path / f"out{pick}", workers=1)
+            rec = ResultStore(tmp_path / f"out{pick}").read(study.spec("test-fixed-pick").key, 0)
+            assert rec.input_indices.tolist() == [pick] * 3
+    finally:
+        _REGISTRY.pop("test-fixed-pick", None)

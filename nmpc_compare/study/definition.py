@@ -328,33 +328,72 @@ def identity_of(definition: dict, problem: str) -> str:
 _IDENTITY_FIELDS = ("experiment", "initial", "steps", "seed", "horizon", "baseline")
 
 
+def _study_folders() -> set:
+    """The folders of the study files loaded in this process."""
+    return {os.path.dirname(m.__file__) for name, m in list(sys.modules.items())
+            if name.startswith("_nmpc_study_") and getattr(m, "__file__", None)}
+
+
 def _portable(fn):
-    """A factory defined in a study file, by the file's path and the factory's name: the file's
-    module (``_nmpc_study_*``) exists only where the file was loaded, so a worker could not
-    unpickle a plain reference to it. Anything else is pickled as it is."""
-    module = sys.modules.get(getattr(fn, "__module__", None) or "")
-    qualname = getattr(fn, "__qualname__", "")
-    if (module is not None and module.__name__.startswith("_nmpc_study_") and getattr(module, "__file__", None)
-            and "<" not in qualname):
-        return (_FROM_STUDY_FILE, module.__file__, qualname)
-    return fn
+    """A factory as a worker process can rebuild it. A study file's module (``_nmpc_study_*``)
+    exists only where the file was loaded, and a module beside it is importable only with its
+    folder on ``sys.path``: their functions (and ``functools.partial`` of them) go by the file's
+    path and their name. A study file's lambda, closure or callable instance cannot, and is
+    refused with why. Anything else is pickled as it is."""
+    if isinstance(fn, functools.partial):
+        inner = _portable(fn.func)
+        return fn if inner is fn.func else (_FROM_FILE, "partial", inner, fn.args, dict(fn.keywords))
+    owner = getattr(fn, "__module__", None) or getattr(type(fn), "__module__", None) or ""
+    module = sys.modules.get(owner)
+    path = getattr(module, "__file__", None)
+    if module is None or path is None or owner == "__main__":
+        return fn
+    in_file = owner.startswith("_nmpc_study_")
+    if not in_file and os.path.dirname(os.path.abspath(path)) not in _study_folders():
+        return fn
+    qualname = getattr(fn, "__qualname__", None)
+    if not isinstance(qualname, str) or "<" in qualname:
+        raise StudyError(f"the factory {fn!r} from {path} cannot be sent to worker processes: give a "
+                         f"module-level function (or a functools.partial of one)")
+    return (_FROM_FILE, "function", path, None if in_file else owner, qualname)
 
 
-_FROM_STUDY_FILE = "nmpc-compare: a factory of a study file"
+_FROM_FILE = "nmpc-compare: a factory from a study file or its folder"
+
+
+def _file_refs(ref) -> list:
+    """The files a portable reference rebuilds its factory from."""
+    if isinstance(ref, tuple) and ref and ref[0] == _FROM_FILE:
+        return _file_refs(ref[2]) if ref[1] == "partial" else [ref[2]]
+    return []
 
 
 def _resolved(ref):
-    if isinstance(ref, tuple) and len(ref) == 3 and ref[0] == _FROM_STUDY_FILE:
+    if not (isinstance(ref, tuple) and ref and ref[0] == _FROM_FILE):
+        return ref
+    if ref[1] == "partial":
+        return functools.partial(_resolved(ref[2]), *ref[3], **ref[4])
+    _, _, path, module_name, qualname = ref
+    if module_name is None:
         from .loading import _import_file
-        obj = _import_file(ref[1])
-        for part in ref[2].split("."):
-            obj = getattr(obj, part)
-        return obj
-    return ref
+        obj = _import_file(path)
+    else:
+        import importlib
+        folder = os.path.dirname(os.path.abspath(path))
+        if folder not in sys.path:
+            sys.path.insert(0, folder)
+        obj = importlib.import_module(module_name)
+    for part in qualname.split("."):
+        obj = getattr(obj, part)
+    return obj
 
 
 def _rebuild(system, reward, fields, identity=None):
-    return _with_identity(Study(system=_resolved(system), reward=_resolved(reward), **fields), identity)
+    study = Study(system=_resolved(system), reward=_resolved(reward), **fields)
+    files = _file_refs(system) + _file_refs(reward)
+    if identity is not None and files:
+        _mark_if_stale(study, identity, tuple((f, _version(f)) for f in files), files[0])
+    return _with_identity(study, identity)
 
 
 @functools.lru_cache(maxsize=32)
@@ -378,20 +417,27 @@ def _version(source: str):
 _REBUILT_FINGERPRINTS: dict = {}
 
 
+def _mark_if_stale(study: "Study", identity: str, version, source: str) -> None:
+    """Mark a study a worker rebuilt whose identity is not the one its runs are stored under, so
+    that its tasks refuse to run (``execution._task``): the study file, or a module it
+    imports, was edited while the study ran, or a long-lived worker holds an older module."""
+    key = (version, study.steps, study.horizon, repr(study.initial.describe()))
+    if key not in _REBUILT_FINGERPRINTS:
+        _REBUILT_FINGERPRINTS[key] = study.problem_fingerprint()
+    if identity_of(study.describe(), _REBUILT_FINGERPRINTS[key]) != identity:
+        study.__dict__["stale"] = (
+            f"the study a worker rebuilt from {source} is not the one the runs are stored under: the file, "
+            f"or a module it imports, was edited while the study ran, or (on a Dask cluster) a worker still "
+            f"holds an older version of such a module; the runs stored so far are kept: run the command "
+            f"again, after restarting the Dask workers if a module beside the study file was edited")
+
+
 def _rebuild_from_source(source, fields, identity=None):
     version = _version(source)
     base = _loaded(source, version)
     study = Study(system=base.system, reward=base.reward, **fields)
     if identity is not None and version is not None:
-        # a study file edited while its study runs would give the workers another problem than
-        # the one its runs are stored under: mark it, so that its tasks refuse to run
-        key = (source, version, study.steps, study.horizon, repr(study.initial.describe()))
-        if key not in _REBUILT_FINGERPRINTS:
-            _REBUILT_FINGERPRINTS[key] = study.problem_fingerprint()
-        if identity_of(study.describe(), _REBUILT_FINGERPRINTS[key]) != identity:
-            study.__dict__["stale"] = (f"the study file {source} changed while its study ran (its system, "
-                                       f"reward or definition differ from those the runs are stored under); "
-                                       f"the runs stored so far are kept: run the command again")
+        _mark_if_stale(study, identity, (source, version), source)
     return _with_identity(study, identity)
 
 

@@ -83,10 +83,13 @@ _BLAS: list = []      # this process's ThreadpoolController
 
 
 def _controller(study: Study, spec: ControllerSpec):
-    from ..interface import make_controller
+    from ..interface import _REGISTRY, _load_builtin, make_controller
     # per thread as well: a Dask worker runs several tasks at once in threads, and a controller
-    # carries per-run state (generator, filter, warm start) between reset and the last step
-    key = (study.identity, spec.name, json.dumps(dict(spec.settings), sort_keys=True), threading.get_ident())
+    # carries per-run state (generator, filter, warm start) between reset and the last step;
+    # and per registered factory: a study file loaded anew registers its edited controller again
+    _load_builtin()
+    key = (study.identity, spec.name, json.dumps(dict(spec.settings), sort_keys=True), threading.get_ident(),
+           _REGISTRY.get(spec.name))
     ctrl = _CONTROLLERS.get(key)
     if ctrl is None:
         system, reward = study.problem
