@@ -172,7 +172,7 @@ def check_controller(name: str, system=None, reward=None, *, settings: Mapping |
         k = _first_difference(first, after)
         raise ControllerCheckError(f"{name}: the same seed gave other decisions after another run of the same "
                                    f"instance (step {k}: {first[k]} then {after[k]}): reset() must clear what "
-                                   f"a run leaves behind")
+                                   f"a run leaves behind (and randomness come only from its generator)")
     ctrl.reset(np.random.default_rng(0))
     bad = {"of the wrong shape": np.zeros(system.measurement_dim + 1),
            "with NaN": np.full(system.measurement_dim, np.nan)}

@@ -91,8 +91,9 @@ def registered():
     ("t-loose", {"no_such": 1}, r"t-loose: it does not build with make_controller \(TypeError"),
 ])
 def test_each_broken_property_is_named(registered, name, settings, message):
+    # 20 steps: two runs of numpy's global generator agree on 5 draws from 3 inputs once in 243
     with pytest.raises(ControllerCheckError, match=message):
-        check_controller(name, settings=settings)
+        check_controller(name, settings=settings, steps=20)
 
 
 def test_an_honest_duck_typed_controller_passes(registered):
