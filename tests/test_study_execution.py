@@ -598,5 +598,9 @@ def test_a_controller_edited_in_a_study_file_loaded_anew_is_the_one_that_runs(tm
             run_study(study, tmp_path / f"out{pick}", workers=1)
             rec = ResultStore(tmp_path / f"out{pick}").read(study.spec("test-fixed-pick").key, 0)
             assert rec.input_indices.tolist() == [pick] * 3
+        # the edited controller's runs are not stored next to the first version's
+        with pytest.raises(StudyError, match=r"code that shape the results of controller 'test-fixed-pick' "
+                                             r"changed since its runs were stored \(source code: "):
+            run_study(study.replace(runs=2), tmp_path / "out0", workers=1)
     finally:
         _REGISTRY.pop("test-fixed-pick", None)

@@ -118,6 +118,9 @@ class ControllerSpec:
         from ..interface import controller_constants
 
         found = controller_constants(self.name)
+        code = _user_code_hash(self.name)
+        if code is not None:
+            found["source code"] = code
         for k, v in sorted(self.settings.items()):
             paths = [v] if isinstance(v, str) else [p for p in v.values() if isinstance(p, str)] \
                 if isinstance(v, Mapping) else []          # a mapping: e.g. {start time: file}
@@ -131,6 +134,26 @@ class ControllerSpec:
 
     def __reduce__(self):
         return (ControllerSpec, (self.name, dict(self.settings), self.label))
+
+
+def _user_code_hash(name: str) -> str | None:
+    """A hash of the source of a controller registered from outside this package (a user's own,
+    say in a study file): editing it changes its results, which must not be stored next to the
+    earlier ones. None for the package's controllers (their constants are recorded instead) and
+    for a factory whose source cannot be read."""
+    import inspect
+
+    from ..interface import _REGISTRY, _load_builtin
+    _load_builtin()
+    factory = _REGISTRY.get(name)
+    module = getattr(factory, "__module__", "") or ""
+    if factory is None or module.split(".")[0] in ("nmpc_compare", "baselines"):
+        return None
+    try:
+        source = inspect.getsource(factory)
+    except (OSError, TypeError):
+        return None
+    return _short_hash(source, 16)
 
 
 def _content_hash(path: str) -> str:

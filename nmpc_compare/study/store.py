@@ -169,8 +169,8 @@ class ResultStore:
     def _check_constants(self, stored: dict | None, study: Study) -> None:
         """Refuse to add runs next to stored ones made with other package constants."""
         self._check_record(stored, study, "constants", new_is_change=True, message=lambda label, what: (
-            f"{self.root}: package constants that shape the results of controller {label!r} changed "
-            f"since its runs were stored ({what}); choose another --out"))
+            f"{self.root}: package constants or code that shape the results of controller {label!r} "
+            f"changed since its runs were stored ({what}); choose another --out"))
 
     def _check_record(self, stored: dict | None, study: Study, kind: str, *, new_is_change: bool,
                       message) -> None:
