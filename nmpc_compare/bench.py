@@ -132,7 +132,7 @@ def run_bench(quick: bool = False, progress=print) -> dict:
         ctrl = make_controller(name, system, reward, horizon=4)
         out["step_time_s"][name] = _median_step(ctrl, ys, rounds)
 
-    progress("tree_step_s (N = 1..6) ...")
+    progress(f"tree_step_s (N = 1..{6 if not quick else 5}) ...")
     out["tree_step_s"] = {}
     for N in range(1, 7 if not quick else 6):
         ctrl = StochasticTreeSearch(system, reward, horizon=N)

@@ -65,7 +65,7 @@ def _box(system, initial):
     """(lower (d,), upper (d,)) the check's initial states are drawn from (uniformly)."""
     if initial is not None:
         low, high = (initial.low, initial.high) if hasattr(initial, "low") else initial
-        low, high = np.asarray(low, dtype=float), np.asarray(high, dtype=float)
+        low, high = np.atleast_1d(np.asarray(low, dtype=float)), np.atleast_1d(np.asarray(high, dtype=float))
         if low.shape != (system.state_dim,) or high.shape != (system.state_dim,) or np.any(high < low):
             raise ValueError(f"initial must be a UniformBox or (low, high) of {system.state_dim} values each, "
                              f"low <= high, got {initial!r}")
@@ -119,17 +119,26 @@ def check_controller(name: str, system=None, reward=None, *, settings: Mapping |
     ControllerCheckError at the first property that fails. ``system``, ``reward``: default the
     robot-wall example's; ``settings``: keyword settings for ``make_controller``; ``initial``: a
     ``UniformBox`` or (low, high) of the initial states (default: the middle half of the
-    system's region, else [-1, 1]^d), where the system and the controller are meant to work.
+    system's region, else [-1, 1]^d), where the system and the controller are meant to work
+    (a number each for a 1-D state).
 
     Also refused: a controller that changes the system or the reward it is given (a study
     shares them between its controllers), and a check where every step fell back (the
     controller's own decisions would not have been checked). Not checked: decisions that depend
     on the wall clock or on Python's string hashing (``PYTHONHASHSEED``), which a study's
     worker processes do not share."""
+    from .rewards import Reward
+    from .systems import System
     if system is None or reward is None:
         from .examples.robot_wall import robot_wall_reward, robot_wall_system
         system = robot_wall_system() if system is None else system
         reward = robot_wall_reward() if reward is None else reward
+    # a study's zero-argument factories serve as well as what they build
+    system = system() if callable(system) and not isinstance(system, System) else system
+    reward = reward() if callable(reward) and not isinstance(reward, Reward) else reward
+    if not isinstance(system, System) or not isinstance(reward, Reward):
+        raise TypeError(f"system and reward must be a System and a Reward (or zero-argument functions "
+                        f"returning them), got {type(system).__name__} and {type(reward).__name__}")
     settings = dict(settings or {})
     box = _box(system, initial)
     from .study.definition import StudyError, _problem_fingerprint

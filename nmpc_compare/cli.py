@@ -2,6 +2,7 @@
 
     nmpc-compare run EXPERIMENT [--runs R] [--steps T] [--seed S] [--workers W]
                      [--scheduler ADDRESS] [--controllers a,b,...] [--out DIR] [--fail-fast]
+                     [--retry-failed] [--no-progress]
     nmpc-compare report DIR
     nmpc-compare list
     nmpc-compare bench [--quick] [--json FILE]
@@ -66,9 +67,9 @@ def _parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
     r = sub.add_parser("run", help="run a study (skipping the runs already stored in --out) and report it")
     r.add_argument("experiment", help="registered experiment name or path of a Python file defining a study")
-    r.add_argument("--runs", type=_positive, help="number of Monte Carlo runs R")
-    r.add_argument("--steps", type=_positive, help="steps per run T")
-    r.add_argument("--seed", type=_nonnegative, help="the study's seed")
+    r.add_argument("--runs", type=_positive, help="number of Monte Carlo runs R (default: the study's)")
+    r.add_argument("--steps", type=_positive, help="steps per run T (default: the study's)")
+    r.add_argument("--seed", type=_nonnegative, help="the study's seed (default: the study's)")
     r.add_argument("--workers", type=_positive, default=None,
                    help="local worker processes (default: number of CPUs)")
     r.add_argument("--scheduler", default=None, help="Dask scheduler address (tcp://host:port)")
@@ -80,7 +81,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="compute the runs stored as failed again (otherwise a failed run is kept)")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
     rep = sub.add_parser("report", help="rebuild the report from the stored results in DIR")
-    rep.add_argument("dir")
+    rep.add_argument("dir", help="an output directory of `nmpc-compare run`")
     sub.add_parser("list", help="list the registered experiments and controllers")
     b = sub.add_parser("bench", help="measure step times, horizon scaling, accuracy and study wall time")
     b.add_argument("--quick", action="store_true", help="fewer repetitions, no study wall time")
@@ -88,12 +89,13 @@ def _parser() -> argparse.ArgumentParser:
     a = sub.add_parser("accuracy", help="the tree search's closed form against Monte Carlo, from the "
                                         "beliefs a study's runs start from")
     a.add_argument("experiment", help="registered experiment name or path of a Python file defining a study")
-    a.add_argument("--beliefs", type=_positive, default=20, help="beliefs: the first measurement of runs 0..K-1")
-    a.add_argument("--samples", type=_positive, default=20000, help="Monte Carlo samples per belief")
+    a.add_argument("--beliefs", type=_positive, default=20,
+                   help="beliefs: the first measurement of runs 0..K-1 (default: 20)")
+    a.add_argument("--samples", type=_positive, default=20000, help="Monte Carlo samples per belief (default: 20000)")
     a.add_argument("--controller", default=None,
                    help="label of one of the study's stochastic-tree controllers (default: the first, "
                         "or the defaults)")
-    a.add_argument("--seed", type=_nonnegative, default=0, help="seed of the Monte Carlo samples")
+    a.add_argument("--seed", type=_nonnegative, default=0, help="seed of the Monte Carlo samples (default: 0)")
     a.add_argument("--json", default=None, type=_json_file, help="also write the figures to this JSON file")
     return p
 
@@ -145,7 +147,8 @@ def _run(args) -> int:
           f"{os.path.join(out, 'report.md')}", file=sys.stderr)
     for c in stats.controllers:
         norm = f"{100 * c.normalized:6.1f} %" if math.isfinite(c.normalized) else "     – "
-        print(f"  {c.label:<20} mean {c.mean_reward:.4f}  {norm}  failed {c.n_failed}/{study.runs}",
+        missing = f", {c.n_missing} not computed" if c.n_missing else ""
+        print(f"  {c.label:<20} mean {c.mean_reward:.4f}  {norm}  failed {c.n_failed}/{study.runs}{missing}",
               file=sys.stderr)
         if c.first_error:
             print(f"  {'':<20} first failure: {c.first_error}", file=sys.stderr)

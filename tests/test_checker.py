@@ -111,6 +111,10 @@ def test_the_check_runs_where_the_system_is_defined():
         check_controller("deterministic", heater, comfort)
     for name in ("deterministic", "stochastic-tree", "particle", "ekf-ipopt"):
         check_controller(name, heater, comfort, initial=([15.0], [24.0]))
+    # a study's factories, and numbers for a 1-D box, serve as well
+    check_controller("stochastic-tree", lambda: heater, lambda: comfort, initial=(15.0, 24.0))
+    with pytest.raises(TypeError, match="system and reward must be a System and a Reward"):
+        check_controller("deterministic", heater, "comfort")
 
 
 def test_the_documented_controller_passes_the_check_and_runs_in_a_study(tmp_path):

@@ -238,6 +238,29 @@ def test_a_stored_controller_the_study_file_no_longer_has_gets_no_command_that_r
     assert "add `(name, settings, label)` with those settings" in report
 
 
+def test_after_a_run_naming_a_few_controllers_the_files_others_get_the_command_back(tmp_path, capsys):
+    import os
+    import shlex
+    from nmpc_compare.cli import main
+    path = tmp_path / "abl.py"
+    path.write_text("from experiments.robot_wall import make_study\n"
+                    "study = make_study().replace(experiment='abl', runs=2, steps=3, horizon=2, controllers=["
+                    "'deterministic', ('stochastic-tree', {'points_per_axis': 3}), "
+                    "('stochastic-tree', {'points_per_axis': 5}, 'tree-5')])\n")
+    out = str(tmp_path / "out")
+    argv = ["run", str(path), "--workers", "1", "--no-progress", "--out", out]
+    assert main(argv) == 0
+    assert main(argv + ["--controllers", "tree-5"]) == 0
+    capsys.readouterr()
+    text = open(os.path.join(out, "report.md")).read()
+    note = _report_line(text, "**Stored but not in this report:**")
+    assert "`stochastic-tree` (2 runs stored)" in note and "add `(name, settings, label)`" not in text
+    lines = text.splitlines()
+    again = shlex.split(lines[lines.index(note) + 2].strip())
+    assert again[again.index("--controllers") + 1] == "deterministic,tree-5,stochastic-tree"
+    assert main(again[1:]) == 0 and "0 (controller, run) pairs computed" in capsys.readouterr().err
+
+
 def test_without_its_study_the_report_keeps_the_reward_figure_drawn_for_these_runs(tmp_path):
     import os
     import shutil

@@ -383,7 +383,8 @@ def _connect(address):
     try:
         from distributed import Client
     except ImportError:  # pragma: no cover - optional dependency
-        raise StudyError("--scheduler needs dask.distributed (pip install 'nmpc-compare[dist]')") from None
+        raise StudyError("--scheduler needs dask.distributed: pip install '.[dist]' in a clone of "
+                         "nmpc-compare, or the dask[distributed] package") from None
     if isinstance(address, Client):
         return address, False
     if hasattr(address, "scheduler_address"):            # a cluster object (LocalCluster, ...)

@@ -828,8 +828,15 @@ def write_report(out, *, study=None, command: str | None = None, workers: int = 
         if name not in figures and name not in kept:
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(os.path.join(root, name))
+    naming = study
+    if definition.get("source"):           # the file's own controllers (a run may have named a few)
+        try:
+            from .loading import load_experiment
+            naming = load_experiment(definition["source"])
+        except Exception:
+            pass
     text = _markdown(definition, stats, figures + kept, command, stored=stored_elsewhere(root, definition),
-                     approximation=lost_mass_summary(records), study=study)
+                     approximation=lost_mass_summary(records), study=naming)
     why = (f"{edited} defines another study now than the one these runs were stored for" if edited
            else unloadable)
     if why and kept:

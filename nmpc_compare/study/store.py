@@ -170,7 +170,8 @@ class ResultStore:
         """Refuse to add runs next to stored ones made with other package constants."""
         self._check_record(stored, study, "constants", new_is_change=True, message=lambda label, what: (
             f"{self.root}: package constants or code that shape the results of controller {label!r} "
-            f"changed since its runs were stored ({what}); choose another --out"))
+            f"changed since its runs were stored ({what}); choose another --out, or delete "
+            f"{os.path.join(self.runs_dir, study.spec(label).key)} to compute its runs anew"))
 
     def _check_record(self, stored: dict | None, study: Study, kind: str, *, new_is_change: bool,
                       message) -> None:
