@@ -33,11 +33,6 @@ from .mixtures import GaussianMixture
 
 __all__ = ["BeliefAccuracy", "AccuracyReport", "check_accuracy", "monte_carlo_sequence_values"]
 
-#: Largest number of float64 numbers of one Monte Carlo level (sequences x samples x d) held at
-#: once; above it the sequences are scored one first input at a time.
-MC_FLOATS_LIMIT = 2 * 10 ** 7
-
-
 @dataclass(frozen=True)
 class BeliefAccuracy:
     """One belief: run ``run``'s first measurement y (p,), and the errors of the closed form.
@@ -143,46 +138,29 @@ class AccuracyReport:
         return "\n".join(lines)
 
 
+def _sampler(system, reward, horizon: int, samples: int):
+    """The particle NMPC as the Monte Carlo of the tree search's objective (its returns are it)."""
+    from baselines.particle import ParticleTreeSearch
+    try:
+        return ParticleTreeSearch(system, reward, horizon=horizon, n_particles=samples)
+    except ValueError as exc:      # a Dirac reward part, or a tree too large for these samples
+        raise ValueError(f"samples: the Monte Carlo check cannot score this study: {exc}") from None
+
+
 def monte_carlo_sequence_values(system, reward, belief: GaussianMixture, horizon: int, k: int,
-                                samples: int, rng: np.random.Generator):
+                                samples: int, rng: np.random.Generator, sampler=None):
     """Monte Carlo of E{g_0^x(x_0) + sum_n [g_n^u(u_n) + g_{n+1}^x(x_{n+1})]} (g_N the terminal
     reward) for every sequence of U^N from x_0 ~ ``belief`` at time k: the objective of the
-    tree search, on the true system. Common random numbers across the sequences.
+    tree search, on the true system, with common random numbers across the sequences (the
+    particle NMPC's ``particle_returns``, with ``samples`` particles drawn from ``rng``).
 
     Returns ``(means, totals)``: means (|U|,)*N and, per sequence, the S sample totals
     (|U|^N, S), from which paired differences and their standard errors follow.
     """
-    nu, d = system.n_inputs, system.state_dim
-    x0 = belief.sample(samples, rng)                                        # (S, d)
-    eps = rng.standard_normal((horizon, samples, d))                        # shared by all sequences
-    inputs = system.inputs
-    per_first = nu ** horizon * samples * d > MC_FLOATS_LIMIT
-    if nu ** (horizon - 1) * samples * d > MC_FLOATS_LIMIT:
-        raise ValueError(f"samples: {nu}^{horizon - 1} sequences x {samples} samples x {d} states exceed "
-                         f"{MC_FLOATS_LIMIT:.0e} numbers (nmpc_compare.accuracy.MC_FLOATS_LIMIT); "
-                         f"give fewer samples or a shorter horizon")
-
-    def stage_state(n):
-        return reward.stage(n + 1).state if n + 1 < horizon else reward.terminal
-
-    def grow(x, total, n):
-        """From states (B, S, d) after n inputs to (B * |U|, S, d) after n + 1."""
-        u = inputs[None, :, None, :]                                        # (1, |U|, 1, m)
-        nxt = system.simulate_step(x[:, None], u, k + n, eps[n])            # (B, |U|, S, d)
-        g = stage_state(n).evaluate_gm(nxt.reshape(-1, samples, d))         # (B |U|, S)
-        u_reward = reward.stage(n).input_values(nu)                         # (|U|,)
-        total = (total[:, None] + u_reward[None, :, None]).reshape(-1, samples) + g
-        return nxt.reshape(-1, samples, d), total
-
-    x1, t1 = grow(x0[None], reward.stage(0).state.evaluate_gm(x0)[None], 0)     # (|U|, S, d), (|U|, S)
-    branches = [(x1[i:i + 1], t1[i:i + 1]) for i in range(nu)] if per_first else [(x1, t1)]
-    parts = []
-    for x, total in branches:   # one first input at a time if the whole tree is too large at once
-        for n in range(1, horizon):
-            x, total = grow(x, total, n)
-        parts.append(total)
-    totals = np.concatenate(parts, axis=0)
-    return totals.mean(axis=1).reshape((nu,) * horizon), totals
+    sampler = _sampler(system, reward, horizon, samples) if sampler is None else sampler
+    sampler.rng = rng
+    returns = sampler.particle_returns(k, belief)
+    return returns.mean(axis=-1), returns.reshape(-1, samples)
 
 
 def _tree_spec(study, label: str | None):
@@ -222,11 +200,7 @@ def check_accuracy(study, *, beliefs: int = 20, samples: int = 20000, controller
     label, settings = _tree_spec(study, controller)
     tree = make_controller("stochastic-tree", system, reward, **{"horizon": study.horizon, **settings})
     horizon = tree.horizon                    # a setting may give the tree its own horizon
-    for n, g in enumerate([reward.stage(n).state for n in range(horizon)] + [reward.terminal]):
-        if g.n_dm:
-            where = "the terminal reward" if n == horizon else f"the stage-{n} state reward"
-            raise ValueError(f"{where} has a Dirac part, which has no pointwise value to average over "
-                             f"samples: the Monte Carlo check needs Gaussian-mixture rewards")
+    sampler = _sampler(system, reward, horizon, samples)
     rng = np.random.default_rng(seed)
     rows = []
     for r in range(beliefs):
@@ -236,7 +210,7 @@ def check_accuracy(study, *, beliefs: int = 20, samples: int = 20000, controller
         belief = tree.estimator.update(0, y)
         closed = tree.sequence_values(0, belief)
         lost = tree._max_lost
-        mc, totals = monte_carlo_sequence_values(system, reward, belief, horizon, 0, samples, rng)
+        mc, totals = monte_carlo_sequence_values(system, reward, belief, horizon, 0, samples, rng, sampler)
         pick, best = int(np.argmax(closed)), int(np.argmax(mc))
         shape = closed.shape
         diff = totals[best] - totals[pick]

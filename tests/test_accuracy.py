@@ -9,7 +9,6 @@ import pytest
 from scipy import stats
 
 from nmpc_compare import MixtureFunction, Reward, StageReward, System
-from nmpc_compare import accuracy
 from nmpc_compare.accuracy import check_accuracy, monte_carlo_sequence_values
 from nmpc_compare.cli import main
 from nmpc_compare.mixtures import GaussianMixture
@@ -56,15 +55,6 @@ def test_the_monte_carlo_equals_the_exact_values_of_a_linear_gaussian_system():
         assert abs(mc[seq] - exact) < 4.5 * se[seq], (seq, mc[seq], exact, se[seq])
 
 
-def test_scoring_one_first_input_at_a_time_gives_the_same_values(monkeypatch):
-    system, reward = line(), line_reward()
-    belief = GaussianMixture.gaussian([0.4], [[P0]])
-    whole, _ = monte_carlo_sequence_values(system, reward, belief, 3, 0, 3000, np.random.default_rng(5))
-    monkeypatch.setattr(accuracy, "MC_FLOATS_LIMIT", 3 ** 3 * 3000 - 1)      # too large at once
-    split, _ = monte_carlo_sequence_values(system, reward, belief, 3, 0, 3000, np.random.default_rng(5))
-    assert np.array_equal(whole, split)
-
-
 def test_the_check_separates_a_good_placement_from_a_single_point():
     rw = load_experiment("robot-wall")
     good = check_accuracy(rw, beliefs=4, samples=20000)
@@ -90,7 +80,8 @@ def test_a_dirac_reward_or_a_controller_that_is_not_a_tree_search_is_refused():
         return Reward(line_reward().stage(0), terminal=MixtureFunction(dm_weights=[1.0], dm_points=[[0.0]]))
     study = Study(experiment="d", system=line, reward=dirac_reward, initial=UniformBox([-1.0], [1.0]),
                   controllers=["deterministic"], baseline="deterministic", runs=2, steps=2, seed=0, horizon=2)
-    with pytest.raises(ValueError, match="the terminal reward has a Dirac part"):
+    with pytest.raises(ValueError, match="samples: the Monte Carlo check cannot score this study: .*terminal "
+                                         "reward with a Dirac-mixture part"):
         check_accuracy(study, beliefs=1, samples=10)
     with pytest.raises(ValueError, match="'deterministic' is 'deterministic'"):
         check_accuracy(load_experiment("robot-wall"), controller="deterministic")
@@ -104,7 +95,7 @@ def test_a_dirac_reward_or_a_controller_that_is_not_a_tree_search_is_refused():
         return Reward([gm, gm, StageReward(MixtureFunction(dm_weights=[1.0], dm_points=[[0.0]]))],
                       terminal=gm.state)
     late = study.replace(reward=late_dirac, controllers=["deterministic", ("stochastic-tree", {"horizon": 3})])
-    with pytest.raises(ValueError, match="the stage-2 state reward has a Dirac part"):
+    with pytest.raises(ValueError, match=r"Dirac-mixture part \(stage 2\)"):
         check_accuracy(late, beliefs=1, samples=10)
 
 

@@ -1,11 +1,11 @@
-"""One conformance check run over every registered controller (the Gymnasium env_checker idea):
-the public ``nmpc_compare.checker.check_controller``, and the interface's own refusals."""
+"""The interface's own refusals over every registered controller. The conformance check itself
+(well-formed, paired and repeatable decisions) is the public ``nmpc_compare.checker``, run over
+every built-in controller in tests/test_checker.py."""
 
 import numpy as np
 import pytest
 
 from nmpc_compare import controller_names, make_controller
-from nmpc_compare.checker import check_controller
 from nmpc_compare.examples.robot_wall import robot_wall_reward, robot_wall_system
 
 SYSTEM = robot_wall_system()
@@ -26,13 +26,6 @@ def test_registry_has_the_paper_controllers():
     names = controller_names()
     for required in ("deterministic", "stochastic-tree", "stochastic-dp"):
         assert required in names
-
-
-@pytest.mark.parametrize("name", controller_names())
-def test_each_controller_passes_the_public_check(name):
-    # well-formed decisions, paired and repeatable (seeded, no leaks between runs), bad
-    # measurements refused: nmpc_compare.checker, which tests/test_checker.py shows catching each
-    check_controller(name, SYSTEM, REWARD, horizon=HORIZON)
 
 
 @pytest.mark.parametrize("name", controller_names())

@@ -499,17 +499,20 @@ def _execute(study, out, *, workers, client, fail_fast, retry_failed, progress, 
                                retry_failed=retry_failed, progress=progress, command=command)
 
 
-def _to_do(study, store, retry_failed: bool) -> tuple[list, set]:
-    """The (label, run) pairs to compute, in run order; and the set of those stored as failed."""
-    todo, again = [], set()
+def _to_do(study, store, retry_failed: bool) -> tuple[list, dict]:
+    """The (label, run) pairs to compute, in run order; and {pair: stored error} of those stored
+    as failed (computed again with ``retry_failed``)."""
+    todo, again = [], {}
     for r in range(study.runs):
         for label in study.labels:
             key = study.spec(label).key
             if not store.has(key, r):
                 todo.append((label, r))
-            elif retry_failed and not store.read(key, r).ok:
-                todo.append((label, r))
-                again.add((label, r))
+            elif retry_failed:
+                stored = store.read(key, r)
+                if not stored.ok:
+                    todo.append((label, r))
+                    again[(label, r)] = stored.error or ""
     return todo, again
 
 
@@ -526,7 +529,7 @@ def _execute_locked(study, store, *, workers, client, fail_fast, retry_failed, p
         running = os.path.join(store.root, ".running")
         os.makedirs(running, exist_ok=True)
         if workers == 1:      # here, in this process (a debugger sees it); suspects in a child
-            died = {pair for pair in again if _DIED in (store.read(study.spec(pair[0]).key, pair[1]).error or "")}
+            died = {pair for pair, error in again.items() if _DIED in error}
             source = _serial(study, todo, running, set(_in_flight(study, running)) | died)
         else:                 # child processes, even for one pair: a crash never ends the study
             source = _pool(study, todo, int(min(workers, len(todo))), running)

@@ -784,10 +784,11 @@ def write_report(out, *, study=None, command: str | None = None, workers: int = 
         command = ResultStore(out).manifest().get("command")
     summary = summary_dict(definition, stats)
     atomic_write_text(os.path.join(root, "summary.json"), dumps_strict(summary, indent=2) + "\n")
+    naming = study                          # whose controllers the report's commands may name
     if study is None and definition.get("source"):
         try:
             from .loading import load_experiment
-            study = load_experiment(definition["source"])
+            study = naming = load_experiment(definition["source"])
             study = study.replace(**{k: definition[k] for k in ("runs", "steps", "seed", "horizon")})
             # a study file edited since its runs were stored would draw another reward or system
             # next to them: the figures need the same problem (the other identity fields can
@@ -828,9 +829,8 @@ def write_report(out, *, study=None, command: str | None = None, workers: int = 
         if name not in figures and name not in kept:
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(os.path.join(root, name))
-    naming = study
-    if definition.get("source"):           # the file's own controllers (a run may have named a few)
-        try:
+    if naming is study and study is not None and definition.get("source"):
+        try:               # the file's own controllers (the caller's study may name only a few)
             from .loading import load_experiment
             naming = load_experiment(definition["source"])
         except Exception:
