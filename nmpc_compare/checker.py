@@ -36,8 +36,7 @@ class ControllerCheckError(AssertionError):
 def _closed_loop(ctrl, system, box, seed: int, steps: int, name: str) -> list:
     """Decisions of one short closed loop on the true system, from a state drawn in ``box``."""
     rng = np.random.default_rng(seed)
-    lo, hi = box
-    x = lo + (hi - lo) * rng.random(system.state_dim)
+    x = box.sample(rng)
     ctrl.reset(np.random.default_rng(seed + 1000))
     decisions = []
     for k in range(steps):
@@ -62,18 +61,18 @@ def _closed_loop(ctrl, system, box, seed: int, steps: int, name: str) -> list:
 
 
 def _box(system, initial):
-    """(lower (d,), upper (d,)) the check's initial states are drawn from (uniformly)."""
-    if initial is not None:
-        low, high = (initial.low, initial.high) if hasattr(initial, "low") else initial
-        low, high = np.atleast_1d(np.asarray(low, dtype=float)), np.atleast_1d(np.asarray(high, dtype=float))
-        if low.shape != (system.state_dim,) or high.shape != (system.state_dim,) or np.any(high < low):
-            raise ValueError(f"initial must be a UniformBox or (low, high) of {system.state_dim} values each, "
-                             f"low <= high, got {initial!r}")
-        return low, high
-    if system.region is not None:
-        lo, hi = system.region
-        return lo + 0.25 * (hi - lo), hi - 0.25 * (hi - lo)      # the middle half of the region
-    return -np.ones(system.state_dim), np.ones(system.state_dim)
+    """The UniformBox the check's initial states are drawn from."""
+    from .study.definition import UniformBox
+    if initial is None:
+        if system.region is not None:
+            lo, hi = system.region
+            initial = (lo + 0.25 * (hi - lo), hi - 0.25 * (hi - lo))      # the middle half of the region
+        else:
+            initial = (-np.ones(system.state_dim), np.ones(system.state_dim))
+    box = initial if isinstance(initial, UniformBox) else UniformBox(*(np.atleast_1d(b) for b in initial))
+    if box.dim != system.state_dim:
+        raise ValueError(f"initial must be a box of the system's {system.state_dim} states, got {box.dim}")
+    return box
 
 
 def _check_decision(d, system, name: str, k: int) -> None:
@@ -145,7 +144,7 @@ def check_controller(name: str, system=None, reward=None, *, settings: Mapping |
 
     def fingerprint():
         try:
-            return _problem_fingerprint(system, reward, box=box)
+            return _problem_fingerprint(system, reward, box=(box.low, box.high))
         except StudyError as exc:
             raise ControllerCheckError(f"{name}: the check could not evaluate the system ({exc}); give "
                                        f"initial= states where it is defined") from None

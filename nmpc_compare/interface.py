@@ -329,11 +329,16 @@ def controller_settings(name: str) -> dict:
     lists. An unknown name raises ValueError. (``controller_defaults`` is the record a study
     stores: defaults described as JSON, horizon left out, {} for an unknown name.)
     """
+    params = _setting_parameters(_factory(name)) or []
+    return {p.name: p.default for p in params if p.kind is not p.VAR_KEYWORD}
+
+
+def _factory(name: str):
+    """The factory registered as ``name``; ValueError naming the registered ones if none is."""
     _load_builtin()
     if name not in _REGISTRY:
         raise ValueError(f"unknown controller {name!r}; registered: {', '.join(sorted(_REGISTRY))}")
-    params = _setting_parameters(_REGISTRY[name]) or []
-    return {p.name: p.default for p in params if p.kind is not p.VAR_KEYWORD}
+    return _REGISTRY[name]
 
 
 def make_controller(name: str, system: System, reward: Reward, **settings) -> Controller:
@@ -343,10 +348,7 @@ def make_controller(name: str, system: System, reward: Reward, **settings) -> Co
     ``controller_settings(name)`` lists a controller's settings with their defaults; the
     controller's class docstring says what each one does.
     """
-    _load_builtin()
-    if name not in _REGISTRY:
-        raise ValueError(f"unknown controller {name!r}; registered: {', '.join(sorted(_REGISTRY))}")
-    factory = _REGISTRY[name]
+    factory = _factory(name)
     params = _setting_parameters(factory)
     if params is not None and not any(p.kind is p.VAR_KEYWORD for p in params):
         accepted = [p.name for p in params]
