@@ -158,7 +158,7 @@ def monte_carlo_sequence_values(system, reward, belief: GaussianMixture, horizon
     (|U|^N, S), from which paired differences and their standard errors follow.
     """
     sampler = _sampler(system, reward, horizon, samples) if sampler is None else sampler
-    sampler.rng = rng
+    sampler.reset(rng)                     # its particles and noise come from rng
     returns = sampler.particle_returns(k, belief)
     return returns.mean(axis=-1), returns.reshape(-1, samples)
 

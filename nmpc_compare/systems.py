@@ -35,17 +35,13 @@ def _arity(fn) -> int:
 
 
 def _call_sym(fn, *args):
-    """Call a user's symbolic callable with as many of (x, u, k) as it takes."""
-    return fn(*args[: _arity(fn)])
-
-
-def _symbolic(fn, *args):
-    """``_call_sym`` with CasADi's notice about numpy functions on symbols silenced: numpy.sin
-    and the like give the CasADi expression, which is what a model is written with."""
+    """Call a user's symbolic callable with as many of (x, u, k) as it takes, CasADi's notice
+    about numpy functions on symbols silenced: numpy.sin and the like give the CasADi
+    expression, which is what a model is written with."""
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=r"\s*casadi: a numpy function was called on a casadi value",
                                 category=FutureWarning)
-        return _call_sym(fn, *args)
+        return fn(*args[: _arity(fn)])
 
 
 def _refuse_nan_constant(expr, name: str) -> None:
@@ -191,7 +187,7 @@ class System:
         k = ca.SX.sym("k")
         u_arg = u if m > 1 else u[0]
         try:
-            out = _symbolic(self.dynamics, x, u_arg, k)
+            out = _call_sym(self.dynamics, x, u_arg, k)
         except Exception as exc:  # e.g. CasADi's out-of-bounds index when u or x has too few entries
             raise ValueError(f"dynamics could not be evaluated with a state of size {d} and an input of "
                              f"size {m}: {exc}") from exc
@@ -207,7 +203,7 @@ class System:
         fns["A"] = ca.Function("A", [x, u, k], [ca.jacobian(a_expr, x)], ["x", "u", "k"], ["A"])
 
         if callable(self.process_noise):
-            q_expr = _symbolic(self.process_noise, x, u_arg, k)
+            q_expr = _call_sym(self.process_noise, x, u_arg, k)
             q_expr = ca.SX(q_expr) if not isinstance(q_expr, ca.SX) else q_expr
             _refuse_nan_constant(q_expr, "process_noise")
             if q_expr.shape != (d, d):
@@ -229,7 +225,7 @@ class System:
         else:
             if not callable(self.measurement):
                 raise TypeError("measurement must be a callable (x[, k]) returning a CasADi expression")
-            out = _symbolic(self.measurement, x, k)
+            out = _call_sym(self.measurement, x, k)
             h_expr = ca.vertcat(*out) if isinstance(out, (list, tuple)) else ca.SX(out)
             _refuse_nan_constant(h_expr, "measurement")
         if h_expr.shape[1] != 1:

@@ -431,8 +431,7 @@ def _version(source: str):
     if not (source.endswith(".py") or os.sep in source):
         return None
     try:
-        with open(source, "rb") as fh:
-            return hashlib.sha256(fh.read()).hexdigest()
+        return _content_hash(source)
     except OSError:
         return None            # load_experiment says why
 

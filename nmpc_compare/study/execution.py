@@ -309,6 +309,11 @@ _GUARD_HINT = ('put the code that calls run_study or write_report under `if __na
                'the script (worker processes re-import the main script)')
 
 
+def _guard_hint() -> str:
+    """What to add to a start-up failure of the workers when they re-import a user's script."""
+    return f"; if the script has no guard, {_GUARD_HINT}" if _main_is_reimported() else ""
+
+
 def _watch_parent(pid: int) -> None:
     """In a pool worker: exit when the study's process ``pid`` is gone (killed with SIGKILL, it
     cannot stop its workers, which would otherwise wait for work forever, holding its stdout)."""
@@ -345,14 +350,12 @@ def _pool(study, todo, workers, running: str):
         except BrokenProcessPool as exc:
             in_flight = [pair for pair in _in_flight(study, running) if pair in left]
             if not in_flight:       # died before computing anything: a start-up problem
-                hint = f"; if the script has no guard, {_GUARD_HINT}" if _main_is_reimported() else ""
-                raise BrokenProcessPool(f"a worker process of the study died ({exc}){hint}") from exc
+                raise BrokenProcessPool(f"a worker process of the study died ({exc}){_guard_hint()}") from exc
             for pair in in_flight:
                 try:
                     record = _alone(study, pair, running)
                 except _NoChild as alone:
-                    hint = f"; if the script has no guard, {_GUARD_HINT}" if _main_is_reimported() else ""
-                    raise BrokenProcessPool(f"a worker process of the study died ({alone}){hint}") from exc
+                    raise BrokenProcessPool(f"a worker process of the study died ({alone}){_guard_hint()}") from exc
                 del left[pair]
                 yield record
 

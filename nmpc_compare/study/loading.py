@@ -16,7 +16,7 @@ import os
 import sys
 import traceback
 
-from .definition import Study, StudyError
+from .definition import Study, StudyError, _content_hash
 
 __all__ = ["load_experiment", "experiment_names"]
 
@@ -88,8 +88,7 @@ def _import_file(path: str):
     # The same file again is the module imported before, unless the file changed since: an
     # edited study file is what the next load in this process sees (as a new process would).
     try:
-        with open(path, "rb") as fh:
-            content = hashlib.sha256(fh.read()).hexdigest()
+        content = _content_hash(path)
     except OSError as exc:
         raise StudyError(f"cannot read the study file {path}: {exc.strerror or exc}") from None
     loaded = sys.modules.get(name)
@@ -103,21 +102,17 @@ def _import_file(path: str):
     sys.modules[name] = module
     try:
         spec.loader.exec_module(module)
-    except Exception as exc:
-        if loaded is not None:
+    except BaseException as exc:
+        if loaded is not None:              # the module imported before stays
             sys.modules[name] = loaded
         else:
             del sys.modules[name]
+        if not isinstance(exc, Exception):  # Ctrl-C and the like go on as they are
+            raise
         # one line for the command line: the error and where in the study file it arose
         where = [f for f in traceback.extract_tb(exc.__traceback__) if os.path.abspath(f.filename) == path]
         at = f" (line {where[-1].lineno})" if where else ""
         raise StudyError(f"the study file {path} failed to load{at}: {type(exc).__name__}: {exc}") from exc
-    except BaseException:
-        if loaded is not None:
-            sys.modules[name] = loaded
-        else:
-            del sys.modules[name]
-        raise
     return module
 
 

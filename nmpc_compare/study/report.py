@@ -264,8 +264,7 @@ def _stored_elsewhere_lines(definition, stored: tuple, command: str | None, stud
              + ". This report covers the controllers that the last run on this directory named "
                "(study.json records that run's definition)."]
     if by_label:
-        wanted = labels + [c.label for c in by_label if c.label not in labels]
-        wanted = list(dict.fromkeys(wanted))
+        wanted = labels + [c.label for c in by_label]      # (one stored key per label gets here)
         again = _with_controllers(command, wanted)
         if again:
             lines[0] += (" To include them, give the same command with `--controllers` naming them too "
@@ -608,8 +607,11 @@ def value_function_figure(study, definition):
     strip of the input, for 2-D two maps. None without a DP controller, for a horizon < 2 or
     for d > 2."""
     ctrl, _ = _value_function_dp(study, definition)
-    if ctrl is None:
-        return None
+    return None if ctrl is None else _value_function_drawing(ctrl, definition)
+
+
+def _value_function_drawing(ctrl, definition):
+    """The figure of ``value_function_figure`` for a DP controller ``ctrl`` (d = 1 or 2)."""
     system = ctrl.system
     lo, hi = _plot_region(system, definition)
     names = _state_names(system)
@@ -702,10 +704,6 @@ def _category_colour(i: int, n: int):
     return colormaps["viridis"](i / max(n - 1, 1))
 
 
-def _fig_value_function(path, study, definition) -> bool:
-    return _saved(path, value_function_figure(study, definition))
-
-
 def _one_line(exc: BaseException, limit: int = 300) -> str:
     text = f"{type(exc).__name__}: " + " ".join(str(exc).split())
     return text if len(text) <= limit else text[:limit - 1] + "…"
@@ -725,7 +723,7 @@ def _draw_value_function(path, study, definition):
         ctrl, why = _value_function_dp(study, definition)
         if ctrl is None:
             return why
-        return _fig_value_function(path, study, definition) or "nothing to draw"
+        return _saved(path, _value_function_drawing(ctrl, definition))
     except _EXPECTED_FIGURE_ERRORS as exc:
         return f"building or evaluating the DP controller for it failed ({_one_line(exc)})"
     except Exception as exc:
