@@ -484,3 +484,37 @@ def test_a_factory_file_edited_after_the_study_started_is_refused_in_the_worker(
     path.write_text(STUDY_FILE.replace("PEAK", "1.0") + "\n\ndef other():\n    return reward()\n")
     out = _unpickle_elsewhere(tmp_path, study, "print(s.__dict__.get('stale', 'fresh'))")
     assert out.stdout.strip() == "fresh"
+
+
+# ------------------------------------------- study.json is strict JSON
+def test_non_finite_settings_are_refused_and_the_manifest_is_strict_json(tmp_path):
+    import json
+    import math
+
+    from nmpc_compare.interface import _REGISTRY, register_controller
+    from nmpc_compare.study import run_study
+
+    for bad in (math.inf, -math.inf, math.nan):
+        with pytest.raises(ValueError, match=r"settings of controller 'deterministic' must be finite .* NaN or infinity"):
+            make(controllers=[("deterministic", {"limit": [1.0, bad]})])
+
+    # a user's controller whose default is an infinity: study.json holds null for it, and the
+    # same study opens that directory again (no "defaults changed" against its own record)
+    def factory(system, reward, *, horizon=4, budget=math.inf):
+        return make_controller("deterministic", system, reward, horizon=horizon)
+
+    from nmpc_compare.interface import make_controller
+    register_controller("inf-default-controller", factory)
+    try:
+        study = make(controllers=["deterministic", "inf-default-controller"], runs=1, steps=1, horizon=1)
+        out = tmp_path / "s"
+        run_study(study, str(out), workers=1)
+
+        def no_constant(token):
+            raise AssertionError(f"study.json holds {token}, which strict JSON readers refuse")
+
+        manifest = json.loads((out / "study.json").read_text(), parse_constant=no_constant)
+        assert manifest["defaults"][study.spec("inf-default-controller").key] == {"budget": None}
+        assert run_study(study, str(out), workers=1).computed == 0
+    finally:
+        _REGISTRY.pop("inf-default-controller")

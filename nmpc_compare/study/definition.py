@@ -89,8 +89,12 @@ class ControllerSpec:
         if not isinstance(self.settings, Mapping):
             raise TypeError(f"settings of controller {self.name!r} must be a mapping, got {type(self.settings).__name__}")
         try:
-            _json_canonical(dict(self.settings))
-        except (TypeError, ValueError) as exc:
+            json.dumps(dict(self.settings), allow_nan=False)
+        except ValueError:        # study.json is strict JSON: it has no NaN or infinity
+            raise ValueError(f"settings of controller {self.name!r} must be finite numbers, strings, "
+                             f"booleans, None, lists or mappings of them; got a NaN or infinity in "
+                             f"{dict(self.settings)!r}") from None
+        except TypeError as exc:
             raise TypeError(f"settings of controller {self.name!r} must be JSON-serialisable ({exc})") from None
         object.__setattr__(self, "settings", MappingProxyType(dict(self.settings)))
         label = self.name if self.label is None else self.label

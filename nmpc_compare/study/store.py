@@ -20,7 +20,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from .._files import atomic_write, dumps_strict
+from .._files import atomic_write, dumps_strict, strict_json
 
 from .definition import _IDENTITY_FIELDS, Study, StudyError
 
@@ -184,7 +184,7 @@ class ResultStore:
         the record marks a behaviour that changed."""
         for spec in study.controllers:
             before = (stored or {}).get(spec.key)
-            current = getattr(spec, kind)()
+            current = strict_json(getattr(spec, kind)())   # as stored: a non-finite default is null
             if before is None:
                 continue
             names = set(before) | set(current) if new_is_change else set(before)
@@ -228,7 +228,7 @@ class ResultStore:
         constants.update({spec.key: spec.constants() for spec in study.controllers})
         manifest = {"format": FORMAT, "identity": study.identity, "definition": study.describe(),
                     "command": command, "defaults": defaults, "constants": constants}
-        atomic_write_text(self.manifest_path, json.dumps(manifest, indent=2) + "\n")
+        atomic_write_text(self.manifest_path, dumps_strict(manifest, indent=2) + "\n")
 
     def _refuse_file(self) -> None:
         if os.path.exists(self.root) and not os.path.isdir(self.root):
