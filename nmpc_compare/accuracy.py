@@ -14,7 +14,10 @@ tree search's estimator), every open-loop sequence of U^N is scored twice:
 What matters for control is whether the approximation changes the decision, and what that
 costs: the *regret* of a belief is Monte Carlo's value of its best sequence minus Monte
 Carlo's value of the sequence the closed form picks (>= 0 up to sampling error, with a
-paired standard error). Value errors are also given relative to the spread of the values
+paired standard error). Picking the best on the same samples biases it up; ``regret_held_out``
+picks Monte Carlo's best on one half of the samples and scores it on the other, which biases
+it down (that pick is at most as good as the true best): the true regret lies between the two,
+up to sampling error. Value errors are also given relative to the spread of the values
 between sequences (the scale on which decisions are made).
 
     nmpc-compare accuracy EXPERIMENT [--beliefs K] [--samples S] [--controller LABEL] [--json FILE]
@@ -42,7 +45,10 @@ class BeliefAccuracy:
     value_spread : Monte Carlo's best minus worst sequence value (the scale of decisions).
     mc_se : Monte Carlo's standard error of one sequence value (the largest over sequences).
     regret : Monte Carlo's best value - Monte Carlo's value of the closed form's choice, with its
-        paired standard error ``regret_se`` (0 when both pick the same sequence).
+        paired standard error ``regret_se`` (0 when both pick the same sequence); biased up by
+        the sampling error of the best.
+    regret_held_out : the same with Monte Carlo's best picked on the first half of the samples
+        and both scored on the second (biased down; can be < 0), with ``regret_held_out_se``.
     """
 
     run: int
@@ -56,6 +62,8 @@ class BeliefAccuracy:
     first_input_monte_carlo: int
     regret: float
     regret_se: float
+    regret_held_out: float
+    regret_held_out_se: float
 
     @property
     def same_first_input(self) -> bool:
@@ -87,7 +95,8 @@ class AccuracyReport:
     def summary(self) -> dict:
         """The figures of the printed table, as a dict."""
         col = {f: np.array([getattr(b, f) for b in self.beliefs], dtype=float)
-               for f in ("max_abs_lost_mass", "error_at_choice", "max_abs_error", "value_spread", "regret")}
+               for f in ("max_abs_lost_mass", "error_at_choice", "max_abs_error", "value_spread", "regret",
+                         "regret_held_out")}
         rel = np.abs(col["error_at_choice"]) / np.maximum(col["value_spread"], 1e-300)
         return {
             "beliefs": len(self.beliefs), "samples": self.samples, "horizon": self.horizon,
@@ -99,6 +108,7 @@ class AccuracyReport:
             "same_first_input": self.agreement,
             "regret_mean": float(np.mean(col["regret"])),
             "regret_max": float(np.max(col["regret"])),
+            "regret_held_out_mean": float(np.mean(col["regret_held_out"])),
             "significant_regrets": self.significant_regrets,
         }
 
@@ -118,12 +128,12 @@ class AccuracyReport:
         lines = [f"{self.experiment}: {self.controller} {self.settings or ''} (horizon N = {self.horizon}), "
                  f"closed form against {self.samples} Monte Carlo samples per belief",
                  f"{'run':>4} {'lost mass':>10} {'err@choice':>11} {'max |err|':>10} {'spread':>9} "
-                 f"{'MC se':>8} {'u0 cf/mc':>9} {'regret':>9} {'± se':>8}"]
+                 f"{'MC se':>8} {'u0 cf/mc':>9} {'regret':>9} {'± se':>8} {'held out':>9}"]
         for b in self.beliefs:
             lines.append(f"{b.run:>4} {b.max_abs_lost_mass:>10.3f} {b.error_at_choice:>+11.2e} "
                          f"{b.max_abs_error:>10.2e} {b.value_spread:>9.3g} {b.mc_se:>8.1e} "
                          f"{b.first_input_closed_form:>4}/{b.first_input_monte_carlo:<4} {b.regret:>9.2e} "
-                         f"{b.regret_se:>8.1e}")
+                         f"{b.regret_se:>8.1e} {b.regret_held_out:>+9.2e}")
         lines += [
             f"lost mass: median {s['lost_mass_median']:.3f}, max {s['lost_mass_max']:.3f}",
             f"|closed form - MC| at the chosen sequence: median {s['abs_error_at_choice_median']:.2e}, "
@@ -132,7 +142,8 @@ class AccuracyReport:
             f"same first input as Monte Carlo's best sequence: {100 * s['same_first_input']:.0f} % of "
             f"{s['beliefs']} beliefs (sequences tied within sampling error count as different); regret "
             f"mean {s['regret_mean']:.2e}, max {s['regret_max']:.2e} (against Monte Carlo's own best, so "
-            f"biased up by its sampling error); {s['significant_regrets']} beliefs with a regret above 2 "
+            f"biased up by its sampling error; held out: mean {s['regret_held_out_mean']:+.2e}, biased "
+            f"down; the true mean lies between); {s['significant_regrets']} beliefs with a regret above 2 "
             f"standard errors",
         ]
         return "\n".join(lines)
@@ -163,6 +174,22 @@ def monte_carlo_sequence_values(system, reward, belief: GaussianMixture, horizon
     return returns.mean(axis=-1), returns.reshape(-1, samples)
 
 
+def regrets(totals: np.ndarray, pick: int) -> dict:
+    """The regret of choosing sequence ``pick`` from Monte Carlo totals (sequences, S), with
+    paired standard errors: against the best sequence on all S samples (``regret``, biased up),
+    and against the best on the first half, scored on the second (``regret_held_out``, biased
+    down)."""
+    def paired(diff):
+        return float(diff.mean()), float(diff.std(ddof=1) / math.sqrt(diff.size))
+
+    half = totals.shape[1] // 2
+    best = int(np.argmax(totals.mean(axis=1)))
+    best_first_half = int(np.argmax(totals[:, :half].mean(axis=1)))
+    regret, se = paired(totals[best] - totals[pick])
+    held, held_se = paired(totals[best_first_half, half:] - totals[pick, half:])
+    return {"regret": regret, "regret_se": se, "regret_held_out": held, "regret_held_out_se": held_se}
+
+
 def _tree_spec(study, label: str | None):
     if label is not None:
         try:
@@ -191,7 +218,7 @@ def check_accuracy(study, *, beliefs: int = 20, samples: int = 20000, controller
     if not isinstance(study, Study):
         raise TypeError(f"study must be a Study (load_experiment gives one), got {type(study).__name__}")
     beliefs = check_positive_int(beliefs, "beliefs")
-    samples = check_positive_int(samples, "samples", minimum=2)
+    samples = check_positive_int(samples, "samples", minimum=4)
     seed = check_positive_int(seed, "seed", minimum=0)
     if beliefs > study.runs:
         raise ValueError(f"beliefs: the study has {study.runs} runs, whose first beliefs are the ones "
@@ -213,7 +240,6 @@ def check_accuracy(study, *, beliefs: int = 20, samples: int = 20000, controller
         mc, totals = monte_carlo_sequence_values(system, reward, belief, horizon, 0, samples, rng, sampler)
         pick, best = int(np.argmax(closed)), int(np.argmax(mc))
         shape = closed.shape
-        diff = totals[best] - totals[pick]
         rows.append(BeliefAccuracy(
             run=r, measurement=tuple(float(v) for v in y), max_abs_lost_mass=float(lost),
             error_at_choice=float(closed.flat[pick] - mc.flat[pick]),
@@ -222,7 +248,7 @@ def check_accuracy(study, *, beliefs: int = 20, samples: int = 20000, controller
             mc_se=float(np.max(totals.std(axis=1, ddof=1)) / math.sqrt(samples)),
             first_input_closed_form=int(np.unravel_index(pick, shape)[0]),
             first_input_monte_carlo=int(np.unravel_index(best, shape)[0]),
-            regret=float(diff.mean()), regret_se=float(diff.std(ddof=1) / math.sqrt(samples))))
+            **regrets(totals, pick)))
         if progress is not None:
             progress(rows[-1])
     return AccuracyReport(experiment=study.experiment, controller=label, settings=settings, horizon=horizon,

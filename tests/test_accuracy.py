@@ -110,3 +110,25 @@ def test_the_command_prints_the_table_and_writes_strict_json(tmp_path, capsys):
     assert main(["accuracy", "robot-wall", "--samples", "0"]) == 2
     assert main(["accuracy", "robot-wall", "--controller", "particle"]) == 2
     assert "the check scores the closed form of 'stochastic-tree'" in capsys.readouterr().err
+
+
+def test_the_held_out_regret_removes_the_upward_bias_of_picking_the_best_on_the_same_samples():
+    from nmpc_compare.accuracy import regrets
+
+    rng = np.random.default_rng(3)
+    # eight sequences of equal true value: the true regret of any pick is 0
+    tied = [regrets(rng.normal(0.0, 1.0, (8, 400)), pick=0) for _ in range(400)]
+    full = np.array([r["regret"] for r in tied])
+    held = np.array([r["regret_held_out"] for r in tied])
+    # picking the best of eight noisy means on the same samples: E = E{max of 8 normals} * sd of
+    # a mean (1.42 / 20) minus nothing, far above zero; held out it is zero up to sampling error
+    assert abs(full.mean() - 1.4236 / 20) < 0.1 / 20
+    assert abs(held.mean()) < 3 * held.std(ddof=1) / np.sqrt(held.size)
+    # a clear best, 0.5 above the pick: both estimate 0.5, with the standard errors they state
+    means = np.array([0.0, 0.5, 0.1, -0.2])[:, None]
+    one = [regrets(means + rng.normal(0.0, 1.0, (4, 2000)), pick=0) for _ in range(200)]
+    for key in ("regret", "regret_held_out"):
+        values = np.array([r[key] for r in one])
+        assert abs(values.mean() - 0.5) < 3 * values.std(ddof=1) / np.sqrt(values.size)
+        stated = np.mean([r[key + "_se"] for r in one])
+        assert 0.85 < stated / values.std(ddof=1) < 1.15
