@@ -50,6 +50,13 @@ objective than its usual solve); the winner warm-starts the next step. Diagnosti
 (0: the usual one; i: the constant sequence at U[``start_members``[i - 1]]), ``start_input``,
 ``solves``, ``solves_succeeded``, ``start_values``. Step time grows about s-fold.
 
+Objective scale: IPOPT's stopping tests are absolute and its gradient-based scaling only ever
+scales an objective down, so an objective of order 1e-8 (a reward scaled by a small constant, or
+a state far from the reward's peaks) would be declared optimal at its start point. Each solve
+therefore maximises J / s with s = min(1, max |J| over the constant sequences u_n = U_i) (1 if
+that is 0), a parameter of the solver built once: an objective below 1 is brought to order 1,
+a larger one is left to IPOPT's own scaling. Diagnostic ``objective_scale``.
+
 Solver failure is not a crash: the decision's ``fell_back``/``fallback_reason`` carry the
 solver status (that of the usual start, when no start succeeded) and the input comes from an
 exhaustive numpy search over U^N of the same objective (``ekf_sequence_values``) when
@@ -209,6 +216,10 @@ def _expected_reward_sym(g, m, P):
 #: u = 0, it ran into its iteration limit). The applied input is scored on the exact table.
 KINK_SMOOTHING = 0.02
 
+#: Objectives smaller than this (at the constant sequences) are scaled up to it for the solver
+#: (module docstring, "Objective scale").
+OBJECTIVE_SCALE_BELOW = 1.0
+
 
 def _piecewise_linear(knots: np.ndarray, values: np.ndarray):
     """A function u -> the piecewise-linear interpolant of (knots, values) on [knots[0], knots[-1]],
@@ -359,6 +370,11 @@ class _EKFNMPCBase(Controller):
         self.solver_constructions = 0
         x, f, g = self._formulate()
         self._objective_fn = ca.Function(self.name.replace("-", "_") + "_objective", [x, self._p_sym], [f])
+        # J at the constant sequences u_n = U_i, in one mapped call, for the objective's scale
+        self._constant_decisions = np.stack([np.asarray(self._decision_from_sequence(
+            np.full(self.horizon, i, dtype=int)), dtype=float).reshape(-1)
+            for i in range(system.n_inputs)], axis=1)                        # (n_x, |U|)
+        self._constant_objectives = self._objective_fn.map(system.n_inputs)
         self._solver = self._build_solver(x, f, g)
         self._warm = None
         self._previous_plan = None
@@ -396,7 +412,8 @@ class _EKFNMPCBase(Controller):
     def _build_solver(self, x, f, g):
         plugin, opts = self._solver_plugin_and_options()
         opts = self._merged_options(opts)
-        nlp = {"x": x, "p": self._p_sym, "f": -f}
+        scale = ca.SX.sym("objective_scale")
+        nlp = {"x": x, "p": ca.vertcat(self._p_sym, scale), "f": -f / scale}
         if g is not None:
             nlp["g"] = g
         log = io.StringIO()
@@ -450,6 +467,20 @@ class _EKFNMPCBase(Controller):
     def _params(self, k, m, P) -> np.ndarray:
         return np.concatenate([m, np.asarray(P, dtype=float).reshape(-1, order="F"), [float(k)]])
 
+    def objective_scale(self, params) -> float:
+        """s of the module docstring's "Objective scale": min(1, max |J| over the constant
+        sequences) for the parameters ``params`` (1 if that is 0 or not finite)."""
+        values = np.abs(np.asarray(self._constant_objectives(self._constant_decisions, params), dtype=float))
+        largest = float(values.max())
+        if not np.isfinite(largest) or largest <= 0.0:
+            return 1.0
+        return min(OBJECTIVE_SCALE_BELOW, largest)
+
+    @staticmethod
+    def result_constants() -> dict:
+        """Package constants that shape its results (recorded by studies)."""
+        return {"OBJECTIVE_SCALE_BELOW": OBJECTIVE_SCALE_BELOW}
+
     def _reset(self) -> None:
         self._warm = None
         self._previous_plan = None
@@ -497,11 +528,11 @@ class _EKFNMPCBase(Controller):
     def _warm_from_sequence(self, seq):
         raise NotImplementedError
 
-    def _solve(self, x0, params, bounds: dict):
-        """Call the solver; returns (x, status, success, stats)."""
+    def _solve(self, x0, params, bounds: dict, scale: float):
+        """Call the solver on J / ``scale``; returns (x, status, success, stats)."""
         try:
             with _interrupt_after_solve(), self._quiet():
-                out = self._solver(x0=x0, p=params, **bounds)
+                out = self._solver(x0=x0, p=np.append(params, scale), **bounds)
             stats = self._solver.stats()
             status = str(stats.get("return_status", "unknown"))
             if status in INTERRUPTED_STATUSES:
@@ -568,7 +599,7 @@ class EKFIpoptNMPC(_EKFNMPCBase):
     @staticmethod
     def result_constants() -> dict:
         """Package constants that shape its results (recorded by studies)."""
-        return {"KINK_SMOOTHING": KINK_SMOOTHING}
+        return {**_EKFNMPCBase.result_constants(), "KINK_SMOOTHING": KINK_SMOOTHING}
 
     def _formulate(self):
         sysm, N = self.system, self.horizon
@@ -664,8 +695,9 @@ class EKFIpoptNMPC(_EKFNMPCBase):
         usual = self._default_x0 if self._warm is None else self._shift(
             self._warm.reshape(N, -1).T).T.reshape(-1)
         win, values, first = None, [], None
+        scale = self.objective_scale(params)
         for s, x0 in enumerate(self._start_points(usual)):
-            x, status, success, stats = self._solve(x0, params, {"lbx": self._lb, "ubx": self._ub})
+            x, status, success, stats = self._solve(x0, params, {"lbx": self._lb, "ubx": self._ub}, scale)
             if first is None:
                 first = status, stats
             if not success or x is None or not np.all(np.isfinite(x)):
@@ -677,7 +709,7 @@ class EKFIpoptNMPC(_EKFNMPCBase):
                 win = (s, max(scores), x, status, stats, cands, scores, seq)
         status, stats = first if win is None else win[3:5]
         diagnostics = {"solver_status": status, "solver_constructions": self.solver_constructions,
-                       "iterations": int(stats.get("iter_count", -1)) if stats else -1,
+                       "iterations": int(stats.get("iter_count", -1)) if stats else -1, "objective_scale": scale,
                        **self._start_diagnostics(None if win is None else win[0], values)}
         if win is None:
             reason = f"IPOPT failed ({status})" if self.starts == 1 else \
@@ -876,9 +908,9 @@ class EKFBonminNMPC(_EKFNMPCBase):
         self._check_bonmin_options()
         return solver
 
-    def _solve(self, x0, params, bounds: dict):
+    def _solve(self, x0, params, bounds: dict, scale: float):
         _refuse_bonmin_options_file()          # the working directory may have changed since
-        return super()._solve(x0, params, bounds)
+        return super()._solve(x0, params, bounds, scale)
 
     def _check_bonmin_options(self) -> None:
         """Raise ValueError naming the ``solver_options`` key(s) Bonmin refuses (one probe solve
@@ -906,8 +938,9 @@ class EKFBonminNMPC(_EKFNMPCBase):
         else:
             usual = self._shift(self._warm.reshape(N, -1).T).T.reshape(-1)
         win, values, first = None, [], None
+        scale = self.objective_scale(params)
         for s, x0 in enumerate(self._start_points(usual)):
-            x, status, success, _ = self._solve(x0, params, self._bounds)
+            x, status, success, _ = self._solve(x0, params, self._bounds, scale)
             if not success or x is None or not np.all(np.isfinite(x)):
                 failure = f"Bonmin failed ({status})"
             elif np.max(np.abs(x - np.round(x))) > 1e-6:
@@ -926,7 +959,7 @@ class EKFBonminNMPC(_EKFNMPCBase):
                 win = (s, value, status, seq)
         diagnostics = {"solver_status": first[0] if win is None else win[2],
                        "solver_constructions": self.solver_constructions,
-                       "algorithm": self.algorithm, "formulation": self.formulation,
+                       "algorithm": self.algorithm, "formulation": self.formulation, "objective_scale": scale,
                        **self._start_diagnostics(None if win is None else win[0], values)}
         if win is None:
             reason = first[1] if self.starts == 1 else \

@@ -730,3 +730,38 @@ def test_a_signal_during_the_steps_interrupts_instead_of_falling_back(name, whic
     res = subprocess.run([sys.executable, "-c", _SIGNAL_SCRIPT, name, which], capture_output=True, text=True,
                          env=env, timeout=120)
     assert res.returncode == 0 and res.stdout.strip().endswith("OK"), (res.stdout, res.stderr[-2000:])
+
+
+# ------------------------------------------------- the objective's scale (review of the baselines)
+@pytest.mark.parametrize("name", ["ekf-ipopt", "ekf-bonmin"])
+def test_a_small_objective_is_solved_as_well_as_a_large_one(name):
+    """IPOPT's stopping tests are absolute: without scaling, an objective of order 1e-9 was
+    declared optimal near its start, a worse sequence applied with status success."""
+    sysm, N = robot_wall_system(), 4
+    P = np.diag([0.25, 0.0025])
+
+    def decide(reward, m):
+        c = make_controller(name, sysm, reward, horizon=N)
+        c.reset(0)
+        choice = c._decide(0, GaussianMixture.gaussian(m, P))
+        assert not choice.fell_back
+        return tuple(choice.diagnostics["sequence"]), choice.diagnostics["objective_scale"]
+
+    def scaled(c):
+        return Reward(MixtureFunction(gm_weights=c * REWARD_WEIGHTS, gm_means=REWARD_MEANS, gm_covs=REWARD_COVS))
+
+    m = np.array([3.822, -0.368])
+    plain, scale = decide(scaled(1.0), m)
+    values = ekf_sequence_values(sysm, scaled(1.0), m, P, 0, N)
+    assert values[plain] >= 0.99 * values.max() and scale == 1.0
+    for c in (1e-6, 1e-9):       # the best sequence of c J is that of J: so is the decision
+        seq, scale = decide(scaled(c), m)
+        assert seq == plain and scale < 1.0
+    # far from the wall (best value 7e-19): the exhaustive optimum's first input (-0.2), not
+    # the cold start's 0
+    far = np.array([25.0, 0.3])
+    values = ekf_sequence_values(sysm, robot_wall_reward(), far, P, 0, N)
+    best = np.unravel_index(np.argmax(values), values.shape)
+    seq, _ = decide(robot_wall_reward(), far)
+    assert seq[0] == best[0] and sysm.inputs[seq[0], 0] == -0.2
+    assert values[seq] >= 0.9 * values.max()
