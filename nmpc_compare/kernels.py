@@ -25,6 +25,7 @@ __all__ = [
     "gm_expect_gm",
     "gm_expect_dm",
     "gm_moments",
+    "blocks",
     "shared_cov",
     "SharedCovarianceKernel",
     "SeparableGridKernel",
@@ -32,6 +33,22 @@ __all__ = [
 ]
 
 _LOG_2PI = np.log(2.0 * np.pi)
+
+#: Entries of the largest intermediate a pairwise kernel builds at once ((..., L, M, d) and
+#: alike, 8 bytes each: 128 MB); beyond it the M axis is taken in blocks and the sums added.
+BLOCK_ENTRIES = 1 << 24
+
+
+def blocks(batch: int, M: int, per_pair: int) -> list:
+    """Slices of an M axis such that ``batch`` x block x ``per_pair`` <= BLOCK_ENTRIES (one
+    slice, the whole axis, when it fits): memory bounded whatever the grid or mixture size."""
+    size = max(1, BLOCK_ENTRIES // max(1, int(batch) * int(per_pair)))
+    return [slice(i, min(i + size, M)) for i in range(0, M, size)] if M > size else [slice(0, M)]
+
+
+def _batch(w, m, c) -> int:
+    """Density components in a (..., L) batch of w, m, c (broadcast)."""
+    return int(np.prod(np.broadcast_shapes(w.shape, m.shape[:-1], c.shape[:-2])))
 
 
 def _compact(arr: np.ndarray, core: int) -> np.ndarray:
@@ -153,6 +170,10 @@ def gm_expect_gm(w, m, c, v, n, dcov) -> np.ndarray:
     """
     if v.shape[-1] == 0:
         return np.zeros(w.shape[:-1])
+    d = m.shape[-1]
+    parts = blocks(_batch(w, m, c), v.shape[-1], d * (d + 1))
+    if len(parts) > 1:
+        return sum(gm_expect_gm(w, m, c, v[b], n[b], dcov[b]) for b in parts)
     logk = log_normal_product_pairwise(m, c, n, dcov)                   # (..., L, M)
     weights = w[..., :, None] * v[..., None, :]
     return signed_weighted_sum_exp(logk, weights, axis=(-2, -1))
@@ -165,6 +186,9 @@ def gm_expect_dm(w, m, c, v, p) -> np.ndarray:
     """
     if v.shape[-1] == 0:
         return np.zeros(w.shape[:-1])
+    parts = blocks(_batch(w, m, c), v.shape[-1], m.shape[-1])
+    if len(parts) > 1:
+        return sum(gm_expect_dm(w, m, c, v[b], p[b]) for b in parts)
     logk = log_normal_pairwise(p, m, c)                                 # (..., L, M)
     weights = w[..., :, None] * v[..., None, :]
     return signed_weighted_sum_exp(logk, weights, axis=(-2, -1))
@@ -199,13 +223,20 @@ class SharedCovarianceKernel:
 
     def __call__(self, means: np.ndarray) -> np.ndarray:
         batch = means.shape[:-1]
-        mt = (means.reshape(-1, means.shape[-1]) - self._centre) @ self._inv_t   # (B, d)
+        rows = means.reshape(-1, means.shape[-1])
+        parts = blocks(self._pt.shape[0], rows.shape[0], 1)          # (B_b, G) at a time
+        out = self._rows(rows) if len(parts) == 1 else np.concatenate([self._rows(rows[b]) for b in parts])
+        return out.reshape(batch + (self._weights.shape[1],))
+
+    def _rows(self, means: np.ndarray) -> np.ndarray:
+        """(B, K) for means (B, d)."""
+        mt = (means - self._centre) @ self._inv_t                            # (B, d)
         sq_m = np.einsum("bi,bi->b", mt, mt)
         logk = (mt @ self._pt.T) - 0.5 * self._sq_p                        # (B, G), without -|m|^2/2
         shift = logk.max(axis=1, keepdims=True)
         vals = np.exp(logk - shift) @ self._weights                        # (B, K)
         scale = np.exp(shift[:, 0] - 0.5 * sq_m + self._log_c)
-        return (vals * scale[:, None]).reshape(batch + (self._weights.shape[1],))
+        return vals * scale[:, None]
 
 
 class SeparableGridKernel:

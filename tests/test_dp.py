@@ -772,3 +772,74 @@ def test_a_time_variant_grid_too_coarse_for_later_noise_falls_back_or_is_refused
     # a grid too coarse for the first plan is refused when the controller is made
     with pytest.raises(ValueError, match=r"grid: .*too coarse for the process noise at k = 1"):
         DynamicProgrammingController(system, reward, horizon=3, grid=FixedGrid.box([-4.0], [4.0], [12]))
+
+
+# ------------------------------------------- memory and cost with state-dependent noise (3-D review)
+def test_kernels_taken_in_blocks_give_the_same_numbers(monkeypatch):
+    """Above BLOCK_ENTRIES the pairwise kernels are summed block by block over the grid or the
+    mixture (a 3-D grid had asked numpy for 40 GiB); forced into blocks of a few entries, the
+    online step and the build must not change."""
+    from nmpc_compare import kernels
+
+    system = _state_noise_system()
+    reward = Reward(MixtureFunction(gm_weights=[2.0, -0.5], gm_means=[[1.5, 0.0], [0.0, 0.0]],
+                                    gm_covs=[np.diag([0.4, 1.0]), np.diag([0.3, 0.3])]),
+                    terminal=MixtureFunction(gm_weights=[1.0], gm_means=[[1.0, 0.0]], gm_covs=[np.eye(2)],
+                                             dm_weights=[0.3, -0.2], dm_points=[[0.5, 0.0], [1.5, 0.5]]))
+    grid = FixedGrid.box([-3.0, -3.0], [3.0, 3.0], [25, 25])
+    tv, tv_reward, tv_grid = tv_noise_integrator(0.3)
+    beliefs_2d = [GaussianMixture.gaussian(y, system.measurement_noise) for y in ([0.3, -0.2], [1.2, 0.4])]
+
+    def compute():
+        dp = DynamicProgrammingController(system, reward, horizon=3, grid=grid)
+        tv_dp = DynamicProgrammingController(tv, tv_reward, horizon=4, grid=tv_grid)   # no transition matrix
+        shared = kernels.SharedCovarianceKernel(grid.points, np.ones((grid.n_points, 2)), np.diag([0.1, 0.2]))
+        return ([dp.input_values(0, b) for b in beliefs_2d], dp.value_function.J(1).dm_weights,
+                tv_dp.value_function_at(2).J(1).dm_weights, tv_dp.input_values(2, GaussianMixture.gaussian([0.4], [[0.1]])),
+                shared(np.random.default_rng(0).normal(size=(7, 30, 2))))
+
+    whole = compute()
+    calls = []
+    original = kernels.blocks
+    monkeypatch.setattr(kernels, "BLOCK_ENTRIES", 64)
+    monkeypatch.setattr(kernels, "blocks", lambda *a: calls.append(original(*a)) or calls[-1])
+    blocked = compute()
+    assert max(len(c) for c in calls) > 100            # the blocks were taken
+    for a, b in zip(np.concatenate([np.ravel(x) for x in _flat(whole)]),
+                    np.concatenate([np.ravel(x) for x in _flat(blocked)])):
+        assert a == pytest.approx(b, rel=1e-12, abs=1e-300)
+
+
+def _flat(value):
+    if isinstance(value, (list, tuple)):
+        return [y for x in value for y in _flat(x)]
+    return [np.asarray(value, dtype=float)]
+
+
+def _unicycle(region=([-1.0, -1.0, -1.0], [4.0, 3.0, 1.5])):
+    return System(dynamics=lambda x, u: ca.vertcat(x[0] + u[0] * ca.cos(x[2]), x[1] + u[0] * ca.sin(x[2]),
+                                                   x[2] + u[1]), state_dim=3,
+                  inputs=[[0.0, 0.0], [0.5, 0.0], [0.5, 0.4], [0.5, -0.4], [1.0, 0.0]],
+                  process_noise=lambda x, u: ca.diag(ca.vertcat(0.002 + 0.02 * u[0] ** 2, 0.002 + 0.02 * u[0] ** 2, 0.001)),
+                  measurement_noise=np.eye(3) * 0.04, region=region)
+
+
+def test_a_dp_too_costly_for_state_dependent_noise_is_refused_before_it_is_built(monkeypatch):
+    system = _unicycle()
+    reward = Reward(MixtureFunction(gm_weights=[1.0], gm_means=[[3.0, 2.0, 0.0]], gm_covs=[np.eye(3)]))
+    built = []
+    monkeypatch.setattr(dp_module, "build_value_function", lambda *a, **k: built.append(1))
+    # the default grid of this region has millions of points: 5 x 125 x G kernels a step
+    with pytest.raises(ValueError, match=r"^grid: with process noise that varies .* each DP step evaluates "
+                                         r"\|U\| x L x G = 5 x 5\^3 x \d+ = .* MAX_ONLINE_KERNELS = 1e\+08; "
+                                         r"pass a coarser grid="):
+        DynamicProgrammingController(system, reward, horizon=2)
+    # 40^3 points: the online step passes (4e7), the build does not: 2 x 5 x 64000^2 = 4.1e10
+    with pytest.raises(ValueError, match=r"^grid: .* the DP build evaluates \(N - 2\) x \|U\| x G\^2 = "
+                                         r"2 x 5 x 64000\^2 = 4.1e\+10 .* MAX_BUILD_KERNELS"):
+        DynamicProgrammingController(system, reward, horizon=4, grid=([-1.0, -1.0, -1.0], [4.0, 3.0, 1.5], [40] * 3))
+    assert not built
+    # what the counts say: fewer points per axis shrink L
+    online, build = dp_module.dp_kernel_counts(system, FixedGrid.box([0, 0, 0], [1, 1, 1], [10, 10, 10]), 3, 3)
+    assert online == 5 * 27 * 1000 and build == 5 * 1000 ** 2
+    assert dp_module.dp_kernel_counts(SYSTEM, default_grid_of(SYSTEM), 4, 5) == (0, 0)    # constant noise

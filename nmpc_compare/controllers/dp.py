@@ -354,6 +354,45 @@ class _ExpectationUnderQ:
 MAX_TRANSITION_ENTRIES = 4_000_000
 
 
+#: With process noise that varies with x, u or k, every kernel against the grid is a Gaussian of
+#: its own (about 2e7 a second on one core here). A DP controller whose online step would
+#: evaluate more than MAX_ONLINE_KERNELS (|U| x L x G, ~5 s a step), or whose offline build
+#: more than MAX_BUILD_KERNELS (|U| x G^2 per backup, ~15 min), is refused at construction.
+MAX_ONLINE_KERNELS = 1e8
+MAX_BUILD_KERNELS = 2e10
+
+
+def dp_kernel_counts(system: System, grid: FixedGrid, horizon: int, points_per_axis: int) -> tuple[int, int]:
+    """(Gaussian kernels of one online step, of one offline build) against the grid, for noise
+    that varies with x, u or k ((0, 0) for constant noise, whose kernels are factorised or
+    shared). The online count is for a one-component belief (L = points_per_axis^d)."""
+    if system.has_constant_noise:
+        return 0, 0
+    nu, G = system.n_inputs, grid.n_points
+    online = nu * points_per_axis ** system.state_dim * G if horizon > 1 else 0
+    if horizon > 2 and not system.time_variant and nu * G * G <= MAX_TRANSITION_ENTRIES:
+        return online, nu * G * G           # the transition matrix, once (build_value_function)
+    return online, max(horizon - 2, 0) * nu * G * G
+
+
+def _refuse_costly(system: System, grid: FixedGrid, horizon: int, points_per_axis: int, built: bool) -> None:
+    online, build = dp_kernel_counts(system, grid, horizon, points_per_axis)
+    nu, G, d = system.n_inputs, grid.n_points, system.state_dim
+    fix = ("pass a coarser grid=FixedGrid.box(lower, upper, counts) (or a smaller region on the "
+           "System), fewer points_per_axis, or use stochastic-tree")
+    if online > MAX_ONLINE_KERNELS:
+        raise ValueError(f"grid: with process noise that varies with x, u or k, each DP step evaluates "
+                         f"|U| x L x G = {nu} x {points_per_axis}^{d} x {G} = {online:.2g} Gaussian kernels "
+                         f"against the grid (about {online / 2e7:.0f} s), more than MAX_ONLINE_KERNELS = "
+                         f"{MAX_ONLINE_KERNELS:.0e}; {fix}")
+    if build > MAX_BUILD_KERNELS and not built:
+        every = " (and again for every start time of a time-variant system)" if system.time_variant else ""
+        raise ValueError(f"grid: with process noise that varies with x, u or k, the DP build evaluates "
+                         f"(N - 2) x |U| x G^2 = {horizon - 2} x {nu} x {G}^2 = {build:.2g} Gaussian kernels "
+                         f"(about {build / 2e7 / 60:.0f} min){every}, more than MAX_BUILD_KERNELS = "
+                         f"{MAX_BUILD_KERNELS:.0e}; {fix}")
+
+
 def _grid_kernel_matrix(grid: FixedGrid, means: np.ndarray, covs: np.ndarray) -> np.ndarray:
     """N(mu_j; means_b, covs_b) for every grid point j: (B, G), for means (B, d), covs (B, d, d).
 
@@ -558,6 +597,7 @@ class DynamicProgrammingController(Controller):
         if value_function is None:
             self.grid = _as_grid(grid, system, self.horizon)
             self._refuse_coarse(0)                # before the build, which would be for nothing
+            _refuse_costly(system, self.grid, self.horizon, points_per_axis, built=False)
             vf = build_value_function(system, reward, self.horizon, self.grid)
             self.grid = vf.grid
             self._tables = {0: self._online_tables(vf)}
@@ -571,6 +611,9 @@ class DynamicProgrammingController(Controller):
                 except ValueError as exc:
                     raise ValueError(f"{label}: {exc}") from None
             self.grid = first.grid
+            # built value functions: only the online cost counts (a time-variant system's other
+            # start times would be built, so there the build counts too)
+            _refuse_costly(system, self.grid, self.horizon, points_per_axis, built=not system.time_variant)
             self._tables = {(k or 0): self._online_tables(vf) for k, (vf, _) in sorted(given.items())}
         self._kept = dict(self._tables)          # never dropped when MAX_START_TIMES is reached
         # the fallback searches the first N' <= N steps, N' as large as keeps |U|^N' <= FALLBACK_SEQUENCES
@@ -735,10 +778,12 @@ class DynamicProgrammingController(Controller):
             sums = pred.weights @ fast(pred.means)                                  # (|U|, 2)
             return now + sums[:, 0], sums[:, 1]
         pw = np.broadcast_to(pred.weights, pred.means.shape[:-1])         # (|U|, L)
-        logk = kernels.log_normal_pairwise(self.grid.points, pred.means, pred.covs)   # (|U|, L, G)
-        grid_part = kernels.signed_weighted_sum_exp(
-            logk, pw[..., None] * grid_weights, axis=(-2, -1))
-        mass = kernels.signed_weighted_sum_exp(logk, pw[..., None] * self.grid.weights, axis=(-2, -1))
+        grid_part = mass = 0.0
+        for b in kernels.blocks(pw.size, self.grid.n_points, sys.state_dim):    # memory-bounded
+            logk = kernels.log_normal_pairwise(self.grid.points[b], pred.means, pred.covs)   # (|U|, L, G_b)
+            grid_part = grid_part + kernels.signed_weighted_sum_exp(
+                logk, pw[..., None] * grid_weights[b], axis=(-2, -1))
+            mass = mass + kernels.signed_weighted_sum_exp(logk, pw[..., None] * self.grid.weights[b], axis=(-2, -1))
         values = now + rest.expect_under_gm(pw, pred.means, pred.covs) + grid_part
         return values, mass
 
