@@ -11,8 +11,10 @@ Common random numbers: the initial particles and the standard-normal draws eps_n
 level are shared by every branch, so that the comparison between sequences is not drowned in
 independent sampling noise. Each level of the tree is one batch of |U|^n * S particles.
 
-Rewards are evaluated at the particles, so a reward with a Dirac-mixture part (which has no
-pointwise value) is refused.
+Gaussian-mixture rewards are evaluated at the particles. A Dirac-mixture part has no
+pointwise value; at stage n + 1 >= 1 it is replaced by its expectation given the particle's
+previous state (Rao-Blackwellised), sum_j v_j N(p_j; a_k(x_n^s, u_n), Q_k(x_n^s, u_n)), which
+has the same mean. A Dirac part in g_0 (no previous state) is refused.
 
 The model a_k and Q_k are evaluated on the whole batch of a level in one call of
 ``System.mean_next`` / ``System.process_cov`` (numpy replay of the CasADi model).
@@ -22,6 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from nmpc_compare import kernels
 from nmpc_compare._validation import check_positive_int
 from nmpc_compare.interface import Choice, Controller, register_controller
 from nmpc_compare.mixtures import GaussianMixture
@@ -49,12 +52,10 @@ class ParticleTreeSearch(Controller):
         super().__init__(system, reward, horizon=horizon, estimator=estimator)
         self.n_particles = check_positive_int(n_particles, "n_particles")
         self._check_search_size(8 * self.n_particles * (5 * system.state_dim + 3))   # measured: 0.77 of this
-        for n in range(self.horizon):
-            if self.reward.stage(n).state.n_dm:
-                raise ValueError(f"the particle controller evaluates rewards at samples and cannot use a "
-                                 f"reward with a Dirac-mixture part (stage {n})")
-        if self.reward.terminal.n_dm:
-            raise ValueError("the particle controller cannot use a terminal reward with a Dirac-mixture part")
+        if self.reward.stage(0).state.n_dm:
+            raise ValueError("the particle controller cannot use a Dirac-mixture part in the stage-0 reward "
+                             "g_0 (it has no value at a sampled state, and no previous state to take its "
+                             "expectation from); later stages and the terminal reward may have one")
         self._chol_q = np.linalg.cholesky(system.process_noise) if system.has_constant_noise else None
 
     def particle_returns(self, k: int, belief: GaussianMixture) -> np.ndarray:
@@ -81,7 +82,18 @@ class ParticleTreeSearch(Controller):
             value = (value[:, None, :] + self.reward.stage(n).input_values(nu)[None, :, None]).reshape(B * nu, S)
             g = self.reward.stage(n + 1).state if n + 1 < self.horizon else self.reward.terminal
             value = value + g.evaluate_gm(x.reshape(-1, d)).reshape(B * nu, S)
+            if g.n_dm:          # its expectation given the previous state: N(p_j; a(x, u), Q(x, u))
+                value = value + self._dirac_given(g, mean.reshape(-1, d), xx, uu, k + n).reshape(B * nu, S)
         return value.reshape((nu,) * self.horizon + (S,))
+
+    def _dirac_given(self, g, mean: np.ndarray, x: np.ndarray, u: np.ndarray, k: int) -> np.ndarray:
+        """E{g's Dirac part (x')} for x' ~ N(mean_b, Q_k(x_b, u_b)), at each of B rows -> (B,)."""
+        if self._chol_q is not None:
+            q = self.system.process_noise
+            return kernels.SharedCovarianceKernel(g.dm_points, g.dm_weights[:, None], q)(mean)[:, 0]
+        cov = self.system.process_cov(x, u, k)                                   # (B, d, d)
+        return kernels.gm_expect_dm(np.ones((mean.shape[0], 1)), mean[:, None], cov[:, None],
+                                    g.dm_weights, g.dm_points)
 
     def sequence_values(self, k: int, belief: GaussianMixture) -> np.ndarray:
         """Sample-mean expected total reward of every sequence in U^N, as (|U|,)*N."""

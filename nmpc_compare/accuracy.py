@@ -205,11 +205,12 @@ def _tree_spec(study, label: str | None):
     return ("stochastic-tree", dict(specs[0].settings)) if specs else ("stochastic-tree", {})
 
 
-def check_accuracy(study, *, beliefs: int = 20, samples: int = 20000, controller: str | None = None,
+def check_accuracy(study, *, beliefs: int | None = None, samples: int = 20000, controller: str | None = None,
                    seed: int = 0, progress=None) -> AccuracyReport:
     """Score the closed form of the study's tree search (``controller``: the label of one of its
     ``stochastic-tree`` controllers; default the first, or the defaults) against Monte Carlo
-    from the first beliefs of runs 0 … ``beliefs``-1, with ``samples`` samples each.
+    from the first beliefs of runs 0 … ``beliefs``-1 (default 20, or the study's runs if
+    fewer), with ``samples`` samples each.
 
     ``seed`` seeds the Monte Carlo samples (the beliefs are the study's own). ``progress``: an
     optional callable given each finished BeliefAccuracy.
@@ -217,7 +218,7 @@ def check_accuracy(study, *, beliefs: int = 20, samples: int = 20000, controller
     from .study.definition import Study, run_noise
     if not isinstance(study, Study):
         raise TypeError(f"study must be a Study (load_experiment gives one), got {type(study).__name__}")
-    beliefs = check_positive_int(beliefs, "beliefs")
+    beliefs = min(20, study.runs) if beliefs is None else check_positive_int(beliefs, "beliefs")
     samples = check_positive_int(samples, "samples", minimum=4)
     seed = check_positive_int(seed, "seed", minimum=0)
     if beliefs > study.runs:

@@ -89,8 +89,8 @@ def _parser() -> argparse.ArgumentParser:
     a = sub.add_parser("accuracy", help="the tree search's closed form against Monte Carlo, from the "
                                         "beliefs a study's runs start from")
     a.add_argument("experiment", help="registered experiment name or path of a Python file defining a study")
-    a.add_argument("--beliefs", type=_positive, default=20,
-                   help="beliefs: the first measurement of runs 0..K-1 (default: 20)")
+    a.add_argument("--beliefs", type=_positive, default=None,
+                   help="beliefs: the first measurement of runs 0..K-1 (default: 20, or the study's runs if fewer)")
     a.add_argument("--samples", type=_positive, default=20000, help="Monte Carlo samples per belief (default: 20000)")
     a.add_argument("--controller", default=None,
                    help="label of one of the study's stochastic-tree controllers (default: the first, "

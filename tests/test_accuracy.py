@@ -75,28 +75,40 @@ def test_the_check_separates_a_good_placement_from_a_single_point():
     assert good.beliefs[2].measurement == tuple(y)
 
 
-def test_a_dirac_reward_or_a_controller_that_is_not_a_tree_search_is_refused():
-    def dirac_reward():       # a Dirac terminal reward (g_0 needs pointwise values in any study)
-        return Reward(line_reward().stage(0), terminal=MixtureFunction(dm_weights=[1.0], dm_points=[[0.0]]))
-    study = Study(experiment="d", system=line, reward=dirac_reward, initial=UniformBox([-1.0], [1.0]),
-                  controllers=["deterministic"], baseline="deterministic", runs=2, steps=2, seed=0, horizon=2)
-    with pytest.raises(ValueError, match="samples: the Monte Carlo check cannot score this study: .*terminal "
-                                         "reward with a Dirac-mixture part"):
-        check_accuracy(study, beliefs=1, samples=10)
+def _dirac_study(q):
+    """The line with a Dirac terminal reward (g_0 needs pointwise values in any study)."""
+    def system():
+        return System(dynamics=lambda x, u: x + u, state_dim=1, inputs=INPUTS, process_noise=[[q]],
+                      measurement_noise=[[P0]], region=([-6.0], [6.0]))
+
+    def reward():
+        return Reward(line_reward().stage(0), terminal=MixtureFunction(dm_weights=[1.0, -0.5], dm_points=[[0.0], [1.5]]))
+    return Study(experiment="d", system=system, reward=reward, initial=UniformBox([-1.0], [1.0]),
+                 controllers=["deterministic", "stochastic-tree"], baseline="deterministic", runs=4, steps=2,
+                 seed=0, horizon=2)
+
+
+def test_a_dirac_reward_is_scored_and_narrow_noise_against_the_belief_shows():
+    """Dirac parts are scored by the particle Monte Carlo's conditional expectation. With process
+    noise comparable to the belief (Q = 0.3, R = 0.5) the closed form is close; with Q = 0.002
+    the tree's five points per axis integrate a Gaussian 16 times narrower than the belief, and
+    the check must show it (a reviewer's 3-D study had had no diagnostic for this)."""
+    wide = check_accuracy(_dirac_study(0.3), beliefs=4, samples=20000)
+    assert wide.agreement == 1.0 and wide.summary()["error_over_spread_median"] < 0.1
+    narrow = check_accuracy(_dirac_study(0.002), beliefs=4, samples=20000)
+    assert all(b.max_abs_error > 10 * b.mc_se for b in narrow.beliefs)
+    assert narrow.significant_regrets >= 2 and narrow.summary()["lost_mass_median"] > 1.0
+
+
+def test_a_controller_that_is_not_a_tree_search_or_a_bad_count_is_refused():
     with pytest.raises(ValueError, match="'deterministic' is 'deterministic'"):
         check_accuracy(load_experiment("robot-wall"), controller="deterministic")
     with pytest.raises(ValueError, match="no controller labelled 'tree-9'"):
         check_accuracy(load_experiment("robot-wall"), controller="tree-9")
     with pytest.raises(ValueError, match="beliefs: the study has 2 runs"):
         check_accuracy(load_experiment("robot-wall").replace(runs=2), beliefs=3)
-    # the tree's own horizon decides which stages are scored: a Dirac stage within it is refused
-    def late_dirac():
-        gm = line_reward().stage(0)
-        return Reward([gm, gm, StageReward(MixtureFunction(dm_weights=[1.0], dm_points=[[0.0]]))],
-                      terminal=gm.state)
-    late = study.replace(reward=late_dirac, controllers=["deterministic", ("stochastic-tree", {"horizon": 3})])
-    with pytest.raises(ValueError, match=r"Dirac-mixture part \(stage 2\)"):
-        check_accuracy(late, beliefs=1, samples=10)
+    # by default 20, or as many as the study has runs
+    assert len(check_accuracy(_dirac_study(0.3), samples=200).beliefs) == 4
 
 
 def test_the_command_prints_the_table_and_writes_strict_json(tmp_path, capsys):

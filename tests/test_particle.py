@@ -1,6 +1,8 @@
 """Particle stochastic NMPC: the sample mean converges to the exact expected reward like 1/sqrt(S),
 common random numbers couple the branches, the batched tree equals a plain loop."""
 
+import itertools
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -207,11 +209,45 @@ def test_bad_settings_are_refused():
     sysm = robot_wall_system()
     dm = MixtureFunction(gm_weights=[1.0], gm_means=[[1.0, 0.0]], gm_covs=[np.eye(2)],
                          dm_weights=[0.5], dm_points=[[1.0, 0.0]])
-    with pytest.raises(ValueError, match="Dirac"):
+    with pytest.raises(ValueError, match="Dirac-mixture part in the stage-0 reward"):
         make_controller("particle", sysm, Reward(dm))
-    with pytest.raises(ValueError, match="Dirac"):
-        make_controller("particle", sysm, Reward(robot_wall_reward().terminal, terminal=dm))
+    make_controller("particle", sysm, Reward(robot_wall_reward().terminal, terminal=dm))   # later: fine
     with pytest.raises(ValueError, match="n_particles"):
         make_controller("particle", sysm, robot_wall_reward(), n_particles=0)
     with pytest.raises(TypeError, match="n_particles"):
         make_controller("particle", sysm, robot_wall_reward(), n_particles=10.5)
+
+
+@pytest.mark.parametrize("noise", ["constant", "callable"])
+def test_dirac_reward_parts_are_rao_blackwellised_to_their_exact_expectation(noise):
+    """A Dirac part at stage n >= 1 has no pointwise value; its expectation given the previous
+    particle, sum_j v_j N(p_j; a(x, u), Q), has the same mean. On x' = x + u the exact value of
+    delta(x_n - p) is N(p; m_0 + sum u, P_0 + n Q)."""
+    from scipy import stats
+
+    q, p0, m0 = 0.2, 0.3, 0.1
+    sysm = System(dynamics=lambda x, u: x + u, state_dim=1, inputs=[-0.5, 0.0, 0.5],
+                  process_noise=[[q]] if noise == "constant" else (lambda x, u: ca.DM([[q]])),
+                  measurement_noise=[[p0]])
+    assert sysm.has_constant_noise == (noise == "constant")
+    gm = MixtureFunction(gm_weights=[1.0], gm_means=[[0.5]], gm_covs=[[[0.4]]])
+    dirac = MixtureFunction(gm_weights=[0.5], gm_means=[[0.0]], gm_covs=[[[1.0]]],
+                            dm_weights=[1.0, -0.6], dm_points=[[0.4], [-0.3]])
+    reward = Reward([StageReward(gm), StageReward(dirac), StageReward(gm)], terminal=dirac)
+    S = 100_000
+    ctrl = ParticleTreeSearch(sysm, reward, horizon=3, n_particles=S)
+    ctrl.reset(np.random.default_rng(4))
+    returns = ctrl.particle_returns(0, GaussianMixture.gaussian([m0], [[p0]]))
+
+    def expect(g, mean, var):
+        out = sum(w * stats.norm(mu[0], np.sqrt(c[0][0] + var)).pdf(mean)
+                  for w, mu, c in zip(g.gm_weights, g.gm_means, g.gm_covs))
+        return out + sum(v * stats.norm(mean, np.sqrt(var)).pdf(pt[0]) for v, pt in zip(g.dm_weights, g.dm_points))
+
+    for seq in itertools.product(range(3), repeat=3):
+        mean, var, exact = m0, p0, expect(gm, m0, p0)
+        for n, i in enumerate(seq):
+            mean, var = mean + sysm.inputs[i, 0], var + q
+            exact += expect(dirac if n in (0, 2) else gm, mean, var)
+        se = returns[seq].std(ddof=1) / np.sqrt(S)
+        assert abs(returns[seq].mean() - exact) < 4.5 * se, (seq, returns[seq].mean(), exact, se)

@@ -289,10 +289,14 @@ def _approximation_lines(summaries: tuple) -> list:
     lines = ["## Approximation diagnostics", "",
              "Lost mass of the closed-form hybrid-density prediction (docs/hybrid_densities.md): 1 minus "
              "the mass the Dirac points of a prediction capture (> 0: tails missed, < 0: over-counted); "
-             "per step the largest |lost mass| over the step's search tree. Near 0 the closed form is "
-             "accurate; on the robot-wall study the default 5 x 5 Gauss-Hermite placement stays near "
-             f"0.23 (a 3 % covariance error after four steps). Above {threshold:g} the predicted values "
-             "are unreliable.", "",
+             "per step the largest |lost mass| over the step's search tree. It is a hint, calibrated "
+             "in 2-D: on the robot-wall study the default Gauss-Hermite placement stays near 0.23 (a 3 % "
+             f"covariance error after four steps), and {threshold:g} is flagged. In more dimensions, where a "
+             "node's n^d points overlap more, it runs higher without the values being worse; and it does "
+             "not see a reward narrower than the points' spacing (a Dirac part, or process noise much "
+             "narrower than the belief). What it means for this study's values and decisions is measured "
+             "by `nmpc-compare accuracy EXPERIMENT` (the closed form against Monte Carlo from the study's "
+             "beliefs).", "",
              f"| controller | steps | median | max | steps above {threshold:g} |", "|---|---|---|---|---|"]
 
     def num(x):
@@ -303,11 +307,11 @@ def _approximation_lines(summaries: tuple) -> list:
     for c in summaries:
         if c.unreliable:
             worst = f"max |lost mass| {num(c.max)} > {threshold:g}" if c.above else "non-finite lost mass"
-            lines += ["", f"**Warning: `{c.label}`'s closed-form prediction is unreliable** in "
-                      f"{c.above + c.non_finite} of its {c.steps} steps ({worst}): its predicted values, and "
-                      "possibly its decisions, are less accurate than on the robot (a 5 x 5 placement that "
-                      "lost 0.37 after four steps had an 11.6 % covariance error there). More points per "
-                      "axis (`points_per_axis`: 7 or 9) make the lost mass smaller."]
+            lines += ["", f"**Warning: `{c.label}`'s closed-form prediction may be unreliable** in "
+                      f"{c.above + c.non_finite} of its {c.steps} steps ({worst}; on the robot, a placement "
+                      "that lost 0.37 after four steps had an 11.6 % covariance error). Measure what it costs "
+                      "with `nmpc-compare accuracy EXPERIMENT`; more points per axis (`points_per_axis`, "
+                      "n^d points per node) make the lost mass smaller."]
     return lines + [""]
 
 
