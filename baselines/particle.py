@@ -51,7 +51,8 @@ class ParticleTreeSearch(Controller):
                  n_particles: int = DEFAULT_PARTICLES):
         super().__init__(system, reward, horizon=horizon, estimator=estimator)
         self.n_particles = check_positive_int(n_particles, "n_particles")
-        self._check_search_size(8 * self.n_particles * (5 * system.state_dim + 3))   # measured: 0.77 of this
+        self._check_search_size(8 * self.n_particles * (5 * system.state_dim + 3),    # measured: 0.77 of this
+                                f"n_particles (S = {self.n_particles})")
         if self.reward.stage(0).state.n_dm:
             raise ValueError("the particle controller cannot use a Dirac-mixture part in the stage-0 reward "
                              "g_0 (it has no value at a sampled state, and no previous state to take its "

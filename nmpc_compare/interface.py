@@ -117,17 +117,28 @@ class Controller(abc.ABC):
 
     name: str = "controller"
 
-    def _check_search_size(self, bytes_per_sequence: float) -> None:
+    def _check_search_size(self, bytes_per_sequence: float, setting: str | None = None) -> None:
         """Refuse an exhaustive search over U^N whose deepest level would not fit in
-        ``EXHAUSTIVE_MEMORY_LIMIT`` (``bytes_per_sequence``: the controller's estimate)."""
+        ``EXHAUSTIVE_MEMORY_LIMIT`` (``bytes_per_sequence``: the controller's estimate;
+        ``setting``: what sets that size, e.g. "points_per_axis (L = 5^3 = 125 components)")."""
         nu, N = self.system.n_inputs, self.horizon
         if not search_fits(nu, N, bytes_per_sequence):
             gib = math.log10(bytes_per_sequence / 2 ** 30) + N * math.log10(nu)     # no float overflow
+            each = f"{bytes_per_sequence / 2 ** 20:.3g} MiB"
+            if setting is not None and not search_fits(nu, 1, bytes_per_sequence):   # even N = 1 does not fit
+                name = setting.split()[0]
+                raise ValueError(
+                    f"{name}: {self.name} holds about {each} per input sequence with {setting}, so even "
+                    f"the |U| = {nu} sequences of one step need more than the "
+                    f"{EXHAUSTIVE_MEMORY_LIMIT / 2 ** 30:.3g} GiB of nmpc_compare.interface.EXHAUSTIVE_MEMORY_LIMIT; "
+                    f"give a smaller {name}")
+            cause = f" with {setting}" if setting is not None else ""
+            smaller = f", give a smaller {setting.split()[0]}" if setting is not None else ""
             raise ValueError(
                 f"horizon: {self.name} searches all |U|^N = {nu}^{N} = 10^{N * math.log10(nu):.1f} input "
-                f"sequences, which needs about 10^{gib:.1f} GiB, more than the "
+                f"sequences of about {each} each{cause}, which needs about 10^{gib:.1f} GiB, more than the "
                 f"{EXHAUSTIVE_MEMORY_LIMIT / 2 ** 30:.3g} GiB of nmpc_compare.interface.EXHAUSTIVE_MEMORY_LIMIT; "
-                f"shorten the horizon, or use stochastic-dp, whose online cost does not grow with N")
+                f"shorten the horizon{smaller}, or use stochastic-dp, whose online cost does not grow with N")
 
     def __init__(self, system: System, reward: Reward, *, horizon: int = 4, estimator=None):
         if not isinstance(system, System):

@@ -187,3 +187,20 @@ def test_a_long_horizon_dp_falls_back_to_a_shorter_tree_search():
     tree = StochasticTreeSearch(system, reward, horizon=9)
     tree.reset(0)
     assert d.input_index == tree.step(0, np.array([25.0, 0.0])).input_index
+
+
+@pytest.mark.parametrize("name, setting, value", [("stochastic-tree", "points_per_axis", 40),
+                                                  ("particle", "n_particles", 10 ** 9)])
+def test_a_search_too_large_even_for_one_step_names_the_setting_not_the_horizon(name, setting, value):
+    """40 points per axis in 3-D are 64000 components a node: no horizon fits, so the error
+    names the setting (it had said "shorten the horizon")."""
+    system = System(dynamics=lambda x, u: x + ca.vertcat(u, 0, 0), state_dim=3, inputs=[-1.0, 0.0, 1.0],
+                    process_noise=np.eye(3) * 0.1, measurement_noise=np.eye(3) * 0.1)
+    reward = Reward(MixtureFunction(gm_weights=[1.0], gm_means=[[0.0, 0.0, 0.0]], gm_covs=[np.eye(3)]))
+    with pytest.raises(ValueError, match=rf"^{setting}: {name} holds about .* MiB per input sequence .* even the "
+                                         rf"\|U\| = 3 sequences of one step .* give a smaller {setting}$"):
+        make_controller(name, system, reward, horizon=2, **{setting: value})
+    if name == "stochastic-tree":       # 9^3 fits one step but not six: the horizon, and the cause
+        with pytest.raises(ValueError, match=r"^horizon: .* with points_per_axis \(L = 9\^3 = 729 components a "
+                                             r"node\).* shorten the horizon, give a smaller points_per_axis"):
+            make_controller(name, system, reward, horizon=6, points_per_axis=9)

@@ -46,7 +46,9 @@ class StochasticTreeSearch(Controller):
                  points_per_axis: int = 5, placement: str = "gauss-hermite", spread: float = 2.5):
         super().__init__(system, reward, horizon=horizon, estimator=estimator)
         self.placement = OnlinePlacement(points_per_axis, spread, placement)
-        self._check_search_size(self.bytes_per_sequence(points_per_axis, system.state_dim))
+        d = system.state_dim
+        self._check_search_size(self.bytes_per_sequence(points_per_axis, d),
+                                f"points_per_axis (L = {points_per_axis}^{d} = {points_per_axis ** d} components a node)")
 
     @staticmethod
     def bytes_per_sequence(points_per_axis: int, state_dim: int) -> int:
