@@ -112,7 +112,9 @@ def _select_controllers(study, text: str):
         spec = next((s for s in study.controllers if s.label == w), None)
         if spec is None:
             if w not in known:
-                raise StudyError(f"unknown controller {w!r}; registered: {', '.join(sorted(known))}")
+                raise StudyError(f"unknown controller {w!r}: neither a label of the study's controllers "
+                                 f"({', '.join(study.labels)}) nor a registered name "
+                                 f"({', '.join(sorted(known))})")
             spec = ControllerSpec(w)
         if spec.label not in [c.label for c in chosen]:
             chosen.append(spec)
@@ -143,8 +145,10 @@ def _run(args) -> int:
     again = f" ({outcome.retried} of them stored as failed before)" if outcome.retried else ""
     print(f"{study.experiment}: {outcome.computed} (controller, run) pairs computed{again}, "
           f"{outcome.skipped} already stored, "
-          f"{outcome.failed} failed now, in {outcome.wall_time_s:.1f} s; report: "
-          f"{os.path.join(out, 'report.md')}", file=sys.stderr)
+          f"{outcome.failed} failed now, in {outcome.wall_time_s:.1f} s"
+          + (f" (after {outcome.preflight_s:.1f} s building and checking the controllers)"
+             if outcome.preflight_s >= 1.0 else "") + f"; report: {os.path.join(out, 'report.md')}",
+          file=sys.stderr)
     for c in stats.controllers:
         norm = f"{100 * c.normalized:6.1f} %" if math.isfinite(c.normalized) else "     – "
         missing = f", {c.n_missing} not computed" if c.n_missing else ""

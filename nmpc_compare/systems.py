@@ -55,6 +55,21 @@ def _refuse_nan_constant(expr, name: str) -> None:
                              f"symbol into NaN: use numpy's (np.sin) or CasADi's (casadi.sin) instead")
 
 
+#: Two members of U closer than this in every component are one input (``input_index``).
+INPUT_ATOL = 1e-12
+
+
+def _duplicate_pairs(arr: np.ndarray) -> list:
+    """Pairs (a, b), a < b, of rows equal within INPUT_ATOL in every component (for more than
+    1024 rows, exact duplicates only: the pairwise comparison would be too large)."""
+    if arr.shape[0] <= 1024:
+        close = np.all(np.abs(arr[:, None, :] - arr[None, :, :]) <= INPUT_ATOL, axis=-1)   # (|U|, |U|)
+        return [(int(a), int(b)) for a, b in zip(*np.nonzero(np.triu(close, k=1)))]
+    order = np.lexsort(arr.T[::-1])
+    same = np.flatnonzero(np.all(arr[order[1:]] == arr[order[:-1]], axis=1))
+    return [tuple(sorted((int(order[i]), int(order[i + 1])))) for i in same]
+
+
 def _validate_inputs(inputs) -> np.ndarray:
     if isinstance(inputs, (str, bytes)) or inputs is None:
         raise TypeError(f"inputs must be an array of input values (|U|,) or (|U|, m), got {type(inputs).__name__}")
@@ -73,8 +88,10 @@ def _validate_inputs(inputs) -> np.ndarray:
         raise ValueError(f"inputs has shape {arr.shape}: one input value of dimension {arr.shape[1]}, "
                          f"so there would be nothing to choose; for {arr.shape[1]} scalar inputs give a flat "
                          f"list {arr[0].tolist()}, for vector inputs one row per member")
-    if np.unique(arr, axis=0).shape[0] != arr.shape[0]:
-        raise ValueError("inputs must not contain duplicated input values")
+    pairs = _duplicate_pairs(arr)
+    if pairs:             # System.input_index could not tell them apart
+        shown = ", ".join(f"rows {a} and {b} ({arr[a].tolist()}, {arr[b].tolist()})" for a, b in pairs[:3])
+        raise ValueError(f"inputs must not contain duplicated input values (equal within {INPUT_ATOL:g}): {shown}")
     arr.setflags(write=False)
     return arr
 
@@ -246,6 +263,15 @@ class System:
                 verb = "depends" if len(on_k) == 1 else "depend"
                 who = on_k[0] if len(on_k) == 1 else ", ".join(on_k[:-1]) + " and " + on_k[-1]
                 raise ValueError(f"{who} {verb} on k; pass time_variant=True")
+        if m > 1:      # a component that changes nothing: most likely U given transposed, (m, |U|)
+            unused = [c for c in range(m) if not ca.depends_on(a_expr, u[c])
+                      and (q_expr is None or not ca.depends_on(q_expr, u[c]))]
+            if unused:
+                hint = (f" (with {m} components and {inputs.shape[0]} members, was it given transposed?)"
+                        if m > inputs.shape[0] else "")
+                raise ValueError(f"inputs: component(s) {unused} of the {m}-dimensional inputs affect neither the "
+                                 f"dynamics nor the process noise{hint}; inputs must be (|U|, m), one row per "
+                                 f"member of U, each of the m components used by the model")
         # numpy replays of the SX functions for fast batched evaluation (None: use CasADi)
         fns["np"] = {key: NumpyForm.compile(fns[key]) for key in ("a", "A", "Q", "h")}
         names = self.state_names
@@ -416,7 +442,7 @@ class System:
         u = np.atleast_1d(np.asarray(u, dtype=float))
         if u.shape != (self.input_dim,):
             raise ValueError(f"input must have shape ({self.input_dim},) (one value of U), got {u.shape}")
-        hits = np.flatnonzero(np.all(np.isclose(self.inputs, u[None, :], rtol=0, atol=1e-12), axis=1))
+        hits = np.flatnonzero(np.all(np.isclose(self.inputs, u[None, :], rtol=0, atol=INPUT_ATOL), axis=1))
         if hits.size == 0:
             raise ValueError(f"input {u.tolist()} is not a member of the input set {self.inputs.tolist()}")
         return int(hits[0])

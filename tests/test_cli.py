@@ -33,7 +33,9 @@ def test_list(capsys):
     (["run", "robot-wall", "--runs", "0"], "positive integer"),
     (["run", "robot-wall", "--runs", "-3"], "positive integer"),
     (["run", "robot-wall", "--steps", "x"], "positive integer"),
-    (["run", "robot-wall", "--controllers", "deterministic,nope"], "unknown controller 'nope'"),
+    (["run", "robot-wall", "--controllers", "deterministic,nope"],
+     "unknown controller 'nope': neither a label of the study's controllers (deterministic, stochastic-tree, "
+     "stochastic-dp, ekf-ipopt, ekf-bonmin, particle) nor a registered name (deterministic, ekf-bonmin, "),
     (["frobnicate"], "invalid choice"),
     (["run"], "required"),
 ])

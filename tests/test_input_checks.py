@@ -266,3 +266,23 @@ def test_public_planning_methods_name_a_wrong_belief_or_state():
         dp.state_values([[1.0, 0.0]], n=2)
     with pytest.raises(ValueError, match="beta must be a finite number, got 'x'"):
         UKFEstimator(s, beta="x")
+
+
+def test_an_input_component_the_model_never_uses_is_refused_and_a_transposed_set_is_named():
+    """U given as (m, |U|) had been accepted: 2 'members' of 5 components, three of them unused."""
+    U = np.array([[0.0, 0.0], [0.5, 0.0], [0.5, 0.4], [0.5, -0.4], [1.0, 0.0]])
+
+    def unicycle(x, u):
+        return ca.vertcat(x[0] + u[0] * ca.cos(x[2]), x[1] + u[0] * ca.sin(x[2]), x[2] + u[1])
+    common = dict(dynamics=unicycle, state_dim=3, process_noise=np.eye(3) * 0.01, measurement_noise=np.eye(3) * 0.04)
+    assert System(inputs=U, **common).inputs.shape == (5, 2)
+    with pytest.raises(ValueError, match=r"^inputs: component\(s\) \[2, 3, 4\] of the 5-dimensional inputs affect "
+                                         r"neither the dynamics nor the process noise \(with 5 components and 2 "
+                                         r"members, was it given transposed\?\); inputs must be \(\|U\|, m\)"):
+        System(inputs=U.T, **common)
+    # a component used by the process noise only counts as used; one used nowhere is refused
+    noisy = dict(common, dynamics=lambda x, u: ca.vertcat(x[0] + u[0], x[1], x[2]),
+                 process_noise=lambda x, u: ca.diag(ca.vertcat(0.01 + u[1] ** 2, 0.01, 0.01)))
+    assert System(inputs=U, **noisy).inputs.shape == (5, 2)
+    with pytest.raises(ValueError, match=r"^inputs: component\(s\) \[1\] of the 2-dimensional .*process noise; "):
+        System(inputs=U, **dict(noisy, process_noise=np.eye(3) * 0.01))

@@ -192,6 +192,16 @@ def test_empty_or_duplicated_sets_and_empty_grids_are_refused(make, exc, match):
 
 
 # ------------------------------------------------- dimension mismatches between objects
+def test_inputs_closer_than_input_index_can_tell_apart_are_duplicates_and_named():
+    with pytest.raises(ValueError, match=r"duplicated input values \(equal within 1e-12\): rows 1 and 3 "
+                                         r"\(\[0.5\], \[0.5000000000001\]\)"):
+        make_system(inputs=[0.0, 0.5, 1.0, 0.5 + 1e-13])
+    assert make_system(inputs=[0.0, 0.5, 1.0, 0.5 + 1e-9]).input_index([0.5 + 1e-9]) == 3
+    many = np.arange(2000.0)                  # the large-set path: exact duplicates, named
+    with pytest.raises(ValueError, match=r"duplicated input values .*rows 7 and 1999 \(\[7.0\], \[7.0\]\)"):
+        make_system(inputs=np.append(many[:-1], 7.0))
+
+
 def test_dimension_mismatch_system_density_reward():
     system = robot_wall_system()
     tr = HybridTransition(system)
@@ -201,6 +211,10 @@ def test_dimension_mismatch_system_density_reward():
         tr.predict_all(gm1(1))
     with pytest.raises(ValueError, match="grid has dimension 1 but the system's state has 2"):
         HybridTransition(system, FixedGrid.box([0.0], [1.0], [3]))
+    from nmpc_compare import make_controller      # the DP's grid setting, as a triple or a FixedGrid
+    for grid in (([0.0], [1.0], [3]), FixedGrid.box([0.0], [1.0], [3])):
+        with pytest.raises(ValueError, match=r"^grid has dimension 1 but the system's state has 2 \(lower, upper"):
+            make_controller("stochastic-dp", system, robot_wall_reward(), horizon=2, grid=grid)
     reward = robot_wall_reward()
     with pytest.raises(ValueError, match="reward has state dimension 2 but the system's state has 3"):
         reward.check(3, 3, 4)

@@ -133,11 +133,14 @@ def default_grid(system: System, spacing_std: float = DEFAULT_SPACING_STD, horiz
 def _as_grid(grid, system: System, horizon: int = 1) -> FixedGrid:
     if grid is None:
         return default_grid(system, horizon=horizon)
-    if isinstance(grid, FixedGrid):
-        return grid
     if isinstance(grid, (tuple, list)) and len(grid) == 3:
-        return FixedGrid.box(*grid)
-    raise TypeError("grid must be a FixedGrid, a (lower, upper, counts) triple, or None for the default")
+        grid = FixedGrid.box(*grid)
+    if not isinstance(grid, FixedGrid):
+        raise TypeError("grid must be a FixedGrid, a (lower, upper, counts) triple, or None for the default")
+    if grid.dim != system.state_dim:
+        raise ValueError(f"grid has dimension {grid.dim} but the system's state has {system.state_dim} "
+                         f"(lower, upper and counts need one entry per state variable)")
+    return grid
 
 
 def _fingerprint(system: System, reward: Reward, grid: FixedGrid, horizon: int, k0: int = 0, *,
@@ -423,8 +426,6 @@ def build_value_function(system: System, reward: Reward, horizon: int, grid=None
     k0 = _check_start_time(k0, "k0")
     reward.check(system.state_dim, system.n_inputs, horizon)
     grid = _as_grid(grid, system, horizon)
-    if grid.dim != system.state_dim:
-        raise ValueError(f"grid has dimension {grid.dim} but the system's state has {system.state_dim}")
     t0 = time.perf_counter()
     mu, omega = grid.points, grid.weights
     nu, G = system.n_inputs, grid.n_points
