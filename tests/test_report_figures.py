@@ -1,6 +1,9 @@
 """What the report's figures show: the study's own region, names and inputs, and one colour per
 controller in every figure (checked on the drawn matplotlib objects, not on the PNG files)."""
 
+import os
+
+import casadi as ca
 import numpy as np
 import pytest
 
@@ -104,6 +107,12 @@ def test_every_record_figure_gives_a_controller_the_same_colour(robot_out):
     # coinciding trajectories stay visible: each drawn line is narrower than the one before
     widths = [line.get_linewidth() for line in traj.axes[0].get_lines()]
     assert widths == sorted(widths, reverse=True) and len(set(widths)) == 3
+    # below the two states, the applied input of each controller, held over its step
+    assert len(traj.axes) == 3 and traj.axes[2].get_ylabel() == "input u"
+    for line in traj.axes[2].get_lines():
+        applied = records[line.get_label()][0].inputs[:, 0]
+        np.testing.assert_array_equal(line.get_ydata()[:-1], applied)
+        assert set(np.round(applied, 12)) <= {-0.2, 0.0, 0.2}
 
 
 # ------------------------------------------------- report.md: what its columns and notes say
@@ -473,3 +482,25 @@ def test_the_zero_level_of_a_signed_reward_has_a_legend_entry(reward, zero_entry
     if zero_entry:
         handle = legend.legend_handles[texts.index("g_0^x = 0")]
         assert to_rgba(handle.get_color()) == to_rgba("w") and handle.get_linestyle() == "--"
+
+
+def _line3():
+    return System(dynamics=lambda x, u: x + ca.vertcat(u, 0, 0), state_dim=3, inputs=[-1.0, 1.0],
+                  process_noise=np.eye(3) * 0.1, measurement_noise=np.eye(3) * 0.1)
+
+
+def _bowl3():
+    return Reward(MixtureFunction(gm_weights=[1.0], gm_means=[[0.0, 0.0, 0.0]], gm_covs=[np.eye(3)]))
+
+
+def test_a_reward_figure_left_out_for_three_dimensions_says_why(tmp_path):
+    from nmpc_compare.study import write_report
+    study = Study(experiment="three", system=_line3, reward=_bowl3, initial=UniformBox([0.0] * 3, [1.0] * 3),
+                  controllers=["deterministic", "stochastic-tree"], runs=2, steps=2, seed=0, horizon=1)
+    out = str(tmp_path / "three")
+    run_study(study, out, workers=1, progress=False)
+    write_report(out, study=study)
+    text = open(os.path.join(out, "report.md")).read()
+    assert ("**reward.png left out:** the stage reward has 3 state dimensions, and the figure draws one "
+            "or two.") in text
+    assert not os.path.exists(os.path.join(out, "reward.png"))

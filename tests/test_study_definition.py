@@ -201,8 +201,13 @@ def test_runs_made_with_other_package_constants_are_not_mixed(tmp_path, monkeypa
 
     study, out, store = _stored_study(tmp_path, ["deterministic", "ekf-ipopt"])
     key = study.spec("ekf-ipopt").key
-    assert store.manifest()["constants"][key] == {"KINK_SMOOTHING": 0.02}
+    assert store.manifest()["constants"][key] == {"KINK_SMOOTHING": 0.02, "OBJECTIVE_SCALE_BELOW": 1.0}
     run_study(study.replace(runs=3), out, workers=1)                   # same constants: it extends
+    # runs stored before the objective was scaled (no such constant then) are not extended
+    _edit_manifest(store, lambda m: m["constants"][key].pop("OBJECTIVE_SCALE_BELOW"))
+    with pytest.raises(StudyError, match=r"'ekf-ipopt' changed .*OBJECTIVE_SCALE_BELOW: None -> 1.0"):
+        run_study(study.replace(runs=3), out, workers=1)
+    _edit_manifest(store, lambda m: m["constants"][key].update(OBJECTIVE_SCALE_BELOW=1.0))
     monkeypatch.setattr(ekf_nmpc, "KINK_SMOOTHING", 0.05)
     with pytest.raises(StudyError, match=r"package constants .* 'ekf-ipopt' changed .*KINK_SMOOTHING: 0.02 -> 0.05"):
         run_study(study.replace(runs=4), out, workers=1)
@@ -257,8 +262,11 @@ def test_preflight_names_every_refusing_controller():
         return Reward(StageReward(g), terminal=g + MixtureFunction(dm_weights=[0.1], dm_points=[[1.0, 0.0]]))
 
     study = load_experiment("robot-wall").replace(runs=1, steps=2, horizon=2, reward=with_dirac_terminal,
-                                                  controllers=["deterministic", "stochastic-tree", "particle"])
-    with pytest.raises(StudyError, match=r"controller 'deterministic': .*Dirac.*; controller 'particle': .*Dirac"):
+                                                  controllers=["deterministic", "stochastic-tree", "particle",
+                                                               ("particle", {"n_particles": 0}, "particle-0")])
+    # (the particle NMPC takes a Dirac terminal reward: its expectation given the previous state)
+    with pytest.raises(StudyError, match=r"controller 'deterministic': .*Dirac.*; controller 'particle-0': "
+                                         r".*n_particles"):
         run_study(study, "/nonexistent/never-created", workers=1)
 
 

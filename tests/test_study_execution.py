@@ -604,3 +604,43 @@ def test_a_controller_edited_in_a_study_file_loaded_anew_is_the_one_that_runs(tm
             run_study(study.replace(runs=2), tmp_path / "out0", workers=1)
     finally:
         _REGISTRY.pop("test-fixed-pick", None)
+
+
+def test_the_time_spent_building_the_controllers_first_is_reported(tmp_path, capsys):
+    """A DP's offline build happens in the preflight: the summary line had said '2 pairs
+    computed in 0.2 s' after 87 s."""
+    import time
+
+    from nmpc_compare.cli import main
+    from nmpc_compare.interface import register_controller
+
+    def slow(system, reward, *, horizon=4):
+        time.sleep(1.2)
+        return make_controller("deterministic", system, reward, horizon=horizon)
+
+    register_controller("slow-to-build", slow)
+    try:
+        study = load_experiment("robot-wall").replace(runs=1, steps=2, horizon=1,
+                                                      controllers=["deterministic", "slow-to-build"])
+        outcome = run_study(study, str(tmp_path / "a"), workers=1, progress=False)
+        assert outcome.preflight_s >= 1.2 and outcome.computed == 2
+    finally:
+        _REGISTRY.pop("slow-to-build")
+    # and the command line says it (a study file registers its controller in every process)
+    path = tmp_path / "slow_study.py"
+    path.write_text(
+        "import time\n"
+        "from nmpc_compare.interface import make_controller, register_controller\n"
+        "from experiments.robot_wall import make_study as _rw\n"
+        "def slow(system, reward, *, horizon=4):\n"
+        "    time.sleep(1.2)\n"
+        "    return make_controller('deterministic', system, reward, horizon=horizon)\n"
+        "register_controller('slow-file-controller', slow)\n"
+        "def make_study():\n"
+        "    return _rw().replace(runs=1, steps=2, horizon=1, controllers=['deterministic', 'slow-file-controller'])\n")
+    try:
+        assert main(["run", str(path), "--workers", "1", "--out", str(tmp_path / "b"), "--no-progress"]) == 0
+    finally:
+        _REGISTRY.pop("slow-file-controller", None)
+    line = [ln for ln in capsys.readouterr().err.splitlines() if "pairs computed" in ln][0]
+    assert "s building and checking the controllers)" in line, line

@@ -15,6 +15,7 @@ worker process (cached by study, name and settings) and ``reset`` with run r's c
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import multiprocessing
 import os
@@ -229,7 +230,9 @@ def _task(study: Study, label: str, run: int, running: str | None = None) -> Run
 class StudyOutcome:
     """What ``run_study`` did, counted in (controller, run) pairs: computed now, found done,
     failed among those computed now; and whether it stopped early (``fail_fast``).
-    ``retried`` of the computed ones had been stored as failed (``retry_failed``)."""
+    ``retried`` of the computed ones had been stored as failed (``retry_failed``).
+    ``wall_time_s``: computing the pairs; ``preflight_s``: building and checking every
+    controller once before (a DP's offline build, CasADi solvers)."""
 
     computed: int
     skipped: int
@@ -237,6 +240,7 @@ class StudyOutcome:
     stopped_early: bool
     wall_time_s: float
     retried: int = 0
+    preflight_s: float = 0.0
 
 
 def _serial(study, todo, running: str, suspects: set):
@@ -495,11 +499,14 @@ def run_study(study: Study, out, *, workers: int | None = None, scheduler=None, 
 
 
 def _execute(study, out, *, workers, client, fail_fast, retry_failed, progress, command) -> StudyOutcome:
+    t0 = time.perf_counter()
     preflight(study)
+    built = time.perf_counter() - t0
     store = ResultStore(out)
     with store.lock():
-        return _execute_locked(study, store, workers=workers, client=client, fail_fast=fail_fast,
-                               retry_failed=retry_failed, progress=progress, command=command)
+        outcome = _execute_locked(study, store, workers=workers, client=client, fail_fast=fail_fast,
+                                  retry_failed=retry_failed, progress=progress, command=command)
+    return dataclasses.replace(outcome, preflight_s=built)
 
 
 def _to_do(study, store, retry_failed: bool) -> tuple[list, dict]:

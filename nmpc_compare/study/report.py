@@ -2,7 +2,7 @@
 
 Figures (PNG, matplotlib's Agg canvas, no display needed):
 
-- ``trajectories.png``  one run's states over the steps for every controller (the paper's Fig. 4a)
+- ``trajectories.png``  one run's states (the paper's Fig. 4a) and applied inputs over the steps
 - ``step_reward.png``   that run's reward per step, and the mean per step over all runs (Fig. 4b)
 - ``differences.png``   distribution of the paired differences of the average step reward
 - ``reward.png``        the stage reward g_0^x (Fig. 3), when the study's system can be loaded
@@ -432,20 +432,29 @@ def _saved(path, fig) -> bool:
 
 
 def trajectories_figure(records: dict, run: int, state_names=None):
-    """Run ``run``'s true states of every controller over the steps, one panel per state (Fig. 4a)."""
-    d = next(iter(records.values()))[run].states.shape[1]
-    fig, axes = _figure(1, d, (7.0, 2.6 * d))
+    """Run ``run``'s true states of every controller over the steps, one panel per state (Fig. 4a),
+    then the applied inputs u_k, one panel per input component (held over each step)."""
+    first = next(iter(records.values()))[run]
+    d, m = first.states.shape[1], first.inputs.shape[1]
+    fig, axes = _figure(1, d + m, (7.0, 2.6 * d + 1.6 * m))
     colours, widths = _colours(records), _widths(len(records))
     for (label, recs), lw in zip(records.items(), widths):
         rec = recs[run]
         k = np.arange(rec.states.shape[0])
         for i in range(d):
             axes[i, 0].plot(k, rec.states[:, i], marker=".", ms=2 + lw, lw=lw, color=colours[label], label=label)
+        ku = np.arange(rec.inputs.shape[0] + 1)          # u_k applies from step k to k + 1
+        for j in range(m):
+            axes[d + j, 0].step(ku, np.append(rec.inputs[:, j], rec.inputs[-1, j]), where="post", lw=lw,
+                                color=colours[label], label=label)
     for i in range(d):
         axes[i, 0].set_ylabel(state_names[i] if state_names else f"x{i}")
-        axes[i, 0].grid(alpha=0.3)
+    for j in range(m):
+        axes[d + j, 0].set_ylabel("input u" if m == 1 else f"input u[{j}]")
+    for ax in axes[:, 0]:
+        ax.grid(alpha=0.3)
     axes[-1, 0].set_xlabel("step k")
-    axes[0, 0].set_title(f"true states of run {run}")
+    axes[0, 0].set_title(f"true states and applied inputs of run {run}")
     axes[0, 0].legend(fontsize=8)
     return fig
 
@@ -576,7 +585,10 @@ def _label_zero_level(ax) -> None:
     legend.get_frame().set_facecolor("0.55")
 
 
-def _fig_reward(path, study, definition) -> bool:
+def _fig_reward(path, study, definition):
+    dim = study.problem[1].stage(0).state.dim
+    if dim > 2:
+        return f"the stage reward has {dim} state dimensions, and the figure draws one or two"
     return _saved(path, reward_figure(study, definition))
 
 
