@@ -469,10 +469,11 @@ class _EKFNMPCBase(Controller):
 
     def objective_scale(self, params) -> float:
         """s of the module docstring's "Objective scale": min(1, max |J| over the constant
-        sequences) for the parameters ``params`` (1 if that is 0 or not finite)."""
+        sequences whose J is finite) for the parameters ``params`` (1 if none is, or all are 0)."""
         values = np.abs(np.asarray(self._constant_objectives(self._constant_decisions, params), dtype=float))
-        largest = float(values.max())
-        if not np.isfinite(largest) or largest <= 0.0:
+        finite = values[np.isfinite(values)]       # a sequence may leave the model's domain (log, sqrt)
+        largest = float(finite.max()) if finite.size else 0.0
+        if largest <= 0.0:
             return 1.0
         return min(OBJECTIVE_SCALE_BELOW, largest)
 

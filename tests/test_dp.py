@@ -843,3 +843,26 @@ def test_a_dp_too_costly_for_state_dependent_noise_is_refused_before_it_is_built
     online, build = dp_module.dp_kernel_counts(system, FixedGrid.box([0, 0, 0], [1, 1, 1], [10, 10, 10]), 3, 3)
     assert online == 5 * 27 * 1000 and build == 5 * 1000 ** 2
     assert dp_module.dp_kernel_counts(SYSTEM, default_grid_of(SYSTEM), 4, 5) == (0, 0)    # constant noise
+
+
+def test_supplied_time_variant_value_functions_are_not_refused_for_builds_they_spare(tmp_path, monkeypatch):
+    """Built offline and supplied, value functions too costly to build in the controller are
+    accepted; a start time not supplied is refused when it is reached, saying so."""
+    system = System(dynamics=lambda x, u, k: x + u + 0.01 * k, state_dim=1, inputs=[-0.5, 0.0, 0.5],
+                    process_noise=lambda x, u, k: 0.04 + 0.01 * x[0] ** 2, measurement_noise=[[0.05]],
+                    time_variant=True, region=([-3.0], [3.0]))
+    reward = Reward(MixtureFunction(gm_weights=[1.0], gm_means=[[1.0]], gm_covs=[[[0.3]]]))
+    grid = FixedGrid.box([-3.0], [3.0], [61])
+    for k in range(3):
+        build_value_function(system, reward, 4, grid, k0=k).save(tmp_path / f"value_function_k{k}.npz")
+    online, build = dp_module.dp_kernel_counts(system, grid, 4, 5)
+    monkeypatch.setattr(dp_module, "MAX_BUILD_KERNELS", build / 2)      # as for a grid too large to build
+    with pytest.raises(ValueError, match="MAX_BUILD_KERNELS"):
+        DynamicProgrammingController(system, reward, horizon=4, grid=grid)
+    dp = DynamicProgrammingController(system, reward, horizon=4, grid=grid, value_function=str(tmp_path))
+    dp.reset(0)
+    for k in range(3):
+        assert not dp.step(k, np.array([0.2])).fell_back
+    with pytest.raises(ValueError, match=r"^k: no value function of start time 3 was supplied, and building it "
+                                         r"here is refused: grid: .*MAX_BUILD_KERNELS"):
+        dp.step(3, np.array([0.2]))

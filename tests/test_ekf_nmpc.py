@@ -765,3 +765,23 @@ def test_a_small_objective_is_solved_as_well_as_a_large_one(name):
     seq, _ = decide(robot_wall_reward(), far)
     assert seq[0] == best[0] and sysm.inputs[seq[0], 0] == -0.2
     assert values[seq] >= 0.9 * values.max()
+
+
+@pytest.mark.filterwarnings("ignore:invalid value encountered in log")     # the NaN sequence, on purpose
+@pytest.mark.parametrize("name", ["ekf-ipopt", "ekf-bonmin"])
+def test_the_objective_scale_ignores_a_constant_sequence_that_leaves_the_models_domain(name):
+    """x' = x + u + 1e-6 log(x + 1.5): held at u = -1 for three steps the state leaves log's
+    domain and that sequence's J is NaN; the scale must come from the finite ones (a review
+    found s = 1 then, and the small objective stopped at its start)."""
+    system = System(dynamics=lambda x, u: x + u + 1e-6 * ca.log(x + 1.5), state_dim=1,
+                    inputs=[-1.0, -0.5, 0.0, 0.5, 1.0], process_noise=[[0.05]], measurement_noise=[[0.05]])
+    reward = Reward(MixtureFunction(gm_weights=[1e-10], gm_means=[[2.5]], gm_covs=[[[0.2]]]))
+    c = make_controller(name, system, reward, horizon=3)
+    for m0 in (-0.4, 0.0, 0.3):
+        c.reset(0)
+        P = np.array([[0.05]])
+        values = ekf_sequence_values(system, reward, np.array([m0]), P, 0, 3)
+        best = np.unravel_index(np.nanargmax(values), values.shape)
+        choice = c._decide(0, GaussianMixture.gaussian([m0], P))
+        assert 0 < choice.diagnostics["objective_scale"] < 1e-9
+        assert choice.input_index == best[0], (m0, choice.diagnostics["sequence"], best)

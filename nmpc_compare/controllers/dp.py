@@ -612,9 +612,9 @@ class DynamicProgrammingController(Controller):
                 except ValueError as exc:
                     raise ValueError(f"{label}: {exc}") from None
             self.grid = first.grid
-            # built value functions: only the online cost counts (a time-variant system's other
-            # start times would be built, so there the build counts too)
-            _refuse_costly(system, self.grid, self.horizon, points_per_axis, built=not system.time_variant)
+            # built value functions: only the online cost counts here (a time-variant system's
+            # start times that were not supplied are checked when one is to be built)
+            _refuse_costly(system, self.grid, self.horizon, points_per_axis, built=True)
             self._tables = {(k or 0): self._online_tables(vf) for k, (vf, _) in sorted(given.items())}
         self._kept = dict(self._tables)          # never dropped when MAX_START_TIMES is reached
         # the fallback searches the first N' <= N steps, N' as large as keeps |U|^N' <= FALLBACK_SEQUENCES
@@ -751,6 +751,11 @@ class DynamicProgrammingController(Controller):
             if coarse is not None and k > 0:   # its plans fall back: no value function to build
                 hit = self._tables[k] = (None, None, None, None, coarse)
             else:
+                try:
+                    _refuse_costly(self.system, self.grid, self.horizon, self.placement.points_per_axis, built=False)
+                except ValueError as exc:
+                    raise ValueError(f"k: no value function of start time {k} was supplied, and building it "
+                                     f"here is refused: {exc}") from None
                 vf = build_value_function(self.system, self.reward, self.horizon, self.grid, k0=k)
                 hit = self._tables[k] = self._online_tables(vf)
         return hit
