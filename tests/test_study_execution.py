@@ -644,3 +644,49 @@ def test_the_time_spent_building_the_controllers_first_is_reported(tmp_path, cap
         _REGISTRY.pop("slow-file-controller", None)
     line = [ln for ln in capsys.readouterr().err.splitlines() if "pairs computed" in ln][0]
     assert "s building and checking the controllers)" in line, line
+
+
+HELPER_STUDY = """
+from experiments.robot_wall import make_study
+from nmpc_compare.interface import Choice, Controller, register_controller
+
+OFFSET = 0
+
+
+def pick(k):
+    return (k + OFFSET) % 3
+
+
+class Base(Controller):
+    def _decide(self, k, belief):
+        return Choice(input_index=pick(k), predicted_value=0.0)
+
+
+@register_controller("test-helper-pick")
+class HelperPick(Base):
+    pass
+
+
+study = make_study().replace(experiment="helper", runs=1, steps=3, horizon=2, controllers=["test-helper-pick"],
+                             baseline="test-helper-pick")
+"""
+
+
+@pytest.mark.parametrize("edit", [("return (k + OFFSET) % 3", "return (k + OFFSET + 1) % 3"),   # a helper
+                                  ("OFFSET = 0", "OFFSET = 1"),                                   # a constant
+                                  ("input_index=pick(k)", "input_index=pick(k + 1)")])            # a base class
+def test_an_edit_to_what_a_study_files_controller_uses_is_an_edit_to_the_controller(tmp_path, edit):
+    """Only the registered class's own source had been hashed: an edited helper function,
+    module constant or base class in the study file stored changed runs next to the old ones."""
+    path = tmp_path / "helper.py"
+    try:
+        path.write_text(HELPER_STUDY)
+        run_study(load_experiment(str(path)), tmp_path / "out", workers=1)
+        path.write_text(HELPER_STUDY + "\n# an unrelated comment\n")       # not code the controller uses
+        assert run_study(load_experiment(str(path)).replace(runs=2), tmp_path / "out", workers=1).computed == 1
+        path.write_text(HELPER_STUDY.replace(*edit))
+        with pytest.raises(StudyError, match=r"code that shape the results of controller 'test-helper-pick' "
+                                             r"changed since its runs were stored \(source code: "):
+            run_study(load_experiment(str(path)).replace(runs=3), tmp_path / "out", workers=1)
+    finally:
+        _REGISTRY.pop("test-helper-pick", None)

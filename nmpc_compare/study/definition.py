@@ -141,23 +141,70 @@ class ControllerSpec:
 
 
 def _user_code_hash(name: str) -> str | None:
-    """A hash of the source of a controller registered from outside this package (a user's own,
+    """A hash of the code of a controller registered from outside this package (a user's own,
     say in a study file): editing it changes its results, which must not be stored next to the
-    earlier ones. None for the package's controllers (their constants are recorded instead) and
-    for a factory whose source cannot be read."""
-    import inspect
-
+    earlier ones. The code is the factory's source and that of what it uses from its own module
+    (``_code_closure``). None for the package's controllers (their constants are recorded
+    instead) and for a factory whose source cannot be read."""
     from ..interface import _REGISTRY, _load_builtin
     _load_builtin()
     factory = _REGISTRY.get(name)
     module = getattr(factory, "__module__", "") or ""
     if factory is None or module.split(".")[0] in ("nmpc_compare", "baselines"):
         return None
-    try:
-        source = inspect.getsource(factory)
-    except (OSError, TypeError):
-        return None
-    return _short_hash(source, 16)
+    parts = _code_closure(factory)
+    return _short_hash("\n".join(parts), 16) if parts else None
+
+
+def _code_closure(obj) -> list:
+    """The source of ``obj`` (a function or class) and of the functions and classes of its own
+    module that it refers to by global name, followed transitively (base classes included), and
+    the values of the plain module constants they read (numbers, strings, tuples, arrays): an
+    edit to a helper the controller calls is an edit to the controller. Sorted, for a stable hash."""
+    import inspect
+    import types
+
+    module = sys.modules.get(getattr(obj, "__module__", None) or "")
+    home = getattr(obj, "__module__", None)
+    parts, seen, todo = set(), set(), [obj]
+
+    def names_of(code):                       # global names a code object and its nested ones read
+        out = set(code.co_names)
+        for const in code.co_consts:
+            if isinstance(const, types.CodeType):
+                out |= names_of(const)
+        return out
+
+    while todo:
+        item = todo.pop()
+        if id(item) in seen:
+            continue
+        seen.add(id(item))
+        try:
+            parts.add(inspect.getsource(item))
+        except (OSError, TypeError):
+            continue
+        codes = []
+        if inspect.isclass(item):
+            todo += [b for b in item.__bases__ if getattr(b, "__module__", None) == home]
+            for member in vars(item).values():
+                func = getattr(member, "__func__", member)            # staticmethod, classmethod
+                if isinstance(member, property):
+                    func = member.fget
+                if isinstance(func, types.FunctionType):
+                    codes.append(func.__code__)
+        elif isinstance(item, types.FunctionType):
+            codes.append(item.__code__)
+        for name in sorted(set().union(*map(names_of, codes)) if codes else ()):
+            value = getattr(module, name, None) if module is not None else None
+            if (inspect.isfunction(value) or inspect.isclass(value)) and value.__module__ == home:
+                todo.append(value)
+            elif isinstance(value, (bool, int, float, complex, str, bytes, tuple)):
+                parts.add(f"{name} = {value!r}")
+            elif isinstance(value, np.ndarray):
+                digest = hashlib.sha256(np.ascontiguousarray(value).tobytes()).hexdigest()[:16]
+                parts.add(f"{name} = array {value.dtype} {value.shape} {digest}")
+    return sorted(parts)
 
 
 def _content_hash(path: str) -> str:
