@@ -97,7 +97,8 @@ class AccuracyReport:
         col = {f: np.array([getattr(b, f) for b in self.beliefs], dtype=float)
                for f in ("max_abs_lost_mass", "error_at_choice", "max_abs_error", "value_spread", "regret",
                          "regret_held_out")}
-        rel = np.abs(col["error_at_choice"]) / np.maximum(col["value_spread"], 1e-300)
+        spread = np.maximum(col["value_spread"], 1e-300)
+        rel = np.abs(col["error_at_choice"]) / spread
         return {
             "beliefs": len(self.beliefs), "samples": self.samples, "horizon": self.horizon,
             "lost_mass_median": float(np.median(col["max_abs_lost_mass"])),
@@ -105,6 +106,7 @@ class AccuracyReport:
             "abs_error_at_choice_median": float(np.median(np.abs(col["error_at_choice"]))),
             "abs_error_at_choice_max": float(np.max(np.abs(col["error_at_choice"]))),
             "error_over_spread_median": float(np.median(rel)),
+            "max_error_over_spread_median": float(np.median(col["max_abs_error"] / spread)),
             "same_first_input": self.agreement,
             "regret_mean": float(np.mean(col["regret"])),
             "regret_max": float(np.max(col["regret"])),
@@ -138,7 +140,8 @@ class AccuracyReport:
             f"lost mass: median {s['lost_mass_median']:.3f}, max {s['lost_mass_max']:.3f}",
             f"|closed form - MC| at the chosen sequence: median {s['abs_error_at_choice_median']:.2e}, "
             f"max {s['abs_error_at_choice_max']:.2e} ({100 * s['error_over_spread_median']:.1f} % of the "
-            f"spread between sequences, median)",
+            f"spread between sequences, median); over all sequences, the largest error is "
+            f"{100 * s['max_error_over_spread_median']:.1f} % of the spread (median)",
             f"same first input as Monte Carlo's best sequence: {100 * s['same_first_input']:.0f} % of "
             f"{s['beliefs']} beliefs (sequences tied within sampling error count as different); regret "
             f"mean {s['regret_mean']:.2e}, max {s['regret_max']:.2e} (against Monte Carlo's own best, so "

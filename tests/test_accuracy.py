@@ -98,6 +98,8 @@ def test_a_dirac_reward_is_scored_and_narrow_noise_against_the_belief_shows():
     narrow = check_accuracy(_dirac_study(0.002), beliefs=4, samples=20000)
     assert all(b.max_abs_error > 10 * b.mc_se for b in narrow.beliefs)
     assert narrow.significant_regrets >= 2 and narrow.summary()["lost_mass_median"] > 1.0
+    # the largest error over all sequences, against the spread between them (median over beliefs)
+    assert narrow.summary()["max_error_over_spread_median"] > 0.5 > 0.1 > wide.summary()["max_error_over_spread_median"]
 
 
 def test_a_controller_that_is_not_a_tree_search_or_a_bad_count_is_refused():
