@@ -71,8 +71,9 @@ def grid_sum(means, first, spacing, sizes, half_inv_var, log_c, weights, window)
     """sum_i weights[i, k] N(p_i; m, diag(var)) over a uniform tensor grid, per m in means (B, d) -> (B, K).
 
     Axis a has ``sizes[a]`` nodes first[a] + j spacing[a]; ``weights`` (G, K) in C order over
-    the axes; ``half_inv_var`` (d,) = 1 / (2 var); ``log_c`` the log normalising constant;
-    ``window`` (d,) the half-width kept per axis. The kernel factorises over the axes, and on
+    the axes; ``half_inv_var`` (R, d) = 1 / (2 var); ``log_c`` (R,) the log normalising
+    constant; ``window`` (R, d) the half-width kept per axis; R = 1 (one variance for every
+    mean) or R = B (mean b's own diagonal covariance). The kernel factorises over the axes, and on
     a uniform axis the factors exp(-h t_j^2) follow from the one at the nearest node by the
     recurrence f_{j+1} = f_j r_j, r_{j+1} = r_j exp(-2 h spacing^2): three exponentials per
     axis, then one multiply-add per grid point and weight column within the window.
@@ -94,13 +95,18 @@ def grid_sum(means, first, spacing, sizes, half_inv_var, log_c, weights, window)
     for a in range(d - 1, -1, -1):
         stride[a] = step
         step *= sizes[a]
-        kappa[a] = math.exp(-2.0 * half_inv_var[a] * spacing[a] * spacing[a])
+        kappa[a] = math.exp(-2.0 * half_inv_var[0, a] * spacing[a] * spacing[a])
+    per_row = half_inv_var.shape[0] > 1
     last = d - 1
     for b in range(B):
+        row = b if per_row else 0
+        if per_row:
+            for a in range(d):
+                kappa[a] = math.exp(-2.0 * half_inv_var[row, a] * spacing[a] * spacing[a])
         empty = False
         for a in range(d):
             n = sizes[a]
-            h = half_inv_var[a]
+            h = half_inv_var[row, a]
             delta = spacing[a]
             u = (means[b, a] - first[a]) / delta
             if math.isnan(u):               # a NaN mean gives NaN, not "no grid point nearby"
@@ -108,8 +114,8 @@ def grid_sum(means, first, spacing, sizes, half_inv_var, log_c, weights, window)
                     out[b, k] = math.nan
                 empty = True
                 break
-            lo[a] = max(0, int(math.ceil(u - window[a] / delta)))
-            hi[a] = min(n, int(math.floor(u + window[a] / delta)) + 1)
+            lo[a] = max(0, int(math.ceil(u - window[row, a] / delta)))
+            hi[a] = min(n, int(math.floor(u + window[row, a] / delta)) + 1)
             if lo[a] >= hi[a]:
                 empty = True
                 break
@@ -136,7 +142,7 @@ def grid_sum(means, first, spacing, sizes, half_inv_var, log_c, weights, window)
         # odometer over the window's outer axes; the last axis is the inner contiguous loop
         for a in range(last):
             idx[a] = lo[a]
-        pre[0] = math.exp(log_c)
+        pre[0] = math.exp(log_c[row])
         for a in range(last):
             pre[a + 1] = pre[a] * f[offsets[a] + idx[a]]
         ol = offsets[last]

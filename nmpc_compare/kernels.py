@@ -246,11 +246,14 @@ class SeparableGridKernel:
     grid needs only B (n_0 + n_1 + ...) one-dimensional kernels, contracted with the weights
     reshaped to (n_0, n_1, ..., K): far fewer exponentials than the B x G pairs.
     axes: tuple of d coordinate arrays; weights (G, K) in the grid's 'ij' point order.
+    ``with_variances`` gives each mean a diagonal covariance of its own (noise that varies with
+    x, u or k); ``cov`` may then be None.
     """
 
-    def __init__(self, axes, weights: np.ndarray, cov: np.ndarray):
-        var = np.diag(np.asarray(cov, dtype=float))
+    def __init__(self, axes, weights: np.ndarray, cov: np.ndarray | None):
         axes = [np.asarray(a, dtype=float) for a in axes]
+        var = np.ones(len(axes)) if cov is None else np.diag(np.asarray(cov, dtype=float))
+        self._has_cov = cov is not None
         self._sizes = [a.size for a in axes]
         self._split = np.cumsum(self._sizes)[:-1]
         # all axes side by side, so that one exp serves every factor
@@ -271,9 +274,12 @@ class SeparableGridKernel:
         self._weights_gk = np.ascontiguousarray(weights, dtype=float)
         self._window = _compiled.WINDOW_STD * np.sqrt(var)
 
-    def _factors(self, m: np.ndarray) -> list:
+    def _factors(self, m: np.ndarray, variances: np.ndarray | None = None) -> list:
         diff = self._coords - m[:, self._which]                               # (B, n_0 + n_1 + ...)
-        return np.split(np.exp(self._log_c - self._half_inv_var * diff * diff), self._split, axis=1)
+        if variances is None:
+            return np.split(np.exp(self._log_c - self._half_inv_var * diff * diff), self._split, axis=1)
+        v = variances[:, self._which]
+        return np.split(np.exp(-0.5 * np.log(2 * np.pi * v) - 0.5 * diff * diff / v), self._split, axis=1)
 
     def matrix(self, means: np.ndarray) -> np.ndarray:
         """The kernels N(p_i; m, Q) themselves, (B, G) for means (B, d): outer products of the factors."""
@@ -284,21 +290,36 @@ class SeparableGridKernel:
         return out
 
     def __call__(self, means: np.ndarray) -> np.ndarray:
+        if not self._has_cov:
+            raise TypeError("this kernel was built without a covariance: call with_variances(means, variances)")
         batch = means.shape[:-1]
         if means.shape[-1] != len(self._sizes):
             raise ValueError(f"means must have {len(self._sizes)} coordinates (the grid's dimension), "
                              f"got shape {means.shape}")
         m = np.ascontiguousarray(means.reshape(-1, means.shape[-1]), dtype=float)
         if self._uniform:
-            out = _compiled.grid_sum(m, self._first, self._spacing, self._sizes_arr, self._axis_half_inv_var,
-                                     self._total_log_c, self._weights_gk, self._window)
+            out = _compiled.grid_sum(m, self._first, self._spacing, self._sizes_arr, self._axis_half_inv_var[None],
+                                     np.array([self._total_log_c]), self._weights_gk, self._window[None])
             return out.reshape(batch + (self._k,))
         return self.reference(m).reshape(batch + (self._k,))
 
-    def reference(self, means: np.ndarray) -> np.ndarray:
-        """The same sum in plain numpy, over every grid point (no window): (B, K) for means (B, d)."""
+    def with_variances(self, means: np.ndarray, variances: np.ndarray) -> np.ndarray:
+        """sum_i W[i, :] N(p_i; m_b, diag(variances_b)) for means and variances (B, d) -> (B, K):
+        the kernel still factorises over the axes, with factors of each mean's own widths
+        (windowed as ``__call__``'s on uniform axes)."""
+        m = np.ascontiguousarray(means, dtype=float).reshape(-1, len(self._sizes))
+        v = np.ascontiguousarray(variances, dtype=float).reshape(m.shape)
+        if self._uniform:
+            return _compiled.grid_sum(m, self._first, self._spacing, self._sizes_arr, 0.5 / v,
+                                      -0.5 * np.log(2 * np.pi * v).sum(axis=1), self._weights_gk,
+                                      _compiled.WINDOW_STD * np.sqrt(v))
+        return self.reference(m, v)
+
+    def reference(self, means: np.ndarray, variances: np.ndarray | None = None) -> np.ndarray:
+        """The same sum in plain numpy, over every grid point (no window): (B, K) for means (B, d)
+        (and, as ``with_variances``, per-mean variances (B, d))."""
         m = means.reshape(-1, means.shape[-1])
-        factors = self._factors(m)
+        factors = self._factors(m, None if variances is None else variances.reshape(m.shape))
         t = (factors[0] @ self._weights).reshape((m.shape[0],) + tuple(self._sizes[1:]) + (self._k,))
         for f in factors[1:]:
             t = np.matmul(f[:, None, :], t.reshape(t.shape[0], f.shape[1], -1))[:, 0]

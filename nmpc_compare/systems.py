@@ -227,6 +227,7 @@ class System:
                 raise ValueError(f"process_noise must return a ({d}, {d}) matrix, got {q_expr.shape}")
             fns["Q"] = ca.Function("Q", [x, u, k], [q_expr], ["x", "u", "k"], ["Q"])
             fns["Q_const"] = None
+            fns["Q_diagonal"] = all(q_expr[i, j].is_zero() for i in range(d) for j in range(d) if i != j)
         else:
             q = as_float_array(self.process_noise, "process_noise", shape=(d, d))
             check_spd(q, "process_noise")
@@ -234,6 +235,7 @@ class System:
             object.__setattr__(self, "process_noise", q)
             fns["Q"] = ca.Function("Q", [x, u, k], [ca.SX(ca.DM(q))], ["x", "u", "k"], ["Q"])
             fns["Q_const"] = q
+            fns["Q_diagonal"] = bool(np.count_nonzero(q - np.diag(np.diag(q))) == 0)
             q_expr = None
             fns["Q_views"] = {}
 
@@ -314,6 +316,12 @@ class System:
     @property
     def has_constant_noise(self) -> bool:
         return self._fns["Q_const"] is not None
+
+    @property
+    def has_diagonal_noise(self) -> bool:
+        """Whether Q_k(x, u) is diagonal everywhere (off-diagonal entries structurally zero in
+        the model, or zero in a constant Q): its kernels on a tensor grid factorise over the axes."""
+        return self._fns["Q_diagonal"]
 
     @property
     def has_identity_measurement(self) -> bool:

@@ -68,3 +68,28 @@ def test_gm_evaluator_equals_scipy_including_far_from_every_component(d):
     want = np.exp(top) * (np.exp(logs - top[:, None]) @ w)
     assert np.all(np.abs(want) > 0) and np.all(np.abs(want) < 1e-15)
     np.testing.assert_allclose(ev(far), want, rtol=1e-9)
+
+
+@pytest.mark.parametrize("sizes", [[17], [9, 13], [5, 6, 7]])
+def test_a_separable_grid_sum_with_a_diagonal_covariance_per_mean_equals_the_pointwise_sum(sizes):
+    """Noise that varies with x, u or k: each mean has its own diagonal covariance; the sum
+    still factorises over the axes (compiled, windowed) and must equal the pointwise one."""
+    rng = np.random.default_rng(10 + len(sizes))
+    d = len(sizes)
+    axes = [np.linspace(-2.0, 1.0 + a, n) for a, n in enumerate(sizes)]
+    weights = rng.normal(size=(int(np.prod(sizes)), 2))
+    means = np.concatenate([rng.uniform(-2.5, 2.5, (30, d)), [[-2.5] * d, [30.0] * d, [np.nan] * d]])
+    variances = rng.uniform(0.02, 0.4, means.shape)
+    kern = kernels.SeparableGridKernel(axes, weights, None)
+    got = kern.with_variances(means, variances)
+    want = np.array([_brute_grid(axes, weights, v, [m])[0] for m, v in zip(means[:-1], variances[:-1])])
+    scale = np.abs(weights).sum() * mvn(np.zeros(d), np.diag(variances.min(axis=0))).pdf(np.zeros(d))
+    np.testing.assert_allclose(got[:-1], want, rtol=0, atol=1e-13 * scale)
+    assert np.all(got[-2] == 0.0) and np.all(np.isnan(got[-1]))
+    np.testing.assert_allclose(kern.reference(means[:-1], variances[:-1]), want, rtol=0, atol=1e-13 * scale)
+    # one variance for all means is the plain kernel's sum
+    same = np.broadcast_to(variances[0], means.shape)
+    plain = kernels.SeparableGridKernel(axes, weights, np.diag(variances[0]))
+    np.testing.assert_allclose(kern.with_variances(means[:-1], same[:-1]), plain(means[:-1]), rtol=1e-12, atol=0)
+    with pytest.raises(TypeError, match="with_variances"):
+        kern(means)

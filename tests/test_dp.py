@@ -824,8 +824,18 @@ def _unicycle(region=([-1.0, -1.0, -1.0], [4.0, 3.0, 1.5])):
                   measurement_noise=np.eye(3) * 0.04, region=region)
 
 
+def _correlated(system):
+    """The same model with a small correlation in its state-dependent noise: no factorisation."""
+    return System(dynamics=system.dynamics, state_dim=3, inputs=system.inputs, measurement_noise=system.measurement_noise,
+                  region=system.region,
+                  process_noise=lambda x, u: ca.vertcat(ca.horzcat(0.002 + 0.02 * u[0] ** 2, 0.0005, 0),
+                                                        ca.horzcat(0.0005, 0.002 + 0.02 * u[0] ** 2, 0),
+                                                        ca.horzcat(0, 0, 0.001)))
+
+
 def test_a_dp_too_costly_for_state_dependent_noise_is_refused_before_it_is_built(monkeypatch):
-    system = _unicycle()
+    system = _correlated(_unicycle())
+    assert not system.has_diagonal_noise
     reward = Reward(MixtureFunction(gm_weights=[1.0], gm_means=[[3.0, 2.0, 0.0]], gm_covs=[np.eye(3)]))
     built = []
     monkeypatch.setattr(dp_module, "build_value_function", lambda *a, **k: built.append(1))
@@ -835,14 +845,23 @@ def test_a_dp_too_costly_for_state_dependent_noise_is_refused_before_it_is_built
                                          r"pass a coarser grid="):
         DynamicProgrammingController(system, reward, horizon=2)
     # 40^3 points: the online step passes (4e7), the build does not: 2 x 5 x 64000^2 = 4.1e10
-    with pytest.raises(ValueError, match=r"^grid: .* the DP build evaluates \(N - 2\) x \|U\| x G\^2 = "
-                                         r"2 x 5 x 64000\^2 = 4.1e\+10 .* MAX_BUILD_KERNELS"):
-        DynamicProgrammingController(system, reward, horizon=4, grid=([-1.0, -1.0, -1.0], [4.0, 3.0, 1.5], [40] * 3))
+    box = ([-1.0, -1.0, -1.0], [4.0, 3.0, 1.5], [40] * 3)
+    with pytest.raises(ValueError, match=r"^grid: .* the DP build evaluates \(N - 2\) x \|U\| x G x G = "
+                                         r"2 x 5 x 64000 x 64000 = 4.1e\+10 .* MAX_BUILD_KERNELS"):
+        DynamicProgrammingController(system, reward, horizon=4, grid=box)
     assert not built
     # what the counts say: fewer points per axis shrink L
     online, build = dp_module.dp_kernel_counts(system, FixedGrid.box([0, 0, 0], [1, 1, 1], [10, 10, 10]), 3, 3)
     assert online == 5 * 27 * 1000 and build == 5 * 1000 ** 2
     assert dp_module.dp_kernel_counts(SYSTEM, default_grid_of(SYSTEM), 4, 5) == (0, 0)    # constant noise
+    # diagonal noise: each kernel covers its window W of the grid; the counts and the message say so
+    diagonal = _unicycle()
+    online, build = dp_module.dp_kernel_counts(diagonal, FixedGrid.box(*box), 4, 5)
+    W = online // (5 * 125)
+    assert online == 5 * 125 * W and build == 2 * 5 * 64000 * W and W < 64000 / 4
+    monkeypatch.setattr(dp_module, "MAX_BUILD_KERNELS", build / 2)
+    with pytest.raises(ValueError, match=rf"\(N - 2\) x \|U\| x G x W = 2 x 5 x 64000 x {W} = "):
+        DynamicProgrammingController(diagonal, reward, horizon=4, grid=box)
 
 
 def test_supplied_time_variant_value_functions_are_not_refused_for_builds_they_spare(tmp_path, monkeypatch):
@@ -866,3 +885,47 @@ def test_supplied_time_variant_value_functions_are_not_refused_for_builds_they_s
     with pytest.raises(ValueError, match=r"^k: no value function of start time 3 was supplied, and building it "
                                          r"here is refused: grid: .*MAX_BUILD_KERNELS"):
         dp.step(3, np.array([0.2]))
+
+
+def test_diagonal_varying_noise_takes_the_windowed_grid_kernel_and_agrees_with_the_general_one(monkeypatch):
+    """Noise that varies with x and u but is diagonal factorises over a tensor grid: the build's
+    backups and the online step sum each kernel over its window only. They must equal the
+    general pairwise sums (as they were before) to rounding."""
+    system = _state_noise_system()                       # diagonal Q(x, u)
+    assert system.has_diagonal_noise and not system.has_constant_noise
+    reward = Reward(MixtureFunction(gm_weights=[2.0, -0.5], gm_means=[[1.5, 0.0], [0.0, 0.0]],
+                                    gm_covs=[np.diag([0.4, 1.0]), np.diag([0.3, 0.3])]))
+    grid = FixedGrid.box([-3.0, -3.0], [3.0, 3.0], [33, 33])     # 5 G^2 > MAX_TRANSITION_ENTRIES: no matrix
+    beliefs_2d = [GaussianMixture.gaussian(y, system.measurement_noise) for y in ([0.3, -0.2], [1.2, 0.4], [-1.0, 0.8])]
+    two = GaussianMixture([0.4, 0.6], [[0.0, 0.0], [0.8, -0.3]], [system.measurement_noise] * 2)
+    calls = []
+    original = dp_module._diagonal_grid_kernel
+    monkeypatch.setattr(dp_module, "_diagonal_grid_kernel", lambda *a: calls.append(1) or original(*a))
+    fast = DynamicProgrammingController(system, reward, horizon=4, grid=grid)
+    fast_values = [fast.input_values(0, b) for b in beliefs_2d + [two]]
+    assert len(calls) >= 3                                   # two backups and the online step
+    monkeypatch.setattr(dp_module, "_diagonal_grid_kernel", lambda *a: None)
+    general = DynamicProgrammingController(system, reward, horizon=4, grid=grid)
+    for n in (1, 2, 3):
+        np.testing.assert_allclose(fast.value_function.J(n).dm_weights, general.value_function.J(n).dm_weights,
+                                   rtol=1e-10, atol=1e-15)
+    for b, (v, mass) in zip(beliefs_2d + [two], fast_values):
+        v_gen, mass_gen = general.input_values(0, b)
+        np.testing.assert_allclose(v, v_gen, rtol=1e-10)
+        np.testing.assert_allclose(mass, mass_gen, rtol=1e-10)
+    # correlated noise has no such factorisation: the general sums
+    corr = System(dynamics=system.dynamics, state_dim=2, inputs=system.inputs, measurement_noise=system.measurement_noise,
+                  process_noise=lambda x, u: ca.vertcat(ca.horzcat(0.05 + 0.01 * x[0] ** 2, 0.01),
+                                                        ca.horzcat(0.01, 0.05)))
+    assert not corr.has_diagonal_noise
+    assert dp_module.dp_kernel_counts(corr, grid, 4, 5)[0] == 5 * 25 * grid.n_points
+
+
+def test_the_windowed_kernel_makes_the_cost_of_a_3d_varying_noise_dp_acceptable():
+    """The review's unicycle case: 35 x 25 x 32 points, horizon 3, state-dependent diagonal noise.
+    Pairwise, its build was 5 x 28000^2 kernels (87 GiB asked of numpy, then 6 min in blocks);
+    windowed, each kernel sums over its window of the grid."""
+    system = _unicycle()
+    grid = FixedGrid.box([-0.5, -0.5, -1.0], [3.7, 2.5, 1.2], [35, 25, 32])
+    online, build = dp_module.dp_kernel_counts(system, grid, 3, 5)
+    assert build < 5 * grid.n_points ** 2 / 5 and online < 5 * 125 * grid.n_points

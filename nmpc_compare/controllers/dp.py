@@ -35,6 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .. import kernels
+from .._compiled import WINDOW_STD
 from .._files import atomic_write
 from .._validation import check_belief as _check_belief
 from .._validation import check_positive_float, check_positive_int
@@ -84,17 +85,20 @@ def _check_start_time(k, name: str) -> int:
     return int(k)
 
 
-def _smallest_noise_std(system: System, points: np.ndarray, times) -> np.ndarray:
-    """The smallest process-noise std per axis over ``points`` (P, d), every input and ``times`` (d,)."""
+def _smallest_noise_std(system: System, points: np.ndarray, times, *, largest: bool = False) -> np.ndarray:
+    """The smallest (or ``largest``) process-noise std per axis over ``points`` (P, d), every
+    input and ``times`` (d,)."""
     if system.has_constant_noise:
         return np.sqrt(np.diag(system.process_noise))
     d = system.state_dim
     points = points[::max(1, -(-points.shape[0] // 4096))]          # at most 4096 of them
-    smallest = np.full(d, np.inf)
+    pick = np.max if largest else np.min
+    extreme = np.full(d, -np.inf if largest else np.inf)
     for t in times:
         q = system.process_cov(points[:, None, :], system.inputs[None, :, :], t)     # (P, |U|, d, d)
-        smallest = np.minimum(smallest, np.min(np.diagonal(q, axis1=-2, axis2=-1).reshape(-1, d), axis=0))
-    return np.sqrt(smallest)
+        extreme = (np.maximum if largest else np.minimum)(
+            extreme, pick(np.diagonal(q, axis1=-2, axis2=-1).reshape(-1, d), axis=0))
+    return np.sqrt(extreme)
 
 
 def default_grid(system: System, spacing_std: float = DEFAULT_SPACING_STD, horizon: int = 1) -> FixedGrid:
@@ -358,19 +362,60 @@ MAX_TRANSITION_ENTRIES = 4_000_000
 
 
 #: With process noise that varies with x, u or k, every kernel against the grid is a Gaussian of
-#: its own (about 2e7 a second on one core here). A DP controller whose online step would
-#: evaluate more than MAX_ONLINE_KERNELS (|U| x L x G, ~5 s a step), or whose offline build
-#: more than MAX_BUILD_KERNELS (|U| x G^2 per backup, ~15 min), is refused at construction.
+#: its own (about 2e7 a second on one core here; diagonal noise on a uniform grid: only the
+#: grid points in each kernel's window, ``dp_kernel_counts``). A DP controller whose online step
+#: would evaluate more than MAX_ONLINE_KERNELS (|U| x L x G, ~5 s a step), or whose offline
+#: build more than MAX_BUILD_KERNELS (|U| x G^2 per backup, ~15 min), is refused at construction.
 MAX_ONLINE_KERNELS = 1e8
 MAX_BUILD_KERNELS = 2e10
+
+
+def _diagonal_grid_kernel(system: System, grid: FixedGrid, weights: np.ndarray):
+    """A SeparableGridKernel over the grid with ``weights`` (G, K) for per-mean diagonal
+    covariances, when the noise is diagonal (everywhere) and the grid a uniform tensor grid;
+    else None. Its sums are windowed to WINDOW_STD per axis: far fewer kernels than G."""
+    if system.has_constant_noise or not system.has_diagonal_noise or grid.axes is None:
+        return None
+    kern = kernels.SeparableGridKernel(grid.axes, np.ascontiguousarray(weights, dtype=float).reshape(grid.n_points, -1),
+                                       None)
+    return kern if kern._uniform else None
+
+
+def _window_points(system: System, grid: FixedGrid, horizon: int) -> int:
+    """Grid points within the window of one diagonal kernel: per axis 2 WINDOW_STD std of the
+    largest noise over the grid's box (a lattice of it, every input, the first plan's times),
+    divided by the spacing, at most the axis' points."""
+    lo, hi = grid.points.min(axis=0), grid.points.max(axis=0)
+    d = system.state_dim
+    n = max(2, min(65, int(round(4096 ** (1.0 / d)))))
+    probe = np.stack(np.meshgrid(*[np.linspace(lo[j], hi[j], n) for j in range(d)], indexing="ij"),
+                     axis=-1).reshape(-1, d)
+    std = _smallest_noise_std(system, probe, range(max(horizon - 1, 1)) if system.time_variant else (0,),
+                              largest=True)
+    counts = [a.size for a in grid.axes]
+    return int(np.prod([min(c, int(2 * WINDOW_STD * s / sp) + 1) for c, s, sp in zip(counts, std, grid.spacing)]))
+
+
+def _kernel_reach(system: System, grid: FixedGrid, horizon: int) -> tuple[int, str]:
+    """(grid points one kernel sum covers, how to name them): its window with diagonal noise on
+    a uniform grid, else every grid point."""
+    if _diagonal_grid_kernel(system, grid, np.zeros(grid.n_points)) is not None:
+        return _window_points(system, grid, horizon), "W (the grid points in a kernel's window)"
+    return grid.n_points, "G"
 
 
 def dp_kernel_counts(system: System, grid: FixedGrid, horizon: int, points_per_axis: int) -> tuple[int, int]:
     """(Gaussian kernels of one online step, of one offline build) against the grid, for noise
     that varies with x, u or k ((0, 0) for constant noise, whose kernels are factorised or
-    shared). The online count is for a one-component belief (L = points_per_axis^d)."""
+    shared). The online count is for a one-component belief (L = points_per_axis^d). With
+    diagonal noise on a uniform tensor grid each kernel sum covers only its window of the grid."""
     if system.has_constant_noise:
         return 0, 0
+    reach, _ = _kernel_reach(system, grid, horizon)
+    if reach < grid.n_points or system.has_diagonal_noise:
+        nu, G = system.n_inputs, grid.n_points
+        online = nu * points_per_axis ** system.state_dim * reach if horizon > 1 else 0
+        return online, max(horizon - 2, 0) * nu * G * reach
     nu, G = system.n_inputs, grid.n_points
     online = nu * points_per_axis ** system.state_dim * G if horizon > 1 else 0
     if horizon > 2 and not system.time_variant and nu * G * G <= MAX_TRANSITION_ENTRIES:
@@ -381,17 +426,20 @@ def dp_kernel_counts(system: System, grid: FixedGrid, horizon: int, points_per_a
 def _refuse_costly(system: System, grid: FixedGrid, horizon: int, points_per_axis: int, built: bool) -> None:
     online, build = dp_kernel_counts(system, grid, horizon, points_per_axis)
     nu, G, d = system.n_inputs, grid.n_points, system.state_dim
+    reach, name = _kernel_reach(system, grid, horizon) if online > MAX_ONLINE_KERNELS or build > MAX_BUILD_KERNELS \
+        else (G, "G")
+    short = name.split()[0]
     fix = ("pass a coarser grid=FixedGrid.box(lower, upper, counts) (or a smaller region on the "
            "System), fewer points_per_axis, or use stochastic-tree")
     if online > MAX_ONLINE_KERNELS:
         raise ValueError(f"grid: with process noise that varies with x, u or k, each DP step evaluates "
-                         f"|U| x L x G = {nu} x {points_per_axis}^{d} x {G} = {online:.2g} Gaussian kernels "
+                         f"|U| x L x {name} = {nu} x {points_per_axis}^{d} x {reach} = {online:.2g} Gaussian kernels "
                          f"against the grid (about {online / 2e7:.0f} s), more than MAX_ONLINE_KERNELS = "
                          f"{MAX_ONLINE_KERNELS:.0e}; {fix}")
     if build > MAX_BUILD_KERNELS and not built:
         every = " (and again for every start time of a time-variant system)" if system.time_variant else ""
         raise ValueError(f"grid: with process noise that varies with x, u or k, the DP build evaluates "
-                         f"(N - 2) x |U| x G^2 = {horizon - 2} x {nu} x {G}^2 = {build:.2g} Gaussian kernels "
+                         f"(N - 2) x |U| x G x {short} = {horizon - 2} x {nu} x {G} x {reach} = {build:.2g} Gaussian kernels "
                          f"(about {build / 2e7 / 60:.0f} min){every}, more than MAX_BUILD_KERNELS = "
                          f"{MAX_BUILD_KERNELS:.0e}; {fix}")
 
@@ -451,6 +499,17 @@ def build_value_function(system: System, reward: Reward, horizon: int, grid=None
         if system.has_constant_noise:
             return _ExpectationUnderQ(J, system.process_noise, grid=grid)(m)[..., 0]
         one = np.ones(m.shape[:-1] + (1,))
+        G = grid.n_points
+        if J.n_dm >= G and np.array_equal(J.dm_points[-G:], mu):       # J's grid part, last
+            diag = _diagonal_grid_kernel(system, grid, J.dm_weights[-G:])
+            if diag is not None:        # diagonal noise: the grid part windowed, per mean
+                rest = MixtureFunction(gm_weights=J.gm_weights, gm_means=J.gm_means, gm_covs=J.gm_covs,
+                                       dm_weights=J.dm_weights[:-G], dm_points=J.dm_points[:-G],
+                                       dim=system.state_dim, validate=False)
+                d = system.state_dim
+                var = np.diagonal(np.broadcast_to(c, m.shape + (d,)), axis1=-2, axis2=-1)
+                grid_part = diag.with_variances(m.reshape(-1, d), var.reshape(-1, d))[:, 0].reshape(m.shape[:-1])
+                return rest.expect_under_gm(one, m[..., None, :], c[..., None, :, :]) + grid_part
         return J.expect_under_gm(one, m[..., None, :], c[..., None, :, :])
 
     J = reward.terminal
@@ -784,6 +843,13 @@ class DynamicProgrammingController(Controller):
             sums = pred.weights @ fast(pred.means)                                  # (|U|, 2)
             return now + sums[:, 0], sums[:, 1]
         pw = np.broadcast_to(pred.weights, pred.means.shape[:-1])         # (|U|, L)
+        diag = self._diagonal_kernel(grid_weights)
+        if diag is not None:     # diagonal noise on a uniform grid: each component's window only
+            d = sys.state_dim
+            var = np.diagonal(np.broadcast_to(pred.covs, pred.means.shape + (d,)), axis1=-2, axis2=-1)
+            sums = diag.with_variances(pred.means.reshape(-1, d), var.reshape(-1, d)).reshape(pw.shape + (2,))
+            values = now + rest.expect_under_gm(pw, pred.means, pred.covs) + np.einsum("ul,ul->u", pw, sums[..., 0])
+            return values, np.einsum("ul,ul->u", pw, sums[..., 1])
         grid_part = mass = 0.0
         for b in kernels.blocks(pw.size, self.grid.n_points, sys.state_dim):    # memory-bounded
             logk = kernels.log_normal_pairwise(self.grid.points[b], pred.means, pred.covs)   # (|U|, L, G_b)
@@ -792,6 +858,18 @@ class DynamicProgrammingController(Controller):
             mass = mass + kernels.signed_weighted_sum_exp(logk, pw[..., None] * self.grid.weights[b], axis=(-2, -1))
         values = now + rest.expect_under_gm(pw, pred.means, pred.covs) + grid_part
         return values, mass
+
+    def _diagonal_kernel(self, grid_weights: np.ndarray):
+        """The windowed grid kernel of J_1's grid weights and the grid's own (for the mass), for
+        diagonal noise on a uniform grid; None otherwise. One per value function, kept."""
+        cache = self.__dict__.setdefault("_diagonal_kernels", {})
+        key = id(grid_weights)
+        if key not in cache:
+            if len(cache) >= 64:
+                cache.clear()
+            cache[key] = (grid_weights, _diagonal_grid_kernel(
+                self.system, self.grid, np.column_stack([grid_weights, self.grid.weights])))
+        return cache[key][1]
 
     def _why_off(self, k: int, belief, masses: list) -> str:
         """Why the grid's mass of a prediction is off 1: the prediction (or the belief) leaves
