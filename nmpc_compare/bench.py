@@ -15,6 +15,10 @@ Every figure is a median over many repetitions after warm-up, on the robot-wall 
 - ``accuracy``: closed-form expected reward of a few input sequences against a 10^6-sample
   Monte Carlo simulation of the true system (relative error), and the particle controller's
   agreement with the exhaustive closed-form choice at (about) equal step time;
+- ``varying_noise``: the DP on a 3-D unicycle with diagonal noise that grows with the speed
+  input, its grid kernels summed over each kernel's window of a uniform grid against the same
+  sums over every grid point (the path of correlated noise): online step on 35 x 25 x 32 points
+  at N = 2, and offline build on 20 x 15 x 16 points at N = 3 (the build only without ``--quick``);
 - ``study_wall_s``: wall time of the 100-run robot-wall study without ekf-bonmin, with
   ``--workers 1`` and ``--workers 2`` (skipped with ``--quick``).
 """
@@ -119,6 +123,68 @@ def _study_wall(workers: int) -> float:
         return time.perf_counter() - t0
 
 
+def _unicycle():
+    """x, y, heading; inputs (speed, turn); process noise that grows with the speed (diagonal)."""
+    import casadi as ca
+
+    from .rewards import Reward
+    from .mixtures import MixtureFunction
+    from .systems import System
+    system = System(dynamics=lambda x, u: ca.vertcat(x[0] + u[0] * ca.cos(x[2]), x[1] + u[0] * ca.sin(x[2]),
+                                                     x[2] + u[1]), state_dim=3,
+                    inputs=[[0.0, 0.0], [0.5, 0.0], [0.5, 0.4], [0.5, -0.4], [1.0, 0.0]],
+                    process_noise=lambda x, u: ca.diag(ca.vertcat(0.01 + 0.02 * u[0] ** 2,
+                                                                  0.01 + 0.02 * u[0] ** 2, 0.005)),
+                    measurement_noise=np.eye(3) * 0.04)
+    reward = Reward(MixtureFunction(gm_weights=[1.0, -0.5], gm_means=[[3.0, 2.0, 0.0], [1.5, 1.0, 0.0]],
+                                    gm_covs=[np.diag([0.5, 0.5, 1.0]), np.diag([0.2, 0.2, 4.0])]))
+    return system, reward
+
+
+def varying_noise(quick: bool, progress=print) -> dict:
+    """The DP with diagonal varying noise: windowed grid sums against the pairwise ones."""
+    from .controllers import dp as dp_module
+    system, reward = _unicycle()
+    windowed = dp_module._diagonal_grid_kernel
+
+    def controller(pairwise: bool, horizon: int, counts):
+        grid = ([-0.5, -0.5, -1.0], [3.7, 2.5, 1.2], counts)
+        if pairwise:
+            dp_module._diagonal_grid_kernel = lambda *a: None
+        try:
+            t0 = time.perf_counter()
+            ctrl = DynamicProgrammingController(system, reward, horizon=horizon, grid=grid)
+            return ctrl, time.perf_counter() - t0
+        finally:
+            dp_module._diagonal_grid_kernel = windowed
+
+    rng = np.random.default_rng(2)
+    ys = np.column_stack([rng.uniform(0.5, 3.0, 6), rng.uniform(0.3, 2.0, 6), rng.uniform(-0.5, 0.5, 6)])
+    fast, _ = controller(False, 2, [35, 25, 32])
+    slow, _ = controller(True, 2, [35, 25, 32])
+    times = {"windowed": [], "pairwise": []}
+    for c in (fast, slow):
+        c.reset(0)
+        dp_module._diagonal_grid_kernel = (lambda *a: None) if c is slow else windowed
+        try:          # the first step picks (and keeps) the online path
+            c.step(0, ys[0])
+        finally:
+            dp_module._diagonal_grid_kernel = windowed
+    for y in ys[: 3 if quick else 6]:         # interleaved: a shared machine's drift hits both
+        for name, c in (("windowed", fast), ("pairwise", slow)):
+            c.reset(0)
+            t0 = time.perf_counter()
+            c.step(0, y)
+            times[name].append(time.perf_counter() - t0)
+    out = {"online_s": {k: float(np.median(v)) for k, v in times.items()},
+           "online_grid_points": fast.grid.n_points}
+    if not quick:
+        progress("varying_noise build (the pairwise one takes several seconds) ...")
+        out["build_s"] = {"windowed": controller(False, 3, [20, 15, 16])[1],
+                          "pairwise": controller(True, 3, [20, 15, 16])[1]}
+    return out
+
+
 def run_bench(quick: bool = False, progress=print) -> dict:
     """Run every benchmark; returns the JSON-ready dictionary of figures."""
     system, reward = robot_wall_system(), robot_wall_reward()
@@ -188,6 +254,9 @@ def run_bench(quick: bool = False, progress=print) -> dict:
                        "particle_step_over_tree_step":
                            out["step_time_s"].get("particle", float("nan")) / out["step_time_s"]["stochastic-tree"]}
 
+    progress("varying_noise (DP, 3-D, diagonal noise that varies with the input) ...")
+    out["varying_noise"] = varying_noise(quick, progress)
+
     if not quick:
         progress("study_wall_s (workers 1 and 2; takes a few minutes) ...")
         out["study_wall_s"] = {"1": _study_wall(1), "2": _study_wall(2)}
@@ -215,6 +284,12 @@ def _table(res: dict) -> str:
     acc = res["accuracy"]
     lines.append("accuracy: max rel. error vs MC".ljust(40) + f"{acc['max_rel_error'] * 100:9.3f} %")
     lines.append("accuracy: particle agreement".ljust(40) + f"{acc['particle_agreement'] * 100:9.1f} %")
+    vn = res.get("varying_noise")
+    if vn:
+        for how, t in vn["online_s"].items():
+            lines.append(f"varying_noise online[{how}]".ljust(40) + f"{t * 1e3:9.3f} ms")
+        for how, t in vn.get("build_s", {}).items():
+            lines.append(f"varying_noise build[{how}]".ljust(40) + f"{t:9.2f} s")
     if "study_wall_s" in res:
         for w, t in res["study_wall_s"].items():
             lines.append(f"study_wall_s[workers={w}]".ljust(40) + f"{t:9.1f} s")
@@ -227,6 +302,12 @@ def _table(res: dict) -> str:
     lines.append(f"  dp offline N=32 / N=8               {res['dp_offline_s']['32'] / res['dp_offline_s']['8']:7.2f}    (<= 4.5)")
     lines.append(f"  dp_overhead_ratio                   {res['dp_overhead_ratio']:7.2f}    (<= 3)")
     lines.append(f"  closed form vs MC, max rel. error   {acc['max_rel_error'] * 100:7.3f} %  (<= 1 %)")
+    if vn:
+        on = vn["online_s"]
+        lines.append(f"  varying noise, online pairwise / windowed {on['pairwise'] / on['windowed']:7.1f} x")
+        if "build_s" in vn:
+            b = vn["build_s"]
+            lines.append(f"  varying noise, build pairwise / windowed  {b['pairwise'] / b['windowed']:7.1f} x")
     if "study_wall_s" in res:
         s1, s2 = res["study_wall_s"]["1"], res["study_wall_s"]["2"]
         lines.append(f"  study, 2 workers                    {s2:7.1f} s  (< 60)")
