@@ -504,3 +504,24 @@ def test_a_reward_figure_left_out_for_three_dimensions_says_why(tmp_path):
     assert ("**reward.png left out:** the stage reward has 3 state dimensions, and the figure draws one "
             "or two.") in text
     assert not os.path.exists(os.path.join(out, "reward.png"))
+
+
+def test_the_baseline_table_shows_ties_and_says_how_its_p_values_were_computed():
+    """A statistics review: a win rate of 17 % was 2 wins, 8 ties and 2 losses, and nothing
+    showed the ties; the Wilcoxon p-value's method was unstated."""
+    from nmpc_compare.study import study_statistics
+    from nmpc_compare.study.report import _markdown
+    base = [0.5, 0.6, 0.4, 0.55, 0.45, 0.5]
+    other = [0.6, 0.6, 0.4, 0.5, 0.45, 0.5]           # 1 win, 4 ties, 1 loss
+    records = {"base": [_record("base", r, [v] * 3) for r, v in enumerate(base)],
+               "a": [_record("a", r, [v] * 3) for r, v in enumerate(other)]}
+    text = _markdown({**_DEFINITION, "runs": 6}, study_statistics(records, "base"), [], None)
+    assert _column(text, "| controller |", "win rate (wins / ties / losses)", "| `a` |") == "17 % (1 / 4 / 1)"
+    assert "its p-value exact (at most 50 nonzero differences, no ties)" in text
+    assert "raw, with the Holm-adjusted value per test across the controllers in brackets" in text
+    assert "Normalised values unstable" not in text
+    # a baseline whose mean is barely positive: the ratio is flagged as unstable
+    tiny = [0.02, -0.015, 0.01, -0.012, 0.004, -0.006]
+    records["base"] = [_record("base", r, [v] * 3) for r, v in enumerate(tiny)]
+    text = _markdown({**_DEFINITION, "runs": 6}, study_statistics(records, "base"), [], None)
+    assert "**Normalised values unstable:** the baseline's mean reward is positive but its 95 % interval" in text

@@ -154,7 +154,7 @@ def test_study_statistics_pairs_only_completed_runs_and_applies_holm():
     assert df.loc["a", "ttest_rel_pvalue"] == ca.ttest.pvalue
     assert df.loc["base", "n_ok"] == 8
     cf = s.comparisons_frame()
-    assert list(cf.columns) == ["a", "b", "test", "statistic", "pvalue", "pvalue_holm"] and len(cf) == 6
+    assert list(cf.columns) == ["a", "b", "test", "statistic", "pvalue", "pvalue_holm", "method"] and len(cf) == 6
 
 
 def test_report_gives_no_ratio_to_a_non_positive_baseline_mean():
@@ -260,3 +260,50 @@ def test_pairwise_comparisons_between_the_other_controllers():
     row = next(line for line in text.splitlines() if line.startswith("| `a` | `c` |"))
     p = s.pair("a", "c")
     assert f"| 8 | {p.mean_difference:+.4f} |" in row and f"{p.wins} / {p.ties} / {p.losses}" in row
+
+
+def _exact_signed_rank_p(d):
+    """Two-sided p of the signed-rank statistic by enumerating all 2^n sign flips (midranks)."""
+    import itertools
+    ranks = stats.rankdata(np.abs(d))
+    observed, centre = ranks[d > 0].sum(), ranks.sum() / 2
+    flips = [ranks[np.array(s, dtype=bool)].sum() for s in itertools.product([0, 1], repeat=d.size)]
+    return np.mean(np.abs(np.array(flips) - centre) >= abs(observed - centre) - 1e-9)
+
+
+def test_the_wilcoxon_p_value_is_exact_for_small_samples_with_zeros_and_ties_and_says_how():
+    """A review: scipy's 'auto' counted the dropped zeros, so 18 nonzero differences and 2
+    zeros got the normal approximation (0.0043 where the exact p is 0.0028)."""
+    rng = np.random.default_rng(4)
+    base = rng.uniform(0.3, 0.7, 20)
+    d = np.round(rng.normal(0.03, 0.05, 20), 6)
+    d[[3, 11]] = 0.0                                   # two runs with the same inputs: exact ties
+    c = paired_comparison("a", "b", base + d, base)
+    nz = (base + d - base)[np.abs(d) > 0]
+    assert c.wilcoxon.method == "exact" and c.ties == 2
+    assert c.wilcoxon.pvalue == pytest.approx(stats.wilcoxon(nz, method="exact").pvalue, rel=1e-12)
+    # with ties in |d| among few nonzero differences: all 2^n sign flips
+    small = np.array([0.1, -0.1, 0.2, 0.3, 0.3, -0.05, 0.4, 0.0])
+    c = paired_comparison("a", "b", 1.0 + small, np.ones(8))
+    assert c.wilcoxon.method == "permutation"
+    assert c.wilcoxon.pvalue == pytest.approx(_exact_signed_rank_p((1.0 + small - 1.0)[small != 0]), rel=1e-9)
+    # many: the normal approximation, named
+    many = rng.normal(0.02, 0.05, 80)
+    c = paired_comparison("a", "b", 1.0 + many, np.ones(80))
+    assert c.wilcoxon.method == "normal"
+    assert c.wilcoxon.pvalue == pytest.approx(stats.wilcoxon(1.0 + many - 1.0, method="asymptotic").pvalue)
+
+
+def test_differences_at_rounding_level_are_ties_not_an_infinite_effect():
+    """The same controller through another summation order: rewards equal up to an ulp. A
+    review found d_z = inf, no t-test, and a win rate and rank tests computed on the noise."""
+    rng = np.random.default_rng(1)
+    x = rng.uniform(0.2, 0.8, 12)
+    y = x + rng.choice([-1, 0, 1], 12) * np.spacing(x)
+    c = paired_comparison("a", "b", y, x)
+    assert (c.wins, c.ties, c.losses) == (0, 12, 0)
+    assert c.ttest.pvalue == 1.0 and np.isnan(c.cohen_dz)
+    assert c.wilcoxon.pvalue == 1.0 and c.sign.pvalue == 1.0
+    # a real constant shift keeps its meaning: infinite effect, no t statistic
+    shift = paired_comparison("a", "b", x + 0.01, x)
+    assert shift.cohen_dz == np.inf and np.isnan(shift.ttest.pvalue) and shift.wins == 12

@@ -194,6 +194,11 @@ def _fmt_dz(dz) -> str:
     return f"{dz:.2f}" if math.isfinite(dz) else ("∞" if dz > 0 else "-∞")
 
 
+_WILCOXON_METHODS = {"exact": "exact (at most 50 nonzero differences, no ties)",
+                     "permutation": "exact over all sign flips (at most 16, with ties)",
+                     "normal": "from the normal approximation (more, or ties among more than 16)"}
+
+
 def _fmt_pct_ci(ci) -> str:
     return f"[{100 * ci[0]:.1f}, {100 * ci[1]:.1f}] %" if math.isfinite(ci[0]) else "–"
 
@@ -333,11 +338,14 @@ def _markdown(definition, stats: StudyStatistics, figures: list[str], command: s
               "(the same initial state and noise in run r for every controller) on the runs both "
               "completed: the mean normalised to the baseline's mean on those runs (100 %), its "
               "normalised 95 % CI (100 % + the paired 95 % t-interval of the difference divided by "
-              "the baseline's mean: 100 % = equal, so an interval that contains 100 % shows no "
-              "significant difference), the win rate, and two-sided p-values, Holm-adjusted per test "
-              "across the controllers.", ""]
+              "the baseline's mean, taken as known: the t-test's interval on this scale, which "
+              "contains 100 % exactly when the raw t-test p >= 0.05; not an interval for the ratio of "
+              "the two means, which would also carry the baseline mean's own sampling error), the "
+              "win rate with the wins, ties and losses, and two-sided p-values: raw, with the "
+              "Holm-adjusted value per test across the controllers in brackets (the intervals are "
+              "not adjusted).", ""]
     head = ("| controller | runs ok | failed | avg step reward | 95 % CI (reward) | normalised "
-            "| normalised 95 % CI (100 % = equal) | win rate | p t-test (Holm) | p Wilcoxon (Holm) "
+            "| normalised 95 % CI (100 % = equal) | win rate (wins / ties / losses) | p t-test (Holm) | p Wilcoxon (Holm) "
             "| p sign (Holm) | d_z "
             "| median step time | fallbacks |")
     lines += [head, "|" + "|".join(["---"] * 14) + "|"]
@@ -347,7 +355,8 @@ def _markdown(definition, stats: StudyStatistics, figures: list[str], command: s
             win = ptt = pw = ps = dz = nci = "–"
         else:
             nci = _fmt_pct_ci(cmp_.normalized_ci95)
-            win = f"{100 * cmp_.win_rate:.0f} %" if math.isfinite(cmp_.win_rate) else "–"
+            win = (f"{100 * cmp_.win_rate:.0f} % ({cmp_.wins} / {cmp_.ties} / {cmp_.losses})"
+                   if math.isfinite(cmp_.win_rate) else "–")
             ptt = f"{_fmt_p(cmp_.ttest.pvalue)} ({_fmt_p(cmp_.ttest.pvalue_holm)})"
             pw = f"{_fmt_p(cmp_.wilcoxon.pvalue)} ({_fmt_p(cmp_.wilcoxon.pvalue_holm)})"
             ps = f"{_fmt_p(cmp_.sign.pvalue)} ({_fmt_p(cmp_.sign.pvalue_holm)})"
@@ -384,8 +393,18 @@ def _markdown(definition, stats: StudyStatistics, figures: list[str], command: s
     if missing:
         lines += ["", f"**{missing} (controller, run) pairs not computed yet** (re-run the same command to "
                   "complete the study)."]
+    low, high = stats.controller(base).ci95
+    if math.isfinite(low) and low <= 0.0 <= high and any(math.isfinite(p.normalized) for p in stats.comparisons):
+        lines += ["", f"**Normalised values unstable:** the baseline's mean reward is positive but its 95 % "
+                  f"interval [{low:.4g}, {high:.4g}] contains 0, so a ratio to it can take any size; "
+                  "compare the rewards, the paired tests and the win rates instead."]
+    methods = sorted({t.method for p in stats.comparisons + stats.pairwise for t in (p.wilcoxon,) if t.method})
     lines += ["", "win rate: share of paired runs with a strictly larger average step reward than the "
-              "baseline; d_z: Cohen's effect size of the paired differences (mean / standard deviation); "
+              "baseline (ties, equal within 1e-12 of the largest reward, count as not winning); d_z: "
+              "Cohen's effect size of the paired differences (mean / standard deviation); Wilcoxon: "
+              "signed-rank test of the nonzero differences (zeros dropped), its p-value "
+              + (" / ".join(_WILCOXON_METHODS[m] for m in methods) if methods else "–")
+              + "; sign test: two-sided binomial on the signs of the nonzero differences; "
               "fallbacks: share of steps where the controller used its fallback.", ""]
     lines += _pairwise_lines(stats)
     lines += _approximation_lines(approximation)

@@ -4,9 +4,13 @@ Per controller: the mean of its completed runs' average step rewards with a 95 %
 Against the baseline, on the runs that both completed: the normalised mean (mean / the
 baseline's mean on the same runs; 1.0 = baseline; only for a positive baseline mean) with the
 paired 95 % interval of the difference in the same units, paired t-test
-(``scipy.stats.ttest_rel``), Wilcoxon signed-rank (``scipy.stats.wilcoxon``), sign test
-(``scipy.stats.binomtest`` on the signs of the nonzero differences), win rate (share of paired
-runs with a strictly larger reward), and the effect size Cohen's d_z = mean(diff) / sd(diff).
+(``scipy.stats.ttest_rel``), Wilcoxon signed-rank (``scipy.stats.wilcoxon`` on the nonzero
+differences, zeros dropped as Wilcoxon did; its p-value exact for up to 50 of them without
+ties in |d|, an exact permutation test (all 2^n sign flips) for up to 16 with ties, else the
+normal approximation: ``TestResult.method`` says which), sign test (``scipy.stats.binomtest`` on
+the signs of the nonzero differences), win rate (share of paired runs with a strictly larger
+reward; ties count as not winning, and are counted), and the effect size Cohen's
+d_z = mean(diff) / sd(diff).
 Holm's step-down correction is applied per test across the controllers compared with the
 baseline (each test is one family of hypotheses).
 
@@ -14,12 +18,15 @@ Between the other controllers, ``pairwise`` compares every pair (a before b in t
 order) the same way on the runs both completed, with Holm per test across those pairs (a
 second family: a reviewer asking "is DP as good as the tree search?" asks it there).
 
-Differences whose standard deviation is below 1e-12 of the largest reward (a constant shift
-up to rounding) count as constant: no t statistic (p NaN), d_z = ±inf, a zero-width interval.
+A difference within 1e-12 of the largest reward (``ROUNDING``) is rounding, not a difference:
+it is a tie, and a pair whose differences are all ties is identical (t-test p = 1, d_z NaN).
+Differences whose standard deviation is below that (a constant shift up to rounding) count as
+constant: no t statistic (p NaN), d_z = ±inf, a zero-width interval.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -29,6 +36,13 @@ __all__ = ["ControllerStats", "TestResult", "PairedComparison", "StudyStatistics
            "paired_comparison", "controller_stats", "study_statistics"]
 
 TESTS = ("ttest_rel", "wilcoxon", "sign")
+
+#: Relative to the largest reward: differences this small are rounding (ties).
+ROUNDING = 1e-12
+#: The Wilcoxon p-value is exact for at most this many nonzero differences without ties ...
+WILCOXON_EXACT_MAX = 50
+#: ... and an exact permutation test (2^n sign flips) for at most this many with ties.
+WILCOXON_PERMUTATION_MAX = 16
 
 
 def holm(pvalues) -> np.ndarray:
@@ -47,12 +61,14 @@ def holm(pvalues) -> np.ndarray:
 
 @dataclass(frozen=True)
 class TestResult:
-    """One test of a against b: its statistic and p-value, and the Holm-adjusted p-value."""
+    """One test of a against b: its statistic and p-value, the Holm-adjusted p-value, and how
+    the p-value was computed ("exact", "permutation" or "normal" for Wilcoxon; "" otherwise)."""
 
     test: str
     statistic: float
     pvalue: float
     pvalue_holm: float = float("nan")
+    method: str = ""
 
 
 @dataclass(frozen=True)
@@ -110,9 +126,25 @@ def _nan_ci():
 
 
 def _is_constant(x: np.ndarray, scale: float = 0.0) -> bool:
-    """Whether the sample (n >= 2) is constant up to rounding: its sd (ddof=1) at most 1e-12 of
-    its largest magnitude or of ``scale`` (the magnitude of what it was computed from)."""
-    return float(np.std(x, ddof=1)) <= 1e-12 * max(float(np.max(np.abs(x))), scale)
+    """Whether the sample (n >= 2) is constant up to rounding: its sd (ddof=1) at most ROUNDING
+    of its largest magnitude or of ``scale`` (the magnitude of what it was computed from)."""
+    return float(np.std(x, ddof=1)) <= ROUNDING * max(float(np.max(np.abs(x))), scale)
+
+
+def _wilcoxon(nonzero: np.ndarray) -> TestResult:
+    """The Wilcoxon signed-rank test of the nonzero differences, with the p-value's method
+    chosen here (not by scipy's "auto", whose choice counted the dropped zeros and has changed
+    between versions)."""
+    n = nonzero.size
+    ties = np.unique(np.abs(nonzero)).size < n
+    if not ties and n <= WILCOXON_EXACT_MAX:
+        method, how = "exact", "exact"
+    elif ties and n <= WILCOXON_PERMUTATION_MAX:
+        method, how = stats.PermutationMethod(n_resamples=np.inf), "permutation"
+    else:
+        method, how = "asymptotic", "normal"
+    w = stats.wilcoxon(nonzero, method=method)
+    return TestResult("wilcoxon", float(w.statistic), float(w.pvalue), method=how)
 
 
 def _mean_ci(x: np.ndarray, scale: float = 0.0) -> tuple:
@@ -133,23 +165,24 @@ def paired_comparison(a: str, b: str, xa, xb) -> PairedComparison:
     diff = xa - xb
     n = diff.size
     nan = float("nan")
-    wins, losses = int(np.sum(diff > 0)), int(np.sum(diff < 0))
+    scale = float(max(np.max(np.abs(xa)), np.max(np.abs(xb)))) if n else 0.0
+    signed = np.where(np.abs(diff) <= ROUNDING * scale, 0.0, diff)      # rounding is a tie
+    wins, losses = int(np.sum(signed > 0)), int(np.sum(signed < 0))
     ties = n - wins - losses
     nonzero = wins + losses
+    identical = n >= 1 and nonzero == 0
     sd = float(np.std(diff, ddof=1)) if n >= 2 else nan
-    scale = float(max(np.max(np.abs(xa)), np.max(np.abs(xb)))) if n else 0.0
-    if n >= 2 and not _is_constant(diff, scale):
+    if n >= 2 and not identical and not _is_constant(diff, scale):
         t = stats.ttest_rel(xa, xb)
         ttest = TestResult("ttest_rel", float(t.statistic), float(t.pvalue))
         dz = float(np.mean(diff) / sd)
     else:
         # zero variance of the differences, up to rounding: no t statistic (identical, or a
         # constant shift, whose t would be rounding noise divided by rounding noise)
-        ttest = TestResult("ttest_rel", nan, 1.0 if n >= 2 and np.all(diff == 0) else nan)
-        dz = nan if n < 2 or np.all(diff == 0) else float(np.sign(np.mean(diff)) * np.inf)
+        ttest = TestResult("ttest_rel", nan, 1.0 if n >= 2 and identical else nan)
+        dz = nan if n < 2 or identical else float(np.sign(np.mean(diff)) * np.inf)
     if nonzero >= 1:
-        w = stats.wilcoxon(xa, xb)
-        wilcoxon = TestResult("wilcoxon", float(w.statistic), float(w.pvalue))
+        wilcoxon = _wilcoxon(signed[signed != 0])
         s = stats.binomtest(wins, nonzero, 0.5)
         sign = TestResult("sign", float(wins), float(s.pvalue))
     else:
@@ -211,7 +244,7 @@ class StudyStatistics:
         import pandas as pd
         rows = [{"a": p.a, "b": p.b, **asdict(t)} for p in (self.pairwise if pairwise else self.comparisons)
                 for t in p.tests()]
-        return pd.DataFrame(rows, columns=["a", "b", "test", "statistic", "pvalue", "pvalue_holm"])
+        return pd.DataFrame(rows, columns=["a", "b", "test", "statistic", "pvalue", "pvalue_holm", "method"])
 
     def pair(self, a: str, b: str) -> PairedComparison:
         """The comparison of ``a`` with ``b``: b the baseline, or a before b in the study's order (``pairwise``)."""
@@ -267,8 +300,8 @@ def _with_holm(comps: list) -> tuple:
     adjusted = {t: holm([getattr(c, _attr(t)).pvalue for c in comps]) for t in TESTS}
     final = []
     for i, c in enumerate(comps):
-        upd = {_attr(t): TestResult(t, getattr(c, _attr(t)).statistic, getattr(c, _attr(t)).pvalue,
-                                    float(adjusted[t][i])) for t in TESTS}
+        upd = {_attr(t): dataclasses.replace(getattr(c, _attr(t)), pvalue_holm=float(adjusted[t][i]))
+               for t in TESTS}
         final.append(PairedComparison(**{**asdict_shallow(c), **upd}))
     return tuple(final)
 
