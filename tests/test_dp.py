@@ -841,8 +841,8 @@ def test_a_dp_too_costly_for_state_dependent_noise_is_refused_before_it_is_built
     monkeypatch.setattr(dp_module, "build_value_function", lambda *a, **k: built.append(1))
     # the default grid of this region has millions of points: 5 x 125 x G kernels a step
     with pytest.raises(ValueError, match=r"^grid: with process noise that varies .* each DP step evaluates "
-                                         r"\|U\| x L x G = 5 x 5\^3 x \d+ = .* MAX_ONLINE_KERNELS = 1e\+08; "
-                                         r"pass a coarser grid="):
+                                         r"\|U\| x L x G = 5 x 5\^3 x \d+ = .* Gaussian kernels \(about \d+ s\), more "
+                                         r"than MAX_ONLINE_KERNELS = 1e\+08 pairwise kernels' worth; pass a coarser grid="):
         DynamicProgrammingController(system, reward, horizon=2)
     # 40^3 points: the online step passes (4e7), the build does not: 2 x 5 x 64000^2 = 4.1e10
     box = ([-1.0, -1.0, -1.0], [4.0, 3.0, 1.5], [40] * 3)
@@ -854,14 +854,31 @@ def test_a_dp_too_costly_for_state_dependent_noise_is_refused_before_it_is_built
     online, build = dp_module.dp_kernel_counts(system, FixedGrid.box([0, 0, 0], [1, 1, 1], [10, 10, 10]), 3, 3)
     assert online == 5 * 27 * 1000 and build == 5 * 1000 ** 2
     assert dp_module.dp_kernel_counts(SYSTEM, default_grid_of(SYSTEM), 4, 5) == (0, 0)    # constant noise
-    # diagonal noise: each kernel covers its window W of the grid; the counts and the message say so
+    # diagonal noise: each kernel covers its window W of the grid, each point at WINDOWED_COST
+    # of a pairwise kernel; the counts and the message say so
     diagonal = _unicycle()
     online, build = dp_module.dp_kernel_counts(diagonal, FixedGrid.box(*box), 4, 5)
     W = online // (5 * 125)
     assert online == 5 * 125 * W and build == 2 * 5 * 64000 * W and W < 64000 / 4
-    monkeypatch.setattr(dp_module, "MAX_BUILD_KERNELS", build / 2)
-    with pytest.raises(ValueError, match=rf"\(N - 2\) x \|U\| x G x W = 2 x 5 x 64000 x {W} = "):
+    monkeypatch.setattr(dp_module, "MAX_BUILD_KERNELS", build * dp_module.WINDOWED_COST / 2)
+    with pytest.raises(ValueError, match=rf"\(N - 2\) x \|U\| x G x W = 2 x 5 x 64000 x {W} = .* grid points in "
+                                         rf"kernel windows \(W = {W} on average"):
         DynamicProgrammingController(diagonal, reward, horizon=4, grid=box)
+    monkeypatch.setattr(dp_module, "MAX_BUILD_KERNELS", build * dp_module.WINDOWED_COST * 2)   # now within it
+
+    class Built(Exception):
+        pass
+
+    def reached(*a, **k):
+        raise Built
+    monkeypatch.setattr(dp_module, "build_value_function", reached)
+    with pytest.raises(Built):                      # past the refusal, on to the build
+        DynamicProgrammingController(diagonal, reward, horizon=4, grid=box)
+    # a grid given by its points and weights only (no lower/upper): the same counts (a review
+    # found a TypeError there)
+    g = FixedGrid.box(*box)
+    bare = FixedGrid(g.points, g.weights)
+    assert dp_module.dp_kernel_counts(diagonal, bare, 4, 5) == (online, build)
 
 
 def test_supplied_time_variant_value_functions_are_not_refused_for_builds_they_spare(tmp_path, monkeypatch):
@@ -875,7 +892,8 @@ def test_supplied_time_variant_value_functions_are_not_refused_for_builds_they_s
     for k in range(3):
         build_value_function(system, reward, 4, grid, k0=k).save(tmp_path / f"value_function_k{k}.npz")
     online, build = dp_module.dp_kernel_counts(system, grid, 4, 5)
-    monkeypatch.setattr(dp_module, "MAX_BUILD_KERNELS", build / 2)      # as for a grid too large to build
+    # as for a grid too large to build (its window points cost WINDOWED_COST each)
+    monkeypatch.setattr(dp_module, "MAX_BUILD_KERNELS", build * dp_module.WINDOWED_COST / 2)
     with pytest.raises(ValueError, match="MAX_BUILD_KERNELS"):
         DynamicProgrammingController(system, reward, horizon=4, grid=grid)
     dp = DynamicProgrammingController(system, reward, horizon=4, grid=grid, value_function=str(tmp_path))

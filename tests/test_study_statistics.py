@@ -286,7 +286,8 @@ def test_the_wilcoxon_p_value_is_exact_for_small_samples_with_zeros_and_ties_and
     small = np.array([0.1, -0.1, 0.2, 0.3, 0.3, -0.05, 0.4, 0.0])
     c = paired_comparison("a", "b", 1.0 + small, np.ones(8))
     assert c.wilcoxon.method == "permutation"
-    assert c.wilcoxon.pvalue == pytest.approx(_exact_signed_rank_p((1.0 + small - 1.0)[small != 0]), rel=1e-9)
+    # (against the exact values: 1 + d - 1 would break the tie of 0.1 and -0.1 by an ulp)
+    assert c.wilcoxon.pvalue == pytest.approx(_exact_signed_rank_p(small[small != 0]), rel=1e-9)
     # many: the normal approximation, named
     many = rng.normal(0.02, 0.05, 80)
     c = paired_comparison("a", "b", 1.0 + many, np.ones(80))
@@ -307,3 +308,18 @@ def test_differences_at_rounding_level_are_ties_not_an_infinite_effect():
     # a real constant shift keeps its meaning: infinite effect, no t statistic
     shift = paired_comparison("a", "b", x + 0.01, x)
     assert shift.cohen_dz == np.inf and np.isnan(shift.ttest.pvalue) and shift.wins == 12
+
+
+def test_magnitudes_equal_up_to_rounding_tie_in_the_wilcoxon_ranks():
+    """A review: +0.1 six times and -0.1 four times, computed from 2-decimal rewards, gave 40
+    different p-values over 200 data sets (ranks broken by 1e-16); they are one tie: the
+    p-value is that of the sign test over all sign flips, 0.754."""
+    rng = np.random.default_rng(0)
+    seen = set()
+    for _ in range(50):
+        xb = np.round(rng.uniform(0.2, 0.9, 10), 2)
+        xa = xb + np.array([0.1] * 6 + [-0.1] * 4)
+        c = paired_comparison("a", "b", xa, xb)
+        assert c.wilcoxon.method == "permutation"
+        seen.add(round(c.wilcoxon.pvalue, 12))
+    assert seen == {round(stats.binomtest(6, 10).pvalue, 12)}

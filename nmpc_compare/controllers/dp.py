@@ -362,12 +362,17 @@ MAX_TRANSITION_ENTRIES = 4_000_000
 
 
 #: With process noise that varies with x, u or k, every kernel against the grid is a Gaussian of
-#: its own (about 2e7 a second on one core here; diagonal noise on a uniform grid: only the
-#: grid points in each kernel's window, ``dp_kernel_counts``). A DP controller whose online step
-#: would evaluate more than MAX_ONLINE_KERNELS (|U| x L x G, ~5 s a step), or whose offline
-#: build more than MAX_BUILD_KERNELS (|U| x G^2 per backup, ~15 min), is refused at construction.
+#: its own: about 2e7 of them a second on one core here, summed pairwise. With diagonal noise on
+#: a uniform tensor grid the compiled windowed sum covers only the grid points in each kernel's
+#: window, at about 3e8 points a second (a review measured 3e8-9e8), so a window point costs
+#: about WINDOWED_COST of a pairwise kernel. A DP controller whose online step would cost more
+#: than MAX_ONLINE_KERNELS pairwise kernels (~5 s a step), or whose offline build more than
+#: MAX_BUILD_KERNELS (~15 min), is refused at construction.
 MAX_ONLINE_KERNELS = 1e8
 MAX_BUILD_KERNELS = 2e10
+PAIRWISE_PER_S = 2e7
+WINDOWED_PER_S = 3e8
+WINDOWED_COST = PAIRWISE_PER_S / WINDOWED_PER_S
 
 
 def _diagonal_grid_kernel(system: System, grid: FixedGrid, weights: np.ndarray):
@@ -381,67 +386,86 @@ def _diagonal_grid_kernel(system: System, grid: FixedGrid, weights: np.ndarray):
     return kern if kern._uniform else None
 
 
-def _window_points(system: System, grid: FixedGrid, horizon: int) -> int:
-    """Grid points within the window of one diagonal kernel: per axis 2 WINDOW_STD std of the
-    largest noise over the grid's box (a lattice of it, every input, the first plan's times),
-    divided by the spacing, at most the axis' points."""
-    lo, hi = grid.points.min(axis=0), grid.points.max(axis=0)
+def _window_points(system: System, grid: FixedGrid, horizon: int, k0: int = 0) -> int:
+    """Grid points in one diagonal kernel's window, on average: over a lattice of the grid's box
+    (at most 4096 points), every input and the plan's times k0 … k0 + N - 2 (the costliest), the
+    nodes per axis within WINDOW_STD std of a(x, u), clipped to the grid, multiplied over the axes."""
+    axes = grid.axes
     d = system.state_dim
     n = max(2, min(65, int(round(4096 ** (1.0 / d)))))
-    probe = np.stack(np.meshgrid(*[np.linspace(lo[j], hi[j], n) for j in range(d)], indexing="ij"),
+    probe = np.stack(np.meshgrid(*[np.linspace(a[0], a[-1], n) for a in axes], indexing="ij"),
                      axis=-1).reshape(-1, d)
-    std = _smallest_noise_std(system, probe, range(max(horizon - 1, 1)) if system.time_variant else (0,),
-                              largest=True)
-    counts = [a.size for a in grid.axes]
-    return int(np.prod([min(c, int(2 * WINDOW_STD * s / sp) + 1) for c, s, sp in zip(counts, std, grid.spacing)]))
+    times = range(k0, k0 + max(horizon - 1, 1)) if system.time_variant else (0,)
+    worst = 0.0
+    for t in times:
+        mean = system.mean_next(probe[:, None, :], system.inputs[None, :, :], t)          # (P, |U|, d)
+        std = np.sqrt(np.diagonal(system.process_cov(probe[:, None, :], system.inputs[None, :, :], t),
+                                  axis1=-2, axis2=-1))
+        points = np.ones(mean.shape[:-1])
+        for j, a in enumerate(axes):
+            lo = np.searchsorted(a, mean[..., j] - WINDOW_STD * std[..., j], side="left")
+            hi = np.searchsorted(a, mean[..., j] + WINDOW_STD * std[..., j], side="right")
+            points = points * np.maximum(hi - lo, 0)
+        worst = max(worst, float(np.mean(points)))
+    return max(1, int(np.ceil(worst)))
 
 
-def _kernel_reach(system: System, grid: FixedGrid, horizon: int) -> tuple[int, str]:
-    """(grid points one kernel sum covers, how to name them): its window with diagonal noise on
-    a uniform grid, else every grid point."""
+def _kernel_reach(system: System, grid: FixedGrid, horizon: int, k0: int = 0) -> tuple[int, bool]:
+    """(grid points one kernel sum covers, whether they are window points of the compiled sum):
+    its window with diagonal noise on a uniform grid, else every grid point."""
     if _diagonal_grid_kernel(system, grid, np.zeros(grid.n_points)) is not None:
-        return _window_points(system, grid, horizon), "W (the grid points in a kernel's window)"
-    return grid.n_points, "G"
+        return _window_points(system, grid, horizon, k0), True
+    return grid.n_points, False
 
 
-def dp_kernel_counts(system: System, grid: FixedGrid, horizon: int, points_per_axis: int) -> tuple[int, int]:
-    """(Gaussian kernels of one online step, of one offline build) against the grid, for noise
+def _transition_matrix_kept(system: System, grid: FixedGrid, horizon: int) -> bool:
+    """Whether build_value_function computes the grid's transition matrix once (pairwise)."""
+    return horizon > 2 and not system.time_variant and system.n_inputs * grid.n_points ** 2 <= MAX_TRANSITION_ENTRIES
+
+
+def dp_kernel_counts(system: System, grid: FixedGrid, horizon: int, points_per_axis: int,
+                     k0: int = 0) -> tuple[int, int]:
+    """(kernel evaluations of one online step, of one offline build) against the grid, for noise
     that varies with x, u or k ((0, 0) for constant noise, whose kernels are factorised or
     shared). The online count is for a one-component belief (L = points_per_axis^d). With
-    diagonal noise on a uniform tensor grid each kernel sum covers only its window of the grid."""
+    diagonal noise on a uniform tensor grid each kernel sum covers only its window of the grid
+    (window points, each about WINDOWED_COST of a pairwise kernel); a build that keeps the
+    transition matrix computes it once, pairwise."""
     if system.has_constant_noise:
         return 0, 0
-    reach, _ = _kernel_reach(system, grid, horizon)
-    if reach < grid.n_points or system.has_diagonal_noise:
-        nu, G = system.n_inputs, grid.n_points
-        online = nu * points_per_axis ** system.state_dim * reach if horizon > 1 else 0
-        return online, max(horizon - 2, 0) * nu * G * reach
     nu, G = system.n_inputs, grid.n_points
-    online = nu * points_per_axis ** system.state_dim * G if horizon > 1 else 0
-    if horizon > 2 and not system.time_variant and nu * G * G <= MAX_TRANSITION_ENTRIES:
-        return online, nu * G * G           # the transition matrix, once (build_value_function)
-    return online, max(horizon - 2, 0) * nu * G * G
+    reach, _ = _kernel_reach(system, grid, horizon, k0)
+    online = nu * points_per_axis ** system.state_dim * reach if horizon > 1 else 0
+    if _transition_matrix_kept(system, grid, horizon):
+        return online, nu * G * G
+    return online, max(horizon - 2, 0) * nu * G * reach
 
 
-def _refuse_costly(system: System, grid: FixedGrid, horizon: int, points_per_axis: int, built: bool) -> None:
-    online, build = dp_kernel_counts(system, grid, horizon, points_per_axis)
+def _refuse_costly(system: System, grid: FixedGrid, horizon: int, points_per_axis: int, built: bool,
+                   k0: int = 0) -> None:
+    online, build = dp_kernel_counts(system, grid, horizon, points_per_axis, k0)
+    if not online and not build:
+        return
     nu, G, d = system.n_inputs, grid.n_points, system.state_dim
-    reach, name = _kernel_reach(system, grid, horizon) if online > MAX_ONLINE_KERNELS or build > MAX_BUILD_KERNELS \
-        else (G, "G")
-    short = name.split()[0]
+    reach, windowed = _kernel_reach(system, grid, horizon, k0)
+    what = (f"grid points in kernel windows (W = {reach} on average; one costs about "
+            f"{WINDOWED_COST:.2g} of a pairwise kernel)") if windowed else "Gaussian kernels"
+    scale, rate = (WINDOWED_COST, WINDOWED_PER_S) if windowed else (1.0, PAIRWISE_PER_S)
     fix = ("pass a coarser grid=FixedGrid.box(lower, upper, counts) (or a smaller region on the "
            "System), fewer points_per_axis, or use stochastic-tree")
-    if online > MAX_ONLINE_KERNELS:
+    R = "W" if windowed else "G"
+    if online * scale > MAX_ONLINE_KERNELS:
         raise ValueError(f"grid: with process noise that varies with x, u or k, each DP step evaluates "
-                         f"|U| x L x {name} = {nu} x {points_per_axis}^{d} x {reach} = {online:.2g} Gaussian kernels "
-                         f"against the grid (about {online / 2e7:.0f} s), more than MAX_ONLINE_KERNELS = "
-                         f"{MAX_ONLINE_KERNELS:.0e}; {fix}")
-    if build > MAX_BUILD_KERNELS and not built:
+                         f"|U| x L x {R} = {nu} x {points_per_axis}^{d} x {reach} = {online:.2g} {what} "
+                         f"(about {online / rate:.0f} s), more than MAX_ONLINE_KERNELS = "
+                         f"{MAX_ONLINE_KERNELS:.0e} pairwise kernels' worth; {fix}")
+    kept = _transition_matrix_kept(system, grid, horizon)
+    if not built and (build if kept else build * scale) > MAX_BUILD_KERNELS:
         every = " (and again for every start time of a time-variant system)" if system.time_variant else ""
         raise ValueError(f"grid: with process noise that varies with x, u or k, the DP build evaluates "
-                         f"(N - 2) x |U| x G x {short} = {horizon - 2} x {nu} x {G} x {reach} = {build:.2g} Gaussian kernels "
-                         f"(about {build / 2e7 / 60:.0f} min){every}, more than MAX_BUILD_KERNELS = "
-                         f"{MAX_BUILD_KERNELS:.0e}; {fix}")
+                         f"(N - 2) x |U| x G x {R} = {horizon - 2} x {nu} x {G} x {reach} = {build:.2g} {what} "
+                         f"(about {build / rate / 60:.0f} min){every}, more than MAX_BUILD_KERNELS = "
+                         f"{MAX_BUILD_KERNELS:.0e} pairwise kernels' worth; {fix}")
 
 
 def _grid_kernel_matrix(grid: FixedGrid, means: np.ndarray, covs: np.ndarray) -> np.ndarray:
@@ -811,7 +835,8 @@ class DynamicProgrammingController(Controller):
                 hit = self._tables[k] = (None, None, None, None, coarse)
             else:
                 try:
-                    _refuse_costly(self.system, self.grid, self.horizon, self.placement.points_per_axis, built=False)
+                    _refuse_costly(self.system, self.grid, self.horizon, self.placement.points_per_axis,
+                                   built=False, k0=k)
                 except ValueError as exc:
                     raise ValueError(f"k: no value function of start time {k} was supplied, and building it "
                                      f"here is refused: {exc}") from None

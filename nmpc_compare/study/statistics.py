@@ -19,7 +19,8 @@ order) the same way on the runs both completed, with Holm per test across those 
 second family: a reviewer asking "is DP as good as the tree search?" asks it there).
 
 A difference within 1e-12 of the largest reward (``ROUNDING``) is rounding, not a difference:
-it is a tie, and a pair whose differences are all ties is identical (t-test p = 1, d_z NaN).
+it is a tie, and a pair whose differences are all ties is identical (t-test p = 1, d_z NaN);
+for the Wilcoxon ranks, magnitudes are taken on that resolution, so that equal ones tie.
 Differences whose standard deviation is below that (a constant shift up to rounding) count as
 constant: no t statistic (p NaN), d_z = ±inf, a zero-width interval.
 """
@@ -182,7 +183,10 @@ def paired_comparison(a: str, b: str, xa, xb) -> PairedComparison:
         ttest = TestResult("ttest_rel", nan, 1.0 if n >= 2 and identical else nan)
         dz = nan if n < 2 or identical else float(np.sign(np.mean(diff)) * np.inf)
     if nonzero >= 1:
-        wilcoxon = _wilcoxon(signed[signed != 0])
+        # magnitudes equal up to rounding are ties for the ranks too: on a grid of ROUNDING x scale
+        resolution = ROUNDING * scale
+        nz = signed[signed != 0]
+        wilcoxon = _wilcoxon(np.sign(nz) * np.round(np.abs(nz) / resolution) * resolution if resolution > 0 else nz)
         s = stats.binomtest(wins, nonzero, 0.5)
         sign = TestResult("sign", float(wins), float(s.pvalue))
     else:
