@@ -947,3 +947,15 @@ def test_the_windowed_kernel_makes_the_cost_of_a_3d_varying_noise_dp_acceptable(
     grid = FixedGrid.box([-0.5, -0.5, -1.0], [3.7, 2.5, 1.2], [35, 25, 32])
     online, build = dp_module.dp_kernel_counts(system, grid, 3, 5)
     assert build < 5 * grid.n_points ** 2 / 5 and online < 5 * 125 * grid.n_points
+
+
+def test_the_cost_of_a_later_start_time_is_counted_with_its_own_noise():
+    """Noise that grows with k: the window of start time 30 is wider than that of start time 0
+    (a review found every start time checked with k = 0's noise)."""
+    system = System(dynamics=lambda x, u, k: x + u, state_dim=1, inputs=[-0.5, 0.0, 0.5], measurement_noise=[[0.05]],
+                    process_noise=lambda x, u, k: 0.01 * (1.0 + 0.3 * k) ** 2, time_variant=True)
+    grid = FixedGrid.box([-10.0], [10.0], [2001])
+    early = dp_module.dp_kernel_counts(system, grid, 4, 5, k0=0)
+    late = dp_module.dp_kernel_counts(system, grid, 4, 5, k0=30)
+    # the window grows with the std, 0.1 (1 + 0.3 k) at the plan's costliest time: 10.6 / 1.6
+    assert 5 * early[0] < late[0] < 8 * early[0]
