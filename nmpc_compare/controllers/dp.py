@@ -85,20 +85,17 @@ def _check_start_time(k, name: str) -> int:
     return int(k)
 
 
-def _smallest_noise_std(system: System, points: np.ndarray, times, *, largest: bool = False) -> np.ndarray:
-    """The smallest (or ``largest``) process-noise std per axis over ``points`` (P, d), every
-    input and ``times`` (d,)."""
+def _smallest_noise_std(system: System, points: np.ndarray, times) -> np.ndarray:
+    """The smallest process-noise std per axis over ``points`` (P, d), every input and ``times`` (d,)."""
     if system.has_constant_noise:
         return np.sqrt(np.diag(system.process_noise))
     d = system.state_dim
     points = points[::max(1, -(-points.shape[0] // 4096))]          # at most 4096 of them
-    pick = np.max if largest else np.min
-    extreme = np.full(d, -np.inf if largest else np.inf)
+    smallest = np.full(d, np.inf)
     for t in times:
         q = system.process_cov(points[:, None, :], system.inputs[None, :, :], t)     # (P, |U|, d, d)
-        extreme = (np.maximum if largest else np.minimum)(
-            extreme, pick(np.diagonal(q, axis1=-2, axis2=-1).reshape(-1, d), axis=0))
-    return np.sqrt(extreme)
+        smallest = np.minimum(smallest, np.min(np.diagonal(q, axis1=-2, axis2=-1).reshape(-1, d), axis=0))
+    return np.sqrt(smallest)
 
 
 def default_grid(system: System, spacing_std: float = DEFAULT_SPACING_STD, horizon: int = 1) -> FixedGrid:
