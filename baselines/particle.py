@@ -58,6 +58,7 @@ class ParticleTreeSearch(Controller):
                              "g_0 (it has no value at a sampled state, and no previous state to take its "
                              "expectation from); later stages and the terminal reward may have one")
         self._chol_q = np.linalg.cholesky(system.process_noise) if system.has_constant_noise else None
+        self._dirac_kernels = {}      # id(reward function) -> (it, its SharedCovarianceKernel)
 
     def particle_returns(self, k: int, belief: GaussianMixture) -> np.ndarray:
         """Total reward of every particle under every sequence, as (|U|,)*N + (S,).
@@ -89,9 +90,12 @@ class ParticleTreeSearch(Controller):
 
     def _dirac_given(self, g, mean: np.ndarray, x: np.ndarray, u: np.ndarray, k: int) -> np.ndarray:
         """E{g's Dirac part (x')} for x' ~ N(mean_b, Q_k(x_b, u_b)), at each of B rows -> (B,)."""
-        if self._chol_q is not None:
-            q = self.system.process_noise
-            return kernels.SharedCovarianceKernel(g.dm_points, g.dm_weights[:, None], q)(mean)[:, 0]
+        if self._chol_q is not None:            # one kernel per reward function, built once
+            hit = self._dirac_kernels.get(id(g))
+            if hit is None:
+                kern = kernels.SharedCovarianceKernel(g.dm_points, g.dm_weights[:, None], self.system.process_noise)
+                hit = self._dirac_kernels[id(g)] = (g, kern)
+            return hit[1](mean)[:, 0]
         cov = self.system.process_cov(x, u, k)                                   # (B, d, d)
         return kernels.gm_expect_dm(np.ones((mean.shape[0], 1)), mean[:, None], cov[:, None],
                                     g.dm_weights, g.dm_points)

@@ -428,23 +428,27 @@ def dp_kernel_counts(system: System, grid: FixedGrid, horizon: int, points_per_a
     diagonal noise on a uniform tensor grid each kernel sum covers only its window of the grid
     (window points, each about WINDOWED_COST of a pairwise kernel); a build that keeps the
     transition matrix computes it once, pairwise."""
+    return _costs(system, grid, horizon, points_per_axis, k0)[:2]
+
+
+def _costs(system: System, grid: FixedGrid, horizon: int, points_per_axis: int, k0: int = 0) -> tuple:
+    """(online count, build count, grid points per kernel sum, whether windowed)."""
     if system.has_constant_noise:
-        return 0, 0
+        return 0, 0, 0, False
     nu, G = system.n_inputs, grid.n_points
-    reach, _ = _kernel_reach(system, grid, horizon, k0)
+    reach, windowed = _kernel_reach(system, grid, horizon, k0)
     online = nu * points_per_axis ** system.state_dim * reach if horizon > 1 else 0
     if _transition_matrix_kept(system, grid, horizon):
-        return online, nu * G * G
-    return online, max(horizon - 2, 0) * nu * G * reach
+        return online, nu * G * G, reach, windowed
+    return online, max(horizon - 2, 0) * nu * G * reach, reach, windowed
 
 
 def _refuse_costly(system: System, grid: FixedGrid, horizon: int, points_per_axis: int, built: bool,
                    k0: int = 0) -> None:
-    online, build = dp_kernel_counts(system, grid, horizon, points_per_axis, k0)
+    online, build, reach, windowed = _costs(system, grid, horizon, points_per_axis, k0)
     if not online and not build:
         return
     nu, G, d = system.n_inputs, grid.n_points, system.state_dim
-    reach, windowed = _kernel_reach(system, grid, horizon, k0)
     what = (f"grid points in kernel windows (W = {reach} on average; one costs about "
             f"{WINDOWED_COST:.2g} of a pairwise kernel)") if windowed else "Gaussian kernels"
     scale, rate = (WINDOWED_COST, WINDOWED_PER_S) if windowed else (1.0, PAIRWISE_PER_S)
