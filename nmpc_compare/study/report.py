@@ -398,7 +398,7 @@ def _markdown(definition, stats: StudyStatistics, figures: list[str], command: s
         lines += ["", f"**Normalised values unstable:** the baseline's mean reward is positive but its 95 % "
                   f"interval [{low:.4g}, {high:.4g}] contains 0, so a ratio to it can take any size; "
                   "compare the rewards, the paired tests and the win rates instead."]
-    methods = sorted({t.method for p in stats.comparisons + stats.pairwise for t in (p.wilcoxon,) if t.method})
+    methods = sorted({p.wilcoxon.method for p in stats.comparisons + stats.pairwise if p.wilcoxon.method})
     lines += ["", "win rate: share of paired runs with a strictly larger average step reward than the "
               "baseline (ties, equal within 1e-12 of the largest reward, count as not winning); d_z: "
               "Cohen's effect size of the paired differences (mean / standard deviation); Wilcoxon: "
