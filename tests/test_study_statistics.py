@@ -323,3 +323,29 @@ def test_magnitudes_equal_up_to_rounding_tie_in_the_wilcoxon_ranks():
         assert c.wilcoxon.method == "permutation"
         seen.add(round(c.wilcoxon.pvalue, 12))
     assert seen == {round(stats.binomtest(6, 10).pvalue, 12)}
+
+
+def test_the_ratio_interval_covers_the_ratio_of_means_where_the_normalised_one_does_not():
+    """A review: with a baseline whose reward varies a lot between runs, the normalised 95 % CI
+    (the t-test on the normalised scale, the baseline's mean taken as known) covered the true
+    ratio of means in 39 % of simulated studies; the delta-method ``ratio_ci95`` is meant to."""
+    rng = np.random.default_rng(12)
+    reps, n, mu_b, sd_b, mu_d, sd_d = 800, 12, 1.0, 1.0, 0.2, 0.05
+    truth = (mu_b + mu_d) / mu_b
+    ratio_hits = normalised_hits = done = 0
+    for _ in range(reps):
+        xb = rng.normal(mu_b, sd_b, n)
+        xa = xb + rng.normal(mu_d, sd_d, n)
+        c = paired_comparison("a", "b", xa, xb)
+        if not np.isfinite(c.normalized):
+            continue
+        done += 1
+        ratio_hits += c.ratio_ci95[0] <= truth <= c.ratio_ci95[1]
+        normalised_hits += c.normalized_ci95[0] <= truth <= c.normalized_ci95[1]
+    assert done > 0.99 * reps
+    assert 0.89 < ratio_hits / done < 0.97          # the delta method: close to its 95 % (0.925 here)
+    assert normalised_hits / done < 0.6              # the t-test's interval is not one for the ratio
+    # for equal means with little spread both agree closely (the robot-wall case)
+    xb = rng.uniform(0.4, 0.6, 100)
+    c = paired_comparison("a", "b", xb + rng.normal(0.05, 0.05, 100), xb)
+    assert c.ratio_ci95 == pytest.approx(c.normalized_ci95, abs=0.01)

@@ -97,8 +97,11 @@ class PairedComparison:
     """Controller ``a`` against the baseline ``b`` on their ``n_pairs`` jointly completed runs.
 
     ``normalized`` = mean(a) / mean(b) on those runs and ``normalized_ci95`` = 1 + the paired
-    95 % interval of the difference / mean(b) (the baseline's mean taken as known); both NaN
-    unless mean(b) > 0, since a ratio to a non-positive mean does not order controllers.
+    95 % interval of the difference / mean(b) (the baseline's mean taken as known: the t-test on
+    that scale); ``ratio_ci95`` is a 95 % interval for the ratio of the two means itself, by the
+    delta method (se = sd(a - R b) / (sqrt(n) mean(b)), t quantile on n - 1 degrees of freedom),
+    which also carries the baseline mean's sampling error. All NaN unless mean(b) > 0, since a
+    ratio to a non-positive mean does not order controllers.
     """
 
     a: str
@@ -117,6 +120,7 @@ class PairedComparison:
     ttest: TestResult
     wilcoxon: TestResult
     sign: TestResult
+    ratio_ci95: tuple = (float("nan"), float("nan"))
 
     def tests(self) -> tuple:
         return (self.ttest, self.wilcoxon, self.sign)
@@ -158,6 +162,16 @@ def _mean_ci(x: np.ndarray, scale: float = 0.0) -> tuple:
     return (float(ci.low), float(ci.high))
 
 
+def _ratio_ci(xa: np.ndarray, xb: np.ndarray, ratio: float, mean_b: float, scale: float) -> tuple:
+    """The delta-method 95 % interval of mean(a) / mean(b): the t-interval of the linearised
+    residuals a - R b, divided by mean(b)."""
+    residual = xa - ratio * xb
+    if residual.size < 2:
+        return _nan_ci()
+    low, high = _mean_ci(residual - np.mean(residual), scale)     # centred: the half-width
+    return (ratio + low / mean_b, ratio + high / mean_b)
+
+
 def paired_comparison(a: str, b: str, xa, xb) -> PairedComparison:
     """Compare the paired samples xa (a's run rewards) and xb (b's) of equal length."""
     xa, xb = np.asarray(xa, dtype=float), np.asarray(xb, dtype=float)
@@ -197,14 +211,15 @@ def paired_comparison(a: str, b: str, xa, xb) -> PairedComparison:
     if mean_b > 0:
         normalized = float(np.mean(xa)) / mean_b
         normalized_ci = (1.0 + ci_diff[0] / mean_b, 1.0 + ci_diff[1] / mean_b)
+        ratio_ci = _ratio_ci(xa, xb, normalized, mean_b, scale)
     else:
-        normalized, normalized_ci = nan, _nan_ci()
+        normalized, normalized_ci, ratio_ci = nan, _nan_ci(), _nan_ci()
     return PairedComparison(a=a, b=b, n_pairs=n, baseline_mean=mean_b,
                             mean_difference=float(np.mean(diff)) if n else nan,
                             ci95_difference=ci_diff, normalized=normalized, normalized_ci95=normalized_ci,
                             win_rate=wins / n if n else nan,
                             wins=wins, ties=ties, losses=losses, cohen_dz=dz,
-                            ttest=ttest, wilcoxon=wilcoxon, sign=sign)
+                            ttest=ttest, wilcoxon=wilcoxon, sign=sign, ratio_ci95=ratio_ci)
 
 
 @dataclass(frozen=True)
@@ -234,7 +249,9 @@ class StudyStatistics:
                 row.update(win_rate=cmp_.win_rate, n_pairs=cmp_.n_pairs,
                            mean_difference=cmp_.mean_difference,
                            normalized_ci95_low=cmp_.normalized_ci95[0],
-                           normalized_ci95_high=cmp_.normalized_ci95[1], cohen_dz=cmp_.cohen_dz)
+                           normalized_ci95_high=cmp_.normalized_ci95[1],
+                           ratio_ci95_low=cmp_.ratio_ci95[0], ratio_ci95_high=cmp_.ratio_ci95[1],
+                           cohen_dz=cmp_.cohen_dz)
                 for t in cmp_.tests():
                     row[f"{t.test}_statistic"] = t.statistic
                     row[f"{t.test}_pvalue"] = t.pvalue
