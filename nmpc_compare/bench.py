@@ -163,13 +163,9 @@ def varying_noise(quick: bool, progress=print) -> dict:
     fast, _ = controller(False, 2, [35, 25, 32])
     slow, _ = controller(True, 2, [35, 25, 32])
     times = {"windowed": [], "pairwise": []}
-    for c in (fast, slow):
+    for c in (fast, slow):         # warm-up (each picked its online path when it was built)
         c.reset(0)
-        dp_module._diagonal_grid_kernel = (lambda *a: None) if c is slow else windowed
-        try:          # the first step picks (and keeps) the online path
-            c.step(0, ys[0])
-        finally:
-            dp_module._diagonal_grid_kernel = windowed
+        c.step(0, ys[0])
     for y in ys[: 3 if quick else 6]:         # interleaved: a shared machine's drift hits both
         for name, c in (("windowed", fast), ("pairwise", slow)):
             c.reset(0)

@@ -793,11 +793,13 @@ class DynamicProgrammingController(Controller):
 
     def _online_tables(self, vf: ValueFunction) -> tuple:
         """(value function, constant-noise fast path or None, g_1^x, grid weights of J_1, the
-        reason the grid is too coarse for its plans or None)."""
+        windowed grid kernel of those weights and the grid's own (for the mass) when the noise
+        varies but is diagonal on a uniform grid, else None, the reason the grid is too coarse
+        for its plans or None)."""
         k0 = vf.start_time or 0
         coarse = self._refuse_coarse(k0)
         if self.horizon == 1:
-            return vf, None, None, None, None
+            return vf, None, None, None, None, None
         # J_1 = g_1^x + sum_i omega_i b_i delta(x - mu_i): the grid part is appended last, so one
         # kernel against the grid serves both E{J_1} and the predicted mass on the grid.
         J1, G = vf.J(1), self.grid.n_points
@@ -807,7 +809,8 @@ class DynamicProgrammingController(Controller):
         if self.system.has_constant_noise:
             mass_weights = np.concatenate([np.zeros(J1.n_dm - G), self.grid.weights])
             fast = _ExpectationUnderQ(J1, self.system.process_noise, mass_weights, self.grid)
-        return vf, fast, self.reward.stage(1).state, J1.dm_weights[-G:], coarse
+        diag = _diagonal_grid_kernel(self.system, self.grid, np.column_stack([J1.dm_weights[-G:], self.grid.weights]))
+        return vf, fast, self.reward.stage(1).state, J1.dm_weights[-G:], diag, coarse
 
     @property
     def value_function(self) -> ValueFunction:
@@ -833,7 +836,7 @@ class DynamicProgrammingController(Controller):
                 self._tables = dict(self._kept)
             coarse = self._too_coarse(k)
             if coarse is not None and k > 0:   # its plans fall back: no value function to build
-                hit = self._tables[k] = (None, None, None, None, coarse)
+                hit = self._tables[k] = (None, None, None, None, None, coarse)
             else:
                 try:
                     _refuse_costly(self.system, self.grid, self.horizon, self.placement.points_per_axis,
@@ -857,7 +860,7 @@ class DynamicProgrammingController(Controller):
         """V(u) over U (|U|,) and the predicted mass on the grid per input (|U|,)."""
         sys = self.system
         _check_belief(belief, sys.state_dim)
-        vf, fast, rest, grid_weights, _ = self._tables_at(k)
+        vf, fast, rest, grid_weights, diag, _ = self._tables_at(k)
         w, m, c = belief.weights, belief.means, belief.covs
         stage = self.reward.stage(0)
         now = stage.state.expect_under_gm(w, m, c) + stage.input_values(sys.n_inputs)
@@ -869,7 +872,6 @@ class DynamicProgrammingController(Controller):
             sums = pred.weights @ fast(pred.means)                                  # (|U|, 2)
             return now + sums[:, 0], sums[:, 1]
         pw = np.broadcast_to(pred.weights, pred.means.shape[:-1])         # (|U|, L)
-        diag = self._diagonal_kernel(grid_weights)
         if diag is not None:     # diagonal noise on a uniform grid: each component's window only
             d = sys.state_dim
             var = np.diagonal(np.broadcast_to(pred.covs, pred.means.shape + (d,)), axis1=-2, axis2=-1)
@@ -884,18 +886,6 @@ class DynamicProgrammingController(Controller):
             mass = mass + kernels.signed_weighted_sum_exp(logk, pw[..., None] * self.grid.weights[b], axis=(-2, -1))
         values = now + rest.expect_under_gm(pw, pred.means, pred.covs) + grid_part
         return values, mass
-
-    def _diagonal_kernel(self, grid_weights: np.ndarray):
-        """The windowed grid kernel of J_1's grid weights and the grid's own (for the mass), for
-        diagonal noise on a uniform grid; None otherwise. One per value function, kept."""
-        cache = self.__dict__.setdefault("_diagonal_kernels", {})
-        key = id(grid_weights)
-        if key not in cache:
-            if len(cache) >= 64:
-                cache.clear()
-            cache[key] = (grid_weights, _diagonal_grid_kernel(
-                self.system, self.grid, np.column_stack([grid_weights, self.grid.weights])))
-        return cache[key][1]
 
     def _why_off(self, k: int, belief, masses: list) -> str:
         """Why the grid's mass of a prediction is off 1: the prediction (or the belief) leaves
@@ -921,7 +911,7 @@ class DynamicProgrammingController(Controller):
         return "the DP grid is too coarse here: " + text
 
     def _decide(self, k, belief) -> Choice:
-        coarse = self._tables_at(k)[4]
+        coarse = self._tables_at(k)[-1]
         if coarse is not None:          # a later start time whose noise the grid cannot resolve
             return self._fall_back(k, belief, coarse, {})
         values, mass = self.input_values(k, belief)
