@@ -198,9 +198,10 @@ def paired_comparison(a: str, b: str, xa, xb) -> PairedComparison:
         dz = nan if n < 2 or identical else float(np.sign(np.mean(diff)) * np.inf)
     if nonzero >= 1:
         # magnitudes equal up to rounding are ties for the ranks too: on a grid of ROUNDING x scale
+        # (> 0 here: a nonzero difference exceeds it)
         resolution = ROUNDING * scale
         nz = signed[signed != 0]
-        wilcoxon = _wilcoxon(np.sign(nz) * np.round(np.abs(nz) / resolution) * resolution if resolution > 0 else nz)
+        wilcoxon = _wilcoxon(np.sign(nz) * np.round(np.abs(nz) / resolution) * resolution)
         s = stats.binomtest(wins, nonzero, 0.5)
         sign = TestResult("sign", float(wins), float(s.pvalue))
     else:
