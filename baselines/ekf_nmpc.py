@@ -53,8 +53,8 @@ objective than its usual solve); the winner warm-starts the next step. Diagnosti
 Objective scale: IPOPT's stopping tests are absolute and its gradient-based scaling only ever
 scales an objective down, so an objective of order 1e-8 (a reward scaled by a small constant, or
 a state far from the reward's peaks) would be declared optimal at its start point. Each solve
-therefore maximises J / s with s = min(1, max |J| over the constant sequences u_n = U_i) (1 if
-that is 0), a parameter of the solver built once: an objective below 1 is brought to order 1,
+therefore maximises J / s with s = min(1, max |J| over the constant sequences u_n = U_i whose J
+is finite) (1 if there is none, or it is 0), a parameter of the solver built once: an objective below 1 is brought to order 1,
 a larger one is left to IPOPT's own scaling. Diagnostic ``objective_scale``.
 
 Solver failure is not a crash: the decision's ``fell_back``/``fallback_reason`` carry the
