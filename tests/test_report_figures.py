@@ -517,7 +517,7 @@ def test_the_baseline_table_shows_ties_and_says_how_its_p_values_were_computed()
                "a": [_record("a", r, [v] * 3) for r, v in enumerate(other)]}
     text = _markdown({**_DEFINITION, "runs": 6}, study_statistics(records, "base"), [], None)
     assert _column(text, "| controller |", "win rate (wins / ties / losses)", "| `a` |") == "17 % (1 / 4 / 1)"
-    assert "its p-value exact (at most 50 nonzero differences, no ties)" in text
+    assert "its p-value exact (at most 50 nonzero differences; tied magnitudes share their mean rank)" in text
     assert "raw, with the Holm-adjusted value per test across the controllers in brackets" in text
     assert "Normalised values unstable" not in text
     # a baseline whose mean is barely positive: the ratio is flagged as unstable

@@ -282,10 +282,10 @@ def test_the_wilcoxon_p_value_is_exact_for_small_samples_with_zeros_and_ties_and
     nz = (base + d - base)[np.abs(d) > 0]
     assert c.wilcoxon.method == "exact" and c.ties == 2
     assert c.wilcoxon.pvalue == pytest.approx(stats.wilcoxon(nz, method="exact").pvalue, rel=1e-12)
-    # with ties in |d| among few nonzero differences: all 2^n sign flips
+    # with ties in |d| among few nonzero differences: against all 2^n sign flips
     small = np.array([0.1, -0.1, 0.2, 0.3, 0.3, -0.05, 0.4, 0.0])
     c = paired_comparison("a", "b", 1.0 + small, np.ones(8))
-    assert c.wilcoxon.method == "permutation"
+    assert c.wilcoxon.method == "exact"
     # (against the exact values: 1 + d - 1 would break the tie of 0.1 and -0.1 by an ulp)
     assert c.wilcoxon.pvalue == pytest.approx(_exact_signed_rank_p(small[small != 0]), rel=1e-9)
     # many: the normal approximation, named
@@ -293,6 +293,35 @@ def test_the_wilcoxon_p_value_is_exact_for_small_samples_with_zeros_and_ties_and
     c = paired_comparison("a", "b", 1.0 + many, np.ones(80))
     assert c.wilcoxon.method == "normal"
     assert c.wilcoxon.pvalue == pytest.approx(stats.wilcoxon(1.0 + many - 1.0, method="asymptotic").pvalue)
+
+
+def test_the_wilcoxon_p_value_with_ties_among_17_to_50_differences_is_exact():
+    """A review: with ties among 17-50 nonzero differences the normal approximation was used,
+    about 10x off at p ~ 2e-5. Against all 2^n sign flips where they can be counted, against
+    scipy's exact distribution without ties, and against a null counted by hand at n = 22."""
+    rng = np.random.default_rng(5)
+    d = np.round(rng.normal(0.4, 1.0, 16), 0)
+    d = d[d != 0]
+    c = paired_comparison("a", "b", 10.0 + d, np.full(d.size, 10.0))
+    assert c.wilcoxon.method == "exact"
+    assert c.wilcoxon.pvalue == pytest.approx(_exact_signed_rank_p(d), rel=1e-9)
+    distinct = rng.normal(0.3, 1.0, 45)
+    c = paired_comparison("a", "b", 5.0 + distinct, np.full(45, 5.0))
+    assert c.wilcoxon.pvalue == pytest.approx(stats.wilcoxon(5.0 + distinct - 5.0, method="exact").pvalue,
+                                              rel=1e-9)
+    # 18 x +0.1, 2 x -0.1, 2 x +0.2: midranks 10.5 (twenty) and 21.5 (two), so under the null
+    # W+ = 10.5 B + 21.5 C with B ~ Bin(20, 1/2), C ~ Bin(2, 1/2), counted exactly
+    tied = np.array([0.1] * 18 + [-0.1] * 2 + [0.2] * 2)
+    c = paired_comparison("a", "b", 10.0 + tied, np.full(tied.size, 10.0))
+    assert c.wilcoxon.method == "exact"
+    b_, c_ = np.meshgrid(np.arange(21), np.arange(3), indexing="ij")
+    prob = stats.binom.pmf(b_, 20, 0.5) * stats.binom.pmf(c_, 2, 0.5)
+    w, centre, observed = 10.5 * b_ + 21.5 * c_, (20 * 10.5 + 2 * 21.5) / 2, 18 * 10.5 + 2 * 21.5
+    expected = prob[np.abs(w - centre) >= abs(observed - centre) - 1e-9].sum()
+    assert c.wilcoxon.pvalue == pytest.approx(expected, rel=1e-9)
+    assert expected == pytest.approx(1.006e-4, rel=1e-3)
+    assert stats.wilcoxon(tied, method="asymptotic").pvalue > 1.5 * expected     # what it replaces
+    assert c.wilcoxon.statistic == pytest.approx(stats.wilcoxon(tied, method="asymptotic").statistic)
 
 
 def test_differences_at_rounding_level_are_ties_not_an_infinite_effect():
@@ -320,7 +349,7 @@ def test_magnitudes_equal_up_to_rounding_tie_in_the_wilcoxon_ranks():
         xb = np.round(rng.uniform(0.2, 0.9, 10), 2)
         xa = xb + np.array([0.1] * 6 + [-0.1] * 4)
         c = paired_comparison("a", "b", xa, xb)
-        assert c.wilcoxon.method == "permutation"
+        assert c.wilcoxon.method == "exact"
         seen.add(round(c.wilcoxon.pvalue, 12))
     assert seen == {round(stats.binomtest(6, 10).pvalue, 12)}
 

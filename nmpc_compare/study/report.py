@@ -194,9 +194,8 @@ def _fmt_dz(dz) -> str:
     return f"{dz:.2f}" if math.isfinite(dz) else ("∞" if dz > 0 else "-∞")
 
 
-_WILCOXON_METHODS = {"exact": "exact (at most 50 nonzero differences, no ties)",
-                     "permutation": "exact over all sign flips (at most 16, with ties)",
-                     "normal": "from the normal approximation (more, or ties among more than 16)"}
+_WILCOXON_METHODS = {"exact": "exact (at most 50 nonzero differences; tied magnitudes share their mean rank)",
+                     "normal": "from the normal approximation (more than 50 nonzero differences)"}
 
 
 def _fmt_pct_ci(ci) -> str:

@@ -5,9 +5,9 @@ Against the baseline, on the runs that both completed: the normalised mean (mean
 baseline's mean on the same runs; 1.0 = baseline; only for a positive baseline mean) with the
 paired 95 % interval of the difference in the same units, paired t-test
 (``scipy.stats.ttest_rel``), Wilcoxon signed-rank (``scipy.stats.wilcoxon`` on the nonzero
-differences, zeros dropped as Wilcoxon did; its p-value exact for up to 50 of them without
-ties in |d|, an exact permutation test (all 2^n sign flips) for up to 16 with ties, else the
-normal approximation: ``TestResult.method`` says which), sign test (``scipy.stats.binomtest`` on
+differences, zeros dropped as Wilcoxon did; its p-value exact for up to 50 of them, else the
+normal approximation: ``TestResult.method`` says which; with ties in |d| the exact null
+distribution is that of the sum of midranks over all 2^n sign flips), sign test (``scipy.stats.binomtest`` on
 the signs of the nonzero differences), win rate (share of paired runs with a strictly larger
 reward; ties count as not winning, and are counted), and the effect size Cohen's
 d_z = mean(diff) / sd(diff).
@@ -40,10 +40,8 @@ TESTS = ("ttest_rel", "wilcoxon", "sign")
 
 #: Relative to the largest reward: differences this small are rounding (ties).
 ROUNDING = 1e-12
-#: The Wilcoxon p-value is exact for at most this many nonzero differences without ties ...
+#: The Wilcoxon p-value is exact for at most this many nonzero differences (ties or not).
 WILCOXON_EXACT_MAX = 50
-#: ... and an exact permutation test (2^n sign flips) for at most this many with ties.
-WILCOXON_PERMUTATION_MAX = 16
 
 
 def holm(pvalues) -> np.ndarray:
@@ -63,7 +61,7 @@ def holm(pvalues) -> np.ndarray:
 @dataclass(frozen=True)
 class TestResult:
     """One test of a against b: its statistic and p-value, the Holm-adjusted p-value, and how
-    the p-value was computed ("exact", "permutation" or "normal" for Wilcoxon; "" otherwise)."""
+    the p-value was computed ("exact" or "normal" for Wilcoxon; "" otherwise)."""
 
     test: str
     statistic: float
@@ -136,20 +134,45 @@ def _is_constant(x: np.ndarray, scale: float = 0.0) -> bool:
     return float(np.std(x, ddof=1)) <= ROUNDING * max(float(np.max(np.abs(x))), scale)
 
 
+def _signed_rank_null(doubled_ranks: np.ndarray) -> np.ndarray:
+    """The null distribution of W+ = the sum of the ranks of the positive differences when each
+    sign is + or - with probability 1/2: P(2 W+ = j) for j = 0 ... sum(doubled_ranks), from the
+    doubled (integer) midranks. The product of the n factors (1 + z^r) / 2, one rank at a time."""
+    pmf = np.zeros(int(doubled_ranks.sum()) + 1)
+    pmf[0] = 1.0
+    top = 0
+    for r in doubled_ranks:                  # n <= WILCOXON_EXACT_MAX factors
+        pmf[r:top + r + 1] += pmf[:top + 1].copy()
+        pmf[:top + r + 1] *= 0.5
+        top += r
+    return pmf
+
+
+def _wilcoxon_exact_ties(nonzero: np.ndarray) -> TestResult:
+    """The exact two-sided Wilcoxon p-value with tied magnitudes (midranks): scipy's exact
+    distribution assumes distinct ranks, and its permutation method enumerates 2^n flips."""
+    ranks = stats.rankdata(np.abs(nonzero))
+    doubled = np.rint(2.0 * ranks).astype(np.int64)         # midranks are multiples of 1/2
+    pmf = _signed_rank_null(doubled)
+    w2 = int(doubled[nonzero > 0].sum())
+    tail = min(float(pmf[:w2 + 1].sum()), float(pmf[w2:].sum()))
+    statistic = min(w2, int(doubled.sum()) - w2) / 2.0        # min(W+, W-), as scipy reports it
+    return TestResult("wilcoxon", statistic, min(1.0, 2.0 * tail), method="exact")
+
+
 def _wilcoxon(nonzero: np.ndarray) -> TestResult:
     """The Wilcoxon signed-rank test of the nonzero differences, with the p-value's method
     chosen here (not by scipy's "auto", whose choice counted the dropped zeros and has changed
     between versions)."""
     n = nonzero.size
     ties = np.unique(np.abs(nonzero)).size < n
-    if not ties and n <= WILCOXON_EXACT_MAX:
-        method, how = "exact", "exact"
-    elif ties and n <= WILCOXON_PERMUTATION_MAX:
-        method, how = stats.PermutationMethod(n_resamples=np.inf), "permutation"
-    else:
-        method, how = "asymptotic", "normal"
-    w = stats.wilcoxon(nonzero, method=method)
-    return TestResult("wilcoxon", float(w.statistic), float(w.pvalue), method=how)
+    if n > WILCOXON_EXACT_MAX:
+        w = stats.wilcoxon(nonzero, method="asymptotic")
+        return TestResult("wilcoxon", float(w.statistic), float(w.pvalue), method="normal")
+    if ties:
+        return _wilcoxon_exact_ties(nonzero)
+    w = stats.wilcoxon(nonzero, method="exact")
+    return TestResult("wilcoxon", float(w.statistic), float(w.pvalue), method="exact")
 
 
 def _mean_ci(x: np.ndarray, scale: float = 0.0) -> tuple:
