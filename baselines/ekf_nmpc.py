@@ -490,7 +490,7 @@ class _EKFNMPCBase(Controller):
         """The decision vectors the step's solves begin from: ``usual`` (the warm start, or the
         cold start), then one constant sequence per member of ``start_members``."""
         N = self.horizon
-        return [usual] + [np.asarray(self._warm_from_sequence(np.full(N, i, dtype=int)), dtype=float)
+        return [usual] + [np.asarray(self._decision_from_sequence(np.full(N, i, dtype=int)), dtype=float)
                           for i in self.start_members]
 
     def _start_diagnostics(self, winner, values) -> dict:
@@ -524,10 +524,7 @@ class _EKFNMPCBase(Controller):
 
     def _remember(self, seq: np.ndarray) -> None:
         self._previous_plan = np.asarray(seq, dtype=int)
-        self._warm = self._warm_from_sequence(self._previous_plan)
-
-    def _warm_from_sequence(self, seq):
-        raise NotImplementedError
+        self._warm = self._decision_from_sequence(self._previous_plan)
 
     def _solve(self, x0, params, bounds: dict, scale: float):
         """Call the solver on J / ``scale``; returns (x, status, success, stats)."""
@@ -559,6 +556,8 @@ class _EKFNMPCBase(Controller):
         return float(self._objective_fn(self._decision_from_sequence(seq), params))
 
     def _decision_from_sequence(self, idx):
+        """The solver's decision vector for the index sequence ``idx`` (N,): constant starts,
+        warm starts and objective evaluations of a sequence all use it."""
         raise NotImplementedError
 
     def _decide(self, k, belief) -> Choice:
@@ -630,9 +629,6 @@ class EKFIpoptNMPC(_EKFNMPCBase):
         # option_file_name "": IPOPT would otherwise read an ipopt.opt in the working directory
         return "ipopt", {"ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.option_file_name": "",
                          "print_time": False, "error_on_fail": False}
-
-    def _warm_from_sequence(self, seq):
-        return self.system.inputs[seq].T.reshape(-1, order="F")
 
     def _sequence_value(self, seq, params) -> float:
         """The EKF objective of the index sequence ``seq``, with g^u read from the exact table."""
@@ -878,9 +874,6 @@ class EKFBonminNMPC(_EKFNMPCBase):
         if self.formulation == "index":
             return self._order[np.round(x).astype(int)]
         return np.argmax(x.reshape(self.horizon, self.system.n_inputs), axis=1).astype(int)
-
-    def _warm_from_sequence(self, seq):
-        return self._decision_from_sequence(seq)
 
     # options -------------------------------------------------------------------------
     def _solver_plugin_and_options(self):
