@@ -48,17 +48,30 @@ def gm_sum(points, means, inv, log_c, weights):  # pragma: no cover - compiled
     logk = np.empty(M)
     for b in range(B):
         top = -np.inf
-        for j in range(M):
-            q = 0.0
-            for r in range(d):
-                s = 0.0
-                for c in range(r + 1):
-                    s += inv[j, r, c] * (points[b, c] - means[j, c])
-                q += s * s
-            lk = log_c[j] - 0.5 * q
-            logk[j] = lk
-            if lk > top:
-                top = lk
+        if d == 2:          # the planar case spelled out: the same operations in the same order
+            x0 = points[b, 0]
+            x1 = points[b, 1]
+            for j in range(M):
+                e0 = x0 - means[j, 0]
+                e1 = x1 - means[j, 1]
+                s0 = inv[j, 0, 0] * e0
+                s1 = inv[j, 1, 0] * e0 + inv[j, 1, 1] * e1
+                lk = log_c[j] - 0.5 * (s0 * s0 + s1 * s1)
+                logk[j] = lk
+                if lk > top:
+                    top = lk
+        else:
+            for j in range(M):
+                q = 0.0
+                for r in range(d):
+                    s = 0.0
+                    for c in range(r + 1):
+                        s += inv[j, r, c] * (points[b, c] - means[j, c])
+                    q += s * s
+                lk = log_c[j] - 0.5 * q
+                logk[j] = lk
+                if lk > top:
+                    top = lk
         acc = 0.0
         for j in range(M):
             acc += weights[j] * math.exp(logk[j] - top)

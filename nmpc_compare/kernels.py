@@ -88,6 +88,19 @@ def _chol_inv_logdet(cov: np.ndarray):
         inv[..., 1, 0] = -l21 / (l11 * l22)
         return inv, 2.0 * (np.log(l11) + np.log(l22))
     chol = np.linalg.cholesky(cov)
+    if d == 3:
+        # the inverse of a lower-triangular 3 x 3 factor in closed form: np.linalg.inv is a
+        # general LU inverse, one LAPACK call per matrix of the stack
+        l11, l21, l22 = chol[..., 0, 0], chol[..., 1, 0], chol[..., 1, 1]
+        l31, l32, l33 = chol[..., 2, 0], chol[..., 2, 1], chol[..., 2, 2]
+        i11, i22, i33 = 1.0 / l11, 1.0 / l22, 1.0 / l33
+        inv = np.zeros(cov.shape)
+        inv[..., 0, 0], inv[..., 1, 1], inv[..., 2, 2] = i11, i22, i33
+        i21 = -l21 * i11 * i22
+        inv[..., 1, 0] = i21
+        inv[..., 2, 1] = -l32 * i22 * i33
+        inv[..., 2, 0] = -(l31 * i11 + l32 * i21) * i33
+        return inv, 2.0 * (np.log(l11) + np.log(l22) + np.log(l33))
     inv = np.linalg.inv(chol)
     logdet = 2.0 * np.log(np.diagonal(chol, axis1=-2, axis2=-1)).sum(axis=-1)
     return inv, logdet
@@ -103,12 +116,21 @@ def _maha(inv: np.ndarray, diff: np.ndarray) -> np.ndarray:
     if d > 4:
         z = np.matmul(inv, diff[..., None])[..., 0]
         return np.einsum("...i,...i->...", z, z)
+    return _maha_coords(inv, [diff[..., j] for j in range(d)])
+
+
+def _maha_coords(inv: np.ndarray, diff: list) -> np.ndarray:
+    """``_maha`` for small d with the difference given as one array per coordinate, (...) each:
+    the triangular product row by row, in place (one buffer per row), into a fresh array."""
     out = None
-    for i in range(d):
-        zi = inv[..., i, 0] * diff[..., 0]
+    for i in range(len(diff)):
+        zi = np.asarray(inv[..., i, 0] * diff[0])      # (a 0-d array for one vector: in place too)
         for j in range(1, i + 1):
-            zi = zi + inv[..., i, j] * diff[..., j]
-        out = zi * zi if out is None else out + zi * zi
+            zi += inv[..., i, j] * diff[j]
+        if out is None:
+            out = np.multiply(zi, zi, out=zi)
+        else:
+            out += np.multiply(zi, zi, out=zi)
     return out
 
 
@@ -125,11 +147,19 @@ def log_normal(diff: np.ndarray, cov: np.ndarray) -> np.ndarray:
 
 def log_normal_pairwise(points: np.ndarray, means: np.ndarray, covs: np.ndarray) -> np.ndarray:
     """log N(points_j; means_i, covs_i) as an (..., L, M) array."""
-    diff = points[..., None, :, :] - means[..., :, None, :]           # (..., L, M, d)
     inv, logdet = _chol_inv_logdet(covs)                                # (..., L, d, d), (..., L)
-    maha = _maha(inv[..., :, None, :, :], diff)
     d = points.shape[-1]
-    return -0.5 * (maha + logdet[..., None] + d * _LOG_2PI)
+    if d > 4:
+        diff = points[..., None, :, :] - means[..., :, None, :]       # (..., L, M, d)
+        return -0.5 * (_maha(inv[..., :, None, :, :], diff) + logdet[..., None] + d * _LOG_2PI)
+    # one (..., L, M) difference per coordinate: a broadcast subtraction whose last axis is d
+    # (2 here) runs numpy's inner loop d elements at a time, 2-4x slower than along M
+    diff = [points[..., None, :, j] - means[..., :, None, j] for j in range(d)]
+    maha = _maha_coords(inv[..., :, None, :, :], diff)                 # a fresh (..., L, M) array
+    maha += logdet[..., None]            # -0.5 * (maha + logdet + d log 2 pi), in place
+    maha += d * _LOG_2PI
+    maha *= -0.5
+    return maha
 
 
 def log_normal_product_pairwise(means_a, covs_a, means_b, covs_b) -> np.ndarray:
@@ -152,7 +182,9 @@ def log_weighted_sum_exp(logk: np.ndarray, log_weights: np.ndarray, axis) -> np.
     s = logk + log_weights
     shift = np.max(s, axis=axis, keepdims=True)
     shift = np.where(np.isfinite(shift), shift, 0.0)
-    out = np.log(np.sum(np.exp(s - shift), axis=axis, keepdims=True)) + shift
+    s -= shift                       # in place: s is this function's own array
+    np.exp(s, out=s)
+    out = np.log(np.sum(s, axis=axis, keepdims=True)) + shift
     return np.squeeze(out, axis=axis)
 
 

@@ -137,6 +137,12 @@ def _check_noise_batch(q: np.ndarray, x, u, k) -> None:
     elif d == 2:
         a, b, c = q[..., 0, 0], 0.5 * (q[..., 0, 1] + q[..., 1, 0]), q[..., 1, 1]
         ok = (a > 0) & (a * c - b * b > 0)
+    elif d == 3:         # Sylvester's criterion on the symmetric part: the leading minors positive
+        a, c, f = q[..., 0, 0], q[..., 1, 1], q[..., 2, 2]
+        b = 0.5 * (q[..., 0, 1] + q[..., 1, 0])
+        e = 0.5 * (q[..., 0, 2] + q[..., 2, 0])
+        g = 0.5 * (q[..., 1, 2] + q[..., 2, 1])
+        ok = (a > 0) & (a * c - b * b > 0) & (a * (c * f - g * g) - b * (b * f - g * e) + e * (b * g - c * e) > 0)
     else:
         ok = np.linalg.eigvalsh(0.5 * (q + np.swapaxes(q, -1, -2)))[..., 0] > 0
     ok = ok & np.all(np.isfinite(q), axis=(-1, -2))

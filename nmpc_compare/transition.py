@@ -129,14 +129,18 @@ class OnlinePlacement:
 
     def place(self, mean: np.ndarray, cov: np.ndarray):
         """Points (..., L, d) and log quadrature weights (..., L) for densities of mean (..., d), cov (..., d, d)."""
-        if cov.ndim == 2:       # one density: the offsets from its mean are cached per covariance
-            # (a filter-free belief N(y, R) has the same covariance at every step)
-            key = (cov.dtype.str, cov.shape, cov.tobytes())
+        if cov.ndim == 2 or cov.size == cov.shape[-1] ** 2:
+            # one density (also as a batch of one, (1, d, d): the tree search's root): the
+            # offsets from its mean are cached per covariance (a filter-free belief N(y, R) has
+            # the same covariance at every step)
+            one = cov.reshape(cov.shape[-2:])
+            key = (one.dtype.str, one.shape, one.tobytes())
             last = self.__dict__.get("_last_offsets")
             if last is None or last[0] != key:
-                offsets, log_omega = self._offsets(cov)
+                offsets, log_omega = self._offsets(one)
                 last = self.__dict__["_last_offsets"] = (key, _read_only(offsets), _read_only(log_omega))
-            return mean[..., None, :] + last[1], last[2]
+            log_omega = last[2] if cov.ndim == 2 else np.broadcast_to(last[2], cov.shape[:-2] + last[2].shape)
+            return mean[..., None, :] + last[1], log_omega
         offsets, log_omega = self._offsets(cov)
         return mean[..., None, :] + offsets, log_omega
 

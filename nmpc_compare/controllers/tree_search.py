@@ -26,9 +26,10 @@ def expand_level(system, placement: OnlinePlacement, w, m, c, k: int):
     """
     pred = predict_online(system, placement, w, m, c, system.inputs, k)
     B, nu, L, d = pred.means.shape
-    cw = np.broadcast_to(pred.weights[:, None, :], (B, nu, L)).reshape(B * nu, L)
+    cw = np.repeat(pred.weights, nu, axis=0)          # (B*|U|, L): the weights do not depend on u
     cm = pred.means.reshape(B * nu, L, d)
-    cc = np.broadcast_to(pred.covs, (B, nu, L, d, d)).reshape(B * nu, L, d, d)
+    cc = pred.covs if pred.covs.shape == (B, nu, L, d, d) else np.broadcast_to(pred.covs, (B, nu, L, d, d))
+    cc = cc.reshape(B * nu, L, d, d)
     return cw, cm, cc, pred.lost_mass
 
 
