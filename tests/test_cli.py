@@ -35,7 +35,7 @@ def test_list(capsys):
     (["run", "robot-wall", "--steps", "x"], "positive integer"),
     (["run", "robot-wall", "--controllers", "deterministic,nope"],
      "unknown controller 'nope': neither a label of the study's controllers (deterministic, stochastic-tree, "
-     "stochastic-dp, ekf-ipopt, ekf-bonmin, particle) nor a registered name (deterministic, ekf-bonmin, "),
+     "stochastic-dp, ekf-ipopt, ekf-bonmin, particle) nor a registered name ("),     # (others' tests register more)
     (["frobnicate"], "invalid choice"),
     (["run"], "required"),
 ])

@@ -322,3 +322,46 @@ def test_a_full_disk_while_storing_runs_is_one_line(tmp_path, capsys, monkeypatc
     assert main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "No space left on device" in err[0] and "r00000.json" in err[0], err
+
+
+def _heater(hot_gain):
+    """The docs' heater, with a term that acts only above 12 degrees (where its states are)."""
+    import casadi
+    from nmpc_compare import System
+    return System(dynamics=lambda x, u: x + 0.1 * (10.0 - x) + u + hot_gain * casadi.fmax(x - 12.0, 0.0),
+                  state_dim=1, inputs=[0.0, 1.0, 2.0], process_noise=[[0.3 ** 2]],
+                  measurement_noise=[[0.5 ** 2]], name="heater")
+
+
+def _heater_study(hot_gain):
+    from nmpc_compare import MixtureFunction, Reward, StageReward
+    from nmpc_compare.study import Study, UniformBox
+    g = MixtureFunction(gm_weights=[1.0, -0.6], gm_means=[[21.0], [16.0]], gm_covs=[[[1.0]], [[4.0]]])
+    return Study(experiment="heater", system=lambda: _heater(hot_gain), reward=lambda: Reward(StageReward(g)),
+                 initial=UniformBox(low=[15.0], high=[24.0]), controllers=["deterministic"],
+                 baseline="deterministic", runs=2, steps=3, seed=1, horizon=2)
+
+
+def test_an_edit_of_the_system_that_acts_only_where_the_states_are_is_another_study(tmp_path):
+    """A review: the identity evaluated the system at 16 points near 0 only; an edit acting only
+    above 12 degrees (the heater's states are in [15, 24]) was taken for the same study, and
+    runs of the old and the new model ended up in one report."""
+    out = tmp_path / "o"
+    run_study(_heater_study(0.01), out, workers=1)
+    edited = _heater_study(0.02)
+    assert edited.legacy_identity() == _heater_study(0.01).legacy_identity()    # the old check missed it
+    with pytest.raises(StudyError, match=r"another study \(heater, stored != now: the system or the reward"):
+        run_study(edited, out, workers=1)
+
+
+def test_a_manifest_of_the_identity_before_the_box_points_is_recognised_and_upgraded(tmp_path):
+    import json
+    study = _heater_study(0.01)
+    out = tmp_path / "o"
+    run_study(study, out, workers=1)
+    manifest = json.loads((out / "study.json").read_text())
+    manifest["identity"] = study.legacy_identity()              # as the earlier code stored it
+    (out / "study.json").write_text(json.dumps(manifest))
+    outcome = run_study(study.replace(runs=3), out, workers=1)
+    assert outcome.computed == 1                                 # the two stored runs are kept
+    assert json.loads((out / "study.json").read_text())["identity"] == study.identity

@@ -690,3 +690,52 @@ def test_an_edit_to_what_a_study_files_controller_uses_is_an_edit_to_the_control
             run_study(load_experiment(str(path)).replace(runs=3), tmp_path / "out", workers=1)
     finally:
         _REGISTRY.pop("test-helper-pick", None)
+
+
+# ------------------------------------------- decisions a study must not store, exits, builds
+def test_an_index_outside_u_a_system_exit_and_a_failing_build_are_named(tmp_path):
+    """A review: the index -1 wrapped to U's last member and the run was stored as ok (with -1,
+    the value of a step not computed); a controller's SystemExit ended the study silently with
+    its exit code; an ImportError of a controller's build gave a traceback."""
+    from nmpc_compare.interface import Choice, Controller, register_controller
+
+    class IndexMinusOne(Controller):
+        """Returns the index -1 (which numpy would wrap to U's last member) from step 1 on."""
+        name = "test-index-minus-one"
+
+        def _decide(self, k, belief):
+            return Choice(input_index=0 if k == 0 else -1, predicted_value=0.0)
+
+    class Exits(Controller):
+        """Calls sys.exit in its second step (a library's "fatal error" path, say)."""
+        name = "test-exits"
+
+        def _decide(self, k, belief):
+            if k == 1:
+                raise SystemExit(4)
+            return Choice(input_index=0, predicted_value=0.0)
+
+    def missing_dependency(system, reward, *, horizon=4):
+        raise ImportError("No module named 'some_solver'")
+
+    names = ("test-index-minus-one", "test-exits", "test-missing-dependency")
+    for name, factory in zip(names, (IndexMinusOne, Exits, missing_dependency)):
+        register_controller(name, factory)
+    try:
+        study = load_experiment("robot-wall").replace(runs=2, steps=3, horizon=1,
+                                                      controllers=["deterministic", *names[:2]])
+        outcome = run_study(study, tmp_path / "o", workers=1)
+        assert outcome.failed == 4 and outcome.computed == 6
+        records = ResultStore(tmp_path / "o").records()
+        wrapped = records["test-index-minus-one"][0]
+        assert wrapped.status == "failed" and wrapped.steps_done == 1
+        assert "input_index must be an integer in [0, 3), got -1 at step 1" in wrapped.error
+        exited = records["test-exits"][1]
+        assert exited.status == "failed" and exited.steps_done == 1 and exited.error == "SystemExit: 4"
+        broken = study.replace(controllers=["deterministic", names[2]])
+        with pytest.raises(StudyError, match=r"controller 'test-missing-dependency' could not be built "
+                                             r"\(ImportError: No module named 'some_solver'\)"):
+            run_study(broken, tmp_path / "o2", workers=1)
+    finally:
+        for name in names:
+            _REGISTRY.pop(name, None)

@@ -365,11 +365,17 @@ class Study:
         """
         return identity_of(self.describe(), self.problem_fingerprint())
 
-    def problem_fingerprint(self) -> str:
+    def problem_fingerprint(self, legacy: bool = False) -> str:
         """The fingerprint of its system and reward (``_problem_fingerprint``); a time-variant
         system at every time a run or its plans reach: 0 … T + N - 2."""
         return _problem_fingerprint(*self.problem, box=(self.initial.low, self.initial.high),
-                                    times=range(self.steps + self.horizon - 1))
+                                    times=range(self.steps + self.horizon - 1), legacy=legacy)
+
+    def legacy_identity(self) -> str:
+        """The identity the code before the box points in the fingerprint gave this study: a
+        manifest that stored it is this study's, and is upgraded (its system is not checked
+        where the states are, since nothing recorded it there)."""
+        return identity_of(self.describe(), self.problem_fingerprint(legacy=True))
 
     def __reduce__(self):
         # A study loaded from a registered name or a file is re-loaded from there in a worker
@@ -567,12 +573,15 @@ def _system_parts(system, pts, times=(0,)) -> list:
     return parts
 
 
-def _problem_fingerprint(system, reward, box=None, times=(0,)) -> str:
+def _problem_fingerprint(system, reward, box=None, times=(0,), legacy: bool = False) -> str:
     """A hash of the reward's numbers and of the system evaluated at fixed points: 8 standard
     normal points x 2 or, for a system not defined there (a noise covariance that is positive
     definite only on its domain, say), 8 points inside its region, else inside ``box`` (the
-    initial states' (lower, upper)). Studies keep the first where it works: their identity.
-    A time-variant system is evaluated at each time of ``times`` (those its study reaches)."""
+    initial states' (lower, upper)); then, unless ``legacy``, also at 8 points inside ``box``
+    and 8 inside the region, where the study's states are (an edit of the model that only acts
+    there changes it too). Studies keep it as their identity; ``legacy``: the fingerprint of
+    the code before the box points, to recognise the manifests it stored. A time-variant
+    system is evaluated at each time of ``times`` (those its study reaches)."""
     rng = np.random.default_rng(12345)
     pts = rng.standard_normal((8, system.state_dim)) * 2.0
     times = tuple(times) if system.time_variant else (0,)
@@ -590,6 +599,17 @@ def _problem_fingerprint(system, reward, box=None, times=(0,)) -> str:
         except (ValueError, ArithmeticError) as exc2:
             raise StudyError(f"the system cannot be evaluated inside its region {lo.tolist()} .. {hi.tolist()}, "
                              f"where a study identifies it: {exc2}") from None
+    if not legacy:
+        for what, domain in (("the initial states' box", box), ("its region", system.region)):
+            if domain is None:
+                continue
+            lo, hi = (np.asarray(b, dtype=float) for b in domain)
+            inside = lo + (hi - lo) * np.random.default_rng(54321).uniform(size=(8, system.state_dim))
+            try:
+                parts += _system_parts(system, inside, times)
+            except (ValueError, ArithmeticError) as exc:
+                raise StudyError(f"the system cannot be evaluated inside {what} {lo.tolist()} .. {hi.tolist()}, "
+                                 f"where a study identifies it: {exc}") from None
     stages = [reward.stage(0)] if not reward.is_stage_dependent else [reward.stage(n) for n in range(64)
                                                                        if _has_stage(reward, n)]
     for s in stages:

@@ -60,6 +60,8 @@ def preflight(study: Study) -> None:
                 check(study.initial.low, study.initial.high)
         except (ValueError, TypeError, OSError) as exc:   # OSError: e.g. a saved file not found
             refused.append(f"controller {spec.label!r}: {exc}")
+        except Exception as exc:    # e.g. a missing optional dependency (ImportError) of a user's controller
+            refused.append(f"controller {spec.label!r} could not be built ({type(exc).__name__}: {exc})")
     if refused:
         raise StudyError("; ".join(refused))
 
@@ -154,8 +156,7 @@ def run_closed_loop(study: Study, label: str, run: int) -> RunRecord:
                 y = system.simulate_measurement(x, k, noise.measurement[k])
                 measurements[k] = y
                 decision = ctrl.step(k, y)
-                u = np.asarray(decision.input, dtype=float)
-                idx = int(decision.input_index)
+                u, idx = _applied(decision, system, k)
                 inputs[k], indices[k] = u, idx
                 rewards[k] = float(stage.state(x[None])[0]) + float(input_reward[idx])
                 if not np.isfinite(rewards[k]):
@@ -171,7 +172,7 @@ def run_closed_loop(study: Study, label: str, run: int) -> RunRecord:
                     raise FloatingPointError(f"the state became non-finite at step {k + 1}")
                 states[k + 1] = x
                 done = k + 1
-    except Exception as exc:  # a failed run is data, not a crash of the study
+    except (Exception, SystemExit) as exc:  # a failed run is data, not a crash of the study
         status = "failed"
         error = f"{type(exc).__name__}: {exc}"
         tb = traceback.format_exc(limit=8)
@@ -182,6 +183,21 @@ def run_closed_loop(study: Study, label: str, run: int) -> RunRecord:
                      inputs=inputs, input_indices=indices, measurements=measurements, rewards=rewards,
                      step_times=times, predicted_values=predicted, fell_back=fell_back,
                      fallback_reasons=reasons, diagnostics=diagnostics)
+
+
+def _applied(decision, system, k: int) -> tuple:
+    """The input (m,) and its index in U of a step's decision, refused unless the index is one
+    of U's and the input that member (-1 would wrap to U's last member, and is what a stored
+    run holds for a step not computed)."""
+    idx = getattr(decision, "input_index", None)
+    if isinstance(idx, bool) or not isinstance(idx, (int, np.integer)) or not 0 <= idx < system.n_inputs:
+        raise ValueError(f"the decision's input_index must be an integer in [0, {system.n_inputs}), got {idx!r} "
+                         f"at step {k}")
+    u = np.asarray(decision.input, dtype=float)
+    if u.shape != (system.input_dim,) or not np.array_equal(u, system.inputs[idx]):
+        raise ValueError(f"the decision's input {u.tolist()} is not inputs[{idx}] = {system.inputs[idx].tolist()} "
+                         f"at step {k}")
+    return u, int(idx)
 
 
 def _blank(study: Study, system, x0) -> dict:

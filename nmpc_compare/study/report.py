@@ -794,7 +794,8 @@ def _same_problem(manifest: dict, study) -> bool:
     """Whether ``study`` has the system and reward the stored runs were made with: the stored
     identity is that of the stored definition and the problem's fingerprint."""
     from .definition import identity_of
-    return identity_of(manifest.get("definition") or {}, study.problem_fingerprint()) == manifest.get("identity")
+    return manifest.get("identity") in (identity_of(manifest.get("definition") or {}, study.problem_fingerprint(legacy))
+                                        for legacy in (False, True))
 
 
 def write_report(out, *, study=None, command: str | None = None, workers: int = 1) -> StudyStatistics:
@@ -822,6 +823,10 @@ def write_report(out, *, study=None, command: str | None = None, workers: int = 
             from .loading import load_experiment
             study = naming = load_experiment(definition["source"])
             study = study.replace(**{k: definition[k] for k in ("runs", "steps", "seed", "horizon")})
+            initial = definition.get("initial") or {}
+            if initial.get("type") == "uniform":        # the box the runs were drawn from
+                from .definition import UniformBox
+                study = study.replace(initial=UniformBox(initial["low"], initial["high"]))
             # a study file edited since its runs were stored would draw another reward or system
             # next to them: the figures need the same problem (the other identity fields can
             # differ, e.g. a study made with .replace(experiment=...) from the file's)

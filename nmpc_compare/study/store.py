@@ -204,7 +204,7 @@ class ResultStore:
         self._refuse_file()
         if os.path.exists(self.manifest_path):
             stored = self.manifest()
-            if stored.get("identity") != study.identity:
+            if stored.get("identity") != study.identity and stored.get("identity") != study.legacy_identity():
                 raise StudyError(f"{self.root} holds the results of another study "
                                  f"({_differences(stored.get('definition') or {}, study)}); "
                                  f"choose another --out")
