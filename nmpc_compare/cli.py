@@ -53,6 +53,12 @@ def _nonnegative(text: str) -> int:
     return value
 
 
+def _directory(text: str) -> str:
+    if not text.strip():
+        raise argparse.ArgumentTypeError(f"expected the path of a directory, got {text!r}")
+    return text
+
+
 def _json_file(text: str) -> str:
     from .bench import check_json_path
     try:
@@ -75,13 +81,13 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--scheduler", default=None, help="Dask scheduler address (tcp://host:port)")
     r.add_argument("--controllers", default=None,
                    help="comma-separated controller labels or registered names (the baseline is always included)")
-    r.add_argument("--out", default=None, help="output directory (default: out/<experiment>)")
+    r.add_argument("--out", default=None, type=_directory, help="output directory (default: out/<experiment>)")
     r.add_argument("--fail-fast", action="store_true", help="stop at the first failed run")
     r.add_argument("--retry-failed", action="store_true",
                    help="compute the runs stored as failed again (otherwise a failed run is kept)")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
     rep = sub.add_parser("report", help="rebuild the report from the stored results in DIR")
-    rep.add_argument("dir", help="an output directory of `nmpc-compare run`")
+    rep.add_argument("dir", type=_directory, help="an output directory of `nmpc-compare run`")
     sub.add_parser("list", help="list the registered experiments and controllers")
     b = sub.add_parser("bench", help="measure step times, horizon scaling, accuracy and study wall time")
     b.add_argument("--quick", action="store_true", help="fewer repetitions, no study wall time")
@@ -131,7 +137,7 @@ def _run(args) -> int:
         changes["controllers"] = _select_controllers(study, args.controllers)
     if changes:
         study = study.replace(**changes)
-    out = args.out or os.path.join("out", study.experiment)
+    out = args.out if args.out is not None else os.path.join("out", study.experiment)
     command = "nmpc-compare " + " ".join(shlex.quote(a) for a in args.argv)
     outcome = run_study(study, out, workers=args.workers, scheduler=args.scheduler,
                         fail_fast=args.fail_fast, retry_failed=args.retry_failed,

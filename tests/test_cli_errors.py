@@ -365,3 +365,24 @@ def test_a_manifest_of_the_identity_before_the_box_points_is_recognised_and_upgr
     outcome = run_study(study.replace(runs=3), out, workers=1)
     assert outcome.computed == 1                                 # the two stored runs are kept
     assert json.loads((out / "study.json").read_text())["identity"] == study.identity
+
+
+def test_report_waits_for_no_study_and_an_empty_out_is_refused(tmp_path, capsys):
+    """A review: `report DIR` while a study wrote runs took no lock (summary.json from a partial
+    snapshot next to a complete report.md); `--out ""` silently wrote to out/<experiment>."""
+    from nmpc_compare.study import ResultStore
+    out = str(tmp_path / "o")
+    argv = ["run", "robot-wall", "--runs", "1", "--steps", "2", "--controllers", "deterministic",
+            "--workers", "1", "--no-progress"]
+    assert main(argv + ["--out", out]) == 0
+    capsys.readouterr()
+    with ResultStore(out).lock():                     # as a running study holds it
+        assert main(["report", out]) == 2
+        assert "is being written by another run of a study right now" in one_line_error(capsys)
+    assert main(["report", out]) == 0
+    capsys.readouterr()
+    for where in ("", "  "):
+        assert main(argv + ["--out", where]) == 2
+        assert f"expected the path of a directory, got {where!r}" in one_line_error(capsys)
+    assert main(["report", str(tmp_path / "none")]) == 2          # refused, and not created
+    assert "holds no study" in one_line_error(capsys) and not (tmp_path / "none").exists()

@@ -120,3 +120,83 @@ def test_sigterm_ends_the_study_cleanly_and_it_resumes(tmp_path):
     rerun = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert rerun.returncode == 0, rerun.stderr
     assert f"{32 - done} (controller, run) pairs computed, {done} already stored" in rerun.stderr
+
+
+HANGING_STUDY = '''
+import time
+from nmpc_compare.interface import Choice, Controller, register_controller
+from experiments.robot_wall import make_study
+
+
+@register_controller("hangs-in-run-1")
+class HangsInRun1(Controller):
+    """Input 0, but hangs (as in a solver that never returns) in the second run it is reset for."""
+    name = "hangs-in-run-1"
+    resets = 0
+
+    def _reset(self):
+        type(self).resets += 1
+
+    def _decide(self, k, belief):
+        if type(self).resets == 2:
+            time.sleep(3600)
+        return Choice(input_index=0, predicted_value=0.0)
+
+
+study = make_study().replace(experiment="hang", runs=4, steps=3, horizon=1,
+                             controllers=["deterministic", "hangs-in-run-1"])
+'''
+
+
+def test_sigterm_with_a_hung_controller_in_a_pool_ends_the_study(tmp_path):
+    """A review: SIGTERM reaches the study's process only (Ctrl-C reaches the workers too), and
+    leaving the pool waited for the pairs in flight: forever for a hung controller."""
+    path = tmp_path / "hang_study.py"
+    path.write_text(HANGING_STUDY)
+    out = str(tmp_path / "o")
+    marker = f"NMPC_COMPARE_TEST_MARKER=hang-{os.getpid()}"
+    env = {**os.environ, marker.split("=")[0]: marker.split("=")[1]}
+    cmd = [sys.executable, "-m", "nmpc_compare.cli", "run", str(path), "--workers", "2", "--no-progress",
+           "--out", out]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env,
+                            cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    try:
+        deadline = time.monotonic() + 120
+        while count_runs(out) < 5 and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)       # the deterministic runs and one of the other's are stored
+        assert proc.poll() is None, proc.stderr.read().decode()
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            for pid in _processes_with(marker):
+                os.kill(pid, signal.SIGKILL)
+            proc.wait(30)
+    assert proc.returncode == 143, proc.stderr.read().decode()
+    assert count_runs(out) >= 5                      # what was finished is kept
+    assert not _gone_within(marker, 20)
+
+
+def test_sigkill_while_the_report_draws_in_a_pool_leaves_no_workers_behind(tmp_path):
+    """A review: the figures' pool had no watch of its parent, so a SIGKILL while they were
+    drawn left its workers (and with them the fork server) running for good."""
+    marker = f"NMPC_COMPARE_TEST_MARKER=draw-{os.getpid()}"
+    env = {**os.environ, marker.split("=")[0]: marker.split("=")[1]}
+    code = ("import time\nfrom nmpc_compare.study.report import _draw\n"
+            "_draw([(time.sleep, (120,)), (time.sleep, (120,))], 2)\n")
+    proc = subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 60
+        while len(_processes_with(marker)) < 4 and time.monotonic() < deadline:   # it, fork server, 2 workers
+            time.sleep(0.1)
+        assert len(_processes_with(marker)) >= 4
+        time.sleep(0.5)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(30)
+        left = _gone_within(marker, 20)
+    finally:
+        for pid in _processes_with(marker):
+            os.kill(pid, signal.SIGKILL)
+    assert not left, f"processes left behind: {left}"

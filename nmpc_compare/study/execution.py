@@ -396,6 +396,14 @@ def _pool_pass(study, todo, workers, running: str):
                 finished, pending = wait(pending, return_when=FIRST_COMPLETED)
                 for fut in finished:
                     yield fut.result()
+        except KeyboardInterrupt:
+            # SIGTERM reaches this process only (Ctrl-C reaches the workers too): stop them, or
+            # leaving the pool would wait for the pairs in flight, and forever for a hung one
+            # (what they were computing is not finished, so nothing stored is lost)
+            for proc in list((getattr(ex, "_processes", None) or {}).values()):
+                with contextlib.suppress(Exception):
+                    proc.terminate()
+            raise
         finally:
             for fut in pending:
                 fut.cancel()

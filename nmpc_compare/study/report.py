@@ -778,8 +778,10 @@ def _draw(jobs, workers: int) -> list:
     from concurrent.futures import ProcessPoolExecutor
 
     # the same fork server as the study's pool (already running after a study: no re-import)
+    from .execution import _watch_parent        # a SIGKILL here must not leave them behind either
     ctx = multiprocessing.get_context("forkserver")
-    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx) as ex:
+    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx, initializer=_watch_parent,
+                             initargs=(os.getpid(),)) as ex:
         futures = [ex.submit(fn, *args) for fn, args in jobs]
         done = []
         for (fn, args), f in zip(jobs, futures):
@@ -810,6 +812,13 @@ def write_report(out, *, study=None, command: str | None = None, workers: int = 
     if getattr(multiprocessing.current_process(), "_inheriting", False):
         from .execution import _GUARD_HINT     # a worker re-importing the main script
         raise RuntimeError(f"write_report was called while a worker process was starting: {_GUARD_HINT}")
+    store = ResultStore(out)
+    store.manifest()                    # a directory without a study is refused, not created
+    with store.lock():                  # not while a study writes runs: one snapshot of them
+        return _write_report(out, study, command, workers)
+
+
+def _write_report(out, study, command, workers) -> StudyStatistics:
     definition, records, stats = load_results(out)
     edited = unloadable = None
     root = ResultStore(out).root

@@ -254,10 +254,12 @@ class ResultStore:
         self._refuse_file()
         self._refuse_foreign()            # before the lock file is put into it
         try:
+            existed = os.path.isdir(self.root)
             os.makedirs(self.root, exist_ok=True)
             fh = open(os.path.join(self.root, LOCK), "a+")
         except OSError as exc:
-            raise StudyError(f"cannot create the output directory {self.root} "
+            what = "write to" if existed else "create"
+            raise StudyError(f"cannot {what} the output directory {self.root} "
                              f"({exc.strerror or exc}); choose another --out") from None
         try:
             try:
