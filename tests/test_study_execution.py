@@ -2,6 +2,7 @@
 
 import json
 import os
+import time
 
 import numpy as np
 import pytest
@@ -87,6 +88,58 @@ def test_a_real_dask_cluster_gives_the_serial_results(tmp_path):
     assert outcome.computed == 6 and again.computed == 0 and again.skipped == 6
     r1, r2 = all_records(tmp_path / "serial", study), all_records(tmp_path / "dask", study)
     assert all(r1[k].same_result(r2[k]) for k in r1)
+
+
+def _stored(out) -> int:
+    runs = os.path.join(out, "runs")
+    return sum(len(os.listdir(os.path.join(runs, k))) for k in os.listdir(runs)) if os.path.isdir(runs) else 0
+
+
+def test_a_dask_scheduler_that_dies_mid_study_gives_one_line_and_keeps_the_runs(tmp_path):
+    """A review: a scheduler killed during a study gave a FutureCancelledError traceback (exit 1)."""
+    import socket
+    import subprocess
+    import sys
+    import threading
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    address = f"tcp://127.0.0.1:{port}"
+    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
+    scheduler = subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1",
+                                  "--port", str(port), "--dashboard-address", ":0"], **quiet)
+    worker = subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker", address, "--nworkers", "1",
+                               "--nthreads", "1", "--no-dashboard"], **quiet)
+    out = str(tmp_path / "o")
+    killed = []
+
+    def kill_when_some_are_stored():
+        while scheduler.poll() is None:
+            if _stored(out) >= 4:
+                scheduler.kill()
+                killed.append(_stored(out))
+            time.sleep(0.1)
+    try:
+        threading.Thread(target=kill_when_some_are_stored, daemon=True).start()
+        study = STUDY.replace(runs=300, steps=40)
+        with pytest.raises(StudyError) as err:
+            run_study(study, out, scheduler=address)
+    finally:
+        for proc in (scheduler, worker):
+            proc.kill()
+            proc.wait(30)
+    message = str(err.value)
+    assert message.startswith("lost the connection to the Dask scheduler") and "\n" not in message
+    assert "the runs stored so far are kept" in message
+    assert killed and _stored(out) >= killed[0]
+    # what is stored equals the serial computation
+    for spec in study.controllers:
+        for r in range(300):
+            got = ResultStore(out).read(spec.key, r)
+            if got is not None:
+                assert got.same_result(run_closed_loop(study, spec.label, r))
+                break
 
 
 def test_another_study_is_refused(tmp_path):

@@ -25,7 +25,7 @@ import sys
 import time
 import traceback
 from collections.abc import Iterable
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, CancelledError, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 
@@ -454,8 +454,9 @@ def _dask(study, todo, client, fail_fast: bool = False):
                 return None
             return _died_record(study, *futures[fut], f"the Dask workers {_DIED} "
                                                       f"(KilledWorker: {exc}); a crash in native code?")
-        except (CommClosedError, TimeoutError) as exc:
-            raise StudyError(f"lost the connection to the Dask scheduler ({type(exc).__name__}: {exc}); "
+        except (CommClosedError, TimeoutError, CancelledError) as exc:   # Cancelled: "scheduler-connection-lost"
+            why = " ".join(str(exc).split())            # one line
+            raise StudyError(f"lost the connection to the Dask scheduler ({type(exc).__name__}: {why}); "
                              f"the runs stored so far are kept: re-run the same command to continue") from None
 
     try:
