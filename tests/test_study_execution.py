@@ -142,6 +142,34 @@ def test_a_dask_scheduler_that_dies_mid_study_gives_one_line_and_keeps_the_runs(
                 break
 
 
+def test_a_scheduler_address_where_no_dask_answers_is_refused_not_waited_for(tmp_path, monkeypatch):
+    """A review: --scheduler at the dashboard's port (or any HTTP server) hung for good."""
+    import subprocess
+    import socket
+    import sys
+    from nmpc_compare.study import execution
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    server = subprocess.Popen([sys.executable, "-m", "http.server", str(port), "--bind", "127.0.0.1"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            with socket.socket() as probe:
+                if probe.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            time.sleep(0.1)
+        monkeypatch.setattr(execution, "CONNECT_TIMEOUT_S", 2)
+        with pytest.raises(StudyError, match=r"no Dask scheduler answered at 'tcp://127.0.0.1:\d+' \(--scheduler\) "
+                                             r"within 3 s: .*the dashboard's port"):
+            run_study(STUDY.replace(runs=1), tmp_path / "o", scheduler=f"tcp://127.0.0.1:{port}")
+    finally:
+        server.kill()
+        server.wait(30)
+
+
 def test_another_study_is_refused(tmp_path):
     run_study(STUDY.replace(runs=1), tmp_path, workers=1)
     with pytest.raises(StudyError, match="another study"):

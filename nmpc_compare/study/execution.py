@@ -409,6 +409,10 @@ def _pool_pass(study, todo, workers, running: str):
                 fut.cancel()
 
 
+#: Seconds to wait for a Dask scheduler to answer (the handshake gets half as long again).
+CONNECT_TIMEOUT_S = 20
+
+
 def _connect(address):
     """(client, owned): a ``distributed.Client`` for ``address`` (or the given client)."""
     try:
@@ -423,10 +427,28 @@ def _connect(address):
     if not isinstance(address, str):
         raise TypeError(f"scheduler must be a Dask scheduler address (str), a cluster or a distributed.Client, "
                         f"got {type(address).__name__}")
-    try:
-        return Client(address, timeout="20s"), True
-    except (OSError, TimeoutError, ValueError) as exc:   # ValueError: a malformed address
+    # in a thread: against something that accepts the connection but is no scheduler (the
+    # dashboard's port, any HTTP server) the handshake waits forever, whatever the timeout
+    box: dict = {}
+
+    def connect():
+        try:
+            box["client"] = Client(address, timeout=f"{CONNECT_TIMEOUT_S}s")
+        except BaseException as exc:     # handed to the caller
+            box["error"] = exc
+    thread = threading.Thread(target=connect, daemon=True, name="nmpc-compare-dask-connect")
+    thread.start()
+    thread.join(1.5 * CONNECT_TIMEOUT_S)
+    if thread.is_alive():
+        raise StudyError(f"no Dask scheduler answered at {address!r} (--scheduler) within {1.5 * CONNECT_TIMEOUT_S:g} s: "
+                         f"something accepted the connection but did not speak Dask's protocol (the "
+                         f"dashboard's port instead of the scheduler's?)")
+    exc = box.get("error")
+    if isinstance(exc, (OSError, TimeoutError, ValueError)):   # ValueError: a malformed address
         raise StudyError(f"cannot connect to the Dask scheduler (--scheduler) at {address!r}: {exc}") from None
+    if exc is not None:
+        raise exc
+    return box["client"], True
 
 
 def _dask(study, todo, client, fail_fast: bool = False):
