@@ -732,10 +732,11 @@ from experiments.robot_wall import make_study
 from nmpc_compare.interface import Choice, Controller, register_controller
 
 OFFSET = 0
+CFG = {"shift": 0, "order": [0, 1, 2]}
 
 
 def pick(k):
-    return (k + OFFSET) % 3
+    return CFG["order"][(k + OFFSET + CFG["shift"]) % 3]
 
 
 class Base(Controller):
@@ -753,12 +754,15 @@ study = make_study().replace(experiment="helper", runs=1, steps=3, horizon=2, co
 """
 
 
-@pytest.mark.parametrize("edit", [("return (k + OFFSET) % 3", "return (k + OFFSET + 1) % 3"),   # a helper
+@pytest.mark.parametrize("edit", [("(k + OFFSET + CFG", "(k + 1 + OFFSET + CFG"),             # a helper
                                   ("OFFSET = 0", "OFFSET = 1"),                                   # a constant
+                                  ('"shift": 0', '"shift": 1'),                                   # a dict's value
+                                  ("[0, 1, 2]", "[2, 1, 0]"),                                     # a list in it
                                   ("input_index=pick(k)", "input_index=pick(k + 1)")])            # a base class
 def test_an_edit_to_what_a_study_files_controller_uses_is_an_edit_to_the_controller(tmp_path, edit):
     """Only the registered class's own source had been hashed: an edited helper function,
-    module constant or base class in the study file stored changed runs next to the old ones."""
+    module constant or base class in the study file stored changed runs next to the old ones
+    (and later, a review: an edited dict or list of settings did)."""
     path = tmp_path / "helper.py"
     try:
         path.write_text(HELPER_STUDY)

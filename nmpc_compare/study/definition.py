@@ -159,8 +159,9 @@ def _user_code_hash(name: str) -> str | None:
 def _code_closure(obj) -> list:
     """The source of ``obj`` (a function or class) and of the functions and classes of its own
     module that it refers to by global name, followed transitively (base classes included), and
-    the values of the plain module constants they read (numbers, strings, tuples, arrays): an
-    edit to a helper the controller calls is an edit to the controller. Sorted, for a stable hash."""
+    the values of the plain module constants they read (numbers, strings, arrays, and tuples,
+    lists, dicts and sets of them): an edit to a helper the controller calls, or to a table it
+    reads, is an edit to the controller. Sorted, for a stable hash."""
     import inspect
     import types
 
@@ -199,12 +200,36 @@ def _code_closure(obj) -> list:
             value = getattr(module, name, None) if module is not None else None
             if (inspect.isfunction(value) or inspect.isclass(value)) and value.__module__ == home:
                 todo.append(value)
-            elif isinstance(value, (bool, int, float, complex, str, bytes, tuple)):
-                parts.add(f"{name} = {value!r}")
-            elif isinstance(value, np.ndarray):
-                digest = hashlib.sha256(np.ascontiguousarray(value).tobytes()).hexdigest()[:16]
-                parts.add(f"{name} = array {value.dtype} {value.shape} {digest}")
+            else:
+                plain = _plain_value(value)
+                if plain is not None:
+                    parts.add(f"{name} = {plain}")
     return sorted(parts)
+
+
+def _plain_value(value, depth: int = 0) -> str | None:
+    """A canonical text of a plain module constant: numbers, strings, None, arrays (by digest),
+    and tuples, lists, dicts and sets of them (a configuration table); None for anything else."""
+    if isinstance(value, (bool, int, float, complex, str, bytes)) or (isinstance(value, tuple) and depth == 0):
+        return repr(value)           # (a tuple at the top as the code before dicts and lists gave it)
+    if value is None:
+        return "None"
+    if isinstance(value, np.ndarray):
+        digest = hashlib.sha256(np.ascontiguousarray(value).tobytes()).hexdigest()[:16]
+        return f"array {value.dtype} {value.shape} {digest}"
+    if depth > 8 or not isinstance(value, (tuple, list, dict, set, frozenset)):
+        return None
+    if isinstance(value, dict):
+        items = [(_plain_value(k, depth + 1), _plain_value(v, depth + 1)) for k, v in value.items()]
+        if any(k is None or v is None for k, v in items):
+            return None
+        return "{" + ", ".join(f"{k}: {v}" for k, v in sorted(items)) + "}"
+    members = [_plain_value(v, depth + 1) for v in value]
+    if any(m is None for m in members):
+        return None
+    if isinstance(value, (set, frozenset)):
+        members = sorted(members)
+    return f"{type(value).__name__}[" + ", ".join(members) + "]"
 
 
 def _content_hash(path: str) -> str:
