@@ -327,7 +327,7 @@ def test_a_damaged_run_file_is_named_with_its_repair(tmp_path):
     good, before = open(path).read(), ResultStore(tmp_path).read(key, 1)
     with open(path, "w") as fh:
         fh.write(good[:500])                          # truncated from outside
-    with pytest.raises(StudyError, match=r"the run file .*r00001\.json is damaged .*delete it"):
+    with pytest.raises(StudyError, match=r"1 run file\(s\) .*r00001\.json is damaged \(JSONDecodeError: .*; delete them"):
         write_report(tmp_path)
     os.remove(path)
     run_study(study, tmp_path, workers=1)             # the repair the message gives
@@ -824,3 +824,40 @@ def test_an_index_outside_u_a_system_exit_and_a_failing_build_are_named(tmp_path
     finally:
         for name in names:
             _REGISTRY.pop(name, None)
+
+
+def test_run_files_from_another_study_or_of_the_wrong_length_are_refused_all_at_once(tmp_path):
+    """A review: run files copied in from a study with another seed were taken as this study's,
+    and a file with a shortened rewards array went into summary.json (then the figures raised);
+    damaged files were refused one per command."""
+    import shutil
+    from nmpc_compare.study import write_report
+    study = STUDY.replace(runs=3)
+    a, b = tmp_path / "a", tmp_path / "b"
+    run_study(study.replace(runs=2), a, workers=1)
+    run_study(study.replace(seed=7), b, workers=1)
+    for spec in study.controllers:                           # run 2 of seed 7 copied into a
+        shutil.copy(b / "runs" / spec.key / "r00002.json", a / "runs" / spec.key / "r00002.json")
+    assert run_study(study, a, workers=1).computed == 0            # taken as done: the report reads them
+    with pytest.raises(StudyError, match=r"2 run file\(s\) in .* cannot be used: .*r00002.json was computed for "
+                                         r"another study .*; delete them and run the study's command again"):
+        write_report(a)
+    for spec in study.controllers:
+        os.unlink(a / "runs" / spec.key / "r00002.json")
+    run_study(study, a, workers=1)
+    key = study.controllers[0].key
+    path = a / "runs" / key / "r00001.json"
+    data = json.loads(path.read_text())
+    data["rewards"] = data["rewards"][:-2]
+    path.write_text(json.dumps(data))
+    with pytest.raises(StudyError, match=r"1 run file\(s\) .*r00001.json is damaged \(rewards has 4 entries where "
+                                         r"the study's 6 steps give 6\)"):
+        write_report(a)
+    # a file written before the study was recorded in it (no "study" field) is this study's
+    reference = ResultStore(a).read(study.controllers[1].key, 1)
+    old = reference.to_json()
+    old.pop("study")
+    (a / "runs" / study.controllers[1].key / "r00001.json").write_text(json.dumps(old))
+    path.write_text(json.dumps(ResultStore(a).read(study.controllers[1].key, 0).to_json() | {"key": key}))
+    with pytest.raises(StudyError, match=r"1 run file\(s\) .*r00001.json holds run 0 of"):
+        write_report(a)

@@ -182,7 +182,7 @@ def run_closed_loop(study: Study, label: str, run: int) -> RunRecord:
                      status=status, error=error, traceback=tb, steps_done=done, states=states,
                      inputs=inputs, input_indices=indices, measurements=measurements, rewards=rewards,
                      step_times=times, predicted_values=predicted, fell_back=fell_back,
-                     fallback_reasons=reasons, diagnostics=diagnostics)
+                     fallback_reasons=reasons, diagnostics=diagnostics, study=study.identity)
 
 
 def _applied(decision, system, k: int) -> tuple:
@@ -221,7 +221,8 @@ def _died_record(study: Study, label: str, run: int, why: str) -> RunRecord:
     system, _ = study.problem
     x0 = run_noise(study, run, system.state_dim, system.measurement_dim).x0
     return RunRecord(label=label, key=spec.key, name=spec.name, settings=dict(spec.settings), run=run,
-                     status="failed", error=why, traceback=None, steps_done=0, **_blank(study, system, x0))
+                     status="failed", error=why, traceback=None, steps_done=0, study=study.identity,
+                     **_blank(study, system, x0))
 
 
 def _task(study: Study, label: str, run: int, running: str | None = None) -> RunRecord:

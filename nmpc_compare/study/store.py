@@ -40,7 +40,9 @@ class RunRecord:
     """One closed loop: (T+1, d) states, (T, m) inputs, (T,) input indices, (T, p) measurements,
     (T,) rewards at the true states, (T,) step wall times, (T,) predicted values, (T,) fallback
     flags and reasons, per-step diagnostics (their JSON-serialisable part); status "ok" or
-    "failed" with the error message; ``steps_done`` steps completed before a failure.
+    "failed" with the error message; ``steps_done`` steps completed before a failure;
+    ``study``: the identity of the study it was computed for (None in files written before it
+    was recorded), checked when a study's runs are read.
 
     Stored as strict JSON: a non-finite number is null, read back as NaN in the float arrays
     and as None in the diagnostics (and +-inf reads back as NaN)."""
@@ -64,6 +66,7 @@ class RunRecord:
     fell_back: np.ndarray
     fallback_reasons: list
     diagnostics: list
+    study: str | None = None
 
     @property
     def ok(self) -> bool:
@@ -93,7 +96,26 @@ class RunRecord:
         a, b = self.to_json(), other.to_json()
         a.pop("step_times"), b.pop("step_times")
         a.pop("traceback"), b.pop("traceback")
+        a.pop("study"), b.pop("study")           # (None in files from before it was recorded)
         return dumps_strict(a, sort_keys=True) == dumps_strict(b, sort_keys=True)   # NaN as stored: null
+
+
+def _mismatch(record: RunRecord, key: str, run: int, steps: int, identity: str) -> str | None:
+    """Why a stored record is not run ``run`` of the study of ``identity`` with ``steps`` steps
+    (its controller's folder ``key``), or None."""
+    if record.study is not None and record.study != identity:
+        return "was computed for another study (copied in from another output directory?)"
+    if record.run != run or record.key != key:
+        return f"holds run {record.run} of {record.key!r}"
+    lengths = {"states": steps + 1, "inputs": steps, "input_indices": steps, "measurements": steps,
+               "rewards": steps, "step_times": steps, "predicted_values": steps, "fell_back": steps,
+               "fallback_reasons": steps, "diagnostics": steps}
+    for name, n in lengths.items():
+        value = getattr(record, name)
+        if len(value) != n or (isinstance(value, np.ndarray) and name in ("states", "inputs", "measurements")
+                               and value.ndim != 2):
+            return f"is damaged ({name} has {len(value)} entries where the study's {steps} steps give {n})"
+    return None
 
 
 def atomic_write_text(path: str, text: str) -> None:
@@ -311,11 +333,31 @@ class ResultStore:
                              f"run the study's command again to compute that run anew") from None
 
     def records(self, definition: dict | None = None) -> dict[str, list]:
-        """{label: [RunRecord or None for a missing run] * runs} for the stored (or given) definition."""
-        definition = self.manifest()["definition"] if definition is None else definition
+        """{label: [RunRecord or None for a missing run] * runs} for the stored (or given) definition.
+
+        A run file that is damaged, has arrays of other lengths than the study's steps, or was
+        computed for another study (copied in from another output directory) is refused, all
+        such files at once, naming them."""
+        manifest = self.manifest()
+        definition = manifest["definition"] if definition is None else definition
         from .definition import ControllerSpec
-        out = {}
+        out, bad = {}, []
         for c in definition["controllers"]:
             spec = ControllerSpec(c["name"], c["settings"], c["label"])
-            out[spec.label] = [self.read(spec.key, r) for r in range(definition["runs"])]
+            got = []
+            for r in range(definition["runs"]):
+                try:
+                    record = self.read(spec.key, r)
+                except StudyError as exc:
+                    record, why = None, "is damaged " + str(exc).split(" is damaged ", 1)[-1].split("; delete it", 1)[0]
+                else:
+                    why = record and _mismatch(record, spec.key, r, int(definition["steps"]), manifest["identity"])
+                if why:
+                    bad.append(f"{self.path(spec.key, r)} {why}")
+                got.append(record)
+            out[spec.label] = got
+        if bad:
+            more = f" and {len(bad) - 3} more" if len(bad) > 3 else ""
+            raise StudyError(f"{len(bad)} run file(s) in {self.runs_dir} cannot be used: " + "; ".join(bad[:3]) + more
+                             + "; delete them and run the study's command again to compute those runs anew")
         return out
