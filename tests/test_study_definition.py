@@ -359,6 +359,12 @@ def test_a_name_settings_label_triple_is_a_controller_spec():
         make(controllers=[("stochastic-tree", {}, "a", "b")])
     with pytest.raises(ValueError, match="controller label must be a non-empty string without '/'"):
         make(controllers=[("stochastic-tree", {}, "a/b")])
+    # a review: a 260-character label failed at the folder, blamed on --out ("File name too long")
+    with pytest.raises(ValueError, match=r"controller label must be at most 200 bytes long \(its runs' folder "
+                                         r"is named after it\), got 260"):
+        make(controllers=[("stochastic-tree", {}, "t" * 260)])
+    long_ok = make(controllers=[("stochastic-tree", {}, "t" * 200)], baseline="t" * 200)
+    assert len(long_ok.spec("t" * 200).key.encode()) <= 255
 
 
 def test_duplicate_labels_say_how_to_label_them():

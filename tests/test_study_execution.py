@@ -861,3 +861,10 @@ def test_run_files_from_another_study_or_of_the_wrong_length_are_refused_all_at_
     path.write_text(json.dumps(ResultStore(a).read(study.controllers[1].key, 0).to_json() | {"key": key}))
     with pytest.raises(StudyError, match=r"1 run file\(s\) .*r00001.json holds run 0 of"):
         write_report(a)
+
+
+def test_temporary_files_a_kill_left_in_the_top_folder_are_removed_on_the_next_run(tmp_path):
+    run_study(STUDY.replace(runs=1), tmp_path, workers=1)
+    (tmp_path / ".tmp-x1y2.part").write_text('{"half": ')          # a summary write cut short
+    run_study(STUDY.replace(runs=1), tmp_path, workers=1)
+    assert not [n for n in os.listdir(tmp_path) if n.startswith(".tmp-")]

@@ -74,6 +74,11 @@ class UniformBox:
         return {"type": "uniform", "low": list(self.low), "high": list(self.high)}
 
 
+#: A controller label's longest UTF-8 encoding: its runs' folder, label-hash, is one file name
+#: (at most 255 bytes on common file systems).
+MAX_LABEL_BYTES = 200
+
+
 @dataclass(frozen=True)
 class ControllerSpec:
     """A controller of the study: registry ``name``, keyword ``settings``, and a unique ``label``
@@ -98,8 +103,11 @@ class ControllerSpec:
             raise TypeError(f"settings of controller {self.name!r} must be JSON-serialisable ({exc})") from None
         object.__setattr__(self, "settings", MappingProxyType(dict(self.settings)))
         label = self.name if self.label is None else self.label
-        if not isinstance(label, str) or not label or "/" in label:
+        if not isinstance(label, str) or not label or "/" in label or "\0" in label:
             raise ValueError(f"controller label must be a non-empty string without '/', got {label!r}")
+        if len(label.encode()) > MAX_LABEL_BYTES:       # its runs' folder is label-hash: a file name
+            raise ValueError(f"controller label must be at most {MAX_LABEL_BYTES} bytes long (its runs' folder "
+                             f"is named after it), got {len(label.encode())}: {label[:40]!r}...")
         object.__setattr__(self, "label", label)
 
     @property

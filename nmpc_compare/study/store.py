@@ -236,6 +236,7 @@ class ResultStore:
             self._refuse_foreign()
         try:
             os.makedirs(self.runs_dir, exist_ok=True)
+            self._clean(self.root)       # of a manifest, summary or report write that a kill cut short
             for spec in study.controllers:
                 os.makedirs(os.path.join(self.runs_dir, spec.key), exist_ok=True)
                 self._clean(os.path.join(self.runs_dir, spec.key))
