@@ -182,7 +182,14 @@ def varying_noise(quick: bool, progress=print) -> dict:
 
 
 def run_bench(quick: bool = False, progress=print) -> dict:
-    """Run every benchmark; returns the JSON-ready dictionary of figures."""
+    """Run every benchmark; returns the JSON-ready dictionary of figures. Builds and steps run
+    with BLAS on one thread, as a study computes them (``execution._one_blas_thread``)."""
+    from .study.execution import _one_blas_thread
+    with _one_blas_thread():
+        return _run_bench(quick, progress)
+
+
+def _run_bench(quick: bool, progress) -> dict:
     system, reward = robot_wall_system(), robot_wall_reward()
     ys = _measurements(12 if quick else 40)
     rounds = 1 if quick else 3
