@@ -176,7 +176,9 @@ def varying_noise(quick: bool, progress=print) -> dict:
            "online_grid_points": fast.grid.n_points}
     if not quick:
         progress("varying_noise build (the pairwise one takes several seconds) ...")
-        out["build_s"] = {"windowed": controller(False, 3, [20, 15, 16])[1],
+        # the windowed build a median of 3 after a warm-up (its first call in a process loads
+        # compiled kernels); the pairwise one, seconds long, once
+        out["build_s"] = {"windowed": _median_call(lambda: controller(False, 3, [20, 15, 16]), 3),
                           "pairwise": controller(True, 3, [20, 15, 16])[1]}
     return out
 
