@@ -115,6 +115,17 @@ def test_every_record_figure_gives_a_controller_the_same_colour(robot_out):
         assert set(np.round(applied, 12)) <= {-0.2, 0.0, 0.2}
 
 
+def test_the_differences_figure_plots_each_run_as_controller_minus_baseline():
+    """A mutation audit: the figure's sign flipped (baseline minus controller) had survived."""
+    from nmpc_compare.study.statistics import study_statistics
+    records = {"base": [_record("base", r, [0.5, 0.5, 0.5]) for r in range(3)],
+               "a": [_record("a", r, [0.5 + 0.1 * (r + 1)] * 3) for r in range(3)]}
+    stats = study_statistics(records, "base")
+    ax = differences_figure(records, "base", stats).axes[0]
+    points = [col for col in ax.collections if col.get_offsets().shape[0] == 3][0]
+    np.testing.assert_allclose(np.sort(points.get_offsets()[:, 0]), [0.1, 0.2, 0.3], rtol=1e-12)
+
+
 # ------------------------------------------------- report.md: what its columns and notes say
 def _record(label, run, rewards, status="ok", diagnostics=None):
     from nmpc_compare.study.store import RunRecord

@@ -868,3 +868,11 @@ def test_temporary_files_a_kill_left_in_the_top_folder_are_removed_on_the_next_r
     (tmp_path / ".tmp-x1y2.part").write_text('{"half": ')          # a summary write cut short
     run_study(STUDY.replace(runs=1), tmp_path, workers=1)
     assert not [n for n in os.listdir(tmp_path) if n.startswith(".tmp-")]
+
+
+def test_a_sampling_controller_gives_the_same_run_twice_from_the_runs_own_generator():
+    """A mutation audit: resetting the controller with fresh entropy instead of the run's own
+    generator had survived (the studies compared were of deterministic controllers)."""
+    study = STUDY.replace(runs=2, steps=4, controllers=["deterministic", ("particle", {"n_particles": 20})])
+    first = run_closed_loop(study, "particle", 1)
+    assert first.ok and first.same_result(run_closed_loop(study, "particle", 1))

@@ -324,6 +324,17 @@ def test_the_wilcoxon_p_value_with_ties_among_17_to_50_differences_is_exact():
     assert c.wilcoxon.statistic == pytest.approx(stats.wilcoxon(tied, method="asymptotic").statistic)
 
 
+def test_the_sign_test_leaves_ties_out():
+    """A mutation audit: counting ties as losses (binomtest over all pairs) had survived. 7 wins,
+    1 loss and 4 ties: two-sided p = 2 (C(8,7) + C(8,8)) / 2^8, counted by hand."""
+    from math import comb
+    xb = np.linspace(0.2, 0.8, 12)
+    diff = np.array([0.1, 0.2, 0.05, 0.3, 0.15, 0.12, 0.08, -0.1, 0.0, 0.0, 0.0, 0.0])
+    c = paired_comparison("a", "b", xb + diff, xb)
+    assert (c.wins, c.ties, c.losses) == (7, 4, 1)
+    assert c.sign.pvalue == pytest.approx(2 * (comb(8, 7) + comb(8, 8)) / 2 ** 8, rel=1e-12)
+
+
 def test_differences_at_rounding_level_are_ties_not_an_infinite_effect():
     """The same controller through another summation order: rewards equal up to an ulp. A
     review found d_z = inf, no t-test, and a win rate and rank tests computed on the noise."""
@@ -374,6 +385,15 @@ def test_the_ratio_interval_covers_the_ratio_of_means_where_the_normalised_one_d
     assert done > 0.99 * reps
     assert 0.89 < ratio_hits / done < 0.97          # the delta method: close to its 95 % (0.925 here)
     assert normalised_hits / done < 0.6              # the t-test's interval is not one for the ratio
+    # a ratio far from 1 (a mutation audit: dividing the half-width by mean(a), not mean(b),
+    # had survived at a ratio of 1.2)
+    hits = 0
+    for _ in range(400):
+        xb = rng.normal(1.0, 0.3, 30)
+        xa = 3.0 * xb + rng.normal(0.0, 0.3, 30)
+        lo, hi = paired_comparison("a", "b", xa, xb).ratio_ci95
+        hits += lo <= 3.0 <= hi
+    assert 0.90 < hits / 400 < 0.98
     # for equal means with little spread both agree closely (the robot-wall case)
     xb = rng.uniform(0.4, 0.6, 100)
     c = paired_comparison("a", "b", xb + rng.normal(0.05, 0.05, 100), xb)

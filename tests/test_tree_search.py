@@ -10,6 +10,7 @@ from scipy.stats import multivariate_normal
 from baselines.deterministic import DeterministicTreeSearch
 from nmpc_compare import GaussianMixture, MixtureFunction, Reward, StageReward, System, make_controller
 from nmpc_compare.controllers import StochasticTreeSearch
+from nmpc_compare.estimators import Estimator
 from nmpc_compare.examples.robot_wall import (REWARD_COVS, REWARD_MEANS, REWARD_WEIGHTS,
                                               robot_wall_reward, robot_wall_system)
 
@@ -204,3 +205,71 @@ def test_a_search_too_large_even_for_one_step_names_the_setting_not_the_horizon(
         with pytest.raises(ValueError, match=r"^horizon: .* with points_per_axis \(L = 9\^3 = 729 components a "
                                              r"node\).* shorten the horizon, give a smaller points_per_axis"):
             make_controller(name, system, reward, horizon=6, points_per_axis=9)
+
+
+class _TwoComponentBelief(Estimator):
+    """A bimodal belief around the measurement: 0.3 N(y - (1.5, 0), R) + 0.7 N(y + (0.5, 0), R)."""
+
+    def update(self, k, y):
+        R = self.system.measurement_noise
+        return GaussianMixture(weights=[0.3, 0.7], means=[y - [1.5, 0.0], y + [0.5, 0.0]], covs=[R, R])
+
+
+def test_deterministic_tree_equals_brute_force_on_a_time_variant_system_and_stage_rewards():
+    """A mutation audit: the deterministic search survived predicting every stage at time k
+    (not k + n), taking g_0 at every stage, and starting from the belief's first component
+    instead of its mean. Against a plain loop over U^N with the dynamics and rewards in numpy."""
+    def a(x, u, k):                                      # the drift turns with time
+        return np.array([x[0] + np.sin(x[1]) + 0.1 * k, x[1] + u])
+
+    system = System(dynamics=lambda x, u, k: ca.vertcat(x[0] + ca.sin(x[1]) + 0.1 * k, x[1] + u),
+                    state_dim=2, inputs=[-0.2, 0.0, 0.2], process_noise=np.diag([0.25, 0.0025]),
+                    measurement_noise=np.diag([0.25, 0.0025]), time_variant=True)
+    peaks = [([1.0, 0.0], 1.0), ([3.0, 0.3], 0.8), ([2.0, -0.3], 0.9)]     # one per stage
+    cov = np.diag([1.0, 0.05])
+    stages = [StageReward(MixtureFunction(gm_weights=[w], gm_means=[m], gm_covs=[cov]),
+                          input_table=np.array([-0.01 * n, 0.0, -0.02])) for n, (m, w) in enumerate(peaks)]
+    terminal = MixtureFunction(gm_weights=[0.5], gm_means=[[0.0, 0.0]], gm_covs=[cov * 4])
+    reward = Reward(stages, terminal=terminal)
+
+    def g(m, w, c, x):
+        return w * multivariate_normal(m, c).pdf(x)
+
+    ctrl = DeterministicTreeSearch(system, reward, horizon=3, estimator=_TwoComponentBelief(system))
+    ctrl.reset(0)
+    k0, y = 2, np.array([2.2, 0.1])
+    x0 = 0.3 * (y - [1.5, 0.0]) + 0.7 * (y + [0.5, 0.0])           # the mixture's mean
+    best = (None, -np.inf)
+    for seq in itertools.product(range(3), repeat=3):
+        x, total = x0.copy(), 0.0
+        for n, i in enumerate(seq):
+            m, w = peaks[n]
+            total += g(m, w, cov, x) + stages[n].input_values(3)[i]
+            x = a(x, system.inputs[i, 0], k0 + n)
+        total += g([0.0, 0.0], 0.5, cov * 4, x)
+        if total > best[1]:
+            best = (seq, total)
+    for _ in range(k0):                                 # bring the controller to step k0
+        ctrl.step(_, y)
+    d = ctrl.step(k0, y)
+    assert d.diagnostics["sequence"] == list(best[0])
+    assert d.predicted_value == pytest.approx(best[1], rel=1e-10)
+
+
+def test_the_default_terminal_reward_is_the_last_stages_state_reward():
+    """A mutation audit: a default terminal of the first stage's state part had survived (g_N =
+    g^x of the last stage, METHOD.md). With N = 2 the deterministic value is g_0(x0) + g_1(x1) +
+    g_N(x2), checked against scipy for stage rewards peaked at different places."""
+    system = robot_wall_system()
+    cov = np.diag([1.0, 0.05])
+    first = MixtureFunction(gm_weights=[1.0], gm_means=[[1.0, 0.0]], gm_covs=[cov])
+    last = MixtureFunction(gm_weights=[2.0], gm_means=[[4.0, 0.2]], gm_covs=[cov])
+    reward = Reward([StageReward(first), StageReward(last)])
+    x0 = np.array([3.0, 0.1])
+    got = DeterministicTreeSearch(system, reward, horizon=2).sequence_values(0, x0)
+    for i, j in itertools.product(range(3), repeat=2):
+        x1 = np.array([x0[0] + np.sin(x0[1]), x0[1] + system.inputs[i, 0]])
+        x2 = np.array([x1[0] + np.sin(x1[1]), x1[1] + system.inputs[j, 0]])
+        want = (multivariate_normal([1.0, 0.0], cov).pdf(x0) + 2.0 * multivariate_normal([4.0, 0.2], cov).pdf(x1)
+                + 2.0 * multivariate_normal([4.0, 0.2], cov).pdf(x2))
+        assert got[i, j] == pytest.approx(want, rel=1e-10)
