@@ -51,7 +51,10 @@ class Decision:
     """What a controller did at one step.
 
     input : the applied input value (m,), always a member of U.
-    input_index : its index in ``system.inputs``.
+    input_index : its index in ``system.inputs``. Exact ties go to the first maximiser in U's
+        order (of the sequences in U^N, lexicographically) for the search controllers
+        (deterministic, stochastic-tree, stochastic-dp, particle); the EKF baselines apply what
+        their solver reaches (on a flat objective, the start it began from).
     predicted_value : the controller's own estimate, by its own model, of the N-step reward of its
         plan from the belief f_k at time k (the number it maximised, not a measured reward):
         E{ sum_{n=0}^{N-1} [g_n^x(x_{k+n}) + g_n^u(u_{k+n})] + g_N(x_{k+N}) }, stage n counted

@@ -53,3 +53,16 @@ def test_step_before_reset_and_bad_settings(name):
 def test_unknown_controller_is_named():
     with pytest.raises(ValueError, match="unknown controller 'nope'"):
         make_controller("nope", SYSTEM, REWARD)
+
+
+@pytest.mark.parametrize("name", ["deterministic", "stochastic-tree", "stochastic-dp", "particle"])
+def test_exact_ties_go_to_the_first_input(name):
+    """A mutation audit: tree and DP breaking ties towards the last sequence had survived. A
+    reward 10^4 away is exactly 0 for every sequence: the first input, as ``Decision`` says."""
+    from nmpc_compare import MixtureFunction, Reward, StageReward
+    far = Reward(StageReward(MixtureFunction(gm_weights=[1.0], gm_means=[[1e4, 0.0]],
+                                             gm_covs=[np.diag([1.0, 0.05])])))
+    ctrl = make_controller(name, SYSTEM, far, horizon=3)
+    ctrl.reset(0)
+    decisions = [ctrl.step(k, np.array([3.0, 0.1])) for k in range(2)]
+    assert [(d.input_index, d.predicted_value, d.fell_back) for d in decisions] == [(0, 0.0, False)] * 2
