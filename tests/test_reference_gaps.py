@@ -1,5 +1,5 @@
 """Reference tests for cases that a mutation audit found unguarded: correlated process noise in the
-particle baseline, time-variant noise in the UKF, the DP's grid-mass check from above, the input
+particle baseline, the DP's grid-mass check from above, the input
 reward in the DP's state-known Q-values, and the log-domain shift of signed weighted sums.
 
 Every expected value is computed here, by hand (numpy/scipy), never taken from the code under test.
@@ -11,7 +11,6 @@ from scipy.stats import multivariate_normal, norm
 
 from nmpc_compare import GaussianMixture, MixtureFunction, Reward, StageReward, System, kernels
 from nmpc_compare.controllers import DynamicProgrammingController
-from nmpc_compare.kalman import UKFEstimator
 from nmpc_compare.mixtures import expectation
 from baselines.particle import ParticleTreeSearch
 
@@ -77,35 +76,6 @@ def test_particle_noise_with_an_input_dependent_correlated_q_has_covariance_q():
                     process_noise=q_sym, measurement_noise=np.eye(2))
     assert not system.has_constant_noise
     _assert_particle_values_match(system, _correlated_q, seed=12)
-
-
-# ------------------------------------------------ UKF with time-variant process noise
-def test_ukf_uses_the_process_noise_of_the_current_time_step():
-    """Guards against the UKF's prediction taking Q_0 instead of Q_k (process_cov at time 0): on a
-    linear system with Q_k = (1 + k) Q0 its covariance must equal the exact Kalman filter's."""
-    F = np.array([[1.0, 0.3], [-0.2, 0.9]])
-    B = np.array([0.5, 1.0])
-    Q0 = np.array([[0.2, 0.05], [0.05, 0.1]])
-    R = np.array([[0.3, 0.0], [0.0, 0.2]])
-    Fd, Bd, Qd = ca.DM(F), ca.DM(B), ca.DM(Q0)
-    system = System(dynamics=lambda x, u: ca.mtimes(Fd, x) + Bd * u, state_dim=2, inputs=[-1.0, 0.0, 1.0],
-                    process_noise=lambda x, u, k: Qd * (1 + k), measurement_noise=R, time_variant=True)
-    ukf = UKFEstimator(system)
-    ukf.reset(np.random.default_rng(0))
-    rng = np.random.default_rng(3)
-    ys = rng.normal(size=(4, 2))
-    us = [1.0, -1.0, 0.0]
-    # the exact Kalman filter, by hand: N(y_0, R) at k = 0 (uninformative prior), then predict/update
-    m, P = ys[0].copy(), R.copy()
-    belief = ukf.update(0, ys[0])
-    for k in range(3):
-        ukf.applied(k, us[k])
-        m, P = F @ m + B * us[k], F @ P @ F.T + (1 + k) * Q0
-        gain = P @ np.linalg.inv(P + R)
-        m, P = m + gain @ (ys[k + 1] - m), (np.eye(2) - gain) @ P
-        belief = ukf.update(k + 1, ys[k + 1])
-        np.testing.assert_allclose(belief.covs[0], P, rtol=1e-9, atol=1e-12)
-        np.testing.assert_allclose(belief.means[0], m, rtol=1e-9, atol=1e-12)
 
 
 # ------------------------------------------------ DP grid mass: falls back above 2 - min_grid_mass

@@ -1,5 +1,5 @@
 """Reference tests for further cases that a mutation audit found unguarded: the true system's
-noise for one state, time-variant noise in the EKF estimator and the EKF NMPC objective, the DP's
+noise for one state, time-variant noise in the EKF and UKF estimators and the EKF NMPC objective, the DP's
 cache of expected stage rewards, sub-normalised weights in the expectation's fast path, the
 report's win rate with ties, and the tree search's largest lost mass.
 
@@ -8,13 +8,14 @@ Every expected value is computed here, by hand (numpy/scipy), never taken from t
 
 import casadi as ca
 import numpy as np
+import pytest
 from scipy.stats import multivariate_normal, norm
 
 from nmpc_compare import (FixedGrid, GaussianMixture, HybridTransition, MixtureFunction, OnlinePlacement,
                           Reward, StageReward, System, expectation)
 from nmpc_compare.controllers import StochasticTreeSearch
 from nmpc_compare.controllers.dp import build_value_function
-from nmpc_compare.kalman import EKFEstimator
+from nmpc_compare.kalman import EKFEstimator, UKFEstimator
 from baselines.ekf_nmpc import EKFIpoptNMPC
 
 # a linear system with correlated, time-variant process noise Q_k = (1 + k) Q0
@@ -59,24 +60,25 @@ def test_simulate_step_of_one_state_has_noise_covariance_q():
             assert abs(prod.mean() - Q[i, j]) < 5 * se, (i, j, prod.mean(), Q[i, j], se)
 
 
-# ------------------------------------------------ KF8: EKF with time-variant process noise
-def test_ekf_uses_the_process_noise_of_the_current_time_step():
-    """Guards against the EKF estimator's prediction taking Q_0 instead of Q_k (process_cov at
-    time 0): on a linear system with Q_k = (1 + k) Q0 it must equal the exact Kalman filter."""
+# ------------------------------------------------ KF4, KF8: the filters with time-variant process noise
+@pytest.mark.parametrize("estimator", [EKFEstimator, UKFEstimator])
+def test_the_filters_use_the_process_noise_of_the_current_time_step(estimator):
+    """Guards against the EKF's and the UKF's prediction taking Q_0 instead of Q_k (process_cov at
+    time 0): on a linear system with Q_k = (1 + k) Q0 each must equal the exact Kalman filter."""
     system = _linear_time_variant_system()
-    ekf = EKFEstimator(system)
-    ekf.reset(np.random.default_rng(0))
+    filt = estimator(system)
+    filt.reset(np.random.default_rng(0))
     ys = np.random.default_rng(3).normal(size=(4, 2))
     us = [1.0, -1.0, 0.0]
     # the exact Kalman filter, by hand: N(y_0, R) at k = 0 (uninformative prior), then predict/update
     m, P = ys[0].copy(), L_R.copy()
-    ekf.update(0, ys[0])
+    filt.update(0, ys[0])
     for k in range(3):
-        ekf.applied(k, us[k])
+        filt.applied(k, us[k])
         m, P = L_F @ m + L_B * us[k], L_F @ P @ L_F.T + (1 + k) * L_Q0
         gain = P @ np.linalg.inv(P + L_R)
         m, P = m + gain @ (ys[k + 1] - m), (np.eye(2) - gain) @ P
-        belief = ekf.update(k + 1, ys[k + 1])
+        belief = filt.update(k + 1, ys[k + 1])
         np.testing.assert_allclose(belief.covs[0], P, rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(belief.means[0], m, rtol=1e-9, atol=1e-12)
 
