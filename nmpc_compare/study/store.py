@@ -322,16 +322,21 @@ class ResultStore:
         atomic_write_text(self.path(record.key, record.run), dumps_strict(record.to_json()))
 
     def read(self, key: str, run: int) -> RunRecord | None:
-        path = self.path(key, run)
+        record, damage = self._load(key, run)
+        if damage:      # written atomically, so damaged from outside: say which file, and how to repair it
+            raise StudyError(f"the run file {self.path(key, run)} is damaged ({damage}); delete it and "
+                             f"run the study's command again to compute that run anew")
+        return record
+
+    def _load(self, key: str, run: int) -> tuple:
+        """(the stored record or None if there is none, None) or (None, why the file is damaged)."""
         try:
-            with open(path) as fh:
-                return RunRecord.from_json(json.load(fh))
+            with open(self.path(key, run)) as fh:
+                return RunRecord.from_json(json.load(fh)), None
         except FileNotFoundError:
-            return None
+            return None, None
         except (ValueError, KeyError, TypeError) as exc:    # JSONDecodeError is a ValueError
-            # written atomically, so damaged from outside: say which file, and how to repair it
-            raise StudyError(f"the run file {path} is damaged ({type(exc).__name__}: {exc}); delete it and "
-                             f"run the study's command again to compute that run anew") from None
+            return None, f"{type(exc).__name__}: {exc}"
 
     def records(self, definition: dict | None = None) -> dict[str, list]:
         """{label: [RunRecord or None for a missing run] * runs} for the stored (or given) definition.
@@ -347,12 +352,9 @@ class ResultStore:
             spec = ControllerSpec(c["name"], c["settings"], c["label"])
             got = []
             for r in range(definition["runs"]):
-                try:
-                    record = self.read(spec.key, r)
-                except StudyError as exc:
-                    record, why = None, "is damaged " + str(exc).split(" is damaged ", 1)[-1].split("; delete it", 1)[0]
-                else:
-                    why = record and _mismatch(record, spec.key, r, int(definition["steps"]), manifest["identity"])
+                record, damage = self._load(spec.key, r)
+                why = (f"is damaged ({damage})" if damage else
+                       record and _mismatch(record, spec.key, r, int(definition["steps"]), manifest["identity"]))
                 if why:
                     bad.append(f"{self.path(spec.key, r)} {why}")
                 got.append(record)
