@@ -785,3 +785,32 @@ def test_the_objective_scale_ignores_a_constant_sequence_that_leaves_the_models_
         choice = c._decide(0, GaussianMixture.gaussian([m0], P))
         assert 0 < choice.diagnostics["objective_scale"] < 1e-9
         assert choice.input_index == best[0], (m0, choice.diagnostics["sequence"], best)
+
+
+@pytest.mark.parametrize("name", ["ekf-ipopt", "ekf-bonmin"])
+def test_the_next_solve_starts_from_the_last_one_shifted_and_a_failed_one_applies_the_plan_shifted(name, monkeypatch):
+    """A mutation audit: an unshifted warm start, and a fallback (when U^N is too large to
+    search) that reused the previous plan unshifted, had both survived. A solve's decision
+    vector is stage-major: the next step starts from stages 1 .. N-1 and the last one again."""
+    import baselines.ekf_nmpc as ekf_module
+    monkeypatch.setattr(ekf_module, "EXHAUSTIVE_LIMIT", 0)         # the fallback of a long horizon
+    ctrl = make_controller(name, robot_wall_system(), robot_wall_reward(), horizon=3, starts=1)
+    solve, seen = ctrl._solve, []
+
+    def recording(x0, params, bounds, scale):
+        out = solve(x0, params, bounds, scale)
+        seen.append((np.array(x0, dtype=float), np.array(out[0], dtype=float)))
+        return out
+    ctrl._solve = recording
+    ctrl.reset(0)
+    first = ctrl.step(0, np.array([2.0, 0.3]))
+    assert not first.fell_back and len(seen) == 1
+    ctrl.step(1, np.array([2.1, 0.2]))
+    last = seen[0][1].reshape(3, -1)                                 # (N, per-stage block)
+    np.testing.assert_array_equal(seen[1][0], np.concatenate([last[1:], last[-1:]]).reshape(-1))
+    # a failed solve: the previous plan shifted, as the reason says
+    plan = ctrl.step(2, np.array([2.2, 0.1])).diagnostics["sequence"]
+    ctrl._solve = lambda x0, params, bounds, scale: (np.asarray(x0, float), "Forced_Failure", False, {})
+    d = ctrl.step(3, np.array([2.3, 0.1]))
+    assert d.fell_back and "previous plan shifted" in d.fallback_reason
+    assert d.diagnostics["sequence"] == plan[1:] + plan[-1:] and d.input_index == plan[1]
