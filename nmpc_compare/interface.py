@@ -187,8 +187,14 @@ class Controller(abc.ABC):
         y = self.system.check_measurement(measurement)
         self._prepare(int(k))                  # offline work for time k: not part of the step time
         t0 = time.perf_counter()
-        belief = self.estimator.update(int(k), y)
-        choice = self._decide(int(k), belief)
+        try:
+            belief = self.estimator.update(int(k), y)
+            choice = self._decide(int(k), belief)
+        except SystemError as exc:
+            interrupt = _interrupt_in(exc)
+            if interrupt is not None:    # Ctrl-C inside a C extension's call (CasADi's DM.__array__)
+                raise interrupt from None
+            raise
         if not np.isfinite(choice.predicted_value):
             raise FloatingPointError(f"{self.name}: the predicted value at step {k} is not finite "
                                      f"({choice.predicted_value}); {_where_not_finite(self.system, k, belief)}")
@@ -203,6 +209,18 @@ class Controller(abc.ABC):
     @abc.abstractmethod
     def _decide(self, k: int, belief) -> Choice:
         """Choose an input index from the belief (a GaussianMixture)."""
+
+
+def _interrupt_in(exc: BaseException):
+    """The KeyboardInterrupt (Ctrl-C, or the CLI's SIGTERM) that a C extension turned into
+    "SystemError: ... returned a result with an exception set", if that is what ``exc`` is."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        if isinstance(exc, KeyboardInterrupt):
+            return exc
+        exc = exc.__cause__ or exc.__context__
+    return None
 
 
 def _where_not_finite(system: System, k: int, belief) -> str:

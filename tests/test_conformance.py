@@ -66,3 +66,23 @@ def test_exact_ties_go_to_the_first_input(name):
     ctrl.reset(0)
     decisions = [ctrl.step(k, np.array([3.0, 0.1])) for k in range(2)]
     assert [(d.input_index, d.predicted_value, d.fell_back) for d in decisions] == [(0, 0.0, False)] * 2
+
+
+def test_a_ctrl_c_that_a_c_extension_turned_into_a_system_error_is_an_interrupt():
+    """Found while a test flaked: Ctrl-C inside CasADi's DM.__array__ surfaced as "SystemError:
+    ... returned a result with an exception set", which a study would store as a failed run."""
+    from nmpc_compare.interface import Controller
+
+    class InterruptedInC(Controller):
+        name = "test-interrupted-in-c"
+
+        def _decide(self, k, belief):
+            try:
+                raise KeyboardInterrupt
+            except KeyboardInterrupt as exc:
+                raise SystemError("<function DM.__array__> returned a result with an exception set") from exc
+
+    ctrl = InterruptedInC(SYSTEM, REWARD, horizon=1)
+    ctrl.reset(0)
+    with pytest.raises(KeyboardInterrupt):
+        ctrl.step(0, np.array([3.0, 0.1]))
