@@ -13,6 +13,7 @@ from nmpc_compare.accuracy import check_accuracy, monte_carlo_sequence_values
 from nmpc_compare.cli import main
 from nmpc_compare.mixtures import GaussianMixture
 from nmpc_compare.study import Study, UniformBox, load_experiment
+from tests.test_tree_search import reference_robot_lost_mass
 
 Q, P0 = 0.3, 0.5
 INPUTS = [-1.0, 0.0, 1.0]
@@ -67,7 +68,13 @@ def test_the_check_separates_a_good_placement_from_a_single_point():
     assert g["abs_error_at_choice_max"] < 0.05 and good.agreement == 1.0
     assert o["abs_error_at_choice_median"] > 5 * g["abs_error_at_choice_median"]
     assert all(abs(b.error_at_choice) > 4 * b.mc_se for b in one.beliefs)
-    assert 0.2 < g["lost_mass_median"] < 0.3          # docs/hybrid_densities.md: about 0.23
+    # the lost mass of each belief is the largest |1 - sum_i omega_i f(mu_i)| over its tree,
+    # recomputed by the plain-loop reference of METHOD.md from the belief N(y, R)
+    for report, n in ((good, 5), (one, 1)):
+        want = [reference_robot_lost_mass(b.measurement, rw.horizon, n=n) for b in report.beliefs]
+        assert [b.max_abs_lost_mass for b in report.beliefs] == pytest.approx(want, rel=1e-9, abs=1e-12)
+        assert report.summary()["lost_mass_median"] == pytest.approx(np.median(want), rel=1e-9, abs=1e-12)
+        assert report.summary()["lost_mass_max"] == pytest.approx(np.max(want), rel=1e-9, abs=1e-12)
     # the beliefs are the study's own: run r's first measurement
     from nmpc_compare.study import run_noise
     noise = run_noise(rw, 2, 2, 2)

@@ -337,10 +337,16 @@ def test_lost_mass_is_summarised_per_controller_and_warned_above_the_threshold()
 
 
 def test_the_lost_mass_threshold_passes_the_robot_default_and_warns_for_the_rejected_spread(tmp_path):
-    """The robot-wall study's own tree search (5 x 5 Gauss-Hermite, N = 4) loses about 0.23, which
-    docs/hybrid_densities.md calls fine, and the paper's grid at c = 2.5 about 0.12; the 5 x 5 grid
-    at c = 3.0 loses about 0.37 there (11.6 % covariance error) and is warned about."""
+    """The robot-wall study's own tree search (5 x 5 Gauss-Hermite, N = 4), the paper's grid at
+    c = 2.5 and the grid at c = 3.0 that docs/hybrid_densities.md rejects. Every stored step's
+    lost mass is recomputed from its measurement by the plain-loop reference of METHOD.md; the
+    report's table is built by hand from the run files, and the warning names exactly the
+    controllers with a step above LOST_MASS_WARNING: of these, the rejected spread alone."""
+    import glob
+    import json
     from nmpc_compare.study import ControllerSpec, write_report
+    from nmpc_compare.study.report import LOST_MASS_WARNING
+    from tests.test_tree_search import reference_robot_lost_mass
     study = load_experiment("robot-wall").replace(runs=2, steps=3, controllers=[
         "deterministic", "stochastic-tree",
         ControllerSpec("stochastic-tree", {"placement": "grid", "spread": 2.5}, "grid-2.5"),
@@ -350,12 +356,29 @@ def test_the_lost_mass_threshold_passes_the_robot_default_and_warns_for_the_reje
     write_report(out, study=study)
     text = open(out + "/report.md").read()
     section = "## Approximation diagnostics"
-    cells = {label: _report_line(text, f"| `{label}` | 6 |", section).split("|")[3:5]
-             for label in ("stochastic-tree", "grid-2.5", "grid-3.0")}
-    assert 0.2 < float(cells["stochastic-tree"][1]) < 0.3 and float(cells["grid-2.5"][1]) < 0.2
-    assert float(cells["grid-3.0"][0]) > 0.3
+    lost = {}
+    for path in sorted(glob.glob(out + "/runs/*/r*.json")):
+        data = json.load(open(path))
+        if data["name"] != "stochastic-tree":
+            assert all(d is None or "max_abs_lost_mass" not in d for d in data["diagnostics"])
+            continue
+        placement = {"rule": data["settings"].get("placement", "gauss-hermite"),
+                     "spread": data["settings"].get("spread", 2.5)}
+        for y, d in zip(data["measurements"], data["diagnostics"]):
+            assert d["max_abs_lost_mass"] == pytest.approx(reference_robot_lost_mass(y, study.horizon, **placement),
+                                                           rel=1e-9, abs=1e-12)
+            lost.setdefault(data["label"], []).append(abs(d["max_abs_lost_mass"]))
+    assert sorted(lost) == ["grid-2.5", "grid-3.0", "stochastic-tree"]
+    for label, values in lost.items():
+        above = sum(v > LOST_MASS_WARNING for v in values)
+        assert _report_line(text, f"| `{label}` |", section) == \
+            f"| `{label}` | {len(values)} | {np.median(values):.3g} | {max(values):.3g} | {above} |"
+    warned = {label for label, values in lost.items() if max(values) > LOST_MASS_WARNING}
     warnings = [line for line in text.splitlines() if line.startswith("**Warning:")]
-    assert len(warnings) == 1 and "`grid-3.0`" in warnings[0]
+    assert {label for label in lost if any(f"`{label}`" in w for w in warnings)} == warned
+    assert len(warnings) == len(warned)
+    # the threshold separates the rejected spread from the default and the paper's grid
+    assert warned == {"grid-3.0"}
     assert "| `deterministic` |" not in text[text.index(section):]     # no lost mass recorded
 
 
