@@ -698,10 +698,20 @@ if which == "SIGINT":
 ctrl.reset(0)
 ctrl.step(0, np.array([3.0, 0.3]))
 sig = getattr(signal, which)
-threading.Timer(0.05, os.kill, (os.getpid(), sig)).start()
 want = _Terminated if which == "SIGTERM" else KeyboardInterrupt
+looping = threading.Event()
+
+
+def send():         # only once the steps run: a loaded machine can delay this thread's start
+    looping.wait()  # (a signal that landed in Thread.start itself escaped the try below)
+    threading.Event().wait(0.05)
+    os.kill(os.getpid(), sig)
+
+
+threading.Thread(target=send, daemon=True).start()
 try:
     for k in range(1, 100_000):
+        looping.set()
         d = ctrl.step(k % 40, np.array([3.0 - 0.01 * (k % 300), 0.3]))
         if d.fell_back:
             sys.exit("fell back: " + d.fallback_reason)
