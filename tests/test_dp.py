@@ -116,6 +116,69 @@ def test_default_grid_values_are_converged_against_a_grid_more_than_twice_as_fin
     assert all(got[i].input_index == want[i].input_index for i in both)
 
 
+def _npdf(x, m, c):
+    """N(x; m, c), written out, for broadcast batches x, m (..., d) and c (..., d, d)."""
+    e = x - m
+    c = np.broadcast_to(c, e.shape + e.shape[-1:])
+    sol = np.linalg.solve(c, e[..., None])[..., 0]
+    return np.exp(-0.5 * np.sum(e * sol, axis=-1)) / np.sqrt(np.linalg.det(2 * np.pi * c))
+
+
+def _dp_by_hand(a, q, inputs, stages, terminal, axes, horizon):
+    """The DP controller's online step, written out (METHOD.md §4): step(mean, cov) -> (V, mass, f_u).
+
+    Offline, a plain recursion on the box grid with points mu_j and one cell volume omega each:
+    best_n[j] = max_u (g_n^u(u) + E{J_{n+1}(x') | x' ~ N(a(mu_j, u), Q(mu_j, u))}), J_N = g_N,
+    J_n = g_n^x + sum_j omega best_n[j] delta(x - mu_j). Online, for the belief N(mean, cov), the
+    5 x 5 Gauss-Hermite nodes p_l (weights alpha_l) along its principal axes and, per input,
+        V(u) = E{g_0^x} + g_0^u(u) + sum_l alpha_l E{J_1(x') | x' ~ N(a(p_l, u), Q(p_l, u))},
+    the grid's quadrature mass of the predicted density, sum_j omega f_u(mu_j), and that density
+    f_u(x') = sum_l alpha_l N(x'; a(p_l, u), Q(p_l, u)) as (alpha (L,), means (|U|, L, d), covs).
+    ``stages``: (weights, means, covs, input table) of each stage n < N; ``terminal``: (w, m, c);
+    ``a(x, u)``, ``q(x, u)``: the model in numpy, for points x (P, d) and one input u (m,).
+    """
+    d = len(axes)
+    mu = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, d)
+    omega = np.prod([ax[1] - ax[0] for ax in axes])
+    U = np.asarray(inputs, dtype=float).reshape(len(inputs), -1)
+
+    def expect(g, m, c):            # E{g(x')}, x' ~ N(m, c): sum_i w_i N(m; n_i, c + D_i)
+        return sum(wi * _npdf(m, ni, c + Di) for wi, ni, Di in zip(*g))
+
+    def on_grid(weights, m, c):     # sum_j omega weights_j N(mu_j; m, c)
+        return omega * np.sum(weights * _npdf(mu, m[..., None, :], c[..., None, :, :]), axis=-1)
+
+    am, qm = np.stack([a(mu, u) for u in U]), np.stack([q(mu, u) for u in U])    # (|U|, G, d (, d))
+    g_next, best = terminal, None
+    for n in range(horizon - 1, 0, -1):
+        z = expect(g_next, am, qm) + (0.0 if best is None else on_grid(best, am, qm))      # (|U|, G)
+        best = np.max(np.asarray(stages[n][3], dtype=float)[:, None] + z, axis=0)
+        g_next = stages[n][:3]
+    z1, w1 = np.polynomial.hermite_e.hermegauss(5)
+    nodes = np.stack(np.meshgrid(*([z1] * d), indexing="ij"), axis=-1).reshape(-1, d)
+    alpha = np.prod(np.stack(np.meshgrid(*([w1 / w1.sum()] * d), indexing="ij"), axis=-1).reshape(-1, d), axis=1)
+
+    def step(mean, cov):
+        evals, evecs = np.linalg.eigh(cov)
+        pts = mean + nodes @ (evecs * np.sqrt(evals)).T                               # (L, d)
+        ap, qp = np.stack([a(pts, u) for u in U]), np.stack([q(pts, u) for u in U])  # (|U|, L, d (, d))
+        now = expect(stages[0][:3], mean, cov) + np.asarray(stages[0][3], dtype=float)
+        if horizon == 1:
+            return now + expect(terminal, ap, qp) @ alpha, np.ones(len(U)), (alpha, ap, qp)
+        later = expect(g_next, ap, qp) + on_grid(best, ap, qp)                        # (|U|, L)
+        return now + later @ alpha, on_grid(np.ones(len(mu)), ap, qp) @ alpha, (alpha, ap, qp)
+
+    return step
+
+
+def _robot_a(x, u):
+    return np.stack([x[..., 0] + np.sin(x[..., 1]), x[..., 1] + u[0]], axis=-1)
+
+
+def _robot_q(x, u):
+    return np.broadcast_to(np.diag([0.5 ** 2, 0.05 ** 2]), x.shape[:-1] + (2, 2))
+
+
 def test_input_and_stage_dependent_rewards_are_honoured():
     from nmpc_compare import HybridTransition, expectation
 
@@ -137,10 +200,24 @@ def test_input_and_stage_dependent_rewards_are_honoured():
     dp1 = DynamicProgrammingController(SYSTEM, reward, horizon=1)
     np.testing.assert_allclose(dp1.input_values(0, b)[0],
                                StochasticTreeSearch(SYSTEM, reward, horizon=1).sequence_values(0, b), rtol=1e-12)
-    # DP with these rewards: at the reward's peak the turning penalty makes going straight best,
-    # and the DP value is again at least the tree's.
+    # DP with these rewards, N = 3, on the default grid (21 x 45 points over the region, 1.2 noise
+    # std apart): its online values are those of the DP written out here, with stage 0's table,
+    # stage 1's (halved) GM in J_1 and stage 2's table in the backup.
+    lo, hi = SYSTEM.region
+    counts = (21, 45)
+    dp3 = DynamicProgrammingController(SYSTEM, reward, horizon=3, grid=FixedGrid.box(lo, hi, counts))
+    w, m, c = g.gm_weights, g.gm_means, g.gm_covs
+    by_hand = _dp_by_hand(_robot_a, _robot_q, SYSTEM.inputs,
+                          [(w, m, c, tables[0]), (0.5 * w, m, c, tables[1]), (w, m, c, tables[2])],
+                          (2.0 * w, m, c), [np.linspace(lo[j], hi[j], n) for j, n in enumerate(counts)], 3)
     at_peak = GaussianMixture.gaussian([1.0, 0.0], SYSTEM.measurement_noise)
-    dp3 = DynamicProgrammingController(SYSTEM, reward, horizon=3)
+    for x in ([3.0, 0.3], [1.0, 0.0]):
+        want, mass, _ = by_hand(np.array(x), SYSTEM.measurement_noise)
+        got, got_mass = dp3.input_values(0, GaussianMixture.gaussian(x, SYSTEM.measurement_noise))
+        np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(got_mass, mass, rtol=1e-10)
+    # at the reward's peak the turning penalty makes going straight best, and the DP value is
+    # again at least the tree's
     assert np.argmax(dp3.input_values(0, at_peak)[0]) == 1
     assert dp3.input_values(0, b)[0].max() > tree.max() - 0.01
 
@@ -694,21 +771,97 @@ def test_the_default_grid_is_spaced_for_the_smallest_state_dependent_noise():
         assert 0.95 < mass.min() and mass.max() < 1.05, (y, mass)
 
 
+def _state_noise_a(x, u):
+    return np.stack([x[..., 0] + 0.3 * x[..., 1], 0.8 * x[..., 1] + u[0]], axis=-1)
+
+
+def _state_noise_q(x, u):
+    q = np.zeros(x.shape[:-1] + (2, 2))
+    q[..., 0, 0], q[..., 1, 1] = 0.02 + 0.05 * x[..., 0] ** 2, 0.02 + 0.1 * u[0] ** 2
+    return q
+
+
 def test_a_grid_too_coarse_for_a_belief_falls_back_and_says_so():
+    """Each of 40 beliefs N(y, R) falls back exactly when the grid's quadrature mass of one of
+    its predictions, sum_j omega f_u(mu_j) (computed here), is below min_grid_mass or above
+    2 - min_grid_mass; a step that does not fall back takes the DP's choice (the DP written out
+    here), one that does the tree search's over the whole horizon (5^3 sequences <= 20 000), and
+    its reason tells the grid's coarseness from leaving the grid as documented."""
+    from scipy.stats import norm
+
     system = _state_noise_system()
-    reward = Reward(MixtureFunction(gm_weights=[1.0], gm_means=[[1.0, 0.0]], gm_covs=[np.eye(2)]))
-    coarse = FixedGrid.box([-3.0, -3.0], [3.0, 3.0], [11, 11])            # spacing 0.6: 4.2 std at u = 0
-    dp = DynamicProgrammingController(system, reward, horizon=3, grid=coarse)
-    reasons = set()
-    rng = np.random.default_rng(5)
-    for y in rng.uniform([-1.0, -1.0], [2.0, 1.0], size=(40, 2)):
-        dp.reset(0)
-        d = dp.step(0, y)
-        if d.fell_back:
+    w, m, c = [1.0], [[1.0, 0.0]], [np.eye(2)]
+    reward = Reward(MixtureFunction(gm_weights=w, gm_means=m, gm_covs=c))
+    lo, hi, h = -3.0, 3.0, 0.6
+    coarse = FixedGrid.box([lo, lo], [hi, hi], [11, 11])                 # spacing 0.6: 4.2 std at u = 0
+    axis = np.linspace(lo, hi, 11)
+    by_hand = _dp_by_hand(_state_noise_a, _state_noise_q, system.inputs, [(w, m, c, np.zeros(5))] * 3,
+                          (w, m, c), [axis, axis], 3)
+    tree = StochasticTreeSearch(system, reward, horizon=3)
+    R = system.measurement_noise
+    ys = np.random.default_rng(5).uniform([-1.0, -1.0], [2.0, 1.0], size=(40, 2))
+    kinds, reasons = set(), set()
+    for min_mass in (0.9, 0.6):           # the default, and one loose enough for some steps to pass
+        dp = DynamicProgrammingController(system, reward, horizon=3, grid=coarse, min_grid_mass=min_mass)
+        for y in ys:
+            values, masses, (alpha, pm, pc) = by_hand(y, R)
+            # no decision rests on the last digits of the quadrature
+            assert np.min(np.abs(np.concatenate([masses - min_mass, masses - (2 - min_mass)]))) > 1e-6
+            too_low, too_high = masses.min() < min_mass, masses.max() > 2 - min_mass
+            kinds.add((min_mass, bool(too_low), bool(too_high)))
+            dp.reset(0)
+            d = dp.step(0, y)
+            np.testing.assert_allclose(d.diagnostics["grid_mass"], masses, rtol=1e-10)
+            assert d.fell_back == (too_low or too_high), (min_mass, y, masses, d.fallback_reason)
+            if not d.fell_back:
+                assert d.input_index == np.argmax(values) and d.fallback_reason is None
+                assert d.predicted_value == pytest.approx(values.max(), rel=1e-10)
+                continue
+            seq = tree.sequence_values(0, GaussianMixture.gaussian(y, R))
+            assert d.input_index == np.unravel_index(np.argmax(seq), seq.shape)[0]
+            assert d.predicted_value == pytest.approx(seq.max(), rel=1e-12)
+            # the input furthest off 1, its prediction's mass in the grid's box (cells included)
+            j = int(np.argmax(np.abs(masses - 1.0)))
+            sd = np.sqrt(np.diagonal(pc[j], axis1=-2, axis2=-1))
+            in_box = alpha @ np.prod(norm.cdf((hi + h / 2 - pm[j]) / sd) - norm.cdf((lo - h / 2 - pm[j]) / sd), axis=-1)
+            why = ("the DP grid is too coarse here: " if abs(masses[j] - in_box) > 1 - min_mass
+                   else "the prediction leaves the DP grid: ")
+            assert d.fallback_reason == (f"{why}predicted mass on the DP grid {masses[j]:.3f}, {in_box:.3f} "
+                                         f"of the prediction in its box; used the tree search"), d.fallback_reason
             reasons.add(d.fallback_reason)
     # these beliefs are all inside the grid: the reason is the grid's coarseness, not leaving it
     assert reasons and all("too coarse here" in r for r in reasons), reasons
     assert not any(r.startswith("belief off the DP grid") for r in reasons)
+    # the check met both of its sides, and steps that pass it
+    assert {(0.9, True, False), (0.9, False, True), (0.9, True, True), (0.6, False, False)} <= kinds, kinds
+
+
+def test_stage_dependent_rewards_with_state_dependent_noise_match_the_dp_written_out():
+    """With noise varying with x and u the online step takes another path than the constant-noise
+    one of the robot (the windowed grid kernel, and J_1's GM part g_1^x apart from its grid part):
+    with a different reward at every stage it must still use g_0 and g_0^u now, g_1^x in J_1 and
+    the later stages in the backups. Against the DP written out here, for round and correlated beliefs."""
+    system = _state_noise_system()
+    covs = [np.diag([0.5, 0.8]), np.array([[0.4, 0.1], [0.1, 0.3]])]
+    stages = [([1.0, -0.4], [[1.0, 0.0], [0.0, 0.5]], covs, [0.1, 0.0, -0.05, 0.02, -0.1]),
+              ([0.7, 0.5], [[-0.5, 0.3], [1.5, -0.2]], covs[::-1], [-0.2, 0.05, 0.0, 0.1, 0.03]),
+              ([1.3, -0.2], [[0.5, -0.5], [-1.0, 0.0]], covs, [0.0, -0.04, 0.06, 0.0, -0.02])]
+    terminal = ([0.9], [[0.8, 0.4]], [np.diag([0.6, 0.4])])
+    reward = Reward([StageReward(MixtureFunction(gm_weights=w, gm_means=m, gm_covs=c), input_table=t)
+                     for w, m, c, t in stages],
+                    terminal=MixtureFunction(gm_weights=terminal[0], gm_means=terminal[1], gm_covs=terminal[2]))
+    axis = np.linspace(-3.0, 3.0, 21)
+    dp = DynamicProgrammingController(system, reward, horizon=3, grid=FixedGrid.box([-3.0, -3.0], [3.0, 3.0], [21, 21]))
+    assert not system.has_constant_noise and system.has_diagonal_noise
+    by_hand = _dp_by_hand(_state_noise_a, _state_noise_q, system.inputs,
+                          [tuple(np.asarray(v, dtype=float) for v in st) for st in stages],
+                          tuple(np.asarray(v, dtype=float) for v in terminal), [axis, axis], 3)
+    for mean, cov in (([0.4, 0.2], system.measurement_noise), ([-0.8, 0.6], system.measurement_noise),
+                      ([1.2, -0.3], np.array([[0.05, 0.02], [0.02, 0.03]]))):
+        want, mass, _ = by_hand(np.array(mean), cov)
+        got, got_mass = dp.input_values(0, GaussianMixture.gaussian(mean, cov))
+        np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(got_mass, mass, rtol=1e-10)
 
 
 def test_a_prediction_that_leaves_the_grid_is_told_from_a_coarse_grid(dp4):

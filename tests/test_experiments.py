@@ -1,12 +1,12 @@
 """The registered experiments load, and the rewards they fix have the properties they claim."""
 
-import itertools
-
 import numpy as np
 import pytest
 from scipy.optimize import minimize
+from scipy.stats import multivariate_normal
 
 from nmpc_compare.examples import robot_wall
+from nmpc_compare.mixtures import MixtureFunction
 from nmpc_compare.study import load_experiment
 from nmpc_compare.study.loading import experiment_names
 
@@ -65,9 +65,45 @@ def test_the_variant_without_trough_rises_from_behind_the_wall_to_the_peak():
     for alpha in ALPHAS:
         v = _along_x(g, alpha, np.linspace(-10.0, 1.0, 1101))
         assert np.all(np.diff(v) >= -1e-12), alpha
-    # and it is the reconstruction's five positive components, otherwise unchanged
+    # What the variant is, from the reconstruction's own parameters (not its constants): the
+    # reconstruction with its one negative component removed, the peak mean moved (so that the
+    # maximum stays at x = 1) and the weights rescaled (so that it stays 1), rounded to 4 decimals.
+    # It is not literally "full minus that component": the rescaling (about 5e-4) and the moved
+    # peak (about 1e-3 in x) are why a plain comparison needed rtol=2e-3.
     full = robot_wall.robot_wall_state_reward()
-    pts = np.array(list(itertools.product([2.5, 4.0, 6.0], [-0.3, 0.0, 0.3])))
-    assert np.allclose(g(pts), full(pts) + 0.3924 * np.array(
-        [np.exp(-0.5 * ((p[0] + 0.8) ** 2 / 0.25 + p[1] ** 2 / 0.8)) / (2 * np.pi * np.sqrt(0.2)) for p in pts]),
-        rtol=2e-3, atol=1e-6)
+    assert full.n_dm == 0
+    (neg,) = np.flatnonzero(full.gm_weights < 0)
+    keep = np.flatnonzero(full.gm_weights > 0)
+    assert g.n_gm == keep.size == full.n_gm - 1
+    peak = int(np.argmax(full.gm_weights))                  # of the reconstruction ...
+    at = int(np.flatnonzero(keep == peak)[0])              # ... and of the variant
+    np.testing.assert_array_equal(g.gm_covs, full.gm_covs[keep])
+    moved = g.gm_means - full.gm_means[keep]
+    np.testing.assert_array_equal(np.delete(moved, at, axis=0), 0.0)
+    assert moved[at, 1] == 0.0 and 0.0 < abs(moved[at, 0]) < 2e-3
+    # the scale: the maximum of the unscaled five components with the moved peak
+    unscaled = MixtureFunction(gm_weights=full.gm_weights[keep], gm_means=g.gm_means, gm_covs=g.gm_covs)
+    scale = _maximum(unscaled)[1]
+    assert np.all(np.abs(g.gm_weights - full.gm_weights[keep] / scale) <= 5e-5)     # 4-decimal rounding
+
+    rng = np.random.default_rng(3)
+    pts = np.column_stack([rng.uniform(-3.0, 9.0, 500), rng.uniform(-1.3, 1.3, 500)])
+
+    def component(w, m, c):
+        return w * multivariate_normal(mean=m, cov=c).pdf(pts)
+
+    removed = component(full.gm_weights[neg], full.gm_means[neg], full.gm_covs[neg])
+    peak_at = component(full.gm_weights[peak], full.gm_means[peak], full.gm_covs[peak])
+    peak_moved = component(full.gm_weights[peak], g.gm_means[at], full.gm_covs[peak])
+    # the reconstruction is its components: minus the removed one, exactly the other five
+    np.testing.assert_allclose(full(pts) - removed, sum(component(full.gm_weights[j], full.gm_means[j],
+                                                                  full.gm_covs[j]) for j in keep),
+                               rtol=0, atol=1e-12)
+    # the reconstruction minus exactly that component, its peak moved, divided by the scale ...
+    want = (full(pts) - removed - peak_at + peak_moved) / scale
+    # ... is the variant up to the rounding of its weights: |error| <= 5e-5 sum_j N_j(x)
+    unit = sum(component(1.0, m, c) for m, c in zip(g.gm_means, g.gm_covs))
+    assert np.all(np.abs(g(pts) - want) <= 5e-5 * unit + 1e-12)
+    # and the variant is exactly its five components (by hand), to rounding in the last digits
+    by_hand = sum(component(w, m, c) for w, m, c in zip(g.gm_weights, g.gm_means, g.gm_covs))
+    np.testing.assert_allclose(g(pts), by_hand, rtol=1e-12, atol=1e-14)

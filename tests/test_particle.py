@@ -182,27 +182,124 @@ def test_state_dependent_noise_matches_a_loop_over_particles():
             assert abs(got[seq + (s,)] - total) < 1e-12
 
 
+def _gm_by_hand(w, m, c):
+    """x -> sum_j w_j N(x; m_j, c_j), with scipy, at one point."""
+    return lambda x: sum(wj * multivariate_normal.pdf(x, mean=mj, cov=cj) for wj, mj, cj in zip(w, m, c))
+
+
 def test_model_with_an_operation_outside_the_numpy_replay():
+    """erfinv has no numpy replay: such a model is evaluated by CasADi itself, in a batch. The
+    particle returns equal a plain loop over the same particles and noise (drawn from the
+    controller's generator) that calls a CasADi function of the same expression point by point."""
+    from nmpc_compare.examples.robot_wall import REWARD_COVS, REWARD_MEANS, REWARD_WEIGHTS
+    from scipy.special import erfinv
+
     sysm = System(dynamics=lambda x, u: ca.vertcat(x[0] + ca.erfinv(0.5 * ca.tanh(x[1])), x[1] + u),
                   state_dim=2, inputs=(-0.2, 0.0, 0.2), process_noise=np.diag([0.25, 0.0025]),
                   measurement_noise=np.diag([0.25, 0.0025]))
-    ctrl = ParticleTreeSearch(sysm, robot_wall_reward(), horizon=2, n_particles=50)
+    assert sysm._fns["np"]["a"] is None                  # no replay: the batched CasADi path
+    xs, us = ca.SX.sym("x", 2), ca.SX.sym("u")
+    a_fn = ca.Function("a", [xs, us], [ca.vertcat(xs[0] + ca.erfinv(0.5 * ca.tanh(xs[1])), xs[1] + us)])
+
+    def a(x, u):
+        return np.asarray(a_fn(x, u)).ravel()
+
+    # the batch of that path against the function point by point, and against scipy's erfinv
+    # (CasADi's is good to about 1e-12)
+    X = np.random.default_rng(1).normal([2.0, 0.1], [1.0, 0.8], size=(30, 2))
+    batch = sysm.mean_next(X[:, None, :], sysm.inputs[None, :, :])                    # (30, 3, 2)
+    np.testing.assert_array_equal(batch, [[a(x, u[0]) for u in sysm.inputs] for x in X])
+    np.testing.assert_allclose(batch[..., 0], np.repeat((X[:, 0] + erfinv(0.5 * np.tanh(X[:, 1])))[:, None], 3, axis=1),
+                               rtol=0, atol=1e-10)
+
+    S, H, y = 50, 2, np.array([2.0, 0.1])
+    ctrl = ParticleTreeSearch(sysm, robot_wall_reward(), horizon=H, n_particles=S)
     ctrl.reset(0)
-    d = ctrl.step(0, np.array([2.0, 0.1]))
+    d = ctrl.step(0, y)
     assert 0 <= d.input_index < 3 and np.isfinite(d.predicted_value)
+    belief = GaussianMixture.gaussian(y, sysm.measurement_noise)     # the step's belief, N(y, R)
+    ctrl.reset(0)
+    got = ctrl.particle_returns(0, belief)                           # the same draws as the step's
+    rng = np.random.default_rng(0)
+    x0 = belief.sample(S, rng)
+    eps = rng.standard_normal((H, S, 2))
+    g = _gm_by_hand(REWARD_WEIGHTS, REWARD_MEANS, REWARD_COVS)
+    want = np.zeros((3, 3, S))
+    for seq in np.ndindex(3, 3):
+        for s in range(S):
+            x, total = x0[s], g(x0[s])
+            for n, i in enumerate(seq):
+                x = a(x, sysm.inputs[i, 0]) + np.array([0.5, 0.05]) * eps[n, s]
+                total += g(x)
+            want[seq + (s,)] = total
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-14)
+    # and the step chose the first input of the best sequence by these returns
+    means = want.mean(axis=-1)
+    assert d.input_index == np.unravel_index(np.argmax(means), means.shape)[0]
+    assert d.predicted_value == pytest.approx(means.max(), rel=1e-12)
 
 
 # ------------------------------------------------------------ interface
-def test_vector_inputs_and_mixture_beliefs():
+def _vector_input_case():
     sysm = System(dynamics=lambda x, u: ca.vertcat(x[0] + 0.3 * u[0], 0.8 * x[1] + 0.4 * u[1]), state_dim=2,
                   inputs=[[-1.0, 0.0], [0.0, 0.0], [0.0, 1.0], [1.0, 1.0]], process_noise=np.eye(2) * 0.02,
                   measurement_noise=np.eye(2) * 0.1)
+    table = np.array([0.05, 0.0, -0.03, 0.02])
     g = MixtureFunction(gm_weights=[1.0], gm_means=[[0.8, 0.3]], gm_covs=[np.eye(2) * 0.3])
-    ctrl = ParticleTreeSearch(sysm, Reward(g), horizon=2, n_particles=64)
-    ctrl.reset(0)
     belief = GaussianMixture([0.3, 0.7], [[0.0, 0.0], [1.0, 0.5]], [np.eye(2) * 0.1, np.eye(2) * 0.2])
+    return sysm, Reward(StageReward(g, input_table=table)), table, belief
+
+
+def test_vector_inputs_and_mixture_beliefs():
+    """Two-component inputs and a two-component belief: the batched tree equals a plain loop
+    over sequences and particles with the same draws (the belief's particles, then the noise)."""
+    sysm, reward, table, belief = _vector_input_case()
+    S, H = 64, 2
+    ctrl = ParticleTreeSearch(sysm, reward, horizon=H, n_particles=S)
+    ctrl.reset(0)
     assert ctrl.sequence_values(0, belief).shape == (4, 4)
-    assert ctrl.particle_returns(0, belief).shape == (4, 4, 64)
+    ctrl.reset(0)
+    got = ctrl.particle_returns(0, belief)
+    assert got.shape == (4, 4, 64)
+    rng = np.random.default_rng(0)
+    x0 = belief.sample(S, rng)
+    eps = rng.standard_normal((H, S, 2))
+    g = _gm_by_hand([1.0], [[0.8, 0.3]], [np.eye(2) * 0.3])
+    for seq in np.ndindex(4, 4):
+        for s in range(S):
+            x, total = x0[s], g(x0[s])
+            for n, i in enumerate(seq):
+                u = sysm.inputs[i]
+                x = np.array([x[0] + 0.3 * u[0], 0.8 * x[1] + 0.4 * u[1]]) + np.sqrt(0.02) * eps[n, s]
+                total += table[i] + g(x)
+            assert abs(got[seq + (s,)] - total) < 1e-12, (seq, s)
+
+
+def test_vector_inputs_and_mixture_beliefs_converge_to_the_exact_value():
+    """The same case against its exact value: the system is linear, so each belief component
+    predicts by the Kalman equations, and the expected GM reward is a Gaussian-product integral
+    (weighted by the components' weights); the sample means are within 5 standard errors."""
+    sysm, reward, table, belief = _vector_input_case()
+    F, Bm, Qm = np.diag([1.0, 0.8]), np.diag([0.3, 0.4]), np.eye(2) * 0.02
+    weights, means, covs = [0.3, 0.7], np.array([[0.0, 0.0], [1.0, 0.5]]), [np.eye(2) * 0.1, np.eye(2) * 0.2]
+
+    def expect(m, P):
+        return multivariate_normal.pdf(m, mean=[0.8, 0.3], cov=P + np.eye(2) * 0.3)
+
+    S = 20_000
+    ctrl = ParticleTreeSearch(sysm, reward, horizon=2, n_particles=S)
+    ctrl.reset(np.random.default_rng(21))
+    returns = ctrl.particle_returns(0, belief)
+    for seq in np.ndindex(4, 4):
+        exact = sum(table[i] for i in seq)
+        for w, m, P in zip(weights, means, covs):
+            total = expect(m, P)
+            for i in seq:
+                m, P = F @ m + Bm @ sysm.inputs[i], F @ P @ F.T + Qm
+                total += expect(m, P)
+            exact += w * total
+        se = returns[seq].std(ddof=1) / np.sqrt(S)
+        assert abs(returns[seq].mean() - exact) < 5 * se, (seq, returns[seq].mean(), exact, se)
 
 
 def test_bad_settings_are_refused():
