@@ -242,6 +242,12 @@ def main(argv=None) -> int:
         print(f"nmpc-compare: error: {exc.strerror or exc}{where}; the runs stored before it are kept",
               file=sys.stderr)
         return 2
+    except MemoryError as exc:  # e.g. the report after a controller that held on to memory
+        detail = f": {exc}" if str(exc) else ""
+        print(f"nmpc-compare: error: out of memory (MemoryError{detail}); the runs stored before it are "
+              f"kept (with --workers 1 the controllers run in this process and share its memory)",
+              file=sys.stderr)
+        return 1
     except KeyboardInterrupt as exc:
         what = "terminated" if isinstance(exc, _Terminated) else "interrupted"
         print(f"nmpc-compare: {what}; re-run the same command to continue", file=sys.stderr)

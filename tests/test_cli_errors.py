@@ -91,6 +91,27 @@ def test_a_malformed_scheduler_address_exits_2_before_anything_is_stored(tmp_pat
     assert not out.exists()
 
 
+def test_running_out_of_memory_in_the_report_is_one_line_and_keeps_the_runs(tmp_path, capsys, monkeypatch):
+    """A controller that held on to memory under --workers 1 left the report a MemoryError from
+    deep inside numpy, as a traceback (robustness review B7)."""
+    import numpy as np
+
+    import nmpc_compare.study as study_pkg
+    out = str(tmp_path / "o")
+    assert main(["run", "robot-wall", "--runs", "2", "--steps", "2", "--controllers", "deterministic",
+                 "--workers", "1", "--out", out]) == 0
+    capsys.readouterr()
+
+    def exhausted(directory):       # numpy's own error for an allocation that cannot be met
+        np.empty((2 ** 22, 2 ** 22))
+    monkeypatch.setattr(study_pkg, "write_report", exhausted)
+    assert main(["report", out]) == 1
+    line = one_line_error(capsys)
+    assert "out of memory (MemoryError: Unable to allocate" in line and "the runs stored before it are kept" in line
+    runs = [f for _, _, files in os.walk(os.path.join(out, "runs")) for f in files if f.endswith(".json")]
+    assert sorted(runs) == ["r00000.json", "r00001.json"], runs
+
+
 def test_an_out_that_is_a_file_exits_2(tmp_path, capsys):
     afile = tmp_path / "some_existing_file.py"
     afile.write_text("x = 1\n")
