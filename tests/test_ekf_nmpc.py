@@ -594,6 +594,7 @@ def test_extra_starts_never_choose_worse_than_the_usual_start(name):
     # value with starts=3 is at least that with starts=1, and equal where the extra starts find nothing better
     sysm, rew, N = robot_wall_system(), robot_wall_reward(), 3
     one, three = (make_controller(name, sysm, rew, horizon=N, starts=s) for s in (1, 3))
+    tied = 0
     for m, P in robot_states(8, seed=31):
         one.reset(0)
         three.reset(0)
@@ -603,6 +604,12 @@ def test_extra_starts_never_choose_worse_than_the_usual_start(name):
         assert c3.diagnostics["start_values"][0] == c1.predicted_value
         if c3.diagnostics["start"] == 0:
             assert c3.diagnostics["sequence"] == c1.diagnostics["sequence"]
+        # the winner is the first start reaching the best value (its plan warm-starts the next step)
+        vals = c3.diagnostics["start_values"]
+        best = max(v for v in vals if v is not None)
+        assert c3.diagnostics["start"] == vals.index(best), vals
+        tied += vals.count(best) > 1
+    assert tied >= 2, tied          # the tie rule was exercised: starts that end in the same sequence
 
 
 @pytest.mark.parametrize("name, options", [("ekf-ipopt", {"ipopt.max_iter": 1}),
