@@ -324,6 +324,49 @@ def test_the_wilcoxon_p_value_with_ties_among_17_to_50_differences_is_exact():
     assert c.wilcoxon.statistic == pytest.approx(stats.wilcoxon(tied, method="asymptotic").statistic)
 
 
+@pytest.mark.parametrize("case", ["mostly-negative", "ties-of-opposite-signs-only", "at-the-centre"])
+def test_the_exact_wilcoxon_with_ties_in_either_tail_and_at_the_centre(case):
+    """A second mutation audit: the lower tail's sum, ties told by the signed values instead of
+    the magnitudes, and the cap of p at 1 had all survived. Against all 2^n sign flips."""
+    d = {"mostly-negative": [-0.3, -0.3, -0.1, -0.2, -0.2, 0.1, -0.4, -0.5, -0.5, 0.2, -0.6, -0.7],
+         # every magnitude twice, with opposite signs: no two equal differences, but tied ranks
+         "ties-of-opposite-signs-only": [0.1, -0.1, 0.2, -0.2, 0.3, -0.3, 0.4, 0.5, 0.6, 0.7, 0.8, -0.9, 0.9],
+         # W+ = W-: the observed statistic is the null's centre, p = 1 (twice a tail above 1/2)
+         "at-the-centre": [0.1, -0.1, 0.2, -0.2, 0.3, -0.3, 0.4, -0.4, 0.5, -0.5]}[case]
+    d = np.array(d)
+    c = paired_comparison("a", "b", 10.0 + d, np.full(d.size, 10.0))
+    assert c.wilcoxon.method == "exact"
+    # (against the exact values: 10 + d - 10 would break ties by an ulp)
+    assert c.wilcoxon.pvalue == pytest.approx(_exact_signed_rank_p(d), rel=1e-9)
+    if case == "at-the-centre":
+        assert c.wilcoxon.pvalue == 1.0
+
+
+def test_the_wilcoxon_is_exact_up_to_and_including_50_nonzero_differences():
+    """50 tied differences (exact, as documented), then 51 (the normal approximation). The null
+    with two tied magnitudes is W+ = r1 B + r2 C, B and C binomial: counted by hand."""
+    from nmpc_compare.study.statistics import WILCOXON_EXACT_MAX
+    assert WILCOXON_EXACT_MAX == 50
+    for n_small, n_large in ((30, 20), (31, 20)):
+        n = n_small + n_large
+        # n_small magnitudes 0.1 (midrank (n_small + 1) / 2), n_large magnitudes 0.2
+        small = np.array([0.1] * (n_small - 9) + [-0.1] * 9)
+        large = np.array([0.2] * (n_large - 3) + [-0.2] * 3)
+        d = np.concatenate([small, large])
+        c = paired_comparison("a", "b", 10.0 + d, np.full(n, 10.0))
+        if n > 50:
+            assert c.wilcoxon.method == "normal"
+            continue
+        assert c.wilcoxon.method == "exact"
+        r1, r2 = (n_small + 1) / 2, n_small + (n_large + 1) / 2
+        b_, c_ = np.meshgrid(np.arange(n_small + 1), np.arange(n_large + 1), indexing="ij")
+        prob = stats.binom.pmf(b_, n_small, 0.5) * stats.binom.pmf(c_, n_large, 0.5)
+        w, centre = r1 * b_ + r2 * c_, (n_small * r1 + n_large * r2) / 2
+        observed = r1 * (small > 0).sum() + r2 * (large > 0).sum()
+        expected = prob[np.abs(w - centre) >= abs(observed - centre) - 1e-9].sum()
+        assert c.wilcoxon.pvalue == pytest.approx(expected, rel=1e-9)
+
+
 def test_the_sign_test_leaves_ties_out():
     """A mutation audit: counting ties as losses (binomtest over all pairs) had survived. 7 wins,
     1 loss and 4 ties: two-sided p = 2 (C(8,7) + C(8,8)) / 2^8, counted by hand."""
