@@ -229,3 +229,28 @@ def test_replacing_a_system_field_leaves_the_original_alone():
     t = dataclasses.replace(s, process_noise=np.eye(2))
     np.testing.assert_array_equal(s.process_cov(np.zeros(2), s.inputs[0]), s.process_noise)
     np.testing.assert_array_equal(t.process_cov(np.zeros(2), s.inputs[0]), np.eye(2))
+
+
+@pytest.mark.parametrize("d", [2, 3, 4])
+def test_the_noise_definiteness_check_agrees_with_the_eigenvalues(d):
+    """Sylvester's criterion in closed form for d = 2, 3 (eigenvalues beyond): a second mutation
+    audit found the 3 x 3 determinant without its third term unguarded. Random symmetric
+    matrices, about half of them indefinite, against numpy's smallest eigenvalue."""
+    from nmpc_compare.systems import _check_noise_batch
+    rng = np.random.default_rng(d)
+    verdicts = []
+    for _ in range(1500):
+        a = rng.normal(size=(d, d))
+        q = a @ a.T - rng.uniform(0.0, 0.6 / d) * np.eye(d) * np.trace(a @ a.T) / d
+        low = np.linalg.eigvalsh(q)[0]
+        if abs(low) < 1e-9 * np.abs(q).max():
+            continue                                     # on the boundary: either verdict is rounding
+        try:
+            _check_noise_batch(q[None], np.zeros((1, d)), np.zeros((1, 1)), 0)
+            accepted = True
+        except ValueError as exc:
+            assert "not positive definite" in str(exc)
+            accepted = False
+        assert accepted == (low > 0), (q, low)
+        verdicts.append(accepted)
+    assert 0.2 < np.mean(verdicts) < 0.8                 # both kinds were tested
