@@ -198,7 +198,12 @@ class Controller(abc.ABC):
         if not np.isfinite(choice.predicted_value):
             raise FloatingPointError(f"{self.name}: the predicted value at step {k} is not finite "
                                      f"({choice.predicted_value}); {_where_not_finite(self.system, k, belief)}")
-        u = self.system.inputs[choice.input_index]
+        idx = choice.input_index
+        if isinstance(idx, bool) or not isinstance(idx, (int, np.integer)) or not 0 <= idx < self.system.n_inputs:
+            # (-1 would wrap to U's last member, an index past it raise from inside numpy)
+            raise ValueError(f"{self.name}: input_index must be an integer in [0, {self.system.n_inputs}), "
+                             f"got {idx!r} at step {k}")
+        u = self.system.inputs[idx]
         self.estimator.applied(int(k), u)
         wall = time.perf_counter() - t0
         return Decision(input=u.copy(), input_index=int(choice.input_index),

@@ -791,6 +791,13 @@ def test_an_index_outside_u_a_system_exit_and_a_failing_build_are_named(tmp_path
         def _decide(self, k, belief):
             return Choice(input_index=0 if k == 0 else -1, predicted_value=0.0)
 
+    class IndexPastU(Controller):
+        """Returns the index |U| = 3 from step 2 on (numpy's IndexError before)."""
+        name = "test-index-past-u"
+
+        def _decide(self, k, belief):
+            return Choice(input_index=1 if k < 2 else 3, predicted_value=0.0)
+
     class Exits(Controller):
         """Calls sys.exit in its second step (a library's "fatal error" path, say)."""
         name = "test-exits"
@@ -803,24 +810,34 @@ def test_an_index_outside_u_a_system_exit_and_a_failing_build_are_named(tmp_path
     def missing_dependency(system, reward, *, horizon=4):
         raise ImportError("No module named 'some_solver'")
 
-    names = ("test-index-minus-one", "test-exits", "test-missing-dependency")
-    for name, factory in zip(names, (IndexMinusOne, Exits, missing_dependency)):
+    def solver_refuses(system, reward, *, horizon=4):
+        raise RuntimeError("the solver's licence has expired")
+
+    names = ("test-index-minus-one", "test-exits", "test-index-past-u", "test-missing-dependency",
+             "test-solver-refuses")
+    for name, factory in zip(names, (IndexMinusOne, Exits, IndexPastU, missing_dependency, solver_refuses)):
         register_controller(name, factory)
     try:
         study = load_experiment("robot-wall").replace(runs=2, steps=3, horizon=1,
-                                                      controllers=["deterministic", *names[:2]])
+                                                      controllers=["deterministic", *names[:3]])
         outcome = run_study(study, tmp_path / "o", workers=1)
-        assert outcome.failed == 4 and outcome.computed == 6
+        assert outcome.failed == 6 and outcome.computed == 8
         records = ResultStore(tmp_path / "o").records()
         wrapped = records["test-index-minus-one"][0]
         assert wrapped.status == "failed" and wrapped.steps_done == 1
         assert "input_index must be an integer in [0, 3), got -1 at step 1" in wrapped.error
+        past = records["test-index-past-u"][1]
+        assert past.status == "failed" and past.steps_done == 2
+        assert "input_index must be an integer in [0, 3), got 3 at step 2" in past.error
         exited = records["test-exits"][1]
         assert exited.status == "failed" and exited.steps_done == 1 and exited.error == "SystemExit: 4"
-        broken = study.replace(controllers=["deterministic", names[2]])
+        broken = study.replace(controllers=["deterministic", names[3]])
         with pytest.raises(StudyError, match=r"controller 'test-missing-dependency' could not be built "
                                              r"\(ImportError: No module named 'some_solver'\)"):
             run_study(broken, tmp_path / "o2", workers=1)
+        with pytest.raises(StudyError, match=r"controller 'test-solver-refuses' could not be built "
+                                             r"\(RuntimeError: the solver's licence has expired\)"):
+            run_study(study.replace(controllers=["deterministic", names[4]]), tmp_path / "o3", workers=1)
     finally:
         for name in names:
             _REGISTRY.pop(name, None)
