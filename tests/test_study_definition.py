@@ -365,6 +365,11 @@ def test_a_name_settings_label_triple_is_a_controller_spec():
         make(controllers=[("stochastic-tree", {}, "t" * 260)])
     long_ok = make(controllers=[("stochastic-tree", {}, "t" * 200)], baseline="t" * 200)
     assert len(long_ok.spec("t" * 200).key.encode()) <= 255
+    # file names are limited in bytes: 120 characters of two bytes each are 240 bytes
+    with pytest.raises(ValueError, match=r"at most 200 bytes long .* got 240"):
+        make(controllers=[("stochastic-tree", {}, "\u00e9" * 120)])
+    with pytest.raises(ValueError, match="controller label must be a non-empty string without '/'"):
+        make(controllers=[("stochastic-tree", {}, "a\0b")])           # no file name holds a NUL
 
 
 def test_duplicate_labels_say_how_to_label_them():
