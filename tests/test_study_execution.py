@@ -878,6 +878,18 @@ def test_run_files_from_another_study_or_of_the_wrong_length_are_refused_all_at_
     path.write_text(json.dumps(ResultStore(a).read(study.controllers[1].key, 0).to_json() | {"key": key}))
     with pytest.raises(StudyError, match=r"1 run file\(s\) .*r00001.json holds run 0 of"):
         write_report(a)
+    # the same run of another controller of this study, moved into this one's folder
+    other = study.controllers[1].key
+    path.write_text(json.dumps(ResultStore(a).read(other, 1).to_json()))
+    with pytest.raises(StudyError, match=rf"1 run file\(s\) .*r00001.json holds run 1 of '{other}'"):
+        write_report(a)
+    # one step too many is damage too
+    data = ResultStore(a).read(other, 1).to_json() | {"key": key}
+    data["rewards"] = data["rewards"] + [0.5]
+    path.write_text(json.dumps(data))
+    with pytest.raises(StudyError, match=r"r00001.json is damaged \(rewards has 7 entries where the study's 6 steps "
+                                         r"give 6\)"):
+        write_report(a)
 
 
 def test_temporary_files_a_kill_left_in_the_top_folder_are_removed_on_the_next_run(tmp_path):
