@@ -345,20 +345,22 @@ def test_a_full_disk_while_storing_runs_is_one_line(tmp_path, capsys, monkeypatc
     assert len(err) == 1 and "No space left on device" in err[0] and "r00000.json" in err[0], err
 
 
-def _heater(hot_gain):
-    """The docs' heater, with a term that acts only above 12 degrees (where its states are)."""
+def _heater(hot_gain, cold_gain=0.0):
+    """The docs' heater, with a term that acts only above 12 degrees (where its states are), and
+    one that acts only below 3 degrees (where they are not)."""
     import casadi
     from nmpc_compare import System
-    return System(dynamics=lambda x, u: x + 0.1 * (10.0 - x) + u + hot_gain * casadi.fmax(x - 12.0, 0.0),
+    return System(dynamics=lambda x, u: x + 0.1 * (10.0 - x) + u + hot_gain * casadi.fmax(x - 12.0, 0.0)
+                  + cold_gain * casadi.fmin(x - 3.0, 0.0),
                   state_dim=1, inputs=[0.0, 1.0, 2.0], process_noise=[[0.3 ** 2]],
                   measurement_noise=[[0.5 ** 2]], name="heater")
 
 
-def _heater_study(hot_gain):
+def _heater_study(hot_gain, cold_gain=0.0):
     from nmpc_compare import MixtureFunction, Reward, StageReward
     from nmpc_compare.study import Study, UniformBox
     g = MixtureFunction(gm_weights=[1.0, -0.6], gm_means=[[21.0], [16.0]], gm_covs=[[[1.0]], [[4.0]]])
-    return Study(experiment="heater", system=lambda: _heater(hot_gain), reward=lambda: Reward(StageReward(g)),
+    return Study(experiment="heater", system=lambda: _heater(hot_gain, cold_gain), reward=lambda: Reward(StageReward(g)),
                  initial=UniformBox(low=[15.0], high=[24.0]), controllers=["deterministic"],
                  baseline="deterministic", runs=2, steps=3, seed=1, horizon=2)
 
@@ -373,6 +375,15 @@ def test_an_edit_of_the_system_that_acts_only_where_the_states_are_is_another_st
     assert edited.legacy_identity() == _heater_study(0.01).legacy_identity()    # the old check missed it
     with pytest.raises(StudyError, match=r"another study \(heater, stored != now: the system or the reward"):
         run_study(edited, out, workers=1)
+
+
+def test_the_box_points_add_to_the_identity_and_replace_nothing():
+    """A second mutation audit: the box's points replacing the points near 0 (instead of joining
+    them) had survived. An edit acting only below 3 degrees, far from the states in [15, 24], is
+    still another model, as it was before the box points."""
+    base, edited = _heater_study(0.01), _heater_study(0.01, cold_gain=0.05)
+    assert edited.legacy_identity() != base.legacy_identity()
+    assert edited.identity != base.identity
 
 
 def test_a_manifest_of_the_identity_before_the_box_points_is_recognised_and_upgraded(tmp_path):
