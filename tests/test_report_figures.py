@@ -559,3 +559,32 @@ def test_the_baseline_table_shows_ties_and_says_how_its_p_values_were_computed()
     records["base"] = [_record("base", r, [v] * 3) for r, v in enumerate(tiny)]
     text = _markdown({**_DEFINITION, "runs": 6}, study_statistics(records, "base"), [], None)
     assert "**Normalised values unstable:** the baseline's mean reward is positive but its 95 % interval" in text
+
+
+def test_the_report_reloads_a_study_with_the_initial_box_its_runs_were_drawn_from(tmp_path):
+    """A study of a registered experiment with its own initial box, reported from the directory
+    alone: the identity covers the box, so the re-loaded study must take the stored box to be
+    recognised (a second mutation audit: not applying it had survived; the report then left out
+    the reward and value-function figures as if the experiment had been edited)."""
+    from nmpc_compare.study import write_report
+    study = load_experiment("robot-wall").replace(runs=1, steps=2, controllers=["deterministic", "stochastic-dp"],
+                                                  initial=UniformBox([1.0, -0.2], [3.0, 0.2]))
+    out = tmp_path / "o"
+    run_study(study, out, workers=1)
+    write_report(out)
+    text = (out / "report.md").read_text()
+    assert "defines another study now" not in text
+    assert (out / "reward.png").is_file() and (out / "value_function.png").is_file()
+    # a directory stored before the identity had box points (no run since upgraded its manifest),
+    # whose run files do not name their study
+    import json
+    manifest = json.loads((out / "study.json").read_text())
+    manifest["identity"] = study.legacy_identity()
+    (out / "study.json").write_text(json.dumps(manifest))
+    for path in (out / "runs").glob("*/r*.json"):
+        record = json.loads(path.read_text())
+        record.pop("study")
+        path.write_text(json.dumps(record))
+    os.unlink(out / "reward.png")
+    write_report(out)
+    assert "defines another study now" not in (out / "report.md").read_text() and (out / "reward.png").is_file()
