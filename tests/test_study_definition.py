@@ -320,6 +320,9 @@ def test_a_time_variant_system_is_identified_at_every_time_its_study_reaches():
     assert make(drifting_late, 5).identity != make(drifting_never, 5).identity
     # a study that never reaches k = 3 (steps 2, horizon 2: k = 0 … 2) cannot tell them apart
     assert make(drifting_late, 2).identity == make(drifting_never, 2).identity
+    # with horizon 3 it reaches k = 3 (its last step k = 1 predicts through k + N - 1 = 3)
+    deeper = lambda system: make(system, 2).replace(horizon=3)     # noqa: E731
+    assert deeper(drifting_late).identity != deeper(drifting_never).identity
 
 
 def test_a_pickled_study_carries_its_identity_to_the_workers(monkeypatch):
