@@ -1,5 +1,6 @@
 """Study definition: validation, identity, common random numbers, pickling to workers."""
 
+import os
 import pickle
 
 import numpy as np
@@ -540,3 +541,22 @@ def test_non_finite_settings_are_refused_and_the_manifest_is_strict_json(tmp_pat
         assert run_study(study, str(out), workers=1).computed == 0
     finally:
         _REGISTRY.pop("inf-default-controller")
+
+
+def test_the_text_of_a_module_constant_in_a_controllers_recorded_code():
+    """What a user controller's recorded code holds for the plain constants it reads (a second
+    mutation audit found these rules unguarded): a value per kind, containers told apart by
+    kind, None a plain value, anything else (an object, a dict with an object key) not plain,
+    and a set's text the same under every hash seed."""
+    import subprocess
+    import sys
+    from nmpc_compare.study.definition import _plain_value
+    assert _plain_value({"gain": None, "steps": [1, 2]}) == "{'gain': None, 'steps': list[1, 2]}"
+    assert _plain_value({"a": [1, 2]}) != _plain_value({"a": (1, 2)}) != _plain_value({"a": {1, 2}})
+    assert _plain_value([0.5, "x"]) == "list[0.5, 'x']"
+    assert _plain_value({object(): 1}) is None and _plain_value([object()]) is None
+    code = ("from nmpc_compare.study.definition import _plain_value; "
+            "print(_plain_value({'alpha', 'beta', 'gamma', 'delta', 'epsilon'}))")
+    texts = {subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                            env={**os.environ, "PYTHONHASHSEED": seed}).stdout for seed in ("1", "2")}
+    assert texts == {"set['alpha', 'beta', 'delta', 'epsilon', 'gamma']\n"}, texts
