@@ -329,6 +329,9 @@ def test_a_damaged_run_file_is_named_with_its_repair(tmp_path):
         fh.write(good[:500])                          # truncated from outside
     with pytest.raises(StudyError, match=r"1 run file\(s\) .*r00001\.json is damaged \(JSONDecodeError: .*; delete them"):
         write_report(tmp_path)
+    # retrying the failed runs reads every stored one: the damaged file is named, not skipped
+    with pytest.raises(StudyError, match=r"the run file .*r00001\.json is damaged \(JSONDecodeError: .*delete it"):
+        run_study(study, tmp_path, workers=1, retry_failed=True)
     os.remove(path)
     run_study(study, tmp_path, workers=1)             # the repair the message gives
     assert ResultStore(tmp_path).read(key, 1).same_result(before)

@@ -216,6 +216,19 @@ def test_stochastic_tree_picks_the_exact_optimum_of_a_linear_gaussian_problem(m0
     assert step.diagnostics["max_abs_lost_mass"] == pytest.approx(np.max(np.abs(lost)), rel=1e-9, abs=1e-12)
 
 
+def test_stochastic_tree_on_a_mixture_belief_equals_the_reference():
+    """A belief of two components at the root is placed on its moments (a batch of one density
+    through the placement cache; a second mutation audit found that path unguarded)."""
+    system, reward, params = linear_problem()
+    A, B, Q, centre, D = params
+    inputs = [-0.5, 0.0, 0.5]
+    w, m = [0.3, 0.7], [np.array([0.0, 0.5]), np.array([2.5, -0.5])]
+    C = [np.diag([0.2, 0.1]), np.array([[0.3, 0.05], [0.05, 0.1]])]
+    approx = StochasticTreeSearch(system, reward, horizon=2).sequence_values(0, GaussianMixture(w, m, C))
+    want, _ = reference_tree((w, m, C), lambda x, u: A @ x + B * u, Q, inputs, 2, terms=[(1.0, centre, D)])
+    np.testing.assert_allclose(approx, want, rtol=1e-10, atol=1e-12)
+
+
 def test_stochastic_tree_converges_to_exact_values_with_more_points():
     system, reward, params = linear_problem()
     m0, P0 = [1.0, 0.5], system.measurement_noise
