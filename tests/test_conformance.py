@@ -82,7 +82,31 @@ def test_a_ctrl_c_that_a_c_extension_turned_into_a_system_error_is_an_interrupt(
             except KeyboardInterrupt as exc:
                 raise SystemError("<function DM.__array__> returned a result with an exception set") from exc
 
-    ctrl = InterruptedInC(SYSTEM, REWARD, horizon=1)
+    class RaisedWhileHandling(Controller):
+        """The SystemError raised while the interrupt is handled: chained as its context only."""
+        name = "test-raised-while-handling"
+
+        def _decide(self, k, belief):
+            try:
+                raise KeyboardInterrupt
+            except KeyboardInterrupt:
+                raise SystemError("returned a result with an exception set")
+
+    class PlainSystemError(Controller):
+        name = "test-plain-system-error"
+
+        def _decide(self, k, belief):
+            try:
+                raise ValueError("not an interrupt")
+            except ValueError as exc:
+                raise SystemError("returned a result with an exception set") from exc
+
+    for cls in (InterruptedInC, RaisedWhileHandling):
+        ctrl = cls(SYSTEM, REWARD, horizon=1)
+        ctrl.reset(0)
+        with pytest.raises(KeyboardInterrupt):
+            ctrl.step(0, np.array([3.0, 0.1]))
+    ctrl = PlainSystemError(SYSTEM, REWARD, horizon=1)      # anything else stays what it is
     ctrl.reset(0)
-    with pytest.raises(KeyboardInterrupt):
+    with pytest.raises(SystemError, match="exception set"):
         ctrl.step(0, np.array([3.0, 0.1]))
