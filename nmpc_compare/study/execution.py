@@ -381,19 +381,11 @@ def _pool(study, todo, workers, running: str):
                 yield record
 
 
-def _fork_server():
-    """The pools' context. A fork server imports the package (CasADi, scipy) once; each worker
-    forks from it ready. (Plain fork would copy this process's threads' locks; spawn would
-    re-import per worker.) Started here, it imports while this process does other work."""
+def _pool_pass(study, todo, workers, running: str):
+    # A fork server imports the package (CasADi, scipy) once; each worker forks from it ready.
+    # (Plain fork would copy this process's threads' locks; spawn would re-import per worker.)
     ctx = multiprocessing.get_context("forkserver")
     ctx.set_forkserver_preload(["nmpc_compare.study.execution", "nmpc_compare.controllers", "baselines"])
-    from multiprocessing import forkserver
-    forkserver.ensure_running()           # returns at once: the server imports in its own process
-    return ctx
-
-
-def _pool_pass(study, todo, workers, running: str):
-    ctx = _fork_server()
     for label, run in todo:        # its pairs' markers of a pass that broke (no one else's)
         with contextlib.suppress(FileNotFoundError):
             os.unlink(_marker(study, label, run, running))
@@ -555,8 +547,6 @@ def run_study(study: Study, out, *, workers: int | None = None, scheduler=None, 
 
 
 def _execute(study, out, *, workers, client, fail_fast, retry_failed, progress, command) -> StudyOutcome:
-    if client is None and workers > 1:
-        _fork_server()          # its imports (about a second) overlap the builds below
     t0 = time.perf_counter()
     preflight(study)
     built = time.perf_counter() - t0
