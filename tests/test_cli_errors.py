@@ -418,3 +418,54 @@ def test_report_waits_for_no_study_and_an_empty_out_is_refused(tmp_path, capsys)
         assert f"expected the path of a directory, got {where!r}" in one_line_error(capsys)
     assert main(["report", str(tmp_path / "none")]) == 2          # refused, and not created
     assert "holds no study" in one_line_error(capsys) and not (tmp_path / "none").exists()
+
+
+def test_a_scheduler_lost_mid_study_is_the_one_line_on_stderr(tmp_path, capfd):
+    """Closing the client of a dead scheduler logged Dask's cancelled reconnection with its
+    traceback (35 lines at ERROR) above the command's own one-line error."""
+    import socket
+    import threading
+    import time
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    address = f"tcp://127.0.0.1:{port}"
+    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
+    scheduler = subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1",
+                                  "--port", str(port), "--dashboard-address", ":0"], **quiet)
+    worker = subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker", address, "--nworkers", "1",
+                               "--nthreads", "1", "--no-dashboard"], **quiet)
+    out = str(tmp_path / "o")
+
+    def stored():
+        runs = os.path.join(out, "runs")
+        return sum(len(os.listdir(os.path.join(runs, k))) for k in os.listdir(runs)) if os.path.isdir(runs) else 0
+
+    def kill_when_some_are_stored():
+        while scheduler.poll() is None:
+            if stored() >= 4:
+                scheduler.kill()
+            time.sleep(0.1)
+    import logging
+
+    class Kept(logging.Handler):          # what reaches the handlers of Dask's client logger
+        records = []
+
+        def emit(self, record):
+            self.records.append(record)
+    kept = Kept(level=logging.ERROR)
+    logging.getLogger("distributed.client").addHandler(kept)
+    try:
+        threading.Thread(target=kill_when_some_are_stored, daemon=True).start()
+        rc = main(["run", "robot-wall", "--runs", "300", "--steps", "6", "--controllers",
+                   "deterministic,stochastic-tree", "--scheduler", address, "--no-progress", "--out", out])
+    finally:
+        logging.getLogger("distributed.client").removeHandler(kept)
+        for proc in (scheduler, worker):
+            proc.kill()
+            proc.wait(30)
+    assert rc == 2
+    err = capfd.readouterr().err.strip().splitlines()
+    assert err and err[-1].startswith("nmpc-compare: error: lost the connection to the Dask scheduler"), err
+    tracebacks = [r for r in kept.records if r.exc_info]
+    assert not tracebacks, [logging.Formatter().format(r)[-500:] for r in tracebacks]

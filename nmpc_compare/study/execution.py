@@ -14,9 +14,11 @@ worker process (cached by study, name and settings) and ``reset`` with run r's c
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import dataclasses
 import json
+import logging
 import multiprocessing
 import os
 import pickle
@@ -543,7 +545,28 @@ def run_study(study: Study, out, *, workers: int | None = None, scheduler=None, 
                         retry_failed=bool(retry_failed), progress=progress, command=command)
     finally:
         if own_client:
-            client.close()
+            with _quiet_cancelled_reconnect():
+                client.close()
+
+
+class _CancelledReconnect(logging.Filter):
+    """Drops the client's log of its reconnection attempt being cancelled: closing a client
+    whose scheduler died logs that CancelledError's traceback at ERROR, after which the study
+    names the lost connection in one line itself."""
+
+    def filter(self, record):
+        return not (record.exc_info and record.exc_info[0] is not None
+                    and issubclass(record.exc_info[0], asyncio.CancelledError))
+
+
+@contextlib.contextmanager
+def _quiet_cancelled_reconnect():
+    log, quiet = logging.getLogger("distributed.client"), _CancelledReconnect()
+    log.addFilter(quiet)
+    try:
+        yield
+    finally:
+        log.removeFilter(quiet)
 
 
 def _execute(study, out, *, workers, client, fail_fast, retry_failed, progress, command) -> StudyOutcome:
