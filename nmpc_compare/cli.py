@@ -10,7 +10,8 @@
 
 EXPERIMENT is a registered name (``nmpc-compare list``) or the path of a Python file that
 defines a module-level ``study`` or ``make_study()``. Bad arguments exit with status 2 and
-one line on stderr; a study stopped by ``--fail-fast`` exits with status 1.
+one line on stderr; a study stopped by ``--fail-fast`` exits with status 1, and so does a
+command that runs out of memory (one line too).
 """
 
 from __future__ import annotations
@@ -244,9 +245,11 @@ def main(argv=None) -> int:
         return 2
     except MemoryError as exc:  # e.g. the report after a controller that held on to memory
         detail = f": {exc}" if str(exc) else ""
-        print(f"nmpc-compare: error: out of memory (MemoryError{detail}); the runs stored before it are "
-              f"kept (with --workers 1 the controllers run in this process and share its memory)",
-              file=sys.stderr)
+        command = getattr(args, "command", None)
+        kept = "; the runs stored before it are kept" if command in ("run", "report") else ""
+        if command == "run" and getattr(args, "workers", None) == 1:
+            kept += " (with --workers 1 the controllers run in this process and share its memory)"
+        print(f"nmpc-compare: error: out of memory (MemoryError{detail}){kept}", file=sys.stderr)
         return 1
     except KeyboardInterrupt as exc:
         what = "terminated" if isinstance(exc, _Terminated) else "interrupted"

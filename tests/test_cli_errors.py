@@ -94,16 +94,14 @@ def test_a_malformed_scheduler_address_exits_2_before_anything_is_stored(tmp_pat
 def test_running_out_of_memory_in_the_report_is_one_line_and_keeps_the_runs(tmp_path, capsys, monkeypatch):
     """A controller that held on to memory under --workers 1 left the report a MemoryError from
     deep inside numpy, as a traceback (robustness review B7)."""
-    import numpy as np
-
     import nmpc_compare.study as study_pkg
     out = str(tmp_path / "o")
     assert main(["run", "robot-wall", "--runs", "2", "--steps", "2", "--controllers", "deterministic",
                  "--workers", "1", "--out", out]) == 0
     capsys.readouterr()
 
-    def exhausted(directory):       # numpy's own error for an allocation that cannot be met
-        np.empty((2 ** 22, 2 ** 22))
+    def exhausted(directory):       # as numpy words an allocation that cannot be met
+        raise MemoryError("Unable to allocate 128. TiB for an array with shape (4194304, 4194304)")
     monkeypatch.setattr(study_pkg, "write_report", exhausted)
     assert main(["report", out]) == 1
     line = one_line_error(capsys)
@@ -422,7 +420,8 @@ def test_report_waits_for_no_study_and_an_empty_out_is_refused(tmp_path, capsys)
 
 def test_a_scheduler_lost_mid_study_is_the_one_line_on_stderr(tmp_path, capfd):
     """Closing the client of a dead scheduler logged Dask's cancelled reconnection with its
-    traceback (35 lines at ERROR) above the command's own one-line error."""
+    traceback (35 lines at ERROR) above the command's own one-line error; the error is last on
+    stderr and no traceback reaches the client logger's handlers."""
     import socket
     import threading
     import time
