@@ -557,6 +557,9 @@ def test_the_text_of_a_module_constant_in_a_controllers_recorded_code():
     assert _plain_value({object(): 1}) is None and _plain_value([object()]) is None
     code = ("from nmpc_compare.study.definition import _plain_value; "
             "print(_plain_value({'alpha', 'beta', 'gamma', 'delta', 'epsilon'}))")
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))        # this checkout's package
+    path = root + os.pathsep + os.environ.get("PYTHONPATH", "")
     texts = {subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
-                            env={**os.environ, "PYTHONHASHSEED": seed}).stdout for seed in ("1", "2")}
+                            env={**os.environ, "PYTHONHASHSEED": seed, "PYTHONPATH": path}).stdout
+             for seed in ("1", "2")}
     assert texts == {"set['alpha', 'beta', 'delta', 'epsilon', 'gamma']\n"}, texts
