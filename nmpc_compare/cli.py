@@ -140,6 +140,12 @@ def _run(args) -> int:
         study = study.replace(**changes)
     out = args.out if args.out is not None else os.path.join("out", study.experiment)
     command = "nmpc-compare " + " ".join(shlex.quote(a) for a in args.argv)
+    cpus = os.cpu_count() or 1
+    if args.scheduler is None and args.workers is not None and args.workers > cpus:
+        # allowed (the results do not depend on it), but each worker builds its controllers
+        print(f"nmpc-compare: note: --workers {args.workers} is more than this machine's {cpus} "
+              f"CPU{'s' if cpus != 1 else ''}; the pairs "
+              f"run no faster than with {cpus}, and every worker builds its controllers", file=sys.stderr)
     outcome = run_study(study, out, workers=args.workers, scheduler=args.scheduler,
                         fail_fast=args.fail_fast, retry_failed=args.retry_failed,
                         progress=not args.no_progress, command=command)

@@ -175,3 +175,21 @@ def test_a_study_file_that_fails_to_load_exits_2_with_one_line(capsys, tmp_path)
     assert main(["run", str(bad), "--out", str(tmp_path / "o")]) == 2
     line = one_line_error(capsys)
     assert "failed to load (line 3): ImportError: attempted relative import" in line
+
+
+def test_more_workers_than_cpus_is_allowed_with_a_note(tmp_path, capsys, monkeypatch):
+    """A robustness review: 16 workers on 2 CPUs took 7.1 s for a study that took 0.2 s with
+    one, without a word. The results are the same; the command says why it is slower."""
+    import nmpc_compare.cli as cli
+    from nmpc_compare.study import ResultStore
+    monkeypatch.setattr(cli.os, "cpu_count", lambda: 1)
+    argv = ["run", "robot-wall", "--runs", "1", "--steps", "2", "--controllers", "deterministic", "--no-progress"]
+    assert main(argv + ["--workers", "2", "--out", str(tmp_path / "two")]) == 0
+    err = capsys.readouterr().err
+    assert ("nmpc-compare: note: --workers 2 is more than this machine's 1 CPU; the pairs run no faster "
+            "than with 1") in err
+    assert main(argv + ["--workers", "1", "--out", str(tmp_path / "one")]) == 0
+    assert "note:" not in capsys.readouterr().err
+    key = next(iter(ResultStore(tmp_path / "one").records()))
+    (a,), (b,) = ResultStore(tmp_path / "one").records()[key], ResultStore(tmp_path / "two").records()[key]
+    assert a.same_result(b)
