@@ -231,7 +231,7 @@ def main(argv=None) -> int:
     from .study import StudyError
     import signal
     import threading
-    previous = None
+    previous = args = None
     if threading.current_thread() is threading.main_thread():
         # so that the pool and its workers shut down and the finished runs stay stored
         previous = signal.signal(signal.SIGTERM, _terminate)

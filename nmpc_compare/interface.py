@@ -200,7 +200,7 @@ class Controller(abc.ABC):
                                      f"({choice.predicted_value}); {_where_not_finite(self.system, k, belief)}")
         idx = choice.input_index
         if isinstance(idx, bool) or not isinstance(idx, (int, np.integer)) or not 0 <= idx < self.system.n_inputs:
-            # (-1 would wrap to U's last member, an index past it raise from inside numpy)
+            # (-1 would wrap to U's last member; an index past it raises from inside numpy)
             raise ValueError(f"{self.name}: input_index must be an integer in [0, {self.system.n_inputs}), "
                              f"got {idx!r} at step {k}")
         u = self.system.inputs[idx]
