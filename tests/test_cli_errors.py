@@ -422,30 +422,9 @@ def test_a_scheduler_lost_mid_study_is_the_one_line_on_stderr(tmp_path, capfd):
     """Closing the client of a dead scheduler logged Dask's cancelled reconnection with its
     traceback (35 lines at ERROR) above the command's own one-line error; the error is last on
     stderr and no traceback reaches the client logger's handlers."""
-    import socket
-    import threading
-    import time
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port = sock.getsockname()[1]
-    address = f"tcp://127.0.0.1:{port}"
-    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
-    scheduler = subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1",
-                                  "--port", str(port), "--dashboard-address", ":0"], **quiet)
-    worker = subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker", address, "--nworkers", "1",
-                               "--nthreads", "1", "--no-dashboard"], **quiet)
-    out = str(tmp_path / "o")
-
-    def stored():
-        runs = os.path.join(out, "runs")
-        return sum(len(os.listdir(os.path.join(runs, k))) for k in os.listdir(runs)) if os.path.isdir(runs) else 0
-
-    def kill_when_some_are_stored():
-        while scheduler.poll() is None:
-            if stored() >= 4:
-                scheduler.kill()
-            time.sleep(0.1)
     import logging
+
+    from tests.test_study_execution import dask_scheduler_and_worker, kill_scheduler_once_stored
 
     class Kept(logging.Handler):          # what reaches the handlers of Dask's client logger
         records = []
@@ -454,8 +433,10 @@ def test_a_scheduler_lost_mid_study_is_the_one_line_on_stderr(tmp_path, capfd):
             self.records.append(record)
     kept = Kept(level=logging.ERROR)
     logging.getLogger("distributed.client").addHandler(kept)
+    address, scheduler, worker = dask_scheduler_and_worker()
+    out = str(tmp_path / "o")
     try:
-        threading.Thread(target=kill_when_some_are_stored, daemon=True).start()
+        kill_scheduler_once_stored(scheduler, out)
         rc = main(["run", "robot-wall", "--runs", "300", "--steps", "6", "--controllers",
                    "deterministic,stochastic-tree", "--scheduler", address, "--no-progress", "--out", out])
     finally:

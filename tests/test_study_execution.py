@@ -95,13 +95,12 @@ def _stored(out) -> int:
     return sum(len(os.listdir(os.path.join(runs, k))) for k in os.listdir(runs)) if os.path.isdir(runs) else 0
 
 
-def test_a_dask_scheduler_that_dies_mid_study_gives_one_line_and_keeps_the_runs(tmp_path):
-    """A review: a scheduler killed during a study gave a FutureCancelledError traceback (exit 1)."""
+def dask_scheduler_and_worker():
+    """A real Dask scheduler and one worker (one thread) on a free local port, as processes:
+    (address, scheduler, worker)."""
     import socket
     import subprocess
     import sys
-    import threading
-
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
@@ -111,17 +110,31 @@ def test_a_dask_scheduler_that_dies_mid_study_gives_one_line_and_keeps_the_runs(
                                   "--port", str(port), "--dashboard-address", ":0"], **quiet)
     worker = subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker", address, "--nworkers", "1",
                                "--nthreads", "1", "--no-dashboard"], **quiet)
-    out = str(tmp_path / "o")
+    return address, scheduler, worker
+
+
+def kill_scheduler_once_stored(scheduler, out, n: int = 4) -> list:
+    """Kill the scheduler (SIGKILL) from a thread once ``n`` runs are stored in ``out``; the
+    returned list receives the number stored at that moment."""
+    import threading
     killed = []
 
-    def kill_when_some_are_stored():
+    def watch():
         while scheduler.poll() is None:
-            if _stored(out) >= 4:
+            if _stored(out) >= n:
                 scheduler.kill()
                 killed.append(_stored(out))
             time.sleep(0.1)
+    threading.Thread(target=watch, daemon=True).start()
+    return killed
+
+
+def test_a_dask_scheduler_that_dies_mid_study_gives_one_line_and_keeps_the_runs(tmp_path):
+    """A review: a scheduler killed during a study gave a FutureCancelledError traceback (exit 1)."""
+    address, scheduler, worker = dask_scheduler_and_worker()
+    out = str(tmp_path / "o")
     try:
-        threading.Thread(target=kill_when_some_are_stored, daemon=True).start()
+        killed = kill_scheduler_once_stored(scheduler, out)
         study = STUDY.replace(runs=300, steps=40)
         with pytest.raises(StudyError) as err:
             run_study(study, out, scheduler=address)
