@@ -198,11 +198,7 @@ class Controller(abc.ABC):
         if not np.isfinite(choice.predicted_value):
             raise FloatingPointError(f"{self.name}: the predicted value at step {k} is not finite "
                                      f"({choice.predicted_value}); {_where_not_finite(self.system, k, belief)}")
-        idx = choice.input_index
-        if isinstance(idx, bool) or not isinstance(idx, (int, np.integer)) or not 0 <= idx < self.system.n_inputs:
-            # (-1 would wrap to U's last member; an index past it raises from inside numpy)
-            raise ValueError(f"{self.name}: input_index must be an integer in [0, {self.system.n_inputs}), "
-                             f"got {idx!r} at step {k}")
+        idx = checked_input_index(choice.input_index, self.system.n_inputs, k, f"{self.name}: ")
         u = self.system.inputs[idx]
         self.estimator.applied(int(k), u)
         wall = time.perf_counter() - t0
@@ -214,6 +210,14 @@ class Controller(abc.ABC):
     @abc.abstractmethod
     def _decide(self, k: int, belief) -> Choice:
         """Choose an input index from the belief (a GaussianMixture)."""
+
+
+def checked_input_index(idx, n_inputs: int, k: int, who: str = "") -> int:
+    """``idx`` if it indexes one of U's n_inputs members, else ValueError naming it and step k
+    (-1 would wrap to U's last member; an index past U would raise from inside numpy)."""
+    if isinstance(idx, bool) or not isinstance(idx, (int, np.integer)) or not 0 <= idx < n_inputs:
+        raise ValueError(f"{who}input_index must be an integer in [0, {n_inputs}), got {idx!r} at step {k}")
+    return int(idx)
 
 
 def _interrupt_in(exc: BaseException):

@@ -33,6 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..interface import checked_input_index
 from .definition import ControllerSpec, Study, StudyError, run_noise
 from .store import ResultStore, RunRecord
 
@@ -191,15 +192,12 @@ def _applied(decision, system, k: int) -> tuple:
     """The input (m,) and its index in U of a step's decision, refused unless the index is one
     of U's and the input that member (-1 would wrap to U's last member, and is what a stored
     run holds for a step not computed)."""
-    idx = getattr(decision, "input_index", None)
-    if isinstance(idx, bool) or not isinstance(idx, (int, np.integer)) or not 0 <= idx < system.n_inputs:
-        raise ValueError(f"the decision's input_index must be an integer in [0, {system.n_inputs}), got {idx!r} "
-                         f"at step {k}")
+    idx = checked_input_index(getattr(decision, "input_index", None), system.n_inputs, k, "the decision's ")
     u = np.asarray(decision.input, dtype=float)
     if u.shape != (system.input_dim,) or not np.array_equal(u, system.inputs[idx]):
         raise ValueError(f"the decision's input {u.tolist()} is not inputs[{idx}] = {system.inputs[idx].tolist()} "
                          f"at step {k}")
-    return u, int(idx)
+    return u, idx
 
 
 def _blank(study: Study, system, x0) -> dict:
