@@ -13,7 +13,7 @@ from nmpc_compare.accuracy import check_accuracy, monte_carlo_sequence_values
 from nmpc_compare.cli import main
 from nmpc_compare.mixtures import GaussianMixture
 from nmpc_compare.study import Study, UniformBox, load_experiment
-from tests.test_tree_search import reference_robot_lost_mass
+from tests.hybrid_reference import reference_robot_lost_mass
 
 Q, P0 = 0.3, 0.5
 INPUTS = [-1.0, 0.0, 1.0]

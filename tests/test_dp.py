@@ -13,6 +13,7 @@ from nmpc_compare.controllers import (DynamicProgrammingController, StochasticTr
 from nmpc_compare.controllers import dp as dp_module
 from nmpc_compare.controllers.dp import default_grid as default_grid_of
 from nmpc_compare.examples.robot_wall import robot_wall_reward, robot_wall_system
+from tests.hybrid_reference import normal_pdf, robot_dynamics, robot_noise
 
 SYSTEM, REWARD = robot_wall_system(), robot_wall_reward()
 STATES = np.array([[3.0, 0.3], [0.5, -0.5], [1.0, 0.0], [5.0, 0.6], [2.0, -0.3], [4.0, 0.0]])
@@ -116,14 +117,6 @@ def test_default_grid_values_are_converged_against_a_grid_more_than_twice_as_fin
     assert all(got[i].input_index == want[i].input_index for i in both)
 
 
-def _npdf(x, m, c):
-    """N(x; m, c), written out, for broadcast batches x, m (..., d) and c (..., d, d)."""
-    e = x - m
-    c = np.broadcast_to(c, e.shape + e.shape[-1:])
-    sol = np.linalg.solve(c, e[..., None])[..., 0]
-    return np.exp(-0.5 * np.sum(e * sol, axis=-1)) / np.sqrt(np.linalg.det(2 * np.pi * c))
-
-
 def _dp_by_hand(a, q, inputs, stages, terminal, axes, horizon):
     """The DP controller's online step, written out (METHOD.md §4): step(mean, cov) -> (V, mass, f_u).
 
@@ -143,10 +136,10 @@ def _dp_by_hand(a, q, inputs, stages, terminal, axes, horizon):
     U = np.asarray(inputs, dtype=float).reshape(len(inputs), -1)
 
     def expect(g, m, c):            # E{g(x')}, x' ~ N(m, c): sum_i w_i N(m; n_i, c + D_i)
-        return sum(wi * _npdf(m, ni, c + Di) for wi, ni, Di in zip(*g))
+        return sum(wi * normal_pdf(m, ni, c + Di) for wi, ni, Di in zip(*g))
 
     def on_grid(weights, m, c):     # sum_j omega weights_j N(mu_j; m, c)
-        return omega * np.sum(weights * _npdf(mu, m[..., None, :], c[..., None, :, :]), axis=-1)
+        return omega * np.sum(weights * normal_pdf(mu, m[..., None, :], c[..., None, :, :]), axis=-1)
 
     am, qm = np.stack([a(mu, u) for u in U]), np.stack([q(mu, u) for u in U])    # (|U|, G, d (, d))
     g_next, best = terminal, None
@@ -169,14 +162,6 @@ def _dp_by_hand(a, q, inputs, stages, terminal, axes, horizon):
         return now + later @ alpha, on_grid(np.ones(len(mu)), ap, qp) @ alpha, (alpha, ap, qp)
 
     return step
-
-
-def _robot_a(x, u):
-    return np.stack([x[..., 0] + np.sin(x[..., 1]), x[..., 1] + u[0]], axis=-1)
-
-
-def _robot_q(x, u):
-    return np.broadcast_to(np.diag([0.5 ** 2, 0.05 ** 2]), x.shape[:-1] + (2, 2))
 
 
 def test_input_and_stage_dependent_rewards_are_honoured():
@@ -207,7 +192,7 @@ def test_input_and_stage_dependent_rewards_are_honoured():
     counts = (21, 45)
     dp3 = DynamicProgrammingController(SYSTEM, reward, horizon=3, grid=FixedGrid.box(lo, hi, counts))
     w, m, c = g.gm_weights, g.gm_means, g.gm_covs
-    by_hand = _dp_by_hand(_robot_a, _robot_q, SYSTEM.inputs,
+    by_hand = _dp_by_hand(robot_dynamics, robot_noise, SYSTEM.inputs,
                           [(w, m, c, tables[0]), (0.5 * w, m, c, tables[1]), (w, m, c, tables[2])],
                           (2.0 * w, m, c), [np.linspace(lo[j], hi[j], n) for j, n in enumerate(counts)], 3)
     at_peak = GaussianMixture.gaussian([1.0, 0.0], SYSTEM.measurement_noise)

@@ -346,7 +346,7 @@ def test_the_lost_mass_threshold_passes_the_robot_default_and_warns_for_the_reje
     import json
     from nmpc_compare.study import ControllerSpec, write_report
     from nmpc_compare.study.report import LOST_MASS_WARNING
-    from tests.test_tree_search import reference_robot_lost_mass
+    from tests.hybrid_reference import reference_robot_lost_mass
     study = load_experiment("robot-wall").replace(runs=2, steps=3, controllers=[
         "deterministic", "stochastic-tree",
         ControllerSpec("stochastic-tree", {"placement": "grid", "spread": 2.5}, "grid-2.5"),
