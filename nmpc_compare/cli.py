@@ -3,7 +3,7 @@
     nmpc-compare run EXPERIMENT [--runs R] [--steps T] [--seed S] [--workers W]
                      [--scheduler ADDRESS] [--controllers a,b,...] [--out DIR] [--fail-fast]
                      [--retry-failed] [--no-progress]
-    nmpc-compare report DIR
+    nmpc-compare report DIR [--to OUT]
     nmpc-compare list
     nmpc-compare bench [--quick] [--json FILE]
     nmpc-compare accuracy EXPERIMENT [--beliefs K] [--samples S] [--controller LABEL] [--seed S] [--json FILE]
@@ -89,6 +89,9 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
     rep = sub.add_parser("report", help="rebuild the report from the stored results in DIR")
     rep.add_argument("dir", type=_directory, help="an output directory of `nmpc-compare run`")
+    rep.add_argument("--to", type=_directory, default=None,
+                     help="write the report into this directory instead, leaving DIR as it is "
+                          "(e.g. read-only storage)")
     sub.add_parser("list", help="list the registered experiments and controllers")
     b = sub.add_parser("bench", help="measure step times, horizon scaling, accuracy and study wall time")
     b.add_argument("--quick", action="store_true", help="fewer repetitions, no study wall time")
@@ -181,8 +184,8 @@ def _run(args) -> int:
 
 def _report(args) -> int:
     from .study import write_report
-    write_report(args.dir)
-    print(os.path.join(args.dir, "report.md"))
+    write_report(args.dir, to=args.to)
+    print(os.path.join(args.dir if args.to is None else args.to, "report.md"))
     return 0
 
 

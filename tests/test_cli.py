@@ -193,3 +193,87 @@ def test_more_workers_than_cpus_is_allowed_with_a_note(tmp_path, capsys, monkeyp
     key = next(iter(ResultStore(tmp_path / "one").records()))
     (a,), (b,) = ResultStore(tmp_path / "one").records()[key], ResultStore(tmp_path / "two").records()[key]
     assert a.same_result(b)
+
+
+def _files(directory):
+    """{relative path: bytes} of every file under ``directory``, hidden ones included."""
+    found = {}
+    for where, _, names in os.walk(directory):
+        for name in names:
+            path = os.path.join(where, name)
+            with open(path, "rb") as fh:
+                found[os.path.relpath(path, directory)] = fh.read()
+    return found
+
+
+def test_report_to_another_directory_leaves_the_stored_study_as_it_is(capsys, tmp_path):
+    """`report DIR --to OUT`: the report of DIR's runs in OUT, DIR unchanged to the byte; a stale
+    figure in OUT (another study's) goes; OUT may not hold a study, nor be a file."""
+    out, dest = str(tmp_path / "rw"), str(tmp_path / "elsewhere" / "report")
+    assert main(["run", "robot-wall", "--runs", "3", "--steps", "4", "--workers", "1", "--controllers",
+                 "stochastic-tree", "--out", out, "--no-progress"]) == 0
+    before = _files(out)
+    os.makedirs(dest)
+    with open(os.path.join(dest, "value_function.png"), "wb") as fh:   # no DP here: not this study's
+        fh.write(b"another study's figure")
+    capsys.readouterr()
+    assert main(["report", out, "--to", dest]) == 0
+    assert capsys.readouterr().out.strip() == os.path.join(dest, "report.md")
+    assert _files(out) == before
+    made = _files(dest)
+    assert sorted(made) == sorted(n for n in before if "/" not in n and n[0] != "." and n != "study.json")
+    for name in ("report.md", "summary.json"):              # the same report as in DIR itself
+        assert made[name] == before[name], name
+    assert all(made[n].startswith(b"\x89PNG\r\n\x1a\n") for n in made if n.endswith(".png"))
+    assert main(["report", out, "--to", out]) == 0          # DIR itself: the report in place
+    capsys.readouterr()
+    assert main(["report", dest, "--to", out]) == 2          # dest holds no study
+    assert "holds no study" in one_line_error(capsys)
+    other = str(tmp_path / "other")
+    assert main(["run", "robot-wall", "--runs", "1", "--steps", "2", "--workers", "1", "--controllers",
+                 "deterministic", "--out", other, "--no-progress"]) == 0
+    capsys.readouterr()
+    other_files = _files(other)
+    assert main(["report", out, "--to", other]) == 2
+    assert f"the report's directory {other} holds a study's results" in one_line_error(capsys)
+    assert _files(other) == other_files
+    assert main(["report", out, "--to", os.path.join(dest, "report.md")]) == 2
+    assert "is a file, not a directory; choose another --to" in one_line_error(capsys)
+    from nmpc_compare.study import write_report
+    with pytest.raises(TypeError, match="to must be the path of a directory"):
+        write_report(out, to=3)
+
+
+def test_report_of_read_only_results_goes_elsewhere_and_still_waits_for_a_study(capsys, tmp_path, monkeypatch):
+    """C1: a finished study on read-only storage could not be re-reported (its lock file cannot
+    be opened for writing). In place it is refused naming `--to`; with `--to` the lock file is
+    taken opened for reading, so a study writing there is still waited for."""
+    import builtins
+    import errno
+
+    from nmpc_compare.study import store as store_module
+    out, dest = str(tmp_path / "rw"), str(tmp_path / "copy")
+    assert main(["run", "robot-wall", "--runs", "2", "--steps", "3", "--workers", "1", "--controllers",
+                 "deterministic", "--out", out, "--no-progress"]) == 0
+    capsys.readouterr()
+    real_open = builtins.open
+
+    def read_only_open(path, mode="r", *args, **kwargs):
+        if os.fspath(path).startswith(out) and any(c in mode for c in "wax+"):
+            raise OSError(errno.EROFS, os.strerror(errno.EROFS), path)
+        return real_open(path, mode, *args, **kwargs)
+    monkeypatch.setattr(store_module, "open", read_only_open, raising=False)
+    assert main(["report", out]) == 2
+    message = one_line_error(capsys)
+    assert f"cannot write to the output directory {out} (Read-only file system)" in message
+    assert f"nmpc-compare report {out} --to DIR" in message
+    import fcntl
+    with real_open(os.path.join(out, store_module.LOCK), "a+") as held:   # as a running study holds it
+        fcntl.flock(held, fcntl.LOCK_EX)
+        assert main(["report", out, "--to", dest]) == 2
+        assert "is being written by another run of a study right now" in one_line_error(capsys)
+    assert not os.path.exists(os.path.join(dest, "report.md"))
+    assert main(["report", out, "--to", dest]) == 0
+    capsys.readouterr()
+    with real_open(os.path.join(dest, "summary.json")) as a, real_open(os.path.join(out, "summary.json")) as b:
+        assert json.load(a) == json.load(b)

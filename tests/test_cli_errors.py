@@ -100,7 +100,7 @@ def test_running_out_of_memory_in_the_report_is_one_line_and_keeps_the_runs(tmp_
                  "--workers", "1", "--out", out]) == 0
     capsys.readouterr()
 
-    def exhausted(directory):       # as numpy words an allocation that cannot be met
+    def exhausted(directory, **options):   # as numpy words an allocation that cannot be met
         raise MemoryError("Unable to allocate 128. TiB for an array with shape (4194304, 4194304)")
     monkeypatch.setattr(study_pkg, "write_report", exhausted)
     assert main(["report", out]) == 1

@@ -300,6 +300,11 @@ def test_without_its_study_the_report_keeps_the_reward_figure_drawn_for_these_ru
     report = (out / "report.md").read_text()
     assert "**Reward and value-function figures not redrawn:**" in report and "could not be loaded" in report
     assert "![reward.png](reward.png)" in report
+    # written elsewhere (`report DIR --to OUT`), the kept figures go with the report
+    write_report(out, to=tmp_path / "copy")
+    for name in ("reward.png", "value_function.png"):
+        assert (tmp_path / "copy" / name).read_bytes() == (out / name).read_bytes(), name
+    assert (tmp_path / "copy" / "report.md").read_text() == report
     # a figure that no longer applies (no DP controller any more) is removed
     shutil.move(tmp_path / "away.py", path)
     path.write_text(path.read_text().replace(", 'stochastic-dp'", ""))

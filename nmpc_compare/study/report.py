@@ -28,10 +28,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .definition import ControllerSpec
+from .definition import ControllerSpec, StudyError
 from .statistics import StudyStatistics, study_statistics
-from .._files import dumps_strict
-from .store import ResultStore, atomic_write_text
+from .._files import atomic_write, dumps_strict
+from .store import MANIFEST, ResultStore, atomic_write_text
 
 __all__ = ["write_report", "summary_dict", "load_results", "lost_mass_summary", "stored_elsewhere",
            "LostMassSummary", "StoredController", "LOST_MASS_WARNING"]
@@ -442,7 +442,6 @@ def _saved(path, fig) -> bool:
     if fig is None:
         return False
     import io
-    from .._files import atomic_write
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=110)
     atomic_write(path, buffer.getvalue())      # a kill mid-way leaves the old figure, not half a new one
@@ -800,13 +799,16 @@ def _same_problem(manifest: dict, study) -> bool:
                                         for legacy in (False, True))
 
 
-def write_report(out, *, study=None, command: str | None = None, workers: int = 1) -> StudyStatistics:
+def write_report(out, *, study=None, command: str | None = None, workers: int = 1,
+                 to=None) -> StudyStatistics:
     """Write report.md, summary.json and the figures into ``out`` from its stored runs.
 
     ``study``: the Study (for the reward and value-function figures); default: re-loaded from
     the source in the manifest, and those figures are left out if that is not possible.
     ``workers``: processes that draw the figures (1: in this process). As with any
     multiprocessing, a script that passes more than 1 needs ``if __name__ == "__main__":``.
+    ``to``: write them into this directory instead (created if missing), leaving ``out`` as it
+    is, e.g. on read-only storage; it may not hold a study's results itself.
     """
     import multiprocessing
     if getattr(multiprocessing.current_process(), "_inheriting", False):
@@ -814,18 +816,42 @@ def write_report(out, *, study=None, command: str | None = None, workers: int = 
         raise RuntimeError(f"write_report was called while a worker process was starting: {_GUARD_HINT}")
     store = ResultStore(out)
     store.manifest()                    # a directory without a study is refused, not created
-    with store.lock():                  # not while a study writes runs: one snapshot of them
-        return _write_report(out, study, command, workers)
+    dest = store.root if to is None else _report_destination(store, to)
+    hint = (f"write the report elsewhere with `nmpc-compare report {out} --to DIR` "
+            f"(write_report(..., to=DIR))")
+    # not while a study writes runs: one snapshot of them
+    with store.lock(reading=dest != store.root, hint=hint):
+        return _write_report(out, study, command, workers, dest)
 
 
-def _write_report(out, study, command, workers) -> StudyStatistics:
+def _report_destination(store: ResultStore, to) -> str:
+    """The absolute directory ``to`` for the report of ``store``'s runs, made if missing."""
+    if not isinstance(to, (str, os.PathLike)) or not os.fspath(to).strip():
+        raise TypeError(f"to must be the path of a directory (str or os.PathLike), got {to!r}")
+    dest = os.path.abspath(os.fspath(to))
+    if os.path.realpath(dest) == os.path.realpath(store.root):
+        return store.root
+    if os.path.exists(dest) and not os.path.isdir(dest):
+        raise StudyError(f"the report's directory {dest} is a file, not a directory; choose another --to")
+    if os.path.exists(os.path.join(dest, MANIFEST)):
+        raise StudyError(f"the report's directory {dest} holds a study's results; its report would "
+                         f"no longer be theirs: choose another --to")
+    try:
+        os.makedirs(dest, exist_ok=True)
+    except OSError as exc:
+        raise StudyError(f"cannot create the report's directory {dest} ({exc.strerror or exc}); "
+                         f"choose another --to") from None
+    return dest
+
+
+def _write_report(out, study, command, workers, dest) -> StudyStatistics:
     definition, records, stats = load_results(out)
     edited = unloadable = None
     root = ResultStore(out).root
     if command is None:
         command = ResultStore(out).manifest().get("command")
     summary = summary_dict(definition, stats)
-    atomic_write_text(os.path.join(root, "summary.json"), dumps_strict(summary, indent=2) + "\n")
+    atomic_write_text(os.path.join(dest, "summary.json"), dumps_strict(summary, indent=2) + "\n")
     naming = study                          # whose controllers the report's commands may name
     if study is None and definition.get("source"):
         try:
@@ -864,17 +890,20 @@ def _write_report(out, study, command, workers) -> StudyStatistics:
         jobs.append(("reward.png", _fig_reward, (study, definition)))
     if study is not None:
         jobs.append(("value_function.png", _draw_value_function, (study, definition)))
-    drawn = _draw([(fn, (os.path.join(root, name),) + args) for name, fn, args in jobs], workers)
+    drawn = _draw([(fn, (os.path.join(dest, name),) + args) for name, fn, args in jobs], workers)
     figures = [name for (name, _, _), ok in zip(jobs, drawn) if ok is True]
-    # Without the study, the reward and value-function figures of an earlier report (drawn for
-    # these very runs: another problem is another study) are kept; any other figure this report
-    # does not draw is stale.
+    # Without the study, the reward and value-function figures of an earlier report in ``out``
+    # (drawn for these very runs: another problem is another study) are kept, copied if the
+    # report goes elsewhere; any other figure this report does not draw is stale, and so is
+    # one in another directory that ``out`` does not have (it may be another study's).
     kept = [name for name in ("reward.png", "value_function.png")
             if study is None and os.path.exists(os.path.join(root, name))]
     for name in FIGURES:
-        if name not in figures and name not in kept:
+        if name in kept and dest != root:
+            atomic_write(os.path.join(dest, name), _read_bytes(os.path.join(root, name)))
+        elif name not in figures and name not in kept:
             with contextlib.suppress(FileNotFoundError):
-                os.unlink(os.path.join(root, name))
+                os.unlink(os.path.join(dest, name))
     if naming is study and study is not None and definition.get("source"):
         try:               # the file's own controllers (the caller's study may name only a few)
             from .loading import load_experiment
@@ -893,5 +922,10 @@ def _write_report(out, study, command, workers) -> StudyStatistics:
     for (name, _, _), why in zip(jobs, drawn):
         if isinstance(why, str):
             text += f"\n**{name} left out:** {why}.\n"
-    atomic_write_text(os.path.join(root, "report.md"), text + "\n")
+    atomic_write_text(os.path.join(dest, "report.md"), text + "\n")
     return stats
+
+
+def _read_bytes(path: str) -> bytes:
+    with open(path, "rb") as fh:
+        return fh.read()

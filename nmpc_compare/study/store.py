@@ -271,19 +271,31 @@ class ResultStore:
         return True
 
     @contextlib.contextmanager
-    def lock(self):
+    def lock(self, *, reading: bool = False, hint: str = "choose another --out"):
         """Hold the directory for one execution at a time: a second one at the same time is
-        refused (it would delete the first one's files in flight and compute its pairs again)."""
+        refused (it would delete the first one's files in flight and compute its pairs again).
+
+        ``reading``: the holder only reads the runs (a report written elsewhere); in a directory
+        it cannot write to, such as read-only storage, it takes the lock file that is there
+        opened for reading (flock does not need more), or reads unlocked if there is none.
+        ``hint``: what the refusal of a directory that cannot be written tells the user to do."""
         self._refuse_file()
         self._refuse_foreign()            # before the lock file is put into it
+        existed = os.path.isdir(self.root)
         try:
-            existed = os.path.isdir(self.root)
-            os.makedirs(self.root, exist_ok=True)
+            if not (reading and existed):
+                os.makedirs(self.root, exist_ok=True)
             fh = open(os.path.join(self.root, LOCK), "a+")
         except OSError as exc:
-            what = "write to" if existed else "create"
-            raise StudyError(f"cannot {what} the output directory {self.root} "
-                             f"({exc.strerror or exc}); choose another --out") from None
+            if not (reading and existed):
+                what = "write to" if existed else "create"
+                raise StudyError(f"cannot {what} the output directory {self.root} "
+                                 f"({exc.strerror or exc}); {hint}") from None
+            try:
+                fh = open(os.path.join(self.root, LOCK), "r")
+            except OSError:           # no lock file (e.g. a copy of the results without it)
+                yield
+                return
         try:
             try:
                 import fcntl
