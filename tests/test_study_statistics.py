@@ -251,8 +251,19 @@ def test_pairwise_comparisons_between_the_other_controllers():
         assert [t.pvalue for t in got] == pytest.approx(ref, rel=1e-12)
         assert [t.pvalue_holm for t in got] == pytest.approx(list(holm(ref)), rel=1e-12)
     assert s.pair("a", "base") is s.comparison("a")
-    with pytest.raises(KeyError, match="ordered as in the study"):
+    with pytest.raises(KeyError, match=r"but one of 'a' with 'b': pair\('a', 'b'\)"):
         s.pair("b", "a")
+    with pytest.raises(KeyError, match="ordered as in the study"):
+        s.pair("a", "zzz")
+    # a misspelt label or the baseline: a KeyError that names what there is, not a bare
+    # StopIteration (which a generator or loop around the call would swallow; new-user review M1)
+    assert s.controller("b").label == "b" and s.comparison("c").a == "c"
+    with pytest.raises(KeyError, match="no controller 'dp'; the study's: base, a, b, c"):
+        s.controller("dp")
+    with pytest.raises(KeyError, match="no comparison for 'dp'; compared with the baseline 'base': a, b, c"):
+        s.comparison("dp")
+    with pytest.raises(KeyError, match="'base' is the baseline, which is not compared with itself"):
+        s.comparison("base")
     assert len(s.comparisons_frame(pairwise=True)) == 9
     definition = {"experiment": "x", "runs": 9, "steps": 3, "seed": 0, "baseline": "base", "horizon": 2,
                   "initial": {"type": "uniform", "low": [0.0], "high": [1.0]}}

@@ -256,10 +256,22 @@ class StudyStatistics:
     pairwise: tuple = ()        # PairedComparison a vs b for every pair of the other controllers
 
     def controller(self, label: str) -> ControllerStats:
-        return next(c for c in self.controllers if c.label == label)
+        """The statistics of the controller ``label`` (KeyError naming the study's labels if none)."""
+        for c in self.controllers:
+            if c.label == label:
+                return c
+        raise KeyError(f"no controller {label!r}; the study's: {', '.join(c.label for c in self.controllers)}")
 
     def comparison(self, label: str) -> PairedComparison:
-        return next(c for c in self.comparisons if c.a == label)
+        """The comparison of the controller ``label`` with the baseline."""
+        for c in self.comparisons:
+            if c.a == label:
+                return c
+        compared = ", ".join(c.a for c in self.comparisons) or "none"
+        if label == self.baseline:
+            raise KeyError(f"{label!r} is the baseline, which is not compared with itself; compared with it: "
+                           f"{compared}")
+        raise KeyError(f"no comparison for {label!r}; compared with the baseline {self.baseline!r}: {compared}")
 
     def to_frame(self):
         """One row per controller: its statistics and, but for the baseline, the comparison."""
@@ -296,6 +308,9 @@ class StudyStatistics:
         for p in self.comparisons + self.pairwise:
             if (p.a, p.b) == (a, b):
                 return p
+        if any((p.a, p.b) == (b, a) for p in self.pairwise):
+            raise KeyError(f"no comparison of {a!r} with {b!r}, but one of {b!r} with {a!r}: pair({b!r}, {a!r}) "
+                           f"(pairwise ones are ordered as in the study)")
         raise KeyError(f"no comparison of {a!r} with {b!r}; pairwise ones are ordered as in the study: "
                        f"{[(p.a, p.b) for p in self.pairwise]}")
 
