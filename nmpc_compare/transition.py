@@ -17,7 +17,9 @@ Two placements of the Dirac points:
   ``rule="grid"``: the paper's plain grid spanning ±c standard deviations, omega_i =
   h^d sqrt(det C) for spacing h; c trades truncation (small c loses the tails and shrinks
   the covariance) against aliasing (large c spaces the points wider than the narrow
-  components of a predicted GM). See docs/hybrid_densities.md for both, measured.
+  components of a predicted GM). ``rule="moment-matched"``: Gauss-Hermite on the mixture's
+  moment-matched Gaussian, which avoids that aliasing when the process noise is much narrower
+  than the density, at the cost of the mixture's shape. See docs/hybrid_densities.md, measured.
 - ``FixedGrid``: a regular grid over a box, shared by every input, for dynamic programming.
   omega_i = cell volume. ``FixedGrid.aliasing`` measures how far sum_i omega_i N(mu_i; m, C)
   strays from 1 as m moves between grid points (METHOD.md §4): keep the spacing below about
@@ -43,7 +45,7 @@ __all__ = ["OnlinePlacement", "FixedGrid", "PredictionBatch", "Prediction", "pre
            "HybridTransition"]
 
 
-PLACEMENT_RULES = ("gauss-hermite", "grid")
+PLACEMENT_RULES = ("gauss-hermite", "grid", "moment-matched")
 #: The most points a box grid may have (10 million: 160 MB of points in 2-D, before any kernel).
 MAX_GRID_POINTS = 10_000_000
 
@@ -64,7 +66,13 @@ class OnlinePlacement:
     (mean and covariance of a linear map are exact). ``rule="grid"``: the paper's plain grid of
     n equally spaced points within ±``spread`` standard deviations (its covariance shrinks by
     the grid's truncation, about 1.2 % per axis and step at n = 5, spread = 2.5).
-    ``spread`` is used by the grid only.
+    ``rule="moment-matched"``: the Gauss-Hermite nodes and weights of the mixture's
+    moment-matched Gaussian, i.e. each mixture is replaced by one Gaussian before it is
+    predicted. It gives up the mixture's shape (several modes) to avoid aliasing: with process
+    noise much narrower than the density, a predicted mixture is a comb of narrow components
+    that n points per axis sample unevenly, and its spread collapses (docs/hybrid_densities.md,
+    "Narrow process noise"); its lost mass is that of a Gaussian (0 for Gauss-Hermite), so the
+    lost-mass diagnostic does not see what the collapse costs. ``spread`` is used by the grid only.
     """
 
     points_per_axis: int = 5
@@ -314,10 +322,13 @@ def predict_gaussian(system: System, placement: OnlinePlacement, mean, cov, inpu
 
 def predict_online(system: System, placement: OnlinePlacement, w, m, c, inputs, k: int = 0) -> PredictionBatch:
     """Hybrid prediction of GM densities w (..., K), m (..., K, d), c (..., K, d, d) on their own
-    online grids (placed on each density's moments) for every input."""
+    online grids (placed on each density's moments) for every input; with the rule
+    "moment-matched", of each density's moment-matched Gaussian."""
     if w.shape[-1] == 1:
         return predict_gaussian(system, placement, m[..., 0, :], c[..., 0, :, :], inputs, k)
     mean, cov = kernels.gm_moments(w, m, c)
+    if placement.rule == "moment-matched":
+        return predict_gaussian(system, placement, mean, cov, inputs, k)
     points, log_omega = placement.place(mean, cov)
     return predict_batch(system, w, m, c, points, log_omega, inputs, k)
 
@@ -365,9 +376,13 @@ class HybridTransition:
         if density.dim != self.system.state_dim:
             raise ValueError(f"density has dimension {density.dim} but the system's state has "
                              f"{self.system.state_dim}")
-        points, log_omega = self._points(density)
-        batch = predict_batch(self.system, density.weights, density.means, density.covs,
-                              points, log_omega, self.system.inputs, k)
+        if isinstance(self.placement, OnlinePlacement) and self.placement.rule == "moment-matched":
+            batch = predict_online(self.system, self.placement, density.weights, density.means,
+                                   density.covs, self.system.inputs, k)
+        else:
+            points, log_omega = self._points(density)
+            batch = predict_batch(self.system, density.weights, density.means, density.covs,
+                                  points, log_omega, self.system.inputs, k)
         if not np.isfinite(batch.lost_mass) or batch.lost_mass >= 1.0 - 1e-12:
             raise ValueError("the density has no mass on the Dirac points (it lies off the grid)")
         return [Prediction(GaussianMixture(batch.weights, batch.means[j], batch.covs[j], validate=False),

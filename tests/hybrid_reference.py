@@ -18,16 +18,22 @@ def normal_pdf(x, mean, cov):
     return np.exp(-0.5 * np.sum(e * sol, axis=-1)) / np.sqrt(np.linalg.det(2 * np.pi * c))
 
 
+def reference_moments(density):
+    """Mean and covariance of a GM density (weights, means, covs): sum w m, sum w (C + (m - mean)(m - mean)^T)."""
+    weights, means, covs = density
+    mean = sum(w * np.asarray(m, float) for w, m in zip(weights, means))
+    cov = sum(w * (np.asarray(C, float) + np.outer(np.asarray(m) - mean, np.asarray(m) - mean))
+              for w, m, C in zip(weights, means, covs))
+    return mean, cov
+
+
 def reference_placement(density, rule="gauss-hermite", n=5, spread=2.5):
     """Dirac points mu_i and quadrature weights omega_i on the moments of a GM density (weights,
     means, covs): n nodes per axis (Gauss-Hermite, or a grid of +-spread) in standard-normal
     coordinates z, mapped by mu = m + V sqrt(Lambda) z onto the principal axes of C = V Lambda V^T;
     omega carries the Jacobian |det V sqrt(Lambda)| = sqrt(det C) of that map."""
-    weights, means, covs = density
-    d = len(means[0])
-    mean = sum(w * np.asarray(m, float) for w, m in zip(weights, means))
-    cov = sum(w * (np.asarray(C, float) + np.outer(np.asarray(m) - mean, np.asarray(m) - mean))
-              for w, m, C in zip(weights, means, covs))
+    d = len(density[1][0])
+    mean, cov = reference_moments(density)
     evals, evecs = scipy.linalg.eigh(cov)
     T = evecs * np.sqrt(evals)                                    # columns: the principal axes
     jacobian = abs(np.linalg.det(T))
@@ -52,7 +58,11 @@ def reference_placement(density, rule="gauss-hermite", n=5, spread=2.5):
 
 def reference_predict(density, dynamics, Q, inputs, **placement):
     """f_{n+1} = sum_i alpha_i N(a(mu_i, u), Q) for every u, alpha_i = omega_i f_n(mu_i) normalised,
-    and the lost mass 1 - sum_i omega_i f_n(mu_i)."""
+    and the lost mass 1 - sum_i omega_i f_n(mu_i). The rule "moment-matched" first replaces the
+    density by the Gaussian of its mean and covariance, then places Gauss-Hermite nodes."""
+    if placement.get("rule") == "moment-matched":
+        density = ([1.0], *map(lambda a: [a], reference_moments(density)))
+        placement = {**placement, "rule": "gauss-hermite"}
     points, omegas = reference_placement(density, **placement)
     f = np.zeros(len(points))
     for w, m, C in zip(*density):

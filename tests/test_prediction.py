@@ -157,6 +157,56 @@ def test_linear_two_steps_from_a_mixture_prior_close_to_kalman():
     assert np.linalg.norm(d.cov() - p) / np.linalg.norm(p) < 0.045
 
 
+def test_moment_matched_placement_is_exactly_kalman_over_steps_from_a_mixture_with_narrow_noise():
+    """rule="moment-matched": each mixture is replaced by its moment-matched Gaussian before it
+    is predicted, on whose Gauss-Hermite nodes a linear map is exact; so from a two-component
+    prior (whose moments start the Kalman recursion) every step's moments are the Kalman
+    prediction's, to rounding, even with process noise 400 times narrower than the belief,
+    where the default's second step samples a comb of narrow components."""
+    q = Q_LIN / 400.0
+    a, b = ca.DM(A_LIN), ca.DM(B_LIN)
+    system = System(dynamics=lambda x, u: ca.mtimes(a, x) + ca.mtimes(b, u), state_dim=2,
+                    inputs=[-1.0, 0.0, 1.0], process_noise=q, measurement_noise=np.eye(2))
+    prior = GaussianMixture([0.4, 0.6], [M0 - 0.5, M0 + 0.4], [P0, 0.5 * P0])
+    tr = HybridTransition(system, OnlinePlacement(rule="moment-matched"))
+    d, m, p = prior, prior.mean(), prior.cov()
+    for u in (1.0, -1.0, 0.0):
+        pred = tr.predict(d, [u])
+        d = pred.density
+        m, p = A_LIN @ m + B_LIN[:, 0] * u, A_LIN @ p @ A_LIN.T + q
+        np.testing.assert_allclose(d.mean(), m, rtol=1e-11, atol=1e-12)
+        np.testing.assert_allclose(d.cov(), p, rtol=1e-10)
+        assert abs(pred.lost_mass) < 1e-12
+    default = HybridTransition(system).predict(HybridTransition(system).predict(prior, [1.0]).density, [-1.0])
+    two = A_LIN @ (A_LIN @ prior.cov() @ A_LIN.T + q) @ A_LIN.T + q
+    # the default places its nodes on the mixture and samples it: 40 % off (relative Frobenius
+    # norm) after two steps here, measured; the moment-matched rule is the other computation
+    assert np.linalg.norm(default.density.cov() - two) / np.linalg.norm(two) > 0.2
+
+
+def test_moment_matched_placement_keeps_the_spread_of_a_vehicle_with_narrow_noise():
+    """The new-user review's unicycle: from N([0.5, 0.5, 0.75], diag(0.04, 0.04, 0.01)) with
+    process noise std (0.05, 0.05, 0.02), three steps at speed 1, against Monte Carlo of the
+    true system in plain numpy. The default's standard deviations collapsed to (0.088, 0.087,
+    0.061) against (0.241, 0.245, 0.106); the moment-matched ones stay within 1 %."""
+    dt, q = 0.5, np.diag([0.05, 0.05, 0.02]) ** 2
+    system = System(dynamics=lambda x, u: ca.vertcat(x[0] + dt * u[0] * ca.cos(x[2]), x[1] + dt * u[0] * ca.sin(x[2]),
+                                                     x[2] + dt * u[1]), state_dim=3,
+                    inputs=[[0.0, 0.0], [1.0, 0.0]], process_noise=q, measurement_noise=np.eye(3))
+    m0, p0 = np.array([0.5, 0.5, 0.75]), np.diag([0.04, 0.04, 0.01])
+    rng = np.random.default_rng(4)
+    x = rng.multivariate_normal(m0, p0, 200_000)
+    for _ in range(3):
+        x = np.column_stack([x[:, 0] + dt * np.cos(x[:, 2]), x[:, 1] + dt * np.sin(x[:, 2]), x[:, 2]])
+        x = x + rng.normal(size=x.shape) * np.sqrt(np.diag(q))
+    tr = HybridTransition(system, OnlinePlacement(rule="moment-matched"))
+    d = GaussianMixture.gaussian(m0, p0)
+    for _ in range(3):
+        d = tr.predict(d, [1.0, 0.0]).density
+    np.testing.assert_allclose(np.sqrt(np.diag(d.cov())), x.std(axis=0), rtol=0.01)
+    np.testing.assert_allclose(d.mean(), x.mean(axis=0), atol=0.005)
+
+
 # ===================================================== (b) robot-wall: exact moments and MC
 def robot_exact_moments(y, r, inputs, q=(0.5**2, 0.05**2), vt=robot_wall.VT):
     """Exact mean and covariance of the true robot-wall state after each input, from N(y, diag r).

@@ -13,7 +13,7 @@ from nmpc_compare.controllers import StochasticTreeSearch
 from nmpc_compare.estimators import Estimator
 from nmpc_compare.examples.robot_wall import (REWARD_COVS, REWARD_MEANS, REWARD_WEIGHTS,
                                               robot_wall_reward, robot_wall_system)
-from tests.hybrid_reference import reference_tree
+from tests.hybrid_reference import ROBOT_INPUTS, ROBOT_Q, ROBOT_R, reference_tree, robot_dynamics
 
 
 def reward_np(x):
@@ -123,6 +123,38 @@ def test_stochastic_tree_on_a_mixture_belief_equals_the_reference():
     approx = StochasticTreeSearch(system, reward, horizon=2).sequence_values(0, GaussianMixture(w, m, C))
     want, _ = reference_tree((w, m, C), lambda x, u: A @ x + B * u, Q, inputs, 2, terms=[(1.0, centre, D)])
     np.testing.assert_allclose(approx, want, rtol=1e-10, atol=1e-12)
+
+
+def test_moment_matched_placement_equals_the_reference_and_keeps_the_spread_of_narrow_noise():
+    """placement="moment-matched": each node's mixture replaced by its moment-matched Gaussian
+    before it is predicted, against the plain-loop reference doing the same; with process noise
+    much narrower than the belief (the new-user review's vehicle, here the robot's dynamics
+    with Q 100 times smaller), its values differ from the default's, which sample a comb of
+    narrow components."""
+    system, reward, params = linear_problem()
+    A, B, Q, centre, D = params
+    inputs = [-0.5, 0.0, 0.5]
+    w, m = [0.3, 0.7], [np.array([0.0, 0.5]), np.array([2.5, -0.5])]
+    C = [np.diag([0.2, 0.1]), np.array([[0.3, 0.05], [0.05, 0.1]])]
+    ctrl = StochasticTreeSearch(system, reward, horizon=3, placement="moment-matched")
+    approx = ctrl.sequence_values(0, GaussianMixture(w, m, C))
+    want, _ = reference_tree((w, m, C), lambda x, u: A @ x + B * u, Q, inputs, 3, terms=[(1.0, centre, D)],
+                             rule="moment-matched")
+    np.testing.assert_allclose(approx, want, rtol=1e-10, atol=1e-12)
+    default, _ = reference_tree((w, m, C), lambda x, u: A @ x + B * u, Q, inputs, 3, terms=[(1.0, centre, D)])
+    assert np.max(np.abs(default - want)) > 1e-6          # another computation, not the default's
+    # the robot with narrow process noise, from a wide belief
+    q = ROBOT_Q / 100.0
+    narrow = System(dynamics=lambda x, u: ca.vertcat(x[0] + ca.sin(x[1]), x[1] + u), state_dim=2, inputs=ROBOT_INPUTS, process_noise=q,
+                    measurement_noise=ROBOT_R)
+    terms = [(1.0, np.array([2.0, 0.0]), np.diag([0.5, 0.05]))]
+    g = Reward(MixtureFunction(gm_weights=[1.0], gm_means=[terms[0][1]], gm_covs=[terms[0][2]]))
+    belief = ([1.0], [np.array([1.0, 0.3])], [np.diag([0.25, 0.01])])
+    approx = StochasticTreeSearch(narrow, g, horizon=3, placement="moment-matched").sequence_values(
+        0, GaussianMixture(*belief))
+    want, lost = reference_tree(belief, robot_dynamics, q, ROBOT_INPUTS, 3, terms=terms, rule="moment-matched")
+    np.testing.assert_allclose(approx, want, rtol=1e-10, atol=1e-12)
+    assert np.max(np.abs(lost)) < 1e-12            # the lost mass of a Gaussian on its own nodes
 
 
 def test_stochastic_tree_converges_to_exact_values_with_more_points():

@@ -38,7 +38,9 @@ class StochasticTreeSearch(Controller):
     """Exhaustive tree search over U^N with closed-form GM prediction and expected rewards.
 
     points_per_axis, placement, spread : the online Dirac placement (L = points_per_axis ** d;
-    placement "gauss-hermite" or the paper's plain "grid" of ±spread standard deviations).
+    placement "gauss-hermite", the paper's plain "grid" of ±spread standard deviations, or
+    "moment-matched": Gauss-Hermite on each node's moment-matched Gaussian, for process noise
+    much narrower than the belief; see ``OnlinePlacement``).
     """
 
     name = "stochastic-tree"

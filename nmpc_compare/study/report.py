@@ -295,10 +295,13 @@ def _approximation_lines(summaries: tuple) -> list:
              "the mass the Dirac points of a prediction capture (> 0: tails missed, < 0: over-counted); "
              "per step the largest |lost mass| over the step's search tree. It is a hint, calibrated "
              "in 2-D: on the robot-wall study the default Gauss-Hermite placement stays near 0.23 (a 3 % "
-             f"covariance error after four steps), and {threshold:g} is flagged. In more dimensions, where a "
-             "node's n^d points overlap more, it runs higher without the values being worse; and it does "
-             "not see a reward narrower than the points' spacing (a Dirac part, or process noise much "
-             "narrower than the belief). What it means for this study's values and decisions is measured "
+             f"covariance error after four steps), and {threshold:g} is flagged. It neither bounds nor ranks "
+             "the error: in more dimensions it can run high where the prediction is accurate; with "
+             "process noise much narrower than the belief it can stay small while the predicted spread "
+             "collapses (`placement=\"moment-matched\"` keeps it, and reports the lost mass of a Gaussian "
+             "on its own nodes, 0, which measures nothing; docs/hybrid_densities.md, \"Narrow "
+             "process noise\"); and it does not see a reward narrower than the points' spacing (a Dirac "
+             "part). What it means for this study's values and decisions is measured "
              "by `nmpc-compare accuracy EXPERIMENT` (the closed form against Monte Carlo from the study's "
              "beliefs).", "",
              f"| controller | steps | median | max | steps above {threshold:g} |", "|---|---|---|---|---|"]
