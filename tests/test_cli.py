@@ -277,3 +277,33 @@ def test_report_of_read_only_results_goes_elsewhere_and_still_waits_for_a_study(
     capsys.readouterr()
     with real_open(os.path.join(dest, "summary.json")) as a, real_open(os.path.join(out, "summary.json")) as b:
         assert json.load(a) == json.load(b)
+
+
+def test_the_report_says_when_runs_are_missing_or_stored_beyond_its_runs(capsys, tmp_path):
+    """New-user review M4/M6: an interrupted study's report gave p-values under "N runs" with no
+    word of the pairs not computed; a later `--runs` below the stored ones shrank the report
+    silently. Both are said, each with the command that completes the report."""
+    import shlex
+    out = str(tmp_path / "rw")
+    base = ["run", "robot-wall", "--steps", "3", "--workers", "1", "--controllers", "stochastic-tree",
+            "--out", out, "--no-progress"]
+    assert main(base + ["--runs", "4"]) == 0
+    assert main(base + ["--runs", "2"]) == 0 and "0 (controller, run) pairs computed" in capsys.readouterr().err
+    text = open(os.path.join(out, "report.md")).read()
+    assert "**More runs stored than this report covers:** runs 2-3 of these controllers" in text
+    assert "Incomplete" not in text
+    lines = text.splitlines()
+    again = shlex.split(lines[next(i for i, l in enumerate(lines) if "runs 2-3 of these" in l) + 2].strip())
+    assert again[again.index("--runs") + 1] == "4" and again.count("--runs") == 1
+    assert main(again[1:]) == 0 and "0 (controller, run) pairs computed, 8 already stored" in capsys.readouterr().err
+    text = open(os.path.join(out, "report.md")).read()
+    assert "| `stochastic-tree` | 4 | 0 |" in text and "More runs stored" not in text
+    # a pair not computed (as an interrupted study leaves it)
+    key = next(k for k in os.listdir(os.path.join(out, "runs")) if k.startswith("stochastic-tree-"))
+    os.remove(os.path.join(out, "runs", key, "r00002.json"))
+    assert main(["report", out]) == 0
+    text = open(os.path.join(out, "report.md")).read()
+    assert "**Incomplete: 1 of 8 (controller, run) pairs are not computed**" in text
+    assert "| `stochastic-tree` | 3 | 0 |" in text
+    assert main(again[1:]) == 0 and "1 (controller, run) pairs computed, 7 already stored" in capsys.readouterr().err
+    assert "Incomplete" not in open(os.path.join(out, "report.md")).read()

@@ -230,9 +230,9 @@ def _pairwise_lines(stats: StudyStatistics) -> list:
     return lines + [""]
 
 
-def _with_controllers(command: str | None, labels: list) -> str | None:
-    """``command`` (an ``nmpc-compare run`` command line) with ``--controllers`` naming ``labels``
-    instead of the controllers it named; None for any other command."""
+def _with_option(command: str | None, option: str, value: str) -> str | None:
+    """``command`` (an ``nmpc-compare run`` command line) with ``option`` set to ``value``
+    instead of what it gave; None for any other command."""
     try:
         argv = shlex.split(command or "")
     except ValueError:
@@ -243,11 +243,55 @@ def _with_controllers(command: str | None, labels: list) -> str | None:
     for a in argv:
         if skip:
             skip = False
-        elif a == "--controllers":
+        elif a == option:
             skip = True
-        elif not a.startswith("--controllers="):
+        elif not a.startswith(option + "="):
             kept.append(a)
-    return " ".join(shlex.quote(a) for a in kept + ["--controllers", ",".join(labels)])
+    return " ".join(shlex.quote(a) for a in kept + [option, value])
+
+
+def _with_controllers(command: str | None, labels: list) -> str | None:
+    """``command`` with ``--controllers`` naming ``labels`` instead of the controllers it named."""
+    return _with_option(command, "--controllers", ",".join(labels))
+
+
+def stored_runs_beyond(out, definition: dict) -> int:
+    """The number of runs stored for the definition's controllers, counting from run 0, when
+    some controller has run files past the definition's ``runs`` (an earlier command with
+    more runs); else 0."""
+    store, runs, top = ResultStore(out), int(definition["runs"]), 0
+    for c in definition["controllers"]:
+        try:
+            names = os.listdir(os.path.join(store.runs_dir, ControllerSpec(c["name"], c["settings"], c["label"]).key))
+        except OSError:
+            continue
+        top = max([top] + [int(n[1:-5]) + 1 for n in names if _RUN_FILE.fullmatch(n)])
+    return top if top > runs else 0
+
+
+def _completeness_lines(definition, stats: StudyStatistics, command: str | None, beyond: int) -> list:
+    """Whether the report covers every (controller, run) pair of its study, and of what is stored."""
+    lines = []
+    missing = sum(c.n_missing for c in stats.controllers)
+    total = int(definition["runs"]) * len(stats.controllers)
+    if missing:
+        again = f"`{command}` again" if command else "the study again"
+        lines += [f"**Incomplete: {missing} of {total} (controller, run) pairs are not computed** (the study "
+                  "was stopped, or is still running): every number and figure below is of the stored runs only "
+                  f"(per controller in the table's \"runs ok\" and \"failed\"). Running {again} computes "
+                  "the rest and none of the stored runs again.", ""]
+    if beyond:
+        runs = int(definition["runs"])
+        again = _with_option(command, "--runs", str(beyond))
+        first = f"runs {runs}-{beyond - 1}" if beyond - runs > 1 else f"run {runs}"
+        lines += [f"**More runs stored than this report covers:** {first} of these controllers, from an earlier command "
+                  f"with more runs; this report covers the {runs} run{'s' if runs != 1 else ''} of the last command "
+                  "(study.json records its definition)."
+                  + (" To report them, give the same command with `--runs` (it computes no run that is "
+                     "already stored):" if again else
+                     f" To report them, run the study again with `runs={beyond}`.")]
+        lines += ["", f"    {again}", ""] if again else [""]
+    return lines
 
 
 def _stored_elsewhere_lines(definition, stored: tuple, command: str | None, study=None) -> list:
@@ -323,15 +367,17 @@ def _approximation_lines(summaries: tuple) -> list:
 
 
 def _markdown(definition, stats: StudyStatistics, figures: list[str], command: str | None, *,
-              stored: tuple = (), approximation: tuple = (), study=None) -> str:
+              stored: tuple = (), approximation: tuple = (), study=None, stored_runs: int = 0) -> str:
     """report.md's text. ``stored``: the StoredController-s the definition leaves out;
-    ``approximation``: the LostMassSummary-s of the controllers that record lost mass."""
+    ``approximation``: the LostMassSummary-s of the controllers that record lost mass;
+    ``stored_runs``: the runs stored when more than the definition's (``stored_runs_beyond``)."""
     base = definition["baseline"]
     lines = [f"# Study `{definition['experiment']}`", ""]
     lines += [f"{definition['runs']} runs of {definition['steps']} steps, horizon N = {definition['horizon']}, "
               f"seed {definition['seed']}, baseline `{base}`; {_initial_text(definition['initial'])}.", ""]
     if command:
         lines += ["Command:", "", f"    {command}", ""]
+    lines += _completeness_lines(definition, stats, command, stored_runs)
     lines += _stored_elsewhere_lines(definition, stored, command, study)
     lines += ["**Average step reward** of a run: the mean over k = 0 … T-1 of the stage reward "
               "g_0(x_k, u_k) = g_0^x(x_k) + g_0^u(u_k) at the *true* state x_k and the applied input u_k. "
@@ -914,7 +960,8 @@ def _write_report(out, study, command, workers, dest) -> StudyStatistics:
         except Exception:
             pass
     text = _markdown(definition, stats, figures + kept, command, stored=stored_elsewhere(root, definition),
-                     approximation=lost_mass_summary(records), study=naming)
+                     approximation=lost_mass_summary(records), study=naming,
+                     stored_runs=stored_runs_beyond(root, definition))
     why = (f"{edited} defines another study now than the one these runs were stored for" if edited
            else unloadable)
     if why and kept:
