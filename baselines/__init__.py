@@ -7,3 +7,6 @@ they land, ``ekf-ipopt``, ``ekf-bonmin`` (EKF-linearised NMPC with CasADi) and `
 from . import deterministic  # noqa: F401
 from . import ekf_nmpc  # noqa: F401
 from . import particle  # noqa: F401
+
+#: Marks this package as nmpc-compare's own (interface.builtin_package checks it).
+NMPC_COMPARE_BUILTIN = True

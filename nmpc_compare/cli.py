@@ -231,6 +231,7 @@ def _terminate(signum, frame):
 
 
 def main(argv=None) -> int:
+    from .interface import ShadowedPackageError
     from .study import StudyError
     import signal
     import threading
@@ -244,7 +245,7 @@ def main(argv=None) -> int:
         args.argv = argv
         return {"run": _run, "report": _report, "list": _list, "bench": _bench,
                 "accuracy": _accuracy}[args.command](args)
-    except (_UsageError, StudyError) as exc:
+    except (_UsageError, StudyError, ShadowedPackageError) as exc:
         print(f"nmpc-compare: error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:      # an output directory that cannot be written, a full disk, ...

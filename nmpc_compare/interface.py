@@ -291,13 +291,34 @@ def register_controller(name: str, factory: Callable[..., Controller] | None = N
     return _register if factory is None else _register(factory)
 
 
+class ShadowedPackageError(ImportError):
+    """A package nmpc-compare ships at the top level (``baselines``, ``experiments``) was imported
+    from somewhere else: a folder or module of that name earlier on sys.path."""
+
+
+def builtin_package(name: str):
+    """Import nmpc-compare's own top-level package ``name`` ("baselines" or "experiments"), or
+    raise ShadowedPackageError naming the module that took its name (a user's folder next to a
+    script, say: it would otherwise hide the built-in controllers or experiments silently)."""
+    import importlib
+    try:
+        module = importlib.import_module(name)
+    except ImportError as exc:
+        raise ImportError(f"nmpc-compare's built-in package {name!r} could not be imported "
+                          f"({type(exc).__name__}: {exc}); reinstall nmpc-compare") from exc
+    if not getattr(module, "NMPC_COMPARE_BUILTIN", False):
+        where = getattr(module, "__file__", None) or list(getattr(module, "__path__", []) or [])
+        raise ShadowedPackageError(
+            f"the module {name!r} imported from {where} is not nmpc-compare's built-in {name!r}: a folder or "
+            f"module of that name earlier on sys.path (the working directory or the script's folder) "
+            f"shadows it; rename it, or run from another directory")
+    return module
+
+
 def _load_builtin() -> None:
     # Importing the modules registers their controllers.
     from . import controllers  # noqa: F401
-    try:
-        import baselines  # noqa: F401
-    except ImportError:  # pragma: no cover - baselines ship with the package
-        pass
+    builtin_package("baselines")
 
 
 def controller_names() -> list[str]:

@@ -449,3 +449,22 @@ def test_a_scheduler_lost_mid_study_is_the_one_line_on_stderr(tmp_path, capfd):
     assert err and err[-1].startswith("nmpc-compare: error: lost the connection to the Dask scheduler"), err
     tracebacks = [r for r in kept.records if r.exc_info]
     assert not tracebacks, [logging.Formatter().format(r)[-500:] for r in tracebacks]
+
+
+@pytest.mark.parametrize("package, code, expected", [
+    ("baselines", "from nmpc_compare import make_controller; make_controller('particle', None, None)",
+     "ShadowedPackageError: the module 'baselines' imported from {where}"),
+    ("experiments", "from nmpc_compare.study import load_experiment; load_experiment('robot-wall')",
+     "StudyError: the module 'experiments' imported from {where}"),
+])
+def test_a_folder_shadowing_a_built_in_package_is_named_not_silently_used(tmp_path, package, code, expected):
+    """New-user review M5: a folder `baselines/` in the working directory hid four of the six
+    controllers ("unknown controller 'particle'"; the ImportError was swallowed), and one named
+    `experiments/` every registered experiment ("registered: none")."""
+    (tmp_path / package).mkdir()
+    (tmp_path / package / "__init__.py").write_text("")
+    res = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert res.returncode != 0
+    where = os.path.join(str(tmp_path), package, "__init__.py")
+    assert expected.format(where=where) in res.stderr.strip().splitlines()[-1], res.stderr[-600:]
+    assert "rename it, or run from another directory" in res.stderr

@@ -23,11 +23,17 @@ __all__ = ["load_experiment", "experiment_names"]
 
 def experiment_names() -> list[str]:
     """Names of the registered experiments."""
+    return sorted(_registered())
+
+
+def _registered() -> dict:
+    """The registered experiments, {name: module}; StudyError if a user's module named
+    ``experiments`` shadows nmpc-compare's."""
+    from ..interface import ShadowedPackageError, builtin_package
     try:
-        from experiments import EXPERIMENTS
-    except ImportError:  # pragma: no cover - the package ships with nmpc-compare
-        return []
-    return sorted(EXPERIMENTS)
+        return builtin_package("experiments").EXPERIMENTS
+    except ShadowedPackageError as exc:
+        raise StudyError(str(exc)) from None
 
 
 def _study_from_module(module, where: str) -> Study:
@@ -52,11 +58,12 @@ def _check_sibling_names(folder: str, path: str) -> None:
     """Refuse a study folder with a module whose name is taken by a module already imported
     from elsewhere (this package's own, the standard library's, another study folder's):
     Python keeps one module per name in a process, so the study would silently get the other."""
+    from ..interface import ShadowedPackageError, builtin_package
     for own in ("baselines", "experiments"):          # so that a sibling cannot shadow them later
         try:
-            importlib.import_module(own)
-        except ImportError:  # pragma: no cover
-            pass
+            builtin_package(own)
+        except ShadowedPackageError as exc:
+            raise StudyError(str(exc)) from None
     for entry in sorted(os.listdir(folder)):
         full = os.path.join(folder, entry)
         if entry.endswith(".py") and full != path:
@@ -123,10 +130,7 @@ def load_experiment(source: str) -> Study:
     """
     if not isinstance(source, str) or not source:
         raise StudyError(f"experiment must be a registered name or a path to a .py file, got {source!r}")
-    try:
-        from experiments import EXPERIMENTS
-    except ImportError:  # pragma: no cover
-        EXPERIMENTS = {}
+    EXPERIMENTS = _registered()
     if source in EXPERIMENTS:
         module = importlib.import_module(EXPERIMENTS[source])
         study = _study_from_module(module, f"experiment {source!r}")
