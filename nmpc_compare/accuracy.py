@@ -152,11 +152,13 @@ class AccuracyReport:
         return "\n".join(lines)
 
 
-def _sampler(system, reward, horizon: int, samples: int):
-    """The particle NMPC as the Monte Carlo of the tree search's objective (its returns are it)."""
+def _sampler(system, reward, horizon: int, samples: int, estimator=None):
+    """The particle NMPC as the Monte Carlo of the tree search's objective (its returns are it).
+    ``estimator``: the tree's, which the sampler is built with but never uses (it is given the
+    beliefs): the default one refuses a measurement model h(x) that the tree's EKF handles."""
     from baselines.particle import ParticleTreeSearch
     try:
-        return ParticleTreeSearch(system, reward, horizon=horizon, n_particles=samples)
+        return ParticleTreeSearch(system, reward, horizon=horizon, n_particles=samples, estimator=estimator)
     except ValueError as exc:      # a Dirac reward part, or a tree too large for these samples
         raise ValueError(f"samples: the Monte Carlo check cannot score this study: {exc}") from None
 
@@ -231,7 +233,7 @@ def check_accuracy(study, *, beliefs: int | None = None, samples: int = 20000, c
     label, settings = _tree_spec(study, controller)
     tree = make_controller("stochastic-tree", system, reward, **{"horizon": study.horizon, **settings})
     horizon = tree.horizon                    # a setting may give the tree its own horizon
-    sampler = _sampler(system, reward, horizon, samples)
+    sampler = _sampler(system, reward, horizon, samples, settings.get("estimator"))
     rng = np.random.default_rng(seed)
     rows = []
     for r in range(beliefs):

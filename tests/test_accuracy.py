@@ -153,3 +153,41 @@ def test_the_held_out_regret_removes_the_upward_bias_of_picking_the_best_on_the_
         assert abs(values.mean() - 0.5) < 3 * values.std(ddof=1) / np.sqrt(values.size)
         stated = np.mean([r[key + "_se"] for r in one])
         assert 0.85 < stated / values.std(ddof=1) < 1.15
+
+
+def _observed_position_study():
+    """A cart (position, velocity) measured in position only, y = x_1 + v: the trees use an
+    EKF from a prior, as a system with a measurement model must."""
+    import casadi as ca
+
+    def system():
+        return System(dynamics=lambda x, u: ca.vertcat(x[0] + 0.5 * x[1], 0.9 * x[1] + u), state_dim=2,
+                      inputs=[-0.5, 0.0, 0.5], process_noise=np.diag([0.05, 0.05]),
+                      measurement=lambda x: [x[0]], measurement_noise=[[0.2]])
+
+    def reward():
+        return Reward(MixtureFunction(gm_weights=[1.0], gm_means=[[1.5, 0.0]], gm_covs=[np.diag([0.8, 0.8])]))
+    prior = {"name": "ekf", "initial_mean": [0.0, 0.0], "initial_cov": [[0.3, 0.0], [0.0, 0.3]]}
+    return Study(experiment="cart", system=system, reward=reward, initial=UniformBox([-1.0, -0.5], [1.0, 0.5]),
+                 controllers=[("deterministic", {"estimator": prior}), ("stochastic-tree", {"estimator": prior})],
+                 baseline="deterministic", runs=3, steps=2, seed=0, horizon=2), prior
+
+
+def test_a_study_with_a_measurement_model_is_scored_from_its_ekf_beliefs():
+    """New-user review M2: the check built its Monte Carlo sampler with the default estimator,
+    which refuses a measurement model h(x), and so refused every such study (blaming
+    `samples`) though its trees use an EKF. The measurements scored are the study's first ones
+    (computed here by hand), and the Monte Carlo from the trees' beliefs agrees with the
+    closed form."""
+    from nmpc_compare.study import run_noise
+    study, prior = _observed_position_study()
+    report = check_accuracy(study, samples=20000)
+    system, _ = study.problem
+    H, R = np.array([[1.0, 0.0]]), np.array([[0.2]])
+    m0, P = np.array(prior["initial_mean"]), np.array(prior["initial_cov"])
+    for row in report.beliefs:
+        noise = run_noise(study, row.run, 2, 1)
+        y = H @ noise.x0 + np.linalg.cholesky(R) @ noise.measurement[0]
+        assert row.measurement == pytest.approx(tuple(y), rel=1e-12)
+        assert abs(row.error_at_choice) < 5 * row.mc_se + 1e-3
+    assert report.agreement == 1.0
