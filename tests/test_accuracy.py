@@ -180,11 +180,9 @@ def test_a_study_with_a_measurement_model_is_scored_from_its_ekf_beliefs():
     (computed here by hand), and the Monte Carlo from the trees' beliefs agrees with the
     closed form."""
     from nmpc_compare.study import run_noise
-    study, prior = _observed_position_study()
+    study, _ = _observed_position_study()
     report = check_accuracy(study, samples=20000)
-    system, _ = study.problem
     H, R = np.array([[1.0, 0.0]]), np.array([[0.2]])
-    m0, P = np.array(prior["initial_mean"]), np.array(prior["initial_cov"])
     for row in report.beliefs:
         noise = run_noise(study, row.run, 2, 1)
         y = H @ noise.x0 + np.linalg.cholesky(R) @ noise.measurement[0]
