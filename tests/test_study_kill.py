@@ -200,3 +200,35 @@ def test_sigkill_while_the_report_draws_in_a_pool_leaves_no_workers_behind(tmp_p
         for pid in _processes_with(marker):
             os.kill(pid, signal.SIGKILL)
     assert not left, f"processes left behind: {left}"
+
+
+def test_ctrl_c_to_the_process_group_ends_the_study_in_one_line_and_it_resumes(tmp_path):
+    """Ctrl-C in a terminal sends SIGINT to the whole foreground group: the study's process and
+    its workers. A new-user review saw, in about half the tries, a thread's traceback
+    (InvalidStateError: CANCELLED, from the executor failing pairs the study had cancelled)
+    above the one-line message; what was finished stays stored, and the re-run completes it."""
+    out = str(tmp_path / "o")
+    marker = f"NMPC_COMPARE_TEST_MARKER=int-{os.getpid()}"
+    env = {**os.environ, marker.split("=")[0]: marker.split("=")[1]}
+    cmd = [sys.executable, "-m", "nmpc_compare.cli", "run", "robot-wall", *ARGS, "--out", out]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 120
+        while count_runs(out) < 6 and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert proc.poll() is None, proc.stderr.read().decode()
+        os.killpg(proc.pid, signal.SIGINT)
+        proc.wait(60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(30)
+    err = proc.stderr.read().decode()
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and err.strip().splitlines()[-1] == \
+        "nmpc-compare: interrupted; re-run the same command to continue", err
+    assert not _gone_within(marker, 20)
+    done = count_runs(out)
+    rerun = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert rerun.returncode == 0, rerun.stderr
+    assert f"{32 - done} (controller, run) pairs computed, {done} already stored" in rerun.stderr

@@ -404,6 +404,10 @@ def _pool_pass(study, todo, workers, running: str):
             for proc in list((getattr(ex, "_processes", None) or {}).values()):
                 with contextlib.suppress(Exception):
                     proc.terminate()
+            # and cancel none of the pairs: the executor's own thread now fails them as its pool
+            # broke, and one it found cancelled raised InvalidStateError there, a traceback on
+            # stderr above the one-line message (CPython 3.11's terminate_broken)
+            pending = set()
             raise
         finally:
             for fut in pending:
