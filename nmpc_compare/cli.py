@@ -165,10 +165,12 @@ def _run(args) -> int:
           + (f" (after {outcome.preflight_s:.1f} s building and checking the controllers)"
              if outcome.preflight_s >= 1.0 else "") + f"; report: {os.path.join(out, 'report.md')}",
           file=sys.stderr)
+    from .study.report import reward_decimals
+    decimals = reward_decimals(stats)
     for c in stats.controllers:
         norm = f"{100 * c.normalized:6.1f} %" if math.isfinite(c.normalized) else "     – "
         missing = f", {c.n_missing} not computed" if c.n_missing else ""
-        print(f"  {c.label:<20} mean {c.mean_reward:.4f}  {norm}  failed {c.n_failed}/{study.runs}{missing}",
+        print(f"  {c.label:<20} mean {c.mean_reward:.{decimals}f}  {norm}  failed {c.n_failed}/{study.runs}{missing}",
               file=sys.stderr)
         if c.first_error:
             print(f"  {'':<20} first failure: {c.first_error}", file=sys.stderr)

@@ -452,3 +452,26 @@ def test_the_ratio_interval_covers_the_ratio_of_means_where_the_normalised_one_d
     xb = rng.uniform(0.4, 0.6, 100)
     c = paired_comparison("a", "b", xb + rng.normal(0.05, 0.05, 100), xb)
     assert c.ratio_ci95 == pytest.approx(c.normalized_ci95, abs=0.01)
+
+
+@pytest.mark.parametrize("scale, decimals", [(1.0, 4), (1e-5, 9), (0.03, 6), (300.0, 4)])
+def test_the_report_shows_small_rewards_to_four_significant_digits(scale, decimals):
+    """New-user review L2: rewards near 1e-5 (a normalised 3-D Gaussian) were printed as
+    -0.0000 everywhere in report.md. The decimals follow the largest |mean reward|: four
+    significant digits of it, and never fewer than 4 decimals (the robot's table unchanged)."""
+    from nmpc_compare.study.report import _markdown
+    rng = np.random.default_rng(2)
+    base = scale * rng.uniform(0.2, 0.3, (6, 3))
+    x = {"a": base + scale * (0.05 + rng.normal(0, 0.01, base.shape)), "b": base + scale * 0.04}
+    records = {label: [_record(label, r, v[r]) for r in range(6)] for label, v in {"base": base, **x}.items()}
+    s = study_statistics(records, "base")
+    definition = {"experiment": "x", "runs": 6, "steps": 3, "seed": 0, "baseline": "base", "horizon": 2,
+                  "initial": {"type": "uniform", "low": [0.0], "high": [1.0]}}
+    text = _markdown(definition, s, [], None)
+    a = s.controller("a")
+    row = next(line for line in text.splitlines() if line.startswith("| `a` |"))
+    assert f"| {a.mean_reward:.{decimals}f} | [{a.ci95[0]:.{decimals}f}, {a.ci95[1]:.{decimals}f}] |" in row
+    shown = f"{a.mean_reward:.{decimals}f}".lstrip("-0.")       # its significant digits
+    assert len(shown) == 4 if scale <= 1 else len(shown) > 4, shown
+    pair = next(line for line in text.splitlines() if line.startswith("| `a` | `b` |"))
+    assert f"| {s.pair('a', 'b').mean_difference:+.{decimals}f} |" in pair

@@ -198,6 +198,16 @@ _WILCOXON_METHODS = {"exact": "exact (at most 50 nonzero differences; tied magni
                      "normal": "from the normal approximation (more than 50 nonzero differences)"}
 
 
+def reward_decimals(stats: StudyStatistics) -> int:
+    """Decimals that show the controllers' mean rewards to four significant digits: 4 for
+    rewards of order 0.1 or more (the robot's), more for smaller ones (a normalised Gaussian in
+    several dimensions peaks far below 1, and 0.0000 would hide every difference)."""
+    scale = max((abs(c.mean_reward) for c in stats.controllers if math.isfinite(c.mean_reward)), default=0.0)
+    if scale <= 0.0:
+        return 4
+    return int(min(12, max(4, 3 - math.floor(math.log10(scale)))))
+
+
 def _fmt_pct_ci(ci) -> str:
     return f"[{100 * ci[0]:.1f}, {100 * ci[1]:.1f}] %" if math.isfinite(ci[0]) else "–"
 
@@ -220,9 +230,10 @@ def _pairwise_lines(stats: StudyStatistics) -> list:
              "| a | b | pairs | mean difference a - b | 95 % CI of a - b | a wins / ties / b wins "
              "| p t-test (Holm) | p Wilcoxon (Holm) | p sign (Holm) | d_z |",
              "|" + "|".join(["---"] * 10) + "|"]
+    n = reward_decimals(stats)
     for p in stats.pairwise:
-        diff = f"{p.mean_difference:+.4f}" if math.isfinite(p.mean_difference) else "–"
-        ci = (f"[{p.ci95_difference[0]:+.4f}, {p.ci95_difference[1]:+.4f}]"
+        diff = f"{p.mean_difference:+.{n}f}" if math.isfinite(p.mean_difference) else "–"
+        ci = (f"[{p.ci95_difference[0]:+.{n}f}, {p.ci95_difference[1]:+.{n}f}]"
               if math.isfinite(p.ci95_difference[0]) else "–")
         tests = " | ".join(f"{_fmt_p(t.pvalue)} ({_fmt_p(t.pvalue_holm)})" for t in p.tests())
         lines.append(f"| `{p.a}` | `{p.b}` | {p.n_pairs} | {diff} | {ci} | {p.wins} / {p.ties} / {p.losses} "
@@ -397,6 +408,7 @@ def _markdown(definition, stats: StudyStatistics, figures: list[str], command: s
             "| p sign (Holm) | d_z "
             "| median step time | fallbacks |")
     lines += [head, "|" + "|".join(["---"] * 14) + "|"]
+    n = reward_decimals(stats)
     for c in stats.controllers:
         cmp_ = next((p for p in stats.comparisons if p.a == c.label), None)
         if cmp_ is None:
@@ -411,10 +423,10 @@ def _markdown(definition, stats: StudyStatistics, figures: list[str], command: s
             dz = _fmt_dz(cmp_.cohen_dz)
         name = f"`{c.label}`" + (" (baseline)" if c.label == base else "")
         norm = f"{100 * c.normalized:.1f} %" if math.isfinite(c.normalized) else "–"
-        ci = f"[{c.ci95[0]:.4f}, {c.ci95[1]:.4f}]" if math.isfinite(c.ci95[0]) else "–"
+        ci = f"[{c.ci95[0]:.{n}f}, {c.ci95[1]:.{n}f}]" if math.isfinite(c.ci95[0]) else "–"
         st = f"{1e3 * c.step_time_median_s:.2f} ms" if math.isfinite(c.step_time_median_s) else "–"
         fb = f"{100 * c.fallback_share:.1f} %" if math.isfinite(c.fallback_share) else "–"
-        mean = f"{c.mean_reward:.4f}" if math.isfinite(c.mean_reward) else "–"
+        mean = f"{c.mean_reward:.{n}f}" if math.isfinite(c.mean_reward) else "–"
         lines.append(f"| {name} | {c.n_ok} | {c.n_failed} | {mean} | {ci} | {norm} | {nci} | {win} "
                      f"| {ptt} | {pw} | {ps} | {dz} | {st} | {fb} |")
     unscaled = [f"`{p.a}` ({p.baseline_mean:.4g})" for p in stats.comparisons
