@@ -69,7 +69,8 @@ class _KalmanEstimator(Estimator):
         self._prior_cov = initial_cov
         if self._prior_mean is None and not system.has_identity_measurement:
             raise ValueError("a system with a general measurement h(x) needs a prior: pass initial_mean "
-                             "and initial_cov (the filter then updates the prior with y_0)")
+                             "and initial_cov (the filter then updates the prior with y_0); to a controller, "
+                             "as estimator={'name': 'ekf' (or 'ukf'), 'initial_mean': [...], 'initial_cov': [[...]]}")
         self._next_k = None          # step index the next update expects; None: first update of a run
         self._awaiting_input = False
 

@@ -563,3 +563,20 @@ def test_the_text_of_a_module_constant_in_a_controllers_recorded_code():
                             env={**os.environ, "PYTHONHASHSEED": seed, "PYTHONPATH": path}).stdout
              for seed in ("1", "2")}
     assert texts == {"set['alpha', 'beta', 'delta', 'epsilon', 'gamma']\n"}, texts
+
+
+def test_numpy_values_in_controller_settings_are_taken_as_the_lists_and_numbers_they_hold():
+    """New-user review L3: a prior given as numpy arrays (as make_controller takes it) was refused
+    in a study ("must be JSON-serialisable"). It is the same controller as with lists: the same
+    settings, the same result key; a NaN inside an array is still refused."""
+    from nmpc_compare.study import ControllerSpec
+    prior = {"name": "ekf", "initial_mean": np.array([0.5, 0.5]), "initial_cov": np.diag([0.1, 0.2])}
+    spec = ControllerSpec("stochastic-tree", {"estimator": prior, "points_per_axis": np.int64(3),
+                                              "spread": (np.float64(2.5),)}, "t")
+    plain = ControllerSpec("stochastic-tree", {"estimator": {"name": "ekf", "initial_mean": [0.5, 0.5],
+                                                             "initial_cov": [[0.1, 0.0], [0.0, 0.2]]},
+                                               "points_per_axis": 3, "spread": (2.5,)}, "t")
+    assert dict(spec.settings) == dict(plain.settings) and spec.key == plain.key
+    assert type(spec.settings["points_per_axis"]) is int and type(spec.settings["spread"][0]) is float
+    with pytest.raises(ValueError, match="NaN or infinity"):
+        ControllerSpec("stochastic-tree", {"estimator": {"name": "ekf", "initial_mean": np.array([np.nan, 0.0])}})

@@ -74,6 +74,21 @@ class UniformBox:
         return {"type": "uniform", "low": list(self.low), "high": list(self.high)}
 
 
+def _without_numpy(value):
+    """``value`` with every numpy array and scalar inside mappings and lists replaced by the
+    Python lists and numbers it holds (other values as they are)."""
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, Mapping):
+        return {k: _without_numpy(v) for k, v in value.items()}
+    if type(value) in (list, tuple) and any(isinstance(v, (np.ndarray, np.generic, Mapping, list, tuple))
+                                                for v in value):
+        return type(value)(_without_numpy(v) for v in value)
+    return value
+
+
 #: A controller label's longest UTF-8 encoding: its runs' folder, label-hash, is one file name
 #: (at most 255 bytes on common file systems).
 MAX_LABEL_BYTES = 200
@@ -93,6 +108,9 @@ class ControllerSpec:
             raise TypeError(f"controller name must be a non-empty string, got {self.name!r}")
         if not isinstance(self.settings, Mapping):
             raise TypeError(f"settings of controller {self.name!r} must be a mapping, got {type(self.settings).__name__}")
+        # numpy arrays and scalars as the lists and numbers they hold (a prior's mean and
+        # covariance are naturally arrays; study.json stores them as lists either way)
+        object.__setattr__(self, "settings", _without_numpy(self.settings))
         try:
             json.dumps(dict(self.settings), allow_nan=False)
         except ValueError:        # study.json is strict JSON: it has no NaN or infinity
