@@ -343,10 +343,12 @@ class System:
         return as_float_array(x, name, shape=(self.state_dim,))
 
     def check_measurement(self, y, name: str = "measurement") -> np.ndarray:
-        """Validate one measurement (p,)."""
+        """Validate one measurement (p,); a plain number is the measurement of a system with p = 1."""
         if type(y) is np.ndarray and y.dtype == np.float64 and y.shape == self.measurement_noise.shape[:1] \
                 and np.isfinite(y).all():
             return y            # the common case, checked without the general conversion
+        if self.measurement_dim == 1 and np.ndim(y) == 0 and not isinstance(y, (str, bytes)):
+            y = [y]
         return as_float_array(y, name, shape=(self.measurement_dim,))
 
     # ------------------------------------------------------- batched numeric forms

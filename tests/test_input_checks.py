@@ -286,3 +286,17 @@ def test_an_input_component_the_model_never_uses_is_refused_and_a_transposed_set
     assert System(inputs=U, **noisy).inputs.shape == (5, 2)
     with pytest.raises(ValueError, match=r"^inputs: component\(s\) \[1\] of the 2-dimensional .*process noise; "):
         System(inputs=U, **dict(noisy, process_noise=np.eye(3) * 0.01))
+
+
+def test_a_plain_number_is_the_measurement_of_a_system_measured_in_one_value():
+    """New-user review L4: `c.step(0, 20.0)` on a one-state heater was refused with "measurement
+    must have shape (1), got ()"; a number is taken for p = 1, and the shape reads (1,)."""
+    heater = System(dynamics=lambda x, u: 0.9 * x + u, state_dim=1, inputs=[0.0, 1.0], process_noise=[[0.1]],
+                    measurement_noise=[[0.2]])
+    np.testing.assert_array_equal(heater.check_measurement(20.0), [20.0])
+    np.testing.assert_array_equal(heater.check_measurement(np.float32(2.5)), [2.5])
+    with pytest.raises(ValueError, match=r"measurement must have shape \(1,\), got \(2,\)"):
+        heater.check_measurement([1.0, 2.0])
+    robot = make_system()
+    with pytest.raises(ValueError, match=r"measurement must have shape \(2,\), got \(\)"):
+        robot.check_measurement(1.0)                      # p = 2: a number is not a measurement

@@ -29,14 +29,14 @@ def gm1(dim=1):
 
 # ------------------------------------------------------------------------ wrong shapes
 @pytest.mark.parametrize("make, match", [
-    (lambda: GaussianMixture([0.5, 0.3, 0.2], [[0, 0], [1, 1]], [I2, I2]), r"weights must have shape \(2\)"),
+    (lambda: GaussianMixture([0.5, 0.3, 0.2], [[0, 0], [1, 1]], [I2, I2]), r"weights must have shape \(2,\)"),
     (lambda: GaussianMixture([1.0], [0.0, 0.0], [I2]), "means must have 2 dimension"),
     (lambda: GaussianMixture([1.0], [[0.0, 0.0]], [np.eye(3)]), r"covs must have shape \(1, 2, 2\)"),
     (lambda: GaussianMixture([1.0], [[0.0, 0.0]], I2), r"covs must have shape \(1, 2, 2\)"),
     (lambda: GaussianMixture.gaussian([0.0, 0.0], np.eye(3)), r"cov must have shape \(2, 2\)"),
-    (lambda: DiracMixture([0.5, 0.5], [[0.0]]), r"weights must have shape \(1\)"),
+    (lambda: DiracMixture([0.5, 0.5], [[0.0]]), r"weights must have shape \(1,\)"),
     (lambda: DiracMixture([1.0], [0.0, 1.0, 2.0]), "points must have 2 dimension"),
-    (lambda: MixtureFunction(dm_weights=[1.0, 2.0], dm_points=[[0.0]]), r"dm_weights must have shape \(1\)"),
+    (lambda: MixtureFunction(dm_weights=[1.0, 2.0], dm_points=[[0.0]]), r"dm_weights must have shape \(1,\)"),
     (lambda: MixtureFunction(gm_weights=[1.0], gm_means=[[0.0, 0.0]], gm_covs=[[[1.0]]]), "gm_covs must have shape"),
     (lambda: gm1(2).pdf([[0.0, 0.0, 0.0]]), r"points must have shape \(M, 2\)"),
     (lambda: gm1(2).logpdf([0.0]), r"points must have shape \(M, 2\)"),
@@ -51,12 +51,12 @@ def gm1(dim=1):
      "dynamics could not be evaluated with a state of size 2 and an input of size 2"),
     (lambda: make_system(state_dim=0), "state_dim must be a positive integer"),
     (lambda: make_system(state_names=("x",)), "state_names must name 2 states"),
-    (lambda: robot_wall_system().check_state([1.0, 2.0, 3.0]), r"x must have shape \(2\)"),
-    (lambda: robot_wall_system().check_measurement([1.0]), r"measurement must have shape \(2\)"),
+    (lambda: robot_wall_system().check_state([1.0, 2.0, 3.0]), r"x must have shape \(2,\)"),
+    (lambda: robot_wall_system().check_measurement([1.0]), r"measurement must have shape \(2,\)"),
     (lambda: robot_wall_system().input_index([0.2, 0.2]), r"input must have shape \(1,\)"),
-    (lambda: FixedGrid.box([0.0, 0.0], [1.0, 1.0, 1.0], [3, 3]), r"upper must have shape \(2\)"),
+    (lambda: FixedGrid.box([0.0, 0.0], [1.0, 1.0, 1.0], [3, 3]), r"upper must have shape \(2,\)"),
     (lambda: FixedGrid.box([0.0, 0.0], [1.0, 1.0], [3]), "counts must be 2 positive integers"),
-    (lambda: FixedGrid(np.zeros((2, 2)) + [[0, 0], [1, 1]], [1.0]), r"weights must have shape \(2\)"),
+    (lambda: FixedGrid(np.zeros((2, 2)) + [[0, 0], [1, 1]], [1.0]), r"weights must have shape \(2,\)"),
     (lambda: FixedGrid.box([0.0, 0.0], [1.0, 1.0], [3, 3]).aliasing(np.eye(3)), r"cov must have shape \(2, 2\)"),
     (lambda: StageReward(robot_wall_reward().terminal, input_table=[[0.0, 1.0]]), "input_table must have 1 dimension"),
 ])
@@ -183,7 +183,7 @@ def test_signed_function_weights_are_allowed():
     (lambda: OnlinePlacement(points_per_axis=True), TypeError, "points_per_axis must be an integer"),
     (lambda: OnlinePlacement(spread=0.0), ValueError, "spread must be a positive"),
     (lambda: OnlinePlacement(spread=-1.0), ValueError, "spread must be a positive"),
-    (lambda: OnlinePlacement(rule="sigma"), ValueError, "rule must be one of 'gauss-hermite', 'grid', got 'sigma'"),
+    (lambda: OnlinePlacement(rule="sigma"), ValueError, "rule must be one of 'gauss-hermite', 'grid', 'moment-matched', got 'sigma'"),
     (lambda: Reward([]), ValueError, "stage must hold at least one stage reward"),
 ])
 def test_empty_or_duplicated_sets_and_empty_grids_are_refused(make, exc, match):
