@@ -19,7 +19,13 @@ __all__ = ["Estimator", "MeasurementBelief"]
 
 
 class Estimator(abc.ABC):
-    """Base of the pluggable state estimators."""
+    """Base of the pluggable state estimators.
+
+    ``sequential``: whether the belief carries information from one step to the next (a
+    filter); a controller then refuses a step k other than the previous one + 1 within a run.
+    A memoryless estimator's controller may be asked for any k, e.g. to map its decisions."""
+
+    sequential = False
 
     def __init__(self, system: System):
         if not isinstance(system, System):

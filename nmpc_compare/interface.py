@@ -170,6 +170,7 @@ class Controller(abc.ABC):
         self.estimator.reset(self.rng)
         self._reset()
         self._reset_called = True
+        self._last_step = None               # the k of the run's last step
 
     def _reset(self) -> None:
         """Per-run state of a subclass (none by default)."""
@@ -184,6 +185,12 @@ class Controller(abc.ABC):
             raise RuntimeError(f"{self.name}: call reset(rng) before the first step")
         if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0:
             raise ValueError(f"k must be a non-negative integer time step, got {k!r}")
+        last = getattr(self, "_last_step", None)
+        if last is not None and k != last + 1 and getattr(self.estimator, "sequential", False):
+            raise ValueError(f"{self.name}: step({k}) out of order: its estimator "
+                             f"({type(self.estimator).__name__}) filters from step to step, and after "
+                             f"step({last}) the run's next step is step({last + 1}); call reset(rng) to "
+                             f"start a new run")
         y = self.system.check_measurement(measurement)
         self._prepare(int(k))                  # offline work for time k: not part of the step time
         t0 = time.perf_counter()
@@ -201,6 +208,7 @@ class Controller(abc.ABC):
         idx = checked_input_index(choice.input_index, self.system.n_inputs, k, f"{self.name}: ")
         u = self.system.inputs[idx]
         self.estimator.applied(int(k), u)
+        self._last_step = int(k)
         wall = time.perf_counter() - t0
         return Decision(input=u.copy(), input_index=int(choice.input_index),
                         predicted_value=float(choice.predicted_value), wall_time_s=wall,

@@ -57,6 +57,8 @@ class _NonlinearEKF(ExtendedKalmanFilter):
 class _KalmanEstimator(Estimator):
     """Shared bookkeeping: prior, initialisation, the order of update/applied calls."""
 
+    sequential = True
+
     def __init__(self, system: System, initial_mean=None, initial_cov=None):
         super().__init__(system)
         d = system.state_dim

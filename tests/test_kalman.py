@@ -308,3 +308,30 @@ def test_bad_use_is_refused():
     est.applied(0, np.array([0.2]))
     with pytest.raises(RuntimeError, match="without a preceding"):
         est.applied(1, np.array([0.2]))
+
+
+@pytest.mark.parametrize("estimator", ["ekf", "ukf"])
+def test_a_controller_with_a_filter_refuses_steps_out_of_order_in_its_own_terms(estimator):
+    """New-user review L5: with a filter, step(0), step(0) raised the estimator's internal
+    "update(0) out of order; ... call applied(j, u)"; the controller says which step it expected.
+    A memoryless belief (the paper's N(y, R)) may be asked for any k: the same decision for the
+    same measurement, as a fresh controller gives (a policy evaluated on a grid of y, say)."""
+    from nmpc_compare import make_controller
+    from nmpc_compare.examples.robot_wall import robot_wall_reward
+    system, reward = robot_wall_system(), robot_wall_reward()
+    c = make_controller("stochastic-tree", system, reward, horizon=2, estimator=estimator)
+    c.reset(0)
+    c.step(0, [1.0, 0.1])
+    for k in (0, 2):
+        with pytest.raises(ValueError, match=r"step\(%d\) out of order: .* after step\(0\) the run's next step is "
+                                             r"step\(1\); call reset\(rng\) to start a new run" % k):
+            c.step(k, [1.0, 0.1])
+    c.step(1, [1.2, 0.1])
+    c.reset(0)
+    c.step(5, [1.0, 0.1])                     # a run may start at any step
+    plain = make_controller("stochastic-tree", system, reward, horizon=2)
+    plain.reset(0)
+    got = [plain.step(k, [1.0, 0.1]).input_index for k in (0, 0, 7, 3)]
+    fresh = make_controller("stochastic-tree", system, reward, horizon=2)
+    fresh.reset(0)
+    assert got == [fresh.step(0, [1.0, 0.1]).input_index] * 4
