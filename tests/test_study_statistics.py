@@ -475,3 +475,24 @@ def test_the_report_shows_small_rewards_to_four_significant_digits(scale, decima
     assert len(shown) == 4 if scale <= 1 else len(shown) > 4, shown
     pair = next(line for line in text.splitlines() if line.startswith("| `a` | `b` |"))
     assert f"| {s.pair('a', 'b').mean_difference:+.{decimals}f} |" in pair
+
+
+def test_runs_frame_holds_the_paired_samples_run_by_run():
+    """One row per run, one column per controller: each run's average step reward (the mean of
+    its rewards, computed here), NaN for a failed or missing run (new-user review L6)."""
+    from nmpc_compare.study import runs_frame
+    rng = np.random.default_rng(8)
+    rewards = {"base": rng.uniform(0, 1, (5, 4)), "a": rng.uniform(0, 1, (5, 4))}
+    records = {label: [_record(label, r, v[r], status="failed" if (label, r) == ("a", 1) else "ok")
+                       for r in range(5)] for label, v in rewards.items()}
+    records["a"][3] = None
+    frame = runs_frame(records)
+    assert list(frame.columns) == ["base", "a"] and frame.index.name == "run" and list(frame.index) == list(range(5))
+    np.testing.assert_allclose(frame["base"], rewards["base"].mean(axis=1), rtol=1e-15)
+    want = rewards["a"].mean(axis=1)
+    want[[1, 3]] = np.nan
+    np.testing.assert_allclose(frame["a"], want, rtol=1e-15)
+    # the same paired samples as the comparison's
+    c = study_statistics(records, "base").comparison("a")
+    both = frame.dropna()
+    assert c.n_pairs == len(both) and c.mean_difference == pytest.approx((both["a"] - both["base"]).mean(), rel=1e-12)

@@ -14,7 +14,7 @@ from .definition import ControllerSpec, Study, StudyError, UniformBox, run_noise
 from .execution import StudyOutcome, run_closed_loop, run_study
 from .loading import experiment_names, load_experiment
 from .statistics import (ControllerStats, PairedComparison, StudyStatistics, TestResult, holm,
-                         paired_comparison, study_statistics)
+                         paired_comparison, runs_frame, study_statistics)
 from .store import ResultStore, RunRecord
 from .report import summary_dict, write_report
 
@@ -22,5 +22,5 @@ __all__ = [
     "Study", "ControllerSpec", "UniformBox", "StudyError", "run_noise", "run_seed_sequence",
     "run_study", "run_closed_loop", "StudyOutcome", "load_experiment", "experiment_names",
     "ControllerStats", "PairedComparison", "StudyStatistics", "TestResult", "holm",
-    "paired_comparison", "study_statistics", "ResultStore", "RunRecord", "write_report", "summary_dict",
+    "paired_comparison", "study_statistics", "runs_frame", "ResultStore", "RunRecord", "write_report", "summary_dict",
 ]

@@ -34,7 +34,7 @@ import numpy as np
 from scipy import stats
 
 __all__ = ["ControllerStats", "TestResult", "PairedComparison", "StudyStatistics", "holm",
-           "paired_comparison", "controller_stats", "study_statistics"]
+           "paired_comparison", "controller_stats", "study_statistics", "runs_frame"]
 
 TESTS = ("ttest_rel", "wilcoxon", "sign")
 
@@ -381,6 +381,18 @@ def study_statistics(records: dict, baseline: str) -> StudyStatistics:
     pairwise = [_paired(a, b, records[a], records[b]) for i, a in enumerate(others) for b in others[i + 1:]]
     return StudyStatistics(baseline=baseline, controllers=per, comparisons=_with_holm(comps),
                            pairwise=_with_holm(pairwise))
+
+
+def runs_frame(records: dict):
+    """The average step reward of every run, one row per run and one column per controller
+    (pandas DataFrame, index ``run``; NaN for a run failed or not computed), from
+    {label: [RunRecord or None] * runs} such as ``ResultStore(out).records()``: the paired
+    samples behind every comparison, for a test or plot of one's own."""
+    import pandas as pd
+    runs = max((len(recs) for recs in records.values()), default=0)
+    columns = {label: [r.average_reward if r is not None and r.ok else np.nan for r in recs]
+               + [np.nan] * (runs - len(recs)) for label, recs in records.items()}
+    return pd.DataFrame(columns, index=pd.RangeIndex(runs, name="run"))
 
 
 def _attr(test: str) -> str:
