@@ -580,3 +580,38 @@ def test_numpy_values_in_controller_settings_are_taken_as_the_lists_and_numbers_
     assert type(spec.settings["points_per_axis"]) is int and type(spec.settings["spread"][0]) is float
     with pytest.raises(ValueError, match="NaN or infinity"):
         ControllerSpec("stochastic-tree", {"estimator": {"name": "ekf", "initial_mean": np.array([np.nan, 0.0])}})
+
+
+def test_gaussian_initial_states_have_the_given_moments_and_are_another_study(tmp_path):
+    """GaussianInitial (new-user review L6: initial states could only be uniform): the initial
+    states of 4000 runs have its mean and covariance (within 4 standard errors); a study with
+    it is another study than the uniform one; its report names it, and re-loading the study
+    from its file for the figures restores it (else the identity would not match)."""
+    from experiments.robot_wall import make_study
+    from nmpc_compare.cli import main
+    from nmpc_compare.study import GaussianInitial
+    mean, cov = np.array([3.0, 0.1]), np.array([[1.0, 0.06], [0.06, 0.04]])
+    g = GaussianInitial(mean, cov)
+    study = make_study().replace(initial=g, runs=4000)
+    x0 = np.array([run_noise(study, r, 2, 2).x0 for r in range(4000)])
+    se_mean = np.sqrt(np.diag(cov) / 4000)
+    assert np.all(np.abs(x0.mean(axis=0) - mean) < 4 * se_mean)
+    se_cov = np.sqrt((cov ** 2 + np.outer(np.diag(cov), np.diag(cov))) / 4000)    # Gaussian: var of x_i x_j
+    assert np.all(np.abs(np.cov(x0.T) - cov) < 4 * se_cov)
+    assert study.identity != study.replace(initial=UniformBox(g.low, g.high)).identity
+    np.testing.assert_allclose(g.low, mean - 3 * np.sqrt(np.diag(cov)))
+    with pytest.raises(ValueError, match="cov"):
+        GaussianInitial([0.0, 0.0], [[1.0, 2.0], [2.0, 1.0]])            # not positive definite
+    with pytest.raises(ValueError, match=r"cov must have shape \(2, 2\)"):
+        GaussianInitial([0.0, 0.0], np.eye(3))
+    # the registered experiment with Gaussian initial states, run from Python: its report loads
+    # "robot-wall" again and gives it the stored initial distribution
+    from nmpc_compare.study import run_study, write_report
+    out = tmp_path / "out"
+    run_study(load_experiment("robot-wall").replace(runs=2, steps=2, horizon=2, controllers=["deterministic"],
+                                                    initial=g), out, workers=1)
+    write_report(out)
+    assert main(["report", str(out)]) == 0
+    text = (out / "report.md").read_text()
+    assert "initial states Gaussian with mean (3, 0.1) and standard deviations (1, 0.2), correlated" in text
+    assert (out / "reward.png").exists() and "not redrawn" not in text and "left out" not in text

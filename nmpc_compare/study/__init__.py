@@ -10,7 +10,7 @@
 The same study runs from the command line: ``nmpc-compare run path/to/file.py``.
 """
 
-from .definition import ControllerSpec, Study, StudyError, UniformBox, run_noise, run_seed_sequence
+from .definition import ControllerSpec, GaussianInitial, Study, StudyError, UniformBox, run_noise, run_seed_sequence
 from .execution import StudyOutcome, run_closed_loop, run_study
 from .loading import experiment_names, load_experiment
 from .statistics import (ControllerStats, PairedComparison, StudyStatistics, TestResult, holm,
@@ -19,7 +19,7 @@ from .store import ResultStore, RunRecord
 from .report import summary_dict, write_report
 
 __all__ = [
-    "Study", "ControllerSpec", "UniformBox", "StudyError", "run_noise", "run_seed_sequence",
+    "Study", "ControllerSpec", "UniformBox", "GaussianInitial", "StudyError", "run_noise", "run_seed_sequence",
     "run_study", "run_closed_loop", "StudyOutcome", "load_experiment", "experiment_names",
     "ControllerStats", "PairedComparison", "StudyStatistics", "TestResult", "holm",
     "paired_comparison", "study_statistics", "runs_frame", "ResultStore", "RunRecord", "write_report", "summary_dict",

@@ -28,9 +28,10 @@ from typing import Any
 
 import numpy as np
 
-from .._validation import as_float_array, check_positive_int
+from .._validation import as_float_array, check_positive_int, check_spd
 
-__all__ = ["Study", "ControllerSpec", "UniformBox", "StudyError", "run_seed_sequence", "run_noise"]
+__all__ = ["Study", "ControllerSpec", "UniformBox", "GaussianInitial", "StudyError", "run_seed_sequence",
+           "run_noise"]
 
 
 class StudyError(ValueError):
@@ -72,6 +73,55 @@ class UniformBox:
 
     def describe(self) -> dict:
         return {"type": "uniform", "low": list(self.low), "high": list(self.high)}
+
+
+@dataclass(frozen=True)
+class GaussianInitial:
+    """Initial states from the Gaussian N(mean (d,), cov (d, d)).
+
+    ``low`` and ``high``, the box mean ± 3 standard deviations per axis, stand for where the
+    states are wherever a study needs a box: the points that identify its system, and the DP
+    grid's check that it covers the initial states."""
+
+    mean: tuple
+    cov: tuple
+
+    def __post_init__(self):
+        mean = as_float_array(self.mean, "mean", ndim=1)
+        cov = as_float_array(self.cov, "cov", shape=(mean.size, mean.size))
+        check_spd(cov, "cov")
+        object.__setattr__(self, "mean", tuple(float(v) for v in mean))
+        object.__setattr__(self, "cov", tuple(tuple(float(v) for v in row) for row in cov))
+
+    @property
+    def dim(self) -> int:
+        return len(self.mean)
+
+    @property
+    def low(self) -> tuple:
+        return tuple(m - 3.0 * s for m, s in zip(self.mean, np.sqrt(np.diag(self.cov))))
+
+    @property
+    def high(self) -> tuple:
+        return tuple(m + 3.0 * s for m, s in zip(self.mean, np.sqrt(np.diag(self.cov))))
+
+    def sample(self, rng: np.random.Generator) -> np.ndarray:
+        """One initial state (d,): mean + L z, L the lower Cholesky factor of cov, z standard normal."""
+        return np.array(self.mean) + np.linalg.cholesky(np.array(self.cov)) @ rng.standard_normal(self.dim)
+
+    def describe(self) -> dict:
+        return {"type": "gaussian", "mean": list(self.mean), "cov": [list(row) for row in self.cov]}
+
+
+def initial_from_description(described: dict):
+    """The initial distribution a study's ``describe()["initial"]`` stored (UniformBox or
+    GaussianInitial), or None for a type this code does not know."""
+    kind = (described or {}).get("type")
+    if kind == "uniform":
+        return UniformBox(described["low"], described["high"])
+    if kind == "gaussian":
+        return GaussianInitial(described["mean"], described["cov"])
+    return None
 
 
 def _without_numpy(value):
@@ -304,7 +354,7 @@ class Study:
         a source is pickled, so its factories must be importable by name: module-level
         functions of an importable module (or a ``functools.partial`` of one); a lambda then
         fails when the study is sent to a worker.
-    initial : the distribution of initial states (``UniformBox``).
+    initial : the distribution of initial states (``UniformBox`` or ``GaussianInitial``).
     controllers : names, (name, settings) pairs, (name, settings, label) triples or
         ``ControllerSpec``; the label (default: the name) must be unique, so one controller at
         two settings needs two labels: ``("stochastic-tree", {"points_per_axis": 9}, "tree-9")``.
@@ -316,7 +366,7 @@ class Study:
     experiment: str
     system: Callable
     reward: Callable
-    initial: UniformBox
+    initial: UniformBox | GaussianInitial
     controllers: tuple
     baseline: str | None = None
     runs: int = 100
@@ -331,8 +381,8 @@ class Study:
         for name in ("system", "reward"):
             if not callable(getattr(self, name)):
                 raise TypeError(f"{name} must be a zero-argument callable returning the {name}")
-        if not isinstance(self.initial, UniformBox):
-            raise TypeError(f"initial must be a UniformBox, got {type(self.initial).__name__}")
+        if not isinstance(self.initial, (UniformBox, GaussianInitial)):
+            raise TypeError(f"initial must be a UniformBox or a GaussianInitial, got {type(self.initial).__name__}")
         if isinstance(self.controllers, (str, bytes)) or not hasattr(self.controllers, "__iter__"):
             raise TypeError("controllers must be a sequence of names, (name, settings) pairs, "
                             "(name, settings, label) triples or ControllerSpecs")

@@ -216,6 +216,12 @@ def _initial_text(initial: dict) -> str:
     if initial.get("type") == "uniform":
         box = " x ".join(f"[{lo:.4g}, {hi:.4g}]" for lo, hi in zip(initial["low"], initial["high"]))
         return f"initial states uniform on {box}"
+    if initial.get("type") == "gaussian":
+        cov = np.array(initial["cov"])
+        mean = ", ".join(f"{m:.4g}" for m in initial["mean"])
+        std = ", ".join(f"{s:.4g}" for s in np.sqrt(np.diag(cov)))
+        corr = "" if np.count_nonzero(cov - np.diag(np.diag(cov))) == 0 else ", correlated"
+        return f"initial states Gaussian with mean ({mean}) and standard deviations ({std}){corr}"
     return f"initial states {initial}"
 
 
@@ -919,10 +925,10 @@ def _write_report(out, study, command, workers, dest) -> StudyStatistics:
             from .loading import load_experiment
             study = naming = load_experiment(definition["source"])
             study = study.replace(**{k: definition[k] for k in ("runs", "steps", "seed", "horizon")})
-            initial = definition.get("initial") or {}
-            if initial.get("type") == "uniform":        # the box the runs were drawn from
-                from .definition import UniformBox
-                study = study.replace(initial=UniformBox(initial["low"], initial["high"]))
+            from .definition import initial_from_description
+            initial = initial_from_description(definition.get("initial"))
+            if initial is not None:                     # the distribution the runs were drawn from
+                study = study.replace(initial=initial)
             # a study file edited since its runs were stored would draw another reward or system
             # next to them: the figures need the same problem (the other identity fields can
             # differ, e.g. a study made with .replace(experiment=...) from the file's)
