@@ -2,7 +2,7 @@
 
     nmpc-compare run EXPERIMENT [--runs R] [--steps T] [--seed S] [--workers W]
                      [--scheduler ADDRESS] [--controllers a,b,...] [--out DIR] [--fail-fast]
-                     [--retry-failed] [--no-progress]
+                     [--retry-failed] [--run-timeout SECONDS] [--no-progress]
     nmpc-compare report DIR [--to OUT]
     nmpc-compare list
     nmpc-compare bench [--quick] [--json FILE]
@@ -54,6 +54,16 @@ def _nonnegative(text: str) -> int:
     return value
 
 
+def _positive_seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number of seconds, got {text!r}") from None
+    if not math.isfinite(value) or value <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive number of seconds, got {text}")
+    return value
+
+
 def _directory(text: str) -> str:
     if not text.strip():
         raise argparse.ArgumentTypeError(f"expected the path of a directory, got {text!r}")
@@ -86,6 +96,9 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--fail-fast", action="store_true", help="stop at the first failed run")
     r.add_argument("--retry-failed", action="store_true",
                    help="compute the runs stored as failed again (otherwise a failed run is kept)")
+    r.add_argument("--run-timeout", type=_positive_seconds, default=None, metavar="SECONDS",
+                   help="record a (controller, run) closed loop that takes longer as failed and stop its "
+                        "worker process (local workers only; with --workers 1 the pairs then run in a child)")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
     rep = sub.add_parser("report", help="rebuild the report from the stored results in DIR")
     rep.add_argument("dir", type=_directory, help="an output directory of `nmpc-compare run`")
@@ -151,7 +164,7 @@ def _run(args) -> int:
               f"run no faster than with {cpus}, and every worker builds its controllers", file=sys.stderr)
     outcome = run_study(study, out, workers=args.workers, scheduler=args.scheduler,
                         fail_fast=args.fail_fast, retry_failed=args.retry_failed,
-                        progress=not args.no_progress, command=command)
+                        progress=not args.no_progress, command=command, run_timeout_s=args.run_timeout)
     # the figures in the local pool's processes too (its fork server is up after a study ran)
     workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
     drew_here = args.scheduler or outcome.computed < 2 or workers < 2

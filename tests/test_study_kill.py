@@ -6,7 +6,9 @@ import subprocess
 import sys
 import time
 
-from nmpc_compare.study import ResultStore, load_experiment, run_study
+import pytest
+
+from nmpc_compare.study import ResultStore, StudyError, load_experiment, run_study
 
 ARGS = ["--runs", "16", "--steps", "10", "--seed", "5", "--controllers", "deterministic,stochastic-tree",
         "--workers", "2", "--no-progress"]
@@ -232,3 +234,62 @@ def test_ctrl_c_to_the_process_group_ends_the_study_in_one_line_and_it_resumes(t
     rerun = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert rerun.returncode == 0, rerun.stderr
     assert f"{32 - done} (controller, run) pairs computed, {done} already stored" in rerun.stderr
+
+
+def test_a_run_timeout_records_a_hung_closed_loop_as_failed_and_the_study_goes_on(tmp_path):
+    """--run-timeout: a pair computed for longer is recorded as failed (TimeoutError, naming the
+    limit), its worker process is stopped, and the study finishes by itself; with --workers 1
+    the pairs run in one child process, restarted after each stop (so the controller, which
+    hangs in the second run each process resets it for, hangs in runs 1 and 3). The other pairs
+    are what an uninterrupted study stores, and no process is left behind."""
+    path = tmp_path / "hang_study.py"
+    path.write_text(HANGING_STUDY)
+    out = str(tmp_path / "o")
+    marker = f"NMPC_COMPARE_TEST_MARKER=timeout-{os.getpid()}"
+    env = {**os.environ, marker.split("=")[0]: marker.split("=")[1]}
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    cmd = [sys.executable, "-m", "nmpc_compare.cli", "run", str(path), "--workers", "1", "--run-timeout", "2",
+           "--no-progress", "--out", out]
+    try:
+        res = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=root, timeout=120)
+    finally:
+        left = _gone_within(marker, 20)
+        for pid in left:
+            os.kill(pid, signal.SIGKILL)
+    assert res.returncode == 0, res.stderr
+    assert "8 (controller, run) pairs computed, 0 already stored, 2 failed now" in res.stderr
+    assert not left, f"processes left behind: {left}"
+    records = ResultStore(out).records()
+    hung = records["hangs-in-run-1"]
+    assert [r.status for r in hung] == ["ok", "failed", "ok", "failed"]
+    for r in (hung[1], hung[3]):
+        assert r.error == ("TimeoutError: the closed loop took longer than run_timeout_s = 2 s (--run-timeout); "
+                           "its worker process was stopped")
+    from nmpc_compare.study import load_experiment
+    ref = str(tmp_path / "ref")
+    run_study(load_experiment(str(path)).replace(controllers=["deterministic"]), ref, workers=1)
+    for r in range(4):
+        assert records["deterministic"][r].same_result(ResultStore(ref).records()["deterministic"][r])
+    # with 2 workers a stop breaks the pool while the other worker computes a pair: that pair is
+    # computed again, and every pair not stopped is as above
+    out2 = str(tmp_path / "o2")
+    res = subprocess.run(cmd[:5] + ["--workers", "2", "--run-timeout", "2", "--no-progress", "--out", out2],
+                         capture_output=True, text=True, env=env, cwd=root, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert not _gone_within(marker, 20)
+    two = ResultStore(out2).records()
+    assert any(r.error == hung[1].error for r in two["hangs-in-run-1"])
+    assert all(r.ok for r in two["deterministic"])
+    for label in two:         # (which runs hang depends on which process computes them)
+        for r in range(4):
+            if two[label][r].ok and records[label][r].ok:
+                assert two[label][r].same_result(records[label][r]), (label, r)
+            elif not two[label][r].ok:
+                assert two[label][r].error == hung[1].error, (label, r)
+    # bad values, and Dask, are refused
+    for bad in ("0", "-1", "nan", "x"):
+        rc = subprocess.run(cmd[:5] + ["--run-timeout", bad, "--out", str(tmp_path / "b")], capture_output=True,
+                            text=True, cwd=root, timeout=60)
+        assert rc.returncode == 2 and "expected a positive number of seconds" in rc.stderr, rc.stderr
+    with pytest.raises(StudyError, match="local worker processes only"):
+        run_study(load_experiment(str(path)), str(tmp_path / "d"), scheduler="tcp://127.0.0.1:1", run_timeout_s=5)

@@ -19,9 +19,11 @@ import contextlib
 import dataclasses
 import json
 import logging
+import math
 import multiprocessing
 import os
 import pickle
+import signal
 import threading
 import sys
 import time
@@ -213,6 +215,7 @@ def _blank(study: Study, system, x0) -> dict:
 
 #: In the error of a pair whose process died computing it.
 _DIED = "died computing this pair"
+_TIMED_OUT = "TimeoutError: the closed loop took longer than"
 
 
 def _died_record(study: Study, label: str, run: int, why: str) -> RunRecord:
@@ -234,8 +237,14 @@ def _task(study: Study, label: str, run: int, running: str | None = None) -> Run
         raise StudyError(stale)
     if running is None:
         return run_closed_loop(study, label, run)
+    try:                  # built (once per process) before the pair's clock starts below
+        with _one_blas_thread():
+            _controller(study, study.spec(label))
+    except Exception:     # run_closed_loop records why, as a failed run
+        pass
     marker = _marker(study, label, run, running)
-    open(marker, "w").close()
+    with open(marker, "w") as fh:       # which process computes the pair, since when
+        fh.write(f"{os.getpid()} {time.time()!r}")
     try:
         return run_closed_loop(study, label, run)
     finally:
@@ -295,7 +304,32 @@ def _in_flight(study, running: str) -> list:
     return sorted(pairs, key=lambda p: (p[1], study.labels.index(p[0])))
 
 
-def _alone(study, pair, running: str) -> RunRecord:
+def _stop_overdue(study, running: str, timeout_s: float, pairs, pids: set):
+    """The failed records of the ``pairs`` in flight for longer than ``timeout_s``, after stopping
+    (SIGKILL) the worker process computing each, one of the pool's ``pids``: a hung solver need
+    not return to Python."""
+    now, pairs = time.time(), set(pairs)
+    for label, run in _in_flight(study, running):
+        if (label, run) not in pairs:
+            continue
+        marker = _marker(study, label, run, running)
+        try:
+            with open(marker) as fh:
+                pid, started = fh.read().split()
+            pid, started = int(pid), float(started)
+        except (OSError, ValueError):          # finished meanwhile, or not yet written
+            continue
+        if now - started <= timeout_s or pid not in pids:
+            continue
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(marker)
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.kill(pid, signal.SIGKILL)
+        yield _died_record(study, label, run, f"{_TIMED_OUT} run_timeout_s = {timeout_s:g} s (--run-timeout); "
+                                              f"its worker process was stopped")
+
+
+def _alone(study, pair, running: str, timeout_s: float | None = None) -> RunRecord:
     """The record of ``pair`` computed alone in a child process; failed, with why, if the child
     dies computing it. Raises ``_NoChild`` if the child never started on it."""
     try:
@@ -303,7 +337,7 @@ def _alone(study, pair, running: str) -> RunRecord:
     except Exception as exc:          # a lambda factory of a study made in Python, say
         raise _NoChild(f"the study cannot be sent to a child process ({type(exc).__name__}: {exc})") from None
     try:
-        with contextlib.closing(_pool_pass(study, [pair], 1, running)) as alone_pass:
+        with contextlib.closing(_pool_pass(study, [pair], 1, running, timeout_s)) as alone_pass:
             return next(alone_pass)                  # (closing: its pool shuts down here)
     except BrokenProcessPool as exc:
         if not os.path.exists(_marker(study, *pair, running)):      # it died before starting on the pair
@@ -357,31 +391,38 @@ def _watch_parent(pid: int) -> None:
     threading.Thread(target=watch, daemon=True, name="nmpc-compare-parent-watch").start()
 
 
-def _pool(study, todo, workers, running: str):
+def _pool(study, todo, workers, running: str, timeout_s: float | None = None):
     """Yield the pairs' records from a pool of ``workers`` processes. When a worker dies (a crash
     in native code), the pairs it and the others were computing are run again one at a time in
     a pool of their own: the one that kills its worker again is recorded as failed, with why;
-    the study goes on with the rest in a new pool."""
+    the study goes on with the rest in a new pool. A pair computed for longer than
+    ``timeout_s`` is recorded as failed and its worker stopped (which breaks the pool: the
+    others in flight are then run again as after a crash)."""
     left = dict.fromkeys(todo)                   # ordered
     while left:
+        stopped = False                          # a worker stopped for its time broke the pass
         try:
-            for record in _pool_pass(study, list(left), workers, running):
-                del left[(record.label, record.run)]
-                yield record
+            for record in _pool_pass(study, list(left), workers, running, timeout_s):
+                stopped = stopped or (record.error or "").startswith(_TIMED_OUT)
+                # (a pair stopped for its time that returned just then comes twice: the first counts)
+                if left.pop((record.label, record.run), False) is None:
+                    yield record
         except BrokenProcessPool as exc:
             in_flight = [pair for pair in _in_flight(study, running) if pair in left]
+            if not in_flight and stopped:         # only the stopped one was in flight: go on
+                continue
             if not in_flight:       # died before computing anything: a start-up problem
                 raise BrokenProcessPool(f"a worker process of the study died ({exc}){_guard_hint()}") from exc
             for pair in in_flight:
                 try:
-                    record = _alone(study, pair, running)
+                    record = _alone(study, pair, running, timeout_s)
                 except _NoChild as alone:
                     raise BrokenProcessPool(f"a worker process of the study died ({alone}){_guard_hint()}") from exc
                 del left[pair]
                 yield record
 
 
-def _pool_pass(study, todo, workers, running: str):
+def _pool_pass(study, todo, workers, running: str, timeout_s: float | None = None):
     # A fork server imports the package (CasADi, scipy) once; each worker forks from it ready.
     # (Plain fork would copy this process's threads' locks; spawn would re-import per worker.)
     ctx = multiprocessing.get_context("forkserver")
@@ -394,9 +435,13 @@ def _pool_pass(study, todo, workers, running: str):
         pending = {ex.submit(_task, study, label, run, running) for label, run in todo}
         try:
             while pending:
-                finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                finished, pending = wait(pending, return_when=FIRST_COMPLETED,
+                                         timeout=None if timeout_s is None else min(1.0, timeout_s / 4))
                 for fut in finished:
                     yield fut.result()
+                if timeout_s is not None:
+                    yield from _stop_overdue(study, running, timeout_s, todo,
+                                             set((getattr(ex, "_processes", None) or {}).keys()))
         except KeyboardInterrupt:
             # SIGTERM reaches this process only (Ctrl-C reaches the workers too): stop them, or
             # leaving the pool would wait for the pairs in flight, and forever for a hung one
@@ -410,8 +455,9 @@ def _pool_pass(study, todo, workers, running: str):
             pending = set()
             raise
         finally:
-            for fut in pending:
-                fut.cancel()
+            if not getattr(ex, "_broken", False):     # a broken pool's thread fails them itself
+                for fut in pending:
+                    fut.cancel()
 
 
 #: Seconds to wait for a Dask scheduler to answer (the handshake gets half as long again).
@@ -506,7 +552,8 @@ def _dask(study, todo, client, fail_fast: bool = False):
 
 
 def run_study(study: Study, out, *, workers: int | None = None, scheduler=None, fail_fast: bool = False,
-              retry_failed: bool = False, progress: bool = False, command: str | None = None) -> StudyOutcome:
+              retry_failed: bool = False, progress: bool = False, command: str | None = None,
+              run_timeout_s: float | None = None) -> StudyOutcome:
     """Run every (controller, run) of ``study`` not yet stored in ``out``; store each as it finishes.
 
     workers : local processes (default: the number of CPUs). 1 runs the pairs in this process,
@@ -519,6 +566,10 @@ def run_study(study: Study, out, *, workers: int | None = None, scheduler=None, 
         so a retry that succeeds gives what an uninterrupted study would have stored.
     progress : a tqdm bar on stderr.
     command : the command line, kept in the manifest for the report.
+    run_timeout_s : seconds a (controller, run) closed loop may take (its controller's build,
+        once per process, not counted); one that takes longer is recorded as failed
+        ("TimeoutError: ...") and its worker process stopped, and the study goes on. With it,
+        workers=1 computes in one child process instead of this one. Local processes only.
 
     ``study`` is a ``Study`` (``load_experiment`` reads one from a name or a file) and ``out``
     a path. Worker processes re-import the main script, so a script calling this with more
@@ -541,10 +592,18 @@ def run_study(study: Study, out, *, workers: int | None = None, scheduler=None, 
         workers = os.cpu_count() or 1
     if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
         raise StudyError(f"workers must be a positive integer, got {workers!r}")
+    if run_timeout_s is not None:
+        if isinstance(run_timeout_s, bool) or not isinstance(run_timeout_s, (int, float, np.integer, np.floating)) \
+                or not math.isfinite(run_timeout_s) or run_timeout_s <= 0:
+            raise StudyError(f"run_timeout_s must be a positive number of seconds, got {run_timeout_s!r}")
+        if scheduler is not None:
+            raise StudyError("run_timeout_s (--run-timeout) works with local worker processes only, not with a "
+                             "Dask scheduler (a Dask task cannot be stopped)")
     client, own_client = _connect(scheduler) if scheduler is not None else (None, False)
     try:
         return _execute(study, out, workers=workers, client=client, fail_fast=fail_fast,
-                        retry_failed=bool(retry_failed), progress=progress, command=command)
+                        retry_failed=bool(retry_failed), progress=progress, command=command,
+                        timeout_s=None if run_timeout_s is None else float(run_timeout_s))
     finally:
         if own_client:
             with _quiet_cancelled_reconnect():
@@ -571,14 +630,15 @@ def _quiet_cancelled_reconnect():
         log.removeFilter(quiet)
 
 
-def _execute(study, out, *, workers, client, fail_fast, retry_failed, progress, command) -> StudyOutcome:
+def _execute(study, out, *, workers, client, fail_fast, retry_failed, progress, command, timeout_s) -> StudyOutcome:
     t0 = time.perf_counter()
     preflight(study)
     built = time.perf_counter() - t0
     store = ResultStore(out)
     with store.lock():
         outcome = _execute_locked(study, store, workers=workers, client=client, fail_fast=fail_fast,
-                                  retry_failed=retry_failed, progress=progress, command=command)
+                                  retry_failed=retry_failed, progress=progress, command=command,
+                                  timeout_s=timeout_s)
     return dataclasses.replace(outcome, preflight_s=built)
 
 
@@ -599,7 +659,8 @@ def _to_do(study, store, retry_failed: bool) -> tuple[list, dict]:
     return todo, again
 
 
-def _execute_locked(study, store, *, workers, client, fail_fast, retry_failed, progress, command) -> StudyOutcome:
+def _execute_locked(study, store, *, workers, client, fail_fast, retry_failed, progress, command,
+                    timeout_s=None) -> StudyOutcome:
     store.open(study, command)
     todo, again = _to_do(study, store, retry_failed)
     skipped = study.runs * len(study.labels) - len(todo)
@@ -611,11 +672,11 @@ def _execute_locked(study, store, *, workers, client, fail_fast, retry_failed, p
     else:
         running = os.path.join(store.root, ".running")
         os.makedirs(running, exist_ok=True)
-        if workers == 1:      # here, in this process (a debugger sees it); suspects in a child
+        if workers == 1 and timeout_s is None:   # here, in this process (a debugger sees it); suspects in a child
             died = {pair for pair, error in again.items() if _DIED in error}
             source = _serial(study, todo, running, set(_in_flight(study, running)) | died)
         else:                 # child processes, even for one pair: a crash never ends the study
-            source = _pool(study, todo, int(min(workers, len(todo))), running)
+            source = _pool(study, todo, int(min(workers, len(todo))), running, timeout_s)
     bar = None
     if progress:
         from tqdm import tqdm
