@@ -323,10 +323,16 @@ def builtin_package(name: str):
     return module
 
 
-def _load_builtin() -> None:
-    # Importing the modules registers their controllers.
+def _load_builtin() -> str | None:
+    """Import the built-in controllers (importing registers them); the ShadowedPackageError's
+    message if a user's module took the name ``baselines`` (its controllers are then missing,
+    which only a lookup of one of them needs to say: the others work)."""
     from . import controllers  # noqa: F401
-    builtin_package("baselines")
+    try:
+        builtin_package("baselines")
+    except ShadowedPackageError as exc:
+        return str(exc)
+    return None
 
 
 def controller_names() -> list[str]:
@@ -405,8 +411,10 @@ def controller_settings(name: str) -> dict:
 
 def _factory(name: str):
     """The factory registered as ``name``; ValueError naming the registered ones if none is."""
-    _load_builtin()
+    shadowed = _load_builtin()
     if name not in _REGISTRY:
+        if shadowed:
+            raise ShadowedPackageError(f"unknown controller {name!r}: {shadowed}")
         raise ValueError(f"unknown controller {name!r}; registered: {', '.join(sorted(_REGISTRY))}")
     return _REGISTRY[name]
 

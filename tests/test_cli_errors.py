@@ -453,14 +453,16 @@ def test_a_scheduler_lost_mid_study_is_the_one_line_on_stderr(tmp_path, capfd):
 
 @pytest.mark.parametrize("package, code, expected", [
     ("baselines", "from nmpc_compare import make_controller; make_controller('particle', None, None)",
-     "ShadowedPackageError: the module 'baselines' imported from {where}"),
+     "ShadowedPackageError: unknown controller 'particle': the module 'baselines' imported from {where}"),
     ("experiments", "from nmpc_compare.study import load_experiment; load_experiment('robot-wall')",
      "StudyError: the module 'experiments' imported from {where}"),
 ])
 def test_a_folder_shadowing_a_built_in_package_is_named_not_silently_used(tmp_path, package, code, expected):
     """New-user review M5: a folder `baselines/` in the working directory hid four of the six
     controllers ("unknown controller 'particle'"; the ImportError was swallowed), and one named
-    `experiments/` every registered experiment ("registered: none")."""
+    `experiments/` every registered experiment ("registered: none"). What does not need the
+    shadowed package still works (a review: a user's own `experiments` package had blocked
+    their own study file, and a `baselines` one every controller)."""
     (tmp_path / package).mkdir()
     (tmp_path / package / "__init__.py").write_text("")
     res = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=120)
@@ -468,3 +470,16 @@ def test_a_folder_shadowing_a_built_in_package_is_named_not_silently_used(tmp_pa
     where = os.path.join(str(tmp_path), package, "__init__.py")
     assert expected.format(where=where) in res.stderr.strip().splitlines()[-1], res.stderr[-600:]
     assert "rename it, or run from another directory" in res.stderr
+    (tmp_path / "mine.py").write_text(
+        "import numpy as np\nfrom nmpc_compare import MixtureFunction, Reward, System\n"
+        "from nmpc_compare.study import Study, UniformBox\n"
+        "def system():\n    return System(dynamics=lambda x, u: x + u, state_dim=1, inputs=[-1.0, 0.0, 1.0], "
+        "process_noise=[[0.1]], measurement_noise=[[0.2]], region=([-5.0], [5.0]))\n"
+        "def reward():\n    return Reward(MixtureFunction(gm_weights=[1.0], gm_means=[[0.0]], gm_covs=[[[1.0]]]))\n"
+        "study = Study(experiment='mine', system=system, reward=reward, initial=UniformBox([-1.0], [1.0]), "
+        "controllers=['stochastic-tree', 'stochastic-dp'], runs=2, steps=2, horizon=2)\n")
+    works = ("from nmpc_compare.study import load_experiment, run_study\n"
+             "s = load_experiment('mine.py')\n"
+             "print(run_study(s, 'out', workers=1).computed)\n")
+    res = subprocess.run([sys.executable, "-c", works], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0 and res.stdout.strip() == "4", res.stderr[-600:]

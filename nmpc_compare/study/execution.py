@@ -44,11 +44,13 @@ __all__ = ["run_closed_loop", "run_study", "StudyOutcome", "check_controllers"]
 
 def check_controllers(study: Study) -> None:
     """Refuse a study naming a controller that is not registered."""
-    from ..interface import controller_names
+    from ..interface import _load_builtin, controller_names
+    shadowed = _load_builtin()
     known = controller_names()
     unknown = [s.name for s in study.controllers if s.name not in known]
     if unknown:
-        raise StudyError(f"unknown controller(s) {', '.join(unknown)}; registered: {', '.join(known)}")
+        raise StudyError(f"unknown controller(s) {', '.join(unknown)}; registered: {', '.join(known)}"
+                         + (f"; {shadowed}" if shadowed else ""))
 
 
 def preflight(study: Study) -> None:

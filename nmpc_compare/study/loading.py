@@ -62,8 +62,8 @@ def _check_sibling_names(folder: str, path: str) -> None:
     for own in ("baselines", "experiments"):          # so that a sibling cannot shadow them later
         try:
             builtin_package(own)
-        except ShadowedPackageError as exc:
-            raise StudyError(str(exc)) from None
+        except ShadowedPackageError:   # a user's own package of that name, already imported: theirs
+            pass
     for entry in sorted(os.listdir(folder)):
         full = os.path.join(folder, entry)
         if entry.endswith(".py") and full != path:
@@ -130,12 +130,13 @@ def load_experiment(source: str) -> Study:
     """
     if not isinstance(source, str) or not source:
         raise StudyError(f"experiment must be a registered name or a path to a .py file, got {source!r}")
-    EXPERIMENTS = _registered()
+    is_path = source.endswith(".py") or os.sep in source
+    EXPERIMENTS = {} if is_path else _registered()      # a path needs no registry (nor ours)
     if source in EXPERIMENTS:
         module = importlib.import_module(EXPERIMENTS[source])
         study = _study_from_module(module, f"experiment {source!r}")
         return study.replace(source=source)
-    if source.endswith(".py") or os.sep in source:
+    if is_path:
         path = os.path.abspath(source)
         if not os.path.isfile(path):
             raise StudyError(f"no study file {source!r}")
