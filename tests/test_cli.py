@@ -207,14 +207,30 @@ def _files(directory):
 
 
 def test_report_to_another_directory_leaves_the_stored_study_as_it_is(capsys, tmp_path):
-    """`report DIR --to OUT`: the report of DIR's runs in OUT, DIR unchanged to the byte; a stale
-    figure in OUT (another study's) goes; OUT may not hold a study, nor be a file."""
+    """`report DIR --to OUT`: the report of DIR's runs in OUT, DIR unchanged to the byte (also
+    a copy without its lock file, which is not created); a stale figure of an earlier report in
+    OUT goes, a figure-named file in a folder without a report stays; OUT may not hold a study,
+    be a file, or lie inside DIR."""
+    import shutil
     out, dest = str(tmp_path / "rw"), str(tmp_path / "elsewhere" / "report")
     assert main(["run", "robot-wall", "--runs", "3", "--steps", "4", "--workers", "1", "--controllers",
                  "stochastic-tree", "--out", out, "--no-progress"]) == 0
+    copy = str(tmp_path / "copy")
+    shutil.copytree(out, copy)
+    os.remove(os.path.join(copy, ".lock"))
+    copied = _files(copy)
+    mine = str(tmp_path / "mine")
+    os.makedirs(mine)
+    with open(os.path.join(mine, "value_function.png"), "wb") as fh:     # a user's own file
+        fh.write(b"my figure")
+    assert main(["report", copy, "--to", mine]) == 0
+    assert _files(copy) == copied                                        # no lock file made
+    assert open(os.path.join(mine, "value_function.png"), "rb").read() == b"my figure"
     before = _files(out)
     os.makedirs(dest)
-    with open(os.path.join(dest, "value_function.png"), "wb") as fh:   # no DP here: not this study's
+    with open(os.path.join(dest, "report.md"), "w") as fh:               # an earlier report ...
+        fh.write("another study's report")
+    with open(os.path.join(dest, "value_function.png"), "wb") as fh:     # ... and its figure (no DP here)
         fh.write(b"another study's figure")
     capsys.readouterr()
     assert main(["report", out, "--to", dest]) == 0
@@ -239,15 +255,28 @@ def test_report_to_another_directory_leaves_the_stored_study_as_it_is(capsys, tm
     assert _files(other) == other_files
     assert main(["report", out, "--to", os.path.join(dest, "report.md")]) == 2
     assert "is a file, not a directory; choose another --to" in one_line_error(capsys)
+    for inside in ("sub", "runs"):
+        assert main(["report", out, "--to", os.path.join(out, inside)]) == 2
+        assert f"is inside the study's {out}" in one_line_error(capsys)
+    assert _files(out) == before
+    from nmpc_compare.study import ResultStore
+    with ResultStore(out).lock(reading=True):          # another report reading it: no conflict
+        assert main(["report", out, "--to", dest]) == 0
+    capsys.readouterr()
+    with ResultStore(out).lock():                      # a study writing it: refused
+        assert main(["report", out, "--to", dest]) == 2
+        assert one_line_error(capsys).endswith("is being written by another run of a study right now; "
+                                               "wait for it to finish")
     from nmpc_compare.study import write_report
     with pytest.raises(TypeError, match="to must be the path of a directory"):
         write_report(out, to=3)
 
 
-def test_report_of_read_only_results_goes_elsewhere_and_still_waits_for_a_study(capsys, tmp_path, monkeypatch):
+def test_report_of_read_only_results_goes_elsewhere_and_is_refused_while_a_study_writes(capsys, tmp_path,
+                                                                                          monkeypatch):
     """C1: a finished study on read-only storage could not be re-reported (its lock file cannot
     be opened for writing). In place it is refused naming `--to`; with `--to` the lock file is
-    taken opened for reading, so a study writing there is still waited for."""
+    taken opened for reading, so a study writing there is still noticed (and refused)."""
     import builtins
     import errno
 
@@ -258,11 +287,29 @@ def test_report_of_read_only_results_goes_elsewhere_and_still_waits_for_a_study(
     capsys.readouterr()
     real_open = builtins.open
 
+    import tempfile
+    real_mkstemp, real_replace, real_unlink = tempfile.mkstemp, os.replace, os.unlink
+
+    def refused(path):
+        raise OSError(errno.EROFS, os.strerror(errno.EROFS), path)
+
+    def under(path):
+        return os.path.abspath(os.fspath(path)).startswith(out + os.sep) or os.path.abspath(os.fspath(path)) == out
+
     def read_only_open(path, mode="r", *args, **kwargs):
-        if os.fspath(path).startswith(out) and any(c in mode for c in "wax+"):
-            raise OSError(errno.EROFS, os.strerror(errno.EROFS), path)
+        if isinstance(path, (str, os.PathLike)) and under(path) and any(c in mode for c in "wax+"):
+            refused(path)
         return real_open(path, mode, *args, **kwargs)
-    monkeypatch.setattr(store_module, "open", read_only_open, raising=False)
+
+    def read_only_mkstemp(*args, dir=None, **kwargs):
+        if dir is not None and under(dir):
+            refused(dir)
+        return real_mkstemp(*args, dir=dir, **kwargs)
+    # every way this package writes a file: open, the atomic write's temporary file and rename, unlink
+    monkeypatch.setattr(builtins, "open", read_only_open)
+    monkeypatch.setattr(tempfile, "mkstemp", read_only_mkstemp)
+    monkeypatch.setattr(os, "replace", lambda a, b, **k: refused(b) if under(b) else real_replace(a, b, **k))
+    monkeypatch.setattr(os, "unlink", lambda p, **k: refused(p) if under(p) else real_unlink(p, **k))
     assert main(["report", out]) == 2
     message = one_line_error(capsys)
     assert f"cannot write to the output directory {out} (Read-only file system)" in message

@@ -884,7 +884,7 @@ def write_report(out, *, study=None, command: str | None = None, workers: int = 
     store = ResultStore(out)
     store.manifest()                    # a directory without a study is refused, not created
     dest = store.root if to is None else _report_destination(store, to)
-    hint = (f"write the report elsewhere with `nmpc-compare report {out} --to DIR` "
+    hint = (f"write the report elsewhere with `nmpc-compare report {shlex.quote(os.fspath(out))} --to DIR` "
             f"(write_report(..., to=DIR))")
     # not while a study writes runs: one snapshot of them
     with store.lock(reading=dest != store.root, hint=hint):
@@ -896,8 +896,12 @@ def _report_destination(store: ResultStore, to) -> str:
     if not isinstance(to, (str, os.PathLike)) or not os.fspath(to).strip():
         raise TypeError(f"to must be the path of a directory (str or os.PathLike), got {to!r}")
     dest = os.path.abspath(os.fspath(to))
-    if os.path.realpath(dest) == os.path.realpath(store.root):
+    real, root = os.path.realpath(dest), os.path.realpath(store.root)
+    if real == root:
         return store.root
+    if os.path.commonpath([real, root]) == root:
+        raise StudyError(f"the report's directory {dest} is inside the study's {store.root}, which a report "
+                         f"elsewhere leaves as it is; choose another --to")
     if os.path.exists(dest) and not os.path.isdir(dest):
         raise StudyError(f"the report's directory {dest} is a file, not a directory; choose another --to")
     if os.path.exists(os.path.join(dest, MANIFEST)):
@@ -918,6 +922,9 @@ def _write_report(out, study, command, workers, dest) -> StudyStatistics:
     if command is None:
         command = ResultStore(out).manifest().get("command")
     summary = summary_dict(definition, stats)
+    # a directory other than ``out`` is cleared of stale figures only if it held a report: a
+    # figure-named file in any other one is not this package's to delete
+    ours = dest == root or any(os.path.exists(os.path.join(dest, n)) for n in ("report.md", "summary.json"))
     atomic_write_text(os.path.join(dest, "summary.json"), dumps_strict(summary, indent=2) + "\n")
     naming = study                          # whose controllers the report's commands may name
     if study is None and definition.get("source"):
@@ -968,7 +975,7 @@ def _write_report(out, study, command, workers, dest) -> StudyStatistics:
     for name in FIGURES:
         if name in kept and dest != root:
             atomic_write(os.path.join(dest, name), _read_bytes(os.path.join(root, name)))
-        elif name not in figures and name not in kept:
+        elif name not in figures and name not in kept and ours:
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(os.path.join(dest, name))
     if naming is study and study is not None and definition.get("source"):

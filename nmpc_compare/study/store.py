@@ -275,27 +275,29 @@ class ResultStore:
         """Hold the directory for one execution at a time: a second one at the same time is
         refused (it would delete the first one's files in flight and compute its pairs again).
 
-        ``reading``: the holder only reads the runs (a report written elsewhere); in a directory
-        it cannot write to, such as read-only storage, it takes the lock file that is there
-        opened for reading (flock does not need more), or reads unlocked if there is none.
+        ``reading``: the holder only reads the runs (a report written elsewhere): it writes
+        nothing into the directory, takes the lock file shared (readers do not exclude each
+        other, a study excludes them all), opened for reading (flock needs no more, and read-only
+        storage allows no more), and reads unlocked if there is none (a copy of the results
+        without it: a study creates it before it writes anything).
         ``hint``: what the refusal of a directory that cannot be written tells the user to do."""
         self._refuse_file()
         self._refuse_foreign()            # before the lock file is put into it
         existed = os.path.isdir(self.root)
         try:
-            if not (reading and existed):
+            if reading and existed:
+                try:
+                    fh = open(os.path.join(self.root, LOCK), "r")
+                except FileNotFoundError:
+                    yield
+                    return
+            else:
                 os.makedirs(self.root, exist_ok=True)
-            fh = open(os.path.join(self.root, LOCK), "a+")
+                fh = open(os.path.join(self.root, LOCK), "a+")
         except OSError as exc:
-            if not (reading and existed):
-                what = "write to" if existed else "create"
-                raise StudyError(f"cannot {what} the output directory {self.root} "
-                                 f"({exc.strerror or exc}); {hint}") from None
-            try:
-                fh = open(os.path.join(self.root, LOCK), "r")
-            except OSError:           # no lock file (e.g. a copy of the results without it)
-                yield
-                return
+            what = "read" if reading and existed else "write to" if existed else "create"
+            raise StudyError(f"cannot {what} the output directory {self.root} "
+                             f"({exc.strerror or exc}); {hint}") from None
         try:
             try:
                 import fcntl
@@ -303,10 +305,11 @@ class ResultStore:
                 fcntl = None
             if fcntl is not None:
                 try:
-                    fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    fcntl.flock(fh, (fcntl.LOCK_SH if reading else fcntl.LOCK_EX) | fcntl.LOCK_NB)
                 except BlockingIOError:
                     raise StudyError(f"{self.root} is being written by another run of a study right now; "
-                                     f"wait for it to finish (then re-run to complete), or choose another --out"
+                                     + ("wait for it to finish" if reading else
+                                        "wait for it to finish (then re-run to complete), or choose another --out")
                                      ) from None
             yield
         finally:
