@@ -32,7 +32,8 @@ from .systems import System
 
 __all__ = ["Decision", "Choice", "Controller", "register_controller", "make_controller", "controller_defaults",
            "controller_constants", "controller_settings",
-           "controller_names", "as_generator", "make_estimator", "EXHAUSTIVE_MEMORY_LIMIT"]
+           "controller_names", "as_generator", "make_estimator", "builtin_package", "ShadowedPackageError",
+           "EXHAUSTIVE_MEMORY_LIMIT"]
 
 #: The most memory (bytes) an exhaustive search over U^N may need for its deepest level; larger
 #: searches are refused when the controller is built, not by a MemoryError inside numpy.

@@ -335,14 +335,17 @@ def test_the_report_says_when_runs_are_missing_or_stored_beyond_its_runs(capsys,
     base = ["run", "robot-wall", "--steps", "3", "--workers", "1", "--controllers", "stochastic-tree",
             "--out", out, "--no-progress"]
     assert main(base + ["--runs", "4"]) == 0
+    det = next(k for k in os.listdir(os.path.join(out, "runs")) if k.startswith("deterministic-"))
+    os.remove(os.path.join(out, "runs", det, "r00002.json"))        # a gap in one controller's runs
     assert main(base + ["--runs", "2"]) == 0 and "0 (controller, run) pairs computed" in capsys.readouterr().err
     text = open(os.path.join(out, "report.md")).read()
-    assert "**More runs stored than this report covers:** runs 2-3 of these controllers" in text
+    assert ("**More runs stored than this report covers:** `deterministic` run 3; `stochastic-tree` runs 2-3, "
+            "from an earlier command") in text
     assert "Incomplete" not in text
     lines = text.splitlines()
-    again = shlex.split(lines[next(i for i, l in enumerate(lines) if "runs 2-3 of these" in l) + 2].strip())
+    again = shlex.split(lines[next(i for i, l in enumerate(lines) if "More runs stored" in l) + 2].strip())
     assert again[again.index("--runs") + 1] == "4" and again.count("--runs") == 1
-    assert main(again[1:]) == 0 and "0 (controller, run) pairs computed, 8 already stored" in capsys.readouterr().err
+    assert main(again[1:]) == 0 and "1 (controller, run) pairs computed, 7 already stored" in capsys.readouterr().err
     text = open(os.path.join(out, "report.md")).read()
     assert "| `stochastic-tree` | 4 | 0 |" in text and "More runs stored" not in text
     # a pair not computed (as an interrupted study leaves it)

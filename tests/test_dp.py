@@ -1097,3 +1097,27 @@ def test_the_cost_of_a_later_start_time_is_counted_with_its_own_noise():
     late = dp_module.dp_kernel_counts(system, grid, 4, 5, k0=30)
     # the window grows with the std, 0.1 (1 + 0.3 k) at the plan's costliest time: 10.6 / 1.6
     assert 5 * early[0] < late[0] < 8 * early[0]
+
+
+def test_the_moment_matched_placement_predicts_a_mixture_belief_as_its_moment_matched_gaussian(dp4):
+    """placement="moment-matched" in the DP's online step: for a two-component belief, V(u) is
+    E{g_0} under the mixture itself plus the prediction part of its moment-matched Gaussian,
+    i.e. the default controller's V(u) for that Gaussian shifted by the difference of E{g_0}
+    under the two (computed by hand); the grid masses are that Gaussian's. (A review: the DP
+    with the rule had no test.)"""
+    from tests.hybrid_reference import reference_expectation, reference_moments
+    mm = DynamicProgrammingController(SYSTEM, REWARD, horizon=4, placement="moment-matched",
+                                      value_function=dp4.value_function_at(0))
+    w, m = [0.4, 0.6], [np.array([2.0, 0.2]), np.array([3.0, -0.1])]
+    c = [SYSTEM.measurement_noise, 0.5 * SYSTEM.measurement_noise]
+    mixture = GaussianMixture(w, m, c)
+    mean, cov = reference_moments((w, m, c))
+    terms = list(zip(robot_wall_reward().stage(0).state.gm_weights, robot_wall_reward().stage(0).state.gm_means,
+                     robot_wall_reward().stage(0).state.gm_covs))
+    shift = reference_expectation((w, m, c), terms) - reference_expectation(([1.0], [mean], [cov]), terms)
+    got, got_mass = mm.input_values(0, mixture)
+    want, want_mass = dp4.input_values(0, GaussianMixture.gaussian(mean, cov))
+    np.testing.assert_allclose(got, want + shift, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(got_mass, want_mass, rtol=1e-12)
+    default, _ = dp4.input_values(0, mixture)
+    assert np.max(np.abs(default - got)) > 1e-6           # the default samples the mixture instead

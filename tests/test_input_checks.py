@@ -295,6 +295,11 @@ def test_a_plain_number_is_the_measurement_of_a_system_measured_in_one_value():
                     measurement_noise=[[0.2]])
     np.testing.assert_array_equal(heater.check_measurement(20.0), [20.0])
     np.testing.assert_array_equal(heater.check_measurement(np.float32(2.5)), [2.5])
+    np.testing.assert_array_equal(heater.check_measurement(np.array(3)), [3.0])
+    for not_a_number in (True, None, "1.0"):        # as before: refused by the general check
+        with pytest.raises((TypeError, ValueError), match="measurement") as err:
+            heater.check_measurement(not_a_number)
+        assert "NaN" not in str(err.value)
     with pytest.raises(ValueError, match=r"measurement must have shape \(1,\), got \(2,\)"):
         heater.check_measurement([1.0, 2.0])
     robot = make_system()

@@ -161,8 +161,9 @@ def test_moment_matched_placement_is_exactly_kalman_over_steps_from_a_mixture_wi
     """rule="moment-matched": each mixture is replaced by its moment-matched Gaussian before it
     is predicted, on whose Gauss-Hermite nodes a linear map is exact; so from a two-component
     prior (whose moments start the Kalman recursion) every step's moments are the Kalman
-    prediction's, to rounding, even with process noise 400 times narrower than the belief,
-    where the default's second step samples a comb of narrow components."""
+    prediction's, to rounding, even with process noise Q_LIN / 400 (standard deviations 20
+    times smaller than the model's, far narrower than the belief), where the default's second
+    step samples a comb of narrow components."""
     q = Q_LIN / 400.0
     a, b = ca.DM(A_LIN), ca.DM(B_LIN)
     system = System(dynamics=lambda x, u: ca.mtimes(a, x) + ca.mtimes(b, u), state_dim=2,

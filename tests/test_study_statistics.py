@@ -255,6 +255,8 @@ def test_pairwise_comparisons_between_the_other_controllers():
         s.pair("b", "a")
     with pytest.raises(KeyError, match="ordered as in the study"):
         s.pair("a", "zzz")
+    with pytest.raises(KeyError, match=r"but one of 'a' with 'base': pair\('a', 'base'\)"):
+        s.pair("base", "a")
     # a misspelt label or the baseline: a KeyError that names what there is, not a bare
     # StopIteration (which a generator or loop around the call would swallow; new-user review M1)
     assert s.controller("b").label == "b" and s.comparison("c").a == "c"

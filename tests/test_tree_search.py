@@ -127,10 +127,10 @@ def test_stochastic_tree_on_a_mixture_belief_equals_the_reference():
 
 def test_moment_matched_placement_equals_the_reference_and_keeps_the_spread_of_narrow_noise():
     """placement="moment-matched": each node's mixture replaced by its moment-matched Gaussian
-    before it is predicted, against the plain-loop reference doing the same; with process noise
-    much narrower than the belief (the new-user review's vehicle, here the robot's dynamics
-    with Q 100 times smaller), its values differ from the default's, which sample a comb of
-    narrow components."""
+    before it is predicted, against the plain-loop reference doing the same, on a linear system
+    from a mixture and on the robot's dynamics with Q 100 times smaller from a wide belief
+    (the regime of the new-user review's vehicle); in both its values differ from the
+    default's, which samples a comb of narrow components."""
     system, reward, params = linear_problem()
     A, B, Q, centre, D = params
     inputs = [-0.5, 0.0, 0.5]
@@ -155,6 +155,8 @@ def test_moment_matched_placement_equals_the_reference_and_keeps_the_spread_of_n
     want, lost = reference_tree(belief, robot_dynamics, q, ROBOT_INPUTS, 3, terms=terms, rule="moment-matched")
     np.testing.assert_allclose(approx, want, rtol=1e-10, atol=1e-12)
     assert np.max(np.abs(lost)) < 1e-12            # the lost mass of a Gaussian on its own nodes
+    default, _ = reference_tree(belief, robot_dynamics, q, ROBOT_INPUTS, 3, terms=terms)
+    assert np.max(np.abs(default - want)) > 1e-3 * np.ptp(want)      # here the rules differ
 
 
 def test_stochastic_tree_converges_to_exact_values_with_more_points():

@@ -34,7 +34,7 @@ from .._files import atomic_write, dumps_strict
 from .store import MANIFEST, ResultStore, atomic_write_text
 
 __all__ = ["write_report", "summary_dict", "load_results", "lost_mass_summary", "stored_elsewhere",
-           "LostMassSummary", "StoredController", "LOST_MASS_WARNING"]
+           "stored_runs_beyond", "reward_decimals", "LostMassSummary", "StoredController", "LOST_MASS_WARNING"]
 
 #: The per-step diagnostic of the closed-form prediction's lost mass (the tree search records it).
 LOST_MASS_KEY = "max_abs_lost_mass"
@@ -272,21 +272,34 @@ def _with_controllers(command: str | None, labels: list) -> str | None:
     return _with_option(command, "--controllers", ",".join(labels))
 
 
-def stored_runs_beyond(out, definition: dict) -> int:
-    """The number of runs stored for the definition's controllers, counting from run 0, when
-    some controller has run files past the definition's ``runs`` (an earlier command with
-    more runs); else 0."""
-    store, runs, top = ResultStore(out), int(definition["runs"]), 0
+def stored_runs_beyond(out, definition: dict) -> dict:
+    """{label: the run numbers at or past the definition's ``runs`` stored for it} for the
+    definition's controllers that have any (an earlier command with more runs)."""
+    store, runs, found = ResultStore(out), int(definition["runs"]), {}
     for c in definition["controllers"]:
         try:
             names = os.listdir(os.path.join(store.runs_dir, ControllerSpec(c["name"], c["settings"], c["label"]).key))
         except OSError:
             continue
-        top = max([top] + [int(n[1:-5]) + 1 for n in names if _RUN_FILE.fullmatch(n)])
-    return top if top > runs else 0
+        beyond = sorted(r for r in (int(n[1:-5]) for n in names if _RUN_FILE.fullmatch(n)) if r >= runs)
+        if beyond:
+            found[c["label"]] = beyond
+    return found
 
 
-def _completeness_lines(definition, stats: StudyStatistics, command: str | None, beyond: int) -> list:
+def _run_list(runs: list) -> str:
+    """Run numbers as ranges: 2-5, 7."""
+    parts, start = [], None
+    for i, r in enumerate(runs):
+        if start is None:
+            start = r
+        if i + 1 == len(runs) or runs[i + 1] != r + 1:
+            parts.append(f"{start}" if start == r else f"{start}-{r}")
+            start = None
+    return ", ".join(parts)
+
+
+def _completeness_lines(definition, stats: StudyStatistics, command: str | None, beyond: dict) -> list:
     """Whether the report covers every (controller, run) pair of its study, and of what is stored."""
     lines = []
     missing = sum(c.n_missing for c in stats.controllers)
@@ -299,14 +312,16 @@ def _completeness_lines(definition, stats: StudyStatistics, command: str | None,
                   "the rest and none of the stored runs again.", ""]
     if beyond:
         runs = int(definition["runs"])
-        again = _with_option(command, "--runs", str(beyond))
-        first = f"runs {runs}-{beyond - 1}" if beyond - runs > 1 else f"run {runs}"
-        lines += [f"**More runs stored than this report covers:** {first} of these controllers, from an earlier command "
-                  f"with more runs; this report covers the {runs} run{'s' if runs != 1 else ''} of the last command "
+        top = max(r for stored in beyond.values() for r in stored) + 1
+        again = _with_option(command, "--runs", str(top))
+        which = "; ".join(f"`{label}` run{'s' if len(stored) > 1 else ''} {_run_list(stored)}"
+                          for label, stored in beyond.items())
+        lines += [f"**More runs stored than this report covers:** {which}, from an earlier command with more "
+                  f"runs; this report covers the {runs} run{'s' if runs != 1 else ''} of the last command "
                   "(study.json records its definition)."
-                  + (" To report them, give the same command with `--runs` (it computes no run that is "
-                     "already stored):" if again else
-                     f" To report them, run the study again with `runs={beyond}`.")]
+                  + (" To report them, give the same command with `--runs` (it computes only the runs "
+                     "not yet stored):" if again else
+                     f" To report them, run the study again with `runs={top}`.")]
         lines += ["", f"    {again}", ""] if again else [""]
     return lines
 
@@ -384,17 +399,17 @@ def _approximation_lines(summaries: tuple) -> list:
 
 
 def _markdown(definition, stats: StudyStatistics, figures: list[str], command: str | None, *,
-              stored: tuple = (), approximation: tuple = (), study=None, stored_runs: int = 0) -> str:
+              stored: tuple = (), approximation: tuple = (), study=None, stored_runs: dict | None = None) -> str:
     """report.md's text. ``stored``: the StoredController-s the definition leaves out;
     ``approximation``: the LostMassSummary-s of the controllers that record lost mass;
-    ``stored_runs``: the runs stored when more than the definition's (``stored_runs_beyond``)."""
+    ``stored_runs``: the runs stored past the definition's (``stored_runs_beyond``)."""
     base = definition["baseline"]
     lines = [f"# Study `{definition['experiment']}`", ""]
     lines += [f"{definition['runs']} runs of {definition['steps']} steps, horizon N = {definition['horizon']}, "
               f"seed {definition['seed']}, baseline `{base}`; {_initial_text(definition['initial'])}.", ""]
     if command:
         lines += ["Command:", "", f"    {command}", ""]
-    lines += _completeness_lines(definition, stats, command, stored_runs)
+    lines += _completeness_lines(definition, stats, command, stored_runs or {})
     lines += _stored_elsewhere_lines(definition, stored, command, study)
     lines += ["**Average step reward** of a run: the mean over k = 0 … T-1 of the stage reward "
               "g_0(x_k, u_k) = g_0^x(x_k) + g_0^u(u_k) at the *true* state x_k and the applied input u_k. "

@@ -308,9 +308,9 @@ class StudyStatistics:
         for p in self.comparisons + self.pairwise:
             if (p.a, p.b) == (a, b):
                 return p
-        if any((p.a, p.b) == (b, a) for p in self.pairwise):
+        if any((p.a, p.b) == (b, a) for p in self.comparisons + self.pairwise):
             raise KeyError(f"no comparison of {a!r} with {b!r}, but one of {b!r} with {a!r}: pair({b!r}, {a!r}) "
-                           f"(pairwise ones are ordered as in the study)")
+                           f"(comparisons are with the baseline second, and pairwise ones ordered as in the study)")
         raise KeyError(f"no comparison of {a!r} with {b!r}; pairwise ones are ordered as in the study: "
                        f"{[(p.a, p.b) for p in self.pairwise]}")
 
