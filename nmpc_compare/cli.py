@@ -204,15 +204,30 @@ def _report(args) -> int:
     return 0
 
 
+def _first_line(doc) -> str:
+    lines = (doc or "").strip().splitlines()
+    return lines[0].strip() if lines else ""
+
+
 def _list(args) -> int:
-    from .interface import controller_names, controller_settings
+    import importlib
+
+    from .interface import _REGISTRY, controller_names, controller_settings
     from .study import experiment_names
+    from .study.loading import _registered
     print("experiments:")
-    for name in experiment_names():
-        print(f"  {name}")
+    for name in experiment_names():      # with the first line of the module's docstring
+        try:
+            what = _first_line(importlib.import_module(_registered()[name]).__doc__)
+        except Exception as exc:         # listed all the same; running it says more
+            what = f"(cannot be imported: {type(exc).__name__}: {exc})"
+        print(f"  {name}" + (f": {what}" if what else ""))
     print("controllers:")
     for name in controller_names():      # with their settings and defaults (--controllers, a study's settings)
         print(f"  {name}: " + ", ".join(f"{k}={v!r}" for k, v in controller_settings(name).items()))
+        what = _first_line(getattr(_REGISTRY[name], "__doc__", None))
+        if what:
+            print(f"      {what}")
     return 0
 
 

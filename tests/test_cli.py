@@ -26,6 +26,13 @@ def test_list(capsys):
     assert "robot-wall" in out and "deterministic" in out
     # each controller with its settings and their defaults
     assert "  stochastic-tree: horizon=4, estimator=None, points_per_axis=5, placement='gauss-hermite'" in out
+    # each with the first line of its docstring, under it (experiments: on the same line)
+    from nmpc_compare.controllers import StochasticTreeSearch
+    lines = out.splitlines()
+    at = next(i for i, line in enumerate(lines) if line.startswith("  stochastic-tree:"))
+    assert lines[at + 1] == "      " + StochasticTreeSearch.__doc__.strip().splitlines()[0]
+    import experiments.robot_wall
+    assert "  robot-wall: " + experiments.robot_wall.__doc__.strip().splitlines()[0] in lines
 
 
 @pytest.mark.parametrize("argv, message", [
