@@ -69,7 +69,12 @@ def _box(system, initial):
             initial = (lo + 0.25 * (hi - lo), hi - 0.25 * (hi - lo))      # the middle half of the region
         else:
             initial = (-np.ones(system.state_dim), np.ones(system.state_dim))
-    box = initial if isinstance(initial, UniformBox) else UniformBox(*(np.atleast_1d(b) for b in initial))
+    if isinstance(initial, UniformBox):
+        box = initial
+    elif hasattr(initial, "low") and hasattr(initial, "high"):      # a study's GaussianInitial: its ±3 std box
+        box = UniformBox(initial.low, initial.high)
+    else:
+        box = UniformBox(*(np.atleast_1d(b) for b in initial))
     if box.dim != system.state_dim:
         raise ValueError(f"initial must be a box of the system's {system.state_dim} states, got {box.dim}")
     return box

@@ -135,9 +135,11 @@ def _select_controllers(study, text: str):
         spec = next((s for s in study.controllers if s.label == w), None)
         if spec is None:
             if w not in known:
+                from .interface import _load_builtin
+                shadowed = _load_builtin()
                 raise StudyError(f"unknown controller {w!r}: neither a label of the study's controllers "
                                  f"({', '.join(study.labels)}) nor a registered name "
-                                 f"({', '.join(sorted(known))})")
+                                 f"({', '.join(sorted(known))})" + (f"; {shadowed}" if shadowed else ""))
             spec = ControllerSpec(w)
         if spec.label not in [c.label for c in chosen]:
             chosen.append(spec)
@@ -223,6 +225,10 @@ def _list(args) -> int:
             what = f"(cannot be imported: {type(exc).__name__}: {exc})"
         print(f"  {name}" + (f": {what}" if what else ""))
     print("controllers:")
+    from .interface import _load_builtin
+    shadowed = _load_builtin()
+    if shadowed:
+        print(f"  (the built-in baselines are missing: {shadowed})")
     for name in controller_names():      # with their settings and defaults (--controllers, a study's settings)
         print(f"  {name}: " + ", ".join(f"{k}={v!r}" for k, v in controller_settings(name).items()))
         what = _first_line(getattr(_REGISTRY[name], "__doc__", None))

@@ -113,6 +113,12 @@ def test_the_check_runs_where_the_system_is_defined():
         check_controller(name, heater, comfort, initial=([15.0], [24.0]))
     # a study's factories, and numbers for a 1-D box, serve as well
     check_controller("stochastic-tree", lambda: heater, lambda: comfort, initial=(15.0, 24.0))
+    # and a study's Gaussian initial states (the check draws from its ±3 std box: here where
+    # the noise is defined, whereas a Gaussian around 2 with std 1 would reach x < 0)
+    from nmpc_compare.study import GaussianInitial
+    check_controller("deterministic", heater, comfort, initial=GaussianInitial([19.5], [[1.0]]))
+    with pytest.raises(ControllerCheckError, match=r"give initial="):
+        check_controller("deterministic", heater, comfort, initial=GaussianInitial([2.0], [[1.0]]))
     with pytest.raises(TypeError, match="system and reward must be a System and a Reward"):
         check_controller("deterministic", heater, "comfort")
 

@@ -277,6 +277,24 @@ def test_report_to_another_directory_leaves_the_stored_study_as_it_is(capsys, tm
     from nmpc_compare.study import write_report
     with pytest.raises(TypeError, match="to must be the path of a directory"):
         write_report(out, to=3)
+    # a write that fails in OUT is OUT's error, not DIR's (the copy without a lock file is read
+    # unlocked, outside the lock's own error handling)
+    import errno
+
+    from nmpc_compare.study import report as report_module
+    real = report_module.atomic_write_text
+
+    def full(path, text):
+        if path.startswith(dest):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), path)
+        return real(path, text)
+    report_module.atomic_write_text = full
+    try:
+        with pytest.raises(OSError, match="No space left on device") as err:
+            write_report(copy, to=dest)
+        assert not isinstance(err.value, StudyError)
+    finally:
+        report_module.atomic_write_text = real
 
 
 def test_report_of_read_only_results_goes_elsewhere_and_is_refused_while_a_study_writes(capsys, tmp_path,

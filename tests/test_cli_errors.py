@@ -456,6 +456,9 @@ def test_a_scheduler_lost_mid_study_is_the_one_line_on_stderr(tmp_path, capfd):
      "ShadowedPackageError: unknown controller 'particle': the module 'baselines' imported from {where}"),
     ("experiments", "from nmpc_compare.study import load_experiment; load_experiment('robot-wall')",
      "StudyError: the module 'experiments' imported from {where}"),
+    ("baselines", "from nmpc_compare.study import load_experiment; load_experiment('robot-wall')",
+     "StudyError: experiment 'robot-wall' needs the built-in controllers: the module 'baselines' imported from "
+     "{where}"),
 ])
 def test_a_folder_shadowing_a_built_in_package_is_named_not_silently_used(tmp_path, package, code, expected):
     """New-user review M5: a folder `baselines/` in the working directory hid four of the six

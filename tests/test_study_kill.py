@@ -293,3 +293,91 @@ def test_a_run_timeout_records_a_hung_closed_loop_as_failed_and_the_study_goes_o
         assert rc.returncode == 2 and "expected a positive number of seconds" in rc.stderr, rc.stderr
     with pytest.raises(StudyError, match="local worker processes only"):
         run_study(load_experiment(str(path)), str(tmp_path / "d"), scheduler="tcp://127.0.0.1:1", run_timeout_s=5)
+
+
+FAIL_AND_HANG_STUDY = '''
+import os
+import time
+import multiprocessing
+from nmpc_compare.interface import Choice, Controller, register_controller
+from experiments.robot_wall import make_study
+
+
+@register_controller("hangs-always")
+class HangsAlways(Controller):
+    name = "hangs-always"
+
+    def _decide(self, k, belief):
+        time.sleep(3600)
+        return Choice(input_index=0, predicted_value=0.0)
+
+
+@register_controller("raises")
+class Raises(Controller):
+    name = "raises"
+
+    def _decide(self, k, belief):
+        time.sleep(0.3)
+        raise RuntimeError("boom")
+
+
+@register_controller("crashes-building")
+class CrashesBuilding(Controller):
+    """Builds in the study's own process (its check before the runs), dies building in a worker."""
+    name = "crashes-building"
+
+    def __init__(self, system, reward, **settings):
+        super().__init__(system, reward, **settings)
+        if multiprocessing.parent_process() is not None:
+            os.kill(os.getpid(), 9)
+
+    def _decide(self, k, belief):
+        return Choice(input_index=0, predicted_value=0.0)
+
+
+study = make_study().replace(experiment="fail-hang", runs=3, steps=2, horizon=1,
+                             controllers=["deterministic", "hangs-always", "raises"])
+crash = make_study().replace(experiment="crash-build", runs=2, steps=2, horizon=1,
+                             controllers=["deterministic", "crashes-building"])
+'''
+
+
+def test_fail_fast_with_a_run_timeout_stops_the_hung_pairs_too(tmp_path):
+    """A review: --fail-fast left the pool waiting for the pairs in flight, and nothing stopped a
+    hung one any more (the command hung for good); the pairs in flight are now stopped when the
+    study stops early."""
+    path = tmp_path / "fail_hang.py"
+    path.write_text(FAIL_AND_HANG_STUDY)
+    out = str(tmp_path / "o")
+    marker = f"NMPC_COMPARE_TEST_MARKER=failfast-{os.getpid()}"
+    env = {**os.environ, marker.split("=")[0]: marker.split("=")[1]}
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    cmd = [sys.executable, "-m", "nmpc_compare.cli", "run", str(path), "--workers", "2", "--run-timeout", "30",
+           "--fail-fast", "--no-progress", "--out", out]
+    try:
+        res = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=root, timeout=25)
+    finally:
+        left = _gone_within(marker, 20)
+        for pid in left:
+            os.kill(pid, signal.SIGKILL)
+    assert res.returncode == 1, res.stderr
+    assert "stopped at the first failed run (--fail-fast)" in res.stderr and "Traceback" not in res.stderr
+    assert not left, f"processes left behind: {left}"
+
+
+def test_a_worker_dying_while_it_builds_its_controller_fails_that_pair_and_the_study_goes_on(tmp_path):
+    """A review: with the build moved before the pair's marker, a worker that died building left
+    no pair in flight, and the study ended with BrokenProcessPool; the pair is failed as having
+    died, as before."""
+    path = tmp_path / "crash_build.py"
+    path.write_text(FAIL_AND_HANG_STUDY.replace("\\nstudy = make_study()", "\\n_unused = make_study()")
+                    .replace("crash = make_study()", "study = make_study()"))
+    out = str(tmp_path / "o")
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    cmd = [sys.executable, "-m", "nmpc_compare.cli", "run", str(path), "--workers", "2", "--no-progress",
+           "--out", out]
+    res = subprocess.run(cmd, capture_output=True, text=True, cwd=root, timeout=120)
+    assert res.returncode == 0, res.stderr
+    records = ResultStore(out).records()
+    assert all(r.ok for r in records["deterministic"])
+    assert all(not r.ok and "died computing this pair" in r.error for r in records["crashes-building"])

@@ -23,7 +23,6 @@ import math
 import multiprocessing
 import os
 import pickle
-import signal
 import threading
 import sys
 import time
@@ -239,18 +238,27 @@ def _task(study: Study, label: str, run: int, running: str | None = None) -> Run
         raise StudyError(stale)
     if running is None:
         return run_closed_loop(study, label, run)
-    try:                  # built (once per process) before the pair's clock starts below
-        with _one_blas_thread():
-            _controller(study, study.spec(label))
-    except Exception:     # run_closed_loop records why, as a failed run
-        pass
     marker = _marker(study, label, run, running)
-    with open(marker, "w") as fh:       # which process computes the pair, since when
-        fh.write(f"{os.getpid()} {time.time()!r}")
+    # the marker names the process and, once its controller is built (not counted by a run
+    # timeout), since when the closed loop runs; a crash while building is then also the pair's
+    _write_marker(marker, "-")
     try:
+        try:
+            with _one_blas_thread():
+                _controller(study, study.spec(label))
+        except Exception:     # run_closed_loop records why, as a failed run
+            pass
+        _write_marker(marker, repr(time.monotonic()))
         return run_closed_loop(study, label, run)
     finally:
-        os.unlink(marker)
+        with contextlib.suppress(FileNotFoundError):     # (a stop for its time removes it)
+            os.unlink(marker)
+
+
+def _write_marker(path: str, started: str) -> None:
+    # CLOCK_MONOTONIC, shared by the processes of a machine and not stepped by NTP
+    with open(path, "w") as fh:
+        fh.write(f"{os.getpid()} {started}")
 
 
 # ------------------------------------------------------------------------- executors
@@ -306,11 +314,11 @@ def _in_flight(study, running: str) -> list:
     return sorted(pairs, key=lambda p: (p[1], study.labels.index(p[0])))
 
 
-def _stop_overdue(study, running: str, timeout_s: float, pairs, pids: set):
-    """The failed records of the ``pairs`` in flight for longer than ``timeout_s``, after stopping
-    (SIGKILL) the worker process computing each, one of the pool's ``pids``: a hung solver need
-    not return to Python."""
-    now, pairs = time.time(), set(pairs)
+def _stop_overdue(study, running: str, timeout_s: float, pairs, processes):
+    """The failed records of the ``pairs`` whose closed loop has run longer than ``timeout_s``,
+    after stopping (SIGKILL) the worker process computing each, looked up among the pool's
+    ``processes`` ({pid: Process}) when it is stopped: a hung solver need not return to Python."""
+    now, pairs = time.monotonic(), set(pairs)
     for label, run in _in_flight(study, running):
         if (label, run) not in pairs:
             continue
@@ -319,14 +327,15 @@ def _stop_overdue(study, running: str, timeout_s: float, pairs, pids: set):
             with open(marker) as fh:
                 pid, started = fh.read().split()
             pid, started = int(pid), float(started)
-        except (OSError, ValueError):          # finished meanwhile, or not yet written
+        except (OSError, ValueError):          # finished meanwhile, not yet written, or building
             continue
-        if now - started <= timeout_s or pid not in pids:
+        process = processes.get(pid)
+        if now - started <= timeout_s or process is None:
             continue
+        with contextlib.suppress(Exception):
+            process.kill()                     # (a Process that has exited is not signalled)
         with contextlib.suppress(FileNotFoundError):
             os.unlink(marker)
-        with contextlib.suppress(ProcessLookupError, PermissionError):
-            os.kill(pid, signal.SIGKILL)
         yield _died_record(study, label, run, f"{_TIMED_OUT} run_timeout_s = {timeout_s:g} s (--run-timeout); "
                                               f"its worker process was stopped")
 
@@ -443,23 +452,18 @@ def _pool_pass(study, todo, workers, running: str, timeout_s: float | None = Non
                     yield fut.result()
                 if timeout_s is not None:
                     yield from _stop_overdue(study, running, timeout_s, todo,
-                                             set((getattr(ex, "_processes", None) or {}).keys()))
-        except KeyboardInterrupt:
-            # SIGTERM reaches this process only (Ctrl-C reaches the workers too): stop them, or
-            # leaving the pool would wait for the pairs in flight, and forever for a hung one
-            # (what they were computing is not finished, so nothing stored is lost)
-            for proc in list((getattr(ex, "_processes", None) or {}).values()):
-                with contextlib.suppress(Exception):
-                    proc.terminate()
-            # and cancel none of the pairs: the executor's own thread now fails them as its pool
-            # broke, and one it found cancelled raised InvalidStateError there, a traceback on
-            # stderr above the one-line message (CPython 3.11's terminate_broken)
-            pending = set()
-            raise
+                                             getattr(ex, "_processes", None) or {})
         finally:
-            if not getattr(ex, "_broken", False):     # a broken pool's thread fails them itself
-                for fut in pending:
-                    fut.cancel()
+            if pending:
+                # Left early (--fail-fast, an error, Ctrl-C, SIGTERM, which reaches this process
+                # only): stop the workers, or leaving the pool would wait for the pairs in
+                # flight, forever for a hung one (they are not finished: nothing stored is
+                # lost). Cancel none: the executor's thread fails them as its pool breaks, and
+                # one it found cancelled raised InvalidStateError there (CPython 3.11's
+                # terminate_broken), a traceback on stderr and workers left running.
+                for proc in list((getattr(ex, "_processes", None) or {}).values()):
+                    with contextlib.suppress(Exception):
+                        proc.kill()
 
 
 #: Seconds to wait for a Dask scheduler to answer (the handshake gets half as long again).

@@ -133,6 +133,10 @@ def load_experiment(source: str) -> Study:
     is_path = source.endswith(".py") or os.sep in source
     EXPERIMENTS = {} if is_path else _registered()      # a path needs no registry (nor ours)
     if source in EXPERIMENTS:
+        from ..interface import _load_builtin
+        shadowed = _load_builtin()       # the registered experiments use the built-in controllers
+        if shadowed:
+            raise StudyError(f"experiment {source!r} needs the built-in controllers: {shadowed}")
         module = importlib.import_module(EXPERIMENTS[source])
         study = _study_from_module(module, f"experiment {source!r}")
         return study.replace(source=source)

@@ -284,13 +284,11 @@ class ResultStore:
         self._refuse_file()
         self._refuse_foreign()            # before the lock file is put into it
         existed = os.path.isdir(self.root)
+        fh = None
         try:
             if reading and existed:
-                try:
+                with contextlib.suppress(FileNotFoundError):
                     fh = open(os.path.join(self.root, LOCK), "r")
-                except FileNotFoundError:
-                    yield
-                    return
             else:
                 os.makedirs(self.root, exist_ok=True)
                 fh = open(os.path.join(self.root, LOCK), "a+")
@@ -298,6 +296,9 @@ class ResultStore:
             what = "read" if reading and existed else "write to" if existed else "create"
             raise StudyError(f"cannot {what} the output directory {self.root} "
                              f"({exc.strerror or exc}); {hint}") from None
+        if fh is None:            # read without a lock file: nothing can hold it
+            yield
+            return
         try:
             try:
                 import fcntl
@@ -307,10 +308,10 @@ class ResultStore:
                 try:
                     fcntl.flock(fh, (fcntl.LOCK_SH if reading else fcntl.LOCK_EX) | fcntl.LOCK_NB)
                 except BlockingIOError:
-                    raise StudyError(f"{self.root} is being written by another run of a study right now; "
-                                     + ("wait for it to finish" if reading else
-                                        "wait for it to finish (then re-run to complete), or choose another --out")
-                                     ) from None
+                    raise StudyError(f"{self.root} is being written by another run of a study right now"
+                                     + ("; wait for it to finish" if reading else
+                                        " (or read by a report); wait for it to finish (then re-run to "
+                                        "complete), or choose another --out")) from None
             yield
         finally:
             fh.close()          # releases the lock
