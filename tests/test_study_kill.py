@@ -236,26 +236,38 @@ def test_ctrl_c_to_the_process_group_ends_the_study_in_one_line_and_it_resumes(t
     assert f"{32 - done} (controller, run) pairs computed, {done} already stored" in rerun.stderr
 
 
+def _study_file(tmp_path, name, text):
+    """A study file in tmp_path, its output directory, and a marker in the environment by which
+    its processes are found: (path, out, marker, env, the repository's root)."""
+    path = tmp_path / f"{name}_study.py"
+    path.write_text(text)
+    marker = f"NMPC_COMPARE_TEST_MARKER={name}-{os.getpid()}"
+    env = {**os.environ, marker.split("=")[0]: marker.split("=")[1]}
+    return path, str(tmp_path / "o"), marker, env, os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _run_marked(cmd, marker, env, root, timeout):
+    """Run ``cmd``; (its CompletedProcess, the pids of its processes still there 20 s after,
+    which are then killed)."""
+    try:
+        res = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=root, timeout=timeout)
+    finally:
+        left = _gone_within(marker, 20)
+        for pid in left:
+            os.kill(pid, signal.SIGKILL)
+    return res, left
+
+
 def test_a_run_timeout_records_a_hung_closed_loop_as_failed_and_the_study_goes_on(tmp_path):
     """--run-timeout: a pair computed for longer is recorded as failed (TimeoutError, naming the
     limit), its worker process is stopped, and the study finishes by itself; with --workers 1
     the pairs run in one child process, restarted after each stop (so the controller, which
     hangs in the second run each process resets it for, hangs in runs 1 and 3). The other pairs
     are what an uninterrupted study stores, and no process is left behind."""
-    path = tmp_path / "hang_study.py"
-    path.write_text(HANGING_STUDY)
-    out = str(tmp_path / "o")
-    marker = f"NMPC_COMPARE_TEST_MARKER=timeout-{os.getpid()}"
-    env = {**os.environ, marker.split("=")[0]: marker.split("=")[1]}
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    path, out, marker, env, root = _study_file(tmp_path, "timeout", HANGING_STUDY)
     cmd = [sys.executable, "-m", "nmpc_compare.cli", "run", str(path), "--workers", "1", "--run-timeout", "2",
            "--no-progress", "--out", out]
-    try:
-        res = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=root, timeout=120)
-    finally:
-        left = _gone_within(marker, 20)
-        for pid in left:
-            os.kill(pid, signal.SIGKILL)
+    res, left = _run_marked(cmd, marker, env, root, timeout=120)
     assert res.returncode == 0, res.stderr
     assert "8 (controller, run) pairs computed, 0 already stored, 2 failed now" in res.stderr
     assert not left, f"processes left behind: {left}"
@@ -346,20 +358,10 @@ def test_fail_fast_with_a_run_timeout_stops_the_hung_pairs_too(tmp_path):
     """A review: --fail-fast left the pool waiting for the pairs in flight, and nothing stopped a
     hung one any more (the command hung for good); the pairs in flight are now stopped when the
     study stops early."""
-    path = tmp_path / "fail_hang.py"
-    path.write_text(FAIL_AND_HANG_STUDY)
-    out = str(tmp_path / "o")
-    marker = f"NMPC_COMPARE_TEST_MARKER=failfast-{os.getpid()}"
-    env = {**os.environ, marker.split("=")[0]: marker.split("=")[1]}
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    path, out, marker, env, root = _study_file(tmp_path, "failfast", FAIL_AND_HANG_STUDY)
     cmd = [sys.executable, "-m", "nmpc_compare.cli", "run", str(path), "--workers", "2", "--run-timeout", "30",
            "--fail-fast", "--no-progress", "--out", out]
-    try:
-        res = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=root, timeout=25)
-    finally:
-        left = _gone_within(marker, 20)
-        for pid in left:
-            os.kill(pid, signal.SIGKILL)
+    res, left = _run_marked(cmd, marker, env, root, timeout=25)
     assert res.returncode == 1, res.stderr
     assert "stopped at the first failed run (--fail-fast)" in res.stderr and "Traceback" not in res.stderr
     assert not left, f"processes left behind: {left}"
