@@ -921,3 +921,26 @@ def test_a_sampling_controller_gives_the_same_run_twice_from_the_runs_own_genera
     study = STUDY.replace(runs=2, steps=4, controllers=["deterministic", ("particle", {"n_particles": 20})])
     first = run_closed_loop(study, "particle", 1)
     assert first.ok and first.same_result(run_closed_loop(study, "particle", 1))
+
+
+def test_same_result_ignores_what_no_two_executions_share_and_the_refusal_counts_the_rest(tmp_path):
+    """(Mutation audit survivors R7, R5.) same_result compares everything but the wall times, the
+    traceback and the study identity (None in a file from before it was recorded), and nothing
+    else; a refusal of more than three unusable run files names three and counts the others."""
+    import dataclasses
+
+    from nmpc_compare.study import ResultStore
+    study = STUDY.replace(runs=4)
+    run_study(study, tmp_path / "a", workers=1)
+    rec = ResultStore(tmp_path / "a").records()[study.labels[0]][0]
+    assert rec.same_result(dataclasses.replace(rec, study=None, step_times=rec.step_times * 2, traceback="x"))
+    rewards = rec.rewards.copy()
+    rewards[-1] += 1e-12
+    assert not rec.same_result(dataclasses.replace(rec, rewards=rewards))
+    assert not rec.same_result(dataclasses.replace(rec, input_indices=rec.input_indices + 1))
+    for r in range(4):
+        path = tmp_path / "a" / "runs" / study.controllers[0].key / f"r{r:05d}.json"
+        path.write_text("{not json")
+    with pytest.raises(StudyError, match=r"^4 run file\(s\) in .* cannot be used: .*r00000.json is damaged .*"
+                                         r"r00002.json is damaged \([^;]*\) and 1 more; delete them"):
+        ResultStore(tmp_path / "a").records()
