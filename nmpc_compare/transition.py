@@ -358,12 +358,6 @@ class HybridTransition:
         self.system = system
         self.placement = placement
 
-    def _points(self, density: GaussianMixture):
-        if isinstance(self.placement, FixedGrid):
-            return self.placement.points, np.log(self.placement.weights)
-        mean, cov = kernels.gm_moments(density.weights, density.means, density.covs)
-        return self.placement.place(mean, cov)
-
     def predict_all(self, density: GaussianMixture, k: int = 0) -> list[Prediction]:
         """Predicted densities for every input of U, in the order of ``system.inputs``.
 
@@ -376,13 +370,12 @@ class HybridTransition:
         if density.dim != self.system.state_dim:
             raise ValueError(f"density has dimension {density.dim} but the system's state has "
                              f"{self.system.state_dim}")
-        if isinstance(self.placement, OnlinePlacement) and self.placement.rule == "moment-matched":
-            batch = predict_online(self.system, self.placement, density.weights, density.means,
-                                   density.covs, self.system.inputs, k)
-        else:
-            points, log_omega = self._points(density)
-            batch = predict_batch(self.system, density.weights, density.means, density.covs,
-                                  points, log_omega, self.system.inputs, k)
+        w, m, c = density.weights, density.means, density.covs
+        if isinstance(self.placement, FixedGrid):
+            batch = predict_batch(self.system, w, m, c, self.placement.points, np.log(self.placement.weights),
+                                  self.system.inputs, k)
+        else:                       # as the controllers predict, whatever the rule
+            batch = predict_online(self.system, self.placement, w, m, c, self.system.inputs, k)
         if not np.isfinite(batch.lost_mass) or batch.lost_mass >= 1.0 - 1e-12:
             raise ValueError("the density has no mass on the Dirac points (it lies off the grid)")
         return [Prediction(GaussianMixture(batch.weights, batch.means[j], batch.covs[j], validate=False),
