@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import inspect
 import math
-import numbers
 import warnings
 from dataclasses import dataclass, field
 
@@ -348,9 +347,8 @@ class System:
         if type(y) is np.ndarray and y.dtype == np.float64 and y.shape == self.measurement_noise.shape[:1] \
                 and np.isfinite(y).all():
             return y            # the common case, checked without the general conversion
-        if self.measurement_dim == 1 and isinstance(y, (numbers.Real, np.number, np.ndarray)) \
-                and not isinstance(y, (bool, np.bool_)) and np.ndim(y) == 0 and np.asarray(y).dtype.kind in "iuf":
-            y = [y]
+        if self.measurement_dim == 1 and np.ndim(y) == 0 and np.asarray(y).dtype.kind in "iuf":
+            y = [y]             # a real number (not a bool, None or a string: their kinds differ)
         return as_float_array(y, name, shape=(self.measurement_dim,))
 
     # ------------------------------------------------------- batched numeric forms
