@@ -22,6 +22,7 @@ import contextlib
 import json
 import math
 import os
+import pathlib
 import re
 import shlex
 from dataclasses import dataclass
@@ -983,13 +984,13 @@ def _write_report(out, study, command, workers, dest) -> StudyStatistics:
     figures = [name for (name, _, _), ok in zip(jobs, drawn) if ok is True]
     # Without the study, the reward and value-function figures of an earlier report in ``out``
     # (drawn for these very runs: another problem is another study) are kept, copied if the
-    # report goes elsewhere; any other figure this report does not draw is stale, and so is
-    # one in another directory that ``out`` does not have (it may be another study's).
+    # report goes elsewhere; any other figure this report does not draw is stale (removed
+    # where a report was before, ``ours``).
     kept = [name for name in ("reward.png", "value_function.png")
             if study is None and os.path.exists(os.path.join(root, name))]
     for name in FIGURES:
         if name in kept and dest != root:
-            atomic_write(os.path.join(dest, name), _read_bytes(os.path.join(root, name)))
+            atomic_write(os.path.join(dest, name), pathlib.Path(root, name).read_bytes())
         elif name not in figures and name not in kept and ours:
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(os.path.join(dest, name))
@@ -1014,8 +1015,3 @@ def _write_report(out, study, command, workers, dest) -> StudyStatistics:
             text += f"\n**{name} left out:** {why}.\n"
     atomic_write_text(os.path.join(dest, "report.md"), text + "\n")
     return stats
-
-
-def _read_bytes(path: str) -> bytes:
-    with open(path, "rb") as fh:
-        return fh.read()
