@@ -22,11 +22,12 @@ class DeterministicTreeSearch(Controller):
     def __init__(self, system, reward, *, horizon: int = 4, estimator=None):
         super().__init__(system, reward, horizon=horizon, estimator=estimator)
         self._check_search_size(8 * (self.horizon + 2) * system.state_dim)     # measured: 0.35 of this
+        first = self.plan_reward(0)         # (a time-variant reward has its structure at every k)
         for n in range(self.horizon):
-            if self.reward.stage(n).state.n_dm:
+            if first.stage(n).state.n_dm:
                 raise ValueError("the deterministic controller evaluates rewards at points and "
                                  "cannot use a reward with a Dirac-mixture part")
-        if self.reward.terminal.n_dm:
+        if first.terminal.n_dm:
             raise ValueError("the deterministic controller cannot use a terminal reward with a Dirac part")
 
     def sequence_values(self, k: int, x0: np.ndarray) -> np.ndarray:
@@ -35,13 +36,14 @@ class DeterministicTreeSearch(Controller):
         nu = sys.n_inputs
         x = np.asarray(x0, dtype=float)[None]             # (1, d): level 0
         value = np.zeros(1)
+        reward = self.plan_reward(k)
         for n in range(self.horizon):
-            stage = self.reward.stage(n)
+            stage = reward.stage(n)
             value = value + stage.state.evaluate_gm(x)     # same for every child
             # children: (B, |U|) — every node expanded with every input at once
             value = (value[:, None] + stage.input_values(nu)[None, :]).reshape(-1)
             x = sys.mean_next(x[:, None, :], U[None, :, :], k + n).reshape(-1, sys.state_dim)
-        value = value + self.reward.terminal.evaluate_gm(x)
+        value = value + reward.terminal.evaluate_gm(x)
         return value.reshape((nu,) * self.horizon)
 
     def _decide(self, k, belief) -> Choice:

@@ -53,7 +53,7 @@ class ParticleTreeSearch(Controller):
         self.n_particles = check_positive_int(n_particles, "n_particles")
         self._check_search_size(8 * self.n_particles * (5 * system.state_dim + 3),    # measured: 0.77 of this
                                 f"n_particles (S = {self.n_particles})")
-        if self.reward.stage(0).state.n_dm:
+        if self.plan_reward(0).stage(0).state.n_dm:      # (the structure of every k)
             raise ValueError("the particle controller cannot use a Dirac-mixture part in the stage-0 reward "
                              "g_0 (it has no value at a sampled state, and no previous state to take its "
                              "expectation from); later stages and the terminal reward may have one")
@@ -69,7 +69,8 @@ class ParticleTreeSearch(Controller):
         nu = sysm.n_inputs
         x = belief.sample(S, self.rng)[None]                         # (1, S, d): level 0
         eps = self.rng.standard_normal((self.horizon, S, d))         # common random numbers
-        value = self.reward.stage(0).state.evaluate_gm(x.reshape(-1, d)).reshape(1, S)
+        reward = self.plan_reward(k)
+        value = reward.stage(0).state.evaluate_gm(x.reshape(-1, d)).reshape(1, S)
         for n in range(self.horizon):
             B = x.shape[0]
             xx = np.broadcast_to(x[:, None], (B, nu, S, d)).reshape(-1, d)
@@ -81,8 +82,8 @@ class ParticleTreeSearch(Controller):
                 chol = np.linalg.cholesky(sysm.process_cov(xx, uu, k + n)).reshape(B, nu, S, d, d)
                 noise = np.einsum("busij,sj->busi", chol, eps[n])
             x = (mean + noise).reshape(B * nu, S, d)
-            value = (value[:, None, :] + self.reward.stage(n).input_values(nu)[None, :, None]).reshape(B * nu, S)
-            g = self.reward.stage(n + 1).state if n + 1 < self.horizon else self.reward.terminal
+            value = (value[:, None, :] + reward.stage(n).input_values(nu)[None, :, None]).reshape(B * nu, S)
+            g = reward.stage(n + 1).state if n + 1 < self.horizon else reward.terminal
             value = value + g.evaluate_gm(x.reshape(-1, d)).reshape(B * nu, S)
             if g.n_dm:          # its expectation given the previous state: N(p_j; a(x, u), Q(x, u))
                 value = value + self._dirac_given(g, mean.reshape(-1, d), xx, uu, k + n).reshape(B * nu, S)
@@ -93,6 +94,8 @@ class ParticleTreeSearch(Controller):
         if self._chol_q is not None:            # one kernel per reward function, built once
             hit = self._dirac_kernels.get(id(g))
             if hit is None:
+                if len(self._dirac_kernels) >= 1024:     # a time-variant reward: a function per time
+                    self._dirac_kernels.clear()
                 kern = kernels.SharedCovarianceKernel(g.dm_points, g.dm_weights[:, None], self.system.process_noise)
                 hit = self._dirac_kernels[id(g)] = (g, kern)
             return hit[1](mean)[:, 0]

@@ -131,7 +131,7 @@ def check_controller(name: str, system=None, reward=None, *, settings: Mapping |
     controller's own decisions would not have been checked). Not checked: decisions that depend
     on the wall clock or on Python's string hashing (``PYTHONHASHSEED``), which a study's
     worker processes do not share."""
-    from .rewards import Reward
+    from .rewards import REWARD_TYPES
     from .systems import System
     if system is None or reward is None:
         from .examples.robot_wall import robot_wall_reward, robot_wall_system
@@ -139,9 +139,9 @@ def check_controller(name: str, system=None, reward=None, *, settings: Mapping |
         reward = robot_wall_reward() if reward is None else reward
     # a study's zero-argument factories serve as well as what they build
     system = system() if callable(system) and not isinstance(system, System) else system
-    reward = reward() if callable(reward) and not isinstance(reward, Reward) else reward
-    if not isinstance(system, System) or not isinstance(reward, Reward):
-        raise TypeError(f"system and reward must be a System and a Reward (or zero-argument functions "
+    reward = reward() if callable(reward) and not isinstance(reward, REWARD_TYPES) else reward
+    if not isinstance(system, System) or not isinstance(reward, REWARD_TYPES):
+        raise TypeError(f"system and reward must be a System and a Reward or TimeVariantReward (or zero-argument functions "
                         f"returning them), got {type(system).__name__} and {type(reward).__name__}")
     settings = dict(settings or {})
     box = _box(system, initial)
@@ -149,7 +149,8 @@ def check_controller(name: str, system=None, reward=None, *, settings: Mapping |
 
     def fingerprint():
         try:
-            return _problem_fingerprint(system, reward, box=(box.low, box.high))
+            return _problem_fingerprint(system, reward, box=(box.low, box.high), times=range(steps + horizon - 1),
+                                        reward_times=range(steps + horizon))
         except StudyError as exc:
             raise ControllerCheckError(f"{name}: the check could not evaluate the system ({exc}); give "
                                        f"initial= states where it is defined") from None

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from ._validation import check_positive_int
-from .rewards import Reward
+from .rewards import REWARD_TYPES, Reward
 from .systems import System
 
 __all__ = ["Decision", "Choice", "Controller", "register_controller", "make_controller", "controller_defaults",
@@ -147,8 +147,8 @@ class Controller(abc.ABC):
     def __init__(self, system: System, reward: Reward, *, horizon: int = 4, estimator=None):
         if not isinstance(system, System):
             raise TypeError(f"system must be a System, got {type(system).__name__}")
-        if not isinstance(reward, Reward):
-            raise TypeError(f"reward must be a Reward, got {type(reward).__name__}")
+        if not isinstance(reward, REWARD_TYPES):
+            raise TypeError(f"reward must be a Reward or TimeVariantReward, got {type(reward).__name__}")
         if system.n_inputs < 2:
             raise ValueError(f"system: its input set U has the single member {system.inputs[0].tolist()}, so a "
                              f"controller has nothing to choose; give the system at least two inputs")
@@ -164,6 +164,11 @@ class Controller(abc.ABC):
         self.estimator = estimator
         self.rng = np.random.default_rng(0)
         self._reset_called = False
+
+    def plan_reward(self, k: int) -> Reward:
+        """The reward of the plan that starts at time k (stages k … k + N - 1 of a
+        ``TimeVariantReward``; the reward itself otherwise)."""
+        return self.reward.at(k, self.horizon)
 
     def reset(self, rng=None) -> None:
         """Start a new run. ``rng``: Generator, SeedSequence or int seed; all randomness comes from it."""

@@ -1,12 +1,15 @@
 """Rewards g_n(x, u) = g_n^x(x) + g_n^u(u) over an N-step horizon, plus a terminal g_N(x).
 
 g_n^x is a signed ``MixtureFunction`` (GM part, DM part or both); g_n^u is a table over the
-finite input set U. Stage rewards may differ per stage n (a sequence) or be the same for all.
+finite input set U. Stage rewards may differ per stage n (a sequence) or be the same for all
+(``Reward``), or depend on the time k (``TimeVariantReward``: a reference to track, a schedule);
+``reward.at(k, N)`` is the ``Reward`` of the plan that starts at time k, in both cases.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import threading
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -14,7 +17,7 @@ import numpy as np
 from ._validation import as_float_array
 from .mixtures import GaussianMixture, MixtureFunction
 
-__all__ = ["StageReward", "Reward"]
+__all__ = ["StageReward", "Reward", "TimeVariantReward", "REWARD_TYPES"]
 
 
 def _as_function(g, name: str) -> MixtureFunction:
@@ -82,6 +85,13 @@ class Reward:
     def is_stage_dependent(self) -> bool:
         return not self._repeat
 
+    #: The same stage rewards for every plan, whatever time k it starts at.
+    time_variant = False
+
+    def at(self, k: int, horizon: int) -> Reward:
+        """The reward of the plan that starts at time k: this one, at every k."""
+        return self
+
     def stage(self, n: int) -> StageReward:
         """The stage reward g_n."""
         if self._repeat:
@@ -101,3 +111,139 @@ class Reward:
             if table is not None and table.shape != (n_inputs,):
                 raise ValueError(f"input_table of stage {n} must have one entry per input ({n_inputs}), "
                                  f"got shape {table.shape}")
+
+
+def _structure(stage: StageReward, terminal: MixtureFunction) -> tuple:
+    f = stage.state
+    return (f.dim, f.n_gm, f.n_dm, None if stage.input_table is None else stage.input_table.shape,
+            terminal.n_gm, terminal.n_dm)
+
+
+def _structure_text(s: tuple) -> str:
+    table = "no input table" if s[3] is None else f"an input table of shape {s[3]}"
+    return (f"state dimension {s[0]}, {s[1]} GM and {s[2]} DM component(s), {table}; "
+            f"terminal {s[4]} GM and {s[5]} DM component(s)")
+
+
+class TimeVariantReward:
+    """Rewards that depend on the time k: g_k(x, u) = g_k^x(x) + g_k^u(u), e.g. a reference r_k
+    to track or a schedule (warmer by day, cooler by night).
+
+    ``stage``: a function k -> StageReward (or MixtureFunction) for every time k >= 0.
+    ``terminal``: a function k -> MixtureFunction, or None for the state part of ``stage(k)``.
+    The plan that starts at time k has the stage rewards stage(k), ..., stage(k + N - 1) and the
+    terminal reward terminal(k + N): ``at(k, N)``, a ``Reward``; a study scores the true state at
+    time k with stage(k). Every time must have the structure of time 0 (state dimension, number
+    of GM and DM components, input table or not; a component can have weight 0), so that
+    what a controller builds once (a CasADi solver, say) holds at every k; a time that breaks it
+    is refused, naming k. Each time is evaluated once and kept (the functions must not depend on
+    anything but k); the DP builds one value function per start time, as for a time-variant system.
+    """
+
+    time_variant = True
+    #: Times kept (their stage and terminal rewards); beyond it the cache starts again.
+    MAX_KEPT = 100_000
+
+    def __init__(self, stage: Callable[[int], StageReward | MixtureFunction],
+                 terminal: Callable[[int], MixtureFunction] | None = None):
+        if not callable(stage) or isinstance(stage, (StageReward, MixtureFunction, Reward)):
+            raise TypeError(f"stage must be a function k -> StageReward (or MixtureFunction), "
+                            f"got {type(stage).__name__}; a reward that does not depend on k is a Reward")
+        if terminal is not None and (not callable(terminal) or isinstance(terminal, MixtureFunction)):
+            raise TypeError(f"terminal must be a function k -> MixtureFunction or None, got {type(terminal).__name__}")
+        self._stage_fn, self._terminal_fn = stage, terminal
+        self._times: dict[int, tuple[StageReward, MixtureFunction]] = {}
+        self._plans: dict[tuple[int, int], Reward] = {}
+        self._lock = threading.Lock()
+        self._structure = None
+        self._structure = _structure(*self._time(0))
+
+    def _time(self, k: int) -> tuple[StageReward, MixtureFunction]:
+        """(stage(k), terminal(k)), evaluated and checked once."""
+        hit = self._times.get(k)
+        if hit is not None:
+            return hit
+        name = getattr(self._stage_fn, "__qualname__", type(self._stage_fn).__name__)
+        try:
+            g = self._stage_fn(k)
+        except Exception as exc:
+            raise ValueError(f"stage: {name}({k}) raised {type(exc).__name__}: {exc}") from exc
+        if isinstance(g, GaussianMixture):
+            g = g.as_function()
+        if isinstance(g, MixtureFunction):
+            g = StageReward(g)
+        if not isinstance(g, StageReward):
+            raise TypeError(f"stage: {name}({k}) must return a StageReward or MixtureFunction, "
+                            f"got {type(g).__name__}")
+        if self._terminal_fn is None:
+            t = g.state
+        else:
+            tname = getattr(self._terminal_fn, "__qualname__", type(self._terminal_fn).__name__)
+            try:
+                t = self._terminal_fn(k)
+            except Exception as exc:
+                raise ValueError(f"terminal: {tname}({k}) raised {type(exc).__name__}: {exc}") from exc
+            t = _as_function(t, f"terminal: {tname}({k})")
+            if t.dim != g.state.dim:
+                raise ValueError(f"terminal: {tname}({k}) has state dimension {t.dim} but stage({k}) has "
+                                 f"{g.state.dim}")
+        if self._structure is not None and _structure(g, t) != self._structure:
+            raise ValueError(f"stage: the reward at time k = {k} ({_structure_text(_structure(g, t))}) does not "
+                             f"have the structure of time 0 ({_structure_text(self._structure)}); give every "
+                             f"time the same components (a component may have weight 0)")
+        with self._lock:
+            if len(self._times) >= self.MAX_KEPT:
+                self._times.clear()
+                self._plans.clear()
+            self._times[k] = (g, t)
+        return g, t
+
+    @property
+    def dim(self) -> int:
+        return self._structure[0]
+
+    def stage_at(self, k: int) -> StageReward:
+        """The stage reward g_k of time k (what a study scores the state at time k with)."""
+        return self._time(_check_time(k))[0]
+
+    def terminal_at(self, k: int) -> MixtureFunction:
+        """The terminal reward g_N at time k (that of the plans that start at k - N)."""
+        return self._time(_check_time(k))[1]
+
+    def at(self, k: int, horizon: int) -> Reward:
+        """The ``Reward`` of the plan that starts at time k: stages k … k + N - 1, terminal k + N."""
+        k = _check_time(k)
+        if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 1:
+            raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
+        key = (k, int(horizon))
+        hit = self._plans.get(key)
+        if hit is None:
+            stages = [self._time(k + n)[0] for n in range(horizon)]
+            hit = Reward(stages, terminal=self._time(k + horizon)[1])
+            with self._lock:
+                self._plans[key] = hit
+        return hit
+
+    def check(self, state_dim: int, n_inputs: int, horizon: int) -> None:
+        """Refuse a reward that does not fit a system or a horizon (its first plan, which has the
+        structure of every other)."""
+        self.at(0, horizon).check(state_dim, n_inputs, horizon)
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state["_lock"] = None
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._lock = threading.Lock()
+
+
+def _check_time(k) -> int:
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0:
+        raise ValueError(f"k must be a non-negative integer time, got {k!r}")
+    return int(k)
+
+
+#: What a controller takes as its reward.
+REWARD_TYPES = (Reward, TimeVariantReward)

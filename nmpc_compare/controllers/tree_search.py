@@ -65,13 +65,14 @@ class StochasticTreeSearch(Controller):
         nu = self.system.n_inputs
         _check_belief(belief, self.system.state_dim)
         w, m, c = belief.weights[None], belief.means[None], belief.covs[None]
-        value = self.reward.stage(0).state.expect_under_gm(w, m, c)        # (1,)
+        reward = self.plan_reward(k)
+        value = reward.stage(0).state.expect_under_gm(w, m, c)        # (1,)
         self._max_lost = 0.0
         for n in range(self.horizon):
             w, m, c, lost = expand_level(self.system, self.placement, w, m, c, k + n)
             self._max_lost = max(self._max_lost, float(np.max(np.abs(lost))))
-            value = (value[:, None] + self.reward.stage(n).input_values(nu)[None, :]).reshape(-1)
-            g = self.reward.stage(n + 1).state if n + 1 < self.horizon else self.reward.terminal
+            value = (value[:, None] + reward.stage(n).input_values(nu)[None, :]).reshape(-1)
+            g = reward.stage(n + 1).state if n + 1 < self.horizon else reward.terminal
             value = value + g.expect_under_gm(w, m, c)
         return value.reshape((nu,) * self.horizon)
 

@@ -468,9 +468,11 @@ class Study:
 
     def problem_fingerprint(self, legacy: bool = False) -> str:
         """The fingerprint of its system and reward (``_problem_fingerprint``); a time-variant
-        system at every time a run or its plans reach: 0 … T + N - 2."""
+        system at every time a run or its plans reach: 0 … T + N - 2, a time-variant reward at
+        0 … T + N - 1 (the last plan's terminal reward)."""
         return _problem_fingerprint(*self.problem, box=(self.initial.low, self.initial.high),
-                                    times=range(self.steps + self.horizon - 1), legacy=legacy)
+                                    times=range(self.steps + self.horizon - 1), legacy=legacy,
+                                    reward_times=range(self.steps + self.horizon))
 
     def legacy_identity(self) -> str:
         """The identity the code before the box points in the fingerprint gave this study: a
@@ -629,7 +631,7 @@ def _factory_name(fn) -> str:
 
 
 def _build_problem(system_factory, reward_factory, where: str = "the study"):
-    from ..rewards import Reward
+    from ..rewards import REWARD_TYPES
     from ..systems import System
     key = (system_factory, reward_factory)
     try:
@@ -637,7 +639,7 @@ def _build_problem(system_factory, reward_factory, where: str = "the study"):
     except (KeyError, TypeError):
         pass
     built = []
-    for what, factory, cls in (("system", system_factory, System), ("reward", reward_factory, Reward)):
+    for what, factory, cls in (("system", system_factory, System), ("reward", reward_factory, REWARD_TYPES)):
         name = _factory_name(factory)
         try:
             value = factory()
@@ -645,7 +647,8 @@ def _build_problem(system_factory, reward_factory, where: str = "the study"):
             raise StudyError(f"{where}: the {what} factory {name}() raised "
                              f"{type(exc).__name__}: {exc}") from exc
         if not isinstance(value, cls):
-            raise StudyError(f"{where}: the {what} factory {name}() must return a {cls.__name__}, "
+            want = " or ".join(c.__name__ for c in (cls if isinstance(cls, tuple) else (cls,)))
+            raise StudyError(f"{where}: the {what} factory {name}() must return a {want}, "
                              f"got {type(value).__name__}")
         built.append(value)
     system, reward = built
@@ -653,7 +656,7 @@ def _build_problem(system_factory, reward_factory, where: str = "the study"):
         raise StudyError(f"{where}: the reward ({_factory_name(reward_factory)}()) has state dimension "
                          f"{reward.dim} but the system's state ({_factory_name(system_factory)}()) "
                          f"has {system.state_dim}")
-    if reward.stage(0).state.n_dm:
+    if scoring_reward(reward, 0).state.n_dm:     # (a time-variant reward: the structure of every k)
         raise StudyError(f"{where}: the study scores true states with the stage reward g_0 of "
                          f"{_factory_name(reward_factory)}(), which needs a pointwise value: "
                          f"g_0 must not have a Dirac-mixture part")
@@ -674,7 +677,31 @@ def _system_parts(system, pts, times=(0,)) -> list:
     return parts
 
 
-def _problem_fingerprint(system, reward, box=None, times=(0,), legacy: bool = False) -> str:
+def scoring_reward(reward, k: int):
+    """The stage reward a study scores the true state and input at time k with: g_0 of the plan
+    that starts at k (the reward's stage 0, or a time-variant reward's stage(k))."""
+    return reward.at(k, 1).stage(0)
+
+
+def _reward_parts(reward, n_inputs: int, times=(0,)) -> list:
+    """The reward's numbers: its stages and terminal, a time-variant one's at each of ``times``."""
+    if reward.time_variant:
+        stages = [reward.stage_at(t) for t in times]
+        terminals = [reward.terminal_at(t) for t in times]
+    else:
+        stages = [reward.stage(0)] if not reward.is_stage_dependent else [reward.stage(n) for n in range(64)
+                                                                           if _has_stage(reward, n)]
+        terminals = [reward.terminal]
+    parts = []
+    for s in stages:
+        f = s.state
+        parts += [f.gm_weights, f.gm_means, f.gm_covs, f.dm_weights, f.dm_points, s.input_values(n_inputs)]
+    for t in terminals:
+        parts += [t.gm_weights, t.gm_means, t.gm_covs, t.dm_weights, t.dm_points]
+    return parts
+
+
+def _problem_fingerprint(system, reward, box=None, times=(0,), legacy: bool = False, reward_times=(0,)) -> str:
     """A hash of the reward's numbers and of the system evaluated at fixed points: 8 standard
     normal points x 2 or, for a system not defined there (a noise covariance that is positive
     definite only on its domain, say), 8 points inside its region, else inside ``box`` (the
@@ -682,7 +709,8 @@ def _problem_fingerprint(system, reward, box=None, times=(0,), legacy: bool = Fa
     and 8 inside the region, where the study's states are (an edit of the model that only acts
     there changes it too). Studies keep it as their identity; ``legacy``: the fingerprint of
     the code before the box points, to recognise the manifests it stored. A time-variant
-    system is evaluated at each time of ``times`` (those its study reaches)."""
+    system is evaluated at each time of ``times`` (those its study reaches), a time-variant
+    reward at each of ``reward_times``."""
     rng = np.random.default_rng(12345)
     pts = rng.standard_normal((8, system.state_dim)) * 2.0
     times = tuple(times) if system.time_variant else (0,)
@@ -711,14 +739,7 @@ def _problem_fingerprint(system, reward, box=None, times=(0,), legacy: bool = Fa
             except (ValueError, ArithmeticError) as exc:
                 raise StudyError(f"the system cannot be evaluated inside {what} {lo.tolist()} .. {hi.tolist()}, "
                                  f"where a study identifies it: {exc}") from None
-    stages = [reward.stage(0)] if not reward.is_stage_dependent else [reward.stage(n) for n in range(64)
-                                                                       if _has_stage(reward, n)]
-    for s in stages:
-        f = s.state
-        parts += [f.gm_weights, f.gm_means, f.gm_covs, f.dm_weights, f.dm_points,
-                  s.input_values(system.n_inputs)]
-    t = reward.terminal
-    parts += [t.gm_weights, t.gm_means, t.gm_covs, t.dm_weights, t.dm_points]
+    parts += _reward_parts(reward, system.n_inputs, reward_times)
     h = hashlib.sha256()
     for p in parts:
         a = np.ascontiguousarray(np.round(np.asarray(p, dtype=float), 12))

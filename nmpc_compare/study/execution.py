@@ -6,7 +6,8 @@ The closed loop of run r (noise from ``run_noise``, the same for every controlle
     y_k     = system.simulate_measurement(x_k, k, eps_v[k])
     u_k     = ctrl.step(k, y_k).input
     x_{k+1} = system.simulate_step(x_k, u_k, k, eps_w[k])
-    r_k     = g_0^x(x_k) + g_0^u(u_k)           (the stage reward at the TRUE state)
+    r_k     = g_0^x(x_k) + g_0^u(u_k)           (the stage reward at the TRUE state; a
+                                                 time-variant reward's g_k = stage(k))
 
 for k = 0 … T-1; the run's average step reward is mean_k r_k. Controllers are built once per
 worker process (cached by study, name and settings) and ``reset`` with run r's controller seed.
@@ -35,7 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..interface import checked_input_index
-from .definition import ControllerSpec, Study, StudyError, run_noise
+from .definition import ControllerSpec, Study, StudyError, run_noise, scoring_reward
 from .store import ResultStore, RunRecord
 
 __all__ = ["run_closed_loop", "run_study", "StudyOutcome", "check_controllers"]
@@ -145,8 +146,6 @@ def run_closed_loop(study: Study, label: str, run: int) -> RunRecord:
     system, reward = study.problem
     T, d, p = study.steps, system.state_dim, system.measurement_dim
     noise = run_noise(study, run, d, p)
-    stage = reward.stage(0)
-    input_reward = stage.input_values(system.n_inputs)
     blank = _blank(study, system, noise.x0)
     states, inputs, indices, measurements = (blank[k] for k in ("states", "inputs", "input_indices", "measurements"))
     rewards, times, predicted, fell_back = (blank[k] for k in ("rewards", "step_times", "predicted_values",
@@ -164,7 +163,8 @@ def run_closed_loop(study: Study, label: str, run: int) -> RunRecord:
                 decision = ctrl.step(k, y)
                 u, idx = _applied(decision, system, k)
                 inputs[k], indices[k] = u, idx
-                rewards[k] = float(stage.state(x[None])[0]) + float(input_reward[idx])
+                stage = scoring_reward(reward, k)
+                rewards[k] = float(stage.state(x[None])[0]) + float(stage.input_values(system.n_inputs)[idx])
                 if not np.isfinite(rewards[k]):
                     raise FloatingPointError(f"the stage reward is non-finite ({rewards[k]}) at step {k}")
                 times[k] = decision.wall_time_s

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .definition import ControllerSpec, StudyError
+from .definition import ControllerSpec, StudyError, scoring_reward
 from .statistics import StudyStatistics, study_statistics
 from .._files import atomic_write, dumps_strict
 from .store import MANIFEST, ResultStore, atomic_write_text
@@ -655,7 +655,7 @@ def reward_figure(study, definition):
     """The stage reward g_0^x over the plotted region (Fig. 3), labelled with the system's state
     names; None for more than two state dimensions."""
     system, reward = study.problem
-    fn = reward.stage(0).state
+    fn = scoring_reward(reward, 0).state
     if fn.dim > 2:
         return None
     from ..plotting import plot_reward
@@ -663,10 +663,28 @@ def reward_figure(study, definition):
     lo, hi = _plot_region(system, definition)
     names = _state_names(system)
     ax = axes[0, 0]
+    if reward.time_variant and fn.dim == 1:
+        _time_variant_reward(ax, reward, study.steps, lo[0], hi[0], names[0])
+        return fig
+    title = "stage reward g_0^x(x)" + (" at k = 0 (it varies with k)" if reward.time_variant else "")
     plot_reward(fn, ax=ax, x_range=(lo[0], hi[0]), alpha_range=(lo[-1], hi[-1]),
-                labels=(names[0], names[-1]), title="stage reward g_0^x(x)", value_label="g_0^x")
+                labels=(names[0], names[-1]), title=title, value_label="g_0^x")
     _label_zero_level(ax)
     return fig
+
+
+def _time_variant_reward(ax, reward, steps: int, lo: float, hi: float, name: str) -> None:
+    """A 1-D time-variant reward g_k^x(x) over the study's steps k (x axis) and x, with the
+    state of largest reward at each k."""
+    ks, xs = np.arange(steps), np.linspace(lo, hi, 161)
+    Z = np.stack([reward.stage_at(int(k)).state.evaluate_gm(xs[:, None]) for k in ks], axis=1)   # (x, k)
+    cs = ax.pcolormesh(ks, xs, Z, cmap="viridis", shading="nearest")
+    ax.figure.colorbar(cs, ax=ax, label="g_k^x")
+    ax.plot(ks, xs[np.argmax(Z, axis=0)], "r.", ms=4, label="largest g_k^x at each k")
+    ax.legend(loc="upper right", fontsize=8)
+    ax.set_xlabel("step k")
+    ax.set_ylabel(name)
+    ax.set_title("stage reward g_k^x(x) over the steps")
 
 
 def _label_zero_level(ax) -> None:
@@ -686,7 +704,7 @@ def _label_zero_level(ax) -> None:
 
 
 def _fig_reward(path, study, definition):
-    dim = study.problem[1].stage(0).state.dim
+    dim = study.problem[1].dim
     if dim > 2:
         return f"the stage reward has {dim} state dimensions, and the figure draws one or two"
     return _saved(path, reward_figure(study, definition))
