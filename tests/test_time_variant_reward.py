@@ -1,0 +1,255 @@
+"""Rewards that depend on the time k (TimeVariantReward): the plans, the controllers that use
+them against values written out by hand, and a study that scores with them."""
+
+import itertools
+
+import numpy as np
+import pytest
+
+from nmpc_compare import (GaussianMixture, MixtureFunction, Reward, StageReward, System, TimeVariantReward,
+                          make_controller)
+from nmpc_compare.study import Study, UniformBox, run_study
+from nmpc_compare.study.report import load_results, reward_figure
+
+Q = 0.3 ** 2                              # process noise variance
+S2 = 1.0                                  # the reward peak's variance
+TABLE = np.array([-0.02, 0.0, -0.03])     # g^u over U = {-1, 0, 1}
+N = 3
+
+
+def reference(k: int) -> float:
+    """The reference the reward peaks at: 0 until k = 5, then 3."""
+    return 0.0 if k < 5 else 3.0
+
+
+def integrator():
+    return System(dynamics=lambda x, u: x + u, state_dim=1, inputs=[-1.0, 0.0, 1.0], process_noise=[[Q]],
+                  measurement_noise=[[0.2 ** 2]], name="integrator")
+
+
+def peak(r: float) -> MixtureFunction:
+    return MixtureFunction(gm_weights=[1.0], gm_means=[[r]], gm_covs=[[[S2]]])
+
+
+def tracking():
+    return TimeVariantReward(lambda k: StageReward(peak(reference(k)), input_table=TABLE))
+
+
+def npdf(x, m, v):
+    return np.exp(-0.5 * (x - m) ** 2 / v) / np.sqrt(2.0 * np.pi * v)
+
+
+def exact_values(k: int, m0: float, p0: float, q: float = Q) -> np.ndarray:
+    """E{sum_n g_{k+n}^x(x_{k+n}) + g_{k+n}^u(u_n) + g_{k+N}^x(x_{k+N})} for x' = x + u + w from
+    N(m0, p0), every sequence of U^N: the Kalman prediction and the Gaussian product, by hand."""
+    U = (-1.0, 0.0, 1.0)
+    out = np.zeros((3,) * N)
+    for seq in itertools.product(range(3), repeat=N):
+        m, p = m0, p0
+        v = npdf(m, reference(k), p + S2)
+        for n, i in enumerate(seq):
+            m, p = m + U[i], p + q
+            v += TABLE[i] + npdf(m, reference(k + n + 1), p + S2)
+        out[seq] = v
+    return out
+
+
+# ------------------------------------------------------------------ the reward itself
+def test_the_plan_at_k_has_the_stages_k_to_k_plus_n_and_the_terminal_of_k_plus_n():
+    calls = []
+
+    def stage(k):
+        calls.append(k)
+        return StageReward(peak(float(k)), input_table=TABLE * k)
+
+    r = TimeVariantReward(stage, terminal=lambda k: peak(-float(k)))
+    plan = r.at(4, 3)
+    assert isinstance(plan, Reward) and plan.is_stage_dependent
+    assert [float(plan.stage(n).state.gm_means[0, 0]) for n in range(3)] == [4.0, 5.0, 6.0]
+    np.testing.assert_array_equal(plan.stage(2).input_table, TABLE * 6)
+    assert float(plan.terminal.gm_means[0, 0]) == -7.0
+    # without a terminal function: the state part of stage(k + N)
+    plain = TimeVariantReward(stage).at(4, 3)
+    assert float(plain.terminal.gm_means[0, 0]) == 7.0
+    # each time is evaluated once and kept
+    before = len(calls)
+    r.at(4, 3), r.at(5, 2), r.stage_at(6)
+    assert len(calls) == before
+    assert r.at(4, 3) is plan and Reward(peak(0.0)).at(9, 3).stage(2).state.gm_means[0, 0] == 0.0
+
+
+def test_a_time_that_changes_the_structure_is_refused_naming_it():
+    def stage(k):
+        w = [1.0] if k < 3 else [1.0, 0.5]
+        return MixtureFunction(gm_weights=w, gm_means=[[0.0]] * len(w), gm_covs=[[[1.0]]] * len(w))
+
+    r = TimeVariantReward(stage)
+    r.at(0, 2)                                       # times 0 … 2
+    with pytest.raises(ValueError, match=r"time k = 3 \(.*2 GM.* structure of time 0 \(.*1 GM.*weight 0"):
+        r.at(1, 2)
+
+
+@pytest.mark.parametrize("bad, message", [
+    (StageReward(peak(0.0)), "stage must be a function k -> StageReward"),
+    (3.0, "stage must be a function"),
+])
+def test_a_stage_that_is_not_a_function_is_refused(bad, message):
+    with pytest.raises(TypeError, match=message):
+        TimeVariantReward(bad)
+
+
+def test_a_stage_function_that_raises_or_returns_something_else_is_named():
+    def stage(k):
+        if k == 2:
+            raise KeyError("no schedule")
+        return peak(0.0) if k != 3 else "peak"
+
+    r = TimeVariantReward(stage)
+    with pytest.raises(ValueError, match=r"stage: .*stage\(2\) raised KeyError"):
+        r.at(1, 2)
+    with pytest.raises(TypeError, match=r"stage\(3\) must return a StageReward or MixtureFunction, got str"):
+        r.stage_at(3)
+    with pytest.raises(ValueError, match="k must be a non-negative integer"):
+        r.at(-1, 2)
+    with pytest.raises(ValueError, match="terminal: .* has state dimension 2"):
+        TimeVariantReward(lambda k: peak(0.0), terminal=lambda k: MixtureFunction(
+            gm_weights=[1.0], gm_means=[[0.0, 0.0]], gm_covs=[np.eye(2)]))
+
+
+def test_a_controller_refuses_a_time_variant_reward_that_does_not_fit_the_system():
+    wrong = TimeVariantReward(lambda k: StageReward(peak(0.0), input_table=[0.0, 1.0]))
+    with pytest.raises(ValueError, match=r"input_table of stage 0 must have one entry per input \(3\)"):
+        make_controller("stochastic-tree", integrator(), wrong, horizon=2)
+
+
+# ------------------------------------------------------------------ controllers
+@pytest.mark.parametrize("k", [0, 2, 3, 4, 6])
+def test_tree_search_values_at_time_k_are_the_kalman_values_with_the_rewards_of_k(k):
+    # moment-matched placement predicts a linear system exactly (the Kalman prediction); the
+    # remaining 5e-7 is the first step's Gauss-Hermite placement of the belief. A plan that
+    # read the rewards of another time would be off by 1e-2 or more.
+    tree = make_controller("stochastic-tree", integrator(), tracking(), horizon=N, placement="moment-matched")
+    values = tree.sequence_values(k, GaussianMixture([1.0], [[0.5]], [[[0.04]]]))
+    np.testing.assert_allclose(values, exact_values(k, 0.5, 0.04), atol=2e-6)
+
+
+@pytest.mark.parametrize("k", [1, 3, 5])
+def test_deterministic_values_at_time_k_are_the_noise_free_sums_with_the_rewards_of_k(k):
+    det = make_controller("deterministic", integrator(), tracking(), horizon=N)
+    values = det.sequence_values(k, np.array([0.7]))
+    U = (-1.0, 0.0, 1.0)
+    for seq in itertools.product(range(3), repeat=N):
+        x, v = 0.7, 0.0
+        for n, i in enumerate(seq):
+            v += npdf(x, reference(k + n), S2) + TABLE[i]
+            x += U[i]
+        v += npdf(x, reference(k + N), S2)
+        assert values[seq] == pytest.approx(v, rel=1e-12)
+
+
+def test_particle_values_at_time_k_agree_with_the_exact_values_within_their_sampling_error():
+    part = make_controller("particle", integrator(), tracking(), horizon=N, n_particles=20_000)
+    part.reset(np.random.default_rng(7))
+    belief = GaussianMixture([1.0], [[2.0]], [[[0.25]]])
+    returns = part.particle_returns(3, belief)
+    se = returns.std(axis=-1, ddof=1) / np.sqrt(returns.shape[-1])
+    err = returns.mean(axis=-1) - exact_values(3, 2.0, 0.25)
+    assert np.max(np.abs(err) / se) < 4.5          # 27 sequences at 4.5 standard errors
+
+
+def receding_horizon_optimum(x0: float, steps: int) -> list:
+    """The deterministic receding-horizon inputs on the noise-free integrator, by plain search."""
+    U, x, out = (-1.0, 0.0, 1.0), x0, []
+    for k in range(steps):
+        best, arg = -np.inf, None
+        for seq in itertools.product(range(3), repeat=N):
+            xx, v = x, 0.0
+            for n, i in enumerate(seq):
+                v += npdf(xx, reference(k + n), S2) + TABLE[i]
+                xx += U[i]
+            v += npdf(xx, reference(k + N), S2)
+            if v > best + 1e-12:
+                best, arg = v, seq[0]
+        out.append(arg)
+        x += U[arg]
+    return out
+
+
+def test_the_deterministic_closed_loop_follows_the_reference_as_a_plain_search_does():
+    system = System(dynamics=lambda x, u: x + u, state_dim=1, inputs=[-1.0, 0.0, 1.0], process_noise=[[1e-12]],
+                    measurement_noise=[[1e-12]])
+    det = make_controller("deterministic", system, tracking(), horizon=N)
+    det.reset(0)
+    x, chosen = 0.0, []
+    for k in range(10):
+        i = det.step(k, [x]).input_index
+        chosen.append(i)
+        x += system.inputs[i, 0]
+    want = receding_horizon_optimum(0.0, 10)
+    assert chosen == want
+    # and it is the behaviour asked for: hold at 0 until the plan sees the step, then climb to 3
+    assert want[:2] == [1, 1] and 2 in want[2:5] and x == 3.0
+
+
+@pytest.mark.parametrize("k", [0, 3, 4])
+def test_tree_search_closed_loop_decision_is_the_exact_optimum_at_time_k(k):
+    tree = make_controller("stochastic-tree", integrator(), tracking(), horizon=N, placement="moment-matched",
+                           estimator={"name": "ekf", "initial_mean": [0.5], "initial_cov": [[0.04]]})
+    tree.reset(1)
+    for j in range(k):                # the filter must reach k in order
+        tree.step(j, [0.5])
+    belief = tree.estimator.update(k, np.array([0.5]))
+    want = np.unravel_index(np.argmax(exact_values(k, float(belief.means[0, 0]), float(belief.covs[0, 0, 0]))),
+                            (3,) * N)[0]
+    values = tree.sequence_values(k, belief)
+    assert np.unravel_index(np.argmax(values), values.shape)[0] == want
+
+
+# ------------------------------------------------------------------ studies
+def tv_study(**changes):
+    base = dict(experiment="tv-integrator", system=integrator, reward=tracking, initial=UniformBox([-0.5], [0.5]),
+                controllers=["deterministic", ("stochastic-tree", {"points_per_axis": 3})],
+                baseline="deterministic", runs=3, steps=8, seed=5, horizon=N)
+    base.update(changes)
+    return Study(**base)
+
+
+def test_a_study_scores_the_true_state_at_time_k_with_the_reward_of_time_k(tmp_path):
+    out = tmp_path / "tv"
+    run_study(tv_study(), out, workers=1)
+    _, records, _ = load_results(out)
+    for label, runs in records.items():
+        for rec in runs:
+            assert rec.status == "ok"
+            x = rec.states[:-1, 0]
+            want = [npdf(x[k], reference(k), S2) + TABLE[rec.input_indices[k]] for k in range(8)]
+            np.testing.assert_allclose(rec.rewards, want, rtol=1e-12, err_msg=label)
+
+
+def later_step():
+    # the tracking reward but for the reference after the step: 3.5 from k = 9 on
+    return TimeVariantReward(lambda k: StageReward(peak(reference(k) if k < 9 else 3.5), input_table=TABLE))
+
+
+def much_later_step():
+    return TimeVariantReward(lambda k: StageReward(peak(reference(k) if k < 11 else 3.5), input_table=TABLE))
+
+
+def test_a_study_is_another_one_when_the_reward_changes_at_a_time_its_plans_reach():
+    # steps 8, N = 3: the last plan starts at 7 and ends with the terminal reward of time 10
+    base = tv_study().identity
+    assert tv_study(reward=later_step).identity != base
+    assert tv_study(reward=much_later_step).identity == base
+
+
+def test_the_report_draws_a_1d_time_variant_reward_over_the_steps():
+    fig = reward_figure(tv_study(), {"initial": {"low": [-0.5], "high": [0.5]}})
+    ax = fig.axes[0]
+    assert ax.get_xlabel() == "step k"
+    ks, peaks = ax.get_lines()[0].get_data()
+    np.testing.assert_array_equal(ks, np.arange(8))
+    # the largest reward at each k sits on the reference (to the plotting grid's spacing)
+    lo, hi = ax.get_ylim()
+    spacing = (hi - lo) / 160
+    assert np.max(np.abs(peaks - [reference(k) if lo <= reference(k) <= hi else np.clip(reference(k), lo, hi)
+                                  for k in ks])) <= spacing
