@@ -15,7 +15,8 @@ comparable with the tree searches.) A belief with several components is collapse
 moments first.
 
 Two controllers, each building its NLP solver **once** (``nlpsol`` with m, P and k as
-parameters), warm-started from its previous solution shifted by one stage:
+parameters, and for a time-variant reward its numbers too), warm-started from its previous
+solution shifted by one stage:
 
 - ``ekf-ipopt``: u_n continuous in the box [min U, max U] (per input component), g^u
   interpolated piecewise-linearly over U with its kinks slightly rounded (``KINK_SMOOTHING``;
@@ -57,6 +58,14 @@ therefore maximises J / s with s = min(1, max |J| over the constant sequences u_
 is finite) (1 if there is none, or it is 0), a parameter of the solver built once: an objective below 1 is brought to order 1,
 a larger one is left to IPOPT's own scaling. Diagnostic ``objective_scale``.
 
+Time-variant rewards: with a ``TimeVariantReward`` the plan at time k has the stage rewards of
+times k … k + N - 1 and the terminal reward of k + N (``plan_reward(k)``). Every time has the
+structure of time 0, so the weights, means, covariances and points of those N + 1 state rewards
+and the N input tables become solver parameters theta (after m, P and k), filled at each step;
+the solver is still built once. With input tables ekf-bonmin then uses the one-hot formulation
+(the tables of later times need not be affine), and ekf-ipopt refuses a vector input. A plain
+``Reward`` keeps its numbers as constants of the objective, as before.
+
 Solver failure is not a crash: the decision's ``fell_back``/``fallback_reason`` carry the
 solver status (that of the usual start, when no start succeeded) and the input comes from an
 exhaustive numpy search over U^N of the same objective (``ekf_sequence_values``) when
@@ -80,6 +89,7 @@ import signal
 import sys
 import threading
 from collections.abc import Mapping
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
@@ -87,6 +97,7 @@ import numpy as np
 from nmpc_compare._validation import as_float_array, check_positive_int
 from nmpc_compare.interface import Choice, Controller, register_controller
 from nmpc_compare.kalman import EKFEstimator
+from nmpc_compare.rewards import REWARD_TYPES
 
 __all__ = ["EKFIpoptNMPC", "EKFBonminNMPC", "ekf_objective", "ekf_sequence_values", "spread_members",
            "EXHAUSTIVE_LIMIT", "BBB_OPTIONS", "BONMIN_REFUSED"]
@@ -136,11 +147,20 @@ def _expect_gaussians(g, m: np.ndarray, P: np.ndarray) -> np.ndarray:
     return g.expect_under_gm(np.ones((B, 1)), m[:, None, :], P[:, None, :, :])
 
 
+def _plan(reward, k: int, horizon: int):
+    """The ``Reward`` of the plan that starts at time k (``reward.at(k, horizon)``)."""
+    if not isinstance(reward, REWARD_TYPES):
+        raise TypeError(f"reward must be a Reward or TimeVariantReward, got {type(reward).__name__}")
+    return reward.at(k, horizon)
+
+
 def ekf_sequence_values(system, reward, mean, cov, k: int, horizon: int) -> np.ndarray:
-    """EKF-linearised expected total reward of every sequence in U^N, as (|U|,)*N (numpy).
+    """EKF-linearised expected total reward of every sequence in U^N, as (|U|,)*N (numpy), of the
+    plan that starts at time k (a ``TimeVariantReward``'s stages k … k + N - 1).
 
     The tree is expanded level by level as one batch (|U|^n nodes at level n).
     """
+    reward = _plan(reward, k, horizon)
     nu, U = system.n_inputs, system.inputs
     m = np.asarray(mean, dtype=float)[None]
     P = np.asarray(cov, dtype=float)[None]
@@ -161,7 +181,8 @@ def ekf_sequence_values(system, reward, mean, cov, k: int, horizon: int) -> np.n
 
 
 def ekf_objective(system, reward, m, P, k: int, input_indices) -> float:
-    """EKF-linearised expected total reward of one index sequence (N,) from N(m, P) (numpy)."""
+    """EKF-linearised expected total reward of one index sequence (N,) from N(m, P) (numpy), with
+    the reward of the plan that starts at time k (N = the sequence's length)."""
     idx = np.asarray(input_indices)
     if idx.ndim != 1 or idx.size == 0 or not np.issubdtype(idx.dtype, np.integer):
         raise ValueError(f"input_indices must be a non-empty 1-D integer sequence, got {input_indices!r}")
@@ -170,6 +191,7 @@ def ekf_objective(system, reward, m, P, k: int, input_indices) -> float:
     m = system.check_state(m, "m")[None]
     P = as_float_array(P, "P", shape=(system.state_dim, system.state_dim))[None]
     horizon = idx.size
+    reward = _plan(reward, k, horizon)
     value = float(_expect_gaussians(reward.stage(0).state, m, P)[0])
     for n, i in enumerate(idx):
         u = system.inputs[i][None]
@@ -202,13 +224,98 @@ def _gauss(diff, S):
 
 
 def _expected_reward_sym(g, m, P):
-    """Closed-form E{g} under N(m, P), symbolic."""
+    """Closed-form E{g} under N(m, P), symbolic; ``g`` a MixtureFunction (its numbers become
+    constants of the expression) or a ``_SymbolicMixture`` (they are solver parameters)."""
+    if isinstance(g, _SymbolicMixture):
+        gm = zip(g.gm_weights, g.gm_means, g.gm_covs)
+        dm = zip(g.dm_weights, g.dm_points)
+    else:
+        gm = ((float(v), ca.DM(n), ca.DM(D)) for v, n, D in zip(g.gm_weights, g.gm_means, g.gm_covs))
+        dm = ((float(v), ca.DM(p)) for v, p in zip(g.dm_weights, g.dm_points))
     total = 0
-    for v, n, D in zip(g.gm_weights, g.gm_means, g.gm_covs):
-        total = total + float(v) * _gauss(m - ca.DM(n), P + ca.DM(D))
-    for v, p in zip(g.dm_weights, g.dm_points):
-        total = total + float(v) * _gauss(ca.DM(p) - m, P)
+    for v, n, D in gm:
+        total = total + v * _gauss(m - n, P + D)
+    for v, p in dm:
+        total = total + v * _gauss(p - m, P)
     return total
+
+
+@dataclass(frozen=True)
+class _SymbolicMixture:
+    """A state reward whose numbers are symbols: weights (scalars), means and points (d, 1),
+    covariances (d, d), one entry per component, as lists."""
+
+    gm_weights: list
+    gm_means: list
+    gm_covs: list
+    dm_weights: list
+    dm_points: list
+
+
+class _PlanParameters:
+    """The numbers of a plan's reward as one parameter vector theta of fixed size (the
+    time-variant path; module docstring, "Time-variant rewards").
+
+    Layout: for each of the N + 1 state rewards (stages 0 … N-1, then the terminal) its GM
+    weights (L,), means (L, d) row by row, covariances (L, d, d) each column-major, DM weights
+    (M,) and points (M, d) row by row; then, if the reward has input tables, the N tables (|U|,)
+    one after the other. ``plan``: the plan at time 0, whose structure every time shares;
+    ``offset``: where theta starts in the solver's parameter vector (entries after it, such as
+    the objective scale, do not move it).
+    """
+
+    def __init__(self, plan, horizon: int, n_inputs: int, offset: int):
+        self.horizon, self.n_inputs, self.offset = horizon, n_inputs, int(offset)
+        self.dim = plan.dim
+        self.has_tables = plan.stage(0).input_table is not None
+        first, term = plan.stage(0).state, plan.terminal
+        self.counts = [(first.n_gm, first.n_dm)] * horizon + [(term.n_gm, term.n_dm)]
+        d = self.dim
+        per = [L * (1 + d + d * d) + M * (1 + d) for L, M in self.counts]
+        self.table_offset = int(sum(per))
+        self.size = self.table_offset + (horizon * n_inputs if self.has_tables else 0)
+        self.symbol = ca.SX.sym("reward", self.size)
+        sym, o = self.symbol, 0
+        self.state_rewards = []
+        for L, M in self.counts:
+            w = [sym[o + i] for i in range(L)]
+            o += L
+            means = [sym[o + i * d:o + (i + 1) * d] for i in range(L)]
+            o += L * d
+            covs = [ca.reshape(sym[o + i * d * d:o + (i + 1) * d * d], d, d) for i in range(L)]
+            o += L * d * d
+            v = [sym[o + j] for j in range(M)]
+            o += M
+            points = [sym[o + j * d:o + (j + 1) * d] for j in range(M)]
+            o += M * d
+            self.state_rewards.append(_SymbolicMixture(w, means, covs, v, points))
+        if self.has_tables:
+            t = sym[self.table_offset:]
+            self.input_tables = [t[n * n_inputs:(n + 1) * n_inputs] for n in range(horizon)]
+        else:                                    # g^u = 0 at every time: constants
+            self.input_tables = [np.zeros(n_inputs) for _ in range(horizon)]
+
+    def values(self, plan) -> np.ndarray:
+        """theta for the plan ``plan`` (a ``Reward`` with the structure of time 0's)."""
+        N = self.horizon
+        parts = []
+        for g in [plan.stage(n).state for n in range(N)] + [plan.terminal]:
+            parts += [g.gm_weights, g.gm_means.reshape(-1), np.swapaxes(g.gm_covs, 1, 2).reshape(-1),
+                      g.dm_weights, g.dm_points.reshape(-1)]
+        if self.has_tables:
+            parts += [plan.stage(n).input_values(self.n_inputs) for n in range(N)]
+        theta = np.concatenate(parts)
+        if theta.shape != (self.size,):         # TimeVariantReward keeps the structure; a guard
+            raise ValueError(f"reward: the plan's reward has {theta.size} numbers, but the solver was built for "
+                             f"{self.size} (the structure of time 0)")
+        return theta
+
+    def tables(self, params: np.ndarray) -> np.ndarray:
+        """The N input tables (N, |U|) in a solver parameter vector (theta at ``offset``)."""
+        if not self.has_tables:
+            return np.zeros((self.horizon, self.n_inputs))
+        start = self.offset + self.table_offset
+        return np.asarray(params[start:start + self.horizon * self.n_inputs]).reshape(self.horizon, self.n_inputs)
 
 
 #: The input reward's kinks are rounded over this share of the smallest knot spacing, so that
@@ -240,6 +347,27 @@ def _piecewise_linear(knots: np.ndarray, values: np.ndarray):
             if change != 0.0:
                 v = u - float(s[i])
                 out = out + change * 0.5 * (v + ca.sqrt(v * v + eps * eps))
+        return out
+    return f
+
+
+def _piecewise_linear_sym(knots: np.ndarray, values):
+    """``_piecewise_linear`` for table values that are symbols (``values`` (|U|,) SX, solver
+    parameters): the same interpolant with the same rounding, each kink's slope change a symbol
+    (a kink without one adds 0 x its rounding)."""
+    order = np.argsort(knots)
+    s = knots[order]
+    t = [values[int(i)] for i in order]
+    if s.size == 1:
+        return lambda u: t[0]
+    slopes = [(t[i + 1] - t[i]) / float(s[i + 1] - s[i]) for i in range(s.size - 1)]
+    eps = KINK_SMOOTHING * float(np.min(np.diff(s)))
+
+    def f(u):
+        out = t[0] + slopes[0] * (u - float(s[0]))
+        for i in range(1, s.size - 1):
+            v = u - float(s[i])
+            out = out + (slopes[i] - slopes[i - 1]) * 0.5 * (v + ca.sqrt(v * v + eps * eps))
         return out
     return f
 
@@ -367,6 +495,19 @@ class _EKFNMPCBase(Controller):
         self._P_sym = ca.SX.sym("P", d, d)
         self._k_sym = ca.SX.sym("k")
         self._p_sym = ca.vertcat(self._m_sym, ca.vec(self._P_sym), self._k_sym)
+        # the reward's numbers: constants of the objective for a Reward (as they always were),
+        # solver parameters theta for a TimeVariantReward, filled at each step from plan_reward(k)
+        N, nu = self.horizon, system.n_inputs
+        if reward.time_variant:
+            self._plan_parameters = _PlanParameters(self.plan_reward(0), N, nu, offset=self._p_sym.numel())
+            self._p_sym = ca.vertcat(self._p_sym, self._plan_parameters.symbol)
+            self._state_rewards = self._plan_parameters.state_rewards
+            self._input_tables = self._plan_parameters.input_tables
+        else:
+            self._plan_parameters = None
+            self._state_rewards = [reward.stage(n).state for n in range(N)] + [reward.terminal]
+            self._input_tables = [reward.stage(n).input_values(nu) for n in range(N)]
+            self._tables = np.array(self._input_tables)                           # (N, |U|)
         self.solver_constructions = 0
         x, f, g = self._formulate()
         self._objective_fn = ca.Function(self.name.replace("-", "_") + "_objective", [x, self._p_sym], [f])
@@ -392,7 +533,7 @@ class _EKFNMPCBase(Controller):
         """J in symbols, given u_n = u_of(n) (m,) and the input reward gu_of(n)."""
         fns = self.system.casadi_functions
         m, P = self._m_sym, self._P_sym
-        J = _expected_reward_sym(self.reward.stage(0).state, m, P)
+        J = _expected_reward_sym(self._state_rewards[0], m, P)
         for n in range(self.horizon):
             u = u_of(n)
             kn = self._k_sym + n
@@ -401,8 +542,7 @@ class _EKFNMPCBase(Controller):
             m = fns["a"](m, u, kn)
             P = ca.mtimes([A, P, A.T]) + Q
             J = J + gu_of(n)
-            g = self.reward.stage(n + 1).state if n + 1 < self.horizon else self.reward.terminal
-            J = J + _expected_reward_sym(g, m, P)
+            J = J + _expected_reward_sym(self._state_rewards[n + 1], m, P)    # [N]: the terminal
         return J
 
     def _merged_options(self, opts: dict) -> dict:
@@ -465,7 +605,18 @@ class _EKFNMPCBase(Controller):
         return None
 
     def _params(self, k, m, P) -> np.ndarray:
-        return np.concatenate([m, np.asarray(P, dtype=float).reshape(-1, order="F"), [float(k)]])
+        """The solver's parameters at time k from N(m, P) (but for the objective scale): m, P
+        (column-major), k, and for a time-variant reward theta of ``plan_reward(k)``."""
+        params = np.concatenate([m, np.asarray(P, dtype=float).reshape(-1, order="F"), [float(k)]])
+        if self._plan_parameters is None:
+            return params
+        return np.concatenate([params, self._plan_parameters.values(self.plan_reward(k))])
+
+    def _exact_tables(self, params) -> np.ndarray:
+        """The plan's input tables g^u_n(U_i) (N, |U|) for the parameters ``params``."""
+        if self._plan_parameters is None:
+            return self._tables
+        return self._plan_parameters.tables(params)
 
     def objective_scale(self, params) -> float:
         """s of the module docstring's "Objective scale": min(1, max |J| over the constant
@@ -508,7 +659,7 @@ class _EKFNMPCBase(Controller):
     def _fallback(self, k, m, P, reason: str, diagnostics: dict) -> Choice:
         nu, N = self.system.n_inputs, self.horizon
         if nu ** N <= EXHAUSTIVE_LIMIT:
-            values = ekf_sequence_values(self.system, self.reward, m, P, k, N)
+            values = ekf_sequence_values(self.system, self.plan_reward(k), m, P, k, N)
             flat = int(np.argmax(values))
             seq = np.array(np.unravel_index(flat, values.shape))
             how = "exhaustive search over U^N"
@@ -516,7 +667,7 @@ class _EKFNMPCBase(Controller):
             prev = self._previous_plan
             seq = np.zeros(N, dtype=int) if prev is None else np.concatenate([prev[1:], prev[-1:]])
             how = "previous plan shifted" if prev is not None else "first input of U"
-        value = ekf_objective(self.system, self.reward, m, P, k, seq)
+        value = ekf_objective(self.system, self.plan_reward(k), m, P, k, seq)
         self._remember(seq)
         diagnostics.update(sequence=[int(i) for i in seq], fallback=how)
         return Choice(input_index=int(seq[0]), predicted_value=value, fell_back=True,
@@ -603,20 +754,25 @@ class EKFIpoptNMPC(_EKFNMPCBase):
 
     def _formulate(self):
         sysm, N = self.system, self.horizon
-        nu, mdim = sysm.n_inputs, sysm.input_dim
-        tables = [self.reward.stage(n).input_values(nu) for n in range(N)]
+        mdim = sysm.input_dim
+        tables = self._input_tables        # (|U|,) each: numbers, or parameters (time-variant)
+        if mdim > 1 and self._plan_parameters is not None and self._plan_parameters.has_tables:
+            raise ValueError("reward: ekf-ipopt interpolates the input reward g^u over U only for scalar inputs, "
+                             "and a time-variant reward with input tables may have nonzero ones at later times; "
+                             "use ekf-bonmin for a vector input with an input table, or give input_table=None")
         if mdim > 1 and any(np.any(t != 0) for t in tables):
             raise ValueError("ekf-ipopt interpolates the input reward g^u over U only for scalar inputs; "
                              "use ekf-bonmin for a vector input with an input table")
         u = ca.SX.sym("u", mdim, N)
         if mdim == 1:
-            interp = [_piecewise_linear(sysm.inputs[:, 0], t) for t in tables]
+            interp = [_piecewise_linear(sysm.inputs[:, 0], t) if isinstance(t, np.ndarray)
+                      else _piecewise_linear_sym(sysm.inputs[:, 0], t) for t in tables]
             gu_of = (lambda n: interp[n](u[0, n]))
         else:
             gu_of = (lambda n: 0.0)
         J = self._objective_sym(lambda n: u[:, n], gu_of)
         # members of U are scored on the exact table: the state part here, plus the table values
-        self._tables = np.array(tables)                                           # (N, |U|)
+        # (``_exact_tables``: those of the step's plan)
         self._state_part_fn = ca.Function("ekf_ipopt_state_part", [ca.vec(u), self._p_sym],
                                           [self._objective_sym(lambda n: u[:, n], lambda n: 0.0)])
         self._state_part_maps = {}              # number of sequences -> the mapped function
@@ -642,7 +798,7 @@ class EKFIpoptNMPC(_EKFNMPCBase):
             fn = self._state_part_maps[S] = self._state_part_fn.map(S)
         decisions = self.system.inputs[seqs].reshape(S, -1).T                      # (N m, S)
         state = np.asarray(fn(decisions, params)).reshape(S)
-        return state + self._tables[np.arange(self.horizon), seqs].sum(axis=1)
+        return state + self._exact_tables(params)[np.arange(self.horizon), seqs].sum(axis=1)
 
     def _decision_from_sequence(self, idx):
         return self.system.inputs[idx].T.reshape(-1, order="F")
@@ -821,13 +977,17 @@ class EKFBonminNMPC(_EKFNMPCBase):
 
     # formulation ---------------------------------------------------------------------
     def _ordinal_inputs(self) -> bool:
-        """Whether U is an evenly spaced scalar grid and every stage's g^u is affine over it."""
+        """Whether U is an evenly spaced scalar grid and every stage's g^u is affine over it (at
+        every time: a time-variant reward's later tables are unknown here, so one with input
+        tables is not, one without is when U is)."""
         U = self.system.inputs
         if U.shape[1] != 1 or U.shape[0] < 2:
             return False
+        if any(not isinstance(t, np.ndarray) for t in self._input_tables):   # parameters (time-variant)
+            return False
         ranks = np.arange(U.shape[0])
         order = np.argsort(U[:, 0], kind="stable")
-        rows = [U[order, 0]] + [self.reward.stage(n).input_values(U.shape[0])[order] for n in range(self.horizon)]
+        rows = [U[order, 0]] + [t[order] for t in self._input_tables]
         for v in rows:
             affine = v[0] + (v[-1] - v[0]) / (v.size - 1) * ranks
             if not np.allclose(v, affine, rtol=0.0, atol=1e-12 * (float(np.abs(v).max()) or 1.0)):
@@ -843,7 +1003,7 @@ class EKFBonminNMPC(_EKFNMPCBase):
             self._rank = np.argsort(self._order)                           # index into U -> z
             s = sysm.inputs[self._order, 0]
             du = (s[-1] - s[0]) / (nu - 1)
-            tables = [self.reward.stage(n).input_values(nu)[self._order] for n in range(N)]
+            tables = [t[self._order] for t in self._input_tables]       # numbers (``_ordinal_inputs``)
             slopes = [(t[-1] - t[0]) / (nu - 1) for t in tables]
             z = ca.SX.sym("z", N)
             J = self._objective_sym(lambda n: float(s[0]) + du * z[n],
@@ -855,7 +1015,7 @@ class EKFBonminNMPC(_EKFNMPCBase):
         self.formulation = "one-hot"
         b = ca.SX.sym("b", nu, N)
         U = ca.DM(sysm.inputs)                                        # (nu, m)
-        tables = [ca.DM(self.reward.stage(n).input_values(nu)) for n in range(N)]
+        tables = [ca.DM(t) if isinstance(t, np.ndarray) else t for t in self._input_tables]   # or parameters
         J = self._objective_sym(lambda n: ca.mtimes(U.T, b[:, n]), lambda n: ca.dot(tables[n], b[:, n]))
         g = ca.sum1(b).T                                              # (N,): one input per stage
         self._n_discrete = nu * N
