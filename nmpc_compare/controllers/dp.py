@@ -16,10 +16,15 @@ so that the online cost does not depend on N. A belief whose predictions have li
 on the grid sees only the GM part of J_1; it is detected and the step falls back to the
 tree search, with the reason in the decision.
 
-A time-variant system (a_k, Q_k) needs one value function per start time k: each records the
-k it was built for (``ValueFunction.start_time``; None for a time-invariant system, whose one
-serves every k), and the fingerprint that refuses a value function built for something else
-probes a_k and Q_k at every time its plan covers.
+The plans differ by start time k when the system is time-variant (a_k, Q_k) or the reward is
+(a ``TimeVariantReward``: the plan that starts at k has the stages k … k + N - 1 and the terminal
+of k + N, ``reward.at(k, N)``). Then one value function is built per start time k, from that
+plan: each records the k it was built for (``ValueFunction.start_time``; None when neither
+varies, and the one value function serves every k), and the fingerprint that refuses a value
+function built for something else probes a_k and Q_k at every time its plan covers and hashes
+the plan's reward. What depends on the system's noise alone (the default grid, the
+constant-noise fast paths, the checks of a grid too coarse for later noise) stays as for the
+system: a time-variant reward on a time-invariant system keeps its constant-noise fast paths.
 """
 
 from __future__ import annotations
@@ -41,7 +46,7 @@ from .._validation import check_belief as _check_belief
 from .._validation import check_positive_float, check_positive_int
 from ..interface import Choice, Controller, register_controller, search_fits
 from ..mixtures import MixtureFunction
-from ..rewards import Reward
+from ..rewards import REWARD_TYPES, Reward, TimeVariantReward
 from ..systems import System
 from ..transition import MAX_GRID_POINTS, FixedGrid, OnlinePlacement, predict_online
 from .tree_search import StochasticTreeSearch
@@ -77,6 +82,17 @@ _META_KEYS = ("system", "reward", "grid", "horizon", "start_time")
 #: How the system is probed (``meta["fingerprint"]``). 1: one random input per probe point
 #: (files written before version 2, which record no version); 2: every input at every point.
 _FINGERPRINT_VERSION = 2
+
+
+def _plans_differ(system: System, reward) -> bool:
+    """Whether the plans differ by start time k (a time-variant system or reward): then every
+    start time has a value function of its own."""
+    return bool(system.time_variant or reward.time_variant)
+
+
+def _what_varies(system: System, reward) -> str:
+    """"system", "reward" or "system and reward": what makes the plans differ by start time."""
+    return " and ".join(w for w, tv in (("system", system.time_variant), ("reward", reward.time_variant)) if tv)
 
 
 def _check_start_time(k, name: str) -> int:
@@ -144,15 +160,17 @@ def _as_grid(grid, system: System, horizon: int = 1) -> FixedGrid:
     return grid
 
 
-def _fingerprint(system: System, reward: Reward, grid: FixedGrid, horizon: int, k0: int = 0, *,
-                 probe_horizon: int | None = None, version: int = _FINGERPRINT_VERSION) -> dict:
+def _fingerprint(system: System, reward: Reward | TimeVariantReward, grid: FixedGrid, horizon: int,
+                 k0: int = 0, *, probe_horizon: int | None = None, version: int = _FINGERPRINT_VERSION) -> dict:
     """Hashes identifying what a value function was built for.
 
     The system's a and Q are probed at 16 points of the grid's box under every input (version
     2; version 1, kept to check old files, under one random input per point). A time-invariant
-    system is probed at k = 0, and its value function serves every start time (``start_time``
-    None); a time-variant one at every time k0 … k0 + N - 1 of the plan that starts at k0
-    (``start_time`` k0; N is ``probe_horizon``, by default ``horizon``).
+    system is probed at k = 0; a time-variant one at every time k0 … k0 + N - 1 of the plan
+    that starts at k0 (N is ``probe_horizon``, by default ``horizon``). A time-variant reward is
+    hashed as the plan's reward ``reward.at(k0, N)`` (its stages k0 … k0 + N - 1 and terminal of
+    k0 + N), a plain one as itself. ``start_time`` is k0 when the system or the reward is
+    time-variant, else None: that value function serves every start time.
     """
     rng = np.random.default_rng(20070709)
     lo, hi = grid.points.min(axis=0), grid.points.max(axis=0)
@@ -174,16 +192,20 @@ def _fingerprint(system: System, reward: Reward, grid: FixedGrid, horizon: int, 
             h.update(np.round(a, 10).tobytes())
         return h.hexdigest()[:16]
 
+    if reward.time_variant:   # the plan of the value function's own horizon: another horizon shows alone
+        plan, n_stages = reward.at(k0, n_probe), n_probe
+    else:
+        plan, n_stages = reward, (horizon if reward.is_stage_dependent else 1)
     rparts = []
-    for n in range(horizon if reward.is_stage_dependent else 1):
-        st = reward.stage(n)
+    for n in range(n_stages):
+        st = plan.stage(n)
         rparts += [st.state.gm_weights, st.state.gm_means, st.state.gm_covs, st.state.dm_weights,
                    st.state.dm_points, st.input_values(system.n_inputs)]
-    t = reward.terminal
+    t = plan.terminal
     rparts += [t.gm_weights, t.gm_means, t.gm_covs, t.dm_weights, t.dm_points]
     meta = {"system": digest(parts), "reward": digest(rparts),
             "grid": digest([grid.points, grid.weights]), "horizon": int(horizon),
-            "start_time": int(k0) if system.time_variant else None}
+            "start_time": int(k0) if _plans_differ(system, reward) else None}
     if version >= 2:
         meta["fingerprint"] = int(version)
     return meta
@@ -206,8 +228,9 @@ class ValueFunction:
 
     @property
     def start_time(self) -> int | None:
-        """The time k of stage 0 of the plan this serves (a time-variant system's), or None: a
-        time-invariant system's, which serves every k."""
+        """The time k of stage 0 of the plan this serves (when the system or the reward is
+        time-variant), or None: a time-invariant system's with a time-invariant reward, which
+        serves every k."""
         return self.meta.get("start_time")
 
     def J(self, n: int) -> MixtureFunction:
@@ -230,7 +253,7 @@ class ValueFunction:
         atomic_write(os.fspath(path), buffer.getvalue(), suffix=".npz.part")
 
     @classmethod
-    def load(cls, path, system: System | None = None, reward: Reward | None = None,
+    def load(cls, path, system: System | None = None, reward: Reward | TimeVariantReward | None = None,
              grid: FixedGrid | None = None, horizon: int | None = None, *,
              k0: int | None = None) -> "ValueFunction":
         """Read a saved value function; refuse a corrupt file or one built for something else.
@@ -276,27 +299,38 @@ class ValueFunction:
             vf.check_matches(system, reward, grid if grid is not None else g, horizon if horizon else N, k0=k0)
         return vf
 
-    def check_matches(self, system: System, reward: Reward, grid: FixedGrid, horizon: int, *,
-                      k0: int | None = None) -> None:
+    def check_matches(self, system: System, reward: Reward | TimeVariantReward, grid: FixedGrid, horizon: int,
+                      *, k0: int | None = None) -> None:
         """Refuse this value function for another system, reward, grid, horizon or start time.
 
-        ``k0``: the start time it is to serve. A time-variant system's value function serves
-        only the one it was built for; None checks it against the one it records. A
-        time-invariant system's serves every k0.
+        ``k0``: the start time it is to serve. With a time-variant system or reward the value
+        function serves only the start time it was built for; None checks it against the one it
+        records. Otherwise it serves every k0.
         """
         if k0 is not None:
             k0 = _check_start_time(k0, "k0")
-        if system.time_variant:
+        if not isinstance(reward, REWARD_TYPES):
+            raise TypeError(f"reward must be a Reward or TimeVariantReward, got {type(reward).__name__}")
+        if _plans_differ(system, reward):
+            what = _what_varies(system, reward)
             if self.start_time is None:
-                raise ValueError("value function records no start time (it was built for a time-invariant "
-                                 "system, or saved before start times were recorded), but the system is "
-                                 "time-variant and needs the one built for its start time k: "
-                                 "build_value_function(..., k0=k)")
+                raise ValueError(f"value function records no start time (it was built for a time-invariant "
+                                 f"system and reward, or saved before start times were recorded), but the "
+                                 f"{what} {'are' if ' and ' in what else 'is'} time-variant and needs the one "
+                                 f"built for its start time k: build_value_function(..., k0=k)")
             if k0 is not None and k0 != self.start_time:
                 raise ValueError(f"value function was built for start time k = {self.start_time}, not "
-                                 f"k = {k0}; a time-variant system needs the one of each start time")
+                                 f"k = {k0}; a time-variant {what} needs the one of each start time")
             k0 = self.start_time
         elif self.start_time is not None:
+            # told apart by the system's probes (made at k = 0 alone for a time-invariant one)
+            same_system = self.meta.get("system") == _fingerprint(
+                system, reward, grid, horizon, probe_horizon=self.horizon,
+                version=self.meta.get("fingerprint", 1))["system"]
+            if same_system:
+                raise ValueError(f"value function was built for start time k = {self.start_time} of a "
+                                 "time-variant reward, but the reward is time-invariant (and so is the "
+                                 "system): one value function, built for it, serves every start time")
             raise ValueError(f"value function was built for start time k = {self.start_time} of a "
                              "time-variant system, but the system is time-invariant")
         # the system is probed at the times this value function covers, so that another horizon
@@ -444,7 +478,10 @@ def _costs(system: System, grid: FixedGrid, horizon: int, points_per_axis: int, 
 
 
 def _refuse_costly(system: System, grid: FixedGrid, horizon: int, points_per_axis: int, built: bool,
-                   k0: int = 0) -> None:
+                   k0: int = 0, per_start: bool = False) -> None:
+    """Refuse a DP whose online step or offline build would cost too much (``per_start``: the
+    plans differ by start time for another reason than the system, a time-variant reward, so
+    that the build is repeated for every start time; it only changes the message)."""
     online, build, reach, windowed = _costs(system, grid, horizon, points_per_axis, k0)
     if not online and not build:
         return
@@ -462,7 +499,8 @@ def _refuse_costly(system: System, grid: FixedGrid, horizon: int, points_per_axi
                          f"{MAX_ONLINE_KERNELS:.0e} pairwise kernels' worth; {fix}")
     kept = _transition_matrix_kept(system, grid, horizon)
     if not built and (build if kept else build * scale) > MAX_BUILD_KERNELS:
-        every = " (and again for every start time of a time-variant system)" if system.time_variant else ""
+        every = (f" (and again for every start time of a time-variant "
+                 f"{'system' if system.time_variant else 'reward'})" if system.time_variant or per_start else "")
         raise ValueError(f"grid: with process noise that varies with x, u or k, the DP build evaluates "
                          f"(N - 2) x |U| x G x {R} = {horizon - 2} x {nu} x {G} x {reach} = {build:.2g} {what} "
                          f"(about {build / rate / 60:.0f} min){every}, more than MAX_BUILD_KERNELS = "
@@ -481,11 +519,14 @@ def _grid_kernel_matrix(grid: FixedGrid, means: np.ndarray, covs: np.ndarray) ->
     return np.exp(kernels.log_normal_pairwise(grid.points, means, covs))
 
 
-def build_value_function(system: System, reward: Reward, horizon: int, grid=None, *, k0: int = 0) -> ValueFunction:
+def build_value_function(system: System, reward: Reward | TimeVariantReward, horizon: int, grid=None, *,
+                         k0: int = 0) -> ValueFunction:
     """Dynamic programming J_N … J_1 on a fixed grid (``k0``: the time of stage 0).
 
-    The result records ``start_time = k0`` for a time-variant system, and None for a
-    time-invariant one (whose value function serves every start time).
+    ``reward``: a ``Reward``, or a ``TimeVariantReward``, of which the plan that starts at k0 is
+    used, ``reward.at(k0, horizon)`` (stages k0 … k0 + N - 1, terminal of k0 + N). The result
+    records ``start_time = k0`` when the system or the reward is time-variant, and None when
+    neither is (that value function serves every start time).
 
     For a time-invariant system the grid is a finite Markov chain: the kernel matrix
     T_u[i, j] = N(mu_j; a(mu_i, u), Q(mu_i, u)) and the expected stage rewards are computed
@@ -497,7 +538,12 @@ def build_value_function(system: System, reward: Reward, horizon: int, grid=None
 
     horizon = check_positive_int(horizon, "horizon")
     k0 = _check_start_time(k0, "k0")
-    reward.check(system.state_dim, system.n_inputs, horizon)
+    if not isinstance(system, System):
+        raise TypeError(f"system must be a System, got {type(system).__name__}")
+    if not isinstance(reward, REWARD_TYPES):
+        raise TypeError(f"reward must be a Reward or TimeVariantReward, got {type(reward).__name__}")
+    plan = reward.at(k0, horizon)           # the reward itself, unless it is time-variant
+    plan.check(system.state_dim, system.n_inputs, horizon)
     grid = _as_grid(grid, system, horizon)
     t0 = time.perf_counter()
     mu, omega = grid.points, grid.weights
@@ -537,18 +583,18 @@ def build_value_function(system: System, reward: Reward, horizon: int, grid=None
                 return rest.expect_under_gm(one, m[..., None, :], c[..., None, :, :]) + grid_part
         return J.expect_under_gm(one, m[..., None, :], c[..., None, :, :])
 
-    J = reward.terminal
+    J = plan.terminal
     stages = [J]
     best = None
     for n in range(horizon - 1, 0, -1):
         if T is not None and best is not None:          # J_{n+1} = g_{n+1}^x + grid part
-            g_next = reward.stage(n + 1).state
+            g_next = plan.stage(n + 1).state
             if id(g_next) not in expected_state:
                 expected_state[id(g_next)] = expect(g_next, n)
             z = expected_state[id(g_next)] + T @ (omega * best)                # (|U|, G)
         else:
             z = expect(J, n)                                                   # (|U|, G)
-        stage = reward.stage(n)
+        stage = plan.stage(n)
         best = np.max(stage.input_values(nu)[:, None] + z, axis=0)     # (G,)
         if not np.all(np.isfinite(best)):
             i = int(np.flatnonzero(~np.isfinite(best))[0])
@@ -575,7 +621,7 @@ def _check_model_finite(system: System, mu, means, covs, k: int) -> None:
 
 
 _KINDS = ("a ValueFunction, the path of a saved one, the path of a folder of saved ones, or "
-          "(time-variant system) a mapping {k: ValueFunction or path}")
+          "(time-variant system or reward) a mapping {k: ValueFunction or path}")
 
 
 def _one_value_function(item, label: str, kinds: str = "a ValueFunction or the path of a saved .npz file"):
@@ -605,21 +651,23 @@ def _mapping_start_time(key) -> int:
 
 
 def _value_function_folder(folder, time_variant: bool) -> dict:
-    """{recorded start time: (ValueFunction, label)} from every .npz in ``folder``."""
+    """{recorded start time: (ValueFunction, label)} from every .npz in ``folder``
+    (``time_variant``: whether the plans differ by start time, a time-variant system or reward)."""
     folder = os.fspath(folder)
     names = sorted(n for n in os.listdir(folder) if n.endswith(".npz"))
     if not names:
         raise ValueError(f"value_function: the folder {folder!r} holds no .npz value-function files")
     if not time_variant and len(names) > 1:
         raise ValueError(f"value_function: the folder {folder!r} holds {len(names)} value-function files "
-                         f"({', '.join(names)}), but a time-invariant system uses one for every start time")
+                         f"({', '.join(names)}), but a time-invariant system uses one for every start time "
+                         f"(its reward being time-invariant too)")
     out, where = {}, {}
     for name in names:
         path = os.path.join(folder, name)
         label = f"value_function: {path!r}"
         vf = _one_value_function(path, "value_function")
         k = vf.start_time
-        if k is not None and k in out:      # (None, a time-variant system: refused by the check)
+        if k is not None and k in out:      # (None, when the plans vary: refused by the check)
             raise ValueError(f"value_function: {where[k]!r} and {path!r} both hold start time k = {k}")
         out[k], where[k] = (vf, label), path
     return out
@@ -635,13 +683,14 @@ class DynamicProgrammingController(Controller):
         - a ``ValueFunction``, or the path of one saved by ``ValueFunction.save``;
         - the path of a folder of them, as written by ``save_value_functions`` (every ``*.npz``
           in it is read; each file is placed at the start time it records);
-        - for a time-variant system, a mapping {k: ValueFunction or path} by start time k.
+        - for a time-variant system or reward, a mapping {k: ValueFunction or path} by start time k.
 
-        A time-invariant system's value function serves every k. A time-variant system
-        (a_k, Q_k) needs one per start time k: those not supplied are built on first use of
-        each k, before the step's clock starts, and kept, up to ``MAX_START_TIMES`` (supplied
-        ones are always kept). ``value_function_at(k)`` returns (and if need be builds) the
-        one of start time k; ``save_value_functions(folder)`` saves all that are held.
+        A time-invariant system with a ``Reward`` has one value function, which serves every k.
+        A time-variant system (a_k, Q_k) or a ``TimeVariantReward`` (whose plan at k is
+        ``reward.at(k, N)``) needs one per start time k: those not supplied are built on first
+        use of each k, before the step's clock starts, and kept, up to ``MAX_START_TIMES``
+        (supplied ones are always kept). ``value_function_at(k)`` returns (and if need be
+        builds) the one of start time k; ``save_value_functions(folder)`` saves all that are held.
     grid : the DP grid (FixedGrid, (lower, upper, counts), or None for ``default_grid``, or
         the supplied value functions' grid).
     min_grid_mass : below this predicted mass on the grid (or above 2 - min_grid_mass) the step
@@ -649,7 +698,15 @@ class DynamicProgrammingController(Controller):
         grid or the grid is too coarse for it.
     points_per_axis, placement, spread : the online Dirac placement, as for stochastic-tree.
 
-    Offline once, then reuse (time-variant system)::
+    The fallback (``_fall_back``) is a stochastic-tree of the controller's reward over its own
+    horizon N' <= N (``FALLBACK_SEQUENCES``): from time k it plans with ``reward.at(k, N')``,
+    the first N' stages of the DP's plan and the terminal reward of a plan that ends at k + N'.
+    For a ``Reward`` that is its one terminal g_N, as for any horizon; for a
+    ``TimeVariantReward`` the terminal of time k + N' (the time at which the fallback's last
+    state is scored), not that of k + N, which would score the state at k + N' with the
+    reward of a later time. For N' = N (the paper's N = 4 with |U| = 3) it is the DP's plan.
+
+    Offline once, then reuse (time-variant system or reward)::
 
         dp = DynamicProgrammingController(system, reward, horizon=4)
         for k in range(T):
@@ -675,6 +732,9 @@ class DynamicProgrammingController(Controller):
                  value_function=None, points_per_axis: int = 5, placement: str = "gauss-hermite",
                  spread: float = 2.5, min_grid_mass: float = 0.9):
         super().__init__(system, reward, horizon=horizon, estimator=estimator)
+        #: whether the plans differ by start time (a time-variant system or reward): one value
+        #: function per start time k, else one for every k
+        self._per_start = _plans_differ(system, reward)
         self.min_grid_mass = check_positive_float(min_grid_mass, "min_grid_mass")
         if self.min_grid_mass > 1.0:
             raise ValueError(f"min_grid_mass must be in (0, 1] (a share of probability mass), got {min_grid_mass}")
@@ -682,7 +742,8 @@ class DynamicProgrammingController(Controller):
         if value_function is None:
             self.grid = _as_grid(grid, system, self.horizon)
             self._refuse_coarse(0)                # before the build, which would be for nothing
-            _refuse_costly(system, self.grid, self.horizon, points_per_axis, built=False)
+            _refuse_costly(system, self.grid, self.horizon, points_per_axis, built=False,
+                           per_start=self._per_start)
             vf = build_value_function(system, reward, self.horizon, self.grid)
             self.grid = vf.grid
             self._tables = {0: self._online_tables(vf)}
@@ -696,8 +757,8 @@ class DynamicProgrammingController(Controller):
                 except ValueError as exc:
                     raise ValueError(f"{label}: {exc}") from None
             self.grid = first.grid
-            # built value functions: only the online cost counts here (a time-variant system's
-            # start times that were not supplied are checked when one is to be built)
+            # built value functions: only the online cost counts here (when the plans differ by
+            # start time, those that were not supplied are checked when one is to be built)
             _refuse_costly(system, self.grid, self.horizon, points_per_axis, built=True)
             self._tables = {(k or 0): self._online_tables(vf) for k, (vf, _) in sorted(given.items())}
         self._kept = dict(self._tables)          # never dropped when MAX_START_TIMES is reached
@@ -719,12 +780,13 @@ class DynamicProgrammingController(Controller):
 
     # ------------------------------------------------------------ supplied value functions
     def _given_value_functions(self, value_function) -> dict:
-        """{start time (None: time-invariant): (ValueFunction, label for errors)} from the argument."""
-        tv = self.system.time_variant
+        """{start time (None: one for every k): (ValueFunction, label for errors)} from the argument."""
+        tv = self._per_start
         if isinstance(value_function, Mapping):
             if not tv:
                 raise ValueError("value_function: a time-invariant system's value function serves every "
-                                 "start time; pass one ValueFunction or the path of one, not a mapping")
+                                 "start time; pass one ValueFunction or the path of one, not a mapping "
+                                 "(a mapping by start time is for a time-variant system or reward)")
             if not value_function:
                 raise ValueError("value_function: the mapping {k: ValueFunction or path} is empty; "
                                  "pass None to build the value functions here")
@@ -744,8 +806,8 @@ class DynamicProgrammingController(Controller):
     def save_value_functions(self, folder) -> list[pathlib.Path]:
         """Save every value function held (built or supplied) into ``folder``, created if missing.
 
-        One .npz per start time, ``value_function_k{k}.npz``, for a time-variant system; one
-        ``value_function.npz`` for a time-invariant one. Pass the folder as ``value_function=``
+        One .npz per start time, ``value_function_k{k}.npz``, for a time-variant system or
+        reward; one ``value_function.npz`` when neither varies. Pass the folder as ``value_function=``
         to reuse them: every ``*.npz`` in it is read back, so give it a folder of its own.
         Returns the paths written, by start time.
         """
@@ -755,7 +817,7 @@ class DynamicProgrammingController(Controller):
         if folder.exists() and not folder.is_dir():
             raise ValueError(f"folder: {os.fspath(folder)!r} exists and is not a folder")
         folder.mkdir(parents=True, exist_ok=True)
-        if not self.system.time_variant:
+        if not self._per_start:
             path = folder / "value_function.npz"
             self._tables[0][0].save(path)
             return [path]
@@ -792,10 +854,10 @@ class DynamicProgrammingController(Controller):
         return coarse
 
     def _online_tables(self, vf: ValueFunction) -> tuple:
-        """(value function, constant-noise fast path or None, g_1^x, grid weights of J_1, the
-        windowed grid kernel of those weights and the grid's own (for the mass) when the noise
-        varies but is diagonal on a uniform grid, else None, the reason the grid is too coarse
-        for its plans or None)."""
+        """(value function, constant-noise fast path or None, g_1^x of its plan, grid weights of
+        J_1, the windowed grid kernel of those weights and the grid's own (for the mass) when the
+        noise varies but is diagonal on a uniform grid, else None, the reason the grid is too
+        coarse for its plans or None)."""
         k0 = vf.start_time or 0
         coarse = self._refuse_coarse(k0)
         if self.horizon == 1:
@@ -810,14 +872,15 @@ class DynamicProgrammingController(Controller):
             mass_weights = np.concatenate([np.zeros(J1.n_dm - G), self.grid.weights])
             fast = _ExpectationUnderQ(J1, self.system.process_noise, mass_weights, self.grid)
         diag = _diagonal_grid_kernel(self.system, self.grid, np.column_stack([J1.dm_weights[-G:], self.grid.weights]))
-        return vf, fast, self.reward.stage(1).state, J1.dm_weights[-G:], diag, coarse
+        return vf, fast, self.plan_reward(k0).stage(1).state, J1.dm_weights[-G:], diag, coarse
 
     @property
     def value_function(self) -> ValueFunction:
-        """The value functions of the plan that starts at k = 0 (at every k, time-invariant system).
+        """The value functions of the plan that starts at k = 0 (at every k, when neither the
+        system nor the reward is time-variant).
 
-        A time-variant controller given value functions without k = 0 builds that one here, on
-        first access (an offline DP build, as ``value_function_at(0)``)."""
+        A controller whose plans differ by start time, given value functions without k = 0,
+        builds that one here, on first access (an offline DP build, as ``value_function_at(0)``)."""
         return self._tables_at(0)[0]
 
     def value_function_at(self, k: int) -> ValueFunction:
@@ -828,7 +891,8 @@ class DynamicProgrammingController(Controller):
         return vf
 
     def _tables_at(self, k: int) -> tuple:
-        if not self.system.time_variant:
+        """The online tables (``_online_tables``) of start time k, built if not held."""
+        if not self._per_start:
             return self._tables[0]
         hit = self._tables.get(k)
         if hit is None:
@@ -840,7 +904,7 @@ class DynamicProgrammingController(Controller):
             else:
                 try:
                     _refuse_costly(self.system, self.grid, self.horizon, self.placement.points_per_axis,
-                                   built=False, k0=k)
+                                   built=False, k0=k, per_start=True)
                 except ValueError as exc:
                     raise ValueError(f"k: no value function of start time {k} was supplied, and building it "
                                      f"here is refused: {exc}") from None
@@ -849,11 +913,12 @@ class DynamicProgrammingController(Controller):
         return hit
 
     def _prepare(self, k: int) -> None:
-        self._tables_at(k)         # a time-variant system's value functions for start time k
+        self._tables_at(k)         # the value functions of start time k (time-variant system or reward)
 
     @property
     def _fast(self):
-        """The constant-noise fast path of start time 0 (for introspection and tests)."""
+        """The constant-noise fast path of start time 0 (for introspection and tests; one for
+        every start time when neither the system nor the reward varies)."""
         return self._tables_at(0)[1]
 
     def input_values(self, k: int, belief) -> tuple[np.ndarray, np.ndarray]:
@@ -862,12 +927,13 @@ class DynamicProgrammingController(Controller):
         _check_belief(belief, sys.state_dim)
         vf, fast, rest, grid_weights, diag, _ = self._tables_at(k)
         w, m, c = belief.weights, belief.means, belief.covs
-        stage = self.reward.stage(0)
+        plan = self.plan_reward(k)
+        stage = plan.stage(0)
         now = stage.state.expect_under_gm(w, m, c) + stage.input_values(sys.n_inputs)
         pred = predict_online(sys, self.placement, w, m, c, sys.inputs, k)
         if self.horizon == 1:
             pw = np.broadcast_to(pred.weights, pred.means.shape[:-1])
-            return now + self.reward.terminal.expect_under_gm(pw, pred.means, pred.covs), np.ones(sys.n_inputs)
+            return now + plan.terminal.expect_under_gm(pw, pred.means, pred.covs), np.ones(sys.n_inputs)
         if fast is not None:   # constant Q: every predicted component has covariance Q
             sums = pred.weights @ fast(pred.means)                                  # (|U|, 2)
             return now + sums[:, 0], sums[:, 1]
@@ -926,7 +992,9 @@ class DynamicProgrammingController(Controller):
                       diagnostics={"grid_mass": masses, "values": values.tolist()})
 
     def _fall_back(self, k, belief, why: str, diagnostics: dict) -> Choice:
-        """The fallback tree search's choice, with ``why`` as the step's reason."""
+        """The fallback tree search's choice, with ``why`` as the step's reason. It plans with
+        ``reward.at(k, N')`` over its horizon N' (see the class docstring): the DP plan's first N'
+        stages and, for a time-variant reward, the terminal reward of time k + N'."""
         seq = self._fallback.sequence_values(k, belief)
         flat = int(np.argmax(seq))
         first = int(np.unravel_index(flat, seq.shape)[0])
@@ -947,7 +1015,8 @@ class DynamicProgrammingController(Controller):
 
     # ------------------------------------------------------------ state-known policy
     def state_values(self, x, n: int = 0, k: int = 0) -> np.ndarray:
-        """Q_n(x, u) = g_n^x(x) + g_n^u(u) + E{J_{n+1}(x') | x, u} for states x (B, d) -> (B, |U|).
+        """Q_n(x, u) = g_n^x(x) + g_n^u(u) + E{J_{n+1}(x') | x, u} for states x (B, d) -> (B, |U|),
+        at stage n of the plan that starts at time k (its stage rewards ``plan_reward(k)``).
 
         With the state known, argmax_u is the DP (feedback) policy at stage n and max_u is J_n(x).
         """
@@ -962,11 +1031,14 @@ class DynamicProgrammingController(Controller):
         means = sys.mean_next(x[:, None, :], sys.inputs[None], k + n)      # (B, |U|, d)
         if sys.has_constant_noise and not sys.time_variant:   # the separable grid kernel, once per stage
             cache = self.__dict__.setdefault("_state_value_kernels", {})
-            if n + 1 not in cache:
-                cache[n + 1] = _ExpectationUnderQ(vf.J(n + 1), sys.process_noise, grid=self.grid)
-            z = cache[n + 1](means)[..., 0]                                 # (B, |U|)
+            key = (vf.start_time, n + 1)          # a time-variant reward's J_n differ by start time
+            if key not in cache:
+                if len(cache) >= self.MAX_START_TIMES:
+                    cache.clear()
+                cache[key] = _ExpectationUnderQ(vf.J(n + 1), sys.process_noise, grid=self.grid)
+            z = cache[key](means)[..., 0]                                   # (B, |U|)
         else:
             covs = sys.process_cov(x[:, None, :], sys.inputs[None], k + n)
             z = vf.expected_next(n + 1, means, covs)
-        stage = self.reward.stage(n)
+        stage = self.plan_reward(k).stage(n)
         return stage.state.evaluate_gm(x)[:, None] + stage.input_values(sys.n_inputs)[None] + z
