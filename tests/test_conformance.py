@@ -110,3 +110,35 @@ def test_a_ctrl_c_that_a_c_extension_turned_into_a_system_error_is_an_interrupt(
     ctrl.reset(0)
     with pytest.raises(SystemError, match="exception set"):
         ctrl.step(0, np.array([3.0, 0.1]))
+
+
+@pytest.mark.parametrize("name", controller_names())
+def test_a_time_variant_reward_plans_at_k_as_the_plain_reward_of_its_plan_at_k(name):
+    """Every controller, given a TimeVariantReward, decides at time k as it does given the plain
+    Reward ``reward.at(k, N)`` from the same measurements: and that is the right decision, to hold
+    at 0 while the plan sees the reference at 0, to climb once it sees the step to 3 at k = 5."""
+    from nmpc_compare import MixtureFunction, StageReward, System, TimeVariantReward
+
+    def integrator():
+        return System(dynamics=lambda x, u: x + u, state_dim=1, inputs=[-1.0, 0.0, 1.0],
+                      process_noise=[[0.3 ** 2]], measurement_noise=[[0.2 ** 2]], region=([-4.0], [7.0]))
+
+    def stage(k):
+        peak = MixtureFunction(gm_weights=[1.0], gm_means=[[0.0 if k < 5 else 3.0]], gm_covs=[[[1.0]]])
+        return StageReward(peak, input_table=np.array([-0.02, 0.0, -0.03]))
+
+    tracking = TimeVariantReward(stage)
+    # the paper's belief N(y_k, R) for all: a filter's belief would depend on the inputs applied
+    varying = make_controller(name, integrator(), tracking, horizon=3, estimator="measurement")
+    varying.reset(7)
+    chosen = {}
+    for k in range(5):
+        chosen[k] = varying.step(k, np.array([0.0]))
+        if k in (0, 4):
+            plain = make_controller(name, integrator(), tracking.at(k, 3), horizon=3, estimator="measurement")
+            plain.reset(7)
+            for j in range(k + 1):
+                want = plain.step(j, np.array([0.0]))
+            assert (chosen[k].input_index, chosen[k].fell_back) == (want.input_index, want.fell_back), k
+            np.testing.assert_allclose(chosen[k].predicted_value, want.predicted_value, rtol=1e-9, atol=1e-12)
+    assert chosen[0].input_index == 1 and chosen[4].input_index == 2
