@@ -6,6 +6,7 @@ import re
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from nmpc_compare.cli import main
@@ -382,3 +383,32 @@ def test_the_report_says_when_runs_are_missing_or_stored_beyond_its_runs(capsys,
     assert "| `stochastic-tree` | 3 | 0 |" in text
     assert main(again[1:]) == 0 and "1 (controller, run) pairs computed, 7 already stored" in capsys.readouterr().err
     assert "Incomplete" not in open(os.path.join(out, "report.md")).read()
+
+
+def test_the_documented_night_setback_study_heats_by_day_and_lets_the_room_cool_at_night(tmp_path):
+    """docs/own_study.md, "A reward that changes with time": heater_night.py next to heater.py,
+    run with the documented command (fewer runs and steps). Every controller follows the
+    schedule: warmer from 7:00 to 22:00 than at night, by most of the 4 °C asked for."""
+    from nmpc_compare.study import ResultStore
+    text = open(os.path.join(ROOT, "docs", "own_study.md")).read()
+    blocks = re.findall(r"```python\n(.*?)```", text, re.S)
+    night = next(b for b in blocks if "TimeVariantReward" in b)
+    assert len(night.strip().splitlines()) < 40
+    (tmp_path / "heater.py").write_text(blocks[0])
+    (tmp_path / "heater_night.py").write_text(night)
+    command = re.search(r"^    (nmpc-compare run heater_night\.py.*)$", text, re.M).group(1).split()
+    exe = os.path.join(os.path.dirname(sys.executable), "nmpc-compare")
+    exe = exe if os.path.exists(exe) else "nmpc-compare"
+    res = subprocess.run([exe, *command[1:], "--runs", "2", "--steps", "30", "--no-progress"], cwd=tmp_path,
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    summary = json.load(open(tmp_path / "out" / "heater-night" / "summary.json"))
+    assert set(summary["controllers"]) == {"deterministic", "stochastic-tree", "stochastic-dp"}
+    assert all(c["failed_runs"] == 0 for c in summary["controllers"].values())
+    stored = ResultStore(tmp_path / "out" / "heater-night").records()
+    records = [rec for runs in stored.values() for rec in runs]
+    assert len(records) == 6 and all(rec.status == "ok" for rec in records)
+    day, nights = np.arange(10, 22), np.r_[3:7, 25:30]      # hours well inside each period
+    for rec in records:
+        x = rec.states[:, 0]
+        assert x[day].mean() - x[nights].mean() > 2.5, (rec.label, rec.run, x.round(1).tolist())

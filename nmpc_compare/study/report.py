@@ -413,7 +413,8 @@ def _markdown(definition, stats: StudyStatistics, figures: list[str], command: s
     lines += _completeness_lines(definition, stats, command, stored_runs or {})
     lines += _stored_elsewhere_lines(definition, stored, command, study)
     lines += ["**Average step reward** of a run: the mean over k = 0 … T-1 of the stage reward "
-              "g_0(x_k, u_k) = g_0^x(x_k) + g_0^u(u_k) at the *true* state x_k and the applied input u_k. "
+              "g_0(x_k, u_k) = g_0^x(x_k) + g_0^u(u_k) (for a reward that varies with time, g_k of time k) "
+              "at the *true* state x_k and the applied input u_k. "
               "The table gives its mean over a controller's completed runs with a 95 % t-interval "
               "(in reward units). Everything from *normalised* on compares with the baseline, paired "
               "(the same initial state and noise in run r for every controller) on the runs both "
@@ -749,7 +750,7 @@ def _value_function_drawing(ctrl, definition):
     system = ctrl.system
     lo, hi = _plot_region(system, definition)
     names = _state_names(system)
-    when = " (plan starting at k = 0)" if system.time_variant else ""
+    when = " (plan starting at k = 0)" if system.time_variant or ctrl.reward.time_variant else ""
     draw = _value_function_1d if system.state_dim == 1 else _value_function_2d
     return draw(ctrl, lo, hi, names, when)
 
