@@ -10,6 +10,7 @@ import pytest
 from nmpc_compare import FixedGrid, GaussianMixture, MixtureFunction, Reward, StageReward, System, TimeVariantReward
 from nmpc_compare.controllers import DynamicProgrammingController, ValueFunction, build_value_function
 from nmpc_compare.controllers import dp as dp_module
+from tests.test_time_variant_reward import exact_values   # the same integrator, reward and Q
 
 Q = 0.3 ** 2                              # process noise variance
 R = 0.2 ** 2                              # measurement noise variance
@@ -73,20 +74,6 @@ def hand_dp(k0: int, var=None, grid: FixedGrid = GRID, horizon: int = N):
         return now + later @ alpha, (kern @ omega) @ alpha
 
     return weights, step
-
-
-def exact_values(k: int, m0: float, p0: float, horizon: int = N) -> np.ndarray:
-    """E{sum_n g_{k+n}(x_{k+n}, u_n) + g_{k+N}^x(x_{k+N})} of every sequence in U^N, by the Kalman
-    prediction of x' = x + u + w from N(m0, p0) (``horizon``: N)."""
-    out = np.zeros((3,) * horizon)
-    for seq in itertools.product(range(3), repeat=horizon):
-        m, p = m0, p0
-        v = npdf(m, reference(k), p + S2)
-        for n, i in enumerate(seq):
-            m, p = m + U[i], p + Q
-            v += TABLE[i] + npdf(m, reference(k + n + 1), p + S2)
-        out[seq] = v
-    return out
 
 
 @pytest.fixture(scope="module")

@@ -39,12 +39,13 @@ def npdf(x, m, v):
     return np.exp(-0.5 * (x - m) ** 2 / v) / np.sqrt(2.0 * np.pi * v)
 
 
-def exact_values(k: int, m0: float, p0: float, q: float = Q) -> np.ndarray:
+def exact_values(k: int, m0: float, p0: float, q: float = Q, horizon: int = N) -> np.ndarray:
     """E{sum_n g_{k+n}^x(x_{k+n}) + g_{k+n}^u(u_n) + g_{k+N}^x(x_{k+N})} for x' = x + u + w from
-    N(m0, p0), every sequence of U^N: the Kalman prediction and the Gaussian product, by hand."""
+    N(m0, p0), every sequence of U^N (N = ``horizon``): the Kalman prediction and the Gaussian
+    product, by hand."""
     U = (-1.0, 0.0, 1.0)
-    out = np.zeros((3,) * N)
-    for seq in itertools.product(range(3), repeat=N):
+    out = np.zeros((3,) * horizon)
+    for seq in itertools.product(range(3), repeat=horizon):
         m, p = m0, p0
         v = npdf(m, reference(k), p + S2)
         for n, i in enumerate(seq):
