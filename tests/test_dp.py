@@ -559,8 +559,9 @@ def test_time_variant_value_function_at_the_wrong_start_time_is_refused(tmp_path
         DynamicProgrammingController(system, reward, horizon=3, value_function={5: edited})
     # a time-variant value function for a time-invariant system, and the other way round
     ti_system, ti_reward, ti_grid = integrator(0.05)
-    with pytest.raises(ValueError, match="built for start time k = 3 of a time-variant system, but the "
-                                         "system is time-invariant"):
+    with pytest.raises(ValueError, match=r"built for start time k = 3 of a time-variant system \(or of a "
+                                         r"time-variant reward on another system\), but the system is "
+                                         "time-invariant and so is the reward"):
         DynamicProgrammingController(ti_system, ti_reward, horizon=3, grid=grid, value_function=path)
     ti_vf = build_value_function(ti_system, ti_reward, 3, grid, k0=3)
     assert ti_vf.start_time is None                     # serves every k

@@ -332,7 +332,8 @@ class ValueFunction:
                                  "time-variant reward, but the reward is time-invariant (and so is the "
                                  "system): one value function, built for it, serves every start time")
             raise ValueError(f"value function was built for start time k = {self.start_time} of a "
-                             "time-variant system, but the system is time-invariant")
+                             "time-variant system (or of a time-variant reward on another system), but "
+                             "the system is time-invariant and so is the reward")
         # the system is probed at the times this value function covers, so that another horizon
         # is reported as that alone
         want = _fingerprint(system, reward, grid, horizon, k0 or 0, probe_horizon=self.horizon,
