@@ -163,7 +163,7 @@ class TimeVariantReward:
         hit = self._times.get(k)
         if hit is not None:
             return hit
-        name = getattr(self._stage_fn, "__qualname__", type(self._stage_fn).__name__)
+        name = getattr(self._stage_fn, "__name__", type(self._stage_fn).__name__)   # not <locals> paths
         try:
             g = self._stage_fn(k)
         except Exception as exc:
@@ -178,7 +178,7 @@ class TimeVariantReward:
         if self._terminal_fn is None:
             t = g.state
         else:
-            tname = getattr(self._terminal_fn, "__qualname__", type(self._terminal_fn).__name__)
+            tname = getattr(self._terminal_fn, "__name__", type(self._terminal_fn).__name__)
             try:
                 t = self._terminal_fn(k)
             except Exception as exc:
@@ -188,7 +188,8 @@ class TimeVariantReward:
                 raise ValueError(f"terminal: {tname}({k}) has state dimension {t.dim} but stage({k}) has "
                                  f"{g.state.dim}")
         if self._structure is not None and _structure(g, t) != self._structure:
-            raise ValueError(f"stage: the reward at time k = {k} ({_structure_text(_structure(g, t))}) does not "
+            which = "terminal" if _structure(g, t)[:4] == self._structure[:4] else "stage"
+            raise ValueError(f"{which}: the reward at time k = {k} ({_structure_text(_structure(g, t))}) does not "
                              f"have the structure of time 0 ({_structure_text(self._structure)}); give every "
                              f"time the same components (a component may have weight 0)")
         with self._lock:

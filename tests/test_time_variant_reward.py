@@ -254,3 +254,35 @@ def test_the_report_draws_a_1d_time_variant_reward_over_the_steps():
     spacing = (hi - lo) / 160
     assert np.max(np.abs(peaks - [reference(k) if lo <= reference(k) <= hi else np.clip(reference(k), lo, hi)
                                   for k in ks])) <= spacing
+
+
+def ends_at_10():
+    # defined for k <= 10 only: enough for 8 steps at N = 3 (the last terminal at 10), not more
+    return TimeVariantReward(lambda k: StageReward(peak(([0.0] * 5 + [3.0] * 6)[k]), input_table=TABLE))
+
+
+def test_a_reward_that_fails_at_a_time_the_study_reaches_is_a_study_error_saying_why(tmp_path, capsys):
+    from nmpc_compare.cli import main
+    from nmpc_compare.study import StudyError
+    assert tv_study(reward=ends_at_10).identity          # times 0 … 10: fine
+    with pytest.raises(StudyError, match=r"every time 0 … 11 \(steps 9 \+ horizon 3 - 1: the last plan's "
+                                         r"terminal reward\): stage: <lambda>\(11\) raised IndexError"):
+        tv_study(reward=ends_at_10, steps=9).identity
+    # a controller's own longer horizon reaches further: refused before any run, naming it
+    own = tv_study(reward=ends_at_10, controllers=["deterministic", ("stochastic-tree", {"horizon": 4}, "long")])
+    with pytest.raises(StudyError, match=r"every time 0 … 11 \(steps 8 \+ controller 'long''s horizon 4 - 1"):
+        run_study(own, tmp_path / "own", workers=1)
+    assert not (tmp_path / "own" / "runs").exists()
+    # from the command line: one line, no traceback
+    study_file = tmp_path / "short.py"
+    study_file.write_text("from tests.test_time_variant_reward import ends_at_10, tv_study\n"
+                          "study = tv_study(reward=ends_at_10, steps=9)\n")
+    assert main(["run", str(study_file), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("nmpc-compare: error:") and "stage: <lambda>(11)" in err[0], err
+
+
+def test_a_change_of_the_terminal_structure_alone_is_named_as_the_terminal():
+    r = TimeVariantReward(lambda k: peak(0.0), terminal=lambda k: peak(0.0) if k < 2 else peak(0.0) + peak(1.0))
+    with pytest.raises(ValueError, match=r"^terminal: the reward at time k = 2"):
+        r.at(0, 2)

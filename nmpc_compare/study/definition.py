@@ -470,9 +470,28 @@ class Study:
         """The fingerprint of its system and reward (``_problem_fingerprint``); a time-variant
         system at every time a run or its plans reach: 0 … T + N - 2, a time-variant reward at
         0 … T + N - 1 (the last plan's terminal reward)."""
+        self.check_reward_reach(self.horizon)
         return _problem_fingerprint(*self.problem, box=(self.initial.low, self.initial.high),
                                     times=range(self.steps + self.horizon - 1), legacy=legacy,
                                     reward_times=range(self.steps + self.horizon))
+
+    def check_reward_reach(self, horizon: int, who: str = "") -> None:
+        """Evaluate a time-variant reward at every time 0 … T + N - 1 that the runs and plans of
+        horizon N reach; one that raises or changes its structure there is a StudyError saying
+        which time and why it is needed (``who``: the controller whose own horizon it is)."""
+        reward = self.problem[1]
+        if not reward.time_variant:
+            return
+        last = self.steps + horizon - 1
+        try:
+            for k in range(last + 1):
+                reward.stage_at(k), reward.terminal_at(k)
+        except (ValueError, TypeError) as exc:
+            by = f"{who}'s horizon" if who else "horizon"
+            raise StudyError(f"{self._where()}: the reward factory {getattr(self.reward, '__qualname__', 'reward')}() gives a "
+                             f"time-variant reward, which a study evaluates at every time 0 … {last} "
+                             f"(steps {self.steps} + {by} {horizon} - 1: the last plan's terminal "
+                             f"reward): {exc}") from None
 
     def legacy_identity(self) -> str:
         """The identity the code before the box points in the fingerprint gave this study: a

@@ -60,6 +60,9 @@ def preflight(study: Study) -> None:
     study.identity          # the system's own problems are the system's, not a controller's
     refused = []
     for spec in study.controllers:
+        own = spec.settings.get("horizon")
+        if isinstance(own, (int, np.integer)) and not isinstance(own, bool) and own > study.horizon:
+            study.check_reward_reach(int(own), f"controller {spec.label!r}")   # its plans reach further
         try:
             ctrl = _controller(study, spec)
             check = getattr(ctrl, "check_initial_states", None)
