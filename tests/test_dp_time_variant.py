@@ -218,6 +218,40 @@ def test_the_start_time_cap_drops_built_value_functions_but_not_the_first(monkey
     assert 1 not in dp._tables
 
 
+def test_start_times_with_the_same_plan_share_one_build_and_record_their_own_start_time(monkeypatch, tmp_path):
+    """The step reference has 6 distinct plans over k = 0 … 11 (k = 0, 1 the same: the jump
+    at 5 is beyond their horizon; k >= 5 the same); on a time-invariant system each is built once."""
+    system, reward = integrator(), tracking()
+    builds = []
+    real = dp_module.build_value_function
+    monkeypatch.setattr(dp_module, "build_value_function",
+                        lambda *a, **kw: (a[1] is reward and builds.append(kw.get("k0", 0))) or real(*a, **kw))
+    dp = DynamicProgrammingController(system, reward, horizon=N, grid=GRID)
+    b = GaussianMixture([1.0], [[0.3]], [[[R]]])
+    for k in range(12):
+        fresh = real(system, reward, N, GRID, k0=k)
+        vf = dp.value_function_at(k)
+        assert vf.start_time == k and vf.meta == fresh.meta
+        for n in range(1, N + 1):
+            np.testing.assert_array_equal(vf.J(n).dm_weights, fresh.J(n).dm_weights)
+        want = DynamicProgrammingController(system, reward.at(k, N), horizon=N, grid=GRID).input_values(k, b)[0]
+        np.testing.assert_allclose(dp.input_values(k, b)[0], want, rtol=1e-12)
+    assert builds == [0, 2, 3, 4, 5]          # k = 1 is k = 0's plan, 6 … 11 are 5's
+    assert dp.value_function_at(7).J(1) is dp.value_function_at(5).J(1)          # shared, not copied
+    # saved and read back, each file is its own start time's
+    paths = dp.save_value_functions(tmp_path / "vfs")
+    again = DynamicProgrammingController(system, reward, horizon=N, value_function=tmp_path / "vfs")
+    assert sorted(again._tables) == list(range(12)) and len(paths) == 12
+    # a time-variant system's plans differ by their start time anyway: nothing is shared
+    tv_system = System(dynamics=lambda x, u, k: x + u, state_dim=1, inputs=list(U), process_noise=[[Q]],
+                       measurement_noise=[[R]], time_variant=True)
+    builds.clear()
+    tvs = DynamicProgrammingController(tv_system, reward, horizon=N, grid=GRID)
+    for k in range(7):
+        tvs.value_function_at(k)
+    assert builds == [0, 1, 2, 3, 4, 5, 6]
+
+
 # ------------------------------------------------------------------ saved value functions
 def test_saved_value_functions_give_the_same_choices_and_are_refused_elsewhere(tmp_path, tv_dp):
     system, reward = integrator(), tracking()

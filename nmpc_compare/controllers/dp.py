@@ -35,6 +35,7 @@ import json
 import os
 import pathlib
 from collections.abc import Mapping
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -209,6 +210,12 @@ def _fingerprint(system: System, reward: Reward | TimeVariantReward, grid: Fixed
     if version >= 2:
         meta["fingerprint"] = int(version)
     return meta
+
+
+def _plan_key(meta: dict) -> tuple:
+    """What a value function was built for but its start time (its ``meta`` without it): equal
+    for the start times of a time-invariant system whose plans have the same reward."""
+    return tuple(sorted((key, value) for key, value in meta.items() if key != "start_time"))
 
 
 @dataclass(frozen=True, eq=False)
@@ -690,8 +697,10 @@ class DynamicProgrammingController(Controller):
         A time-variant system (a_k, Q_k) or a ``TimeVariantReward`` (whose plan at k is
         ``reward.at(k, N)``) needs one per start time k: those not supplied are built on first
         use of each k, before the step's clock starts, and kept, up to ``MAX_START_TIMES``
-        (supplied ones are always kept). ``value_function_at(k)`` returns (and if need be
-        builds) the one of start time k; ``save_value_functions(folder)`` saves all that are held.
+        (supplied ones are always kept). On a time-invariant system, start times whose plans
+        have the same reward (a schedule that repeats, a reference that holds) share one build
+        (``ValueFunction.start_time`` still records each k). ``value_function_at(k)`` returns
+        (and if need be builds) the one of start time k; ``save_value_functions(folder)`` saves all that are held.
     grid : the DP grid (FixedGrid, (lower, upper, counts), or None for ``default_grid``, or
         the supplied value functions' grid).
     min_grid_mass : below this predicted mass on the grid (or above 2 - min_grid_mass) the step
@@ -898,7 +907,11 @@ class DynamicProgrammingController(Controller):
         hit = self._tables.get(k)
         if hit is None:
             if len(self._tables) - len(self._kept) >= self.MAX_START_TIMES:
-                self._tables = dict(self._kept)
+                self._tables, self._by_plan = dict(self._kept), None
+            hit = self._same_plan_tables(k)
+            if hit is not None:
+                self._tables[k] = hit
+                return hit
             coarse = self._too_coarse(k)
             if coarse is not None and k > 0:   # its plans fall back: no value function to build
                 hit = self._tables[k] = (None, None, None, None, None, coarse)
@@ -911,7 +924,29 @@ class DynamicProgrammingController(Controller):
                                      f"here is refused: {exc}") from None
                 vf = build_value_function(self.system, self.reward, self.horizon, self.grid, k0=k)
                 hit = self._tables[k] = self._online_tables(vf)
+                if not self.system.time_variant:
+                    self._by_plan[_plan_key(vf.meta)] = hit
         return hit
+
+    def _same_plan_tables(self, k: int) -> tuple | None:
+        """The online tables of start time k taken from a held start time whose plan is the same
+        (a time-variant reward on a time-invariant system: a schedule that repeats, a reference
+        that holds), or None. The value functions of the same system, grid, horizon and plan
+        reward are the same; only the recorded start time differs, so the held ones are shared
+        with ``start_time`` k, as a build at k would record it."""
+        if self.system.time_variant:
+            return None
+        index = self.__dict__.get("_by_plan")
+        if index is None:           # (re)built from what is held, after a reset to the kept ones
+            index = self._by_plan = {}
+            for held in self._tables.values():
+                if held[0] is not None:
+                    index.setdefault(_plan_key(held[0].meta), held)
+        want = _fingerprint(self.system, self.reward, self.grid, self.horizon, k)
+        held = index.get(_plan_key(want))
+        if held is None:
+            return None
+        return (dataclasses.replace(held[0], meta=want, build_time_s=0.0),) + held[1:]
 
     def _prepare(self, k: int) -> None:
         self._tables_at(k)         # the value functions of start time k (time-variant system or reward)
