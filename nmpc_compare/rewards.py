@@ -38,7 +38,8 @@ class StageReward:
     def __post_init__(self):
         object.__setattr__(self, "state", _as_function(self.state, "state"))
         if self.input_table is not None:
-            table = as_float_array(self.input_table, "input_table", ndim=1)
+            # a copy, frozen: the caller's array stays theirs (a buffer a schedule refills, say)
+            table = np.array(as_float_array(self.input_table, "input_table", ndim=1))
             table.setflags(write=False)
             object.__setattr__(self, "input_table", table)
 
@@ -232,8 +233,10 @@ class TimeVariantReward:
         self.at(0, horizon).check(state_dim, n_inputs, horizon)
 
     def __getstate__(self):
+        # the functions and time 0's structure; the times evaluated so far are not sent along
+        # (a worker evaluates again what it needs): a long study's cache would be megabytes
         state = dict(self.__dict__)
-        state["_lock"] = None
+        state.update(_lock=None, _times={0: self._times[0]} if 0 in self._times else {}, _plans={})
         return state
 
     def __setstate__(self, state):

@@ -944,3 +944,18 @@ def test_same_result_ignores_what_no_two_executions_share_and_the_refusal_counts
     with pytest.raises(StudyError, match=r"^4 run file\(s\) in .* cannot be used: .*r00000.json is damaged .*"
                                          r"r00002.json is damaged \([^;]*\) and 1 more; delete them"):
         ResultStore(tmp_path / "a").records()
+
+
+def test_a_script_study_with_a_lambda_factory_is_refused_before_its_pool_starts(tmp_path):
+    """A lambda cannot be pickled to the worker processes: a StudyError saying what to give
+    instead, not the pool's PicklingError; with one worker (no pickling) it runs."""
+    from nmpc_compare.study import Study, UniformBox
+    study = Study(experiment="lambda-factory", system=rw.robot_wall_system, reward=lambda: rw.robot_wall_reward(),
+                  initial=UniformBox([1.0, -0.2], [5.0, 0.2]), controllers=["deterministic"],
+                  baseline="deterministic", runs=2, steps=2, seed=1, horizon=2)
+    with pytest.raises(StudyError, match=r"cannot be sent to the worker processes \(\w+: .*lambda.*\): "
+                                         r"give its system and reward as module-level functions"):
+        run_study(study, tmp_path / "pool", workers=2, progress=False)
+    assert not list((tmp_path / "pool").glob("runs/*/r*.json"))
+    run_study(study, tmp_path / "here", workers=1, progress=False)
+    assert len(list((tmp_path / "here").glob("runs/*/r*.json"))) == 2

@@ -286,3 +286,44 @@ def test_a_change_of_the_terminal_structure_alone_is_named_as_the_terminal():
     r = TimeVariantReward(lambda k: peak(0.0), terminal=lambda k: peak(0.0) if k < 2 else peak(0.0) + peak(1.0))
     with pytest.raises(ValueError, match=r"^terminal: the reward at time k = 2"):
         r.at(0, 2)
+
+
+def test_a_stage_function_may_refill_one_table_buffer_for_every_time():
+    """StageReward keeps a frozen copy of the input table, not the caller's array."""
+    buffer = np.zeros(3)
+
+    def priced(k):
+        buffer[:] = [-0.01 * k, 0.0, -0.02 * k]
+        return StageReward(peak(0.0), input_table=buffer)
+
+    r = TimeVariantReward(priced)
+    np.testing.assert_array_equal(r.at(0, 3).stage(2).input_table, [-0.02, 0.0, -0.04])
+    np.testing.assert_array_equal(r.at(1, 3).stage(2).input_table, [-0.03, 0.0, -0.06])
+    assert buffer.flags.writeable
+
+
+def shifting_stage(k):
+    return StageReward(peak(0.1 * k), input_table=TABLE)
+
+
+def test_a_pickled_time_variant_reward_leaves_its_cache_behind_and_gives_the_same_plans():
+    import pickle
+    r = TimeVariantReward(shifting_stage)
+    fresh = len(pickle.dumps(r))
+    for k in range(2000):
+        r.at(k, 3)
+    blob = pickle.dumps(r)
+    assert len(blob) <= fresh + 16 < 2000           # not the 2000 plans
+    back = pickle.loads(blob)
+    for k in (0, 7, 1999):
+        a, b = r.at(k, 3), back.at(k, 3)
+        for n in range(3):
+            np.testing.assert_array_equal(a.stage(n).state.gm_means, b.stage(n).state.gm_means)
+        np.testing.assert_array_equal(a.terminal.gm_means, b.terminal.gm_means)
+
+
+def test_a_study_given_the_reward_instead_of_its_factory_says_so():
+    with pytest.raises(TypeError, match=r"reward must be a zero-argument callable returning the reward, got a "
+                                        r"TimeVariantReward: pass the function that builds it \(reward=make_reward, "
+                                        r"not make_reward\(\)\)"):
+        tv_study(reward=tracking())

@@ -379,8 +379,11 @@ class Study:
         if not isinstance(self.experiment, str) or not self.experiment or "/" in self.experiment:
             raise ValueError(f"experiment must be a non-empty name without '/', got {self.experiment!r}")
         for name in ("system", "reward"):
-            if not callable(getattr(self, name)):
-                raise TypeError(f"{name} must be a zero-argument callable returning the {name}")
+            value = getattr(self, name)
+            if not callable(value):
+                raise TypeError(f"{name} must be a zero-argument callable returning the {name}, got a "
+                                f"{type(value).__name__}: pass the function that builds it ({name}=make_{name}, "
+                                f"not make_{name}()), so that every worker process can rebuild it")
         if not isinstance(self.initial, (UniformBox, GaussianInitial)):
             raise TypeError(f"initial must be a UniformBox or a GaussianInitial, got {type(self.initial).__name__}")
         if isinstance(self.controllers, (str, bytes)) or not hasattr(self.controllers, "__iter__"):

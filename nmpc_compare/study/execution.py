@@ -436,6 +436,19 @@ def _pool(study, todo, workers, running: str, timeout_s: float | None = None):
                 yield record
 
 
+def _check_sendable(study: Study) -> None:
+    """Refuse, before any pair starts, a study the worker processes cannot be sent: a lambda or
+    closure as the system or reward factory of a study made in a script (a study file's are
+    sent by its path)."""
+    import pickle
+    try:
+        pickle.dumps(study)
+    except (pickle.PicklingError, AttributeError, TypeError) as exc:
+        raise StudyError(f"the study cannot be sent to the worker processes ({type(exc).__name__}: {exc}): give "
+                         f"its system and reward as module-level functions (or a functools.partial of one), "
+                         f"not a lambda or a function defined inside another; or run it with workers=1") from None
+
+
 def _pool_pass(study, todo, workers, running: str, timeout_s: float | None = None):
     # A fork server imports the package (CasADi, scipy) once; each worker forks from it ready.
     # (Plain fork would copy this process's threads' locks; spawn would re-import per worker.)
@@ -685,6 +698,7 @@ def _execute_locked(study, store, *, workers, client, fail_fast, retry_failed, p
             died = {pair for pair, error in again.items() if _DIED in error}
             source = _serial(study, todo, running, set(_in_flight(study, running)) | died)
         else:                 # child processes, even for one pair: a crash never ends the study
+            _check_sendable(study)
             source = _pool(study, todo, int(min(workers, len(todo))), running, timeout_s)
     bar = None
     if progress:
