@@ -327,3 +327,29 @@ def test_a_study_given_the_reward_instead_of_its_factory_says_so():
                                         r"TimeVariantReward: pass the function that builds it \(reward=make_reward, "
                                         r"not make_reward\(\)\)"):
         tv_study(reward=tracking())
+
+
+def step_at(jump):
+    def make():
+        return TimeVariantReward(lambda k: StageReward(peak(0.0 if k < jump else 3.0), input_table=TABLE))
+    make.__qualname__ = make.__name__ = f"step_at_{jump}"
+    return make
+
+
+def test_runs_of_a_controller_whose_own_horizon_reaches_further_are_not_mixed_with_another_reward(tmp_path):
+    """Steps 8 at the study's N = 3 reach times 0 … 10 (the identity's); a controller with its own
+    N = 5 reaches 12. A reward changed at 11 is the same study, but that controller's stored
+    runs are refused; one changed at 13 reaches no plan and is accepted."""
+    from nmpc_compare.study import StudyError
+    ctrls = ["deterministic", ("deterministic", {"horizon": 5}, "long")]
+    first = tv_study(reward=step_at(20), controllers=ctrls, runs=2)
+    run_study(first, tmp_path / "s", workers=1, progress=False)
+    changed = tv_study(reward=step_at(11), controllers=ctrls, runs=3)
+    assert changed.identity == first.identity
+    with pytest.raises(StudyError, match=r"changed at times that only controller 'long''s own horizon reaches "
+                                         r"\(after T \+ N - 1 = 10"):
+        run_study(changed, tmp_path / "s", workers=1, progress=False)
+    run_study(tv_study(reward=step_at(13), controllers=ctrls, runs=3), tmp_path / "s", workers=1, progress=False)
+    # without that controller the change at 11 is no change
+    run_study(tv_study(reward=step_at(11), runs=3, controllers=["deterministic"]), tmp_path / "s", workers=1,
+              progress=False)

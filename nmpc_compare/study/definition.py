@@ -478,6 +478,22 @@ class Study:
                                     times=range(self.steps + self.horizon - 1), legacy=legacy,
                                     reward_times=range(self.steps + self.horizon))
 
+    def reach_fingerprint(self, spec) -> str | None:
+        """For a controller whose own ``horizon`` setting N_c exceeds the study's N, on a
+        time-variant system or reward: the fingerprint of both at the times only its plans
+        reach (system T + N - 1 … T + N_c - 2, reward T + N … T + N_c - 1), which the study's
+        identity does not cover; else None. The results store keeps it per controller and
+        refuses to add runs next to ones made with other values there."""
+        own = spec.settings.get("horizon")
+        if not isinstance(own, (int, np.integer)) or isinstance(own, bool) or own <= self.horizon:
+            return None
+        system, reward = self.problem
+        if not (system.time_variant or reward.time_variant):
+            return None
+        T, N = self.steps, self.horizon
+        return _problem_fingerprint(system, reward, box=(self.initial.low, self.initial.high),
+                                    times=range(T + N - 1, T + own - 1), reward_times=range(T + N, T + own))
+
     def check_reward_reach(self, horizon: int, who: str = "") -> None:
         """Evaluate a time-variant reward at every time 0 … T + N - 1 that the runs and plans of
         horizon N reach; one that raises or changes its structure there is a StudyError saying

@@ -195,8 +195,19 @@ class ResultStore:
             f"changed since its runs were stored ({what}); choose another --out, or delete "
             f"{os.path.join(self.runs_dir, study.spec(label).key)} to compute its runs anew"))
 
+    def _check_reach(self, stored: dict | None, study: Study) -> None:
+        """Refuse to add runs of a controller whose own longer horizon reaches times of a
+        time-variant system or reward that the study's identity does not cover, when those
+        changed since its runs were stored (``Study.reach_fingerprint``)."""
+        self._check_record(stored, study, "reach", new_is_change=True, current_of=lambda spec: _reach(study, spec),
+                           message=lambda label, what: (
+            f"{self.root}: the time-variant system or reward changed at times that only controller {label!r}'s "
+            f"own horizon reaches (after T + N - 1 = {study.steps + study.horizon - 1}, which the study's "
+            f"identity covers) since its runs were stored; choose another --out, or delete "
+            f"{os.path.join(self.runs_dir, study.spec(label).key)} to compute its runs anew"))
+
     def _check_record(self, stored: dict | None, study: Study, kind: str, *, new_is_change: bool,
-                      message) -> None:
+                      message, current_of=None) -> None:
         """Compare the stored record ``kind`` ("defaults" or "constants") of each result key that
         has runs with the current one (a manifest from before a record has none: unchecked).
 
@@ -206,7 +217,7 @@ class ResultStore:
         the record marks a behaviour that changed."""
         for spec in study.controllers:
             before = (stored or {}).get(spec.key)
-            current = strict_json(getattr(spec, kind)())   # as stored: a non-finite default is null
+            current = strict_json(current_of(spec) if current_of else getattr(spec, kind)())   # a non-finite default: null
             if before is None:
                 continue
             names = set(before) | set(current) if new_is_change else set(before)
@@ -232,6 +243,7 @@ class ResultStore:
                                  f"choose another --out")
             self._check_defaults(stored.get("defaults"), study)
             self._check_constants(stored.get("constants"), study)
+            self._check_reach(stored.get("reach"), study)
         else:
             self._refuse_foreign()
         try:
@@ -249,8 +261,10 @@ class ResultStore:
         defaults.update({spec.key: spec.defaults() for spec in study.controllers})
         constants = dict((stored or {}).get("constants", {}))
         constants.update({spec.key: spec.constants() for spec in study.controllers})
+        reach = dict((stored or {}).get("reach", {}))
+        reach.update({spec.key: _reach(study, spec) for spec in study.controllers})
         manifest = {"format": FORMAT, "identity": study.identity, "definition": study.describe(),
-                    "command": command, "defaults": defaults, "constants": constants}
+                    "command": command, "defaults": defaults, "constants": constants, "reach": reach}
         atomic_write_text(self.manifest_path, dumps_strict(manifest, indent=2) + "\n")
 
     def _refuse_file(self) -> None:
@@ -380,3 +394,10 @@ class ResultStore:
             raise StudyError(f"{len(bad)} run file(s) in {self.runs_dir} cannot be used: " + "; ".join(bad[:3]) + more
                              + "; delete them and run the study's command again to compute those runs anew")
         return out
+
+
+def _reach(study: Study, spec) -> dict:
+    """The store's record of what a controller's own longer horizon reaches (``Study.reach_fingerprint``):
+    empty for one that reaches no further than the study's identity."""
+    fingerprint = study.reach_fingerprint(spec)
+    return {} if fingerprint is None else {"problem beyond the study's horizon": fingerprint}
