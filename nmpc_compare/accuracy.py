@@ -20,7 +20,7 @@ it down (that pick is at most as good as the true best): the true regret lies be
 up to sampling error. Value errors are also given relative to the spread of the values
 between sequences (the scale on which decisions are made).
 
-    nmpc-compare accuracy EXPERIMENT [--beliefs K] [--samples S] [--controller LABEL] [--json FILE]
+    nmpc-compare accuracy EXPERIMENT [--beliefs K] [--samples S] [--controller LABEL] [--time K] [--json FILE]
 """
 
 from __future__ import annotations
@@ -72,7 +72,8 @@ class BeliefAccuracy:
 
 @dataclass(frozen=True)
 class AccuracyReport:
-    """The closed form against Monte Carlo over ``beliefs`` (tuple of BeliefAccuracy)."""
+    """The closed form against Monte Carlo over ``beliefs`` (tuple of BeliefAccuracy), for the
+    plans that start at time ``time``."""
 
     experiment: str
     controller: str
@@ -81,6 +82,7 @@ class AccuracyReport:
     samples: int
     seed: int
     beliefs: tuple
+    time: int = 0
 
     @property
     def agreement(self) -> float:
@@ -116,7 +118,7 @@ class AccuracyReport:
 
     def to_json(self) -> dict:
         return {"experiment": self.experiment, "controller": self.controller, "settings": self.settings,
-                "summary": self.summary(), "beliefs": [asdict(b) for b in self.beliefs]}
+                "time": self.time, "summary": self.summary(), "beliefs": [asdict(b) for b in self.beliefs]}
 
     def to_frame(self):
         """One row per belief (pandas DataFrame)."""
@@ -127,7 +129,8 @@ class AccuracyReport:
     def table(self) -> str:
         """The per-belief table and the summary, as text."""
         s = self.summary()
-        lines = [f"{self.experiment}: {self.controller} {self.settings or ''} (horizon N = {self.horizon}), "
+        when = f", plans from time k = {self.time}" if self.time else ""
+        lines = [f"{self.experiment}: {self.controller} {self.settings or ''} (horizon N = {self.horizon}{when}), "
                  f"closed form against {self.samples} Monte Carlo samples per belief",
                  f"{'run':>4} {'lost mass':>10} {'err@choice':>11} {'max |err|':>10} {'spread':>9} "
                  f"{'MC se':>8} {'u0 cf/mc':>9} {'regret':>9} {'± se':>8} {'held out':>9}"]
@@ -211,14 +214,16 @@ def _tree_spec(study, label: str | None):
 
 
 def check_accuracy(study, *, beliefs: int | None = None, samples: int = 20000, controller: str | None = None,
-                   seed: int = 0, progress=None) -> AccuracyReport:
+                   seed: int = 0, time: int = 0, progress=None) -> AccuracyReport:
     """Score the closed form of the study's tree search (``controller``: the label of one of its
     ``stochastic-tree`` controllers; default the first, or the defaults) against Monte Carlo
     from the first beliefs of runs 0 … ``beliefs``-1 (default 20, or the study's runs if
     fewer), with ``samples`` samples each.
 
-    ``seed`` seeds the Monte Carlo samples (the beliefs are the study's own). ``progress``: an
-    optional callable given each finished BeliefAccuracy.
+    ``seed`` seeds the Monte Carlo samples (the beliefs are the study's own). ``time``: the time
+    k at which the scored plans start, for a reward or system that varies with k (a reference
+    step at k = 8 is not in the plans of k = 0): the same beliefs, planned with the rewards and
+    the model of k … k + N. ``progress``: an optional callable given each finished BeliefAccuracy.
     """
     from .study.definition import Study, run_noise
     if not isinstance(study, Study):
@@ -226,6 +231,7 @@ def check_accuracy(study, *, beliefs: int | None = None, samples: int = 20000, c
     beliefs = min(20, study.runs) if beliefs is None else check_positive_int(beliefs, "beliefs")
     samples = check_positive_int(samples, "samples", minimum=4)
     seed = check_positive_int(seed, "seed", minimum=0)
+    time = check_positive_int(time, "time", minimum=0)
     if beliefs > study.runs:
         raise ValueError(f"beliefs: the study has {study.runs} runs, whose first beliefs are the ones "
                          f"checked; got {beliefs} (give at most {study.runs}, or more runs to the study)")
@@ -241,9 +247,9 @@ def check_accuracy(study, *, beliefs: int | None = None, samples: int = 20000, c
         y = system.simulate_measurement(noise.x0, 0, noise.measurement[0])
         tree.reset(np.random.default_rng(noise.controller_seed))
         belief = tree.estimator.update(0, y)
-        closed = tree.sequence_values(0, belief)
+        closed = tree.sequence_values(time, belief)
         lost = tree._max_lost
-        mc, totals = monte_carlo_sequence_values(system, reward, belief, horizon, 0, samples, rng, sampler)
+        mc, totals = monte_carlo_sequence_values(system, reward, belief, horizon, time, samples, rng, sampler)
         pick, best = int(np.argmax(closed)), int(np.argmax(mc))
         shape = closed.shape
         rows.append(BeliefAccuracy(
@@ -258,4 +264,4 @@ def check_accuracy(study, *, beliefs: int | None = None, samples: int = 20000, c
         if progress is not None:
             progress(rows[-1])
     return AccuracyReport(experiment=study.experiment, controller=label, settings=settings, horizon=horizon,
-                          samples=samples, seed=seed, beliefs=tuple(rows))
+                          samples=samples, seed=seed, beliefs=tuple(rows), time=time)

@@ -6,7 +6,7 @@
     nmpc-compare report DIR [--to OUT]
     nmpc-compare list
     nmpc-compare bench [--quick] [--json FILE]
-    nmpc-compare accuracy EXPERIMENT [--beliefs K] [--samples S] [--controller LABEL] [--seed S] [--json FILE]
+    nmpc-compare accuracy EXPERIMENT [--beliefs K] [--samples S] [--controller LABEL] [--seed S] [--time K] [--json FILE]
 
 EXPERIMENT is a registered name (``nmpc-compare list``) or the path of a Python file that
 defines a module-level ``study`` or ``make_study()``. Bad arguments exit with status 2 and
@@ -119,6 +119,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="label of one of the study's stochastic-tree controllers (default: the first, "
                         "or the defaults)")
     a.add_argument("--seed", type=_nonnegative, default=0, help="seed of the Monte Carlo samples (default: 0)")
+    a.add_argument("--time", type=_nonnegative, default=0,
+                   help="score the plans that start at time K (a reward or system that varies with k; default: 0)")
     a.add_argument("--json", default=None, type=_json_file, help="also write the figures to this JSON file")
     return p
 
@@ -244,7 +246,7 @@ def _accuracy(args) -> int:
     study = load_experiment(args.experiment)
     try:
         result = check_accuracy(study, beliefs=args.beliefs, samples=args.samples, controller=args.controller,
-                                seed=args.seed)
+                                seed=args.seed, time=args.time)
     except ValueError as exc:       # a setting of the check that does not fit this study
         raise StudyError(str(exc)) from None
     print(result.table())

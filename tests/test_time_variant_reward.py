@@ -353,3 +353,18 @@ def test_runs_of_a_controller_whose_own_horizon_reaches_further_are_not_mixed_wi
     # without that controller the change at 11 is no change
     run_study(tv_study(reward=step_at(11), runs=3, controllers=["deterministic"]), tmp_path / "s", workers=1,
               progress=False)
+
+
+def test_the_accuracy_check_scores_the_plans_of_the_time_it_is_given():
+    """From beliefs near 0, the plans of k = 0 hold (the reference is 0 throughout them) and
+    those of k = 4 climb (the step to 3 at k = 5): Monte Carlo's best first input and the
+    closed form's say so, at the time given."""
+    from nmpc_compare.accuracy import check_accuracy
+    study = tv_study(runs=4)
+    at0 = check_accuracy(study, beliefs=4, samples=4000, time=0)
+    at4 = check_accuracy(study, beliefs=4, samples=4000, time=4)
+    assert [(b.first_input_closed_form, b.first_input_monte_carlo) for b in at0.beliefs] == [(1, 1)] * 4
+    assert [(b.first_input_closed_form, b.first_input_monte_carlo) for b in at4.beliefs] == [(2, 2)] * 4
+    assert at4.time == 4 and at4.to_json()["time"] == 4 and "plans from time k = 4" in at4.table()
+    with pytest.raises(ValueError, match="time"):
+        check_accuracy(study, beliefs=1, samples=100, time=-1)
