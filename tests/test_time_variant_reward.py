@@ -368,3 +368,28 @@ def test_the_accuracy_check_scores_the_plans_of_the_time_it_is_given():
     assert at4.time == 4 and at4.to_json()["time"] == 4 and "plans from time k = 4" in at4.table()
     with pytest.raises(ValueError, match="time"):
         check_accuracy(study, beliefs=1, samples=100, time=-1)
+
+
+def test_the_trajectory_figure_of_a_time_variant_reward_draws_the_state_it_rewards_most(tmp_path, monkeypatch):
+    """The report's trajectories.png of a tracking study has the reference as a dashed line
+    (to the grid's spacing); a study with a plain reward has none."""
+    from nmpc_compare.study import report, write_report
+    from nmpc_compare.study.report import reward_peaks, trajectories_figure
+    peaks = reward_peaks(tracking(), 8, [-1.0], [4.0])
+    np.testing.assert_allclose(peaks[:, 0], [reference(k) for k in range(8)], atol=5.0 / 160 / 2 + 1e-12)
+    assert reward_peaks(Reward(peak(0.0)), 8, [-1.0], [4.0]) is None
+    out = tmp_path / "tv"
+    run_study(tv_study(), out, workers=1, progress=False)
+    given = []
+    monkeypatch.setattr(report, "trajectories_figure", lambda *a: given.append(a[3]) or trajectories_figure(*a))
+    write_report(out, study=tv_study(), workers=1)          # the report's own figure gets the peaks
+    _, records, _ = load_results(out)
+    x = np.concatenate([recs[0].states[:, 0] for recs in records.values()])      # the box: the run's states too
+    assert len(given) == 1 and x.max() > 2.0
+    np.testing.assert_allclose(given[0][:, 0], [np.clip(reference(k), -0.75, x.max()) for k in range(8)],
+                               atol=(x.max() + 0.75) / 160)
+    fig = trajectories_figure(records, 0, ["x"], reward_peaks(tracking(), 8, [-1.0], [4.0]))
+    dashed = [ln for ln in fig.axes[0].get_lines() if ln.get_label() == "largest g_k^x"]
+    assert len(dashed) == 1 and np.allclose(dashed[0].get_ydata(), peaks[:, 0])
+    plain = trajectories_figure(records, 0, ["x"])
+    assert not [ln for ln in plain.axes[0].get_lines() if ln.get_label() == "largest g_k^x"]

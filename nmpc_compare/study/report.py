@@ -532,9 +532,11 @@ def _saved(path, fig) -> bool:
     return True
 
 
-def trajectories_figure(records: dict, run: int, state_names=None):
+def trajectories_figure(records: dict, run: int, state_names=None, best_states=None):
     """Run ``run``'s true states of every controller over the steps, one panel per state (Fig. 4a),
-    then the applied inputs u_k, one panel per input component (held over each step)."""
+    then the applied inputs u_k, one panel per input component (held over each step).
+    ``best_states`` (T, d): for a time-variant reward, the state of largest g_k^x at each step k
+    (``reward_peaks``), drawn dashed: the reference the reward tracks."""
     first = next(iter(records.values()))[run]
     d, m = first.states.shape[1], first.inputs.shape[1]
     fig, axes = _figure(1, d + m, (7.0, 2.6 * d + 1.6 * m))
@@ -548,6 +550,10 @@ def trajectories_figure(records: dict, run: int, state_names=None):
         for j in range(m):
             axes[d + j, 0].step(ku, np.append(rec.inputs[:, j], rec.inputs[-1, j]), where="post", lw=lw,
                                 color=colours[label], label=label)
+    if best_states is not None:
+        for i in range(d):
+            axes[i, 0].plot(np.arange(best_states.shape[0]), best_states[:, i], "k--", lw=1.0,
+                            label="largest g_k^x")
     for i in range(d):
         axes[i, 0].set_ylabel(state_names[i] if state_names else f"x{i}")
     for j in range(m):
@@ -611,8 +617,8 @@ def differences_figure(records: dict, baseline: str, stats):
     return fig
 
 
-def _fig_trajectories(path, records, run, state_names):
-    return _saved(path, trajectories_figure(records, run, state_names))
+def _fig_trajectories(path, records, run, state_names, best_states=None):
+    return _saved(path, trajectories_figure(records, run, state_names, best_states))
 
 
 def _fig_step_reward(path, records, run):
@@ -633,6 +639,17 @@ def _plot_region(system, definition):
         hi = np.asarray(definition["initial"]["high"], dtype=float)
         pad = 0.25 * np.maximum(hi - lo, 1e-6)
         lo, hi = lo - pad, hi + pad
+    return lo, hi
+
+
+def _trajectory_box(system, definition, records: dict, run: int):
+    """The plotted region (``_plot_region``) widened to run ``run``'s states of every controller:
+    where the trajectory figure looks for the state each g_k^x rewards most."""
+    lo, hi = _plot_region(system, definition)
+    states = [recs[run].states for recs in records.values() if recs[run] is not None]
+    if states:
+        both = np.concatenate(states)
+        lo, hi = np.fmin(lo, np.nanmin(both, axis=0)), np.fmax(hi, np.nanmax(both, axis=0))
     return lo, hi
 
 
@@ -672,6 +689,19 @@ def reward_figure(study, definition):
                 labels=(names[0], names[-1]), title=title, value_label="g_0^x")
     _label_zero_level(ax)
     return fig
+
+
+def reward_peaks(reward, steps: int, lo, hi, n: int | None = None) -> np.ndarray | None:
+    """(T, d): the state of largest g_k^x at each step k = 0 … T-1 over a grid of the box
+    [lo, hi] (161 points for d = 1, 81 per axis for d = 2), for a time-variant reward of one or
+    two state dimensions; else None."""
+    d = reward.dim
+    if not reward.time_variant or d > 2:
+        return None
+    n = n or (161 if d == 1 else 81)
+    axes = [np.linspace(lo[i], hi[i], n) for i in range(d)]
+    pts = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, d)
+    return np.stack([pts[int(np.argmax(reward.stage_at(k).state.evaluate_gm(pts)))] for k in range(steps)])
 
 
 def _time_variant_reward(ax, reward, steps: int, lo: float, hi: float, name: str) -> None:
@@ -991,7 +1021,9 @@ def _write_report(out, study, command, workers, dest) -> StudyStatistics:
     jobs = []       # (file, function, arguments); each returns True if it drew, else falsy or why not
     run = _example_run(records, definition["runs"])
     if run is not None:
-        jobs.append(("trajectories.png", _fig_trajectories, (records, run, state_names)))
+        peaks = None if reward is None else reward_peaks(reward, definition["steps"],
+                                                          *_trajectory_box(system, definition, records, run))
+        jobs.append(("trajectories.png", _fig_trajectories, (records, run, state_names, peaks)))
         jobs.append(("step_reward.png", _fig_step_reward, (records, run)))
     if stats.comparisons:
         jobs.append(("differences.png", _fig_differences, (records, definition["baseline"], stats)))
