@@ -337,3 +337,15 @@ def test_a_study_runs_the_dp_with_a_time_variant_reward_and_scores_it_with_the_r
         want = [npdf(x[k], reference(k), S2) + TABLE[rec.input_indices[k]] for k in range(8)]
         np.testing.assert_allclose(rec.rewards, want, rtol=1e-12)
         assert 2 in rec.input_indices[2:5].tolist() and rec.states[-1, 0] > 1.5    # it follows the jump
+
+
+def test_a_folder_with_value_functions_of_another_schedule_names_every_start_time_refused(tmp_path):
+    """Saved for the step at 5, offered for the step at 6: the plans of 2 … 5 differ (they reach
+    k = 5), those of 0, 1 and 6 do not; the refusal names all four."""
+    dp = DynamicProgrammingController(integrator(), tracking(5), horizon=N, grid=GRID)
+    for k in range(7):
+        dp.value_function_at(k)
+    dp.save_value_functions(tmp_path / "vfs")
+    with pytest.raises(ValueError, match=r"built for another reward .*\(4 of the 7 value functions supplied are "
+                                         r"refused, those of start time 2, 3, 4, 5\)$"):
+        DynamicProgrammingController(integrator(), tracking(6), horizon=N, value_function=tmp_path / "vfs")

@@ -761,11 +761,17 @@ class DynamicProgrammingController(Controller):
             given = self._given_value_functions(value_function)       # {start time: (vf, label)}
             first = next(iter(given.values()))[0]
             g = _as_grid(grid, system, self.horizon) if grid is not None else first.grid
+            refused = []
             for k, (vf, label) in given.items():
                 try:
                     vf.check_matches(system, reward, g, self.horizon, k0=k)
                 except ValueError as exc:
-                    raise ValueError(f"{label}: {exc}") from None
+                    refused.append((k, f"{label}: {exc}"))
+            if refused:              # the first in full, and which start times are refused in all
+                more = "" if len(refused) == 1 else (
+                    f" ({len(refused)} of the {len(given)} value functions supplied are refused, those of "
+                    f"start time {', '.join(str(k) for k, _ in refused)})")
+                raise ValueError(refused[0][1] + more)
             self.grid = first.grid
             # built value functions: only the online cost counts here (when the plans differ by
             # start time, those that were not supplied are checked when one is to be built)
