@@ -61,18 +61,17 @@ def _closed_loop(ctrl, system, box, seed: int, steps: int, name: str) -> list:
 
 
 def _box(system, initial):
-    """The UniformBox the check's initial states are drawn from."""
-    from .study.definition import UniformBox
+    """The distribution the check's initial states are drawn from: a UniformBox, or a study's
+    GaussianInitial itself (its ``low``/``high``, mean ± 3 std, bound the fingerprint's points)."""
+    from .study.definition import GaussianInitial, UniformBox
     if initial is None:
         if system.region is not None:
             lo, hi = system.region
             initial = (lo + 0.25 * (hi - lo), hi - 0.25 * (hi - lo))      # the middle half of the region
         else:
             initial = (-np.ones(system.state_dim), np.ones(system.state_dim))
-    if isinstance(initial, UniformBox):
+    if isinstance(initial, (UniformBox, GaussianInitial)):
         box = initial
-    elif hasattr(initial, "low") and hasattr(initial, "high"):      # a study's GaussianInitial: its ±3 std box
-        box = UniformBox(initial.low, initial.high)
     else:
         box = UniformBox(*(np.atleast_1d(b) for b in initial))
     if box.dim != system.state_dim:
@@ -122,7 +121,8 @@ def check_controller(name: str, system=None, reward=None, *, settings: Mapping |
     """Check the controller registered as ``name`` (see the module's docstring); raise
     ControllerCheckError at the first property that fails. ``system``, ``reward``: default the
     robot-wall example's; ``settings``: keyword settings for ``make_controller``; ``initial``: a
-    ``UniformBox`` or (low, high) of the initial states (default: the middle half of the
+    ``UniformBox``, a ``GaussianInitial`` (drawn from; its ±3 std box bounds where the system is
+    evaluated) or (low, high) of the initial states (default: the middle half of the
     system's region, else [-1, 1]^d), where the system and the controller are meant to work
     (a number each for a 1-D state).
 

@@ -113,8 +113,9 @@ def test_the_check_runs_where_the_system_is_defined():
         check_controller(name, heater, comfort, initial=([15.0], [24.0]))
     # a study's factories, and numbers for a 1-D box, serve as well
     check_controller("stochastic-tree", lambda: heater, lambda: comfort, initial=(15.0, 24.0))
-    # and a study's Gaussian initial states (the check draws from its ±3 std box: here where
-    # the noise is defined, whereas a Gaussian around 2 with std 1 would reach x < 0)
+    # and a study's Gaussian initial states (the check draws from the Gaussian and evaluates the
+    # system over its ±3 std box: here where the noise is defined, whereas around 2 with std 1
+    # that box reaches x < 0)
     from nmpc_compare.study import GaussianInitial
     check_controller("deterministic", heater, comfort, initial=GaussianInitial([19.5], [[1.0]]))
     with pytest.raises(ControllerCheckError, match=r"give initial="):
@@ -167,3 +168,34 @@ def test_the_documented_controller_passes_the_check_and_runs_in_a_study(tmp_path
             assert a.input_index == b.input_index and a.predicted_value == pytest.approx(b.predicted_value, rel=1e-12)
     finally:
         _REGISTRY.pop("random-shooting", None)
+
+
+FIRST_BELIEFS = []
+
+
+class RecordsFirstBelief(Controller):
+    """Keeps the mean of its belief at k = 0 (the first measurement, N(y_0, R))."""
+    def _decide(self, k, belief):
+        if k == 0:
+            FIRST_BELIEFS.append(belief.means[0].copy())
+        return Choice(input_index=0, predicted_value=0.0)
+
+
+def test_the_check_draws_initial_states_from_a_gaussian_not_from_its_box():
+    """Along a strongly correlated Gaussian the states have x0 ≈ x1; its ±3 std box would fill
+    the corners (|x0 - x1| < 0.05 in under 2 % of the draws)."""
+    from nmpc_compare import MixtureFunction, Reward, System
+    from nmpc_compare.study import GaussianInitial
+    plane = System(dynamics=lambda x, u: x + u, state_dim=2, inputs=[[0.0, 0.0], [0.1, 0.0]],
+                   process_noise=np.eye(2) * 1e-4, measurement_noise=np.eye(2) * 1e-10)
+    reward = Reward(MixtureFunction(gm_weights=[1.0], gm_means=[[0.0, 0.0]], gm_covs=[np.eye(2)]))
+    cov = np.array([[1.0, 0.9999], [0.9999, 1.0]])
+    _REGISTRY["t-records"] = RecordsFirstBelief
+    try:
+        FIRST_BELIEFS.clear()
+        check_controller("t-records", plane, reward, initial=GaussianInitial([0.0, 0.0], cov))
+    finally:
+        _REGISTRY.pop("t-records", None)
+    assert len(FIRST_BELIEFS) >= 3
+    assert all(abs(m[0] - m[1]) < 0.05 for m in FIRST_BELIEFS), FIRST_BELIEFS
+    assert max(abs(m[0]) for m in FIRST_BELIEFS) > 0.05         # not all at the mean
