@@ -347,7 +347,8 @@ def test_runs_of_a_controller_whose_own_horizon_reaches_further_are_not_mixed_wi
     changed = tv_study(reward=step_at(11), controllers=ctrls, runs=3)
     assert changed.identity == first.identity
     with pytest.raises(StudyError, match=r"changed at times that only controller 'long''s own horizon reaches "
-                                         r"\(after T \+ N - 1 = 10"):
+                                         r"\(beyond those the study's identity covers: the system at 0 … 9, "
+                                         r"the reward at 0 … 10\)"):
         run_study(changed, tmp_path / "s", workers=1, progress=False)
     run_study(tv_study(reward=step_at(13), controllers=ctrls, runs=3), tmp_path / "s", workers=1, progress=False)
     # without that controller the change at 11 is no change
@@ -393,3 +394,29 @@ def test_the_trajectory_figure_of_a_time_variant_reward_draws_the_state_it_rewar
     assert len(dashed) == 1 and np.allclose(dashed[0].get_ydata(), peaks[:, 0])
     plain = trajectories_figure(records, 0, ["x"])
     assert not [ln for ln in plain.axes[0].get_lines() if ln.get_label() == "largest g_k^x"]
+
+
+def plain_peak():
+    return Reward(StageReward(peak(1.0), input_table=TABLE))
+
+
+@pytest.mark.parametrize("reward", [tracking, plain_peak])
+def test_the_report_of_a_study_with_gaussian_initial_states_and_no_region_draws_every_figure(tmp_path, reward):
+    """The plotted box of a system without a region comes from the initial states: a Gaussian's
+    mean ± 3 std (a review found the report ending in KeyError 'low' there)."""
+    from nmpc_compare.study import GaussianInitial, write_report
+    study = tv_study(reward=reward, initial=GaussianInitial([0.0], [[0.1]]), runs=2, steps=4)
+    run_study(study, tmp_path / "g", workers=1, progress=False)
+    write_report(tmp_path / "g", study=study, workers=1)
+    for name in ("report.md", "trajectories.png", "step_reward.png", "differences.png", "reward.png"):
+        assert (tmp_path / "g" / name).exists(), name
+
+
+def fails_at_1():
+    return TimeVariantReward(lambda k: StageReward(peak([0.0][k]), input_table=TABLE))
+
+
+def test_a_reward_that_fails_at_time_1_is_a_study_error_too():
+    from nmpc_compare.study import StudyError
+    with pytest.raises(StudyError, match=r"every time 0 … 10 .*stage: <lambda>\(1\) raised IndexError"):
+        tv_study(reward=fails_at_1).identity

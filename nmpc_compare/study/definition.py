@@ -694,7 +694,9 @@ def _build_problem(system_factory, reward_factory, where: str = "the study"):
         raise StudyError(f"{where}: the reward ({_factory_name(reward_factory)}()) has state dimension "
                          f"{reward.dim} but the system's state ({_factory_name(system_factory)}()) "
                          f"has {system.state_dim}")
-    if scoring_reward(reward, 0).state.n_dm:     # (a time-variant reward: the structure of every k)
+    # (a time-variant reward: time 0's, evaluated when it was made, is the structure of every k;
+    # the later times are checked with the study's reach, ``check_reward_reach``)
+    if scoring_reward(reward, 0).state.n_dm:
         raise StudyError(f"{where}: the study scores true states with the stage reward g_0 of "
                          f"{_factory_name(reward_factory)}(), which needs a pointwise value: "
                          f"g_0 must not have a Dirac-mixture part")
@@ -718,7 +720,7 @@ def _system_parts(system, pts, times=(0,)) -> list:
 def scoring_reward(reward, k: int):
     """The stage reward a study scores the true state and input at time k with: g_0 of the plan
     that starts at k (the reward's stage 0, or a time-variant reward's stage(k))."""
-    return reward.at(k, 1).stage(0)
+    return reward.stage_at(k) if reward.time_variant else reward.stage(0)
 
 
 def _reward_parts(reward, n_inputs: int, times=(0,)) -> list:

@@ -635,11 +635,21 @@ def _plot_region(system, definition):
     if getattr(system, "region", None) is not None:
         lo, hi = (np.asarray(v, dtype=float) for v in system.region)
     else:
-        lo = np.asarray(definition["initial"]["low"], dtype=float)
-        hi = np.asarray(definition["initial"]["high"], dtype=float)
+        lo, hi = _initial_box(definition["initial"])
         pad = 0.25 * np.maximum(hi - lo, 1e-6)
         lo, hi = lo - pad, hi + pad
     return lo, hi
+
+
+def _initial_box(described: dict):
+    """(lower, upper) of a stored initial distribution: a box's own, a Gaussian's mean ± 3 std."""
+    if "low" in described:
+        return np.asarray(described["low"], dtype=float), np.asarray(described["high"], dtype=float)
+    from .definition import initial_from_description
+    initial = initial_from_description(described)
+    if initial is None:
+        raise ValueError(f"the stored initial distribution {described.get('type')!r} is not one this version knows")
+    return np.asarray(initial.low, dtype=float), np.asarray(initial.high, dtype=float)
 
 
 def _trajectory_box(system, definition, records: dict, run: int):
@@ -1021,8 +1031,9 @@ def _write_report(out, study, command, workers, dest) -> StudyStatistics:
     jobs = []       # (file, function, arguments); each returns True if it drew, else falsy or why not
     run = _example_run(records, definition["runs"])
     if run is not None:
-        peaks = None if reward is None else reward_peaks(reward, definition["steps"],
-                                                          *_trajectory_box(system, definition, records, run))
+        peaks = None
+        if reward is not None and reward.time_variant and reward.dim <= 2:
+            peaks = reward_peaks(reward, definition["steps"], *_trajectory_box(system, definition, records, run))
         jobs.append(("trajectories.png", _fig_trajectories, (records, run, state_names, peaks)))
         jobs.append(("step_reward.png", _fig_step_reward, (records, run)))
     if stats.comparisons:
