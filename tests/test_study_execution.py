@@ -75,19 +75,52 @@ def test_serial_equals_process_pool_and_resume_skips(tmp_path):
     assert json.load(open(out1 / "study.json"))["definition"]["runs"] == 6
 
 
+TRACKING_STUDY = """
+import numpy as np
+from nmpc_compare import MixtureFunction, StageReward, System, TimeVariantReward
+from nmpc_compare.study import Study, UniformBox
+
+
+def integrator():
+    return System(dynamics=lambda x, u: x + u, state_dim=1, inputs=[-1.0, 0.0, 1.0], process_noise=[[0.09]],
+                  measurement_noise=[[0.04]], region=([-3.0], [7.0]))
+
+
+def tracking():      # the reference steps from 0 to 3 at k = 4
+    return TimeVariantReward(lambda k: StageReward(
+        MixtureFunction(gm_weights=[1.0], gm_means=[[0.0 if k < 4 else 3.0]], gm_covs=[[[1.0]]]),
+        input_table=np.array([-0.02, 0.0, -0.03])))
+
+
+study = Study(experiment="dask-tracking", system=integrator, reward=tracking, initial=UniformBox([-0.5], [0.5]),
+              controllers=["deterministic", "stochastic-tree", "stochastic-dp"], baseline="deterministic",
+              runs=3, steps=8, seed=4, horizon=3)
+"""
+
+
 def test_a_real_dask_cluster_gives_the_serial_results(tmp_path):
+    """The robot study, and a study file with a time-variant reward (the DP builds its value
+    functions per start time in the workers' threads)."""
     import distributed
 
     study = STUDY.replace(runs=3)
+    (tmp_path / "tracking.py").write_text(TRACKING_STUDY)
+    tracking = load_experiment(str(tmp_path / "tracking.py"))
     run_study(study, tmp_path / "serial", workers=1)
+    run_study(tracking, tmp_path / "serial-tv", workers=1)
     with distributed.LocalCluster(n_workers=2, processes=True, threads_per_worker=2,
                                   dashboard_address=None) as cluster:
         outcome = run_study(study, tmp_path / "dask", scheduler=cluster.scheduler_address)
         # the cluster object itself serves as well: everything is stored, nothing is redone
         again = run_study(study, tmp_path / "dask", scheduler=cluster)
+        tv = run_study(tracking, tmp_path / "dask-tv", scheduler=cluster)
     assert outcome.computed == 6 and again.computed == 0 and again.skipped == 6
     r1, r2 = all_records(tmp_path / "serial", study), all_records(tmp_path / "dask", study)
     assert all(r1[k].same_result(r2[k]) for k in r1)
+    assert tv.computed == 9 and tv.failed == 0
+    t1, t2 = all_records(tmp_path / "serial-tv", tracking), all_records(tmp_path / "dask-tv", tracking)
+    assert len(t1) == 9 and all(t1[k].same_result(t2[k]) for k in t1)
+    assert all(rec.states[-1, 0] > 1.5 for rec in t1.values())        # they followed the step to 3
 
 
 def _stored(out) -> int:
