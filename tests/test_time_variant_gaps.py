@@ -122,3 +122,19 @@ def test_the_report_of_a_2d_time_variant_reward_draws_the_tracked_state(tmp_path
 def turning():
     return TimeVariantReward(lambda k: MixtureFunction(gm_weights=[1.0], gm_means=[[3.0, 0.0 if k < 2 else 0.4]],
                                                        gm_covs=[np.diag([1.0, 0.05])]))
+
+
+def test_a_costly_dp_build_for_a_time_variant_reward_says_it_is_repeated_per_start_time(monkeypatch):
+    from nmpc_compare import Reward
+    from nmpc_compare.controllers import dp as dp_module
+    from nmpc_compare.controllers.dp import DynamicProgrammingController
+    from tests.test_dp import _correlated, _unicycle
+    system = _correlated(_unicycle())
+    plain = Reward(MixtureFunction(gm_weights=[1.0], gm_means=[[3.0, 2.0, 0.0]], gm_covs=[np.eye(3)]))
+    monkeypatch.setattr(dp_module, "build_value_function", lambda *a, **k: pytest.fail("built"))
+    box = ([-1.0, -1.0, -1.0], [4.0, 3.0, 1.5], [40] * 3)       # the build: 2 x 5 x 64000^2 kernels
+    with pytest.raises(ValueError, match=r"MAX_BUILD_KERNELS") as refused:
+        DynamicProgrammingController(system, plain, horizon=4, grid=box)
+    assert "every start time" not in str(refused.value)
+    with pytest.raises(ValueError, match=r"\(and again for every start time of a time-variant reward\)"):
+        DynamicProgrammingController(system, TimeVariantReward(lambda k: plain.stage(0)), horizon=4, grid=box)
