@@ -138,8 +138,8 @@ class TimeVariantReward:
     of GM and DM components, input table or not; a component can have weight 0), so that
     what a controller builds once (a CasADi solver, say) holds at every k; a time that breaks it
     is refused, naming k. Each time is evaluated once and kept (the functions must not depend on
-    anything but k); the DP builds one value function per start time, as for a time-variant system (shared
-    between start times whose plans are the same, on a time-invariant system).
+    anything but k); the DP builds one value function per start time, as for a time-variant
+    system (shared between start times whose plans are the same, on a time-invariant system).
     """
 
     time_variant = True

@@ -179,6 +179,12 @@ class ControllerSpec:
         object.__setattr__(self, "label", label)
 
     @property
+    def own_horizon(self) -> int | None:
+        """The horizon its settings give it (an integer ``horizon``), or None: the study's."""
+        n = self.settings.get("horizon")
+        return int(n) if isinstance(n, (int, np.integer)) and not isinstance(n, bool) else None
+
+    @property
     def key(self) -> str:
         """Directory key of its results: the label and a hash of (name, settings). It depends
         on nothing else (not on the registry, nor on the process), so every process finds the
@@ -484,8 +490,8 @@ class Study:
         reach (system T + N - 1 … T + N_c - 2, reward T + N … T + N_c - 1), which the study's
         identity does not cover; else None. The results store keeps it per controller and
         refuses to add runs next to ones made with other values there."""
-        own = spec.settings.get("horizon")
-        if not isinstance(own, (int, np.integer)) or isinstance(own, bool) or own <= self.horizon:
+        own = spec.own_horizon
+        if own is None or own <= self.horizon:
             return None
         system, reward = self.problem
         if not (system.time_variant or reward.time_variant):
@@ -507,7 +513,8 @@ class Study:
                 reward.stage_at(k), reward.terminal_at(k)
         except (ValueError, TypeError) as exc:
             by = f"{who}'s horizon" if who else "horizon"
-            raise StudyError(f"{self._where()}: the reward factory {getattr(self.reward, '__qualname__', 'reward')}() gives a "
+            factory = getattr(self.reward, "__qualname__", "reward")
+            raise StudyError(f"{self._where()}: the reward factory {factory}() gives a "
                              f"time-variant reward, which a study evaluates at every time 0 … {last} "
                              f"(steps {self.steps} + {by} {horizon} - 1: the last plan's terminal "
                              f"reward): {exc}") from None

@@ -60,9 +60,8 @@ def preflight(study: Study) -> None:
     study.identity          # the system's own problems are the system's, not a controller's
     refused = []
     for spec in study.controllers:
-        own = spec.settings.get("horizon")
-        if isinstance(own, (int, np.integer)) and not isinstance(own, bool) and own > study.horizon:
-            study.check_reward_reach(int(own), f"controller {spec.label!r}")   # its plans reach further
+        if (spec.own_horizon or 0) > study.horizon:          # its plans reach further than the identity's
+            study.check_reward_reach(spec.own_horizon, f"controller {spec.label!r}")
         try:
             ctrl = _controller(study, spec)
             check = getattr(ctrl, "check_initial_states", None)
