@@ -141,8 +141,9 @@ def check_controller(name: str, system=None, reward=None, *, settings: Mapping |
     system = system() if callable(system) and not isinstance(system, System) else system
     reward = reward() if callable(reward) and not isinstance(reward, REWARD_TYPES) else reward
     if not isinstance(system, System) or not isinstance(reward, REWARD_TYPES):
-        raise TypeError(f"system and reward must be a System and a Reward or TimeVariantReward (or zero-argument functions "
-                        f"returning them), got {type(system).__name__} and {type(reward).__name__}")
+        raise TypeError(f"system and reward must be a System and a Reward or TimeVariantReward (or "
+                        f"zero-argument functions returning them), got {type(system).__name__} and "
+                        f"{type(reward).__name__}")
     settings = dict(settings or {})
     box = _box(system, initial)
     from .study.definition import StudyError, _problem_fingerprint

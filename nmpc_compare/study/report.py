@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .definition import ControllerSpec, StudyError, scoring_reward
+from .definition import ControllerSpec, StudyError, initial_from_description, scoring_reward
 from .statistics import StudyStatistics, study_statistics
 from .._files import atomic_write, dumps_strict
 from .store import MANIFEST, ResultStore, atomic_write_text
@@ -645,7 +645,6 @@ def _initial_box(described: dict):
     """(lower, upper) of a stored initial distribution: a box's own, a Gaussian's mean ± 3 std."""
     if "low" in described:
         return np.asarray(described["low"], dtype=float), np.asarray(described["high"], dtype=float)
-    from .definition import initial_from_description
     initial = initial_from_description(described)
     if initial is None:
         raise ValueError(f"the stored initial distribution {described.get('type')!r} is not one this version knows")
@@ -1007,7 +1006,6 @@ def _write_report(out, study, command, workers, dest) -> StudyStatistics:
             from .loading import load_experiment
             study = naming = load_experiment(definition["source"])
             study = study.replace(**{k: definition[k] for k in ("runs", "steps", "seed", "horizon")})
-            from .definition import initial_from_description
             initial = initial_from_description(definition.get("initial"))
             if initial is not None:                     # the distribution the runs were drawn from
                 study = study.replace(initial=initial)
