@@ -138,3 +138,18 @@ def test_a_costly_dp_build_for_a_time_variant_reward_says_it_is_repeated_per_sta
     assert "every start time" not in str(refused.value)
     with pytest.raises(ValueError, match=r"\(and again for every start time of a time-variant reward\)"):
         DynamicProgrammingController(system, TimeVariantReward(lambda k: plain.stage(0)), horizon=4, grid=box)
+
+
+def test_the_step_reward_figure_of_a_time_variant_study_labels_its_axis_g_k(tmp_path, monkeypatch):
+    from nmpc_compare.study import report, run_study, write_report
+    from tests.test_time_variant_reward import plain_peak
+    seen = []
+    real = report.step_reward_figure
+    monkeypatch.setattr(report, "step_reward_figure",
+                        lambda *a: seen.append(real(*a).axes[0].get_ylabel()) or real(*a))
+    for reward in (None, plain_peak):
+        study = tv_study(runs=1, steps=3) if reward is None else tv_study(reward=reward, runs=1, steps=3)
+        out = tmp_path / ("tv" if reward is None else "plain")
+        run_study(study, out, workers=1, progress=False)
+        write_report(out, study=study, workers=1)
+    assert seen == ["g_k(x_k, u_k)", "g_0(x_k, u_k)"]

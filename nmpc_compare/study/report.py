@@ -566,8 +566,9 @@ def trajectories_figure(records: dict, run: int, state_names=None, best_states=N
     return fig
 
 
-def step_reward_figure(records: dict, run: int):
-    """Stage reward per step: run ``run`` (Fig. 4b) and the mean over the completed runs."""
+def step_reward_figure(records: dict, run: int, time_variant: bool = False):
+    """Stage reward per step: run ``run`` (Fig. 4b) and the mean over the completed runs
+    (``time_variant``: the reward varies with k, and its axis says g_k)."""
     fig, axes = _figure(2, 1, (10.0, 3.8))
     colours, widths = _colours(records), _widths(len(records))
     for (label, recs), lw in zip(records.items(), widths):
@@ -581,7 +582,7 @@ def step_reward_figure(records: dict, run: int):
     axes[0, 1].set_title("mean reward per step over the runs")
     for ax in axes[0]:
         ax.set_xlabel("step k")
-        ax.set_ylabel("g_0(x_k, u_k)")
+        ax.set_ylabel("g_k(x_k, u_k)" if time_variant else "g_0(x_k, u_k)")
         ax.grid(alpha=0.3)
     axes[0, 0].legend(fontsize=8)
     return fig
@@ -621,8 +622,8 @@ def _fig_trajectories(path, records, run, state_names, best_states=None):
     return _saved(path, trajectories_figure(records, run, state_names, best_states))
 
 
-def _fig_step_reward(path, records, run):
-    return _saved(path, step_reward_figure(records, run))
+def _fig_step_reward(path, records, run, time_variant=False):
+    return _saved(path, step_reward_figure(records, run, time_variant))
 
 
 def _fig_differences(path, records, baseline, stats):
@@ -1033,7 +1034,7 @@ def _write_report(out, study, command, workers, dest) -> StudyStatistics:
         if reward is not None and reward.time_variant and reward.dim <= 2:
             peaks = reward_peaks(reward, definition["steps"], *_trajectory_box(system, definition, records, run))
         jobs.append(("trajectories.png", _fig_trajectories, (records, run, state_names, peaks)))
-        jobs.append(("step_reward.png", _fig_step_reward, (records, run)))
+        jobs.append(("step_reward.png", _fig_step_reward, (records, run, bool(reward is not None and reward.time_variant))))
     if stats.comparisons:
         jobs.append(("differences.png", _fig_differences, (records, definition["baseline"], stats)))
     if system is not None:
