@@ -328,36 +328,17 @@ KINK_SMOOTHING = 0.02
 OBJECTIVE_SCALE_BELOW = 1.0
 
 
-def _piecewise_linear(knots: np.ndarray, values: np.ndarray):
+def _piecewise_linear(knots: np.ndarray, values):
     """A function u -> the piecewise-linear interpolant of (knots, values) on [knots[0], knots[-1]],
     each kink max(0, v) rounded to (v + sqrt(v^2 + eps^2)) / 2, eps = KINK_SMOOTHING x the
     smallest spacing: at most eps/2 x the slope change off the exact interpolant, and exact at
-    the knots up to that bound. Kinks without a slope change add nothing."""
-    order = np.argsort(knots)
-    s, t = knots[order], values[order]
-    if s.size == 1:
-        return lambda u: float(t[0])
-    slopes = np.diff(t) / np.diff(s)
-    eps = KINK_SMOOTHING * float(np.min(np.diff(s)))
-
-    def f(u):
-        out = float(t[0]) + float(slopes[0]) * (u - float(s[0]))
-        for i in range(1, s.size - 1):
-            change = float(slopes[i] - slopes[i - 1])
-            if change != 0.0:
-                v = u - float(s[i])
-                out = out + change * 0.5 * (v + ca.sqrt(v * v + eps * eps))
-        return out
-    return f
-
-
-def _piecewise_linear_sym(knots: np.ndarray, values):
-    """``_piecewise_linear`` for table values that are symbols (``values`` (|U|,) SX, solver
-    parameters): the same interpolant with the same rounding, each kink's slope change a symbol
-    (a kink without one adds 0 x its rounding)."""
+    the knots up to that bound. ``values``: numbers (|U|,), whose kinks without a slope change
+    add nothing, or symbols (solver parameters of a time-variant reward), whose every kink is
+    there with its slope change a symbol."""
+    numeric = isinstance(values, np.ndarray)
     order = np.argsort(knots)
     s = knots[order]
-    t = [values[int(i)] for i in order]
+    t = [float(values[i]) if numeric else values[int(i)] for i in order]
     if s.size == 1:
         return lambda u: t[0]
     slopes = [(t[i + 1] - t[i]) / float(s[i + 1] - s[i]) for i in range(s.size - 1)]
@@ -366,8 +347,11 @@ def _piecewise_linear_sym(knots: np.ndarray, values):
     def f(u):
         out = t[0] + slopes[0] * (u - float(s[0]))
         for i in range(1, s.size - 1):
+            change = slopes[i] - slopes[i - 1]
+            if numeric and change == 0.0:
+                continue
             v = u - float(s[i])
-            out = out + (slopes[i] - slopes[i - 1]) * 0.5 * (v + ca.sqrt(v * v + eps * eps))
+            out = out + change * 0.5 * (v + ca.sqrt(v * v + eps * eps))
         return out
     return f
 
@@ -765,8 +749,7 @@ class EKFIpoptNMPC(_EKFNMPCBase):
                              "use ekf-bonmin for a vector input with an input table")
         u = ca.SX.sym("u", mdim, N)
         if mdim == 1:
-            interp = [_piecewise_linear(sysm.inputs[:, 0], t) if isinstance(t, np.ndarray)
-                      else _piecewise_linear_sym(sysm.inputs[:, 0], t) for t in tables]
+            interp = [_piecewise_linear(sysm.inputs[:, 0], t) for t in tables]
             gu_of = (lambda n: interp[n](u[0, n]))
         else:
             gu_of = (lambda n: 0.0)
