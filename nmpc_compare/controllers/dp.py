@@ -700,7 +700,8 @@ class DynamicProgrammingController(Controller):
         (supplied ones are always kept). On a time-invariant system, start times whose plans
         have the same reward (a schedule that repeats, a reference that holds) share one build
         (``ValueFunction.start_time`` still records each k). ``value_function_at(k)`` returns
-        (and if need be builds) the one of start time k; ``save_value_functions(folder)`` saves all that are held.
+        (and if need be builds) the one of start time k; ``save_value_functions(folder)`` saves
+        all that are held.
     grid : the DP grid (FixedGrid, (lower, upper, counts), or None for ``default_grid``, or
         the supplied value functions' grid).
     min_grid_mass : below this predicted mass on the grid (or above 2 - min_grid_mass) the step
@@ -778,6 +779,7 @@ class DynamicProgrammingController(Controller):
             _refuse_costly(system, self.grid, self.horizon, points_per_axis, built=True)
             self._tables = {(k or 0): self._online_tables(vf) for k, (vf, _) in sorted(given.items())}
         self._kept = dict(self._tables)          # never dropped when MAX_START_TIMES is reached
+        self._by_plan = None     # {_plan_key: online tables} of held start times (``_same_plan_tables``)
         # the fallback searches the first N' <= N steps, N' as large as keeps |U|^N' <= FALLBACK_SEQUENCES
         # and fits in memory (at least one step)
         per_sequence = StochasticTreeSearch.bytes_per_sequence(points_per_axis, system.state_dim)
@@ -942,7 +944,7 @@ class DynamicProgrammingController(Controller):
         with ``start_time`` k, as a build at k would record it."""
         if self.system.time_variant:
             return None
-        index = self.__dict__.get("_by_plan")
+        index = self._by_plan
         if index is None:           # (re)built from what is held, after a reset to the kept ones
             index = self._by_plan = {}
             for held in self._tables.values():
