@@ -98,7 +98,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="compute the runs stored as failed again (otherwise a failed run is kept)")
     r.add_argument("--run-timeout", type=_positive_seconds, default=None, metavar="SECONDS",
                    help="record a (controller, run) closed loop that takes longer as failed and stop its "
-                        "worker process (local workers only; with --workers 1 the pairs then run in a child)")
+                        "worker process (with --workers 1 the pairs then run in a child; on Dask its "
+                        "nanny starts a new worker)")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
     rep = sub.add_parser("report", help="rebuild the report from the stored results in DIR")
     rep.add_argument("dir", type=_directory, help="an output directory of `nmpc-compare run`")

@@ -303,8 +303,76 @@ def test_a_run_timeout_records_a_hung_closed_loop_as_failed_and_the_study_goes_o
         rc = subprocess.run(cmd[:5] + ["--run-timeout", bad, "--out", str(tmp_path / "b")], capture_output=True,
                             text=True, cwd=root, timeout=60)
         assert rc.returncode == 2 and "expected a positive number of seconds" in rc.stderr, rc.stderr
-    with pytest.raises(StudyError, match="local worker processes only"):
-        run_study(load_experiment(str(path)), str(tmp_path / "d"), scheduler="tcp://127.0.0.1:1", run_timeout_s=5)
+
+
+NEAR_HANG_STUDY = '''
+import os
+import time
+from nmpc_compare.interface import Choice, Controller, register_controller
+from experiments.robot_wall import make_study
+
+
+@register_controller("hangs-when-near")
+class HangsWhenNear(Controller):
+    """Input 0, but hangs (as a solver that never returns) when its first measured distance is
+    below 3: in the same runs on any worker."""
+    name = "hangs-when-near"
+
+    def _decide(self, k, belief):
+        if k == 0 and belief.mean()[0] < 3.0:
+            with open(os.path.join(os.path.dirname(__file__), "hung.log"), "a") as fh:
+                fh.write(f"{belief.mean()[0]!r}\\n")
+            time.sleep(3600)
+        return Choice(input_index=0, predicted_value=0.0)
+
+
+study = make_study().replace(experiment="near-hang", runs=5, steps=2, horizon=1, seed=3,
+                             controllers=["deterministic", "hangs-when-near"])
+'''
+
+
+def test_a_run_timeout_on_a_real_dask_cluster_stops_the_hung_pairs_and_their_worker_processes(tmp_path):
+    """On Dask a hung pair is cancelled and its worker process killed by its nanny: exactly the
+    runs whose first measured distance is below 3 fail with the timeout, every other pair is
+    what a serial study stores (those the stops took away are computed again), and the nannies'
+    new workers compute (no thread is left hung). Workers without a nanny are
+    refused before anything runs."""
+    import distributed
+    path = tmp_path / "near_hang_study.py"
+    path.write_text(NEAR_HANG_STUDY)
+    study = load_experiment(str(path))
+    ref = str(tmp_path / "ref")
+    run_study(study.replace(controllers=["deterministic"]), ref, workers=1)
+    serial = ResultStore(ref).records()["deterministic"]
+    near = {r.run for r in serial if r.measurements[0, 0] < 3.0}
+    assert 0 < len(near) < study.runs, near           # some runs hang, some do not
+    with distributed.LocalCluster(n_workers=2, processes=True, threads_per_worker=1,
+                                  dashboard_address=None) as cluster, distributed.Client(cluster) as client:
+        t0 = time.monotonic()
+        outcome = run_study(study, tmp_path / "dask", scheduler=client, run_timeout_s=1.5)
+        took = time.monotonic() - t0
+        client.wait_for_workers(2, timeout=60)
+        workers = sorted(client.scheduler_info()["workers"])
+        for address in workers:       # each computes a new task at once (its thread is free)
+            assert client.submit(sum, [1, 2], workers=[address], pure=False).result(timeout=60) == 3
+    assert took < 120, took
+    assert outcome.computed == 10 and outcome.failed == len(near)
+    # each hung pair was computed once: cancelled before its worker was stopped, not computed again
+    assert len((tmp_path / "hung.log").read_text().splitlines()) == len(near)
+    records = ResultStore(tmp_path / "dask").records()
+    for r in range(study.runs):
+        assert records["deterministic"][r].same_result(serial[r]), r
+        hung = records["hangs-when-near"][r]
+        if r in near:
+            assert hung.error == ("TimeoutError: the closed loop took longer than run_timeout_s = 1.5 s "
+                                  "(--run-timeout); its Dask worker process was stopped"), hung.error
+        else:
+            assert hung.ok and list(hung.input_indices) == [0, 0], (r, hung.error)
+    with distributed.LocalCluster(n_workers=1, processes=False, dashboard_address=None) as cluster:
+        with pytest.raises(StudyError, match="nanny of its worker kill the worker process and start a new "
+                                             "one, and 1 of the cluster's 1 workers have none"):
+            run_study(study, tmp_path / "threads", scheduler=cluster.scheduler_address, run_timeout_s=5)
+    assert not os.path.exists(tmp_path / "threads" / "runs")
 
 
 FAIL_AND_HANG_STUDY = '''

@@ -28,6 +28,7 @@ import threading
 import sys
 import time
 import traceback
+import uuid
 from collections.abc import Iterable
 from concurrent.futures import FIRST_COMPLETED, CancelledError, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -231,30 +232,44 @@ def _died_record(study: Study, label: str, run: int, why: str) -> RunRecord:
                      **_blank(study, system, x0))
 
 
-def _task(study: Study, label: str, run: int, running: str | None = None) -> RunRecord:
+def _task(study: Study, label: str, run: int, running: str | None = None,
+          started_topic: str | None = None) -> RunRecord:
     """One (controller, run) closed loop; module-level, so that process pools and Dask workers can
     import it. ``running``: a folder where the pair is marked while it is computed (process
-    pools: which pairs were in flight when a worker died)."""
+    pools: which pairs were in flight when a worker died). ``started_topic``: on a Dask worker
+    with a run timeout, the event topic on which the pair announces where and that its closed
+    loop starts (``_DaskTimeout``)."""
     stale = study.__dict__.get("stale")          # its study file was edited while it ran
     if stale:
         raise StudyError(stale)
     if running is None:
+        if started_topic is not None:
+            from distributed import get_worker
+            _build_first(study, label)
+            worker = get_worker()
+            worker.log_event(started_topic, {"label": label, "run": int(run), "worker": worker.address})
         return run_closed_loop(study, label, run)
     marker = _marker(study, label, run, running)
     # the marker names the process and, once its controller is built (not counted by a run
     # timeout), since when the closed loop runs; a crash while building is then also the pair's
     _write_marker(marker, "-")
     try:
-        try:
-            with _one_blas_thread():
-                _controller(study, study.spec(label))
-        except Exception:     # run_closed_loop records why, as a failed run
-            pass
+        _build_first(study, label)
         _write_marker(marker, repr(time.monotonic()))
         return run_closed_loop(study, label, run)
     finally:
         with contextlib.suppress(FileNotFoundError):     # (a stop for its time removes it)
             os.unlink(marker)
+
+
+def _build_first(study: Study, label: str) -> None:
+    """Build (once per process and thread) the controller of ``label`` before its closed loop's
+    clock starts: a run timeout does not count the build."""
+    try:
+        with _one_blas_thread():
+            _controller(study, study.spec(label))
+    except Exception:     # run_closed_loop records why, as a failed run
+        pass
 
 
 def _write_marker(path: str, started: str) -> None:
@@ -523,53 +538,167 @@ def _connect(address):
     return box["client"], True
 
 
-def _dask(study, todo, client, fail_fast: bool = False):
+class _DaskTimeout:
+    """Stops the pairs a Dask cluster computes for longer than ``timeout_s``. Each pair's task
+    announces, once its controller is built (not counted), on which worker its closed loop
+    starts: an event on a topic of this execution's own, timed here when it arrives. A pair
+    still unfinished ``timeout_s`` later is cancelled, so that the scheduler does not compute it
+    again, and its worker process is killed by its nanny, which starts a new one (a hung solver
+    need not return to Python); the other pairs that worker was computing are computed again by
+    the scheduler, as after a crash."""
+
+    @staticmethod
+    def check_nannies(client) -> None:
+        """Refuse a cluster with workers that no nanny can stop and start again."""
+        workers = client.scheduler_info()["workers"]
+        without = sorted(addr for addr, info in workers.items() if not info.get("nanny"))
+        if without:
+            raise StudyError(f"run_timeout_s (--run-timeout) on Dask stops a pair by having the nanny of its "
+                             f"worker kill the worker process and start a new one, and {len(without)} of the "
+                             f"cluster's {len(workers)} workers have none (e.g. {without[0]}: started with "
+                             f"--no-nanny, or a LocalCluster with processes=False): start the workers with a "
+                             f"nanny, or leave out the timeout")
+
+    def __init__(self, client, study: Study, timeout_s: float):
+        self.client, self.study, self.timeout_s = client, study, float(timeout_s)
+        self.topic = f"nmpc-compare-started-{uuid.uuid4().hex}"
+        self._started: dict = {}            # (label, run) -> (monotonic time of the announcement, worker)
+        self._lock = threading.Lock()       # (the announcements arrive in the client's thread)
+        self.stopped: dict = {}             # (label, run) -> its failed record, once stopped
+        self.current: dict = {}             # (label, run) -> its latest future
+        self._checked = time.monotonic()
+        client.subscribe_topic(self.topic, self._announced)
+
+    def _announced(self, event) -> None:
+        msg = event[1]
+        with self._lock:
+            self._started[(msg["label"], int(msg["run"]))] = (time.monotonic(), msg["worker"])
+
+    def done(self, pair) -> None:
+        with self._lock:
+            self._started.pop(pair, None)
+
+    def close(self) -> None:
+        with contextlib.suppress(Exception):    # (the scheduler may be gone)
+            self.client.unsubscribe_topic(self.topic)
+
+    def finished(self, futures):
+        """Yield the ``futures`` as they finish (a stopped pair's as cancelled), stopping the
+        overdue pairs meanwhile."""
+        from distributed import as_completed
+        ac = as_completed(futures)
+        while not ac.is_empty():
+            if ac.has_ready():
+                yield from ac.next_batch(block=False)
+            else:
+                time.sleep(0.05)
+            if time.monotonic() - self._checked >= min(1.0, self.timeout_s / 4):
+                self._stop_overdue()
+                self._checked = time.monotonic()
+
+    def _stop_overdue(self) -> None:
+        now = time.monotonic()
+        with self._lock:
+            late = [(pair, worker) for pair, (since, worker) in self._started.items() if now - since > self.timeout_s]
+        if not late:
+            return
+        processing = self.client.processing()     # (of the workers there: one may have died meanwhile)
+        by_worker: dict = {}
+        for pair, worker in late:
+            fut = self.current.get(pair)
+            if fut is None or fut.done() or fut.key not in processing.get(worker, ()):
+                self.done(pair)   # finished meanwhile, or taken away when its worker died (computed
+                                  # again elsewhere, it announces its new start)
+            else:
+                by_worker.setdefault(worker, []).append((pair, fut))
+        for worker, pairs in by_worker.items():
+            self.client.cancel([fut for _, fut in pairs])       # first: not to be computed again
+            try:      # from its nanny: a worker whose hung solver holds the GIL cannot answer
+                self.client.run(_kill_worker_process, workers=[worker], nanny=True)
+                how = "its Dask worker process was stopped"
+            except Exception as exc:           # gone meanwhile, say
+                why = " ".join(str(exc).split())
+                how = f"stopping its Dask worker {worker} failed ({type(exc).__name__}: {why})"
+            for (label, run), _ in pairs:
+                self.stopped[(label, run)] = _died_record(
+                    self.study, label, run, f"{_TIMED_OUT} run_timeout_s = {self.timeout_s:g} s (--run-timeout); {how}")
+
+
+def _kill_worker_process(dask_worker=None):
+    """Run by ``client.run(nanny=True)`` in a Dask nanny: SIGKILL its worker process, which the
+    nanny then starts again (a new worker joins)."""
+    import signal
+    os.kill(dask_worker.process.process.pid, signal.SIGKILL)
+
+
+def _dask(study, todo, client, fail_fast: bool = False, timeout_s: float | None = None):
     """Records of the pairs in ``todo`` computed on a Dask cluster, as they finish.
 
     A pair whose workers die (``KilledWorker``, once the scheduler's allowed failures are used
     up) may be innocent: the scheduler also counts a death against the pairs queued on that
     worker. So those pairs are computed again one at a time, as the local pool does; a pair
     whose workers die alone is recorded as failed, with why. With ``fail_fast`` a suspect is
-    computed again at once (not after the others), so that a study stops at its first crash."""
+    computed again at once (not after the others), so that a study stops at its first crash.
+    With ``timeout_s``, a pair computed for longer is recorded as failed and its worker
+    stopped (``_DaskTimeout``)."""
     from distributed import KilledWorker, as_completed
     from distributed.comm.core import CommClosedError
     futures = {}
+    watch = None if timeout_s is None else _DaskTimeout(client, study, timeout_s)
 
     def submit(label, run):
-        fut = client.submit(_task, study, label, run, pure=False)
+        fut = client.submit(_task, study, label, run, None, None if watch is None else watch.topic, pure=False)
         futures[fut] = (label, run)
+        if watch is not None:
+            watch.current[(label, run)] = fut
         return fut
 
+    def finished(futs):
+        return as_completed(futs) if watch is None else watch.finished(futs)
+
     def outcome(fut, alone: bool):
+        pair = futures[fut]
+        if watch is not None:
+            if pair in watch.stopped:
+                return watch.stopped.pop(pair)
+            watch.done(pair)
         try:
             return fut.result()
         except KilledWorker as exc:   # its workers died computing it, as often as the scheduler allows
             if not alone:
                 return None
-            return _died_record(study, *futures[fut], f"the Dask workers {_DIED} "
-                                                      f"(KilledWorker: {exc}); a crash in native code?")
+            return _died_record(study, *pair, f"the Dask workers {_DIED} "
+                                              f"(KilledWorker: {exc}); a crash in native code?")
         except (CommClosedError, TimeoutError, CancelledError) as exc:   # Cancelled: "scheduler-connection-lost"
             why = " ".join(str(exc).split())            # one line
             raise StudyError(f"lost the connection to the Dask scheduler ({type(exc).__name__}: {why}); "
                              f"the runs stored so far are kept: re-run the same command to continue") from None
 
+    def alone(label, run):
+        fut = submit(label, run)
+        for _ in finished([fut]):
+            pass
+        return outcome(fut, alone=True)
+
     try:
         suspects = []
-        for fut in as_completed([submit(label, run) for label, run in todo]):
+        for fut in finished([submit(label, run) for label, run in todo]):
             record = outcome(fut, alone=False)
             if record is not None:
                 yield record
             elif fail_fast:
-                yield outcome(submit(*futures[fut]), alone=True)
+                yield alone(*futures[fut])
             else:
                 suspects.append(futures[fut])
         for label, run in suspects:
-            yield outcome(submit(label, run), alone=True)
+            yield alone(label, run)
     finally:
         try:
             client.cancel([f for f in futures if not f.done()])
         except (CommClosedError, TimeoutError):  # the scheduler is gone: nothing to cancel there
             pass
+        if watch is not None:
+            watch.close()
 
 
 def run_study(study: Study, out, *, workers: int | None = None, scheduler=None, fail_fast: bool = False,
@@ -590,7 +719,9 @@ def run_study(study: Study, out, *, workers: int | None = None, scheduler=None, 
     run_timeout_s : seconds a (controller, run) closed loop may take (its controller's build,
         once per process, not counted); one that takes longer is recorded as failed
         ("TimeoutError: ...") and its worker process stopped, and the study goes on. With it,
-        workers=1 computes in one child process instead of this one. Local processes only.
+        workers=1 computes in one child process instead of this one. On Dask the pair's worker
+        process is killed by its nanny, which starts a new one (workers without a nanny are
+        refused); the other pairs it was computing are computed again.
 
     ``study`` is a ``Study`` (``load_experiment`` reads one from a name or a file) and ``out``
     a path. Worker processes re-import the main script, so a script calling this with more
@@ -617,11 +748,10 @@ def run_study(study: Study, out, *, workers: int | None = None, scheduler=None, 
         if isinstance(run_timeout_s, bool) or not isinstance(run_timeout_s, (int, float, np.integer, np.floating)) \
                 or not math.isfinite(run_timeout_s) or run_timeout_s <= 0:
             raise StudyError(f"run_timeout_s must be a positive number of seconds, got {run_timeout_s!r}")
-        if scheduler is not None:
-            raise StudyError("run_timeout_s (--run-timeout) works with local worker processes only, not with a "
-                             "Dask scheduler (a Dask task cannot be stopped)")
     client, own_client = _connect(scheduler) if scheduler is not None else (None, False)
     try:
+        if client is not None and run_timeout_s is not None:
+            _DaskTimeout.check_nannies(client)
         return _execute(study, out, workers=workers, client=client, fail_fast=fail_fast,
                         retry_failed=bool(retry_failed), progress=progress, command=command,
                         timeout_s=None if run_timeout_s is None else float(run_timeout_s))
@@ -689,7 +819,7 @@ def _execute_locked(study, store, *, workers, client, fail_fast, retry_failed, p
     if not todo:
         source: Iterable = iter(())
     elif client is not None:
-        source = _dask(study, todo, client, fail_fast)
+        source = _dask(study, todo, client, fail_fast, timeout_s)
     else:
         running = os.path.join(store.root, ".running")
         os.makedirs(running, exist_ok=True)
