@@ -205,22 +205,34 @@ def ekf_objective(system, reward, m, P, k: int, input_indices) -> float:
 
 
 # --------------------------------------------------------------------- CasADi pieces
-def _inverse_and_logdet(S):
+def _quadratic_and_logdet(diff, S):
+    """diff^T S^-1 diff and log det S, in CasADi symbols. In 1-D and 2-D by the explicit
+    inverse; from 3-D on through a Cholesky factor S = L L^T and forward substitution: the
+    cofactor inverse and determinant (``inv_minor``, ``det``) lose every digit of a nearly
+    singular S (a belief thin along one direction), which turned decisions (audit7 F1)."""
     d = S.shape[0]
     if d == 1:
-        return 1.0 / S, ca.log(S)
+        return ca.mtimes([diff.T, 1.0 / S, diff]), ca.log(S)
     if d == 2:
         det = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]
         inv = ca.vertcat(ca.horzcat(S[1, 1], -S[0, 1]), ca.horzcat(-S[1, 0], S[0, 0])) / det
-        return inv, ca.log(det)
-    return ca.inv_minor(S), ca.log(ca.det(S))
+        return ca.mtimes([diff.T, inv, diff]), ca.log(det)
+    L = [[None] * d for _ in range(d)]            # the lower triangle, built once per expression
+    for j in range(d):
+        L[j][j] = ca.sqrt(S[j, j] - sum(L[j][k] ** 2 for k in range(j)))
+        for i in range(j + 1, d):
+            L[i][j] = (S[i, j] - sum(L[i][k] * L[j][k] for k in range(j))) / L[j][j]
+    z = []                                        # L z = diff
+    for i in range(d):
+        z.append((diff[i] - sum(L[i][k] * z[k] for k in range(i))) / L[i][i])
+    return sum(zi ** 2 for zi in z), 2 * sum(ca.log(L[i][i]) for i in range(d))
 
 
 def _gauss(diff, S):
     """N(diff; 0, S) in CasADi symbols."""
-    inv, logdet = _inverse_and_logdet(S)
+    quad, logdet = _quadratic_and_logdet(diff, S)
     d = S.shape[0]
-    return ca.exp(-0.5 * (ca.mtimes([diff.T, inv, diff]) + logdet + d * _LOG_2PI))
+    return ca.exp(-0.5 * (quad + logdet + d * _LOG_2PI))
 
 
 def _expected_reward_sym(g, m, P):
