@@ -1,15 +1,22 @@
 """How accurate is the closed form for *your* study? The tree search's closed-form values of
 every input sequence against Monte Carlo of the true noisy system, from the beliefs the study's
-runs start from.
+runs start from, or those its closed loop holds at a later time k.
 
-For K beliefs (run r = 0 … K-1 of the study: its initial state, its first measurement, the
-tree search's estimator), every open-loop sequence of U^N is scored twice:
+For B beliefs (run r = 0 … B-1 of the study) at time k (``time``, default 0), each belief is the
+one the scored tree search holds at step k of run r's closed loop: the tree (its settings, its
+estimator) run from the run's initial state with the run's process and measurement noise (the
+study's common random numbers, as ``run_closed_loop`` uses them) for k steps, then its
+estimator's belief after the measurement y_k. At k = 0 that is the belief from run r's first
+measurement. Every open-loop sequence of U^N from that belief is scored twice, with the plans
+of time k (the rewards and the model of k … k + N):
 
 - **closed form**: ``StochasticTreeSearch.sequence_values`` with the study's settings (the
   hybrid-density prediction, whose quality ``max_abs_lost_mass`` hints at);
-- **Monte Carlo**: S samples of the belief pushed through the true nonlinear system with its
-  process noise, the stage rewards averaged; common random numbers across the sequences, so
-  that differences between sequences are estimated far better than the values themselves.
+- **Monte Carlo**: S samples of the belief (not of the run's true state x_k, which is
+  reported as ``state``: the closed form's objective is the expectation over the belief) pushed
+  through the true nonlinear system from time k with its process noise, the stage rewards
+  averaged; common random numbers across the sequences, so that differences between sequences
+  are estimated far better than the values themselves.
 
 What matters for control is whether the approximation changes the decision, and what that
 costs: the *regret* of a belief is Monte Carlo's value of its best sequence minus Monte
@@ -20,7 +27,7 @@ it down (that pick is at most as good as the true best): the true regret lies be
 up to sampling error. Value errors are also given relative to the spread of the values
 between sequences (the scale on which decisions are made).
 
-    nmpc-compare accuracy EXPERIMENT [--beliefs K] [--samples S] [--controller LABEL] [--time K] [--json FILE]
+    nmpc-compare accuracy EXPERIMENT [--beliefs B] [--samples S] [--controller LABEL] [--time K] [--json FILE]
 """
 
 from __future__ import annotations
@@ -34,11 +41,15 @@ from ._validation import check_positive_int
 from .interface import make_controller
 from .mixtures import GaussianMixture
 
-__all__ = ["BeliefAccuracy", "AccuracyReport", "check_accuracy", "monte_carlo_sequence_values"]
+__all__ = ["BeliefAccuracy", "AccuracyReport", "ClosedLoopStart", "check_accuracy", "closed_loop_start",
+           "monte_carlo_sequence_values"]
 
 @dataclass(frozen=True)
 class BeliefAccuracy:
-    """One belief: run ``run``'s first measurement y (p,), and the errors of the closed form.
+    """One belief: run ``run``'s measurement y_k (p,) at the report's time k, the belief the
+    tree's estimator made of it (``belief_mean`` (d,), ``belief_cov`` (d, d): its moments), the
+    run's true state x_k (``state``, (d,)) and the input indices the closed loop applied at
+    0 … k-1 (``inputs``, empty at k = 0); and the errors of the closed form.
 
     error_at_choice : closed form - Monte Carlo for the sequence the closed form picks.
     max_abs_error : the largest |closed form - Monte Carlo| over all sequences.
@@ -49,6 +60,8 @@ class BeliefAccuracy:
         the sampling error of the best.
     regret_held_out : the same with Monte Carlo's best picked on the first half of the samples
         and both scored on the second (biased down; can be < 0), with ``regret_held_out_se``.
+    sequence : the closed form's chosen sequence (input indices, N); ``value_closed_form`` and
+        ``value_monte_carlo`` its two values.
     """
 
     run: int
@@ -64,6 +77,13 @@ class BeliefAccuracy:
     regret_se: float
     regret_held_out: float
     regret_held_out_se: float
+    state: tuple
+    belief_mean: tuple
+    belief_cov: tuple
+    inputs: tuple
+    sequence: tuple
+    value_closed_form: float
+    value_monte_carlo: float
 
     @property
     def same_first_input(self) -> bool:
@@ -72,8 +92,9 @@ class BeliefAccuracy:
 
 @dataclass(frozen=True)
 class AccuracyReport:
-    """The closed form against Monte Carlo over ``beliefs`` (tuple of BeliefAccuracy), for the
-    plans that start at time ``time``."""
+    """The closed form against Monte Carlo over ``beliefs`` (tuple of BeliefAccuracy): the beliefs
+    of the runs' closed loops at time ``time`` (0: from their first measurements), scored on the
+    plans that start at that time (``beliefs_from`` says so in words)."""
 
     experiment: str
     controller: str
@@ -83,6 +104,17 @@ class AccuracyReport:
     seed: int
     beliefs: tuple
     time: int = 0
+
+    @property
+    def beliefs_from(self) -> str:
+        """Which beliefs were scored, in words (the table's and the JSON's)."""
+        runs = f"run{'s' if len(self.beliefs) != 1 else ''} 0 … {len(self.beliefs) - 1}"
+        if self.time == 0:
+            return (f"the first beliefs of {runs}: the estimator of {self.controller!r} after each run's "
+                    f"first measurement y_0")
+        return (f"the closed loops of {runs} at time k = {self.time}: {self.controller!r} run for "
+                f"{self.time} step{'s' if self.time != 1 else ''} from each run's initial state with the "
+                f"run's noise, then its estimator's belief after the measurement y_{self.time}")
 
     @property
     def agreement(self) -> float:
@@ -118,7 +150,8 @@ class AccuracyReport:
 
     def to_json(self) -> dict:
         return {"experiment": self.experiment, "controller": self.controller, "settings": self.settings,
-                "time": self.time, "summary": self.summary(), "beliefs": [asdict(b) for b in self.beliefs]}
+                "time": self.time, "beliefs_from": self.beliefs_from, "summary": self.summary(),
+                "beliefs": [asdict(b) for b in self.beliefs]}
 
     def to_frame(self):
         """One row per belief (pandas DataFrame)."""
@@ -132,6 +165,7 @@ class AccuracyReport:
         when = f", plans from time k = {self.time}" if self.time else ""
         lines = [f"{self.experiment}: {self.controller} {self.settings or ''} (horizon N = {self.horizon}{when}), "
                  f"closed form against {self.samples} Monte Carlo samples per belief",
+                 f"beliefs: {self.beliefs_from}",
                  f"{'run':>4} {'lost mass':>10} {'err@choice':>11} {'max |err|':>10} {'spread':>9} "
                  f"{'MC se':>8} {'u0 cf/mc':>9} {'regret':>9} {'± se':>8} {'held out':>9}"]
         for b in self.beliefs:
@@ -213,19 +247,69 @@ def _tree_spec(study, label: str | None):
     return ("stochastic-tree", dict(specs[0].settings)) if specs else ("stochastic-tree", {})
 
 
+@dataclass(frozen=True)
+class ClosedLoopStart:
+    """Where run ``run``'s closed loop of a controller is at time ``time``: the true state x_k
+    (d,), the measurement y_k (p,), the controller's belief after it, and the input indices
+    applied at 0 … k-1."""
+
+    run: int
+    time: int
+    state: np.ndarray
+    measurement: np.ndarray
+    belief: GaussianMixture
+    inputs: tuple
+
+
+def closed_loop_start(study, ctrl, run: int, time: int, label: str = "the controller") -> ClosedLoopStart:
+    """Run ``ctrl`` (built for ``study``'s problem) in run ``run``'s closed loop for ``time``
+    steps, as ``run_closed_loop`` does (the run's initial state, process and measurement noise
+    and controller seed; BLAS on one thread), then give its estimator the measurement y_time:
+    the belief it decides from at step ``time``. ``time`` < study.steps (the run's noise has
+    study.steps steps). A step that raises, or a non-finite state, raises ValueError naming the
+    run and the step."""
+    from .study.definition import run_noise
+    from .study.execution import _applied, _one_blas_thread
+    system = ctrl.system
+    noise = run_noise(study, run, system.state_dim, system.measurement_dim)
+    inputs = []
+    with _one_blas_thread():
+        ctrl.reset(np.random.default_rng(noise.controller_seed))
+        x = noise.x0
+        k = 0
+        try:
+            for k in range(time):
+                decision = ctrl.step(k, system.simulate_measurement(x, k, noise.measurement[k]))
+                u, idx = _applied(decision, system, k)
+                inputs.append(idx)
+                x = system.simulate_step(x, u, k, noise.process[k])
+                if not np.all(np.isfinite(x)):
+                    raise FloatingPointError(f"the state became non-finite at step {k + 1}")
+            k = time
+            y = system.simulate_measurement(x, time, noise.measurement[time])
+            belief = ctrl.estimator.update(time, y)
+        except Exception as exc:       # a failed run is the study's data; here it has no belief
+            raise ValueError(f"time: run {run}'s closed loop of {label} failed at step {k}, so it holds no "
+                             f"belief at time {time} ({type(exc).__name__}: {exc})") from None
+    return ClosedLoopStart(run=run, time=time, state=np.array(x, dtype=float), measurement=np.array(y, dtype=float),
+                           belief=belief, inputs=tuple(inputs))
+
+
 def check_accuracy(study, *, beliefs: int | None = None, samples: int = 20000, controller: str | None = None,
                    seed: int = 0, time: int = 0, progress=None) -> AccuracyReport:
     """Score the closed form of the study's tree search (``controller``: the label of one of its
     ``stochastic-tree`` controllers; default the first, or the defaults) against Monte Carlo
-    from the first beliefs of runs 0 … ``beliefs``-1 (default 20, or the study's runs if
-    fewer), with ``samples`` samples each.
+    from the beliefs of runs 0 … ``beliefs``-1 (default 20, or the study's runs if fewer), with
+    ``samples`` samples each.
 
-    ``seed`` seeds the Monte Carlo samples (the beliefs are the study's own). ``time``: the time
-    k at which the scored plans start, for a reward or system that varies with k (a reference
-    step at k = 8 is not in the plans of k = 0): the same beliefs, planned with the rewards and
-    the model of k … k + N. ``progress``: an optional callable given each finished BeliefAccuracy.
+    ``time``: the time k of the beliefs and of the plans scored (0 … study.steps - 1). Each
+    belief is the one that tree holds at step k of the run's closed loop (``closed_loop_start``:
+    k steps from the run's initial state with its noise, then the measurement y_k); at k = 0 the
+    run's first belief. The plans are those of k … k + N (a reward or system that varies with k).
+    ``seed`` seeds the Monte Carlo samples (the beliefs are the study's own). ``progress``: an
+    optional callable given each finished BeliefAccuracy.
     """
-    from .study.definition import Study, run_noise
+    from .study.definition import Study
     if not isinstance(study, Study):
         raise TypeError(f"study must be a Study (load_experiment gives one), got {type(study).__name__}")
     beliefs = min(20, study.runs) if beliefs is None else check_positive_int(beliefs, "beliefs")
@@ -233,8 +317,12 @@ def check_accuracy(study, *, beliefs: int | None = None, samples: int = 20000, c
     seed = check_positive_int(seed, "seed", minimum=0)
     time = check_positive_int(time, "time", minimum=0)
     if beliefs > study.runs:
-        raise ValueError(f"beliefs: the study has {study.runs} runs, whose first beliefs are the ones "
-                         f"checked; got {beliefs} (give at most {study.runs}, or more runs to the study)")
+        raise ValueError(f"beliefs: the study has {study.runs} runs, whose beliefs are the ones checked; "
+                         f"got {beliefs} (give at most {study.runs}, or more runs to the study)")
+    if time >= study.steps:
+        raise ValueError(f"time: the study's runs have {study.steps} steps (k = 0 … {study.steps - 1}), and the "
+                         f"belief at time k needs the run's measurement y_k; got {time} (give at most "
+                         f"{study.steps - 1}, or more steps to the study)")
     system, reward = study.problem
     label, settings = _tree_spec(study, controller)
     tree = make_controller("stochastic-tree", system, reward, **{"horizon": study.horizon, **settings})
@@ -243,24 +331,27 @@ def check_accuracy(study, *, beliefs: int | None = None, samples: int = 20000, c
     rng = np.random.default_rng(seed)
     rows = []
     for r in range(beliefs):
-        noise = run_noise(study, r, system.state_dim, system.measurement_dim)
-        y = system.simulate_measurement(noise.x0, 0, noise.measurement[0])
-        tree.reset(np.random.default_rng(noise.controller_seed))
-        belief = tree.estimator.update(0, y)
+        start = closed_loop_start(study, tree, r, time, repr(label))
+        belief = start.belief
         closed = tree.sequence_values(time, belief)
         lost = tree._max_lost
         mc, totals = monte_carlo_sequence_values(system, reward, belief, horizon, time, samples, rng, sampler)
         pick, best = int(np.argmax(closed)), int(np.argmax(mc))
         shape = closed.shape
         rows.append(BeliefAccuracy(
-            run=r, measurement=tuple(float(v) for v in y), max_abs_lost_mass=float(lost),
+            run=r, measurement=tuple(float(v) for v in start.measurement), max_abs_lost_mass=float(lost),
             error_at_choice=float(closed.flat[pick] - mc.flat[pick]),
             max_abs_error=float(np.max(np.abs(closed - mc))),
             value_spread=float(np.max(mc) - np.min(mc)),
             mc_se=float(np.max(totals.std(axis=1, ddof=1)) / math.sqrt(samples)),
             first_input_closed_form=int(np.unravel_index(pick, shape)[0]),
             first_input_monte_carlo=int(np.unravel_index(best, shape)[0]),
-            **regrets(totals, pick)))
+            **regrets(totals, pick),
+            state=tuple(float(v) for v in start.state),
+            belief_mean=tuple(float(v) for v in belief.mean()),
+            belief_cov=tuple(tuple(float(v) for v in row) for row in belief.cov()),
+            inputs=start.inputs, sequence=tuple(int(i) for i in np.unravel_index(pick, shape)),
+            value_closed_form=float(closed.flat[pick]), value_monte_carlo=float(mc.flat[pick])))
         if progress is not None:
             progress(rows[-1])
     return AccuracyReport(experiment=study.experiment, controller=label, settings=settings, horizon=horizon,

@@ -6,7 +6,7 @@
     nmpc-compare report DIR [--to OUT]
     nmpc-compare list
     nmpc-compare bench [--quick] [--json FILE]
-    nmpc-compare accuracy EXPERIMENT [--beliefs K] [--samples S] [--controller LABEL] [--seed S] [--time K] [--json FILE]
+    nmpc-compare accuracy EXPERIMENT [--beliefs B] [--samples S] [--controller LABEL] [--seed S] [--time K] [--json FILE]
 
 EXPERIMENT is a registered name (``nmpc-compare list``) or the path of a Python file that
 defines a module-level ``study`` or ``make_study()``. Bad arguments exit with status 2 and
@@ -111,17 +111,19 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--quick", action="store_true", help="fewer repetitions, no study wall time")
     b.add_argument("--json", default=None, type=_json_file, help="also write the figures to this JSON file")
     a = sub.add_parser("accuracy", help="the tree search's closed form against Monte Carlo, from the "
-                                        "beliefs a study's runs start from")
+                                        "beliefs a study's runs start from (or hold at --time K)")
     a.add_argument("experiment", help="registered experiment name or path of a Python file defining a study")
-    a.add_argument("--beliefs", type=_positive, default=None,
-                   help="beliefs: the first measurement of runs 0..K-1 (default: 20, or the study's runs if fewer)")
+    a.add_argument("--beliefs", type=_positive, default=None, metavar="B",
+                   help="score the beliefs of runs 0..B-1 (default: 20, or the study's runs if fewer)")
     a.add_argument("--samples", type=_positive, default=20000, help="Monte Carlo samples per belief (default: 20000)")
     a.add_argument("--controller", default=None,
                    help="label of one of the study's stochastic-tree controllers (default: the first, "
                         "or the defaults)")
     a.add_argument("--seed", type=_nonnegative, default=0, help="seed of the Monte Carlo samples (default: 0)")
-    a.add_argument("--time", type=_nonnegative, default=0,
-                   help="score the plans that start at time K (a reward or system that varies with k; default: 0)")
+    a.add_argument("--time", type=_nonnegative, default=0, metavar="K",
+                   help="the beliefs the tree search holds at step K of each run's closed loop (K steps from "
+                        "the run's initial state with its noise, then the measurement y_K), scored on the "
+                        "plans of time K; 0 .. the study's steps - 1 (default: 0, the first measurements)")
     a.add_argument("--json", default=None, type=_json_file, help="also write the figures to this JSON file")
     return p
 
