@@ -357,9 +357,9 @@ def test_runs_of_a_controller_whose_own_horizon_reaches_further_are_not_mixed_wi
 
 
 def test_the_accuracy_check_scores_the_plans_of_the_time_it_is_given():
-    """From beliefs near 0, the plans of k = 0 hold (the reference is 0 throughout them) and
-    those of k = 4 climb (the step to 3 at k = 5): Monte Carlo's best first input and the
-    closed form's say so, at the time given."""
+    """The plans of k = 0 hold (the reference is 0 throughout them) and those of k = 4, from the
+    beliefs the closed loops hold at 4 (still near 0), climb (the step to 3 at k = 5): Monte
+    Carlo's best first input and the closed form's say so, at the time given."""
     from nmpc_compare.accuracy import check_accuracy
     study = tv_study(runs=4)
     at0 = check_accuracy(study, beliefs=4, samples=4000, time=0)
