@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from nmpc_compare import MixtureFunction, Reward, System
-from nmpc_compare.study import Study, UniformBox, load_experiment, run_study
+from nmpc_compare.study import ResultStore, Study, UniformBox, load_experiment, run_study
 from nmpc_compare.study.report import (differences_figure, load_results, reward_figure, step_reward_figure,
                                        trajectories_figure, value_function_figure)
 
@@ -532,17 +532,52 @@ def _bowl3():
     return Reward(MixtureFunction(gm_weights=[1.0], gm_means=[[0.0, 0.0, 0.0]], gm_covs=[np.eye(3)]))
 
 
-def test_a_reward_figure_left_out_for_three_dimensions_says_why(tmp_path):
+def test_a_slice_of_a_mixture_function_is_its_values_with_the_other_coordinates_held():
+    """reward_slice's closed-form conditional against the 3-D and 4-D functions evaluated at the
+    same points directly, for correlated components of signed weights."""
+    from nmpc_compare.study.report import reward_slice
+    rng = np.random.default_rng(3)
+    for d in (3, 4):
+        covs = []
+        for _ in range(3):
+            a = rng.normal(size=(d, d))
+            covs.append(a @ a.T / d + 0.2 * np.eye(d))
+        fn = MixtureFunction(gm_weights=[1.0, -0.4, 0.7], gm_means=rng.normal(size=(3, d)), gm_covs=covs,
+                             dm_weights=[0.5], dm_points=[np.arange(d, dtype=float)])
+        fixed = rng.normal(size=d - 2)
+        plane = reward_slice(fn, fixed)
+        pts = rng.normal(size=(50, 2)) * 1.5
+        full = np.concatenate([pts, np.tile(fixed, (50, 1))], axis=1)
+        np.testing.assert_allclose(plane.evaluate_gm(pts), fn.evaluate_gm(full), rtol=1e-10, atol=1e-14)
+        np.testing.assert_array_equal(plane.dm_points, [[0.0, 1.0]])
+        np.testing.assert_array_equal(plane.dm_weights, [0.5])
+
+
+def test_a_three_dimensional_study_draws_its_reward_over_the_first_two_coordinates_with_the_paths(tmp_path):
+    """From 3-D on, reward.png is g_0^x over (x0, x1) with x2 held where g_0^x is largest (the
+    bowl's centre, 0.6, to the grid's spacing), and run 0's paths of every controller in that
+    plane are the stored states' first two coordinates."""
     from nmpc_compare.study import write_report
-    study = Study(experiment="three", system=_line3, reward=_bowl3, initial=UniformBox([0.0] * 3, [1.0] * 3),
-                  controllers=["deterministic", "stochastic-tree"], runs=2, steps=2, seed=0, horizon=1)
+    from nmpc_compare.study.report import reward_plane_figure
+
+    def bowl():
+        return Reward(MixtureFunction(gm_weights=[1.0], gm_means=[[0.0, 0.0, 0.6]], gm_covs=[np.eye(3)]))
+    study = Study(experiment="three", system=_line3, reward=bowl, initial=UniformBox([0.0] * 3, [1.0] * 3),
+                  controllers=["deterministic", "stochastic-tree"], runs=2, steps=3, seed=0, horizon=1)
     out = str(tmp_path / "three")
     run_study(study, out, workers=1, progress=False)
     write_report(out, study=study)
     text = open(os.path.join(out, "report.md")).read()
-    assert ("**reward.png left out:** the stage reward has 3 state dimensions, and the figure draws one "
-            "or two.") in text
-    assert not os.path.exists(os.path.join(out, "reward.png"))
+    assert "reward.png left out" not in text and os.path.getsize(os.path.join(out, "reward.png")) > 10_000
+    records = ResultStore(out).records()
+    ax = reward_plane_figure(study, study.describe(), records, 0).axes[0]
+    title = ax.get_title()
+    held = float(title.split("x2 = ")[1].split(" ")[0])
+    assert abs(held - 0.6) <= 1.5 / (int(200_000 ** (1 / 3)) - 1) / 2 + 1e-3, title     # the box, padded, is 1.5 wide
+    lines = {line.get_label(): line for line in ax.get_lines()}
+    for label in ("deterministic", "stochastic-tree"):
+        line = lines[f"{label}, run 0"]
+        np.testing.assert_array_equal(np.column_stack(line.get_data()), records[label][0].states[:, :2])
 
 
 def test_the_baseline_table_shows_ties_and_says_how_its_p_values_were_computed():

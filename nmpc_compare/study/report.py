@@ -6,6 +6,7 @@ Figures (PNG, matplotlib's Agg canvas, no display needed):
 - ``step_reward.png``   that run's reward per step, and the mean per step over all runs (Fig. 4b)
 - ``differences.png``   distribution of the paired differences of the average step reward
 - ``reward.png``        the stage reward g_0^x (Fig. 3), when the study's system can be loaded
+                        (from 3-D on: over the first two coordinates, with one run's paths)
 - ``value_function.png`` the DP value function J_1 and its stage-0 input, when a ``stochastic-dp``
   controller takes part (a curve and a strip for a 1-D state, maps for 2-D; report.md says
   why it is left out otherwise)
@@ -744,10 +745,79 @@ def _label_zero_level(ax) -> None:
     legend.get_frame().set_facecolor("0.55")
 
 
-def _fig_reward(path, study, definition):
-    dim = study.problem[1].dim
-    if dim > 2:
-        return f"the stage reward has {dim} state dimensions, and the figure draws one or two"
+def reward_slice(fn, fixed):
+    """The 2-D mixture function x01 -> g(x01, fixed) of a d-D one (d >= 3), in closed form: a
+    Gaussian component v N(x; n, D) is v N(fixed; n_b, D_bb) times the Gaussian in x01 with the
+    conditional mean n_a + D_ab D_bb^-1 (fixed - n_b) and covariance D_aa - D_ab D_bb^-1 D_ba.
+    Dirac components keep their weights, at their points' first two coordinates (projected:
+    what the figure marks)."""
+    from ..mixtures import MixtureFunction
+    fixed = np.asarray(fixed, dtype=float)
+    n, D = fn.gm_means, fn.gm_covs
+    gain = np.linalg.solve(D[:, 2:, 2:], np.swapaxes(D[:, :2, 2:], 1, 2))             # D_bb^-1 D_ba, (M, d-2, 2)
+    off = fixed - n[:, 2:]                                                           # (M, d-2)
+    sign, logdet = np.linalg.slogdet(D[:, 2:, 2:])
+    quad = np.einsum("mi,mi->m", off, np.linalg.solve(D[:, 2:, 2:], off[..., None])[..., 0])
+    scale = np.exp(-0.5 * (quad + logdet + off.shape[1] * np.log(2 * np.pi)))
+    means = n[:, :2] + np.einsum("mij,mi->mj", gain, off)
+    covs = D[:, :2, :2] - D[:, :2, 2:] @ gain
+    covs = 0.5 * (covs + np.swapaxes(covs, 1, 2))
+    return MixtureFunction(gm_weights=fn.gm_weights * scale, gm_means=means, gm_covs=covs,
+                           dm_weights=fn.dm_weights, dm_points=fn.dm_points[:, :2], dim=2)
+
+
+def _largest_at(fn, lo, hi, points: int = 200_000) -> np.ndarray:
+    """(d,): the grid point of the box [lo, hi] (at most ``points`` in all) where the Gaussian
+    part of ``fn`` is largest."""
+    d = fn.dim
+    n = max(5, int(points ** (1.0 / d)))
+    axes = [np.linspace(lo[i], hi[i], n) for i in range(d)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, d)
+    return grid[int(np.argmax(fn.evaluate_gm(grid)))]
+
+
+def reward_plane_figure(study, definition, records=None, run=None):
+    """For three or more state dimensions: g_0^x over the plane of the first two coordinates,
+    the others held where g_0^x is largest (``reward_slice``), with run ``run``'s paths of every
+    controller in that plane (start: a circle). The region: the plotted one (``_plot_region``),
+    widened to the paths and to the reward's positive components' means and Dirac points."""
+    from ..plotting import plot_reward
+    system, reward = study.problem
+    fn = scoring_reward(reward, 0).state
+    lo, hi = _plot_region(system, definition)
+    names = _state_names(system)
+    paths = []
+    if records is not None and run is not None:
+        paths = [(label, recs[run].states) for label, recs in records.items() if recs[run] is not None]
+    # the region widened to the paths and to where the reward pulls (its positive components'
+    # means and Dirac points), by a twentieth of the span on each side if it grew
+    seen = [states for _, states in paths] + [fn.gm_means[fn.gm_weights > 0], fn.dm_points[fn.dm_weights > 0]]
+    both = np.concatenate([lo[None], hi[None]] + [np.asarray(v, dtype=float).reshape(-1, fn.dim) for v in seen])
+    wide_lo, wide_hi = np.nanmin(both, axis=0), np.nanmax(both, axis=0)
+    pad = 0.05 * (wide_hi - wide_lo)
+    lo = np.where(wide_lo < lo, wide_lo - pad, lo)
+    hi = np.where(wide_hi > hi, wide_hi + pad, hi)
+    fixed = _largest_at(fn, lo, hi)[2:]
+    at = ", ".join(f"{names[i]} = {v:.3g}" for i, v in zip(range(2, fn.dim), fixed))
+    fig, axes = _figure(1, 1, (6.5, 5.0))
+    ax = axes[0, 0]
+    plot_reward(reward_slice(fn, fixed), ax=ax, x_range=(lo[0], hi[0]), alpha_range=(lo[1], hi[1]),
+                labels=(names[0], names[1]), value_label="g_0^x",
+                title=f"stage reward g_0^x at {at} (where it is largest)"
+                      + (" at k = 0 (it varies with k)" if reward.time_variant else ""))
+    colours, widths = _colours(records or {}), _widths(len(paths))
+    for (label, states), lw in zip(paths, widths):
+        ax.plot(states[:, 0], states[:, 1], "-", lw=lw, color=colours[label], label=f"{label}, run {run}")
+        ax.plot(states[0, 0], states[0, 1], "o", ms=5, mfc="none", color=colours[label])
+    if paths:
+        ax.legend(loc="upper right", fontsize=8)
+    _label_zero_level(ax)          # (rebuilds the legend with a zero-level entry, if there is one)
+    return fig
+
+
+def _fig_reward(path, study, definition, records=None, run=None):
+    if study.problem[1].dim > 2:
+        return _saved(path, reward_plane_figure(study, definition, records, run))
     return _saved(path, reward_figure(study, definition))
 
 
@@ -1038,7 +1108,7 @@ def _write_report(out, study, command, workers, dest) -> StudyStatistics:
     if stats.comparisons:
         jobs.append(("differences.png", _fig_differences, (records, definition["baseline"], stats)))
     if system is not None:
-        jobs.append(("reward.png", _fig_reward, (study, definition)))
+        jobs.append(("reward.png", _fig_reward, (study, definition, records, run)))
     if study is not None:
         jobs.append(("value_function.png", _draw_value_function, (study, definition)))
     drawn = _draw([(fn, (os.path.join(dest, name),) + args) for name, fn, args in jobs], workers)
