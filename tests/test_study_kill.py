@@ -351,6 +351,8 @@ def test_a_run_timeout_on_a_real_dask_cluster_stops_the_hung_pairs_and_their_wor
         t0 = time.monotonic()
         outcome = run_study(study, tmp_path / "dask", scheduler=client, run_timeout_s=1.5)
         took = time.monotonic() - t0
+        # the study let go of every future (their results in the cluster's memory) once stored
+        assert not client.futures, list(client.futures)
         client.wait_for_workers(2, timeout=60)
         workers = sorted(client.scheduler_info()["workers"])
         for address in workers:       # each computes a new task at once (its thread is free)
@@ -370,7 +372,7 @@ def test_a_run_timeout_on_a_real_dask_cluster_stops_the_hung_pairs_and_their_wor
             assert hung.ok and list(hung.input_indices) == [0, 0], (r, hung.error)
     with distributed.LocalCluster(n_workers=1, processes=False, dashboard_address=None) as cluster:
         with pytest.raises(StudyError, match="nanny of its worker kill the worker process and start a new "
-                                             "one, and 1 of the cluster's 1 workers have none"):
+                                             "one, and 1 of the cluster's 1 workers has none"):
             run_study(study, tmp_path / "threads", scheduler=cluster.scheduler_address, run_timeout_s=5)
     assert not os.path.exists(tmp_path / "threads" / "runs")
 
@@ -433,6 +435,26 @@ def test_fail_fast_with_a_run_timeout_stops_the_hung_pairs_too(tmp_path):
     assert res.returncode == 1, res.stderr
     assert "stopped at the first failed run (--fail-fast)" in res.stderr and "Traceback" not in res.stderr
     assert not left, f"processes left behind: {left}"
+
+
+def test_a_dask_study_stopped_early_with_a_run_timeout_stops_its_hung_pairs_workers(tmp_path):
+    """A review: --fail-fast (or Ctrl-C) on Dask cancelled the pairs in flight, and a hung one
+    kept its worker's only thread for good: the next study on the cluster waited forever. The
+    workers computing the pairs in flight are stopped (their nannies start new ones), as the
+    local pool stops its own."""
+    import distributed
+    path = tmp_path / "fail_hang.py"
+    path.write_text(FAIL_AND_HANG_STUDY)
+    study = load_experiment(str(path))
+    with distributed.LocalCluster(n_workers=2, processes=True, threads_per_worker=1,
+                                  dashboard_address=None) as cluster, distributed.Client(cluster) as client:
+        outcome = run_study(study, tmp_path / "out", scheduler=client, run_timeout_s=60, fail_fast=True)
+        assert outcome.stopped_early and not client.futures, list(client.futures)
+        client.wait_for_workers(2, timeout=60)
+        for address in sorted(client.scheduler_info()["workers"]):     # no thread is left hung
+            assert client.submit(sum, [1, 2], workers=[address], pure=False).result(timeout=30) == 3
+    records = ResultStore(tmp_path / "out").records()
+    assert any(r is not None and r.error == "RuntimeError: boom" for r in records.get("raises", []))
 
 
 def test_a_worker_dying_while_it_builds_its_controller_fails_that_pair_and_the_study_goes_on(tmp_path):

@@ -245,9 +245,13 @@ def _task(study: Study, label: str, run: int, running: str | None = None,
     if running is None:
         if started_topic is not None:
             from distributed import get_worker
+            from distributed.utils import sync
             _build_first(study, label)
             worker = get_worker()
-            worker.log_event(started_topic, {"label": label, "run": int(run), "worker": worker.address})
+            # sent and acknowledged before the closed loop starts (Worker.log_event only queues it
+            # on the worker's event loop, which a hang that holds the GIL would never let run)
+            sync(worker.loop, worker.scheduler.log_event, topic=started_topic,
+                 msg={"label": label, "run": int(run), "worker": worker.address, "pid": os.getpid()})
         return run_closed_loop(study, label, run)
     marker = _marker(study, label, run, running)
     # the marker names the process and, once its controller is built (not counted by a run
@@ -541,11 +545,14 @@ def _connect(address):
 class _DaskTimeout:
     """Stops the pairs a Dask cluster computes for longer than ``timeout_s``. Each pair's task
     announces, once its controller is built (not counted), on which worker its closed loop
-    starts: an event on a topic of this execution's own, timed here when it arrives. A pair
-    still unfinished ``timeout_s`` later is cancelled, so that the scheduler does not compute it
+    starts: an event on a topic of this execution's own, sent before the loop starts (a hang
+    that holds the GIL cannot keep it back) and timed here when it arrives. A pair still
+    unfinished ``timeout_s`` later is cancelled, so that the scheduler does not compute it
     again, and its worker process is killed by its nanny, which starts a new one (a hung solver
     need not return to Python); the other pairs that worker was computing are computed again by
-    the scheduler, as after a crash."""
+    the scheduler, as after a crash. A study that stops early (``close``) stops the workers of
+    the pairs whose closed loops run, as the local pool does: a hung one would keep its
+    worker's thread for good."""
 
     @staticmethod
     def check_nannies(client) -> None:
@@ -555,37 +562,65 @@ class _DaskTimeout:
         if without:
             raise StudyError(f"run_timeout_s (--run-timeout) on Dask stops a pair by having the nanny of its "
                              f"worker kill the worker process and start a new one, and {len(without)} of the "
-                             f"cluster's {len(workers)} workers have none (e.g. {without[0]}: started with "
-                             f"--no-nanny, or a LocalCluster with processes=False): start the workers with a "
-                             f"nanny, or leave out the timeout")
+                             f"cluster's {len(workers)} workers {'has' if len(without) == 1 else 'have'} none "
+                             f"(e.g. {without[0]}: started with --no-nanny, or a LocalCluster with "
+                             f"processes=False): start the workers with a nanny, or leave out the timeout")
 
     def __init__(self, client, study: Study, timeout_s: float):
         self.client, self.study, self.timeout_s = client, study, float(timeout_s)
         self.topic = f"nmpc-compare-started-{uuid.uuid4().hex}"
-        self._started: dict = {}            # (label, run) -> (monotonic time of the announcement, worker)
+        # (label, run) -> (monotonic time of the announcement, worker address, its process id)
+        self._started: dict = {}
         self._lock = threading.Lock()       # (the announcements arrive in the client's thread)
         self.stopped: dict = {}             # (label, run) -> its failed record, once stopped
-        self.current: dict = {}             # (label, run) -> its latest future
+        self.current: dict = {}             # (label, run) -> its latest future, until its record is taken
         self._checked = time.monotonic()
-        client.subscribe_topic(self.topic, self._announced)
+        started, lock = self._started, self._lock
 
-    def _announced(self, event) -> None:
-        msg = event[1]
-        with self._lock:
-            self._started[(msg["label"], int(msg["run"]))] = (time.monotonic(), msg["worker"])
+        def announced(event) -> None:       # (holds no reference to this object or the futures)
+            msg = event[1]
+            with lock:
+                started[(msg["label"], int(msg["run"]))] = (time.monotonic(), msg["worker"], msg["pid"])
+        client.subscribe_topic(self.topic, announced)
 
-    def done(self, pair) -> None:
+    def taken(self, pair) -> None:
+        """The record of ``pair`` was taken: forget it (and let its result go)."""
         with self._lock:
             self._started.pop(pair, None)
+        self.current.pop(pair, None)
 
-    def close(self) -> None:
-        with contextlib.suppress(Exception):    # (the scheduler may be gone)
-            self.client.unsubscribe_topic(self.topic)
+    def _worker_pid(self, worker: str):
+        """The process id of ``worker``'s current process, from its nanny (None if none answers)."""
+        try:
+            return next(iter(self.client.run(_nanny_worker_pid, workers=[worker], nanny=True).values()), None)
+        except Exception:          # gone meanwhile, say
+            return None
+
+    def _forget(self, pair, entry) -> None:
+        with self._lock:                    # not a newer announcement of the pair
+            if self._started.get(pair) == entry:
+                del self._started[pair]
+
+    def close(self, early: bool) -> None:
+        """Unsubscribe; if the study stops ``early``, stop the workers of the pairs in flight."""
+        try:
+            if early:
+                with self._lock:
+                    running = list(self._started.items())
+                self._stop(running, why=None)
+        finally:
+            with contextlib.suppress(Exception):    # (the scheduler may be gone)
+                self.client.unsubscribe_topic(self.topic)
+            with self._lock:
+                self._started.clear()
+            self.current.clear()
+            self.stopped.clear()
 
     def finished(self, futures):
         """Yield the ``futures`` as they finish (a stopped pair's as cancelled), stopping the
         overdue pairs meanwhile."""
         from distributed import as_completed
+        from distributed.comm.core import CommClosedError
         ac = as_completed(futures)
         while not ac.is_empty():
             if ac.has_ready():
@@ -593,42 +628,63 @@ class _DaskTimeout:
             else:
                 time.sleep(0.05)
             if time.monotonic() - self._checked >= min(1.0, self.timeout_s / 4):
-                self._stop_overdue()
+                now = time.monotonic()
+                with self._lock:
+                    late = [(pair, entry) for pair, entry in self._started.items() if now - entry[0] > self.timeout_s]
+                try:
+                    self._stop(late, why=f"{_TIMED_OUT} run_timeout_s = {self.timeout_s:g} s (--run-timeout)")
+                except (CommClosedError, TimeoutError, OSError) as exc:
+                    raise StudyError(_lost_connection(exc)) from None
                 self._checked = time.monotonic()
 
-    def _stop_overdue(self) -> None:
-        now = time.monotonic()
-        with self._lock:
-            late = [(pair, worker) for pair, (since, worker) in self._started.items() if now - since > self.timeout_s]
-        if not late:
+    def _stop(self, pairs, why: str | None) -> None:
+        """Stop the ``pairs`` ([(pair, announcement)]) still computed where they announced: cancel
+        each, and have its worker's nanny kill the worker process; with ``why``, record each as
+        failed with it."""
+        if not pairs:
             return
         processing = self.client.processing()     # (of the workers there: one may have died meanwhile)
         by_worker: dict = {}
-        for pair, worker in late:
+        for pair, entry in pairs:
+            _, worker, pid = entry
             fut = self.current.get(pair)
-            if fut is None or fut.done() or fut.key not in processing.get(worker, ()):
-                self.done(pair)   # finished meanwhile, or taken away when its worker died (computed
-                                  # again elsewhere, it announces its new start)
+            # finished meanwhile, or taken away when its worker died (computed again elsewhere,
+            # or by a new worker process at the same address, it announces its new start)
+            if fut is None or fut.done() or fut.key not in processing.get(worker, ()) \
+                    or self._worker_pid(worker) != pid:
+                self._forget(pair, entry)
             else:
-                by_worker.setdefault(worker, []).append((pair, fut))
-        for worker, pairs in by_worker.items():
-            self.client.cancel([fut for _, fut in pairs])       # first: not to be computed again
-            try:      # from its nanny: a worker whose hung solver holds the GIL cannot answer
-                self.client.run(_kill_worker_process, workers=[worker], nanny=True)
+                by_worker.setdefault(worker, []).append((pair, fut, pid))
+        for worker, stopping in by_worker.items():
+            self.client.cancel([fut for _, fut, _ in stopping])       # first: not to be computed again
+            try:      # by its nanny: a worker whose hung solver holds the GIL cannot answer
+                self.client.run(_kill_worker_process, stopping[0][2], workers=[worker], nanny=True)
                 how = "its Dask worker process was stopped"
             except Exception as exc:           # gone meanwhile, say
-                why = " ".join(str(exc).split())
-                how = f"stopping its Dask worker {worker} failed ({type(exc).__name__}: {why})"
-            for (label, run), _ in pairs:
-                self.stopped[(label, run)] = _died_record(
-                    self.study, label, run, f"{_TIMED_OUT} run_timeout_s = {self.timeout_s:g} s (--run-timeout); {how}")
+                how = f"stopping its Dask worker {worker} failed ({type(exc).__name__}: {' '.join(str(exc).split())})"
+            if why is not None:
+                for (label, run), _, _ in stopping:
+                    self.stopped[(label, run)] = _died_record(self.study, label, run, f"{why}; {how}")
 
 
-def _kill_worker_process(dask_worker=None):
-    """Run by ``client.run(nanny=True)`` in a Dask nanny: SIGKILL its worker process, which the
-    nanny then starts again (a new worker joins)."""
+def _lost_connection(exc: BaseException) -> str:
+    why = " ".join(str(exc).split())            # one line
+    return (f"lost the connection to the Dask scheduler ({type(exc).__name__}: {why}); "
+            f"the runs stored so far are kept: re-run the same command to continue")
+
+
+def _nanny_worker_pid(dask_worker=None):
+    """Run by ``client.run(nanny=True)`` in a Dask nanny: the process id of its worker."""
+    process = getattr(getattr(dask_worker, "process", None), "process", None)
+    return None if process is None else process.pid
+
+
+def _kill_worker_process(pid: int, dask_worker=None):
+    """Run by ``client.run(nanny=True)`` in a Dask nanny: SIGKILL its worker process if it is
+    still ``pid``; the nanny then starts a new one (a new worker joins)."""
     import signal
-    os.kill(dask_worker.process.process.pid, signal.SIGKILL)
+    if _nanny_worker_pid(dask_worker) == pid:
+        os.kill(pid, signal.SIGKILL)
 
 
 def _dask(study, todo, client, fail_fast: bool = False, timeout_s: float | None = None):
@@ -640,10 +696,11 @@ def _dask(study, todo, client, fail_fast: bool = False, timeout_s: float | None 
     whose workers die alone is recorded as failed, with why. With ``fail_fast`` a suspect is
     computed again at once (not after the others), so that a study stops at its first crash.
     With ``timeout_s``, a pair computed for longer is recorded as failed and its worker
-    stopped (``_DaskTimeout``)."""
+    stopped (``_DaskTimeout``). A pair's future is let go once its record is taken: a worker
+    lost later takes no finished result with it (which the scheduler would compute again)."""
     from distributed import KilledWorker, as_completed
     from distributed.comm.core import CommClosedError
-    futures = {}
+    futures = {}                                   # the futures whose records are not yet taken
     watch = None if timeout_s is None else _DaskTimeout(client, study, timeout_s)
 
     def submit(label, run):
@@ -657,48 +714,52 @@ def _dask(study, todo, client, fail_fast: bool = False, timeout_s: float | None 
         return as_completed(futs) if watch is None else watch.finished(futs)
 
     def outcome(fut, alone: bool):
-        pair = futures[fut]
-        if watch is not None:
-            if pair in watch.stopped:
-                return watch.stopped.pop(pair)
-            watch.done(pair)
+        """(pair, its record: None for a suspect)."""
+        pair = futures.pop(fut)
         try:
-            return fut.result()
-        except KilledWorker as exc:   # its workers died computing it, as often as the scheduler allows
-            if not alone:
-                return None
-            return _died_record(study, *pair, f"the Dask workers {_DIED} "
-                                              f"(KilledWorker: {exc}); a crash in native code?")
-        except (CommClosedError, TimeoutError, CancelledError) as exc:   # Cancelled: "scheduler-connection-lost"
-            why = " ".join(str(exc).split())            # one line
-            raise StudyError(f"lost the connection to the Dask scheduler ({type(exc).__name__}: {why}); "
-                             f"the runs stored so far are kept: re-run the same command to continue") from None
+            if watch is not None and pair in watch.stopped:
+                return pair, watch.stopped.pop(pair)
+            try:
+                return pair, fut.result()
+            except KilledWorker as exc:   # its workers died computing it, as often as the scheduler allows
+                if not alone:
+                    return pair, None
+                return pair, _died_record(study, *pair, f"the Dask workers {_DIED} "
+                                                        f"(KilledWorker: {exc}); a crash in native code?")
+            except (CommClosedError, TimeoutError, CancelledError) as exc:   # Cancelled: "scheduler-connection-lost"
+                raise StudyError(_lost_connection(exc)) from None
+        finally:
+            if watch is not None:
+                watch.taken(pair)
+            fut.release()
 
     def alone(label, run):
         fut = submit(label, run)
         for _ in finished([fut]):
             pass
-        return outcome(fut, alone=True)
+        return outcome(fut, alone=True)[1]
 
+    early = True
     try:
         suspects = []
         for fut in finished([submit(label, run) for label, run in todo]):
-            record = outcome(fut, alone=False)
+            pair, record = outcome(fut, alone=False)
             if record is not None:
                 yield record
             elif fail_fast:
-                yield alone(*futures[fut])
+                yield alone(*pair)
             else:
-                suspects.append(futures[fut])
+                suspects.append(pair)
         for label, run in suspects:
             yield alone(label, run)
+        early = False
     finally:
         try:
+            if watch is not None:
+                watch.close(early)
             client.cancel([f for f in futures if not f.done()])
-        except (CommClosedError, TimeoutError):  # the scheduler is gone: nothing to cancel there
+        except (CommClosedError, TimeoutError, OSError):  # the scheduler is gone: nothing to cancel there
             pass
-        if watch is not None:
-            watch.close()
 
 
 def run_study(study: Study, out, *, workers: int | None = None, scheduler=None, fail_fast: bool = False,
