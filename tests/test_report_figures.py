@@ -1,6 +1,7 @@
 """What the report's figures show: the study's own region, names and inputs, and one colour per
 controller in every figure (checked on the drawn matplotlib objects, not on the PNG files)."""
 
+import dataclasses
 import os
 
 import casadi as ca
@@ -339,6 +340,18 @@ def test_lost_mass_is_summarised_per_controller_and_warned_above_the_threshold()
     assert "| `dp` |" not in text[text.index(section):] and "| `base` |" not in text[text.index(section):]
     warnings = [line for line in text.splitlines() if line.startswith("**Warning:")]
     assert len(warnings) == 1 and "`tree`" in warnings[0] and "2 of its 5 steps" in warnings[0]
+    # in 3-D (a new-user review: every step above 0.3 where `accuracy` found the choices right)
+    # no warning of an unreliable prediction, but the count and the check to make
+    for recs in records.values():
+        for i, r in enumerate(recs):
+            recs[i] = dataclasses.replace(r, states=np.zeros((r.states.shape[0], 3)))
+    three = tuple(lost_mass_summary(records))
+    assert {c.state_dim for c in three} == {3}
+    text = _markdown({**_DEFINITION, "runs": 2}, study_statistics(records, "base"), [], None, approximation=three)
+    assert not any(line.startswith("**Warning:") for line in text.splitlines())
+    assert ("**`tree`'s lost mass is above 0.3** in 2 of its 5 steps (max |lost mass| 0.9). With 3 state "
+            "dimensions that is common where the prediction is accurate") in text
+    assert _report_line(text, "| `tree` |", section) == "| `tree` | 5 | 0.2 | 0.9 | 2 |"
 
 
 def test_the_lost_mass_threshold_passes_the_robot_default_and_warns_for_the_rejected_spread(tmp_path):
@@ -628,3 +641,17 @@ def test_the_report_reloads_a_study_with_the_initial_box_its_runs_were_drawn_fro
     os.unlink(out / "reward.png")
     write_report(out)
     assert "defines another study now" not in (out / "report.md").read_text() and (out / "reward.png").is_file()
+
+
+def test_a_three_dimensional_study_leaves_out_the_value_function_without_building_the_dp(monkeypatch):
+    """A new-user review: the report built a 3-D DP's value functions (42 of its 45 s), only to
+    leave the figure out for the dimension."""
+    from nmpc_compare.study import execution
+    from nmpc_compare.study.report import _value_function_dp
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the DP was built")
+    monkeypatch.setattr(execution, "_controller", refuse)
+    study = Study(experiment="three", system=_line3, reward=_bowl3, initial=UniformBox([0.0] * 3, [1.0] * 3),
+                  controllers=["deterministic", "stochastic-dp"], runs=1, steps=2, seed=0, horizon=2)
+    assert _value_function_dp(study, study.describe()) == (None, "the state has 3 dimensions; the figure shows 1 or 2")

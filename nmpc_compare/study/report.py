@@ -133,6 +133,7 @@ class LostMassSummary:
     above: int
     non_finite: int
     threshold: float = LOST_MASS_WARNING
+    state_dim: int = 2
 
     @property
     def unreliable(self) -> bool:
@@ -144,6 +145,7 @@ def lost_mass_summary(records: dict, threshold: float = LOST_MASS_WARNING) -> tu
     diagnostics carry ``max_abs_lost_mass`` (others, such as the DP or the deterministic NMPC,
     are left out); the steps of failed runs before their failure count too."""
     out = []
+    dims = [r.states.shape[1] for recs in records.values() for r in recs if r is not None]
     for label, recs in records.items():
         values = [d[LOST_MASS_KEY] for r in recs if r is not None for d in r.diagnostics
                   if isinstance(d, dict) and LOST_MASS_KEY in d]
@@ -156,7 +158,8 @@ def lost_mass_summary(records: dict, threshold: float = LOST_MASS_WARNING) -> tu
                                    median=float(np.median(finite)) if finite.size else float("nan"),
                                    max=float(np.max(finite)) if finite.size else float("nan"),
                                    above=int(np.count_nonzero(finite > threshold)),
-                                   non_finite=int(a.size - finite.size), threshold=float(threshold)))
+                                   non_finite=int(a.size - finite.size), threshold=float(threshold),
+                                   state_dim=int(dims[0]) if dims else 2))
     return tuple(out)
 
 
@@ -390,7 +393,15 @@ def _approximation_lines(summaries: tuple) -> list:
         bad = f" ({c.non_finite} not finite)" if c.non_finite else ""
         lines.append(f"| `{c.label}` | {c.steps} | {num(c.median)} | {num(c.max)} | {c.above}{bad} |")
     for c in summaries:
-        if c.unreliable:
+        if c.above and not c.non_finite and c.state_dim > 2:
+            # the threshold is the robot's (2-D): in 3-D a review saw every step above it, on
+            # studies where ``accuracy`` found the closed form's choices right
+            lines += ["", f"**`{c.label}`'s lost mass is above {threshold:g}** in {c.above} of its {c.steps} "
+                      f"steps (max |lost mass| {num(c.max)}). With {c.state_dim} state dimensions that is "
+                      "common where the prediction is accurate (the threshold is calibrated on the 2-D "
+                      "robot): check with `nmpc-compare accuracy EXPERIMENT` before raising "
+                      "`points_per_axis` (n^d points per node)."]
+        elif c.unreliable:
             worst = f"max |lost mass| {num(c.max)} > {threshold:g}" if c.above else "non-finite lost mass"
             lines += ["", f"**Warning: `{c.label}`'s closed-form prediction may be unreliable** in "
                       f"{c.above + c.non_finite} of its {c.steps} steps ({worst}; on the robot, a placement "
@@ -834,12 +845,13 @@ def _value_function_dp(study, definition):
         return None, None
     if definition["horizon"] < 2:
         return None, f"J_1 needs a horizon of at least 2, and this study's is {definition['horizon']}"
+    d = study.problem[0].state_dim
+    if d > 2:          # (before building it: a 3-D DP's offline work is the report's longest part)
+        return None, f"the state has {d} dimensions; the figure shows 1 or 2"
     from .execution import _controller
     ctrl = _controller(study, spec)
     if not callable(getattr(ctrl, "state_values", None)):
         return None, f"the DP controller `{spec.label}` has no state_values to draw"
-    if ctrl.system.state_dim > 2:
-        return None, f"the state has {ctrl.system.state_dim} dimensions; the figure shows 1 or 2"
     return ctrl, None
 
 
