@@ -305,6 +305,25 @@ def test_a_run_timeout_records_a_hung_closed_loop_as_failed_and_the_study_goes_o
         assert rc.returncode == 2 and "expected a positive number of seconds" in rc.stderr, rc.stderr
 
 
+def _every_worker_computes(client, n: int, within: float = 60.0) -> bool:
+    """Whether, within ``within`` s, the scheduler lists ``n`` workers that each compute a new
+    task in 5 s (a worker killed meanwhile leaves the list; one whose only thread hangs stays)."""
+    import distributed
+    deadline = time.monotonic() + within
+    while time.monotonic() < deadline:
+        workers = sorted(client.scheduler_info()["workers"])
+        futures = [client.submit(sum, [1, 2], workers=[w], allow_other_workers=False, pure=False) for w in workers]
+        try:
+            distributed.wait(futures, timeout=5)
+            if len(workers) == n and all(f.status == "finished" for f in futures):
+                return True
+        except Exception:              # (distributed's TimeoutError)
+            pass
+        finally:
+            client.cancel(futures)
+    return False
+
+
 NEAR_HANG_STUDY = '''
 import os
 import time
@@ -353,10 +372,7 @@ def test_a_run_timeout_on_a_real_dask_cluster_stops_the_hung_pairs_and_their_wor
         took = time.monotonic() - t0
         # the study let go of every future (their results in the cluster's memory) once stored
         assert not client.futures, list(client.futures)
-        client.wait_for_workers(2, timeout=60)
-        workers = sorted(client.scheduler_info()["workers"])
-        for address in workers:       # each computes a new task at once (its thread is free)
-            assert client.submit(sum, [1, 2], workers=[address], pure=False).result(timeout=60) == 3
+        assert _every_worker_computes(client, 2)         # the nannies' new workers; none hangs
     assert took < 120, took
     assert outcome.computed == 10 and outcome.failed == len(near)
     # each hung pair was computed once: cancelled before its worker was stopped, not computed again
@@ -450,9 +466,7 @@ def test_a_dask_study_stopped_early_with_a_run_timeout_stops_its_hung_pairs_work
                                   dashboard_address=None) as cluster, distributed.Client(cluster) as client:
         outcome = run_study(study, tmp_path / "out", scheduler=client, run_timeout_s=60, fail_fast=True)
         assert outcome.stopped_early and not client.futures, list(client.futures)
-        client.wait_for_workers(2, timeout=60)
-        for address in sorted(client.scheduler_info()["workers"]):     # no thread is left hung
-            assert client.submit(sum, [1, 2], workers=[address], pure=False).result(timeout=30) == 3
+        assert _every_worker_computes(client, 2)         # no thread is left hung
     records = ResultStore(tmp_path / "out").records()
     assert any(r is not None and r.error == "RuntimeError: boom" for r in records.get("raises", []))
 
