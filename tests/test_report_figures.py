@@ -655,3 +655,19 @@ def test_a_three_dimensional_study_leaves_out_the_value_function_without_buildin
     study = Study(experiment="three", system=_line3, reward=_bowl3, initial=UniformBox([0.0] * 3, [1.0] * 3),
                   controllers=["deterministic", "stochastic-dp"], runs=1, steps=2, seed=0, horizon=2)
     assert _value_function_dp(study, study.describe()) == (None, "the state has 3 dimensions; the figure shows 1 or 2")
+
+
+def test_the_report_says_what_each_label_is_and_with_which_settings():
+    """A new-user review: report.md gave labels only, so two studies of one system with other
+    estimators or grids read alike."""
+    from nmpc_compare.study import study_statistics
+    from nmpc_compare.study.report import _markdown
+    records = {"base": [_record("base", r, [0.5] * 3) for r in range(2)],
+               "coarse": [_record("coarse", r, [0.6] * 3) for r in range(2)]}
+    definition = {**_DEFINITION, "runs": 2, "controllers": [
+        {"label": "base", "name": "deterministic", "settings": {}},
+        {"label": "coarse", "name": "stochastic-tree", "settings": {"points_per_axis": 3, "estimator": "ekf"}}]}
+    text = _markdown(definition, study_statistics(records, "base"), [], None)
+    assert "- `base`: `deterministic`, defaults" in text
+    assert '- `coarse`: `stochastic-tree`, {"estimator": "ekf", "points_per_axis": 3}' in text
+    assert "the horizon is the study's N = 2 unless a setting says otherwise" in text

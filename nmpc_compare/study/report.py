@@ -411,6 +411,20 @@ def _approximation_lines(summaries: tuple) -> list:
     return lines + [""]
 
 
+def _controller_lines(definition) -> list:
+    """What each label of the table is: its registry name and the settings the study gives it."""
+    given = definition.get("controllers") or []
+    if not given:
+        return []
+    lines = ["**Controllers** (the registry name and the settings the study gives; every other setting "
+             "is the controller's default, which `nmpc-compare list` shows; the horizon is the study's "
+             f"N = {definition['horizon']} unless a setting says otherwise):", ""]
+    for c in given:
+        settings = json.dumps(c["settings"], sort_keys=True) if c["settings"] else "defaults"
+        lines.append(f"- `{c['label']}`: `{c['name']}`, {settings}")
+    return lines + [""]
+
+
 def _markdown(definition, stats: StudyStatistics, figures: list[str], command: str | None, *,
               stored: tuple = (), approximation: tuple = (), study=None, stored_runs: dict | None = None) -> str:
     """report.md's text. ``stored``: the StoredController-s the definition leaves out;
@@ -501,6 +515,7 @@ def _markdown(definition, stats: StudyStatistics, figures: list[str], command: s
               + (" / ".join(_WILCOXON_METHODS[m] for m in methods) if methods else "–")
               + "; sign test: two-sided binomial on the signs of the nonzero differences; "
               "fallbacks: share of steps where the controller used its fallback.", ""]
+    lines += _controller_lines(definition)
     lines += _pairwise_lines(stats)
     lines += _approximation_lines(approximation)
     for f in figures:
