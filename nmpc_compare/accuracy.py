@@ -108,7 +108,7 @@ class AccuracyReport:
     @property
     def beliefs_from(self) -> str:
         """Which beliefs were scored, in words (the table's and the JSON's)."""
-        runs = f"run{'s' if len(self.beliefs) != 1 else ''} 0 … {len(self.beliefs) - 1}"
+        runs = "run 0" if len(self.beliefs) == 1 else f"runs 0 … {len(self.beliefs) - 1}"
         if self.time == 0:
             return (f"the first beliefs of {runs}: the estimator of {self.controller!r} after each run's "
                     f"first measurement y_0")

@@ -17,6 +17,7 @@ command that runs out of memory (one line too).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
 import shlex
@@ -280,6 +281,7 @@ def main(argv=None) -> int:
     if threading.current_thread() is threading.main_thread():
         # so that the pool and its workers shut down and the finished runs stay stored
         previous = signal.signal(signal.SIGTERM, _terminate)
+    args = None
     try:
         argv = list(sys.argv[1:] if argv is None else argv)
         args = _parser().parse_args(argv)
@@ -289,10 +291,14 @@ def main(argv=None) -> int:
     except (_UsageError, StudyError, ShadowedPackageError) as exc:
         print(f"nmpc-compare: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:     # the reader of the output left (`| head`): nothing to say
+        with contextlib.suppress(OSError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())   # (no error at exit)
+        return 141
     except OSError as exc:      # an output directory that cannot be written, a full disk, ...
         where = f" ({exc.filename})" if exc.filename else ""
-        print(f"nmpc-compare: error: {exc.strerror or exc}{where}; the runs stored before it are kept",
-              file=sys.stderr)
+        kept = "; the runs stored before it are kept" if getattr(args, "command", None) in ("run", "report") else ""
+        print(f"nmpc-compare: error: {exc.strerror or exc}{where}{kept}", file=sys.stderr)
         return 2
     except MemoryError as exc:  # e.g. the report after a controller that held on to memory
         detail = f": {exc}" if str(exc) else ""

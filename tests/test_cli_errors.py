@@ -486,3 +486,16 @@ def test_a_folder_shadowing_a_built_in_package_is_named_not_silently_used(tmp_pa
              "print(run_study(s, 'out', workers=1).computed)\n")
     res = subprocess.run([sys.executable, "-c", works], cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert res.returncode == 0 and res.stdout.strip() == "4", res.stderr[-600:]
+
+
+def test_output_into_a_pipe_whose_reader_left_ends_quietly():
+    """`nmpc-compare accuracy ... | head`: the reader leaves, and the command said "Broken pipe;
+    the runs stored before it are kept" (it stores nothing) instead of ending quietly."""
+    import subprocess
+    import sys
+    proc = subprocess.Popen([sys.executable, "-m", "nmpc_compare.cli", "list"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE)
+    proc.stdout.close()                 # before it writes anything
+    err = proc.stderr.read().decode()
+    proc.wait(60)
+    assert proc.returncode == 141 and err == "", (proc.returncode, err)
