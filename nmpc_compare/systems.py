@@ -212,8 +212,9 @@ class System:
         try:
             out = _call_sym(self.dynamics, x, u_arg, k)
         except Exception as exc:  # e.g. CasADi's out-of-bounds index when u or x has too few entries
+            why = " ".join(str(exc).split())          # one line (CasADi's assertions span two)
             raise ValueError(f"dynamics could not be evaluated with a state of size {d} and an input of "
-                             f"size {m}: {exc}") from exc
+                             f"size {m}: {why}") from exc
         a_expr = ca.vertcat(*out) if isinstance(out, (list, tuple)) else ca.SX(out)
         if a_expr.shape != (d, 1):
             raise ValueError(f"dynamics must return {d} values (state_dim), got shape {a_expr.shape} "

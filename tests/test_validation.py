@@ -301,3 +301,12 @@ def test_unknown_solver_options_name_the_argument(name, options, reason):
 
     with pytest.raises(ValueError, match=f"solver_options: .* refused an option \\({reason}"):
         make_controller(name, robot_wall_system(), robot_wall_reward(), horizon=2, solver_options=options)
+
+
+def test_a_dynamics_error_from_casadi_is_one_line():
+    """A new-user review: CasADi's out-of-bounds assertion spans two lines, and so did the error."""
+    with pytest.raises(ValueError) as info:
+        make_system(dynamics=lambda x, u: ca.vertcat(x[0] + u[0], x[1] + u[1]), inputs=[0.0, 1.0])
+    text = str(info.value)
+    assert text.startswith("dynamics could not be evaluated with a state of size 2 and an input of size 1: ")
+    assert "\n" not in text and "out of bounds" in text
