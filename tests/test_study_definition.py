@@ -269,6 +269,13 @@ def test_preflight_names_every_refusing_controller():
     with pytest.raises(StudyError, match=r"controller 'deterministic': .*Dirac.*; controller 'particle-0': "
                                          r".*n_particles"):
         run_study(study, "/nonexistent/never-created", workers=1)
+    # several refused for the same reason: one sentence naming them (a new-user review read six
+    # copies of one sentence)
+    study = study.replace(controllers=["deterministic", ("deterministic", {"horizon": 3}, "det-3"), "particle"])
+    with pytest.raises(StudyError) as info:
+        run_study(study, "/nonexistent/never-created", workers=1)
+    text = str(info.value)
+    assert text.startswith("controllers 'deterministic', 'det-3': ") and text.count("Dirac") == 1, text
 
 
 def test_a_constant_added_to_the_record_is_a_change(tmp_path):

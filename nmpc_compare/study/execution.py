@@ -59,7 +59,7 @@ def preflight(study: Study) -> None:
     of the study's initial states, are refused with a clear message before any run starts;
     every refusing controller is named, not only the first."""
     study.identity          # the system's own problems are the system's, not a controller's
-    refused = []
+    refused: dict = {}              # why -> the labels refused for it (one sentence for several)
     for spec in study.controllers:
         if (spec.own_horizon or 0) > study.horizon:          # its plans reach further than the identity's
             study.check_reward_reach(spec.own_horizon, f"controller {spec.label!r}")
@@ -69,11 +69,13 @@ def preflight(study: Study) -> None:
             if check is not None and hasattr(study.initial, "low"):
                 check(study.initial.low, study.initial.high)
         except (ValueError, TypeError, OSError) as exc:   # OSError: e.g. a saved file not found
-            refused.append(f"controller {spec.label!r}: {exc}")
+            refused.setdefault(f": {exc}", []).append(spec.label)
         except Exception as exc:    # e.g. a missing optional dependency (ImportError) of a user's controller
-            refused.append(f"controller {spec.label!r} could not be built ({type(exc).__name__}: {exc})")
+            refused.setdefault(f" could not be built ({type(exc).__name__}: {exc})", []).append(spec.label)
     if refused:
-        raise StudyError("; ".join(refused))
+        raise StudyError("; ".join(f"controller{'s' if len(labels) > 1 else ''} "
+                                   f"{', '.join(repr(label) for label in labels)}{why}"
+                                   for why, labels in refused.items()))
 
 
 # ------------------------------------------------------------- per-process controller cache
