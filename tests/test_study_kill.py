@@ -305,6 +305,17 @@ def test_a_run_timeout_records_a_hung_closed_loop_as_failed_and_the_study_goes_o
         assert rc.returncode == 2 and "expected a positive number of seconds" in rc.stderr, rc.stderr
 
 
+@pytest.fixture
+def registry_restored():
+    """The controller registry as before the test: a study file loaded here registers its
+    controllers in this process (a later test lists every registered controller's settings)."""
+    from nmpc_compare.interface import _REGISTRY
+    before = dict(_REGISTRY)
+    yield
+    _REGISTRY.clear()
+    _REGISTRY.update(before)
+
+
 def _every_worker_computes(client, n: int, within: float = 60.0) -> bool:
     """Whether, within ``within`` s, the scheduler lists ``n`` workers that each compute a new
     task in 5 s (a worker killed meanwhile leaves the list; one whose only thread hangs stays)."""
@@ -350,7 +361,7 @@ study = make_study().replace(experiment="near-hang", runs=5, steps=2, horizon=1,
 '''
 
 
-def test_a_run_timeout_on_a_real_dask_cluster_stops_the_hung_pairs_and_their_worker_processes(tmp_path):
+def test_a_run_timeout_on_a_real_dask_cluster_stops_the_hung_pairs_and_their_worker_processes(tmp_path, registry_restored):
     """On Dask a hung pair is cancelled and its worker process killed by its nanny: exactly the
     runs whose first measured distance is below 3 fail with the timeout, every other pair is
     what a serial study stores (those the stops took away are computed again), and the nannies'
@@ -453,7 +464,7 @@ def test_fail_fast_with_a_run_timeout_stops_the_hung_pairs_too(tmp_path):
     assert not left, f"processes left behind: {left}"
 
 
-def test_a_dask_study_stopped_early_with_a_run_timeout_stops_its_hung_pairs_workers(tmp_path):
+def test_a_dask_study_stopped_early_with_a_run_timeout_stops_its_hung_pairs_workers(tmp_path, registry_restored):
     """A review: --fail-fast (or Ctrl-C) on Dask cancelled the pairs in flight, and a hung one
     kept its worker's only thread for good: the next study on the cluster waited forever. The
     workers computing the pairs in flight are stopped (their nannies start new ones), as the
