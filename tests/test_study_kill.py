@@ -482,6 +482,61 @@ def test_a_dask_study_stopped_early_with_a_run_timeout_stops_its_hung_pairs_work
     assert any(r is not None and r.error == "RuntimeError: boom" for r in records.get("raises", []))
 
 
+SLOW_BUILD_STUDY = '''
+import multiprocessing
+import os
+import time
+from nmpc_compare.interface import Choice, Controller, register_controller
+from experiments.robot_wall import make_study
+
+
+@register_controller("raises-at-once")
+class RaisesAtOnce(Controller):
+    name = "raises-at-once"
+
+    def _decide(self, k, belief):
+        raise RuntimeError("boom")
+
+
+@register_controller("slow-build-hangs")
+class SlowBuildHangs(Controller):
+    """Takes 3 s to build in a worker (a DP's offline work, say), then its closed loop hangs."""
+    name = "slow-build-hangs"
+
+    def __init__(self, system, reward, **settings):
+        super().__init__(system, reward, **settings)
+        if multiprocessing.parent_process() is not None:
+            time.sleep(3.0)
+
+    def _decide(self, k, belief):
+        with open(os.path.join(os.path.dirname(__file__), "loop_started.log"), "a") as fh:
+            fh.write("started\\n")
+        time.sleep(3600)
+        return Choice(input_index=0, predicted_value=0.0)
+
+
+study = make_study().replace(experiment="slow-build", runs=2, steps=2, horizon=1,
+                             controllers=["raises-at-once", "slow-build-hangs"], baseline="raises-at-once")
+'''
+
+
+def test_a_dask_pair_cancelled_while_it_builds_does_not_start_its_closed_loop(tmp_path, registry_restored):
+    """A second review: a study stopped early while a pair was still building its controller
+    (not yet announced, so its worker was not stopped) cancelled it, but a cancelled Dask task
+    runs on: once built, it started its closed loop, which hung that worker for good."""
+    import distributed
+    path = tmp_path / "slow_build.py"
+    path.write_text(SLOW_BUILD_STUDY)
+    study = load_experiment(str(path))
+    with distributed.LocalCluster(n_workers=2, processes=True, threads_per_worker=1,
+                                  dashboard_address=None) as cluster, distributed.Client(cluster) as client:
+        outcome = run_study(study, tmp_path / "out", scheduler=client, run_timeout_s=60, fail_fast=True)
+        assert outcome.stopped_early
+        time.sleep(5.0)                                   # its build (3 s) is over
+        assert not (tmp_path / "loop_started.log").exists()
+        assert _every_worker_computes(client, 2)
+
+
 def test_a_worker_dying_while_it_builds_its_controller_fails_that_pair_and_the_study_goes_on(tmp_path):
     """A review: with the build moved before the pair's marker, a worker that died building left
     no pair in flight, and the study ended with BrokenProcessPool; the pair is failed as having

@@ -254,6 +254,11 @@ def _task(study: Study, label: str, run: int, running: str | None = None,
             # on the worker's event loop, which a hang that holds the GIL would never let run)
             sync(worker.loop, worker.scheduler.log_event, topic=started_topic,
                  msg={"label": label, "run": int(run), "worker": worker.address, "pid": os.getpid()})
+            state = getattr(worker.state.tasks.get(worker.get_current_task()), "state", None)
+            if state in (None, "cancelled"):
+                # cancelled while it built (a study that stopped early): a cancelled Dask task
+                # runs on, and a closed loop that hangs would keep this worker's thread for good
+                raise RuntimeError(f"the pair ({label!r}, run {run}) was cancelled while its controller was built")
         return run_closed_loop(study, label, run)
     marker = _marker(study, label, run, running)
     # the marker names the process and, once its controller is built (not counted by a run
@@ -592,11 +597,14 @@ class _DaskTimeout:
         self.current.pop(pair, None)
 
     def _worker_pid(self, worker: str):
-        """The process id of ``worker``'s current process, from its nanny (None if none answers)."""
+        """The process id of ``worker``'s current process, from its nanny: None if the scheduler
+        knows no such worker any more, ``_UNKNOWN`` if its nanny did not answer."""
+        if worker not in self.client.scheduler_info()["workers"]:
+            return None
         try:
             return next(iter(self.client.run(_nanny_worker_pid, workers=[worker], nanny=True).values()), None)
-        except Exception:          # gone meanwhile, say
-            return None
+        except Exception:          # (asked again at the next check)
+            return _UNKNOWN
 
     def _forget(self, pair, entry) -> None:
         with self._lock:                    # not a newer announcement of the pair
@@ -604,12 +612,16 @@ class _DaskTimeout:
                 del self._started[pair]
 
     def close(self, early: bool) -> None:
-        """Unsubscribe; if the study stops ``early``, stop the workers of the pairs in flight."""
+        """Unsubscribe; if the study stops ``early`` (its futures cancelled first, so that none
+        is computed again), stop the worker processes whose pairs announced their closed loops:
+        a cancelled Dask task runs on, and a hung one would keep its worker's thread for good."""
         try:
-            if early:
+            if early and self.client.status == "running":      # (not with the scheduler lost)
                 with self._lock:
-                    running = list(self._started.items())
-                self._stop(running, why=None)
+                    running = {(worker, pid) for _, worker, pid in self._started.values()}
+                for worker, pid in sorted(running):
+                    with contextlib.suppress(Exception):       # gone meanwhile, say
+                        self.client.run(_kill_worker_process, pid, workers=[worker], nanny=True)
         finally:
             with contextlib.suppress(Exception):    # (the scheduler may be gone)
                 self.client.unsubscribe_topic(self.topic)
@@ -652,8 +664,13 @@ class _DaskTimeout:
             fut = self.current.get(pair)
             # finished meanwhile, or taken away when its worker died (computed again elsewhere,
             # or by a new worker process at the same address, it announces its new start)
-            if fut is None or fut.done() or fut.key not in processing.get(worker, ()) \
-                    or self._worker_pid(worker) != pid:
+            if fut is None or fut.done() or fut.key not in processing.get(worker, ()):
+                self._forget(pair, entry)
+                continue
+            now_pid = self._worker_pid(worker)
+            if now_pid is _UNKNOWN:
+                continue
+            if now_pid != pid:
                 self._forget(pair, entry)
             else:
                 by_worker.setdefault(worker, []).append((pair, fut, pid))
@@ -667,6 +684,10 @@ class _DaskTimeout:
             if why is not None:
                 for (label, run), _, _ in stopping:
                     self.stopped[(label, run)] = _died_record(self.study, label, run, f"{why}; {how}")
+
+
+#: ``_DaskTimeout._worker_pid`` when a nanny did not answer.
+_UNKNOWN = object()
 
 
 def _lost_connection(exc: BaseException) -> str:
@@ -757,11 +778,11 @@ def _dask(study, todo, client, fail_fast: bool = False, timeout_s: float | None 
         early = False
     finally:
         try:
-            if watch is not None:
-                watch.close(early)
-            client.cancel([f for f in futures if not f.done()])
+            client.cancel([f for f in futures if not f.done()])    # first: none starts again
         except (CommClosedError, TimeoutError, OSError):  # the scheduler is gone: nothing to cancel there
             pass
+        if watch is not None:
+            watch.close(early)
 
 
 def run_study(study: Study, out, *, workers: int | None = None, scheduler=None, fail_fast: bool = False,
