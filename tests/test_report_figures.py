@@ -585,8 +585,9 @@ def test_a_three_dimensional_study_draws_its_reward_over_the_first_two_coordinat
     records = ResultStore(out).records()
     ax = reward_plane_figure(study, study.describe(), records, 0).axes[0]
     title = ax.get_title()
-    held = float(title.split("x2 = ")[1].split(" ")[0])
+    held = float(title.split("x2 = ")[1].split()[0])
     assert abs(held - 0.6) <= 1.5 / (int(200_000 ** (1 / 3)) - 1) / 2 + 1e-3, title     # the box, padded, is 1.5 wide
+    assert "(where it is largest)" in title
     lines = {line.get_label(): line for line in ax.get_lines()}
     for label in ("deterministic", "stochastic-tree"):
         line = lines[f"{label}, run 0"]
@@ -671,3 +672,23 @@ def test_the_report_says_what_each_label_is_and_with_which_settings():
     assert "- `base`: `deterministic`, defaults" in text
     assert '- `coarse`: `stochastic-tree`, {"estimator": "ekf", "points_per_axis": 3}' in text
     assert "the horizon is the study's N = 2 unless a setting says otherwise" in text
+
+
+def test_a_three_dimensional_reward_of_obstacles_only_is_drawn_where_it_is_largest_in_size():
+    """A review: with only negative weights the plane was held where g is largest, its ~0 at the
+    region's edge, and the obstacles were not in the figure; it is held where |g| is largest.
+    Also in 10-D, without a grid of 5^10 points."""
+    from nmpc_compare.study.report import _largest_at
+    pit = MixtureFunction(gm_weights=[-1.0, -0.5], gm_means=[[0.2, 0.1, 0.7], [0.9, 0.9, 0.1]],
+                          gm_covs=[np.eye(3) * 0.05, np.eye(3) * 0.05])
+    point, by_size = _largest_at(pit, np.zeros(3), np.ones(3))
+    np.testing.assert_allclose(point, [0.2, 0.1, 0.7], atol=1.0 / (int(200_000 ** (1 / 3)) - 1) / 2 + 1e-12)
+    assert by_size
+    goal = MixtureFunction(gm_weights=[1.0, -3.0], gm_means=[[0.8, 0.8, 0.3], [0.2, 0.2, 0.6]],
+                           gm_covs=[np.eye(3) * 0.05, np.eye(3) * 0.01])
+    point, by_size = _largest_at(goal, np.zeros(3), np.ones(3))       # a goal: its peak, not the pit
+    assert not by_size and np.linalg.norm(point - [0.8, 0.8, 0.3]) < 0.05
+    d = 10
+    wide = MixtureFunction(gm_weights=[1.0], gm_means=[np.full(d, 0.3)], gm_covs=[np.eye(d)])
+    point, _ = _largest_at(wide, np.zeros(d), np.ones(d))
+    np.testing.assert_allclose(point, np.full(d, 0.3))

@@ -792,14 +792,21 @@ def reward_slice(fn, fixed):
                            dm_weights=fn.dm_weights, dm_points=fn.dm_points[:, :2], dim=2)
 
 
-def _largest_at(fn, lo, hi, points: int = 200_000) -> np.ndarray:
-    """(d,): the grid point of the box [lo, hi] (at most ``points`` in all) where the Gaussian
-    part of ``fn`` is largest."""
+def _largest_at(fn, lo, hi, points: int = 200_000) -> tuple:
+    """(point (d,), whether by size): where in the box [lo, hi] the Gaussian part of ``fn`` is
+    largest, or, if it is nowhere positive (a reward of obstacles only), largest in size; among
+    a grid of at most ``points`` (none below 3 per axis) and the components' means in the box."""
     d = fn.dim
-    n = max(5, int(points ** (1.0 / d)))
-    axes = [np.linspace(lo[i], hi[i], n) for i in range(d)]
-    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, d)
-    return grid[int(np.argmax(fn.evaluate_gm(grid)))]
+    n = int(points ** (1.0 / d))
+    candidates = [np.clip(fn.gm_means, lo, hi), (0.5 * (np.asarray(lo) + np.asarray(hi)))[None]]
+    if n >= 3:
+        axes = [np.linspace(lo[i], hi[i], n) for i in range(d)]
+        candidates.append(np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, d))
+    pts = np.concatenate(candidates)
+    values = fn.evaluate_gm(pts)
+    if np.max(values) > 0:
+        return pts[int(np.argmax(values))], False
+    return pts[int(np.argmax(np.abs(values)))], True
 
 
 def reward_plane_figure(study, definition, records=None, run=None):
@@ -823,14 +830,16 @@ def reward_plane_figure(study, definition, records=None, run=None):
     pad = 0.05 * (wide_hi - wide_lo)
     lo = np.where(wide_lo < lo, wide_lo - pad, lo)
     hi = np.where(wide_hi > hi, wide_hi + pad, hi)
-    fixed = _largest_at(fn, lo, hi)[2:]
+    peak, by_size = _largest_at(fn, lo, hi)
+    fixed = peak[2:]
     at = ", ".join(f"{names[i]} = {v:.3g}" for i, v in zip(range(2, fn.dim), fixed))
     fig, axes = _figure(1, 1, (6.5, 5.0))
     ax = axes[0, 0]
+    where = "where |g_0^x| is largest" if by_size else "where it is largest"
     plot_reward(reward_slice(fn, fixed), ax=ax, x_range=(lo[0], hi[0]), alpha_range=(lo[1], hi[1]),
                 labels=(names[0], names[1]), value_label="g_0^x",
-                title=f"stage reward g_0^x at {at} (where it is largest)"
-                      + (" at k = 0 (it varies with k)" if reward.time_variant else ""))
+                title=f"stage reward g_0^x at {at}\n({where}"
+                      + ("; at k = 0, it varies with k)" if reward.time_variant else ")"))
     colours, widths = _colours(records or {}), _widths(len(paths))
     for (label, states), lw in zip(paths, widths):
         ax.plot(states[:, 0], states[:, 1], "-", lw=lw, color=colours[label], label=f"{label}, run {run}")
