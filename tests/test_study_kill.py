@@ -1,5 +1,6 @@
 """A study killed with SIGKILL mid-way and re-run ends with exactly the uninterrupted results."""
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -309,7 +310,8 @@ def test_a_run_timeout_records_a_hung_closed_loop_as_failed_and_the_study_goes_o
 def registry_restored():
     """The controller registry as before the test: a study file loaded here registers its
     controllers in this process (a later test lists every registered controller's settings)."""
-    from nmpc_compare.interface import _REGISTRY
+    from nmpc_compare.interface import _REGISTRY, _load_builtin
+    _load_builtin()                    # (loaded once per process: they must be in the copy)
     before = dict(_REGISTRY)
     yield
     _REGISTRY.clear()
@@ -430,15 +432,23 @@ class Raises(Controller):
         raise RuntimeError("boom")
 
 
-@register_controller("crashes-building")
-class CrashesBuilding(Controller):
-    """Builds in the study's own process (its check before the runs), dies building in a worker."""
-    name = "crashes-building"
+class BuildsInWorker(Controller):
+    """Builds at once in the study's own process (its check before the runs); in a worker,
+    ``in_worker`` runs as it builds."""
 
     def __init__(self, system, reward, **settings):
         super().__init__(system, reward, **settings)
         if multiprocessing.parent_process() is not None:
-            os.kill(os.getpid(), 9)
+            self.in_worker()
+
+
+@register_controller("crashes-building")
+class CrashesBuilding(BuildsInWorker):
+    """Dies building in a worker."""
+    name = "crashes-building"
+
+    def in_worker(self):
+        os.kill(os.getpid(), 9)
 
     def _decide(self, k, belief):
         return Choice(input_index=0, predicted_value=0.0)
@@ -464,49 +474,42 @@ def test_fail_fast_with_a_run_timeout_stops_the_hung_pairs_too(tmp_path):
     assert not left, f"processes left behind: {left}"
 
 
+@contextlib.contextmanager
+def _dask_study_stopped_early(tmp_path, text: str):
+    """The study of the study file ``text`` on a real LocalCluster of two one-thread workers,
+    with a run timeout and fail-fast: yields the client once the study has stopped early (and
+    let go of every future)."""
+    import distributed
+    path = tmp_path / "stopped_early.py"
+    path.write_text(text)
+    with distributed.LocalCluster(n_workers=2, processes=True, threads_per_worker=1,
+                                  dashboard_address=None) as cluster, distributed.Client(cluster) as client:
+        outcome = run_study(load_experiment(str(path)), tmp_path / "out", scheduler=client, run_timeout_s=60,
+                            fail_fast=True)
+        assert outcome.stopped_early and not client.futures, list(client.futures)
+        yield client
+
+
 def test_a_dask_study_stopped_early_with_a_run_timeout_stops_its_hung_pairs_workers(tmp_path, registry_restored):
     """A review: --fail-fast (or Ctrl-C) on Dask cancelled the pairs in flight, and a hung one
     kept its worker's only thread for good: the next study on the cluster waited forever. The
     workers computing the pairs in flight are stopped (their nannies start new ones), as the
     local pool stops its own."""
-    import distributed
-    path = tmp_path / "fail_hang.py"
-    path.write_text(FAIL_AND_HANG_STUDY)
-    study = load_experiment(str(path))
-    with distributed.LocalCluster(n_workers=2, processes=True, threads_per_worker=1,
-                                  dashboard_address=None) as cluster, distributed.Client(cluster) as client:
-        outcome = run_study(study, tmp_path / "out", scheduler=client, run_timeout_s=60, fail_fast=True)
-        assert outcome.stopped_early and not client.futures, list(client.futures)
+    with _dask_study_stopped_early(tmp_path, FAIL_AND_HANG_STUDY) as client:
         assert _every_worker_computes(client, 2)         # no thread is left hung
     records = ResultStore(tmp_path / "out").records()
     assert any(r is not None and r.error == "RuntimeError: boom" for r in records.get("raises", []))
 
 
-SLOW_BUILD_STUDY = '''
-import multiprocessing
-import os
-import time
-from nmpc_compare.interface import Choice, Controller, register_controller
-from experiments.robot_wall import make_study
-
-
-@register_controller("raises-at-once")
-class RaisesAtOnce(Controller):
-    name = "raises-at-once"
-
-    def _decide(self, k, belief):
-        raise RuntimeError("boom")
-
+SLOW_BUILD_STUDY = FAIL_AND_HANG_STUDY + '''
 
 @register_controller("slow-build-hangs")
-class SlowBuildHangs(Controller):
+class SlowBuildHangs(BuildsInWorker):
     """Takes 3 s to build in a worker (a DP's offline work, say), then its closed loop hangs."""
     name = "slow-build-hangs"
 
-    def __init__(self, system, reward, **settings):
-        super().__init__(system, reward, **settings)
-        if multiprocessing.parent_process() is not None:
-            time.sleep(3.0)
+    def in_worker(self):
+        time.sleep(3.0)
 
     def _decide(self, k, belief):
         with open(os.path.join(os.path.dirname(__file__), "loop_started.log"), "a") as fh:
@@ -516,7 +519,7 @@ class SlowBuildHangs(Controller):
 
 
 study = make_study().replace(experiment="slow-build", runs=2, steps=2, horizon=1,
-                             controllers=["raises-at-once", "slow-build-hangs"], baseline="raises-at-once")
+                             controllers=["raises", "slow-build-hangs"], baseline="raises")
 '''
 
 
@@ -524,14 +527,7 @@ def test_a_dask_pair_cancelled_while_it_builds_does_not_start_its_closed_loop(tm
     """A second review: a study stopped early while a pair was still building its controller
     (not yet announced, so its worker was not stopped) cancelled it, but a cancelled Dask task
     runs on: once built, it started its closed loop, which hung that worker for good."""
-    import distributed
-    path = tmp_path / "slow_build.py"
-    path.write_text(SLOW_BUILD_STUDY)
-    study = load_experiment(str(path))
-    with distributed.LocalCluster(n_workers=2, processes=True, threads_per_worker=1,
-                                  dashboard_address=None) as cluster, distributed.Client(cluster) as client:
-        outcome = run_study(study, tmp_path / "out", scheduler=client, run_timeout_s=60, fail_fast=True)
-        assert outcome.stopped_early
+    with _dask_study_stopped_early(tmp_path, SLOW_BUILD_STUDY) as client:
         time.sleep(5.0)                                   # its build (3 s) is over
         assert not (tmp_path / "loop_started.log").exists()
         assert _every_worker_computes(client, 2)
