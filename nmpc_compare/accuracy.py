@@ -269,7 +269,7 @@ def closed_loop_start(study, ctrl, run: int, time: int, label: str = "the contro
     study.steps steps). A step that raises, or a non-finite state, raises ValueError naming the
     run and the step."""
     from .study.definition import run_noise
-    from .study.execution import _applied, _one_blas_thread
+    from .study.execution import _applied, _one_blas_thread, next_state
     system = ctrl.system
     noise = run_noise(study, run, system.state_dim, system.measurement_dim)
     inputs = []
@@ -282,9 +282,7 @@ def closed_loop_start(study, ctrl, run: int, time: int, label: str = "the contro
                 decision = ctrl.step(k, system.simulate_measurement(x, k, noise.measurement[k]))
                 u, idx = _applied(decision, system, k)
                 inputs.append(idx)
-                x = system.simulate_step(x, u, k, noise.process[k])
-                if not np.all(np.isfinite(x)):
-                    raise FloatingPointError(f"the state became non-finite at step {k + 1}")
+                x = next_state(system, x, u, k, noise)
             k = time
             y = system.simulate_measurement(x, time, noise.measurement[time])
             belief = ctrl.estimator.update(time, y)

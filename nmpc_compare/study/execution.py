@@ -178,9 +178,7 @@ def run_closed_loop(study: Study, label: str, run: int) -> RunRecord:
                 reasons[k] = decision.fallback_reason
                 diag = _jsonable(decision.diagnostics)
                 diagnostics[k] = None if diag is _SKIP else diag
-                x = system.simulate_step(x, u, k, noise.process[k])
-                if not np.all(np.isfinite(x)):
-                    raise FloatingPointError(f"the state became non-finite at step {k + 1}")
+                x = next_state(system, x, u, k, noise)
                 states[k + 1] = x
                 done = k + 1
     except (Exception, SystemExit) as exc:  # a failed run is data, not a crash of the study
@@ -194,6 +192,15 @@ def run_closed_loop(study: Study, label: str, run: int) -> RunRecord:
                      inputs=inputs, input_indices=indices, measurements=measurements, rewards=rewards,
                      step_times=times, predicted_values=predicted, fell_back=fell_back,
                      fallback_reasons=reasons, diagnostics=diagnostics, study=study.identity)
+
+
+def next_state(system, x: np.ndarray, u: np.ndarray, k: int, noise) -> np.ndarray:
+    """x_{k+1} (d,) of the true system from x_k and u_k with the run's process noise of step k
+    (``noise``: its RunNoise); FloatingPointError if it is not finite."""
+    x = system.simulate_step(x, u, k, noise.process[k])
+    if not np.all(np.isfinite(x)):
+        raise FloatingPointError(f"the state became non-finite at step {k + 1}")
+    return x
 
 
 def _applied(decision, system, k: int) -> tuple:
@@ -596,10 +603,10 @@ class _DaskTimeout:
             self._started.pop(pair, None)
         self.current.pop(pair, None)
 
-    def _worker_pid(self, worker: str):
-        """The process id of ``worker``'s current process, from its nanny: None if the scheduler
-        knows no such worker any more, ``_UNKNOWN`` if its nanny did not answer."""
-        if worker not in self.client.scheduler_info()["workers"]:
+    def _worker_pid(self, worker: str, known) -> object:
+        """The process id of ``worker``'s current process, from its nanny: None if it is not
+        among the ``known`` worker addresses any more, ``_UNKNOWN`` if its nanny did not answer."""
+        if worker not in known:
             return None
         try:
             return next(iter(self.client.run(_nanny_worker_pid, workers=[worker], nanny=True).values()), None)
@@ -658,6 +665,7 @@ class _DaskTimeout:
         if not pairs:
             return
         processing = self.client.processing()     # (of the workers there: one may have died meanwhile)
+        known, pids = set(self.client.scheduler_info()["workers"]), {}
         by_worker: dict = {}
         for pair, entry in pairs:
             _, worker, pid = entry
@@ -667,7 +675,9 @@ class _DaskTimeout:
             if fut is None or fut.done() or fut.key not in processing.get(worker, ()):
                 self._forget(pair, entry)
                 continue
-            now_pid = self._worker_pid(worker)
+            if worker not in pids:           # (one question per worker, however many pairs it has)
+                pids[worker] = self._worker_pid(worker, known)
+            now_pid = pids[worker]
             if now_pid is _UNKNOWN:
                 continue
             if now_pid != pid:

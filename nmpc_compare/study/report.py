@@ -145,7 +145,7 @@ def lost_mass_summary(records: dict, threshold: float = LOST_MASS_WARNING) -> tu
     diagnostics carry ``max_abs_lost_mass`` (others, such as the DP or the deterministic NMPC,
     are left out); the steps of failed runs before their failure count too."""
     out = []
-    dims = [r.states.shape[1] for recs in records.values() for r in recs if r is not None]
+    dim = next((r.states.shape[1] for recs in records.values() for r in recs if r is not None), 2)
     for label, recs in records.items():
         values = [d[LOST_MASS_KEY] for r in recs if r is not None for d in r.diagnostics
                   if isinstance(d, dict) and LOST_MASS_KEY in d]
@@ -159,7 +159,7 @@ def lost_mass_summary(records: dict, threshold: float = LOST_MASS_WARNING) -> tu
                                    max=float(np.max(finite)) if finite.size else float("nan"),
                                    above=int(np.count_nonzero(finite > threshold)),
                                    non_finite=int(a.size - finite.size), threshold=float(threshold),
-                                   state_dim=int(dims[0]) if dims else 2))
+                                   state_dim=int(dim)))
     return tuple(out)
 
 
