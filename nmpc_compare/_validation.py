@@ -31,6 +31,8 @@ def as_float_array(value, name: str, *, ndim: int | None = None, shape: tuple | 
         arr = np.asarray(value, dtype=float)
     except (TypeError, ValueError) as exc:
         raise TypeError(f"{name} must be an array of numbers ({exc})") from None
+    if not (isinstance(value, np.ndarray) and value.dtype.kind in "biuf") and _holds_text(value):
+        raise TypeError(f"{name} must be an array of numbers, got text")    # numpy reads "1.0" as 1.0
     if ndim is not None and arr.ndim != ndim:
         raise ValueError(f"{name} must have {ndim} dimension(s), got shape {arr.shape}")
     if shape is not None:
@@ -41,6 +43,11 @@ def as_float_array(value, name: str, *, ndim: int | None = None, shape: tuple | 
         raise ValueError(f"{name} must not be empty, got shape {arr.shape}")
     check_finite(arr, name)
     return arr
+
+
+def _holds_text(value) -> bool:
+    """Whether a nested sequence or array (convertible to floats) holds a str or bytes entry."""
+    return any(isinstance(v, (str, bytes)) for v in np.asarray(value, dtype=object).reshape(-1))
 
 
 def check_finite(arr: np.ndarray, name: str) -> None:

@@ -247,21 +247,45 @@ def _interrupt_in(exc: BaseException):
 
 
 def _where_not_finite(system: System, k: int, belief) -> str:
-    """Where a non-finite prediction comes from, as far as the belief's mean tells (error path)."""
+    """Where a non-finite prediction comes from, as far as the belief tells (error path): the
+    model a, its Jacobian da/dx (the EKF baselines linearise there) and Q at the belief's mean,
+    then a and Q at points of its spread (the Dirac points and particles of the first
+    prediction sit there), before "further along the horizon"."""
     try:
         x = np.asarray(belief.mean(), dtype=float)
     except Exception:             # an estimator's own belief type without a mean
         return "check the model, noise and reward"
     if not np.all(np.isfinite(x)):
         return f"the belief's mean is {x.tolist()} (the estimator diverged?)"
+    checks = (("a(x, u)", system.mean_next), ("da/dx", system.jacobian_x), ("Q(x, u)", system.process_cov))
     for u in system.inputs:
-        with np.errstate(all="ignore"):
-            a, q = system.mean_next(x, u, k), system.process_cov(x, u, k)
-        for what, value in (("a(x, u)", a), ("Q(x, u)", q)):
+        for what, fn in checks:
+            with np.errstate(all="ignore"):
+                value = fn(x, u, k)
             if not np.all(np.isfinite(value)):
-                return f"the system's {what} is {value.tolist()} at x = {x.tolist()} (the belief's mean), u = {u.tolist()}"
-    return (f"a(x, u) and Q(x, u) are finite at the belief's mean x = {x.tolist()} for every u, so it arises "
-            f"further along the horizon: check where the model, noise and reward are defined")
+                return (f"the system's {what} is {value.tolist()} at x = {x.tolist()} (the belief's mean), "
+                        f"u = {u.tolist()}")
+    try:
+        cov = np.asarray(belief.cov(), dtype=float)
+        scale, axes = np.linalg.eigh(cov)
+    except Exception:
+        scale = None
+    if scale is not None and np.all(np.isfinite(scale)):
+        steps = np.sqrt(np.clip(scale, 0.0, None))[:, None] * axes.T          # (d, d): one std per axis
+        for c in (1.0, 2.0, 3.0):
+            points = x + c * np.concatenate([steps, -steps])                   # (2d, d)
+            for u in system.inputs:
+                for what, fn in checks[::2]:
+                    with np.errstate(all="ignore"):
+                        value = fn(points, u, k)
+                    bad = ~np.isfinite(value.reshape(len(points), -1)).all(axis=1)
+                    if bad.any():
+                        return (f"the system's {what} is not finite at x = {points[bad][0].tolist()}, {c:g} "
+                                f"standard deviation(s) from the belief's mean x = {x.tolist()}, u = {u.tolist()}: "
+                                f"the belief's spread reaches where the model is not defined")
+    return (f"a(x, u), da/dx and Q(x, u) are finite at the belief's mean x = {x.tolist()} and up to 3 standard "
+            f"deviations from it for every u, so it arises further along the horizon: check where the "
+            f"model, noise and reward are defined")
 
 
 def make_estimator(spec, system: System):

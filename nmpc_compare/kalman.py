@@ -97,6 +97,7 @@ class _KalmanEstimator(Estimator):
                 raise RuntimeError(f"{type(self).__name__}: update({k}) out of order; after update(j) call "
                                    f"applied(j, u) before update(j + 1) (expected k = {self._next_k})")
             self._measure(k, y)
+        self._check_belief(f"the measurement update with y_{k} = {y.tolist()}")
         self._next_k = k
         self._awaiting_input = True
         return self.belief()
@@ -106,8 +107,29 @@ class _KalmanEstimator(Estimator):
             raise RuntimeError(f"{type(self).__name__}: applied({k}) without a preceding update({k})")
         u = as_float_array(np.atleast_1d(np.asarray(u, dtype=float)), "u", shape=(self.system.input_dim,))
         self._predict(k, u)
+        self._check_belief(f"the prediction from step {k} with u = {u.tolist()}")
         self._next_k = k + 1
         self._awaiting_input = False
+
+    def _check_belief(self, after: str) -> None:
+        """FloatingPointError if the filter's mean or covariance is not finite ``after`` a step:
+        a model undefined or not differentiable there (sqrt(max(x, 0)) at x <= 0) would otherwise
+        reach filterpy's next step as a NaN covariance and fail deep inside scipy."""
+        mean, cov = self._get()
+        if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(cov))):
+            raise FloatingPointError(f"{type(self).__name__}: the belief is not finite after {after} "
+                                     f"(mean {np.asarray(mean).reshape(-1).tolist()}); check that the model "
+                                     f"is defined around the belief")
+
+    def _check_matrix(self, value, what: str, x, k: int, u=None) -> np.ndarray:
+        """``value`` (a model's Jacobian or noise at the mean), FloatingPointError naming it if not finite."""
+        value = np.asarray(value, dtype=float)
+        if not np.all(np.isfinite(value)):
+            at = f"x = {np.asarray(x).reshape(-1).tolist()}" + ("" if u is None else f", u = {u.tolist()}")
+            raise FloatingPointError(f"{type(self).__name__}: {what} is {value.tolist()} at the belief's mean "
+                                     f"{at} (step {k}); the filter needs a model that is finite and "
+                                     f"differentiable there (e.g. sqrt(fmax(x, eps)) rather than sqrt(max(x, 0)))")
+        return value
 
     def belief(self) -> GaussianMixture:
         """The current N(m, P) as a one-component GaussianMixture: mean (1, d), cov (1, d, d)."""
@@ -142,15 +164,17 @@ class EKFEstimator(_KalmanEstimator):
 
     def _measure(self, k, y):
         sysm = self.system
-        self._filter.update(y, HJacobian=lambda x: sysm.measurement_jacobian(x, k),
-                            Hx=lambda x: sysm.measure_mean(x, k))
+        jacobian = lambda x: self._check_matrix(sysm.measurement_jacobian(x, k), "dh/dx", x, k)  # noqa: E731
+        self._filter.update(y, HJacobian=jacobian, Hx=lambda x: sysm.measure_mean(x, k))
         self._filter.x = self._filter.x.reshape(-1)
 
     def _predict(self, k, u):
         f, sysm = self._filter, self.system
         x = f.x.reshape(-1)
-        f.F = sysm.jacobian_x(x, u, k)
-        f.Q = np.array(sysm.process_cov(x, u, k))
+        with np.errstate(all="ignore"):          # checked here, not warned about by numpy
+            A, Q = sysm.jacobian_x(x, u, k), sysm.process_cov(x, u, k)
+        f.F = self._check_matrix(A, "da/dx", x, k, u)
+        f.Q = self._check_matrix(Q, "Q(x, u)", x, k, u)
         self._k = k
         f.predict(u)
         f.x = f.x.reshape(-1)
@@ -209,7 +233,14 @@ class UKFEstimator(_KalmanEstimator):
     def _predict(self, k, u):
         f = self._filter
         self._u, self._k = u, k
-        f.Q = np.array(self.system.process_cov(f.x, u, k))
+        f.Q = self._check_matrix(self.system.process_cov(f.x, u, k), "Q(x, u)", f.x, k, u)
+        points = self._points.sigma_points(f.x, f.P)     # filterpy would fail on them inside a Cholesky
+        with np.errstate(all="ignore"):
+            bad = ~np.isfinite(self.system.mean_next(points, u, k)).all(axis=-1)
+        if bad.any():
+            raise FloatingPointError(f"UKFEstimator: a(x, u) is not finite at the sigma point x = "
+                                     f"{points[bad][0].tolist()} of the belief (mean {f.x.tolist()}; step {k}, "
+                                     f"u = {u.tolist()}); the filter needs a model defined around the belief")
         f.predict()
         f.P = _symmetric(f.P)
         f.sigmas_f = self._points.sigma_points(f.x, f.P)

@@ -44,6 +44,19 @@ def _call_sym(fn, *args):
         return fn(*args[: _arity(fn)])
 
 
+def _evaluate_symbolic(fn, name: str, called_with: str, *args, column: bool = True):
+    """The user's callable ``name`` on the symbols ``args`` as one SX (a column from a list or
+    tuple of entries if ``column``); ValueError in one line naming it if it raises."""
+    try:
+        out = _call_sym(fn, *args)
+        if column and isinstance(out, (list, tuple)):
+            return ca.vertcat(*out)
+        return out if isinstance(out, ca.SX) else ca.SX(out)
+    except Exception as exc:  # e.g. CasADi's out-of-bounds index when u or x has too few entries
+        why = " ".join(str(exc).split()) or type(exc).__name__   # one line (CasADi's assertions span two)
+        raise ValueError(f"{name} could not be evaluated with {called_with}: {why}") from exc
+
+
 def _refuse_nan_constant(expr, name: str) -> None:
     """Refuse an expression holding a NaN constant: ``math.sin(x[0])`` and the other ``math``
     functions convert a CasADi symbol with float(), which gives NaN, so the model would be NaN."""
@@ -209,13 +222,8 @@ class System:
         u = ca.SX.sym("u", m)
         k = ca.SX.sym("k")
         u_arg = u if m > 1 else u[0]
-        try:
-            out = _call_sym(self.dynamics, x, u_arg, k)
-        except Exception as exc:  # e.g. CasADi's out-of-bounds index when u or x has too few entries
-            why = " ".join(str(exc).split())          # one line (CasADi's assertions span two)
-            raise ValueError(f"dynamics could not be evaluated with a state of size {d} and an input of "
-                             f"size {m}: {why}") from exc
-        a_expr = ca.vertcat(*out) if isinstance(out, (list, tuple)) else ca.SX(out)
+        called_with = f"a state of size {d} and an input of size {m}"
+        a_expr = _evaluate_symbolic(self.dynamics, "dynamics", called_with, x, u_arg, k)
         if a_expr.shape != (d, 1):
             raise ValueError(f"dynamics must return {d} values (state_dim), got shape {a_expr.shape} "
                              f"(called with a state of size {d} and an input of size {m}, "
@@ -227,8 +235,8 @@ class System:
         fns["A"] = ca.Function("A", [x, u, k], [ca.jacobian(a_expr, x)], ["x", "u", "k"], ["A"])
 
         if callable(self.process_noise):
-            q_expr = _call_sym(self.process_noise, x, u_arg, k)
-            q_expr = ca.SX(q_expr) if not isinstance(q_expr, ca.SX) else q_expr
+            q_expr = _evaluate_symbolic(self.process_noise, "process_noise", called_with, x, u_arg, k,
+                                        column=False)
             _refuse_nan_constant(q_expr, "process_noise")
             if q_expr.shape != (d, d):
                 raise ValueError(f"process_noise must return a ({d}, {d}) matrix, got {q_expr.shape}")
@@ -251,8 +259,7 @@ class System:
         else:
             if not callable(self.measurement):
                 raise TypeError("measurement must be a callable (x[, k]) returning a CasADi expression")
-            out = _call_sym(self.measurement, x, k)
-            h_expr = ca.vertcat(*out) if isinstance(out, (list, tuple)) else ca.SX(out)
+            h_expr = _evaluate_symbolic(self.measurement, "measurement", f"a state of size {d}", x, k)
             _refuse_nan_constant(h_expr, "measurement")
         if h_expr.shape[1] != 1:
             raise ValueError(f"measurement must return a column of values, got shape {h_expr.shape}")

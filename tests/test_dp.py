@@ -767,6 +767,16 @@ def _state_noise_q(x, u):
     return q
 
 
+@pytest.mark.parametrize("counts, axis", [([1, 11], 0), ([11, 1], 1)])
+def test_a_grid_with_a_single_point_on_an_axis_is_refused(counts, axis):
+    """A review's grid=([0], [4], [1]) was accepted, and then every step fell back to the tree
+    search ("the DP grid is too coarse here"): nothing is interpolated along a 1-point axis."""
+    reward = Reward(MixtureFunction(gm_weights=[1.0], gm_means=[[1.0, 0.0]], gm_covs=[np.eye(2)]))
+    with pytest.raises(ValueError, match=rf"^grid has a single point on axis {axis}; .* at least 2"):
+        DynamicProgrammingController(_state_noise_system(), reward, horizon=2,
+                                     grid=([-3.0, -3.0], [3.0, 3.0], counts))
+
+
 def test_a_grid_too_coarse_for_a_belief_falls_back_and_says_so():
     """Each of 40 beliefs N(y, R) falls back exactly when the grid's quadrature mass of one of
     its predictions, sum_j omega f_u(mu_j) (computed here), is below min_grid_mass or above

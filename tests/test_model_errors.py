@@ -67,3 +67,84 @@ def test_a_model_that_leaves_its_domain_names_the_state_and_input(name):
     with np.errstate(all="ignore"), pytest.raises(
             FloatingPointError, match=r"the system's a\(x, u\) is \[nan\] at x = \[-1.0\] \(the belief's mean\), u = \[0.0\]"):
         ctrl.step(0, np.array([-1.0]))
+
+
+# ---- a model undefined or not differentiable where the belief sits (a new user's tank, review s8)
+def _pump_tank(dynamics=None, **kw):
+    """A tank whose outflow sqrt(max(x, 0)) has da/dx = -inf at x = 0 and NaN below."""
+    dynamics = dynamics or (lambda x, u: x + 0.5 * u - 0.3 * np.sqrt(np.maximum(x, 0.0)))
+    kw = {"process_noise": [[0.05 ** 2]], "measurement_noise": [[0.15 ** 2]], **kw}
+    return System(dynamics=dynamics, state_dim=1, inputs=[0.0, 0.5, 1.0], region=([0.0], [4.0]), **kw)
+
+
+_PEAK = Reward(StageReward(MixtureFunction(gm_weights=[1.0], gm_means=[[1.5]], gm_covs=[[[0.3]]])))
+
+
+def test_the_ekf_refuses_a_jacobian_that_is_not_finite_at_its_mean_naming_it():
+    """Before: the prediction stored a NaN covariance and the next update failed inside scipy
+    ('array must not contain infs or NaNs')."""
+    from nmpc_compare.kalman import EKFEstimator
+    est = EKFEstimator(_pump_tank())
+    est.reset()
+    est.update(0, np.array([-0.12]))
+    with pytest.raises(FloatingPointError, match=r"^EKFEstimator: da/dx is \[\[nan\]\] at the belief's mean "
+                                                 r"x = \[-0.12\], u = \[1.0\] \(step 0\); the filter needs a model"):
+        est.applied(0, np.array([1.0]))
+    ctrl = make_controller("deterministic", _pump_tank(), _PEAK, horizon=2, estimator="ekf")
+    ctrl.reset(0)
+    with pytest.raises(FloatingPointError, match=r"EKFEstimator: da/dx is \[\[nan\]\]"):
+        ctrl.step(0, np.array([-0.12]))
+
+
+def test_the_ukf_refuses_a_belief_that_is_not_finite_after_its_prediction():
+    from nmpc_compare.kalman import UKFEstimator
+    est = UKFEstimator(_pump_tank(dynamics=lambda x, u: x + 0.1 * np.log(x) + 0.5 * u))
+    est.reset()
+    est.update(0, np.array([0.05]))        # sigma points at 0.05 ± 0.15: the log's domain is left
+    with np.errstate(all="ignore"), pytest.raises(
+            FloatingPointError, match=r"^UKFEstimator: a\(x, u\) is not finite at the sigma point x = \[-0.0999\d*\] "
+                                      r"of the belief \(mean \[0.05\]; step 0, u = \[0.0\]\)"):
+        est.applied(0, np.array([0.0]))
+
+
+def test_a_non_finite_prediction_from_the_jacobian_at_the_mean_names_the_jacobian():
+    """Before: 'a(x, u) and Q(x, u) are finite at the belief's mean ... so it arises further along
+    the horizon', though the EKF baselines linearise at the mean, where da/dx = -inf."""
+    ctrl = make_controller("ekf-ipopt", _pump_tank(), _PEAK, horizon=2)
+    ctrl.reset(0)
+    with np.errstate(all="ignore"), pytest.raises(
+            FloatingPointError, match=r"the predicted value at step 0 is not finite \(nan\); the system's da/dx is "
+                                      r"\[\[-inf\]\] at x = \[0.0\] \(the belief's mean\), u = \[0.0\]$"):
+        ctrl.step(0, np.array([0.0]))
+
+
+@pytest.mark.parametrize("name", ["stochastic-tree", "particle"])
+def test_a_non_finite_prediction_from_the_beliefs_spread_names_the_point_it_reached(name):
+    """The belief N(0.05, 0.15^2) is inside log's domain at its mean, not one std below it."""
+    ctrl = make_controller(name, _pump_tank(dynamics=lambda x, u: x + 0.1 * np.log(x) + 0.5 * u), _PEAK,
+                           horizon=2)
+    ctrl.reset(0)
+    with np.errstate(all="ignore"), pytest.raises(
+            FloatingPointError, match=r"the system's a\(x, u\) is not finite at x = \[-0.0999+\d*\], 1 standard "
+                                      r"deviation\(s\) from the belief's mean x = \[0.05\], u = \[0.0\]: the belief's "
+                                      r"spread reaches where the model is not defined$"):
+        ctrl.step(0, np.array([0.05]))
+
+
+@pytest.mark.parametrize("where", ["process_noise", "measurement"])
+def test_a_model_callable_that_raises_is_named_in_one_line(where):
+    """As dynamics already was; before, the user's own KeyError or IndexError came out bare."""
+    kw = {"process_noise": lambda x, u: {}["a"]} if where == "process_noise" else \
+        {"measurement": lambda x: [][0]}
+    called = "a state of size 1 and an input of size 1" if where == "process_noise" else "a state of size 1"
+    with pytest.raises(ValueError, match=rf"^{where} could not be evaluated with {called}: \S"):
+        _pump_tank(**kw)
+
+
+@pytest.mark.parametrize("y", [["1.0"], np.array(["1.0"]), "1.0", [b"1"]])
+def test_a_measurement_given_as_text_is_refused(y):
+    """numpy reads "1.0" as 1.0; a number given as text is most likely a parsing mistake upstream."""
+    ctrl = make_controller("deterministic", _pump_tank(), _PEAK, horizon=2)
+    ctrl.reset(0)
+    with pytest.raises(TypeError, match=r"^measurement must be an array of numbers, got "):
+        ctrl.step(0, y)

@@ -108,6 +108,14 @@ def test_every_record_figure_gives_a_controller_the_same_colour(robot_out):
     # coinciding trajectories stay visible: each drawn line is narrower than the one before
     widths = [line.get_linewidth() for line in traj.axes[0].get_lines()]
     assert widths == sorted(widths, reverse=True) and len(set(widths)) == 3
+    # the legend is the figure's, beside the panels, not over a panel's curves (a review found
+    # it hiding where one run departed from the others)
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    FigureCanvasAgg(traj).draw()
+    (legend,) = traj.legends
+    assert [t.get_text() for t in legend.get_texts()] == ["deterministic", "stochastic-tree", "stochastic-dp"]
+    box = legend.get_window_extent()
+    assert all(ax.get_legend() is None and not box.overlaps(ax.get_window_extent()) for ax in traj.axes)
     # below the two states, the applied input of each controller, held over its step
     assert len(traj.axes) == 3 and traj.axes[2].get_ylabel() == "input u"
     for line in traj.axes[2].get_lines():
@@ -340,6 +348,9 @@ def test_lost_mass_is_summarised_per_controller_and_warned_above_the_threshold()
     assert "| `dp` |" not in text[text.index(section):] and "| `base` |" not in text[text.index(section):]
     warnings = [line for line in text.splitlines() if line.startswith("**Warning:")]
     assert len(warnings) == 1 and "`tree`" in warnings[0] and "2 of its 5 steps" in warnings[0]
+    # more points do not help where the process noise is much narrower than the belief (a
+    # review's cart: 0.78 at 5 points, 0.81 at 9): the warning names the other remedies
+    assert '`placement="moment-matched"` or the DP controller' in warnings[0]
     # in 3-D (a new-user review: every step above 0.3 where `accuracy` found the choices right)
     # no warning of an unreliable prediction, but the count and the check to make
     for recs in records.values():
@@ -462,11 +473,20 @@ def test_the_dp_grid_is_marked_faintly_or_only_by_its_box_when_large(robot_out, 
     monkeypatch.setattr(report, "GRID_DOTS_MAX", 900)
     ax = value_function_figure(study, definition).axes[0]
     assert not [c for c in ax.collections if c.get_offsets().shape[0] == 945]
+    # the default grid covers the whole map: its outline would be the axes' frame (a review
+    # found it invisible there), so the legend says so instead
+    assert not [p for p in ax.patches if isinstance(p, Rectangle)]
+    assert "DP grid: 945 points over the whole map" in [t.get_text() for t in ax.get_legend().get_texts()]
+    # a grid inside the map: its box, dashed
+    lo, hi = np.array([0.0, -1.0]), np.array([8.0, 1.0])
+    inner = {**definition, "controllers": [
+        {**c, "settings": {"grid": (lo.tolist(), hi.tolist(), [31, 41])}} if c["name"] == "stochastic-dp" else c
+        for c in definition["controllers"]]}
+    ax = value_function_figure(study, inner).axes[0]
     (box,) = [p for p in ax.patches if isinstance(p, Rectangle)]
-    lo, hi = study.problem[0].region
     assert (box.get_x(), box.get_y()) == pytest.approx(tuple(lo)) and \
         (box.get_x() + box.get_width(), box.get_y() + box.get_height()) == pytest.approx(tuple(hi))
-    assert "945 points" in box.get_label()
+    assert "1271 points" in box.get_label() and box.get_linestyle() == "--"
 
 
 def _rw_with_dp(tmp_path, **changes):
@@ -692,3 +712,44 @@ def test_a_three_dimensional_reward_of_obstacles_only_is_drawn_where_it_is_large
     wide = MixtureFunction(gm_weights=[1.0], gm_means=[np.full(d, 0.3)], gm_covs=[np.eye(d)])
     point, _ = _largest_at(wide, np.zeros(d), np.ones(d))
     np.testing.assert_allclose(point, np.full(d, 0.3))
+
+
+def test_a_time_variant_reference_is_drawn_held_over_each_step():
+    """The state of largest g_k^x is the reward's schedule, constant over a step: drawn with
+    slopes, a review read ramps between the steps where it switches."""
+    records = {"base": [_record("base", 0, [0.5] * 3)]}
+    best = np.array([[0.0, 2.0], [0.0, 2.0], [1.0, 2.0], [1.0, 3.0]])
+    fig = trajectories_figure(records, 0, ["x", "v"], best_states=best)
+    for i in range(2):
+        (ref,) = [line for line in fig.axes[i].get_lines() if line.get_label() == "largest g_k^x"]
+        assert ref.get_drawstyle() == "steps-post"
+        np.testing.assert_array_equal(ref.get_ydata(), best[:, i])
+
+
+def _g(mean):
+    return MixtureFunction(gm_weights=[1.0], gm_means=[[mean]], gm_covs=[[[1.0]]])
+
+
+@pytest.mark.parametrize("reward, note", [
+    (Reward(_g(0.0)), None),
+    (Reward(_g(0.0), terminal=_g(0.0)), None),                          # equal values, another object
+    (Reward(_g(0.0), terminal=_g(3.0)), "the terminal reward g_N (n = N = 3) differ from it"),
+    (Reward([_g(0.0), _g(1.0), _g(0.0)]), "the state reward of plan stage n = 1 differ"),
+    (Reward([_g(0.0), _g(1.0), _g(2.0)]),
+     "the state reward of plan stages n = 1, 2 and the terminal reward g_N (n = N = 3) differ from it"),
+])
+def test_the_report_says_when_the_controllers_plan_with_rewards_that_reward_png_does_not_draw(reward, note):
+    """A review's cart planned towards Dirac stage and terminal rewards that the report never
+    showed: reward.png draws g_0^x only."""
+    import types
+    from nmpc_compare.study import study_statistics
+    from nmpc_compare.study.report import _markdown
+    records = {"base": [_record("base", r, [0.5] * 3) for r in range(2)]}
+    definition = {**_DEFINITION, "runs": 2, "horizon": 3}
+    study = types.SimpleNamespace(problem=(None, reward))
+    stats = study_statistics(records, "base")
+    text = _markdown(definition, stats, ["reward.png"], None, study=study)
+    assert ("**reward.png draws g_0^x**" in text) == (note is not None)
+    if note:
+        assert note in text
+    assert "reward.png draws" not in _markdown(definition, stats, [], None, study=study)

@@ -158,6 +158,12 @@ def _as_grid(grid, system: System, horizon: int = 1) -> FixedGrid:
     if grid.dim != system.state_dim:
         raise ValueError(f"grid has dimension {grid.dim} but the system's state has {system.state_dim} "
                          f"(lower, upper and counts need one entry per state variable)")
+    axes = grid.axes
+    single = [] if axes is None else [j for j, a in enumerate(axes) if a.size < 2]
+    if single:
+        raise ValueError(f"grid has a single point on axis {single[0]}; the value function is interpolated "
+                         f"between grid points, so every axis needs at least 2 (with 1, no belief is covered "
+                         f"and every step falls back to the tree search)")
     return grid
 
 

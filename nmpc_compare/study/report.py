@@ -406,8 +406,11 @@ def _approximation_lines(summaries: tuple) -> list:
             lines += ["", f"**Warning: `{c.label}`'s closed-form prediction may be unreliable** in "
                       f"{c.above + c.non_finite} of its {c.steps} steps ({worst}; on the robot, a placement "
                       "that lost 0.37 after four steps had an 11.6 % covariance error). Measure what it costs "
-                      "with `nmpc-compare accuracy EXPERIMENT`; more points per axis (`points_per_axis`, "
-                      "n^d points per node) make the lost mass smaller."]
+                      "with `nmpc-compare accuracy EXPERIMENT`. The remedies: more points per axis "
+                      "(`points_per_axis`, n^d points per node); with process noise much narrower than the "
+                      "belief, where more points may not help, `placement=\"moment-matched\"` or the DP "
+                      "controller (its grid is spaced for the noise); docs/own_study.md, \"Is the closed form "
+                      "accurate for this system?\"."]
     return lines + [""]
 
 
@@ -518,9 +521,39 @@ def _markdown(definition, stats: StudyStatistics, figures: list[str], command: s
     lines += _controller_lines(definition)
     lines += _pairwise_lines(stats)
     lines += _approximation_lines(approximation)
+    lines += _planning_reward_lines(study, definition["horizon"], figures)
     for f in figures:
         lines += [f"![{f}]({f})", ""]
     return "\n".join(lines)
+
+
+def _same_function(f, g) -> bool:
+    return f is g or all(np.array_equal(getattr(f, a), getattr(g, a))
+                         for a in ("gm_weights", "gm_means", "gm_covs", "dm_weights", "dm_points"))
+
+
+def _planning_reward_lines(study, horizon: int, figures) -> list:
+    """A note when the controllers plan with state rewards other than g_0^x, the one that
+    reward.png draws and the runs are scored with (a stage-dependent Reward, or a terminal
+    reward of its own); a time-variant reward's figure says it varies with k."""
+    if study is None or "reward.png" not in figures:
+        return []
+    reward = study.problem[1]
+    if reward.time_variant:
+        return []
+    g0 = reward.stage(0).state
+    stages = [n for n in range(1, horizon) if not _same_function(reward.stage(n).state, g0)]
+    terminal = not _same_function(reward.terminal, g0)
+    if not stages and not terminal:
+        return []
+    parts = []
+    if stages:
+        parts.append(f"the state reward of plan stage{'s' if len(stages) > 1 else ''} "
+                     f"n = {', '.join(map(str, stages))}")
+    if terminal:
+        parts.append(f"the terminal reward g_N (n = N = {horizon})")
+    return [f"**reward.png draws g_0^x**, the reward the runs are scored with; the controllers plan "
+            f"with other rewards as well, not drawn: {' and '.join(parts)} differ from it.", ""]
 
 
 # ------------------------------------------------------------------------- figures
@@ -566,7 +599,7 @@ def trajectories_figure(records: dict, run: int, state_names=None, best_states=N
     (``reward_peaks``), drawn dashed: the reference the reward tracks."""
     first = next(iter(records.values()))[run]
     d, m = first.states.shape[1], first.inputs.shape[1]
-    fig, axes = _figure(1, d + m, (7.0, 2.6 * d + 1.6 * m))
+    fig, axes = _figure(1, d + m, (8.4, 2.6 * d + 1.6 * m))
     colours, widths = _colours(records), _widths(len(records))
     for (label, recs), lw in zip(records.items(), widths):
         rec = recs[run]
@@ -577,10 +610,10 @@ def trajectories_figure(records: dict, run: int, state_names=None, best_states=N
         for j in range(m):
             axes[d + j, 0].step(ku, np.append(rec.inputs[:, j], rec.inputs[-1, j]), where="post", lw=lw,
                                 color=colours[label], label=label)
-    if best_states is not None:
+    if best_states is not None:      # the reward's schedule: held over each step, as g_k is
         for i in range(d):
             axes[i, 0].plot(np.arange(best_states.shape[0]), best_states[:, i], "k--", lw=1.0,
-                            label="largest g_k^x")
+                            drawstyle="steps-post", label="largest g_k^x")
     for i in range(d):
         axes[i, 0].set_ylabel(state_names[i] if state_names else f"x{i}")
     for j in range(m):
@@ -589,7 +622,7 @@ def trajectories_figure(records: dict, run: int, state_names=None, best_states=N
         ax.grid(alpha=0.3)
     axes[-1, 0].set_xlabel("step k")
     axes[0, 0].set_title(f"true states and applied inputs of run {run}")
-    axes[0, 0].legend(fontsize=8)
+    fig.legend(*axes[0, 0].get_legend_handles_labels(), loc="outside right upper", fontsize=8)  # off the data
     return fig
 
 
@@ -960,8 +993,11 @@ def _value_function_2d(ctrl, lo, hi, names, when):
         else:           # dots would cover the map in stripes: its box instead
             from matplotlib.patches import Rectangle
             (x0, y0), (x1, y1) = pts.min(axis=0), pts.max(axis=0)
-            axes[0, 0].add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, ec="w", ls=":", lw=1.0,
-                                           label=f"DP grid box ({count} points, not marked)"))
+            if x0 <= lo[0] and y0 <= lo[1] and x1 >= hi[0] and y1 >= hi[1]:   # its outline: the axes' frame
+                axes[0, 0].plot([], [], " ", label=f"DP grid: {count} points over the whole map")
+            else:
+                axes[0, 0].add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, ec="w", ls="--",
+                                               lw=1.6, label=f"DP grid box ({count} points, not marked)"))
         legend = axes[0, 0].legend(loc="upper right", fontsize=8, framealpha=0.6, markerscale=4)
         legend.get_frame().set_facecolor("0.5")       # white marks show on it
     # the policy is categorical: colour by the index of the chosen member of U
