@@ -34,9 +34,9 @@ class DeterministicTreeSearch(Controller):
         """Total reward of every sequence in U^N from state x0 (d,), as (|U|,)*N."""
         sys, U = self.system, self.system.inputs
         nu = sys.n_inputs
-        x = np.asarray(x0, dtype=float)[None]             # (1, d): level 0
-        value = np.zeros(1)
         reward = self.plan_reward(k)
+        x = self.system.check_state(x0, "x0")[None]       # (1, d): level 0
+        value = np.zeros(1)
         for n in range(self.horizon):
             stage = reward.stage(n)
             value = value + stage.state.evaluate_gm(x)     # same for every child

@@ -25,7 +25,7 @@ from __future__ import annotations
 import numpy as np
 
 from nmpc_compare import kernels
-from nmpc_compare._validation import check_positive_int
+from nmpc_compare._validation import check_belief, check_positive_int
 from nmpc_compare.interface import Choice, Controller, register_controller
 from nmpc_compare.mixtures import GaussianMixture
 
@@ -56,7 +56,10 @@ class ParticleTreeSearch(Controller):
         if self.plan_reward(0).stage(0).state.n_dm:      # (the structure of every k)
             raise ValueError("the particle controller cannot use a Dirac-mixture part in the stage-0 reward "
                              "g_0 (it has no value at a sampled state, and no previous state to take its "
-                             "expectation from); later stages and the terminal reward may have one")
+                             "expectation from); "
+                             + ("with a TimeVariantReward every stage is the g_0 of some plan, so only its "
+                                "terminal reward may have one" if reward.time_variant else
+                                "later stages and the terminal reward may have one"))
         self._chol_q = np.linalg.cholesky(system.process_noise) if system.has_constant_noise else None
         self._dirac_kernels = {}      # id(reward function) -> (it, its SharedCovarianceKernel)
 
@@ -67,9 +70,10 @@ class ParticleTreeSearch(Controller):
         """
         sysm, U, S, d = self.system, self.system.inputs, self.n_particles, self.system.state_dim
         nu = sysm.n_inputs
+        reward = self.plan_reward(k)
+        check_belief(belief, d)
         x = belief.sample(S, self.rng)[None]                         # (1, S, d): level 0
         eps = self.rng.standard_normal((self.horizon, S, d))         # common random numbers
-        reward = self.plan_reward(k)
         value = reward.stage(0).state.evaluate_gm(x.reshape(-1, d)).reshape(1, S)
         for n in range(self.horizon):
             B = x.shape[0]

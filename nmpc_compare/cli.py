@@ -186,15 +186,8 @@ def _run(args) -> int:
           + (f" (after {outcome.preflight_s:.1f} s building and checking the controllers)"
              if outcome.preflight_s >= 1.0 else "") + f"; report: {os.path.join(out, 'report.md')}",
           file=sys.stderr)
-    from .study.report import reward_decimals
-    decimals = reward_decimals(stats)
-    for c in stats.controllers:
-        norm = f"{100 * c.normalized:6.1f} %" if math.isfinite(c.normalized) else "     – "
-        missing = f", {c.n_missing} not computed" if c.n_missing else ""
-        print(f"  {c.label:<20} mean {c.mean_reward:.{decimals}f}  {norm}  failed {c.n_failed}/{study.runs}{missing}",
-              file=sys.stderr)
-        if c.first_error:
-            print(f"  {'':<20} first failure: {c.first_error}", file=sys.stderr)
+    for line in summary_lines(stats, study.runs):
+        print(line, file=sys.stderr)
     if any(c.n_failed for c in stats.controllers) and not args.retry_failed:
         print("  failed runs are kept as they are; --retry-failed computes them again", file=sys.stderr)
     if outcome.stopped_early:
@@ -203,6 +196,26 @@ def _run(args) -> int:
               file=sys.stderr)
         return 1
     return 0
+
+
+def summary_lines(stats, runs: int) -> list:
+    """The closing lines of ``run``: per controller its mean, its normalised mean (on the runs
+    it and the baseline both completed, said when those are fewer than ``runs``) and its
+    failures, with the first failure's message."""
+    from .study.report import reward_decimals
+    decimals = reward_decimals(stats)
+    pairs = {p.a: p.n_pairs for p in stats.comparisons}
+    lines = []
+    for c in stats.controllers:
+        norm = f"{100 * c.normalized:6.1f} %" if math.isfinite(c.normalized) else "     – "
+        if pairs.get(c.label, runs) < runs and math.isfinite(c.normalized):
+            # the ratio is on the runs both completed, the mean on this controller's own
+            norm += f" (on the {pairs[c.label]} runs paired with the baseline)"
+        missing = f", {c.n_missing} not computed" if c.n_missing else ""
+        lines.append(f"  {c.label:<20} mean {c.mean_reward:.{decimals}f}  {norm}  failed {c.n_failed}/{runs}{missing}")
+        if c.first_error:
+            lines.append(f"  {'':<20} first failure: {c.first_error}")
+    return lines
 
 
 def _report(args) -> int:

@@ -168,6 +168,8 @@ class Controller(abc.ABC):
     def plan_reward(self, k: int) -> Reward:
         """The reward of the plan that starts at time k (stages k … k + N - 1 of a
         ``TimeVariantReward``; the reward itself otherwise)."""
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0:
+            raise ValueError(f"k must be a non-negative integer time step, got {k!r}")
         return self.reward.at(k, self.horizon)
 
     def reset(self, rng=None) -> None:

@@ -313,6 +313,32 @@ def test_bad_settings_are_refused():
         make_controller("particle", sysm, robot_wall_reward(), n_particles=0)
     with pytest.raises(TypeError, match="n_particles"):
         make_controller("particle", sysm, robot_wall_reward(), n_particles=10.5)
+    # a time-variant reward's stages are each some plan's g_0: only its terminal may be a Dirac mixture
+    from nmpc_compare import TimeVariantReward
+    with pytest.raises(ValueError, match="with a TimeVariantReward every stage is the g_0 of some plan, so only "
+                                         "its terminal reward may have one$"):
+        make_controller("particle", sysm, TimeVariantReward(lambda k: StageReward(dm)))
+
+
+def test_the_public_value_methods_check_their_arguments():
+    """An audit: a belief of the wrong dimension gave 'cannot reshape array', a plain array an
+    AttributeError, and k = -1 was accepted (step() refused all three)."""
+    ctrl = ParticleTreeSearch(linear_system(), linear_reward(), horizon=N, n_particles=50)
+    ctrl.reset(0)
+    good = GaussianMixture.gaussian(M0, P0)
+    for method in (ctrl.sequence_values, ctrl.particle_returns):
+        with pytest.raises(ValueError, match=r"^belief is a density over 1 dimension\(s\), but the system's state has 2"):
+            method(0, GaussianMixture.gaussian([0.0], [[1.0]]))
+        with pytest.raises(TypeError, match=r"^belief must be a GaussianMixture, got ndarray"):
+            method(0, M0)
+        for k in (-1, 1.5, True):
+            with pytest.raises(ValueError, match=r"^k must be a non-negative integer time step, got "):
+                method(k, good)
+    det = make_controller("deterministic", linear_system(), linear_reward(), horizon=N)
+    with pytest.raises(ValueError, match=r"^x0 must have shape \(2,\), got \(3,\)"):
+        det.sequence_values(0, np.zeros(3))
+    with pytest.raises(ValueError, match=r"^k must be a non-negative integer time step, got -1"):
+        det.sequence_values(-1, M0)
 
 
 @pytest.mark.parametrize("noise", ["constant", "callable"])

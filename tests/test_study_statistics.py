@@ -207,6 +207,15 @@ def test_the_report_says_when_comparisons_use_fewer_runs():
     text = _markdown(definition, study_statistics(records, "base"), [], None)
     line = next(ln for ln in text.splitlines() if ln.startswith("**Paired on fewer runs"))
     assert "`a` on 3" in line and "`b`" not in line
+    assert "a failed run counts as neither a win nor a loss" in line
+    # the closing lines of `run` say it too: a's mean is over its own 3 runs, its ratio over
+    # the 3 it shares with the baseline (an audit read 100 % next to a mean 77 % of the baseline's)
+    from nmpc_compare.cli import summary_lines
+    lines = summary_lines(study_statistics(records, "base"), 4)
+    (a,) = [ln for ln in lines if ln.lstrip().startswith("a ")]
+    (b,) = [ln for ln in lines if ln.lstrip().startswith("b ")]
+    assert "120.0 % (on the 3 runs paired with the baseline)  failed 1/4" in a
+    assert "paired" not in b and "failed 0/4" in b
 
 
 def test_the_most_frequent_kind_of_fallback_is_reported():

@@ -499,8 +499,9 @@ def _markdown(definition, stats: StudyStatistics, figures: list[str], command: s
     partial = [f"`{p.a}` on {p.n_pairs}" for p in stats.comparisons if p.n_pairs < definition["runs"]]
     if partial:
         lines += ["", f"**Paired on fewer runs than the study's {definition['runs']}:** {', '.join(partial)} "
-                  "(the runs both it and the baseline completed; the win rate and the tests count only "
-                  "those)."]
+                  "(the runs both it and the baseline completed; the normalised value, the win rate and "
+                  "the tests count only those, and a failed run counts as neither a win nor a loss: where "
+                  "runs fail on the hard cases, read the failed column next to them)."]
     missing = sum(c.n_missing for c in stats.controllers)
     if missing:
         lines += ["", f"**{missing} (controller, run) pairs not computed yet** (re-run the same command to "
