@@ -507,3 +507,28 @@ def test_runs_frame_holds_the_paired_samples_run_by_run():
     c = study_statistics(records, "base").comparison("a")
     both = frame.dropna()
     assert c.n_pairs == len(both) and c.mean_difference == pytest.approx((both["a"] - both["base"]).mean(), rel=1e-12)
+
+
+@pytest.mark.parametrize("runs", [1, 3, 6])
+def test_the_report_says_when_few_paired_runs_cannot_reach_significance(runs):
+    """An audit: a single-run study printed p = 1 for Wilcoxon and the sign test without a word.
+    The smallest two-sided p of either over n nonzero differences is 2 / 2^n (all of one sign),
+    which is what scipy gives for a controller better in every run."""
+    from scipy.stats import binomtest, wilcoxon
+    from nmpc_compare.study.report import _markdown
+    records = {"base": [_record("base", r, [0.5] * 3) for r in range(runs)],
+               "a": [_record("a", r, [0.6 + 0.01 * r] * 3) for r in range(runs)]}
+    stats = study_statistics(records, "base")
+    smallest = 2.0 ** (1 - runs)
+    assert stats.comparison("a").sign.pvalue == pytest.approx(smallest) == binomtest(runs, runs).pvalue
+    if runs > 1:
+        assert stats.comparison("a").wilcoxon.pvalue == pytest.approx(smallest) == \
+            wilcoxon(np.full(runs, 0.1) + 0.01 * np.arange(runs)).pvalue
+    definition = {"experiment": "x", "runs": runs, "steps": 3, "seed": 0, "baseline": "base", "horizon": 2,
+                  "initial": {"type": "uniform", "low": [0.0], "high": [1.0]}}
+    notes = [ln for ln in _markdown(definition, stats, [], None).splitlines() if ln.startswith("**Few paired runs")]
+    if runs <= 5:
+        (note,) = notes
+        assert note.startswith(f"**Few paired runs:** `a` on {runs}. ") and f"({smallest:.3g} for n = {runs};" in note
+    else:
+        assert not notes

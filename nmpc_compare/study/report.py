@@ -502,6 +502,14 @@ def _markdown(definition, stats: StudyStatistics, figures: list[str], command: s
                   "(the runs both it and the baseline completed; the normalised value, the win rate and "
                   "the tests count only those, and a failed run counts as neither a win nor a loss: where "
                   "runs fail on the hard cases, read the failed column next to them)."]
+    few = [p for p in stats.comparisons if 0 < p.n_pairs <= 5]
+    if few:
+        n = max(p.n_pairs for p in few)
+        lines += ["", f"**Few paired runs:** {', '.join(f'`{p.a}` on {p.n_pairs}' for p in few)}. With n paired "
+                  f"runs the smallest two-sided p-value the Wilcoxon and sign tests can give is 2^(1-n) "
+                  f"({2.0 ** (1 - n):.3g} for n = {n}; larger when zero differences drop out), so below 6 "
+                  "neither can reach 0.05; with 1, the t-test is undefined. Such a study shows that the "
+                  "controllers run, not which is better."]
     missing = sum(c.n_missing for c in stats.controllers)
     if missing:
         lines += ["", f"**{missing} (controller, run) pairs not computed yet** (re-run the same command to "
