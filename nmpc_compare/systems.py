@@ -187,7 +187,9 @@ class System:
         Required when one does (checked on the CasADi expressions at construction); allowed
         when none does, where it only makes the DP controller build one value function per
         start time. A ``measurement`` h_k may depend on k either way.
-    name, state_names : labels for reports and plots.
+    name, state_names, input_names : labels for reports and plots (state_names one per state,
+        default x0, x1, ...; input_names one per input component, default u for m = 1, else
+        u[0], u[1], ...).
     region : optional (lower (d,), upper (d,)) box where states are expected to stay; the
         default extent of the dynamic-programming grid.
     """
@@ -202,6 +204,7 @@ class System:
     name: str = "system"
     state_names: tuple = ()
     region: tuple | None = None
+    input_names: tuple = ()
     _fns: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self):
@@ -297,6 +300,14 @@ class System:
         if names and len(names) != d:
             raise ValueError(f"state_names must name {d} states, got {len(names)}")
         object.__setattr__(self, "state_names", tuple(self.state_names) or tuple(f"x{i}" for i in range(d)))
+        names = self.input_names
+        if isinstance(names, (str, bytes)) or not isinstance(names, (tuple, list)) \
+                or not all(isinstance(n, str) for n in names):
+            raise TypeError(f"input_names must be a sequence (tuple or list) of names (str), got {names!r}")
+        if names and len(names) != m:
+            raise ValueError(f"input_names must name the {m} component(s) of an input, got {len(names)}")
+        default = ("u",) if m == 1 else tuple(f"u[{j}]" for j in range(m))
+        object.__setattr__(self, "input_names", tuple(names) or default)
         if self.region is not None:
             if not isinstance(self.region, (tuple, list)) or len(self.region) != 2:
                 raise ValueError("region must be a pair (lower, upper) of state-sized arrays")

@@ -415,7 +415,7 @@ def test_the_lost_mass_threshold_passes_the_robot_default_and_warns_for_the_reje
 def tank_with_region():
     return System(dynamics=lambda x, u: 0.9 * x + u, state_dim=1, inputs=[0.0, 2.0, 5.0],
                   process_noise=[[1.0]], measurement_noise=[[1.0]], region=([20.0], [60.0]), name="tank",
-                  state_names=("level",))
+                  state_names=("level",), input_names=("inflow",))
 
 
 TANK_DP = Study(experiment="tank-dp", system=tank_with_region, reward=tank_reward,
@@ -444,7 +444,7 @@ def test_value_function_of_a_1d_system_is_a_curve_over_the_state_with_a_policy_s
     assert (x[0], x[-1]) == pytest.approx((20.0, 60.0))          # the system's region
     inner = (x > 27.0) & (x < 56.0)        # every predicted mean at least 4 std inside the grid
     np.testing.assert_allclose(y[inner], _tank_oracle_J1(x[inner]), atol=2e-4)
-    strip_ax = next(a for a in fig.axes if a.get_title().startswith("DP input"))
+    strip_ax = next(a for a in fig.axes if a.get_title().startswith("DP input inflow at stage 0"))
     assert strip_ax.get_xlabel() == "level"
     choice = np.asarray(strip_ax.collections[0].get_array()).reshape(-1)
     assert choice.size == x.size
@@ -456,7 +456,7 @@ def test_value_function_of_a_1d_system_is_a_curve_over_the_state_with_a_policy_s
     clear = (np.sort(q0, axis=1)[:, -1] - np.sort(q0, axis=1)[:, -2] > 1e-3) & (x > 30.0) & (x < 56.0)
     assert clear.sum() > 100 and len(set(choice[clear])) >= 2
     np.testing.assert_array_equal(choice[clear], np.argmax(q0[clear], axis=1))
-    bar_ax = next(a for a in fig.axes if a.get_xlabel() == "u")
+    bar_ax = next(a for a in fig.axes if a.get_xlabel() == "inflow")      # the system's input name
     assert [t.get_text() for t in bar_ax.get_xticklabels()] == ["0", "2", "5"]
 
 
@@ -753,3 +753,21 @@ def test_the_report_says_when_the_controllers_plan_with_rewards_that_reward_png_
     if note:
         assert note in text
     assert "reward.png draws" not in _markdown(definition, stats, [], None, study=study)
+
+
+def test_the_inputs_are_labelled_with_the_systems_input_names(tmp_path):
+    """A review: the input panels said only "input u"; a system names its input components
+    as it names its states."""
+    from nmpc_compare.study import write_report
+    run_study(TANK_DP, str(tmp_path), workers=1, progress=False)
+    definition, records, _ = load_results(str(tmp_path))
+    fig = trajectories_figure(records, 0, ["level"], input_names=list(tank_with_region().input_names))
+    assert [a.get_ylabel() for a in fig.axes] == ["level", "input inflow"]
+    write_report(str(tmp_path), study=TANK_DP)      # the report passes the system's names
+    two = System(dynamics=lambda x, u: x + u[0] * ca.cos(u[1]), state_dim=1, inputs=[[1.0, 0.0], [1.0, 1.0]],
+                 process_noise=[[0.1]], measurement_noise=[[0.1]])
+    assert two.input_names == ("u[0]", "u[1]") and tank().input_names == ("u",)
+    with pytest.raises(ValueError, match=r"^input_names must name the 2 component\(s\) of an input, got 1"):
+        dataclasses.replace(two, input_names=("speed",))
+    with pytest.raises(TypeError, match=r"^input_names must be a sequence \(tuple or list\) of names"):
+        dataclasses.replace(two, input_names="speed")

@@ -601,7 +601,7 @@ def _saved(path, fig) -> bool:
     return True
 
 
-def trajectories_figure(records: dict, run: int, state_names=None, best_states=None):
+def trajectories_figure(records: dict, run: int, state_names=None, best_states=None, input_names=None):
     """Run ``run``'s true states of every controller over the steps, one panel per state (Fig. 4a),
     then the applied inputs u_k, one panel per input component (held over each step).
     ``best_states`` (T, d): for a time-variant reward, the state of largest g_k^x at each step k
@@ -626,7 +626,8 @@ def trajectories_figure(records: dict, run: int, state_names=None, best_states=N
     for i in range(d):
         axes[i, 0].set_ylabel(state_names[i] if state_names else f"x{i}")
     for j in range(m):
-        axes[d + j, 0].set_ylabel("input u" if m == 1 else f"input u[{j}]")
+        name = input_names[j] if input_names else ("u" if m == 1 else f"u[{j}]")
+        axes[d + j, 0].set_ylabel(f"input {name}")
     for ax in axes[:, 0]:
         ax.grid(alpha=0.3)
     axes[-1, 0].set_xlabel("step k")
@@ -687,8 +688,8 @@ def differences_figure(records: dict, baseline: str, stats):
     return fig
 
 
-def _fig_trajectories(path, records, run, state_names, best_states=None):
-    return _saved(path, trajectories_figure(records, run, state_names, best_states))
+def _fig_trajectories(path, records, run, state_names, best_states=None, input_names=None):
+    return _saved(path, trajectories_figure(records, run, state_names, best_states, input_names))
 
 
 def _fig_step_reward(path, records, run, time_variant=False):
@@ -898,6 +899,12 @@ def _fig_reward(path, study, definition, records=None, run=None):
     return _saved(path, reward_figure(study, definition))
 
 
+def _input_label(system) -> str:
+    """The input's name: its one component's, or (a, b) of its components'."""
+    names = getattr(system, "input_names", None) or ("u",)
+    return names[0] if len(names) == 1 else "(" + ", ".join(names) + ")"
+
+
 def _input_text(u: np.ndarray) -> str:
     return f"{u[0]:g}" if u.size == 1 else "(" + ", ".join(f"{v:g}" for v in u) + ")"
 
@@ -976,8 +983,8 @@ def _value_function_1d(ctrl, lo, hi, names, when):
                             rasterized=True)
     strip.set_yticks([])
     strip.set_xlabel(names[0])
-    strip.set_title("DP input u at stage 0 (state known)" + when, fontsize=10)
-    bar = fig.colorbar(mesh, ax=strip, ticks=np.arange(n_u), location="bottom", label="u")
+    strip.set_title(f"DP input {_input_label(system)} at stage 0 (state known)" + when, fontsize=10)
+    bar = fig.colorbar(mesh, ax=strip, ticks=np.arange(n_u), location="bottom", label=_input_label(system))
     bar.ax.set_xticklabels([_input_text(u) for u in system.inputs])
     return fig
 
@@ -1016,11 +1023,11 @@ def _value_function_2d(ctrl, lo, hi, names, when):
     choice = np.argmax(ctrl.state_values(np.stack([X.ravel(), Y.ravel()], axis=-1), n=0), axis=1).reshape(X.shape)
     cmap, norm = _policy_colours(n_u)
     mesh = ax.pcolormesh(X, Y, choice, cmap=cmap, norm=norm, shading="nearest", rasterized=True)
-    bar = fig.colorbar(mesh, ax=ax, ticks=np.arange(n_u), label="u")
+    bar = fig.colorbar(mesh, ax=ax, ticks=np.arange(n_u), label=_input_label(system))
     bar.ax.set_yticklabels([_input_text(u) for u in system.inputs])
     ax.set_xlabel(names[0])
     ax.set_ylabel(names[1])
-    ax.set_title("DP input u at stage 0 (state known)" + when)
+    ax.set_title(f"DP input {_input_label(system)} at stage 0 (state known)" + when)
     return fig
 
 
@@ -1178,13 +1185,14 @@ def _write_report(out, study, command, workers, dest) -> StudyStatistics:
         except Exception as exc:
             study, unloadable = None, f"the study's system or reward could not be built ({_one_line(exc)})"
     state_names = list(system.state_names) if system is not None else None
+    input_names = list(system.input_names) if system is not None else None
     jobs = []       # (file, function, arguments); each returns True if it drew, else falsy or why not
     run = _example_run(records, definition["runs"])
     if run is not None:
         peaks = None
         if reward is not None and reward.time_variant and reward.dim <= 2:
             peaks = reward_peaks(reward, definition["steps"], *_trajectory_box(system, definition, records, run))
-        jobs.append(("trajectories.png", _fig_trajectories, (records, run, state_names, peaks)))
+        jobs.append(("trajectories.png", _fig_trajectories, (records, run, state_names, peaks, input_names)))
         jobs.append(("step_reward.png", _fig_step_reward, (records, run, bool(reward is not None and reward.time_variant))))
     if stats.comparisons:
         jobs.append(("differences.png", _fig_differences, (records, definition["baseline"], stats)))
