@@ -184,6 +184,14 @@ def test_each_interval_column_says_on_which_scale_it_is():
         f"[{100 * (1 + lo / base.mean()):.1f}, {100 * (1 + hi / base.mean()):.1f}] %"
     lo, hi = _t_interval(a - b)
     assert _column(text, "| a | b |", "95 % CI of a - b", "| `a` | `b` |") == f"[{lo:+.4f}, {hi:+.4f}]"
+    # the ratio's own interval (a reviewer: the docs call it the one to quote, and the report
+    # left it out): the delta method, R ± t * sd(a - R base) / (sqrt(n) mean(base))
+    from scipy import stats
+    R = a.mean() / base.mean()
+    half = stats.t.ppf(0.975, 6) * np.std(a - R * base, ddof=1) / (np.sqrt(7) * base.mean())
+    assert _column(text, "| controller |", "ratio 95 % CI (delta method)", "| `a` |") == \
+        f"[{100 * (R - half):.1f}, {100 * (R + half):.1f}] %"
+    assert _column(text, "| controller |", "ratio 95 % CI (delta method)", "| `base` (baseline) |") == "–"
 
 
 def test_own_study_doc_describes_the_interval_columns_as_the_report_names_them():

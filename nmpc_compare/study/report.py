@@ -375,20 +375,28 @@ def _approximation_lines(summaries: tuple) -> list:
              "Lost mass of the closed-form hybrid-density prediction (docs/hybrid_densities.md): 1 minus "
              "the mass the Dirac points of a prediction capture (> 0: tails missed, < 0: over-counted); "
              "per step the largest |lost mass| over the step's search tree. It is a hint, calibrated "
-             "in 2-D: on the robot-wall study the default Gauss-Hermite placement stays near 0.23 (a 3 % "
-             f"covariance error after four steps), and {threshold:g} is flagged. It neither bounds nor ranks "
-             "the error: in more dimensions it can run high where the prediction is accurate; with "
-             "process noise much narrower than the belief it can stay small while the predicted spread "
-             "collapses (`placement=\"moment-matched\"` keeps it, and reports the lost mass of a Gaussian "
-             "on its own nodes, 0, which measures nothing; docs/hybrid_densities.md, \"Narrow "
-             "process noise\"); and it does not see a reward narrower than the points' spacing (a Dirac "
-             "part). What it means for this study's values and decisions is measured "
+             "on one study, the 2-D robot-wall: there the default Gauss-Hermite placement stays near 0.23 "
+             f"(a 3 % covariance error after four steps), and {threshold:g} is flagged. It neither bounds "
+             "nor ranks the error. It grows with the belief's spread against the process noise and with "
+             "the dimension, and can then run high where the prediction is accurate (a review's 2-D point "
+             "robot, its measurement noise twice as wide as its process noise, lost 0.74 at every step, "
+             "with closed-form errors below 1 % of the spread between sequences). With "
+             "`placement=\"moment-matched\"` it is the lost mass of a Gaussian on its own nodes, 0, "
+             "which measures nothing, though that placement is the one that keeps the predicted spread "
+             "where the process noise is much narrower than the belief (docs/hybrid_densities.md, "
+             "\"Narrow process noise\"). And it does not see a reward narrower than the points' spacing "
+             "(a Dirac part). What it means for this study's values and decisions is measured "
              "by `nmpc-compare accuracy EXPERIMENT` (the closed form against Monte Carlo from the study's "
              "beliefs).", "",
              f"| controller | steps | median | max | steps above {threshold:g} |", "|---|---|---|---|---|"]
 
     def num(x):
-        return f"{x:.3g}" if math.isfinite(x) else "–"
+        if not math.isfinite(x):
+            return "–"
+        text = f"{x:.3g}"
+        if x < threshold <= float(text):       # 0.2999915 is not "0.3" next to "0 steps above 0.3"
+            text = f"{x:.6g}"
+        return text
     for c in summaries:
         bad = f" ({c.non_finite} not finite)" if c.non_finite else ""
         lines.append(f"| `{c.label}` | {c.steps} | {num(c.median)} | {num(c.max)} | {c.above}{bad} |")
@@ -405,8 +413,9 @@ def _approximation_lines(summaries: tuple) -> list:
             worst = f"max |lost mass| {num(c.max)} > {threshold:g}" if c.above else "non-finite lost mass"
             lines += ["", f"**Warning: `{c.label}`'s closed-form prediction may be unreliable** in "
                       f"{c.above + c.non_finite} of its {c.steps} steps ({worst}; on the robot, a placement "
-                      "that lost 0.37 after four steps had an 11.6 % covariance error). Measure what it costs "
-                      "with `nmpc-compare accuracy EXPERIMENT`. The remedies: more points per axis "
+                      "that lost 0.37 after four steps had an 11.6 % covariance error), or accurate all the "
+                      "same (above). Measure which with `nmpc-compare accuracy EXPERIMENT`; if it is not, "
+                      "the remedies: more points per axis "
                       "(`points_per_axis`, n^d points per node); with process noise much narrower than the "
                       "belief, where more points may not help, `placement=\"moment-matched\"` or the DP "
                       "controller (its grid is spaced for the noise); docs/own_study.md, \"Is the closed form "
@@ -443,7 +452,8 @@ def _markdown(definition, stats: StudyStatistics, figures: list[str], command: s
     lines += _stored_elsewhere_lines(definition, stored, command, study)
     lines += ["**Average step reward** of a run: the mean over k = 0 … T-1 of the stage reward "
               "g_0(x_k, u_k) = g_0^x(x_k) + g_0^u(u_k) (for a reward that varies with time, g_k of time k) "
-              "at the *true* state x_k and the applied input u_k. "
+              "at the *true* state x_k and the applied input u_k (x_T, the state after the last input, "
+              "is not scored). "
               "The table gives its mean over a controller's completed runs with a 95 % t-interval "
               "(in reward units). Everything from *normalised* on compares with the baseline, paired "
               "(the same initial state and noise in run r for every controller) on the runs both "
@@ -451,22 +461,25 @@ def _markdown(definition, stats: StudyStatistics, figures: list[str], command: s
               "normalised 95 % CI (100 % + the paired 95 % t-interval of the difference divided by "
               "the baseline's mean, taken as known: the t-test's interval on this scale, which "
               "contains 100 % exactly when the raw t-test p >= 0.05; not an interval for the ratio of "
-              "the two means, which would also carry the baseline mean's own sampling error), the "
-              "win rate with the wins, ties and losses, and two-sided p-values: raw, with the "
-              "Holm-adjusted value per test across the controllers in brackets (the intervals are "
-              "not adjusted).", ""]
+              "the two means), the ratio's own 95 % CI (delta method: it also carries the baseline mean's "
+              "sampling error, and is the one to quote for the ratio when the baseline's reward varies "
+              "much between runs), the win rate with the wins, ties and losses, and two-sided p-values: "
+              "raw, with the Holm-adjusted value per test across the controllers in brackets (the "
+              "intervals are not adjusted). The median step time is the median wall time of a "
+              "controller's step over its stored steps, measured in the worker that ran it: it moves "
+              "with the machine's load and the executor, so compare it within one report.", ""]
     head = ("| controller | runs ok | failed | avg step reward | 95 % CI (reward) | normalised "
-            "| normalised 95 % CI (100 % = equal) | win rate (wins / ties / losses) | p t-test (Holm) | p Wilcoxon (Holm) "
-            "| p sign (Holm) | d_z "
+            "| normalised 95 % CI (100 % = equal) | ratio 95 % CI (delta method) | win rate (wins / ties / losses) "
+            "| p t-test (Holm) | p Wilcoxon (Holm) | p sign (Holm) | d_z "
             "| median step time | fallbacks |")
-    lines += [head, "|" + "|".join(["---"] * 14) + "|"]
+    lines += [head, "|" + "|".join(["---"] * 15) + "|"]
     n = reward_decimals(stats)
     for c in stats.controllers:
         cmp_ = next((p for p in stats.comparisons if p.a == c.label), None)
         if cmp_ is None:
-            win = ptt = pw = ps = dz = nci = "–"
+            win = ptt = pw = ps = dz = nci = rci = "–"
         else:
-            nci = _fmt_pct_ci(cmp_.normalized_ci95)
+            nci, rci = _fmt_pct_ci(cmp_.normalized_ci95), _fmt_pct_ci(cmp_.ratio_ci95)
             win = (f"{100 * cmp_.win_rate:.0f} % ({cmp_.wins} / {cmp_.ties} / {cmp_.losses})"
                    if math.isfinite(cmp_.win_rate) else "–")
             ptt = f"{_fmt_p(cmp_.ttest.pvalue)} ({_fmt_p(cmp_.ttest.pvalue_holm)})"
@@ -479,7 +492,7 @@ def _markdown(definition, stats: StudyStatistics, figures: list[str], command: s
         st = f"{1e3 * c.step_time_median_s:.2f} ms" if math.isfinite(c.step_time_median_s) else "–"
         fb = f"{100 * c.fallback_share:.1f} %" if math.isfinite(c.fallback_share) else "–"
         mean = f"{c.mean_reward:.{n}f}" if math.isfinite(c.mean_reward) else "–"
-        lines.append(f"| {name} | {c.n_ok} | {c.n_failed} | {mean} | {ci} | {norm} | {nci} | {win} "
+        lines.append(f"| {name} | {c.n_ok} | {c.n_failed} | {mean} | {ci} | {norm} | {nci} | {rci} | {win} "
                      f"| {ptt} | {pw} | {ps} | {dz} | {st} | {fb} |")
     unscaled = [f"`{p.a}` ({p.baseline_mean:.4g})" for p in stats.comparisons
                 if math.isfinite(p.baseline_mean) and p.baseline_mean <= 0]
