@@ -2,6 +2,7 @@
 exception (Python API), never a traceback; and a study file that imports a module next to it."""
 
 import json
+import re
 import os
 import subprocess
 import sys
@@ -395,6 +396,106 @@ def test_a_manifest_of_the_identity_before_the_box_points_is_recognised_and_upgr
     outcome = run_study(study.replace(runs=3), out, workers=1)
     assert outcome.computed == 1                                 # the two stored runs are kept
     assert json.loads((out / "study.json").read_text())["identity"] == study.identity
+
+
+def _stage_study(std):
+    """A stage positioned in metres, its process-noise std ``std`` (variance ~1e-13)."""
+    from nmpc_compare import MixtureFunction, Reward, StageReward, System
+    from nmpc_compare.study import Study, UniformBox
+    system = lambda: System(dynamics=lambda x, u: 0.9 * x + u, state_dim=1, inputs=[-1e-6, 0.0, 1e-6],  # noqa: E731
+                            process_noise=[[std ** 2]], measurement_noise=[[(5e-7) ** 2]])
+    reward = lambda: Reward(StageReward(MixtureFunction(gm_weights=[1.0], gm_means=[[5e-6]],  # noqa: E731
+                                                        gm_covs=[[[(2e-6) ** 2]]])))
+    return Study(experiment="stage", system=system, reward=reward, initial=UniformBox(low=[0.0], high=[1e-5]),
+                 controllers=["deterministic"], runs=2, steps=4, seed=1, horizon=2)
+
+
+def test_a_model_in_si_units_with_another_noise_is_another_study(tmp_path):
+    """A review: the fingerprint rounded to 12 decimals, so variances of 9e-14 and 3.6e-13 were
+    both 0 and a second command reported the first model's runs as "already stored"."""
+    base, noisier = _stage_study(3e-7), _stage_study(6e-7)
+    assert base.legacy_identity(2) == noisier.legacy_identity(2)          # the old fingerprint missed it
+    assert base.identity != noisier.identity
+    out = tmp_path / "o"
+    run_study(base, out, workers=1)
+    with pytest.raises(StudyError, match=r"holds the results of another study"):
+        run_study(noisier, out, workers=1)
+
+
+def test_an_edit_acting_only_where_the_plans_look_ahead_is_another_study():
+    """A review: an edit of the heater acting only above 24.5 degrees kept the identity (the box
+    [15, 24] and the points near 0 never go there), though the plans, and so 9 of 20 runs, did."""
+    import casadi
+    from nmpc_compare import System
+    study = _heater_study(0.0)
+    edited = study.replace(system=lambda: System(
+        dynamics=lambda x, u: x + 0.1 * (10.0 - x) + u - casadi.if_else(x > 24.5, 1.5, 0.0), state_dim=1,
+        inputs=[0.0, 1.0, 2.0], process_noise=[[0.3 ** 2]], measurement_noise=[[0.5 ** 2]], name="heater"))
+    assert edited.legacy_identity(2) == study.legacy_identity(2)
+    assert edited.identity != study.identity
+
+
+def test_a_manifest_of_the_fingerprint_before_significant_rounding_is_upgraded_with_its_runs(tmp_path):
+    """Runs stored under the identity of fingerprint version 2 (in the manifest and in every run
+    file) are this study's after the upgrade: extended, not computed again, and reported."""
+    import glob
+    from nmpc_compare.study import write_report
+    study = _heater_study(0.01)
+    out = tmp_path / "o"
+    run_study(study, out, workers=1)
+    old = study.legacy_identity(2)
+    assert old != study.identity
+    manifest = json.loads((out / "study.json").read_text())
+    manifest["identity"] = old
+    (out / "study.json").write_text(json.dumps(manifest))
+    for path in glob.glob(str(out / "runs" / "*" / "*.json")):
+        data = json.loads(open(path).read())
+        data["study"] = old
+        open(path, "w").write(json.dumps(data))
+    assert run_study(study.replace(runs=3), out, workers=1).computed == 1
+    manifest = json.loads((out / "study.json").read_text())
+    assert manifest["identity"] == study.identity and manifest["earlier_identities"] == [old]
+    write_report(out)                                             # the old run files are read
+    assert run_study(study.replace(runs=3), out, workers=1).computed == 0   # and stay accepted
+
+
+def test_stored_runs_that_the_model_does_not_replay_are_refused(tmp_path):
+    """The identity samples the model at fixed points; where the runs went, the store replays
+    them: each stored x_{k+1}, y_k and stage reward against the model with the run's own noise.
+    Checked on edits the replay must see (and the unedited study, which it must pass)."""
+    import dataclasses
+    import casadi
+    from nmpc_compare import MixtureFunction, Reward, StageReward, System
+    from nmpc_compare.study.execution import _check_stored_runs_replay, replay_mismatch
+    from nmpc_compare.study import ResultStore
+    study = _heater_study(0.01)
+    out = tmp_path / "o"
+    run_study(study, out, workers=1)
+    store = ResultStore(out)
+    records = [store.read(study.controllers[0].key, r) for r in range(study.runs)]
+    assert replay_mismatch(study, records) is None
+    _check_stored_runs_replay(study, store)
+    def heater(shift=0.0, r=0.5):
+        return lambda: System(dynamics=lambda x, u: x + 0.1 * (10.0 - x) + u + 0.01 * casadi.fmax(x - 12.0, 0.0)
+                              + shift, state_dim=1, inputs=[0.0, 1.0, 2.0], process_noise=[[0.3 ** 2]],
+                              measurement_noise=[[r ** 2]], name="heater")
+    g = MixtureFunction(gm_weights=[1.0, -0.6], gm_means=[[21.0], [16.0]], gm_covs=[[[1.0]], [[4.0]]])
+    for edit, what in ((dict(system=heater(shift=1e-6)), r"x_\{k\+1\} = [\d.]+ at step k = 0, where"),
+                       (dict(system=heater(r=0.51)), r"y_k = [\d.]+ at step k = 0"),
+                       (dict(reward=lambda: Reward(StageReward(MixtureFunction(
+                           gm_weights=[1.001, -0.6], gm_means=[[21.0], [16.0]], gm_covs=[[[1.0]], [[4.0]]])))),
+                        r"the stage reward = [\d.]+ at step k = 0")):
+        edited = study.replace(**edit)
+        assert re.search(r"^run 0 of `deterministic` has " + what, replay_mismatch(edited, records)), edit
+        with pytest.raises(StudyError, match=r"holds runs that are not this study's: run 0 of `deterministic` has "):
+            _check_stored_runs_replay(edited, store)
+        # and run_study checks it, for an edit the identity would not see (given the same one here)
+        edited.__dict__["identity"] = study.identity
+        with pytest.raises(StudyError, match=r"holds runs that are not this study's"):
+            run_study(edited, out, workers=1)
+    # a stored run that the model cannot give at all: its input changed under it
+    other = dataclasses.replace(records[1], input_indices=(records[1].input_indices + 1) % 3)
+    assert replay_mismatch(study, [records[0], other]).startswith("run 1 of `deterministic` has x_{k+1} = ")
 
 
 def test_report_waits_for_no_study_and_an_empty_out_is_refused(tmp_path, capsys):

@@ -265,7 +265,7 @@ def test_a_system_that_differs_at_one_input_only_is_refused(tmp_path):
                            system.mean_next(np.array([0.0]), system.inputs[unprobed]))
     path = tmp_path / "vf.npz"
     DynamicProgrammingController(system, reward, horizon=2).value_function.save(path)
-    assert json.loads(bytes(np.load(path)["header"]).decode())["fingerprint"] == 2
+    assert json.loads(bytes(np.load(path)["header"]).decode())["fingerprint"] == 3
     with pytest.raises(ValueError, match="another system"):
         DynamicProgrammingController(other, reward, horizon=2, value_function=str(path))
     # a file written before version 2 (no "fingerprint" in its header) is still read, and checked
@@ -274,7 +274,7 @@ def test_a_system_that_differs_at_one_input_only_is_refused(tmp_path):
         arrays = {k: data[k] for k in data.files}
     header = json.loads(bytes(arrays["header"]).decode())
     header.pop("fingerprint")
-    header.update(system=old["system"])
+    header.update(system=old["system"], reward=old["reward"], grid=old["grid"])   # all of version 1
     arrays["header"] = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
     v1 = tmp_path / "v1.npz"
     np.savez(v1, **arrays)
@@ -284,11 +284,30 @@ def test_a_system_that_differs_at_one_input_only_is_refused(tmp_path):
                   if dp_module._fingerprint(_many_input_integrator(j)[0], reward, grid, 2, version=1) != old)
     with pytest.raises(ValueError, match="another system"):
         DynamicProgrammingController(_many_input_integrator(probed)[0], reward, horizon=2, value_function=str(v1))
-    header["fingerprint"] = 3
+    header["fingerprint"] = 4
     arrays["header"] = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
     np.savez(v1, **arrays)
-    with pytest.raises(ValueError, match="fingerprint version 3"):
+    with pytest.raises(ValueError, match="fingerprint version 4"):
         ValueFunction.load(v1)
+
+
+def test_a_value_function_file_tells_apart_systems_whose_numbers_are_small():
+    """A review: rounding to 10 decimals made every variance below 5e-11 zero, so a value
+    function built for a model in SI units (process-noise variance 9e-14) was accepted for one
+    with 4 times that noise. Version 3 rounds to significant bits; version 2 files keep theirs."""
+    def stage(std):
+        return System(dynamics=lambda x, u: 0.9 * x + u, state_dim=1, inputs=[-1e-6, 0.0, 1e-6],
+                      process_noise=[[std ** 2]], measurement_noise=[[(5e-7) ** 2]], region=([-2e-5], [2e-5]))
+    reward = Reward(MixtureFunction(gm_weights=[1.0], gm_means=[[5e-6]], gm_covs=[[[(2e-6) ** 2]]]))
+    grid = FixedGrid.box([-2e-5], [2e-5], [41])
+    a, b = stage(3e-7), stage(6e-7)
+    assert dp_module._fingerprint(a, reward, grid, 2, version=2) == dp_module._fingerprint(b, reward, grid, 2, version=2)
+    assert dp_module._fingerprint(a, reward, grid, 2) != dp_module._fingerprint(b, reward, grid, 2)
+    # the rounding keeps what last-bit differences between machines would change
+    from nmpc_compare._hashing import significant
+    x = np.array([9e-14, -1.234567e5, 0.0, 3.0])
+    np.testing.assert_array_equal(significant(x * (1 + 2.0 ** -50)), significant(x))
+    assert significant(np.array([9e-14]))[0] != significant(np.array([9e-14 * (1 + 1e-9)]))[0]
 
 
 def test_belief_off_the_grid_falls_back_to_the_tree_search(dp4):

@@ -43,6 +43,7 @@ import numpy as np
 from .. import kernels
 from .._compiled import WINDOW_STD
 from .._files import atomic_write
+from .._hashing import significant
 from .._validation import check_belief as _check_belief
 from .._validation import check_positive_float, check_positive_int
 from ..interface import Choice, Controller, register_controller, search_fits
@@ -81,8 +82,10 @@ MAX_SPACING_STD = 2.5
 #: start times were recorded have no "start_time": they are read as time-invariant ones (None).
 _META_KEYS = ("system", "reward", "grid", "horizon", "start_time")
 #: How the system is probed (``meta["fingerprint"]``). 1: one random input per probe point
-#: (files written before version 2, which record no version); 2: every input at every point.
-_FINGERPRINT_VERSION = 2
+#: (files written before version 2, which record no version); 2: every input at every point;
+#: 3: its numbers rounded to significant bits (``_hashing.significant``), not to 10 decimals,
+#: under which a model in SI units (variances near 1e-13) hashed as noise-free.
+_FINGERPRINT_VERSION = 3
 
 
 def _plans_differ(system: System, reward) -> bool:
@@ -196,7 +199,7 @@ def _fingerprint(system: System, reward: Reward | TimeVariantReward, grid: Fixed
         for a in arrays:
             a = np.ascontiguousarray(a, dtype=float)
             h.update(repr(a.shape).encode())
-            h.update(np.round(a, 10).tobytes())
+            h.update((significant(a) if version >= 3 else np.round(a, 10)).tobytes())
         return h.hexdigest()[:16]
 
     if reward.time_variant:   # the plan of the value function's own horizon: another horizon shows alone

@@ -28,10 +28,17 @@ from typing import Any
 
 import numpy as np
 
+from .._hashing import significant
 from .._validation import as_float_array, check_positive_int, check_spd
 
 __all__ = ["Study", "ControllerSpec", "UniformBox", "GaussianInitial", "StudyError", "run_seed_sequence",
            "run_noise"]
+
+
+#: The problem fingerprint's version: 3 rounds each number to 40 significant bits (about 12
+#: digits), 2 rounded to 12 decimals (a model in SI units, its variances near 1e-13, lost its
+#: noise), 1 had no points in the initial box and the region.
+FINGERPRINT_VERSION = 3
 
 
 class StudyError(ValueError):
@@ -475,14 +482,15 @@ class Study:
         """
         return identity_of(self.describe(), self.problem_fingerprint())
 
-    def problem_fingerprint(self, legacy: bool = False) -> str:
-        """The fingerprint of its system and reward (``_problem_fingerprint``); a time-variant
-        system at every time a run or its plans reach: 0 … T + N - 2, a time-variant reward at
-        0 … T + N - 1 (the last plan's terminal reward)."""
+    def problem_fingerprint(self, version: int = FINGERPRINT_VERSION) -> str:
+        """The fingerprint of its system and reward (``_problem_fingerprint``, of ``version``); a
+        time-variant system at every time a run or its plans reach: 0 … T + N - 2, a
+        time-variant reward at 0 … T + N - 1 (the last plan's terminal reward)."""
         self.check_reward_reach(self.horizon)
         return _problem_fingerprint(*self.problem, box=(self.initial.low, self.initial.high),
-                                    times=range(self.steps + self.horizon - 1), legacy=legacy,
-                                    reward_times=range(self.steps + self.horizon))
+                                    times=range(self.steps + self.horizon - 1), version=version,
+                                    reward_times=range(self.steps + self.horizon),
+                                    reach_steps=self.steps + self.horizon)
 
     def reach_fingerprint(self, spec) -> str | None:
         """For a controller whose own ``horizon`` setting N_c exceeds the study's N, on a
@@ -497,8 +505,11 @@ class Study:
         if not (system.time_variant or reward.time_variant):
             return None
         T, N = self.steps, self.horizon
+        # (version 2, as the manifests store it: its absolute rounding is covered, for the runs'
+        # own states, by the store's replay of stored runs)
         return _problem_fingerprint(system, reward, box=(self.initial.low, self.initial.high),
-                                    times=range(T + N - 1, T + own - 1), reward_times=range(T + N, T + own))
+                                    times=range(T + N - 1, T + own - 1), reward_times=range(T + N, T + own),
+                                    version=2)
 
     def check_reward_reach(self, horizon: int, who: str = "") -> None:
         """Evaluate a time-variant reward at every time 0 … T + N - 1 that the runs and plans of
@@ -519,11 +530,16 @@ class Study:
                              f"(steps {self.steps} + {by} {horizon} - 1: the last plan's terminal "
                              f"reward): {exc}") from None
 
-    def legacy_identity(self) -> str:
-        """The identity the code before the box points in the fingerprint gave this study: a
-        manifest that stored it is this study's, and is upgraded (its system is not checked
-        where the states are, since nothing recorded it there)."""
-        return identity_of(self.describe(), self.problem_fingerprint(legacy=True))
+    def legacy_identity(self, version: int = 1) -> str:
+        """The identity an earlier fingerprint ``version`` gave this study: 1, the code before the
+        box points (its system is not checked where the states are); 2, before the rounding
+        relative to each number's size (numbers below 5e-13 were 0). A manifest that stored it is
+        this study's, and is upgraded."""
+        return identity_of(self.describe(), self.problem_fingerprint(version))
+
+    def identities(self) -> tuple:
+        """Its identity and those earlier fingerprint versions gave it, newest first."""
+        return (self.identity,) + tuple(self.legacy_identity(v) for v in range(FINGERPRINT_VERSION - 1, 0, -1))
 
     def __reduce__(self):
         # A study loaded from a registered name or a file is re-loaded from there in a worker
@@ -748,16 +764,39 @@ def _reward_parts(reward, n_inputs: int, times=(0,)) -> list:
     return parts
 
 
-def _problem_fingerprint(system, reward, box=None, times=(0,), legacy: bool = False, reward_times=(0,)) -> str:
+def _reach_parts(system, box, times, steps: int) -> list:
+    """The system at 32 points of the initial box grown by 3 sqrt(steps) process-noise standard
+    deviations per axis (the largest at the box's centre over U): where the closed loops and
+    their plans can go without a region to say so. Points where the model is not defined
+    give NaN (or one NaN, if it raises) rather than an error: the box is a guess."""
+    lo, hi = (np.asarray(b, dtype=float) for b in box)
+    try:
+        with np.errstate(all="ignore"):
+            q = system.process_cov(np.broadcast_to((lo + hi) / 2, (system.n_inputs, system.state_dim)),
+                                   system.inputs, 0)
+            std = np.sqrt(np.max(np.diagonal(q, axis1=-2, axis2=-1), axis=0))
+        grow = 3.0 * np.sqrt(max(int(steps), 1)) * std
+        pts = (lo - grow) + (hi - lo + 2 * grow) * np.random.default_rng(24680).uniform(size=(32, system.state_dim))
+        with np.errstate(all="ignore"):
+            return _system_parts(system, pts, times)
+    except (ValueError, ArithmeticError, np.linalg.LinAlgError):
+        return [np.array([np.nan])]
+
+
+def _problem_fingerprint(system, reward, box=None, times=(0,), reward_times=(0,),
+                         version: int = FINGERPRINT_VERSION, reach_steps: int = 0) -> str:
     """A hash of the reward's numbers and of the system evaluated at fixed points: 8 standard
     normal points x 2 or, for a system not defined there (a noise covariance that is positive
     definite only on its domain, say), 8 points inside its region, else inside ``box`` (the
-    initial states' (lower, upper)); then, unless ``legacy``, also at 8 points inside ``box``
-    and 8 inside the region, where the study's states are (an edit of the model that only acts
-    there changes it too). Studies keep it as their identity; ``legacy``: the fingerprint of
-    the code before the box points, to recognise the manifests it stored. A time-variant
-    system is evaluated at each time of ``times`` (those its study reaches), a time-variant
-    reward at each of ``reward_times``."""
+    initial states' (lower, upper)); then, from ``version`` 2 on, also at 8 points inside
+    ``box`` and 8 inside the region, where the study's states are (an edit of the model that
+    only acts there changes it too). Every number is rounded: to 12 decimals up to version 2,
+    to 40 significant bits from 3 (``FINGERPRINT_VERSION``), which also evaluates the system
+    where ``reach_steps`` steps of noise can take the states from ``box`` (``_reach_parts``: an
+    edit acting only there, where the plans look ahead, changed no fingerprint). Studies keep it as their identity;
+    the earlier versions recognise the manifests their code stored. A time-variant system is
+    evaluated at each time of ``times`` (those its study reaches), a time-variant reward at
+    each of ``reward_times``."""
     rng = np.random.default_rng(12345)
     pts = rng.standard_normal((8, system.state_dim)) * 2.0
     times = tuple(times) if system.time_variant else (0,)
@@ -775,7 +814,7 @@ def _problem_fingerprint(system, reward, box=None, times=(0,), legacy: bool = Fa
         except (ValueError, ArithmeticError) as exc2:
             raise StudyError(f"the system cannot be evaluated inside its region {lo.tolist()} .. {hi.tolist()}, "
                              f"where a study identifies it: {exc2}") from None
-    if not legacy:
+    if version >= 2:
         for what, domain in (("the initial states' box", box), ("its region", system.region)):
             if domain is None:
                 continue
@@ -786,10 +825,13 @@ def _problem_fingerprint(system, reward, box=None, times=(0,), legacy: bool = Fa
             except (ValueError, ArithmeticError) as exc:
                 raise StudyError(f"the system cannot be evaluated inside {what} {lo.tolist()} .. {hi.tolist()}, "
                                  f"where a study identifies it: {exc}") from None
+    if version >= 3 and box is not None:
+        parts += _reach_parts(system, box, times, reach_steps)
     parts += _reward_parts(reward, system.n_inputs, reward_times)
     h = hashlib.sha256()
     for p in parts:
-        a = np.ascontiguousarray(np.round(np.asarray(p, dtype=float), 12))
+        a = np.asarray(p, dtype=float)
+        a = np.ascontiguousarray(significant(a) if version >= 3 else np.round(a, 12))
         h.update(str(a.shape).encode())
         h.update(a.tobytes())
     return h.hexdigest()[:24]

@@ -38,7 +38,7 @@ import numpy as np
 
 from ..interface import checked_input_index
 from .definition import ControllerSpec, Study, StudyError, run_noise, scoring_reward
-from .store import ResultStore, RunRecord
+from .store import ResultStore, RunRecord, _mismatch
 
 __all__ = ["run_closed_loop", "run_study", "StudyOutcome", "check_controllers"]
 
@@ -201,6 +201,77 @@ def next_state(system, x: np.ndarray, u: np.ndarray, k: int, noise) -> np.ndarra
     if not np.all(np.isfinite(x)):
         raise FloatingPointError(f"the state became non-finite at step {k + 1}")
     return x
+
+
+#: Relative tolerance of a stored run's replay (``replay_mismatch``), on the scale of each
+#: quantity over the run: other BLAS builds differ in the last bits, an edited model by more.
+REPLAY_RTOL = 1e-9
+
+
+def replay_mismatch(study: Study, records: list) -> str | None:
+    """What of stored runs of one controller (RunRecord-s) this study's system and reward do
+    not give, along each run's own inputs and noise (x_0; then per completed step y_k, the
+    stage reward and x_{k+1}), or None. Batched over the runs, step by step.
+
+    A study's identity evaluates its system at fixed points; an edit that acts only where the
+    closed loops go is seen here, where they went."""
+    if not records:
+        return None
+    system, reward = study.problem
+    T, d, p, n_u = study.steps, system.state_dim, system.measurement_dim, system.n_inputs
+    R = len(records)
+    done = np.array([int(r.steps_done) for r in records])
+    X = np.stack([r.states for r in records])                     # (R, T + 1, d)
+    idx = np.stack([r.input_indices for r in records])            # (R, T)
+    stored = {"x_0": X[:, :1], "y_k": np.stack([r.measurements for r in records]),
+              "the stage reward": np.stack([r.rewards for r in records])[..., None], "x_{k+1}": X[:, 1:]}
+    given = {"x_0": np.empty((R, 1, d)), "y_k": np.full((R, T, p), np.nan),
+             "the stage reward": np.full((R, T, 1), np.nan), "x_{k+1}": np.full((R, T, d), np.nan)}
+    try:
+        noises = [run_noise(study, r.run, d, p) for r in records]
+        given["x_0"][:, 0] = [n.x0 for n in noises]
+        W, V = np.stack([n.process for n in noises]), np.stack([n.measurement for n in noises])
+        with np.errstate(all="ignore"):
+            for k in range(int(done.max(initial=0))):
+                rows = np.flatnonzero(done > k)
+                x, i = X[rows, k], idx[rows, k]
+                given["y_k"][rows, k] = system.simulate_measurement(x, k, V[rows, k])
+                given["x_{k+1}"][rows, k] = system.simulate_step(x, system.inputs[i], k, W[rows, k])
+                stage = scoring_reward(reward, k)
+                given["the stage reward"][rows, k, 0] = stage.state(x) + stage.input_values(n_u)[i]
+    except (ValueError, ArithmeticError, IndexError, np.linalg.LinAlgError) as exc:
+        return f"the runs of `{records[0].label}` cannot be replayed ({exc})"
+    steps = np.arange(T)[None, :] < done[:, None]                  # (R, T): the completed steps
+    for what in ("x_0", "y_k", "the stage reward", "x_{k+1}"):
+        a, b = stored[what], given[what]
+        used = np.ones(a.shape[:2], bool) if what == "x_0" else steps
+        scale = np.max(np.abs(np.where(used[..., None], np.maximum(np.abs(a), np.abs(b)), 0.0)), axis=(0, 1))
+        off = used[..., None] & ~(np.abs(a - b) <= REPLAY_RTOL * scale)          # NaN counts as off
+        if off.any():
+            r, k = (int(v) for v in np.argwhere(off)[0][:2])
+            step = "" if what == "x_0" else f" at step k = {k}"
+            value = (lambda v: v.tolist() if v.size > 1 else float(v[0]))
+            return (f"run {records[r].run} of `{records[r].label}` has {what} = {value(a[r, k])}{step}, where this "
+                    f"study's system and reward give {value(b[r, k])}")
+    return None
+
+
+def _check_stored_runs_replay(study: Study, store: ResultStore) -> None:
+    """Refuse to add to stored runs that this study's system or reward does not reproduce
+    (``replay_mismatch``), every stored run of every controller of the study."""
+    manifest = store.manifest()
+    identities = {manifest["identity"], *manifest.get("earlier_identities", ())}
+    for label in study.labels:
+        key = study.spec(label).key
+        loaded = (store._load(key, r)[0] for r in range(study.runs) if store.has(key, r))
+        # damaged, foreign or misshapen files are the report's to refuse, all at once (``records``)
+        records = [rec for rec in loaded if rec is not None
+                   and _mismatch(rec, key, rec.run, study.steps, identities) is None]
+        why = replay_mismatch(study, records)
+        if why:
+            raise StudyError(f"{store.root} holds runs that are not this study's: {why}. The system or reward "
+                             f"was edited where the runs go, which the study's identity (the model at fixed "
+                             f"points) did not see; choose another --out")
 
 
 def _applied(decision, system, k: int) -> tuple:
@@ -907,6 +978,7 @@ def _to_do(study, store, retry_failed: bool) -> tuple[list, dict]:
 def _execute_locked(study, store, *, workers, client, fail_fast, retry_failed, progress, command,
                     timeout_s=None) -> StudyOutcome:
     store.open(study, command)
+    _check_stored_runs_replay(study, store)
     todo, again = _to_do(study, store, retry_failed)
     skipped = study.runs * len(study.labels) - len(todo)
     t0 = time.perf_counter()

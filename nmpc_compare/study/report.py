@@ -1108,8 +1108,9 @@ def _same_problem(manifest: dict, study) -> bool:
     """Whether ``study`` has the system and reward the stored runs were made with: the stored
     identity is that of the stored definition and the problem's fingerprint."""
     from .definition import identity_of
-    return manifest.get("identity") in (identity_of(manifest.get("definition") or {}, study.problem_fingerprint(legacy))
-                                        for legacy in (False, True))
+    from .definition import FINGERPRINT_VERSION
+    return manifest.get("identity") in (identity_of(manifest.get("definition") or {}, study.problem_fingerprint(v))
+                                        for v in range(FINGERPRINT_VERSION, 0, -1))
 
 
 def write_report(out, *, study=None, command: str | None = None, workers: int = 1,

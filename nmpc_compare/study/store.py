@@ -100,10 +100,11 @@ class RunRecord:
         return dumps_strict(a, sort_keys=True) == dumps_strict(b, sort_keys=True)   # NaN as stored: null
 
 
-def _mismatch(record: RunRecord, key: str, run: int, steps: int, identity: str) -> str | None:
-    """Why a stored record is not run ``run`` of the study of ``identity`` with ``steps`` steps
-    (its controller's folder ``key``), or None."""
-    if record.study is not None and record.study != identity:
+def _mismatch(record: RunRecord, key: str, run: int, steps: int, identities) -> str | None:
+    """Why a stored record is not run ``run`` of the study of ``identities`` (its identity and
+    those the store recorded it under before an upgrade of the fingerprint) with ``steps``
+    steps (its controller's folder ``key``), or None."""
+    if record.study is not None and record.study not in identities:
         return "was computed for another study (copied in from another output directory?)"
     if record.run != run or record.key != key:
         return f"holds run {record.run} of {record.key!r}"
@@ -238,7 +239,7 @@ class ResultStore:
         self._refuse_file()
         if os.path.exists(self.manifest_path):
             stored = self.manifest()
-            if stored.get("identity") != study.identity and stored.get("identity") != study.legacy_identity():
+            if stored.get("identity") != study.identity and stored.get("identity") not in study.identities():
                 raise StudyError(f"{self.root} holds the results of another study "
                                  f"({_differences(stored.get('definition') or {}, study)}); "
                                  f"choose another --out")
@@ -264,8 +265,14 @@ class ResultStore:
         constants.update({spec.key: spec.constants() for spec in study.controllers})
         reach = dict((stored or {}).get("reach", {}))
         reach.update({spec.key: _reach(study, spec) for spec in study.controllers})
+        # the identities of earlier fingerprint versions this study's runs were stored under:
+        # their records keep them, and are this study's (``records``)
+        earlier = sorted({*(stored or {}).get("earlier_identities", ()), (stored or {}).get("identity")}
+                         - {None, study.identity})
         manifest = {"format": FORMAT, "identity": study.identity, "definition": study.describe(),
                     "command": command, "defaults": defaults, "constants": constants, "reach": reach}
+        if earlier:
+            manifest["earlier_identities"] = earlier
         atomic_write_text(self.manifest_path, dumps_strict(manifest, indent=2) + "\n")
 
     def _refuse_file(self) -> None:
@@ -378,6 +385,7 @@ class ResultStore:
         manifest = self.manifest()
         definition = manifest["definition"] if definition is None else definition
         from .definition import ControllerSpec
+        identities = {manifest["identity"], *manifest.get("earlier_identities", ())}
         out, bad = {}, []
         for c in definition["controllers"]:
             spec = ControllerSpec(c["name"], c["settings"], c["label"])
@@ -385,7 +393,7 @@ class ResultStore:
             for r in range(definition["runs"]):
                 record, damage = self._load(spec.key, r)
                 why = (f"is damaged ({damage})" if damage else
-                       record and _mismatch(record, spec.key, r, int(definition["steps"]), manifest["identity"]))
+                       record and _mismatch(record, spec.key, r, int(definition["steps"]), identities))
                 if why:
                     bad.append(f"{self.path(spec.key, r)} {why}")
                 got.append(record)
