@@ -549,3 +549,65 @@ def test_a_worker_dying_while_it_builds_its_controller_fails_that_pair_and_the_s
     records = ResultStore(out).records()
     assert all(r.ok for r in records["deterministic"])
     assert all(not r.ok and "died computing this pair" in r.error for r in records["crashes-building"])
+
+
+SLEEPS_STUDY = '''
+import os
+import time
+from nmpc_compare.interface import Choice, Controller, register_controller
+from experiments.robot_wall import make_study
+
+
+@register_controller("sleeps-then-notes")
+class SleepsThenNotes(Controller):
+    """Sleeps 20 s in its first step, then notes that it woke (a slow solver)."""
+    name = "sleeps-then-notes"
+
+    def _decide(self, k, belief):
+        time.sleep(20)
+        with open(os.path.join(os.path.dirname(__file__), "woke.log"), "a") as fh:
+            fh.write("woke\\n")
+        return Choice(input_index=0, predicted_value=0.0)
+
+
+study = make_study().replace(experiment="sleeps", runs=4, steps=1, horizon=1, seed=3,
+                             controllers=["sleeps-then-notes"], baseline="sleeps-then-notes")
+'''
+
+
+def test_a_signal_while_the_pool_takes_its_pairs_stops_its_workers(tmp_path, monkeypatch, registry_restored):
+    """A review: a SIGTERM (or Ctrl-C) that arrived while the pool was given its pairs left the
+    study outside the try that stops the workers; leaving the pool then waited for the pairs in
+    flight (forever for a hung one), and a worker being started printed a traceback. Here the
+    signal arrives inside the second submit: the workers are stopped, so the pair that sleeps
+    never wakes to note it."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    class Stop(Exception):
+        pass
+
+    def stop(signum, frame):
+        raise Stop
+
+    path = tmp_path / "sleeps_study.py"
+    path.write_text(SLEEPS_STUDY)
+    study = load_experiment(str(path))
+    submit, calls = ProcessPoolExecutor.submit, []
+
+    def signalling_submit(self, *args, **kwargs):
+        future = submit(self, *args, **kwargs)
+        calls.append(1)
+        if len(calls) == 2:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return future
+
+    monkeypatch.setattr(ProcessPoolExecutor, "submit", signalling_submit)
+    before = signal.signal(signal.SIGTERM, stop)
+    try:
+        with pytest.raises(Stop):
+            run_study(study, str(tmp_path / "out"), workers=2, progress=False)
+    finally:
+        signal.signal(signal.SIGTERM, before)
+    assert len(calls) == 4                     # the signal waited for the submits to finish
+    time.sleep(1.0)
+    assert not (tmp_path / "woke.log").exists()

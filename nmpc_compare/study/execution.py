@@ -24,6 +24,7 @@ import math
 import multiprocessing
 import os
 import pickle
+import signal
 import threading
 import sys
 import time
@@ -552,6 +553,26 @@ def _check_sendable(study: Study) -> None:
                          f"not a lambda or a function defined inside another; or run it with workers=1") from None
 
 
+_HELD_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+def hold_signals():
+    """Hold SIGINT and SIGTERM back (they arrive at ``release_signals``) while a process pool
+    starts its workers and takes its tasks; returns the mask to restore. A signal inside
+    ``submit`` left a worker forked but not yet known to the pool (which then printed a
+    traceback), or the pool waiting for pairs in flight outside the ``try`` that stops its
+    workers (forever for a hung one). The fork server starts before the block, so that it and
+    the workers it forks do not inherit it."""
+    from multiprocessing import forkserver
+    forkserver.ensure_running()
+    return signal.pthread_sigmask(signal.SIG_BLOCK, _HELD_SIGNALS)
+
+
+def release_signals(mask) -> None:
+    """Restore the signal mask ``hold_signals`` returned: a held signal is delivered now."""
+    signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+
+
 def _pool_pass(study, todo, workers, running: str, timeout_s: float | None = None):
     # A fork server imports the package (CasADi, scipy) once; each worker forks from it ready.
     # (Plain fork would copy this process's threads' locks; spawn would re-import per worker.)
@@ -560,10 +581,17 @@ def _pool_pass(study, todo, workers, running: str, timeout_s: float | None = Non
     for label, run in todo:        # its pairs' markers of a pass that broke (no one else's)
         with contextlib.suppress(FileNotFoundError):
             os.unlink(_marker(study, label, run, running))
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_watch_parent,
-                             initargs=(os.getpid(),)) as ex:
+    held = hold_signals()
+    try:
+        ex = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_watch_parent,
+                                 initargs=(os.getpid(),))
         pending = {ex.submit(_task, study, label, run, running) for label, run in todo}
+    except BaseException:
+        release_signals(held)
+        raise
+    with ex:
         try:
+            release_signals(held)        # a Ctrl-C or SIGTERM held back arrives here, inside the try
             while pending:
                 finished, pending = wait(pending, return_when=FIRST_COMPLETED,
                                          timeout=None if timeout_s is None else min(1.0, timeout_s / 4))

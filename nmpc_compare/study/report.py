@@ -1091,10 +1091,18 @@ def _draw(jobs, workers: int) -> list:
 
     # the same fork server as the study's pool (already running after a study: no re-import)
     from .execution import _watch_parent        # a SIGKILL here must not leave them behind either
+    from .execution import hold_signals, release_signals
     ctx = multiprocessing.get_context("forkserver")
-    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx, initializer=_watch_parent,
-                             initargs=(os.getpid(),)) as ex:
+    held = hold_signals()             # (a Ctrl-C while a worker started printed its traceback)
+    try:
+        ex = ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx, initializer=_watch_parent,
+                                 initargs=(os.getpid(),))
         futures = [ex.submit(fn, *args) for fn, args in jobs]
+    except BaseException:
+        release_signals(held)
+        raise
+    with ex:
+        release_signals(held)
         done = []
         for (fn, args), f in zip(jobs, futures):
             try:
