@@ -212,7 +212,8 @@ def summary_lines(stats, runs: int) -> list:
             # the ratio is on the runs both completed, the mean on this controller's own
             norm += f" (on the {pairs[c.label]} runs paired with the baseline)"
         missing = f", {c.n_missing} not computed" if c.n_missing else ""
-        lines.append(f"  {c.label:<20} mean {c.mean_reward:.{decimals}f}  {norm}  failed {c.n_failed}/{runs}{missing}")
+        mean = f"{c.mean_reward:.{decimals}f}" if math.isfinite(c.mean_reward) else "–"
+        lines.append(f"  {c.label:<20} mean {mean}  {norm}  failed {c.n_failed}/{runs}{missing}")
         if c.first_error:
             lines.append(f"  {'':<20} first failure: {c.first_error}")
     return lines

@@ -779,3 +779,45 @@ def test_the_inputs_are_labelled_with_the_systems_input_names(tmp_path):
         dataclasses.replace(two, input_names=("speed",))
     with pytest.raises(TypeError, match=r"^input_names must be a sequence \(tuple or list\) of names"):
         dataclasses.replace(two, input_names="speed")
+
+
+def test_odd_labels_keep_the_tables_and_figures_whole(tmp_path):
+    """A review: a | in a label split its table cells, a newline split the rows and the closing
+    lines, and a 155-character label collapsed the figures' panels (with warnings on stderr)."""
+    import re
+    import warnings
+    from nmpc_compare.study import ControllerSpec, write_report
+    from nmpc_compare.cli import summary_lines
+    with pytest.raises(ValueError, match=r"must not hold control characters"):
+        ControllerSpec("deterministic", {}, "tree\nseven")
+    with pytest.raises(ValueError, match=r"begin or end with a space"):
+        ControllerSpec("deterministic", {}, " padded")
+    long = "a-very-long-label-" * 6
+    study = TANK.replace(controllers=[ControllerSpec("deterministic", {}, "base | 1"),
+                                      ControllerSpec("stochastic-tree", {}, long)], baseline="base | 1", runs=2)
+    out = str(tmp_path / "o")
+    run_study(study, out, workers=1, progress=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")          # no matplotlib warning about the layout
+        write_report(out, study=study)
+    text = open(os.path.join(out, "report.md")).read()
+    for table in re.findall(r"(?m)((?:^\|.*\|\n)+)", text):
+        rows = table.strip().splitlines()
+        widths = {len(re.split(r"(?<!\\)\|", row)) for row in rows}
+        assert len(widths) == 1, rows                   # every row has the header's cells
+    assert "`base \\| 1` (baseline)" in text and f"`{long}`" in text     # whole in the text
+    definition, records, stats = load_results(out)
+    fig = trajectories_figure(records, 0, ["level"])
+    labels = [t.get_text() for t in fig.legends[0].get_texts()]
+    assert labels == ["base | 1", long[:39] + "…"]
+    # a controller whose runs all failed has no mean: "–" in the closing lines, as in the report
+    failed = {"base": [_record("base", r, [0.5] * 3) for r in range(2)],
+              "broken": [_record("broken", r, [0.0] * 3, status="failed") for r in range(2)]}
+    (line,) = [ln for ln in summary_lines(study_statistics_of(failed), 2) if ln.lstrip().startswith("broken")]
+    assert "mean –" in line and "nan" not in line
+
+
+def study_statistics_of(records):
+    """Statistics of records whose baseline is "base"."""
+    from nmpc_compare.study import study_statistics
+    return study_statistics(records, "base")

@@ -21,6 +21,7 @@ import hashlib
 import json
 import os
 import sys
+import unicodedata
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
@@ -180,6 +181,10 @@ class ControllerSpec:
         label = self.name if self.label is None else self.label
         if not isinstance(label, str) or not label or "/" in label or "\0" in label:
             raise ValueError(f"controller label must be a non-empty string without '/', got {label!r}")
+        if any(unicodedata.category(c) == "Cc" for c in label) or label != label.strip():
+            # a newline split the run's closing lines and every row of the report's tables
+            raise ValueError(f"controller label must not hold control characters (a newline, a tab) or "
+                             f"begin or end with a space, got {label!r}")
         if len(label.encode()) > MAX_LABEL_BYTES:       # its runs' folder is label-hash: a file name
             raise ValueError(f"controller label must be at most {MAX_LABEL_BYTES} bytes long (its runs' folder "
                              f"is named after it), got {len(label.encode())}: {label[:40]!r}...")

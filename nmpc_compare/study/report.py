@@ -213,6 +213,11 @@ def reward_decimals(stats: StudyStatistics) -> int:
     return int(min(12, max(4, 3 - math.floor(math.log10(scale)))))
 
 
+def _cell(label: str) -> str:
+    """A label as code in a table cell: a | in it would split the cell (GFM), so it is escaped."""
+    return f"`{label}`".replace("|", "\\|")
+
+
 def _fmt_pct_ci(ci) -> str:
     return f"[{100 * ci[0]:.1f}, {100 * ci[1]:.1f}] %" if math.isfinite(ci[0]) else "–"
 
@@ -247,7 +252,7 @@ def _pairwise_lines(stats: StudyStatistics) -> list:
         ci = (f"[{p.ci95_difference[0]:+.{n}f}, {p.ci95_difference[1]:+.{n}f}]"
               if math.isfinite(p.ci95_difference[0]) else "–")
         tests = " | ".join(f"{_fmt_p(t.pvalue)} ({_fmt_p(t.pvalue_holm)})" for t in p.tests())
-        lines.append(f"| `{p.a}` | `{p.b}` | {p.n_pairs} | {diff} | {ci} | {p.wins} / {p.ties} / {p.losses} "
+        lines.append(f"| {_cell(p.a)} | {_cell(p.b)} | {p.n_pairs} | {diff} | {ci} | {p.wins} / {p.ties} / {p.losses} "
                      f"| {tests} | {_fmt_dz(p.cohen_dz)} |")
     return lines + [""]
 
@@ -399,7 +404,7 @@ def _approximation_lines(summaries: tuple) -> list:
         return text
     for c in summaries:
         bad = f" ({c.non_finite} not finite)" if c.non_finite else ""
-        lines.append(f"| `{c.label}` | {c.steps} | {num(c.median)} | {num(c.max)} | {c.above}{bad} |")
+        lines.append(f"| {_cell(c.label)} | {c.steps} | {num(c.median)} | {num(c.max)} | {c.above}{bad} |")
     for c in summaries:
         if c.above and not c.non_finite and c.state_dim > 2:
             # the threshold is the robot's (2-D): in 3-D a review saw every step above it, on
@@ -486,7 +491,7 @@ def _markdown(definition, stats: StudyStatistics, figures: list[str], command: s
             pw = f"{_fmt_p(cmp_.wilcoxon.pvalue)} ({_fmt_p(cmp_.wilcoxon.pvalue_holm)})"
             ps = f"{_fmt_p(cmp_.sign.pvalue)} ({_fmt_p(cmp_.sign.pvalue_holm)})"
             dz = _fmt_dz(cmp_.cohen_dz)
-        name = f"`{c.label}`" + (" (baseline)" if c.label == base else "")
+        name = _cell(c.label) + (" (baseline)" if c.label == base else "")
         norm = f"{100 * c.normalized:.1f} %" if math.isfinite(c.normalized) else "–"
         ci = f"[{c.ci95[0]:.{n}f}, {c.ci95[1]:.{n}f}]" if math.isfinite(c.ci95[0]) else "–"
         st = f"{1e3 * c.step_time_median_s:.2f} ms" if math.isfinite(c.step_time_median_s) else "–"
@@ -604,12 +609,24 @@ def _widths(n: int) -> list:
     return [1.0 + 2.2 * (n - 1 - i) / max(n - 1, 1) for i in range(n)]
 
 
+#: Characters of a label that a figure shows (a 155-character one collapsed the panels).
+FIGURE_LABEL_CHARS = 40
+
+
+def _short(label: str) -> str:
+    """A label as a figure shows it: at most FIGURE_LABEL_CHARS characters (report.md has it whole)."""
+    return label if len(label) <= FIGURE_LABEL_CHARS else label[:FIGURE_LABEL_CHARS - 1] + "…"
+
+
 def _saved(path, fig) -> bool:
     if fig is None:
         return False
     import io
+    import warnings
     buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=110)
+    with warnings.catch_warnings():     # a label's emoji: the font has no glyph, and says so per figure
+        warnings.filterwarnings("ignore", message=r"Glyph \d+ .*missing from", category=UserWarning)
+        fig.savefig(buffer, format="png", dpi=110)
     atomic_write(path, buffer.getvalue())      # a kill mid-way leaves the old figure, not half a new one
     return True
 
@@ -627,11 +644,12 @@ def trajectories_figure(records: dict, run: int, state_names=None, best_states=N
         rec = recs[run]
         k = np.arange(rec.states.shape[0])
         for i in range(d):
-            axes[i, 0].plot(k, rec.states[:, i], marker=".", ms=2 + lw, lw=lw, color=colours[label], label=label)
+            axes[i, 0].plot(k, rec.states[:, i], marker=".", ms=2 + lw, lw=lw, color=colours[label],
+                            label=_short(label))
         ku = np.arange(rec.inputs.shape[0] + 1)          # u_k applies from step k to k + 1
         for j in range(m):
             axes[d + j, 0].step(ku, np.append(rec.inputs[:, j], rec.inputs[-1, j]), where="post", lw=lw,
-                                color=colours[label], label=label)
+                                color=colours[label], label=_short(label))
     if best_states is not None:      # the reward's schedule: held over each step, as g_k is
         for i in range(d):
             axes[i, 0].plot(np.arange(best_states.shape[0]), best_states[:, i], "k--", lw=1.0,
@@ -657,10 +675,11 @@ def step_reward_figure(records: dict, run: int, time_variant: bool = False):
     for (label, recs), lw in zip(records.items(), widths):
         rec = recs[run]
         axes[0, 0].plot(np.arange(rec.rewards.size), rec.rewards, marker=".", ms=2 + lw, lw=lw,
-                        color=colours[label], label=label)
+                        color=colours[label], label=_short(label))
         ok = [r.rewards for r in recs if r is not None and r.ok]
         if ok:
-            axes[0, 1].plot(np.arange(ok[0].size), np.mean(ok, axis=0), lw=lw, color=colours[label], label=label)
+            axes[0, 1].plot(np.arange(ok[0].size), np.mean(ok, axis=0), lw=lw, color=colours[label],
+                            label=_short(label))
     axes[0, 0].set_title(f"reward per step, run {run}")
     axes[0, 1].set_title("mean reward per step over the runs")
     for ax in axes[0]:
@@ -693,7 +712,7 @@ def differences_figure(records: dict, baseline: str, stats):
                       else {"vert": False})
         ax.boxplot([data[i] for i in nonempty], positions=nonempty, widths=0.5, showfliers=False, **horizontal)
     ax.axvline(0.0, color="k", lw=0.8)
-    ax.set_yticks(range(len(others)), others)
+    ax.set_yticks(range(len(others)), [_short(o) for o in others])
     ax.set_ylim(-0.6, len(others) - 0.4)
     ax.set_xlabel(f"average step reward minus {baseline}'s, per run")
     ax.set_title("paired differences (> 0: better than the baseline)")
@@ -898,7 +917,7 @@ def reward_plane_figure(study, definition, records=None, run=None):
                       + ("; at k = 0, it varies with k)" if reward.time_variant else ")"))
     colours, widths = _colours(records or {}), _widths(len(paths))
     for (label, states), lw in zip(paths, widths):
-        ax.plot(states[:, 0], states[:, 1], "-", lw=lw, color=colours[label], label=f"{label}, run {run}")
+        ax.plot(states[:, 0], states[:, 1], "-", lw=lw, color=colours[label], label=f"{_short(label)}, run {run}")
         ax.plot(states[0, 0], states[0, 1], "o", ms=5, mfc="none", color=colours[label])
     if paths:
         ax.legend(loc="upper right", fontsize=8)
