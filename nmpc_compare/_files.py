@@ -49,9 +49,25 @@ def atomic_write(path: str, data: bytes | str, *, suffix: str = ".part") -> None
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
+        _fsync_directory(directory)      # the rename itself on disk: a power loss keeps the file
     except BaseException:
         try:
             os.unlink(tmp)
         except FileNotFoundError:
             pass
         raise
+
+
+def _fsync_directory(directory: str) -> None:
+    """Flush a directory's entries to disk (after a rename into it); best effort: some file
+    systems and platforms cannot open or fsync a directory, and a kill loses nothing there."""
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)

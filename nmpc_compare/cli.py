@@ -82,6 +82,8 @@ def _json_file(text: str) -> str:
 
 def _parser() -> argparse.ArgumentParser:
     p = _Parser(prog="nmpc-compare", description="Stochastic NMPC comparisons: run studies and report them.")
+    from . import __version__
+    p.add_argument("--version", action="version", version=f"nmpc-compare {__version__}")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
     r = sub.add_parser("run", help="run a study (skipping the runs already stored in --out) and report it")
     r.add_argument("experiment", help="registered experiment name or path of a Python file defining a study")

@@ -412,3 +412,54 @@ def test_the_documented_night_setback_study_heats_by_day_and_lets_the_room_cool_
     for rec in records:
         x = rec.states[:, 0]
         assert x[day].mean() - x[nights].mean() > 2.5, (rec.label, rec.run, x.round(1).tolist())
+
+
+HEATER_STUDY = '''
+from nmpc_compare import MixtureFunction, Reward, StageReward, System
+from nmpc_compare.study import Study, UniformBox
+
+
+def heater():
+    return System(dynamics=lambda x, u: x + 0.1 * (10.0 - x) + u, state_dim=1, inputs=[0.0, 1.0, 2.0],
+                  process_noise=[[0.09]], measurement_noise=[[0.25]])
+
+
+def comfort():
+    return Reward(StageReward(MixtureFunction(gm_weights=[1.0], gm_means=[[21.0]], gm_covs=[[[1.0]]])))
+
+
+study = Study(experiment="heater", system=heater, reward=comfort, initial=UniformBox([15.0], [24.0]),
+              controllers=["deterministic"], runs=2, steps=3, seed=1, horizon=2)
+'''
+
+
+def test_the_report_says_which_commands_and_software_made_its_runs(tmp_path, capsys):
+    """A reviewer: nothing in report.md, summary.json or study.json said which version of the
+    package, of its libraries or of the study file made the numbers, nor that a study was
+    computed by more than one command."""
+    import hashlib
+    from importlib import metadata
+    path = tmp_path / "heater.py"
+    path.write_text(HEATER_STUDY)
+    out = str(tmp_path / "o")
+    for runs in ("2", "3"):
+        assert main(["run", str(path), "--runs", runs, "--workers", "1", "--out", out, "--no-progress"]) == 0
+    history = json.load(open(os.path.join(out, "study.json")))["history"]
+    assert len(history) == 2 and "--runs 2" in history[0]["command"] and "--runs 3" in history[1]["command"]
+    digest = hashlib.sha256(path.read_bytes()).hexdigest()
+    for h in history:
+        assert h["source_sha256"] == digest and h["source_file"] == str(path)
+        assert h["software"]["numpy"] == np.__version__ and h["software"]["casadi"] == metadata.version("casadi")
+        assert h["software"]["python"] == ".".join(map(str, sys.version_info[:3]))
+    text = open(os.path.join(out, "report.md")).read()
+    section = text[text.index("## Provenance"):]
+    rows = [ln for ln in section.splitlines() if ln.startswith("| 20")]
+    assert len(rows) == 2 and all(f"| {np.__version__} |" in r and f"| {digest[:12]} |" in r for r in rows)
+    assert "has changed since the last command" not in section
+    path.write_text(HEATER_STUDY + "\n# an edit\n")            # the report says the file changed
+    assert main(["report", out]) == 0
+    capsys.readouterr()
+    assert "has changed since the last command" in open(os.path.join(out, "report.md")).read()
+    with pytest.raises(SystemExit) as exit_:
+        main(["--version"])
+    assert exit_.value.code == 0 and capsys.readouterr().out.strip() == f"nmpc-compare {metadata.version('nmpc-compare')}"

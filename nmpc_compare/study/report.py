@@ -554,6 +554,46 @@ def _markdown(definition, stats: StudyStatistics, figures: list[str], command: s
     return "\n".join(lines)
 
 
+#: The versions the provenance table shows, in its columns (the manifest keeps them all).
+_PROVENANCE_COLUMNS = ("nmpc-compare", "python", "numpy", "scipy", "casadi")
+
+
+def _provenance_lines(history) -> list:
+    """What made the runs: each command that opened the results (study.json's ``history``,
+    the latest 50) with its time, versions and study file hash, and the report's own versions."""
+    from .._provenance import software
+    lines = ["## Provenance", ""]
+    if history:
+        lines += ["The commands that computed into this directory (UTC; the versions each ran with; the "
+                  "study file's SHA-256, first 12 digits; `study.json` keeps the full record, with the "
+                  "platform):", "",
+                  "| at | command | " + " | ".join(_PROVENANCE_COLUMNS) + " | study file |",
+                  "|" + "|".join(["---"] * (3 + len(_PROVENANCE_COLUMNS))) + "|"]
+        for h in history:
+            soft = h.get("software") or {}
+            digest = (h.get("source_sha256") or "")[:12] or "–"
+            command = "`" + (h.get("command") or "(from Python)").replace("|", "\\|") + "`"
+            lines.append(f"| {h.get('at', '–')} | {command} | "
+                         + " | ".join(str(soft.get(k, "–")) for k in _PROVENANCE_COLUMNS) + f" | {digest} |")
+        lines.append("")
+        last = history[-1]
+        path, digest = last.get("source_file"), last.get("source_sha256")
+        if path:
+            lines += [f"Study file of the last command: `{path}`.", ""]
+        if path and digest:
+            from .._provenance import file_sha256
+            now = file_sha256(path)
+            if now != digest:
+                lines += [f"**The study file {path} has changed since the last command** (SHA-256 now "
+                          f"{(now or 'unreadable')[:12]}).", ""]
+    else:
+        lines += ["(The runs were stored by a version that kept no record of its commands.)", ""]
+    soft = software()
+    lines += ["This report was written with " + ", ".join(f"{k} {v}" for k, v in soft.items() if k != "platform")
+              + f", on {soft['platform']}.", ""]
+    return lines
+
+
 def _same_function(f, g) -> bool:
     return f is g or all(np.array_equal(getattr(f, a), getattr(g, a))
                          for a in ("gm_weights", "gm_means", "gm_covs", "dm_weights", "dm_points"))
@@ -1274,5 +1314,6 @@ def _write_report(out, study, command, workers, dest) -> StudyStatistics:
     for (name, _, _), why in zip(jobs, drawn):
         if isinstance(why, str):
             text += f"\n**{name} left out:** {why}.\n"
+    text += "\n" + "\n".join(_provenance_lines(ResultStore(out).manifest().get("history")))
     atomic_write_text(os.path.join(dest, "report.md"), text + "\n")
     return stats

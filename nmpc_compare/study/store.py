@@ -21,6 +21,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from .._files import atomic_write, dumps_strict, strict_json
+from .._provenance import command_entry
 
 from .definition import _IDENTITY_FIELDS, Study, StudyError
 
@@ -98,6 +99,10 @@ class RunRecord:
         a.pop("traceback"), b.pop("traceback")
         a.pop("study"), b.pop("study")           # (None in files from before it was recorded)
         return dumps_strict(a, sort_keys=True) == dumps_strict(b, sort_keys=True)   # NaN as stored: null
+
+
+#: Commands a manifest's history keeps (the latest).
+HISTORY_LENGTH = 50
 
 
 def _mismatch(record: RunRecord, key: str, run: int, steps: int, identities) -> str | None:
@@ -269,8 +274,13 @@ class ResultStore:
         # their records keep them, and are this study's (``records``)
         earlier = sorted({*(stored or {}).get("earlier_identities", ()), (stored or {}).get("identity")}
                          - {None, study.identity})
+        # every command that opened the directory, with its software and study file (at most
+        # the last HISTORY_LENGTH): a report names what made its runs, not only the last command
+        history = list((stored or {}).get("history", ()))[-(HISTORY_LENGTH - 1):]
+        history.append(command_entry(command, study.source))
         manifest = {"format": FORMAT, "identity": study.identity, "definition": study.describe(),
-                    "command": command, "defaults": defaults, "constants": constants, "reach": reach}
+                    "command": command, "defaults": defaults, "constants": constants, "reach": reach,
+                    "history": history}
         if earlier:
             manifest["earlier_identities"] = earlier
         atomic_write_text(self.manifest_path, dumps_strict(manifest, indent=2) + "\n")
