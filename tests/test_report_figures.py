@@ -101,8 +101,9 @@ def test_every_record_figure_gives_a_controller_the_same_colour(robot_out):
     assert len(set(colour.values())) == 3
     ax = diffs.axes[0]
     points = [col for col in ax.collections if col.get_offsets().shape[0] == 3]
-    labels = [t.get_text() for t in ax.get_yticklabels()]
-    assert labels == ["stochastic-tree", "stochastic-dp"]
+    ticks = [t.get_text() for t in ax.get_yticklabels()]
+    assert ticks == ["stochastic-tree\nn = 3", "stochastic-dp\nn = 3"]       # each with its paired runs
+    labels = [t.split("\n")[0] for t in ticks]
     for col, label in zip(points, labels):
         assert tuple(col.get_facecolor()[0][:3]) == pytest.approx(colour[label][:3])
     # coinciding trajectories stay visible: each drawn line is narrower than the one before
@@ -133,6 +134,9 @@ def test_the_differences_figure_plots_each_run_as_controller_minus_baseline():
     ax = differences_figure(records, "base", stats).axes[0]
     points = [col for col in ax.collections if col.get_offsets().shape[0] == 3][0]
     np.testing.assert_allclose(np.sort(points.get_offsets()[:, 0]), [0.1, 0.2, 0.3], rtol=1e-12)
+    # the mean, what the t-test and the intervals are about, next to the box's median
+    (mean,) = [col for col in ax.collections if col.get_label() == "mean"]
+    np.testing.assert_allclose(mean.get_offsets()[0], [0.2, 0.0], rtol=1e-12, atol=1e-12)
 
 
 # ------------------------------------------------- report.md: what its columns and notes say
@@ -821,3 +825,16 @@ def study_statistics_of(records):
     """Statistics of records whose baseline is "base"."""
     from nmpc_compare.study import study_statistics
     return study_statistics(records, "base")
+
+
+def test_a_two_dimensional_reward_figure_shows_the_example_runs_paths(robot_out):
+    """A reviewer: for a navigation task the paths over the reward are the key figure, and the
+    2-D reward figure drew none (the 3-D one did)."""
+    from nmpc_compare.study.report import reward_figure
+    study, out = robot_out
+    definition, records, _ = load_results(out)
+    ax = reward_figure(study, definition, records, 0).axes[0]
+    for label, recs in records.items():
+        (path,) = [line for line in ax.get_lines() if line.get_label() == f"{label}, run 0"]
+        np.testing.assert_array_equal(np.column_stack(path.get_data()), recs[0].states[:, :2])
+    assert not [line for line in reward_figure(study, definition).axes[0].get_lines() if "run 0" in line.get_label()]

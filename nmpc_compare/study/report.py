@@ -751,11 +751,16 @@ def differences_figure(records: dict, baseline: str, stats):
         horizontal = ({"orientation": "horizontal"} if tuple(map(int, matplotlib.__version__.split(".")[:2])) >= (3, 10)
                       else {"vert": False})
         ax.boxplot([data[i] for i in nonempty], positions=nonempty, widths=0.5, showfliers=False, **horizontal)
+        # the mean, which the t-test and the intervals are about (the box shows the median)
+        ax.scatter([np.mean(data[i]) for i in nonempty], nonempty, marker="D", s=36, color="w",
+                   edgecolors="k", linewidths=1.0, zorder=3, label="mean")
+        ax.legend(loc="lower right", fontsize=8)
     ax.axvline(0.0, color="k", lw=0.8)
-    ax.set_yticks(range(len(others)), [_short(o) for o in others])
+    ax.set_yticks(range(len(others)), [f"{_short(o)}\nn = {d.size}" for o, d in zip(others, data)])
     ax.set_ylim(-0.6, len(others) - 0.4)
-    ax.set_xlabel(f"average step reward minus {baseline}'s, per run")
-    ax.set_title("paired differences (> 0: better than the baseline)")
+    ax.set_xlabel(f"average step reward minus {baseline}'s, per paired run")
+    ax.set_title("paired differences (> 0: better than the baseline)\n"
+                 "box: quartiles and median, whiskers to 1.5 IQR; diamond: mean", fontsize=10)
     ax.grid(alpha=0.3, axis="x")
     return fig
 
@@ -821,9 +826,10 @@ def _contour(ax, fn, lo, hi, names, title, n=120, levels=30):
     ax.set_title(title)
 
 
-def reward_figure(study, definition):
+def reward_figure(study, definition, records=None, run=None):
     """The stage reward g_0^x over the plotted region (Fig. 3), labelled with the system's state
-    names; None for more than two state dimensions."""
+    names, for two dimensions with run ``run``'s paths of every controller (given ``records``);
+    None for more than two state dimensions."""
     system, reward = study.problem
     fn = scoring_reward(reward, 0).state
     if fn.dim > 2:
@@ -839,7 +845,12 @@ def reward_figure(study, definition):
     title = "stage reward g_0^x(x)" + (" at k = 0 (it varies with k)" if reward.time_variant else "")
     plot_reward(fn, ax=ax, x_range=(lo[0], hi[0]), alpha_range=(lo[-1], hi[-1]),
                 labels=(names[0], names[-1]), title=title, value_label="g_0^x")
-    _label_zero_level(ax)
+    paths = []
+    if fn.dim == 2 and records is not None and run is not None:     # where the runs went on it
+        paths = [(label, recs[run].states) for label, recs in records.items() if recs[run] is not None]
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
+    _draw_paths(ax, records, run, paths)
     return fig
 
 
@@ -955,6 +966,13 @@ def reward_plane_figure(study, definition, records=None, run=None):
                 labels=(names[0], names[1]), value_label="g_0^x",
                 title=f"stage reward g_0^x at {at}\n({where}"
                       + ("; at k = 0, it varies with k)" if reward.time_variant else ")"))
+    _draw_paths(ax, records, run, paths)
+    return fig
+
+
+def _draw_paths(ax, records, run, paths) -> None:
+    """Run ``run``'s paths (label, states (T + 1, d)) in the plane of the first two coordinates,
+    one colour per controller as in every figure (start: a circle), and the legend."""
     colours, widths = _colours(records or {}), _widths(len(paths))
     for (label, states), lw in zip(paths, widths):
         ax.plot(states[:, 0], states[:, 1], "-", lw=lw, color=colours[label], label=f"{_short(label)}, run {run}")
@@ -962,13 +980,12 @@ def reward_plane_figure(study, definition, records=None, run=None):
     if paths:
         ax.legend(loc="upper right", fontsize=8)
     _label_zero_level(ax)          # (rebuilds the legend with a zero-level entry, if there is one)
-    return fig
 
 
 def _fig_reward(path, study, definition, records=None, run=None):
     if study.problem[1].dim > 2:
         return _saved(path, reward_plane_figure(study, definition, records, run))
-    return _saved(path, reward_figure(study, definition))
+    return _saved(path, reward_figure(study, definition, records, run))
 
 
 def _input_label(system) -> str:
