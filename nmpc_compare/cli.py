@@ -207,7 +207,7 @@ def summary_lines(stats, runs: int) -> list:
     from .study.report import reward_decimals
     decimals = reward_decimals(stats)
     pairs = {p.a: p.n_pairs for p in stats.comparisons}
-    lines = []
+    lines = [f"  {'controller':<20} average step reward, normalised to the baseline, failed runs"]
     for c in stats.controllers:
         norm = f"{100 * c.normalized:6.1f} %" if math.isfinite(c.normalized) else "     – "
         if pairs.get(c.label, runs) < runs and math.isfinite(c.normalized):
