@@ -57,6 +57,17 @@ def _evaluate_symbolic(fn, name: str, called_with: str, *args, column: bool = Tr
         raise ValueError(f"{name} could not be evaluated with {called_with}: {why}") from exc
 
 
+def _names(names, what: str, count: int, of: str, default: tuple) -> tuple:
+    """``names`` (a tuple or list of ``count`` str; empty: ``default``) as a tuple, refused
+    naming ``what`` otherwise."""
+    if isinstance(names, (str, bytes)) or not isinstance(names, (tuple, list)) \
+            or not all(isinstance(n, str) for n in names):
+        raise TypeError(f"{what} must be a sequence (tuple or list) of names (str), got {names!r}")
+    if names and len(names) != count:
+        raise ValueError(f"{what} must name {of}, got {len(names)}")
+    return tuple(names) or default
+
+
 def _refuse_nan_constant(expr, name: str) -> None:
     """Refuse an expression holding a NaN constant: ``math.sin(x[0])`` and the other ``math``
     functions convert a CasADi symbol with float(), which gives NaN, so the model would be NaN."""
@@ -293,21 +304,11 @@ class System:
                                  f"member of U, each of the m components used by the model")
         # numpy replays of the SX functions for fast batched evaluation (None: use CasADi)
         fns["np"] = {key: NumpyForm.compile(fns[key]) for key in ("a", "A", "Q", "h")}
-        names = self.state_names
-        if isinstance(names, (str, bytes)) or not isinstance(names, (tuple, list)) \
-                or not all(isinstance(n, str) for n in names):
-            raise TypeError(f"state_names must be a sequence (tuple or list) of names (str), got {names!r}")
-        if names and len(names) != d:
-            raise ValueError(f"state_names must name {d} states, got {len(names)}")
-        object.__setattr__(self, "state_names", tuple(self.state_names) or tuple(f"x{i}" for i in range(d)))
-        names = self.input_names
-        if isinstance(names, (str, bytes)) or not isinstance(names, (tuple, list)) \
-                or not all(isinstance(n, str) for n in names):
-            raise TypeError(f"input_names must be a sequence (tuple or list) of names (str), got {names!r}")
-        if names and len(names) != m:
-            raise ValueError(f"input_names must name the {m} component(s) of an input, got {len(names)}")
-        default = ("u",) if m == 1 else tuple(f"u[{j}]" for j in range(m))
-        object.__setattr__(self, "input_names", tuple(names) or default)
+        object.__setattr__(self, "state_names", _names(self.state_names, "state_names", d, f"{d} states",
+                                                       tuple(f"x{i}" for i in range(d))))
+        object.__setattr__(self, "input_names", _names(
+            self.input_names, "input_names", m, f"the {m} component(s) of an input",
+            ("u",) if m == 1 else tuple(f"u[{j}]" for j in range(m))))
         if self.region is not None:
             if not isinstance(self.region, (tuple, list)) or len(self.region) != 2:
                 raise ValueError("region must be a pair (lower, upper) of state-sized arrays")

@@ -337,12 +337,15 @@ def _every_worker_computes(client, n: int, within: float = 60.0) -> bool:
     return False
 
 
-NEAR_HANG_STUDY = '''
+#: The imports of the study files below that define controllers.
+_STUDY_IMPORTS = '''
 import os
 import time
 from nmpc_compare.interface import Choice, Controller, register_controller
 from experiments.robot_wall import make_study
+'''
 
+NEAR_HANG_STUDY = _STUDY_IMPORTS + '''
 
 @register_controller("hangs-when-near")
 class HangsWhenNear(Controller):
@@ -551,12 +554,7 @@ def test_a_worker_dying_while_it_builds_its_controller_fails_that_pair_and_the_s
     assert all(not r.ok and "died computing this pair" in r.error for r in records["crashes-building"])
 
 
-SLEEPS_STUDY = '''
-import os
-import time
-from nmpc_compare.interface import Choice, Controller, register_controller
-from experiments.robot_wall import make_study
-
+SLEEPS_STUDY = _STUDY_IMPORTS + '''
 
 @register_controller("sleeps-then-notes")
 class SleepsThenNotes(Controller):
@@ -593,6 +591,12 @@ def test_a_signal_while_the_pool_takes_its_pairs_stops_its_workers(tmp_path, mon
     path.write_text(SLEEPS_STUDY)
     study = load_experiment(str(path))
     submit, calls = ProcessPoolExecutor.submit, []
+
+    # with another thread running, as tqdm's monitor in the CLI: a signal mask of the main
+    # thread held nothing back then, as the kernel handed the signal to that thread (the full
+    # suite showed it), so the handlers themselves defer it
+    import threading
+    threading.Thread(target=time.sleep, args=(30,), daemon=True).start()
 
     def signalling_submit(self, *args, **kwargs):
         future = submit(self, *args, **kwargs)

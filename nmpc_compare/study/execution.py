@@ -558,19 +558,33 @@ _HELD_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 def hold_signals():
     """Hold SIGINT and SIGTERM back (they arrive at ``release_signals``) while a process pool
-    starts its workers and takes its tasks; returns the mask to restore. A signal inside
-    ``submit`` left a worker forked but not yet known to the pool (which then printed a
+    starts its workers and takes its tasks; returns what ``release_signals`` needs. A signal
+    inside ``submit`` left a worker forked but not yet known to the pool (which then printed a
     traceback), or the pool waiting for pairs in flight outside the ``try`` that stops its
-    workers (forever for a hung one). The fork server starts before the block, so that it and
-    the workers it forks do not inherit it."""
+    workers (forever for a hung one). The signals' Python handlers are replaced by one that
+    notes them (a thread's signal mask would not do: the kernel hands a process's signal to
+    any thread that does not block it, tqdm's monitor thread say). From the main thread only,
+    where Python runs its handlers; the fork server starts first."""
     from multiprocessing import forkserver
     forkserver.ensure_running()
-    return signal.pthread_sigmask(signal.SIG_BLOCK, _HELD_SIGNALS)
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    caught: list = []
+    before = {sig: signal.getsignal(sig) for sig in _HELD_SIGNALS}
+    for sig in _HELD_SIGNALS:
+        signal.signal(sig, lambda signum, frame: caught.append(signum))
+    return before, caught
 
 
-def release_signals(mask) -> None:
-    """Restore the signal mask ``hold_signals`` returned: a held signal is delivered now."""
-    signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+def release_signals(held) -> None:
+    """Restore the handlers ``hold_signals`` replaced, then deliver the signals it held back."""
+    if held is None:
+        return
+    before, caught = held
+    for sig, handler in before.items():
+        signal.signal(sig, signal.SIG_DFL if handler is None else handler)
+    for sig in dict.fromkeys(caught):
+        signal.raise_signal(sig)
 
 
 def _pool_pass(study, todo, workers, running: str, timeout_s: float | None = None):

@@ -564,7 +564,7 @@ def _provenance_lines(history) -> list:
     from .._provenance import software
     lines = ["## Provenance", ""]
     if history:
-        lines += ["The commands that computed into this directory (UTC; the versions each ran with; the "
+        lines += ["The commands that ran the study in this directory (UTC; the versions each ran with; the "
                   "study file's SHA-256, first 12 digits; `study.json` keeps the full record, with the "
                   "platform):", "",
                   "| at | command | " + " | ".join(_PROVENANCE_COLUMNS) + " | study file |",
