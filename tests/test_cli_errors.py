@@ -498,6 +498,76 @@ def test_stored_runs_that_the_model_does_not_replay_are_refused(tmp_path):
     assert replay_mismatch(study, [records[0], other]).startswith("run 1 of `deterministic` has x_{k+1} = ")
 
 
+def _kelvin_study(q):
+    """The heater in kelvin: states near 300, a process-noise variance ``q`` far below them."""
+    from nmpc_compare import MixtureFunction, Reward, StageReward, System
+    from nmpc_compare.study import Study, UniformBox
+    system = lambda: System(dynamics=lambda x, u: x + 0.1 * (283.15 - x) + u, state_dim=1,  # noqa: E731
+                            inputs=[0.0, 1.0, 2.0], process_noise=[[q]], measurement_noise=[[0.25]])
+    reward = lambda: Reward(StageReward(MixtureFunction(gm_weights=[1.0], gm_means=[[294.15]],  # noqa: E731
+                                                        gm_covs=[[[1.0]]])))
+    return Study(experiment="kelvin", system=system, reward=reward, initial=UniformBox([288.0], [297.0]),
+                 controllers=["deterministic"], runs=3, steps=4, seed=1, horizon=2)
+
+
+def test_the_replay_sees_a_noise_far_below_the_states_scale(tmp_path):
+    """A review: runs of Q = 1e-14 passed the replay under Q = 4e-14 (x_{k+1} moved by 8.5e-8,
+    the tolerance on the state's scale was 3e-7): the tolerance is on the noise's own scale."""
+    from nmpc_compare.study import ResultStore
+    from nmpc_compare.study.execution import replay_mismatch
+    out = tmp_path / "o"
+    run_study(_kelvin_study(1e-14), out, workers=1)
+    records = ResultStore(out).records()["deterministic"]
+    assert replay_mismatch(_kelvin_study(1e-14), records) is None
+    assert replay_mismatch(_kelvin_study(4e-14), records).startswith("run 0 of `deterministic` has x_{k+1} = ")
+    assert replay_mismatch(_kelvin_study(1.1e-14), records) is not None      # the noise 5 % wider
+
+
+def test_a_refused_command_leaves_the_manifest_as_it_was(tmp_path):
+    """A review: the store wrote the refused command's runs, command and history into
+    study.json before the replay refused it; the report then offered that command again."""
+    study = _heater_study(0.01)
+    out = tmp_path / "o"
+    run_study(study, out, workers=1)
+    before = (out / "study.json").read_text()
+    edited = study.replace(runs=4, system=lambda: _heater(0.011))
+    edited.__dict__["identity"] = study.identity          # an edit the identity would not see
+    with pytest.raises(StudyError, match=r"holds runs that are not this study's"):
+        run_study(edited, out, workers=1)
+    assert (out / "study.json").read_text() == before
+
+
+def test_a_run_file_of_another_shape_is_refused_naming_it(tmp_path):
+    """A review: a run file whose states had an extra column gave numpy's 'all input arrays must
+    have the same shape' from the replay."""
+    study = _heater_study(0.01)
+    out = tmp_path / "o"
+    run_study(study, out, workers=1)
+    path = out / "runs" / study.controllers[0].key / "r00001.json"
+    data = json.loads(path.read_text())
+    data["states"] = [row + [0.0] for row in data["states"]]
+    path.write_text(json.dumps(data))
+    with pytest.raises(StudyError, match=r"^the run file .*r00001.json is damaged \(states has shape \(4, 2\) "
+                                         r"where the study gives \(4, 1\)\); delete it"):
+        run_study(study, out, workers=1)
+
+
+def test_an_old_manifests_command_begins_the_history(tmp_path):
+    """A review: after the upgrade the report's provenance named only the new command, though
+    the old one had computed the stored runs."""
+    study = _heater_study(0.01)
+    out = tmp_path / "o"
+    run_study(study, out, workers=1, command="nmpc-compare run heater.py --runs 2")
+    manifest = json.loads((out / "study.json").read_text())
+    del manifest["history"]                                # as the code before it wrote it
+    (out / "study.json").write_text(json.dumps(manifest))
+    run_study(study.replace(runs=3), out, workers=1, command="nmpc-compare run heater.py --runs 3")
+    history = json.loads((out / "study.json").read_text())["history"]
+    assert [h["command"] for h in history] == ["nmpc-compare run heater.py --runs 2",
+                                              "nmpc-compare run heater.py --runs 3"]
+    assert history[0]["before_history"] and history[0]["at"] is None and history[1]["at"]
+
+
 def test_report_waits_for_no_study_and_an_empty_out_is_refused(tmp_path, capsys):
     """A review: `report DIR` while a study wrote runs took no lock (summary.json from a partial
     snapshot next to a complete report.md); `--out ""` silently wrote to out/<experiment>."""

@@ -615,3 +615,31 @@ def test_a_signal_while_the_pool_takes_its_pairs_stops_its_workers(tmp_path, mon
     assert len(calls) == 4                     # the signal waited for the submits to finish
     time.sleep(1.0)
     assert not (tmp_path / "woke.log").exists()
+
+
+def test_a_deferring_handler_left_in_place_passes_signals_on():
+    """A review: a signal between the two handler replacements of hold_signals (or the two
+    restores of release_signals) left the deferring handler installed, and every later Ctrl-C
+    or SIGTERM of the process was swallowed; once released it passes them on."""
+    from nmpc_compare.study.execution import hold_signals, release_signals
+
+    class Stop(Exception):
+        pass
+
+    def stop(signum, frame):
+        raise Stop
+
+    before = signal.signal(signal.SIGTERM, stop)
+    try:
+        held = hold_signals()
+        deferring = signal.getsignal(signal.SIGTERM)
+        os.kill(os.getpid(), signal.SIGTERM)                # held back: nothing raised here
+        with pytest.raises(Stop):
+            release_signals(held)                            # delivered now
+        assert signal.getsignal(signal.SIGTERM) is stop
+        signal.signal(signal.SIGTERM, deferring)            # as if a signal had cut the restore short
+        with pytest.raises(Stop):
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(0.1)
+    finally:
+        signal.signal(signal.SIGTERM, before)

@@ -204,9 +204,19 @@ def next_state(system, x: np.ndarray, u: np.ndarray, k: int, noise) -> np.ndarra
     return x
 
 
-#: Relative tolerance of a stored run's replay (``replay_mismatch``), on the scale of each
-#: quantity over the run: other BLAS builds differ in the last bits, an edited model by more.
+#: Tolerances of a stored run's replay (``replay_mismatch``): a value may differ from the
+#: model's by REPLAY_RTOL of the scale of its noise (the process noise's for x_{k+1}, the
+#: measurement noise's for y_k; of the value itself for x_0 and the reward) plus
+#: REPLAY_VALUE_RTOL of the value's own scale (the last bits of a(x, u) between machines). A
+#: noise 4 times larger moves x_{k+1} by about its std, which a tolerance on the state's scale
+#: alone missed where the noise is far below the state (a heater in kelvin, Q = 1e-14).
 REPLAY_RTOL = 1e-9
+REPLAY_VALUE_RTOL = 1e-12
+
+
+def _scale(values: np.ndarray, used: np.ndarray) -> np.ndarray:
+    """The largest |value| per last-axis component over the entries ``used`` (R, T)."""
+    return np.max(np.abs(np.where(used[..., None], values, 0.0)), axis=(0, 1))
 
 
 def replay_mismatch(study: Study, records: list) -> str | None:
@@ -215,7 +225,7 @@ def replay_mismatch(study: Study, records: list) -> str | None:
     stage reward and x_{k+1}), or None. Batched over the runs, step by step.
 
     A study's identity evaluates its system at fixed points; an edit that acts only where the
-    closed loops go is seen here, where they went."""
+    closed loops go is seen here, where they went. Records must have the study's shapes."""
     if not records:
         return None
     system, reward = study.problem
@@ -228,6 +238,8 @@ def replay_mismatch(study: Study, records: list) -> str | None:
               "the stage reward": np.stack([r.rewards for r in records])[..., None], "x_{k+1}": X[:, 1:]}
     given = {"x_0": np.empty((R, 1, d)), "y_k": np.full((R, T, p), np.nan),
              "the stage reward": np.full((R, T, 1), np.nan), "x_{k+1}": np.full((R, T, d), np.nan)}
+    # the model's value without the noise: what the noise's scale is measured from
+    mean = {"y_k": np.full((R, T, p), np.nan), "x_{k+1}": np.full((R, T, d), np.nan)}
     try:
         noises = [run_noise(study, r.run, d, p) for r in records]
         given["x_0"][:, 0] = [n.x0 for n in noises]
@@ -236,8 +248,11 @@ def replay_mismatch(study: Study, records: list) -> str | None:
             for k in range(int(done.max(initial=0))):
                 rows = np.flatnonzero(done > k)
                 x, i = X[rows, k], idx[rows, k]
+                u = system.inputs[i]
                 given["y_k"][rows, k] = system.simulate_measurement(x, k, V[rows, k])
-                given["x_{k+1}"][rows, k] = system.simulate_step(x, system.inputs[i], k, W[rows, k])
+                mean["y_k"][rows, k] = system.measure_mean(x, k)
+                given["x_{k+1}"][rows, k] = system.simulate_step(x, u, k, W[rows, k])
+                mean["x_{k+1}"][rows, k] = system.mean_next(x, u, k)
                 stage = scoring_reward(reward, k)
                 given["the stage reward"][rows, k, 0] = stage.state(x) + stage.input_values(n_u)[i]
     except (ValueError, ArithmeticError, IndexError, np.linalg.LinAlgError) as exc:
@@ -246,28 +261,41 @@ def replay_mismatch(study: Study, records: list) -> str | None:
     for what in ("x_0", "y_k", "the stage reward", "x_{k+1}"):
         a, b = stored[what], given[what]
         used = np.ones(a.shape[:2], bool) if what == "x_0" else steps
-        scale = np.max(np.abs(np.where(used[..., None], np.maximum(np.abs(a), np.abs(b)), 0.0)), axis=(0, 1))
-        off = used[..., None] & ~(np.abs(a - b) <= REPLAY_RTOL * scale)          # NaN counts as off
+        value = _scale(np.maximum(np.abs(a), np.abs(b)), used)
+        noise = _scale(b - mean[what], used) if what in mean else value
+        off = used[..., None] & ~(np.abs(a - b) <= REPLAY_RTOL * noise + REPLAY_VALUE_RTOL * value)  # NaN: off
         if off.any():
             r, k = (int(v) for v in np.argwhere(off)[0][:2])
             step = "" if what == "x_0" else f" at step k = {k}"
-            value = (lambda v: v.tolist() if v.size > 1 else float(v[0]))
-            return (f"run {records[r].run} of `{records[r].label}` has {what} = {value(a[r, k])}{step}, where this "
-                    f"study's system and reward give {value(b[r, k])}")
+            shown = (lambda v: v.tolist() if v.size > 1 else float(v[0]))
+            return (f"run {records[r].run} of `{records[r].label}` has {what} = {shown(a[r, k])}{step}, where this "
+                    f"study's system and reward give {shown(b[r, k])}")
     return None
 
 
 def _check_stored_runs_replay(study: Study, store: ResultStore) -> None:
     """Refuse to add to stored runs that this study's system or reward does not reproduce
-    (``replay_mismatch``), every stored run of every controller of the study."""
+    (``replay_mismatch``), every stored run of every controller of the study; called by the
+    store before it writes the manifest (a refused command leaves it as it was)."""
     manifest = store.manifest()
     identities = {manifest["identity"], *manifest.get("earlier_identities", ())}
+    system = study.problem[0]
+    shapes = {"states": (study.steps + 1, system.state_dim), "measurements": (study.steps, system.measurement_dim),
+              "inputs": (study.steps, system.input_dim)}
     for label in study.labels:
         key = study.spec(label).key
-        loaded = (store._load(key, r)[0] for r in range(study.runs) if store.has(key, r))
-        # damaged, foreign or misshapen files are the report's to refuse, all at once (``records``)
-        records = [rec for rec in loaded if rec is not None
-                   and _mismatch(rec, key, rec.run, study.steps, identities) is None]
+        records = []
+        for r in range(study.runs):
+            rec = store._load(key, r)[0] if store.has(key, r) else None
+            # damaged or foreign files are the report's to refuse, all at once (``records``)
+            if rec is None or _mismatch(rec, key, rec.run, study.steps, identities) is not None:
+                continue
+            wrong = next((f"{name} has shape {np.shape(getattr(rec, name))} where the study gives {shape}"
+                          for name, shape in shapes.items() if np.shape(getattr(rec, name)) != shape), None)
+            if wrong:
+                raise StudyError(f"the run file {store.path(key, r)} is damaged ({wrong}); delete it and run the "
+                                 f"study's command again to compute that run anew")
+            records.append(rec)
         why = replay_mismatch(study, records)
         if why:
             raise StudyError(f"{store.root} holds runs that are not this study's: {why}. The system or reward "
@@ -563,27 +591,47 @@ def hold_signals():
     traceback), or the pool waiting for pairs in flight outside the ``try`` that stops its
     workers (forever for a hung one). The signals' Python handlers are replaced by one that
     notes them (a thread's signal mask would not do: the kernel hands a process's signal to
-    any thread that does not block it, tqdm's monitor thread say). From the main thread only,
-    where Python runs its handlers; the fork server starts first."""
+    any thread that does not block it, tqdm's monitor thread say); once released, that
+    handler passes a signal on to the original one, so that a handler left in place by a
+    signal between two replacements swallows nothing. From the main thread only, where
+    Python runs its handlers; the fork server starts first."""
     from multiprocessing import forkserver
     forkserver.ensure_running()
     if threading.current_thread() is not threading.main_thread():
         return None
-    caught: list = []
-    before = {sig: signal.getsignal(sig) for sig in _HELD_SIGNALS}
-    for sig in _HELD_SIGNALS:
-        signal.signal(sig, lambda signum, frame: caught.append(signum))
-    return before, caught
+    state = {"before": {sig: signal.getsignal(sig) for sig in _HELD_SIGNALS}, "caught": [], "released": False}
+
+    def defer(signum, frame):
+        if state["released"]:
+            _pass_on(state["before"].get(signum), signum, frame)
+        else:
+            state["caught"].append(signum)
+    try:
+        for sig in _HELD_SIGNALS:
+            signal.signal(sig, defer)
+    except BaseException:
+        release_signals(state)
+        raise
+    return state
+
+
+def _pass_on(handler, signum, frame) -> None:
+    """Do what the original ``handler`` of a signal would have done with it."""
+    if callable(handler):
+        handler(signum, frame)
+    elif handler != signal.SIG_IGN:                 # SIG_DFL (or one set outside Python)
+        signal.signal(signum, signal.SIG_DFL)
+        signal.raise_signal(signum)
 
 
 def release_signals(held) -> None:
     """Restore the handlers ``hold_signals`` replaced, then deliver the signals it held back."""
     if held is None:
         return
-    before, caught = held
-    for sig, handler in before.items():
+    held["released"] = True
+    for sig, handler in held["before"].items():
         signal.signal(sig, signal.SIG_DFL if handler is None else handler)
-    for sig in dict.fromkeys(caught):
+    for sig in dict.fromkeys(held["caught"]):
         signal.raise_signal(sig)
 
 
@@ -1019,8 +1067,7 @@ def _to_do(study, store, retry_failed: bool) -> tuple[list, dict]:
 
 def _execute_locked(study, store, *, workers, client, fail_fast, retry_failed, progress, command,
                     timeout_s=None) -> StudyOutcome:
-    store.open(study, command)
-    _check_stored_runs_replay(study, store)
+    store.open(study, command, check=lambda: _check_stored_runs_replay(study, store))
     todo, again = _to_do(study, store, retry_failed)
     skipped = study.runs * len(study.labels) - len(todo)
     t0 = time.perf_counter()

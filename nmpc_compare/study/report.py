@@ -565,15 +565,15 @@ def _provenance_lines(history) -> list:
     lines = ["## Provenance", ""]
     if history:
         lines += ["The commands that ran the study in this directory (UTC; the versions each ran with; the "
-                  "study file's SHA-256, first 12 digits; `study.json` keeps the full record, with the "
-                  "platform):", "",
+                  "study file's SHA-256, first 12 digits; `study.json` keeps the first and the latest 49, with "
+                  "the platform; a command from before this record has no time or versions):", "",
                   "| at | command | " + " | ".join(_PROVENANCE_COLUMNS) + " | study file |",
                   "|" + "|".join(["---"] * (3 + len(_PROVENANCE_COLUMNS))) + "|"]
         for h in history:
             soft = h.get("software") or {}
             digest = (h.get("source_sha256") or "")[:12] or "–"
             command = "`" + (h.get("command") or "(from Python)").replace("|", "\\|") + "`"
-            lines.append(f"| {h.get('at', '–')} | {command} | "
+            lines.append(f"| {h.get('at') or '–'} | {command} | "
                          + " | ".join(str(soft.get(k, "–")) for k in _PROVENANCE_COLUMNS) + f" | {digest} |")
         lines.append("")
         last = history[-1]
@@ -583,9 +583,11 @@ def _provenance_lines(history) -> list:
         if path and digest:
             from .._provenance import file_sha256
             now = file_sha256(path)
-            if now != digest:
+            if now is None:
+                lines += [f"(The study file {path} cannot be read now.)", ""]
+            elif now != digest:
                 lines += [f"**The study file {path} has changed since the last command** (SHA-256 now "
-                          f"{(now or 'unreadable')[:12]}).", ""]
+                          f"{now[:12]}).", ""]
     else:
         lines += ["(The runs were stored by a version that kept no record of its commands.)", ""]
     soft = software()

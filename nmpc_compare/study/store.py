@@ -101,7 +101,7 @@ class RunRecord:
         return dumps_strict(a, sort_keys=True) == dumps_strict(b, sort_keys=True)   # NaN as stored: null
 
 
-#: Commands a manifest's history keeps (the latest).
+#: Commands a manifest's history keeps: the first and the latest.
 HISTORY_LENGTH = 50
 
 
@@ -237,9 +237,10 @@ class ResultStore:
                 what = ", ".join(f"{k}: {before.get(k)!r} -> {current.get(k)!r}" for k in changed)
                 raise StudyError(message(spec.label, what))
 
-    def open(self, study: Study, command: str | None = None) -> None:
+    def open(self, study: Study, command: str | None = None, check=None) -> None:
         """Create the directory for ``study``, or check that it holds results of the same study
-        made with the same controller defaults."""
+        made with the same controller defaults. ``check``: called with no argument once the
+        stored manifest passed, before it is rewritten (a refusal leaves it as it was)."""
         stored = None
         self._refuse_file()
         if os.path.exists(self.manifest_path):
@@ -251,6 +252,8 @@ class ResultStore:
             self._check_defaults(stored.get("defaults"), study)
             self._check_constants(stored.get("constants"), study)
             self._check_reach(stored.get("reach"), study)
+            if check is not None:
+                check()
         else:
             self._refuse_foreign()
         try:
@@ -276,7 +279,12 @@ class ResultStore:
                          - {None, study.identity})
         # every command that opened the directory, with its software and study file (at most
         # the last HISTORY_LENGTH): a report names what made its runs, not only the last command
-        history = list((stored or {}).get("history", ()))[-(HISTORY_LENGTH - 1):]
+        history = list((stored or {}).get("history", ()))
+        if stored and "history" not in stored and stored.get("command"):
+            # a manifest from before the history: its command made the runs stored so far
+            history = [{"command": stored["command"], "at": None, "software": {}, "source": None,
+                        "source_file": None, "source_sha256": None, "before_history": True}]
+        history = history[:1] + history[1:][-(HISTORY_LENGTH - 2):]       # the first, and the latest
         history.append(command_entry(command, study.source))
         manifest = {"format": FORMAT, "identity": study.identity, "definition": study.describe(),
                     "command": command, "defaults": defaults, "constants": constants, "reach": reach,
