@@ -479,7 +479,6 @@ def test_stored_runs_that_the_model_does_not_replay_are_refused(tmp_path):
         return lambda: System(dynamics=lambda x, u: x + 0.1 * (10.0 - x) + u + 0.01 * casadi.fmax(x - 12.0, 0.0)
                               + shift, state_dim=1, inputs=[0.0, 1.0, 2.0], process_noise=[[0.3 ** 2]],
                               measurement_noise=[[r ** 2]], name="heater")
-    g = MixtureFunction(gm_weights=[1.0, -0.6], gm_means=[[21.0], [16.0]], gm_covs=[[[1.0]], [[4.0]]])
     for edit, what in ((dict(system=heater(shift=1e-6)), r"x_\{k\+1\} = [\d.]+ at step k = 0, where"),
                        (dict(system=heater(r=0.51)), r"y_k = [\d.]+ at step k = 0"),
                        (dict(reward=lambda: Reward(StageReward(MixtureFunction(
