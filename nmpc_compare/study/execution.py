@@ -169,8 +169,7 @@ def run_closed_loop(study: Study, label: str, run: int) -> RunRecord:
                 decision = ctrl.step(k, y)
                 u, idx = _applied(decision, system, k)
                 inputs[k], indices[k] = u, idx
-                stage = scoring_reward(reward, k)
-                rewards[k] = float(stage.state(x[None])[0]) + float(stage.input_values(system.n_inputs)[idx])
+                rewards[k] = float(stage_rewards(reward, k, x[None], np.array([idx]), system.n_inputs)[0])
                 if not np.isfinite(rewards[k]):
                     raise FloatingPointError(f"the stage reward is non-finite ({rewards[k]}) at step {k}")
                 times[k] = decision.wall_time_s
@@ -193,6 +192,13 @@ def run_closed_loop(study: Study, label: str, run: int) -> RunRecord:
                      inputs=inputs, input_indices=indices, measurements=measurements, rewards=rewards,
                      step_times=times, predicted_values=predicted, fell_back=fell_back,
                      fallback_reasons=reasons, diagnostics=diagnostics, study=study.identity)
+
+
+def stage_rewards(reward, k: int, x: np.ndarray, idx: np.ndarray, n_inputs: int) -> np.ndarray:
+    """The scored stage reward g_k(x, u) (B,) at true states x (B, d) under the members idx (B,)
+    of U: what a study scores each step with (``scoring_reward``)."""
+    stage = scoring_reward(reward, k)
+    return stage.state(x) + stage.input_values(n_inputs)[idx]
 
 
 def next_state(system, x: np.ndarray, u: np.ndarray, k: int, noise) -> np.ndarray:
@@ -253,8 +259,7 @@ def replay_mismatch(study: Study, records: list) -> str | None:
                 mean["y_k"][rows, k] = system.measure_mean(x, k)
                 given["x_{k+1}"][rows, k] = system.simulate_step(x, u, k, W[rows, k])
                 mean["x_{k+1}"][rows, k] = system.mean_next(x, u, k)
-                stage = scoring_reward(reward, k)
-                given["the stage reward"][rows, k, 0] = stage.state(x) + stage.input_values(n_u)[i]
+                given["the stage reward"][rows, k, 0] = stage_rewards(reward, k, x, i, n_u)
     except (ValueError, ArithmeticError, IndexError, np.linalg.LinAlgError) as exc:
         return f"the runs of `{records[0].label}` cannot be replayed ({exc})"
     steps = np.arange(T)[None, :] < done[:, None]                  # (R, T): the completed steps

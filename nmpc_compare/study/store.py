@@ -245,6 +245,7 @@ class ResultStore:
         self._refuse_file()
         if os.path.exists(self.manifest_path):
             stored = self.manifest()
+            # (the earlier versions' identities are computed only for a manifest not of this one)
             if stored.get("identity") != study.identity and stored.get("identity") not in study.identities():
                 raise StudyError(f"{self.root} holds the results of another study "
                                  f"({_differences(stored.get('definition') or {}, study)}); "
@@ -277,8 +278,8 @@ class ResultStore:
         # their records keep them, and are this study's (``records``)
         earlier = sorted({*(stored or {}).get("earlier_identities", ()), (stored or {}).get("identity")}
                          - {None, study.identity})
-        # every command that opened the directory, with its software and study file (at most
-        # the last HISTORY_LENGTH): a report names what made its runs, not only the last command
+        # every command that opened the directory, with its software and study file (the first
+        # and the latest, HISTORY_LENGTH in all): a report names what made its runs
         history = list((stored or {}).get("history", ()))
         if stored and "history" not in stored and stored.get("command"):
             # a manifest from before the history: its command made the runs stored so far
