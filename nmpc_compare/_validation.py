@@ -46,7 +46,11 @@ def as_float_array(value, name: str, *, ndim: int | None = None, shape: tuple | 
 
 
 def _holds_text(value) -> bool:
-    """Whether a nested sequence or array (convertible to floats) holds a str or bytes entry."""
+    """Whether a nested sequence or array (convertible to floats) holds a str or bytes entry:
+    numpy gives such a one a text dtype, unless it also holds objects (then each is looked at)."""
+    kind = np.asarray(value).dtype.kind
+    if kind != "O":
+        return kind in "US"
     return any(isinstance(v, (str, bytes)) for v in np.asarray(value, dtype=object).reshape(-1))
 
 

@@ -97,7 +97,7 @@ class _KalmanEstimator(Estimator):
                 raise RuntimeError(f"{type(self).__name__}: update({k}) out of order; after update(j) call "
                                    f"applied(j, u) before update(j + 1) (expected k = {self._next_k})")
             self._measure(k, y)
-        self._check_belief(f"the measurement update with y_{k} = {y.tolist()}")
+        self._check_belief("the measurement update with y_{} = {}", k, y)
         self._next_k = k
         self._awaiting_input = True
         return self.belief()
@@ -107,16 +107,18 @@ class _KalmanEstimator(Estimator):
             raise RuntimeError(f"{type(self).__name__}: applied({k}) without a preceding update({k})")
         u = as_float_array(np.atleast_1d(np.asarray(u, dtype=float)), "u", shape=(self.system.input_dim,))
         self._predict(k, u)
-        self._check_belief(f"the prediction from step {k} with u = {u.tolist()}")
+        self._check_belief("the prediction from step {} with u = {}", k, u)
         self._next_k = k + 1
         self._awaiting_input = False
 
-    def _check_belief(self, after: str) -> None:
-        """FloatingPointError if the filter's mean or covariance is not finite ``after`` a step:
-        a model undefined or not differentiable there (sqrt(max(x, 0)) at x <= 0) would otherwise
-        reach filterpy's next step as a NaN covariance and fail deep inside scipy."""
+    def _check_belief(self, after: str, k: int, value: np.ndarray) -> None:
+        """FloatingPointError if the filter's mean or covariance is not finite after a step
+        (``after``, formatted with k and the measurement or input ``value`` only then): a model
+        undefined or not differentiable there (sqrt(max(x, 0)) at x <= 0) would otherwise reach
+        filterpy's next step as a NaN covariance and fail deep inside scipy."""
         mean, cov = self._get()
-        if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(cov))):
+        if not (np.isfinite(mean).all() and np.isfinite(cov).all()):
+            after = after.format(k, np.asarray(value).tolist())
             raise FloatingPointError(f"{type(self).__name__}: the belief is not finite after {after} "
                                      f"(mean {np.asarray(mean).reshape(-1).tolist()}); check that the model "
                                      f"is defined around the belief")
@@ -234,13 +236,19 @@ class UKFEstimator(_KalmanEstimator):
         f = self._filter
         self._u, self._k = u, k
         f.Q = self._check_matrix(self.system.process_cov(f.x, u, k), "Q(x, u)", f.x, k, u)
-        points = self._points.sigma_points(f.x, f.P)     # filterpy would fail on them inside a Cholesky
-        with np.errstate(all="ignore"):
-            bad = ~np.isfinite(self.system.mean_next(points, u, k)).all(axis=-1)
-        if bad.any():
+        x, P = f.x.copy(), f.P.copy()
+        try:
+            with np.errstate(all="ignore"):
+                f.predict()
+        except (ValueError, np.linalg.LinAlgError):
+            # a sigma point where a(x, u) is not finite makes filterpy fail in its next Cholesky
+            # (f.sigmas_f then holds the points' images); said here, on the error path only
+            bad = ~np.isfinite(f.sigmas_f).all(axis=-1)
+            if not bad.any():
+                raise
+            points = self._points.sigma_points(x, P)
             raise FloatingPointError(f"UKFEstimator: a(x, u) is not finite at the sigma point x = "
-                                     f"{points[bad][0].tolist()} of the belief (mean {f.x.tolist()}; step {k}, "
-                                     f"u = {u.tolist()}); the filter needs a model defined around the belief")
-        f.predict()
+                                     f"{points[bad][0].tolist()} of the belief (mean {x.tolist()}; step {k}, "
+                                     f"u = {u.tolist()}); the filter needs a model defined around the belief") from None
         f.P = _symmetric(f.P)
         f.sigmas_f = self._points.sigma_points(f.x, f.P)

@@ -629,6 +629,21 @@ def _pass_on(handler, signum, frame) -> None:
         signal.raise_signal(signum)
 
 
+def start_pool(ctx, workers: int, submit_all) -> tuple:
+    """(executor, futures, held): a ProcessPoolExecutor of ``workers`` forkserver processes
+    (``ctx``) given its tasks by ``submit_all(executor) -> futures`` with SIGINT and SIGTERM
+    held back (``hold_signals``). The caller releases them (``release_signals(held)``) inside
+    the ``with executor`` block, where leaving early stops its workers."""
+    held = hold_signals()
+    try:
+        ex = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_watch_parent,
+                                 initargs=(os.getpid(),))
+        return ex, submit_all(ex), held
+    except BaseException:
+        release_signals(held)
+        raise
+
+
 def release_signals(held) -> None:
     """Restore the handlers ``hold_signals`` replaced, then deliver the signals it held back."""
     if held is None:
@@ -648,14 +663,8 @@ def _pool_pass(study, todo, workers, running: str, timeout_s: float | None = Non
     for label, run in todo:        # its pairs' markers of a pass that broke (no one else's)
         with contextlib.suppress(FileNotFoundError):
             os.unlink(_marker(study, label, run, running))
-    held = hold_signals()
-    try:
-        ex = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_watch_parent,
-                                 initargs=(os.getpid(),))
-        pending = {ex.submit(_task, study, label, run, running) for label, run in todo}
-    except BaseException:
-        release_signals(held)
-        raise
+    ex, pending, held = start_pool(ctx, workers, lambda ex: {ex.submit(_task, study, label, run, running)
+                                                             for label, run in todo})
     with ex:
         try:
             release_signals(held)        # a Ctrl-C or SIGTERM held back arrives here, inside the try

@@ -559,9 +559,9 @@ _PROVENANCE_COLUMNS = ("nmpc-compare", "python", "numpy", "scipy", "casadi")
 
 
 def _provenance_lines(history) -> list:
-    """What made the runs: each command that opened the results (study.json's ``history``,
-    the latest 50) with its time, versions and study file hash, and the report's own versions."""
-    from .._provenance import software
+    """What made the runs: each command that opened the results (study.json's ``history``: the
+    first and the latest) with its time, versions and study file hash, and the report's own versions."""
+    from .._provenance import file_sha256, software
     lines = ["## Provenance", ""]
     if history:
         lines += ["The commands that ran the study in this directory (UTC; the versions each ran with; the "
@@ -572,7 +572,7 @@ def _provenance_lines(history) -> list:
         for h in history:
             soft = h.get("software") or {}
             digest = (h.get("source_sha256") or "")[:12] or "–"
-            command = "`" + (h.get("command") or "(from Python)").replace("|", "\\|") + "`"
+            command = _cell(h.get("command") or "(from Python)")
             lines.append(f"| {h.get('at') or '–'} | {command} | "
                          + " | ".join(str(soft.get(k, "–")) for k in _PROVENANCE_COLUMNS) + f" | {digest} |")
         lines.append("")
@@ -581,7 +581,6 @@ def _provenance_lines(history) -> list:
         if path:
             lines += [f"Study file of the last command: `{path}`.", ""]
         if path and digest:
-            from .._provenance import file_sha256
             now = file_sha256(path)
             if now is None:
                 lines += [f"(The study file {path} cannot be read now.)", ""]
@@ -1165,20 +1164,14 @@ def _draw(jobs, workers: int) -> list:
     if workers <= 1 or len(jobs) <= 1:
         return [fn(*args) for fn, args in jobs]
     import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
 
-    # the same fork server as the study's pool (already running after a study: no re-import)
-    from .execution import _watch_parent        # a SIGKILL here must not leave them behind either
-    from .execution import hold_signals, release_signals
+    # the same fork server as the study's pool (already running after a study: no re-import),
+    # its workers watching this process (a SIGKILL here must not leave them behind either) and
+    # started with the signals held (a Ctrl-C while a worker started printed its traceback)
+    from .execution import release_signals, start_pool
     ctx = multiprocessing.get_context("forkserver")
-    held = hold_signals()             # (a Ctrl-C while a worker started printed its traceback)
-    try:
-        ex = ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx, initializer=_watch_parent,
-                                 initargs=(os.getpid(),))
-        futures = [ex.submit(fn, *args) for fn, args in jobs]
-    except BaseException:
-        release_signals(held)
-        raise
+    ex, futures, held = start_pool(ctx, min(workers, len(jobs)),
+                                   lambda ex: [ex.submit(fn, *args) for fn, args in jobs])
     with ex:
         release_signals(held)
         done = []
@@ -1252,8 +1245,9 @@ def _write_report(out, study, command, workers, dest) -> StudyStatistics:
     definition, records, stats = load_results(out)
     edited = unloadable = None
     root = ResultStore(out).root
+    manifest = ResultStore(out).manifest()
     if command is None:
-        command = ResultStore(out).manifest().get("command")
+        command = manifest.get("command")
     summary = summary_dict(definition, stats)
     # a directory other than ``out`` is cleared of stale figures only if it held a report: a
     # figure-named file in any other one is not this package's to delete
@@ -1271,7 +1265,7 @@ def _write_report(out, study, command, workers, dest) -> StudyStatistics:
             # a study file edited since its runs were stored would draw another reward or system
             # next to them: the figures need the same problem (the other identity fields can
             # differ, e.g. a study made with .replace(experiment=...) from the file's)
-            if not _same_problem(ResultStore(out).manifest(), study):
+            if not _same_problem(manifest, study):
                 study, edited = None, definition["source"]
         except Exception as exc:   # the report of the stored runs does not need it, but says so
             study, unloadable = None, f"{definition['source']} could not be loaded ({_one_line(exc)})"
@@ -1333,6 +1327,6 @@ def _write_report(out, study, command, workers, dest) -> StudyStatistics:
     for (name, _, _), why in zip(jobs, drawn):
         if isinstance(why, str):
             text += f"\n**{name} left out:** {why}.\n"
-    text += "\n" + "\n".join(_provenance_lines(ResultStore(out).manifest().get("history")))
+    text += "\n" + "\n".join(_provenance_lines(manifest.get("history")))
     atomic_write_text(os.path.join(dest, "report.md"), text + "\n")
     return stats
