@@ -39,7 +39,7 @@ import numpy as np
 
 from ..interface import checked_input_index
 from .definition import ControllerSpec, Study, StudyError, run_noise, scoring_reward
-from .store import ResultStore, RunRecord, _mismatch
+from .store import ResultStore, RunRecord
 
 __all__ = ["run_closed_loop", "run_study", "StudyOutcome", "check_controllers"]
 
@@ -282,8 +282,7 @@ def _check_stored_runs_replay(study: Study, store: ResultStore) -> None:
     """Refuse to add to stored runs that this study's system or reward does not reproduce
     (``replay_mismatch``), every stored run of every controller of the study; called by the
     store before it writes the manifest (a refused command leaves it as it was)."""
-    manifest = store.manifest()
-    identities = {manifest["identity"], *manifest.get("earlier_identities", ())}
+    identities = store.identities()
     system = study.problem[0]
     shapes = {"states": (study.steps + 1, system.state_dim), "measurements": (study.steps, system.measurement_dim),
               "inputs": (study.steps, system.input_dim)}
@@ -291,9 +290,8 @@ def _check_stored_runs_replay(study: Study, store: ResultStore) -> None:
         key = study.spec(label).key
         records = []
         for r in range(study.runs):
-            rec = store._load(key, r)[0] if store.has(key, r) else None
-            # damaged or foreign files are the report's to refuse, all at once (``records``)
-            if rec is None or _mismatch(rec, key, rec.run, study.steps, identities) is not None:
+            rec = store.usable(key, r, study.steps, identities)[0]
+            if rec is None:     # damaged or foreign files are the report's to refuse, all at once (``records``)
                 continue
             wrong = next((f"{name} has shape {np.shape(getattr(rec, name))} where the study gives {shape}"
                           for name, shape in shapes.items() if np.shape(getattr(rec, name)) != shape), None)

@@ -395,24 +395,35 @@ class ResultStore:
         except (ValueError, KeyError, TypeError) as exc:    # JSONDecodeError is a ValueError
             return None, f"{type(exc).__name__}: {exc}"
 
+    def identities(self) -> set:
+        """The identities under which this store's run files are accepted: the manifest's and
+        those it recorded them under before an upgrade of the fingerprint."""
+        manifest = self.manifest()
+        return {manifest["identity"], *manifest.get("earlier_identities", ())}
+
+    def usable(self, key: str, run: int, steps: int, identities) -> tuple:
+        """(the stored record of run ``run`` of the controller folder ``key``, or None if there is
+        none, None) or (None, why its file cannot be used: damaged, of other lengths than the
+        study's ``steps``, or computed for a study not among ``identities``)."""
+        record, damage = self._load(key, run)
+        why = f"is damaged ({damage})" if damage else (record and _mismatch(record, key, run, steps, identities))
+        return (None, why) if why else (record, None)
+
     def records(self, definition: dict | None = None) -> dict[str, list]:
         """{label: [RunRecord or None for a missing run] * runs} for the stored (or given) definition.
 
         A run file that is damaged, has arrays of other lengths than the study's steps, or was
         computed for another study (copied in from another output directory) is refused, all
         such files at once, naming them."""
-        manifest = self.manifest()
-        definition = manifest["definition"] if definition is None else definition
+        definition = self.manifest()["definition"] if definition is None else definition
         from .definition import ControllerSpec
-        identities = {manifest["identity"], *manifest.get("earlier_identities", ())}
+        identities = self.identities()
         out, bad = {}, []
         for c in definition["controllers"]:
             spec = ControllerSpec(c["name"], c["settings"], c["label"])
             got = []
             for r in range(definition["runs"]):
-                record, damage = self._load(spec.key, r)
-                why = (f"is damaged ({damage})" if damage else
-                       record and _mismatch(record, spec.key, r, int(definition["steps"]), identities))
+                record, why = self.usable(spec.key, r, int(definition["steps"]), identities)
                 if why:
                     bad.append(f"{self.path(spec.key, r)} {why}")
                 got.append(record)
