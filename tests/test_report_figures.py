@@ -10,8 +10,9 @@ import pytest
 
 from nmpc_compare import MixtureFunction, Reward, System
 from nmpc_compare.study import ResultStore, Study, UniformBox, load_experiment, run_study
-from nmpc_compare.study.report import (differences_figure, load_results, reward_figure, step_reward_figure,
-                                       trajectories_figure, value_function_figure)
+from nmpc_compare.study.report import load_results
+from nmpc_compare.study.figures import (differences_figure, reward_figure, step_reward_figure, trajectories_figure,
+                                        value_function_figure)
 
 
 def tank():
@@ -475,14 +476,14 @@ def test_value_function_of_a_1d_system_is_a_curve_over_the_state_with_a_policy_s
 def test_the_dp_grid_is_marked_faintly_or_only_by_its_box_when_large(robot_out, monkeypatch):
     """L1b: 945 points of the robot's default grid as small faint dots; above GRID_DOTS_MAX the box."""
     from matplotlib.patches import Rectangle
-    from nmpc_compare.study import report
+    from nmpc_compare.study import figures
     study, out = robot_out
     definition, _, _ = load_results(out)
     ax = value_function_figure(study, definition).axes[0]
     assert "Q" not in ax.get_title() and ax.get_title().startswith("DP value function J_1(x) = max_u")
     (dots,) = [c for c in ax.collections if c.get_offsets().shape[0] == 945]
     assert np.all(dots.get_sizes() <= 2.0) and dots.get_alpha() <= 0.5
-    monkeypatch.setattr(report, "GRID_DOTS_MAX", 900)
+    monkeypatch.setattr(figures, "GRID_DOTS_MAX", 900)
     ax = value_function_figure(study, definition).axes[0]
     assert not [c for c in ax.collections if c.get_offsets().shape[0] == 945]
     # the default grid covers the whole map: its outline would be the axes' frame (a review
@@ -513,7 +514,7 @@ def test_report_says_why_the_value_function_figure_is_missing(tmp_path, monkeypa
     """L1d: the figure stays optional, but report.md says in one line why it is left out; a
     model's error is named, an unexpected one (a bug) also warns with its traceback."""
     import os
-    from nmpc_compare.study import report, write_report
+    from nmpc_compare.study import figures, write_report
     study, out = _rw_with_dp(tmp_path, horizon=1)
     write_report(out, study=study)
     text = open(os.path.join(out, "report.md")).read()
@@ -527,12 +528,12 @@ def test_report_says_why_the_value_function_figure_is_missing(tmp_path, monkeypa
     study, out = _rw_with_dp(tmp_path / "h2", horizon=2)
     write_report(out, study=study)
     assert os.path.exists(os.path.join(out, "value_function.png"))     # drawn; stale once left out:
-    monkeypatch.setattr(report, "_value_function_2d", raises(ValueError("the grid\n is too large")))
+    monkeypatch.setattr(figures, "_value_function_2d", raises(ValueError("the grid\n is too large")))
     write_report(out, study=study)
     line = _report_line(open(os.path.join(out, "report.md")).read(), "**value_function.png left out:**")
     assert "ValueError: the grid is too large" in line and "bug" not in line
     assert not os.path.exists(os.path.join(out, "value_function.png"))
-    monkeypatch.setattr(report, "_value_function_2d", raises(TypeError("unsupported operand")))
+    monkeypatch.setattr(figures, "_value_function_2d", raises(TypeError("unsupported operand")))
     with pytest.warns(RuntimeWarning, match="Traceback"):
         write_report(out, study=study)
     line = _report_line(open(os.path.join(out, "report.md")).read(), "**value_function.png left out:**")
@@ -580,7 +581,7 @@ def _bowl3():
 def test_a_slice_of_a_mixture_function_is_its_values_with_the_other_coordinates_held():
     """reward_slice's closed-form conditional against the 3-D and 4-D functions evaluated at the
     same points directly, for correlated components of signed weights."""
-    from nmpc_compare.study.report import reward_slice
+    from nmpc_compare.study.figures import reward_slice
     rng = np.random.default_rng(3)
     for d in (3, 4):
         covs = []
@@ -603,7 +604,7 @@ def test_a_three_dimensional_study_draws_its_reward_over_the_first_two_coordinat
     bowl's centre, 0.6, to the grid's spacing), and run 0's paths of every controller in that
     plane are the stored states' first two coordinates."""
     from nmpc_compare.study import write_report
-    from nmpc_compare.study.report import reward_plane_figure
+    from nmpc_compare.study.figures import reward_plane_figure
 
     def bowl():
         return Reward(MixtureFunction(gm_weights=[1.0], gm_means=[[0.0, 0.0, 0.6]], gm_covs=[np.eye(3)]))
@@ -680,7 +681,7 @@ def test_a_three_dimensional_study_leaves_out_the_value_function_without_buildin
     """A new-user review: the report built a 3-D DP's value functions (42 of its 45 s), only to
     leave the figure out for the dimension."""
     from nmpc_compare.study import execution
-    from nmpc_compare.study.report import _value_function_dp
+    from nmpc_compare.study.figures import _value_function_dp
 
     def refuse(*args, **kwargs):
         raise AssertionError("the DP was built")
@@ -710,7 +711,7 @@ def test_a_three_dimensional_reward_of_obstacles_only_is_drawn_where_it_is_large
     """A review: with only negative weights the plane was held where g is largest, its ~0 at the
     region's edge, and the obstacles were not in the figure; it is held where |g| is largest.
     Also in 10-D, without a grid of 5^10 points."""
-    from nmpc_compare.study.report import _largest_at
+    from nmpc_compare.study.figures import _largest_at
     pit = MixtureFunction(gm_weights=[-1.0, -0.5], gm_means=[[0.2, 0.1, 0.7], [0.9, 0.9, 0.1]],
                           gm_covs=[np.eye(3) * 0.05, np.eye(3) * 0.05])
     point, by_size = _largest_at(pit, np.zeros(3), np.ones(3))
@@ -830,7 +831,7 @@ def study_statistics_of(records):
 def test_a_two_dimensional_reward_figure_shows_the_example_runs_paths(robot_out):
     """A reviewer: for a navigation task the paths over the reward are the key figure, and the
     2-D reward figure drew none (the 3-D one did)."""
-    from nmpc_compare.study.report import reward_figure
+    from nmpc_compare.study.figures import reward_figure
     study, out = robot_out
     definition, records, _ = load_results(out)
     ax = reward_figure(study, definition, records, 0).axes[0]

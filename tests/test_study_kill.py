@@ -186,7 +186,7 @@ def test_sigkill_while_the_report_draws_in_a_pool_leaves_no_workers_behind(tmp_p
     drawn left its workers (and with them the fork server) running for good."""
     marker = f"NMPC_COMPARE_TEST_MARKER=draw-{os.getpid()}"
     env = {**os.environ, marker.split("=")[0]: marker.split("=")[1]}
-    code = ("import time\nfrom nmpc_compare.study.report import _draw\n"
+    code = ("import time\nfrom nmpc_compare.study.figures import _draw\n"
             "_draw([(time.sleep, (120,)), (time.sleep, (120,))], 2)\n")
     proc = subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)

@@ -73,7 +73,7 @@ def test_an_ekf_terminal_with_other_component_counts_gives_the_numpy_objective()
 
 
 def test_the_plotted_box_of_a_gaussian_is_its_mean_plus_minus_3_std():
-    from nmpc_compare.study.report import _initial_box
+    from nmpc_compare.study.figures import _initial_box
     from nmpc_compare.study import GaussianInitial
     g = GaussianInitial([1.0], [[0.04]])
     lo, hi = _initial_box(g.describe())
@@ -82,7 +82,7 @@ def test_the_plotted_box_of_a_gaussian_is_its_mean_plus_minus_3_std():
 
 def test_the_trajectory_box_widens_to_the_states_below_and_above():
     from types import SimpleNamespace
-    from nmpc_compare.study.report import _trajectory_box
+    from nmpc_compare.study.figures import _trajectory_box
     sysm = SimpleNamespace(region=(np.array([0.0]), np.array([1.0])))
     recs = {"a": [SimpleNamespace(states=np.array([[-2.0], [3.0]]))]}
     lo, hi = _trajectory_box(sysm, {}, recs, 0)
@@ -107,13 +107,13 @@ def test_after_the_start_time_cap_a_dropped_plan_is_built_again(monkeypatch):
 def test_the_report_of_a_2d_time_variant_reward_draws_the_tracked_state(tmp_path, monkeypatch):
     from nmpc_compare.examples.robot_wall import robot_wall_system
     from nmpc_compare.study import Study, UniformBox, run_study, write_report
-    from nmpc_compare.study import report
+    from nmpc_compare.study import figures
     study = Study(experiment="tv-2d", system=robot_wall_system, reward=turning, initial=UniformBox([2.5, -0.1], [3.5, 0.1]),
                   controllers=["deterministic"], baseline="deterministic", runs=1, steps=4, seed=1, horizon=2)
     run_study(study, tmp_path / "s", workers=1, progress=False)
     given = []
-    real = report.trajectories_figure
-    monkeypatch.setattr(report, "trajectories_figure", lambda *a: given.append(a[3]) or real(*a))
+    real = figures.trajectories_figure
+    monkeypatch.setattr(figures, "trajectories_figure", lambda *a: given.append(a[3]) or real(*a))
     write_report(tmp_path / "s", study=study, workers=1)
     assert len(given) == 1 and given[0].shape == (4, 2)
     np.testing.assert_allclose(given[0][:, 1], [0.0, 0.0, 0.4, 0.4], atol=0.05)      # the orientation reference
@@ -141,11 +141,11 @@ def test_a_costly_dp_build_for_a_time_variant_reward_says_it_is_repeated_per_sta
 
 
 def test_the_step_reward_figure_of_a_time_variant_study_labels_its_axis_g_k(tmp_path, monkeypatch):
-    from nmpc_compare.study import report, run_study, write_report
+    from nmpc_compare.study import figures, run_study, write_report
     from tests.test_time_variant_reward import plain_peak
     seen = []
-    real = report.step_reward_figure
-    monkeypatch.setattr(report, "step_reward_figure",
+    real = figures.step_reward_figure
+    monkeypatch.setattr(figures, "step_reward_figure",
                         lambda *a: seen.append(real(*a).axes[0].get_ylabel()) or real(*a))
     for reward in (None, plain_peak):
         study = tv_study(runs=1, steps=3) if reward is None else tv_study(reward=reward, runs=1, steps=3)

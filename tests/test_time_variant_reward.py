@@ -9,7 +9,8 @@ import pytest
 from nmpc_compare import (GaussianMixture, MixtureFunction, Reward, StageReward, System, TimeVariantReward,
                           make_controller)
 from nmpc_compare.study import Study, UniformBox, run_study
-from nmpc_compare.study.report import load_results, reward_figure
+from nmpc_compare.study.report import load_results
+from nmpc_compare.study.figures import reward_figure
 
 Q = 0.3 ** 2                              # process noise variance
 S2 = 1.0                                  # the reward peak's variance
@@ -374,15 +375,15 @@ def test_the_accuracy_check_scores_the_plans_of_the_time_it_is_given():
 def test_the_trajectory_figure_of_a_time_variant_reward_draws_the_state_it_rewards_most(tmp_path, monkeypatch):
     """The report's trajectories.png of a tracking study has the reference as a dashed line
     (to the grid's spacing); a study with a plain reward has none."""
-    from nmpc_compare.study import report, write_report
-    from nmpc_compare.study.report import reward_peaks, trajectories_figure
+    from nmpc_compare.study import figures, write_report
+    from nmpc_compare.study.figures import reward_peaks, trajectories_figure
     peaks = reward_peaks(tracking(), 8, [-1.0], [4.0])
     np.testing.assert_allclose(peaks[:, 0], [reference(k) for k in range(8)], atol=5.0 / 160 / 2 + 1e-12)
     assert reward_peaks(Reward(peak(0.0)), 8, [-1.0], [4.0]) is None
     out = tmp_path / "tv"
     run_study(tv_study(), out, workers=1, progress=False)
     given = []
-    monkeypatch.setattr(report, "trajectories_figure", lambda *a: given.append(a[3]) or trajectories_figure(*a))
+    monkeypatch.setattr(figures, "trajectories_figure", lambda *a: given.append(a[3]) or trajectories_figure(*a))
     write_report(out, study=tv_study(), workers=1)          # the report's own figure gets the peaks
     _, records, _ = load_results(out)
     x = np.concatenate([recs[0].states[:, 0] for recs in records.values()])      # the box: the run's states too
