@@ -269,7 +269,7 @@ def closed_loop_start(study, ctrl, run: int, time: int, label: str = "the contro
     study.steps steps). A step that raises, or a non-finite state, raises ValueError naming the
     run and the step."""
     from .study.definition import run_noise
-    from .study.execution import _applied, _one_blas_thread, next_state
+    from .study.closed_loop import _applied, _one_blas_thread, next_state
     system = ctrl.system
     noise = run_noise(study, run, system.state_dim, system.measurement_dim)
     inputs = []

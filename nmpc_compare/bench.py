@@ -185,8 +185,8 @@ def varying_noise(quick: bool, progress=print) -> dict:
 
 def run_bench(quick: bool = False, progress=print) -> dict:
     """Run every benchmark; returns the JSON-ready dictionary of figures. Builds and steps run
-    with BLAS on one thread, as a study computes them (``execution._one_blas_thread``)."""
-    from .study.execution import _one_blas_thread
+    with BLAS on one thread, as a study computes them (``closed_loop._one_blas_thread``)."""
+    from .study.closed_loop import _one_blas_thread
     with _one_blas_thread():
         return _run_bench(quick, progress)
 

@@ -18,7 +18,7 @@ from nmpc_compare.accuracy import check_accuracy, monte_carlo_sequence_values
 from nmpc_compare.cli import main
 from nmpc_compare.mixtures import GaussianMixture
 from nmpc_compare.study import Study, UniformBox, load_experiment, run_noise
-from nmpc_compare.study.execution import run_closed_loop
+from nmpc_compare.study.closed_loop import run_closed_loop
 
 F = np.array([[1.0, 0.5], [0.0, 0.9]])
 B = np.array([0.0, 1.0])

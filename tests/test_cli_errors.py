@@ -466,7 +466,7 @@ def test_stored_runs_that_the_model_does_not_replay_are_refused(tmp_path):
     import dataclasses
     import casadi
     from nmpc_compare import MixtureFunction, Reward, StageReward, System
-    from nmpc_compare.study.execution import _check_stored_runs_replay, replay_mismatch
+    from nmpc_compare.study.closed_loop import _check_stored_runs_replay, replay_mismatch
     from nmpc_compare.study import ResultStore
     study = _heater_study(0.01)
     out = tmp_path / "o"
@@ -513,7 +513,7 @@ def test_the_replay_sees_a_noise_far_below_the_states_scale(tmp_path):
     """A review: runs of Q = 1e-14 passed the replay under Q = 4e-14 (x_{k+1} moved by 8.5e-8,
     the tolerance on the state's scale was 3e-7): the tolerance is on the noise's own scale."""
     from nmpc_compare.study import ResultStore
-    from nmpc_compare.study.execution import replay_mismatch
+    from nmpc_compare.study.closed_loop import replay_mismatch
     out = tmp_path / "o"
     run_study(_kelvin_study(1e-14), out, workers=1)
     records = ResultStore(out).records()["deterministic"]

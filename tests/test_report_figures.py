@@ -680,12 +680,12 @@ def test_the_report_reloads_a_study_with_the_initial_box_its_runs_were_drawn_fro
 def test_a_three_dimensional_study_leaves_out_the_value_function_without_building_the_dp(monkeypatch):
     """A new-user review: the report built a 3-D DP's value functions (42 of its 45 s), only to
     leave the figure out for the dimension."""
-    from nmpc_compare.study import execution
+    from nmpc_compare.study import closed_loop
     from nmpc_compare.study.figures import _value_function_dp
 
     def refuse(*args, **kwargs):
         raise AssertionError("the DP was built")
-    monkeypatch.setattr(execution, "_controller", refuse)
+    monkeypatch.setattr(closed_loop, "_controller", refuse)
     study = Study(experiment="three", system=_line3, reward=_bowl3, initial=UniformBox([0.0] * 3, [1.0] * 3),
                   controllers=["deterministic", "stochastic-dp"], runs=1, steps=2, seed=0, horizon=2)
     assert _value_function_dp(study, study.describe()) == (None, "the state has 3 dimensions; the figure shows 1 or 2")

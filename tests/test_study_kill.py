@@ -621,7 +621,7 @@ def test_a_deferring_handler_left_in_place_passes_signals_on():
     """A review: a signal between the two handler replacements of hold_signals (or the two
     restores of release_signals) left the deferring handler installed, and every later Ctrl-C
     or SIGTERM of the process was swallowed; once released it passes them on."""
-    from nmpc_compare.study.execution import hold_signals, release_signals
+    from nmpc_compare.study._signals import hold_signals, release_signals
 
     class Stop(Exception):
         pass

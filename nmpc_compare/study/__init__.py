@@ -11,7 +11,8 @@ The same study runs from the command line: ``nmpc-compare run path/to/file.py``.
 """
 
 from .definition import ControllerSpec, GaussianInitial, Study, StudyError, UniformBox, run_noise, run_seed_sequence
-from .execution import StudyOutcome, run_closed_loop, run_study
+from .closed_loop import run_closed_loop
+from .execution import StudyOutcome, run_study
 from .loading import experiment_names, load_experiment
 from .statistics import (ControllerStats, PairedComparison, StudyStatistics, TestResult, holm,
                          paired_comparison, runs_frame, study_statistics)

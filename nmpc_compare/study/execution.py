@@ -1,34 +1,20 @@
-"""Running a study: one closed loop per (controller, run), serially, on a local process pool,
-or on a Dask distributed cluster — with the same results whatever the executor.
-
-The closed loop of run r (noise from ``run_noise``, the same for every controller):
-
-    y_k     = system.simulate_measurement(x_k, k, eps_v[k])
-    u_k     = ctrl.step(k, y_k).input
-    x_{k+1} = system.simulate_step(x_k, u_k, k, eps_w[k])
-    r_k     = g_0^x(x_k) + g_0^u(u_k)           (the stage reward at the TRUE state; a
-                                                 time-variant reward's g_k = stage(k))
-
-for k = 0 … T-1; the run's average step reward is mean_k r_k. Controllers are built once per
-worker process (cached by study, name and settings) and ``reset`` with run r's controller seed.
-"""
+"""Running a study: one closed loop per (controller, run) (``closed_loop.py``), serially, on a
+local process pool, or on a Dask distributed cluster — with the same results whatever the
+executor. Controllers are built once per worker process (cached by study, name and settings)."""
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
 import dataclasses
-import json
 import logging
 import math
 import multiprocessing
 import os
 import pickle
-import signal
 import threading
 import sys
 import time
-import traceback
 import uuid
 from collections.abc import Iterable
 from concurrent.futures import FIRST_COMPLETED, CancelledError, ProcessPoolExecutor, wait
@@ -37,8 +23,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..interface import checked_input_index
-from .definition import ControllerSpec, Study, StudyError, run_noise, scoring_reward
+from ._signals import hold_signals, release_signals
+from .closed_loop import _blank, _check_stored_runs_replay, _controller, _one_blas_thread, run_closed_loop
+from .definition import Study, StudyError, run_noise
 from .store import ResultStore, RunRecord
 
 __all__ = ["run_closed_loop", "run_study", "StudyOutcome", "check_controllers"]
@@ -77,256 +64,6 @@ def preflight(study: Study) -> None:
         raise StudyError("; ".join(f"controller{'s' if len(labels) > 1 else ''} "
                                    f"{', '.join(repr(label) for label in labels)}{why}"
                                    for why, labels in refused.items()))
-
-
-# ------------------------------------------------------------- per-process controller cache
-_CONTROLLERS: dict = {}
-
-
-def _one_blas_thread():
-    """BLAS on one thread while a controller is built or a run computed: a multi-threaded BLAS
-    sums in an order that depends on its thread count (Dask workers set OPENBLAS_NUM_THREADS=1,
-    batch systems others), and a study's results must not depend on where they were computed.
-    The study's parallelism is over runs, not inside them. (The libraries are found once per
-    process: 0.03 ms a run instead of 1.7.)"""
-    if not _BLAS:
-        from threadpoolctl import ThreadpoolController
-        _BLAS.append(ThreadpoolController())
-    return _BLAS[0].limit(limits=1, user_api="blas")
-
-
-_BLAS: list = []      # this process's ThreadpoolController
-
-
-def _controller(study: Study, spec: ControllerSpec):
-    from ..interface import _REGISTRY, _load_builtin, make_controller
-    # per thread as well: a Dask worker runs several tasks at once in threads, and a controller
-    # carries per-run state (generator, filter, warm start) between reset and the last step;
-    # and per registered factory: a study file loaded anew registers its edited controller again
-    _load_builtin()
-    key = (study.identity, spec.name, json.dumps(dict(spec.settings), sort_keys=True), threading.get_ident(),
-           _REGISTRY.get(spec.name))
-    ctrl = _CONTROLLERS.get(key)
-    if ctrl is None:
-        system, reward = study.problem
-        settings = {"horizon": study.horizon, **dict(spec.settings)}
-        with _one_blas_thread():          # the DP's offline build is BLAS-heavy
-            ctrl = make_controller(spec.name, system, reward, **settings)
-        _CONTROLLERS[key] = ctrl
-    return ctrl
-
-
-def _jsonable(value, depth: int = 0):
-    """A JSON-serialisable copy of a diagnostics value, or a sentinel if there is none."""
-    if depth > 6:
-        return _SKIP
-    if value is None or isinstance(value, (bool, str)):
-        return value
-    if isinstance(value, (int, np.integer)):
-        return int(value)
-    if isinstance(value, (float, np.floating)):
-        return float(value)
-    if isinstance(value, np.ndarray):
-        if value.size > 10_000 or value.dtype.kind not in "biuf":
-            return _SKIP
-        return value.tolist()
-    if isinstance(value, (list, tuple)):
-        out = [_jsonable(v, depth + 1) for v in value]
-        return _SKIP if any(v is _SKIP for v in out) else out
-    if hasattr(value, "items"):
-        out = {}
-        for k, v in value.items():
-            v = _jsonable(v, depth + 1)
-            if v is not _SKIP:
-                out[str(k)] = v
-        return out
-    return _SKIP
-
-
-_SKIP = object()
-
-
-def run_closed_loop(study: Study, label: str, run: int) -> RunRecord:
-    """Run ``run`` of the controller ``label``; a controller that raises gives a failed record."""
-    spec = study.spec(label)
-    system, reward = study.problem
-    T, d, p = study.steps, system.state_dim, system.measurement_dim
-    noise = run_noise(study, run, d, p)
-    blank = _blank(study, system, noise.x0)
-    states, inputs, indices, measurements = (blank[k] for k in ("states", "inputs", "input_indices", "measurements"))
-    rewards, times, predicted, fell_back = (blank[k] for k in ("rewards", "step_times", "predicted_values",
-                                                               "fell_back"))
-    reasons, diagnostics = blank["fallback_reasons"], blank["diagnostics"]
-    status, error, done = "ok", None, 0
-    try:
-        with _one_blas_thread():
-            ctrl = _controller(study, spec)
-            ctrl.reset(np.random.default_rng(noise.controller_seed))
-            x = noise.x0
-            for k in range(T):
-                y = system.simulate_measurement(x, k, noise.measurement[k])
-                measurements[k] = y
-                decision = ctrl.step(k, y)
-                u, idx = _applied(decision, system, k)
-                inputs[k], indices[k] = u, idx
-                rewards[k] = float(stage_rewards(reward, k, x[None], np.array([idx]), system.n_inputs)[0])
-                if not np.isfinite(rewards[k]):
-                    raise FloatingPointError(f"the stage reward is non-finite ({rewards[k]}) at step {k}")
-                times[k] = decision.wall_time_s
-                predicted[k] = decision.predicted_value
-                fell_back[k] = decision.fell_back
-                reasons[k] = decision.fallback_reason
-                diag = _jsonable(decision.diagnostics)
-                diagnostics[k] = None if diag is _SKIP else diag
-                x = next_state(system, x, u, k, noise)
-                states[k + 1] = x
-                done = k + 1
-    except (Exception, SystemExit) as exc:  # a failed run is data, not a crash of the study
-        status = "failed"
-        error = f"{type(exc).__name__}: {exc}"
-        tb = traceback.format_exc(limit=8)
-    else:
-        tb = None
-    return RunRecord(label=label, key=spec.key, name=spec.name, settings=dict(spec.settings), run=run,
-                     status=status, error=error, traceback=tb, steps_done=done, states=states,
-                     inputs=inputs, input_indices=indices, measurements=measurements, rewards=rewards,
-                     step_times=times, predicted_values=predicted, fell_back=fell_back,
-                     fallback_reasons=reasons, diagnostics=diagnostics, study=study.identity)
-
-
-def stage_rewards(reward, k: int, x: np.ndarray, idx: np.ndarray, n_inputs: int) -> np.ndarray:
-    """The scored stage reward g_k(x, u) (B,) at true states x (B, d) under the members idx (B,)
-    of U: what a study scores each step with (``scoring_reward``)."""
-    stage = scoring_reward(reward, k)
-    return stage.state(x) + stage.input_values(n_inputs)[idx]
-
-
-def next_state(system, x: np.ndarray, u: np.ndarray, k: int, noise) -> np.ndarray:
-    """x_{k+1} (d,) of the true system from x_k and u_k with the run's process noise of step k
-    (``noise``: its RunNoise); FloatingPointError if it is not finite."""
-    x = system.simulate_step(x, u, k, noise.process[k])
-    if not np.all(np.isfinite(x)):
-        raise FloatingPointError(f"the state became non-finite at step {k + 1}")
-    return x
-
-
-#: Tolerances of a stored run's replay (``replay_mismatch``): a value may differ from the
-#: model's by REPLAY_RTOL of the scale of its noise (the process noise's for x_{k+1}, the
-#: measurement noise's for y_k; of the value itself for x_0 and the reward) plus
-#: REPLAY_VALUE_RTOL of the value's own scale (the last bits of a(x, u) between machines). A
-#: noise 4 times larger moves x_{k+1} by about its std, which a tolerance on the state's scale
-#: alone missed where the noise is far below the state (a heater in kelvin, Q = 1e-14).
-REPLAY_RTOL = 1e-9
-REPLAY_VALUE_RTOL = 1e-12
-
-
-def _scale(values: np.ndarray, used: np.ndarray) -> np.ndarray:
-    """The largest |value| per last-axis component over the entries ``used`` (R, T)."""
-    return np.max(np.abs(np.where(used[..., None], values, 0.0)), axis=(0, 1))
-
-
-def replay_mismatch(study: Study, records: list) -> str | None:
-    """What of stored runs of one controller (RunRecord-s) this study's system and reward do
-    not give, along each run's own inputs and noise (x_0; then per completed step y_k, the
-    stage reward and x_{k+1}), or None. Batched over the runs, step by step.
-
-    A study's identity evaluates its system at fixed points; an edit that acts only where the
-    closed loops go is seen here, where they went. Records must have the study's shapes."""
-    if not records:
-        return None
-    system, reward = study.problem
-    T, d, p, n_u = study.steps, system.state_dim, system.measurement_dim, system.n_inputs
-    R = len(records)
-    done = np.array([int(r.steps_done) for r in records])
-    X = np.stack([r.states for r in records])                     # (R, T + 1, d)
-    idx = np.stack([r.input_indices for r in records])            # (R, T)
-    stored = {"x_0": X[:, :1], "y_k": np.stack([r.measurements for r in records]),
-              "the stage reward": np.stack([r.rewards for r in records])[..., None], "x_{k+1}": X[:, 1:]}
-    given = {"x_0": np.empty((R, 1, d)), "y_k": np.full((R, T, p), np.nan),
-             "the stage reward": np.full((R, T, 1), np.nan), "x_{k+1}": np.full((R, T, d), np.nan)}
-    # the model's value without the noise: what the noise's scale is measured from
-    mean = {"y_k": np.full((R, T, p), np.nan), "x_{k+1}": np.full((R, T, d), np.nan)}
-    try:
-        noises = [run_noise(study, r.run, d, p) for r in records]
-        given["x_0"][:, 0] = [n.x0 for n in noises]
-        W, V = np.stack([n.process for n in noises]), np.stack([n.measurement for n in noises])
-        with np.errstate(all="ignore"):
-            for k in range(int(done.max(initial=0))):
-                rows = np.flatnonzero(done > k)
-                x, i = X[rows, k], idx[rows, k]
-                u = system.inputs[i]
-                given["y_k"][rows, k] = system.simulate_measurement(x, k, V[rows, k])
-                mean["y_k"][rows, k] = system.measure_mean(x, k)
-                given["x_{k+1}"][rows, k] = system.simulate_step(x, u, k, W[rows, k])
-                mean["x_{k+1}"][rows, k] = system.mean_next(x, u, k)
-                given["the stage reward"][rows, k, 0] = stage_rewards(reward, k, x, i, n_u)
-    except (ValueError, ArithmeticError, IndexError, np.linalg.LinAlgError) as exc:
-        return f"the runs of `{records[0].label}` cannot be replayed ({exc})"
-    steps = np.arange(T)[None, :] < done[:, None]                  # (R, T): the completed steps
-    for what in ("x_0", "y_k", "the stage reward", "x_{k+1}"):
-        a, b = stored[what], given[what]
-        used = np.ones(a.shape[:2], bool) if what == "x_0" else steps
-        value = _scale(np.maximum(np.abs(a), np.abs(b)), used)
-        noise = _scale(b - mean[what], used) if what in mean else value
-        off = used[..., None] & ~(np.abs(a - b) <= REPLAY_RTOL * noise + REPLAY_VALUE_RTOL * value)  # NaN: off
-        if off.any():
-            r, k = (int(v) for v in np.argwhere(off)[0][:2])
-            step = "" if what == "x_0" else f" at step k = {k}"
-            shown = (lambda v: v.tolist() if v.size > 1 else float(v[0]))
-            return (f"run {records[r].run} of `{records[r].label}` has {what} = {shown(a[r, k])}{step}, where this "
-                    f"study's system and reward give {shown(b[r, k])}")
-    return None
-
-
-def _check_stored_runs_replay(study: Study, store: ResultStore) -> None:
-    """Refuse to add to stored runs that this study's system or reward does not reproduce
-    (``replay_mismatch``), every stored run of every controller of the study; called by the
-    store before it writes the manifest (a refused command leaves it as it was)."""
-    identities = store.identities()
-    system = study.problem[0]
-    shapes = {"states": (study.steps + 1, system.state_dim), "measurements": (study.steps, system.measurement_dim),
-              "inputs": (study.steps, system.input_dim)}
-    for label in study.labels:
-        key = study.spec(label).key
-        records = []
-        for r in range(study.runs):
-            rec = store.usable(key, r, study.steps, identities)[0]
-            if rec is None:     # damaged or foreign files are the report's to refuse, all at once (``records``)
-                continue
-            wrong = next((f"{name} has shape {np.shape(getattr(rec, name))} where the study gives {shape}"
-                          for name, shape in shapes.items() if np.shape(getattr(rec, name)) != shape), None)
-            if wrong:
-                raise StudyError(f"the run file {store.path(key, r)} is damaged ({wrong}); delete it and run the "
-                                 f"study's command again to compute that run anew")
-            records.append(rec)
-        why = replay_mismatch(study, records)
-        if why:
-            raise StudyError(f"{store.root} holds runs that are not this study's: {why}. The system or reward "
-                             f"was edited where the runs go, which the study's identity (the model at fixed "
-                             f"points) did not see; choose another --out")
-
-
-def _applied(decision, system, k: int) -> tuple:
-    """The input (m,) and its index in U of a step's decision, refused unless the index is one
-    of U's and the input that member (-1 would wrap to U's last member, and is what a stored
-    run holds for a step not computed)."""
-    idx = checked_input_index(getattr(decision, "input_index", None), system.n_inputs, k, "the decision's ")
-    u = np.asarray(decision.input, dtype=float)
-    if u.shape != (system.input_dim,) or not np.array_equal(u, system.inputs[idx]):
-        raise ValueError(f"the decision's input {u.tolist()} is not inputs[{idx}] = {system.inputs[idx].tolist()} "
-                         f"at step {k}")
-    return u, idx
-
-
-def _blank(study: Study, system, x0) -> dict:
-    """A run's arrays before its first step (NaN, index -1; states[0] = x0)."""
-    T = study.steps
-    states = np.full((T + 1, system.state_dim), np.nan)
-    states[0] = x0
-    return {"states": states, "inputs": np.full((T, system.input_dim), np.nan),
-            "input_indices": np.full(T, -1, dtype=int), "measurements": np.full((T, system.measurement_dim), np.nan),
-            "rewards": np.full(T, np.nan), "step_times": np.full(T, np.nan), "predicted_values": np.full(T, np.nan),
-            "fell_back": np.zeros(T, dtype=bool), "fallback_reasons": [None] * T, "diagnostics": [None] * T}
 
 
 #: In the error of a pair whose process died computing it.
@@ -584,49 +321,6 @@ def _check_sendable(study: Study) -> None:
                          f"not a lambda or a function defined inside another; or run it with workers=1") from None
 
 
-_HELD_SIGNALS = (signal.SIGINT, signal.SIGTERM)
-
-
-def hold_signals():
-    """Hold SIGINT and SIGTERM back (they arrive at ``release_signals``) while a process pool
-    starts its workers and takes its tasks; returns what ``release_signals`` needs. A signal
-    inside ``submit`` left a worker forked but not yet known to the pool (which then printed a
-    traceback), or the pool waiting for pairs in flight outside the ``try`` that stops its
-    workers (forever for a hung one). The signals' Python handlers are replaced by one that
-    notes them (a thread's signal mask would not do: the kernel hands a process's signal to
-    any thread that does not block it, tqdm's monitor thread say); once released, that
-    handler passes a signal on to the original one, so that a handler left in place by a
-    signal between two replacements swallows nothing. From the main thread only, where
-    Python runs its handlers; the fork server starts first."""
-    from multiprocessing import forkserver
-    forkserver.ensure_running()
-    if threading.current_thread() is not threading.main_thread():
-        return None
-    state = {"before": {sig: signal.getsignal(sig) for sig in _HELD_SIGNALS}, "caught": [], "released": False}
-
-    def defer(signum, frame):
-        if state["released"]:
-            _pass_on(state["before"].get(signum), signum, frame)
-        else:
-            state["caught"].append(signum)
-    try:
-        for sig in _HELD_SIGNALS:
-            signal.signal(sig, defer)
-    except BaseException:
-        release_signals(state)
-        raise
-    return state
-
-
-def _pass_on(handler, signum, frame) -> None:
-    """Do what the original ``handler`` of a signal would have done with it."""
-    if callable(handler):
-        handler(signum, frame)
-    elif handler != signal.SIG_IGN:                 # SIG_DFL (or one set outside Python)
-        signal.signal(signum, signal.SIG_DFL)
-        signal.raise_signal(signum)
-
-
 def start_pool(ctx, workers: int, submit_all) -> tuple:
     """(executor, futures, held): a ProcessPoolExecutor of ``workers`` forkserver processes
     (``ctx``) given its tasks by ``submit_all(executor) -> futures`` with SIGINT and SIGTERM
@@ -640,17 +334,6 @@ def start_pool(ctx, workers: int, submit_all) -> tuple:
     except BaseException:
         release_signals(held)
         raise
-
-
-def release_signals(held) -> None:
-    """Restore the handlers ``hold_signals`` replaced, then deliver the signals it held back."""
-    if held is None:
-        return
-    held["released"] = True
-    for sig, handler in held["before"].items():
-        signal.signal(sig, signal.SIG_DFL if handler is None else handler)
-    for sig in dict.fromkeys(held["caught"]):
-        signal.raise_signal(sig)
 
 
 def _pool_pass(study, todo, workers, running: str, timeout_s: float | None = None):

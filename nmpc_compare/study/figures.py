@@ -397,7 +397,7 @@ def _value_function_dp(study, definition):
     d = study.problem[0].state_dim
     if d > 2:          # (before building it: a 3-D DP's offline work is the report's longest part)
         return None, f"the state has {d} dimensions; the figure shows 1 or 2"
-    from .execution import _controller
+    from .closed_loop import _controller
     ctrl = _controller(study, spec)
     if not callable(getattr(ctrl, "state_values", None)):
         return None, f"the DP controller `{spec.label}` has no state_values to draw"
@@ -554,7 +554,8 @@ def _draw(jobs, workers: int) -> list:
     # the same fork server as the study's pool (already running after a study: no re-import),
     # its workers watching this process (a SIGKILL here must not leave them behind either) and
     # started with the signals held (a Ctrl-C while a worker started printed its traceback)
-    from .execution import release_signals, start_pool
+    from ._signals import release_signals
+    from .execution import start_pool
     ctx = multiprocessing.get_context("forkserver")
     ex, futures, held = start_pool(ctx, min(workers, len(jobs)),
                                    lambda ex: [ex.submit(fn, *args) for fn, args in jobs])
