@@ -33,6 +33,11 @@ __all__ = [
 ]
 
 _LOG_2PI = np.log(2.0 * np.pi)
+#: The largest rounding error (absolute, in the log kernel: a relative error of the kernel)
+#: that ``SharedCovarianceKernel`` accepts of its expanded quadratic form |m'|^2 + |p'|^2 - 2 m'.p'
+#: (one matrix product); rows whose bound is larger (thin kernels between points many widths
+#: apart: a percent-level error at 1e7 widths) are computed from the differences.
+EXPANDED_LOG_TOL = 1e-11
 
 #: Entries of the largest intermediate a pairwise kernel builds at once ((..., L, M, d) and
 #: alike, 8 bytes each: 128 MB); beyond it the M axis is taken in blocks and the sums added.
@@ -252,6 +257,11 @@ class SharedCovarianceKernel:
         self._sq_p = np.einsum("gi,gi->g", self._pt, self._pt)
         self._weights = np.ascontiguousarray(weights)
         self._log_c = -0.5 * (logdet + points.shape[-1] * _LOG_2PI)
+        # a row's rounding error in its log kernels, per unit of |m'|^2 + max |p'|^2 (whitened):
+        # the expanded form cancels where the points lie many kernel widths apart
+        self._err_per_sq = (points.shape[-1] + 2) * np.finfo(float).eps
+        self._sq_p_max = float(self._sq_p.max()) if self._sq_p.size else 0.0
+        self._points = np.ascontiguousarray(points, dtype=float)
 
     def __call__(self, means: np.ndarray) -> np.ndarray:
         batch = means.shape[:-1]
@@ -264,11 +274,38 @@ class SharedCovarianceKernel:
         """(B, K) for means (B, d)."""
         mt = (means - self._centre) @ self._inv_t                            # (B, d)
         sq_m = np.einsum("bi,bi->b", mt, mt)
+        far = self._err_per_sq * (sq_m + self._sq_p_max) > EXPANDED_LOG_TOL
+        if far.any():                   # their distances from the differences themselves
+            out = np.empty((mt.shape[0], self._weights.shape[1]))
+            out[far] = self._exact_rows(means[far])
+            near = ~far
+            if near.any():
+                out[near] = self._expanded_rows(mt[near], sq_m[near])
+            return out
+        return self._expanded_rows(mt, sq_m)
+
+    def _expanded_rows(self, mt: np.ndarray, sq_m: np.ndarray) -> np.ndarray:
         logk = (mt @ self._pt.T) - 0.5 * self._sq_p                        # (B, G), without -|m|^2/2
         shift = logk.max(axis=1, keepdims=True)
         vals = np.exp(logk - shift) @ self._weights                        # (B, K)
         scale = np.exp(shift[:, 0] - 0.5 * sq_m + self._log_c)
         return vals * scale[:, None]
+
+    def _exact_rows(self, means: np.ndarray) -> np.ndarray:
+        # the differences in the given coordinates (whitening against a far centre loses the
+        # digits of a thin kernel), then whitened: (B, G) arrays, one axis at a time
+        d = means.shape[1]
+        diff = [means[:, None, j] - self._points[None, :, j] for j in range(d)]
+        sq = 0.0
+        for i in range(d):
+            w = diff[0] * self._inv_t[0, i]
+            for j in range(1, d):
+                w = w + diff[j] * self._inv_t[j, i]
+            sq = sq + w * w
+        logk = -0.5 * sq
+        shift = logk.max(axis=1, keepdims=True)
+        vals = np.exp(logk - shift) @ self._weights
+        return vals * np.exp(shift[:, 0] + self._log_c)[:, None]
 
 
 class SeparableGridKernel:

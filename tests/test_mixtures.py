@@ -315,3 +315,20 @@ def test_shapes_of_moments_and_densities_are_the_documented_ones():
     assert gm.pdf(batch).shape == (2,) and gm.logpdf(batch).shape == (2,)
     np.testing.assert_allclose(gm.pdf(one), gm.pdf(batch)[:1])
     np.testing.assert_allclose(gm.logpdf(batch), np.log(gm.pdf(batch)))
+
+
+@pytest.mark.parametrize("s", [1e-4, 1e-6, 1e-7])
+def test_thin_kernel_between_far_dirac_points_keeps_its_digits(s):
+    """A differential audit: with one shared covariance (a one-component belief, a tree level
+    under constant Q) the Dirac kernels came from the expanded quadratic form, which cancels
+    when the points lie many kernel widths apart (6.7e-2 relative error at s = 1e-7 with
+    points 10 apart). Oracle: scipy's density of the one point in reach, and the same density
+    written as two halves (the per-component path)."""
+    pts = np.array([[0.0, 0.0], [10.0, 10.0], [-10.0, 10.0]])
+    g = MixtureFunction(dm_weights=np.ones(3), dm_points=pts)
+    m, C = np.array([0.3 * s, -0.2 * s]), np.eye(2) * s * s
+    exact = multivariate_normal(m, C).pdf(pts[0])       # the others are ~1e5 widths away and more
+    one = expectation(GaussianMixture.gaussian(m, C), g)
+    halves = expectation(GaussianMixture([0.5, 0.5], [m, m], [C, C]), g)
+    assert one == pytest.approx(exact, rel=1e-12)
+    assert halves == pytest.approx(exact, rel=1e-12)
