@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from nmpc_compare._validation import check_belief
 from nmpc_compare.interface import Choice, Controller, register_controller
 
 __all__ = ["DeterministicTreeSearch"]
@@ -47,6 +48,7 @@ class DeterministicTreeSearch(Controller):
         return value.reshape((nu,) * self.horizon)
 
     def _decide(self, k, belief) -> Choice:
+        check_belief(belief, self.system.state_dim, f"the belief of its estimator ({type(self.estimator).__name__})")
         x0 = belief.mean()
         values = self.sequence_values(k, x0)
         flat = int(np.argmax(values))

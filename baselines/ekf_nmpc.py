@@ -83,6 +83,7 @@ import contextlib
 import ctypes
 import io
 import itertools
+import math
 import os
 import re
 import signal
@@ -485,6 +486,9 @@ class _EKFNMPCBase(Controller):
         if solver_options is not None and not isinstance(solver_options, Mapping):
             raise TypeError(f"solver_options must be a mapping of CasADi/solver options, "
                             f"got {type(solver_options).__name__}")
+        odd = [k for k in (solver_options or {}) if not isinstance(k, str)]
+        if odd:
+            raise TypeError(f"solver_options must have option names (str) as keys, got {odd[0]!r}")
         self._extra_options = dict(solver_options or {})
         d = system.state_dim
         self._m_sym = ca.SX.sym("m", d)
@@ -1066,6 +1070,12 @@ class EKFBonminNMPC(_EKFNMPCBase):
         of a one-variable MINLP; one more per Bonmin option given only if that one fails)."""
         own = self._solver_plugin_and_options()[1]["bonmin"]
         user = _bonmin_options(self._extra_options)[1]
+        if "time_limit" in user:            # the probe replaces it with its own: checked here
+            limit = user["time_limit"]
+            if (isinstance(limit, bool) or not isinstance(limit, (int, float, np.integer, np.floating))
+                    or not math.isfinite(limit) or limit <= 0):
+                raise ValueError(f"solver_options: 'bonmin.time_limit' must be a positive number of seconds, "
+                                 f"got {limit!r} (Bonmin would fail every solve, and every step fall back)")
         reason = _bonmin_refusal({**own, **user})
         if reason is None:
             return

@@ -16,14 +16,16 @@ __all__ = [
     "check_spd",
     "check_positive_int",
     "check_positive_float",
+    "check_real",
 ]
 
 
 def as_float_array(value, name: str, *, ndim: int | None = None, shape: tuple | None = None,
-                   allow_empty: bool = False) -> np.ndarray:
+                   allow_empty: bool = False, finite: bool = True) -> np.ndarray:
     """Convert ``value`` to a finite float64 array, checking its rank and shape.
 
-    ``shape`` may contain ``None`` for a free axis.
+    ``shape`` may contain ``None`` for a free axis; ``finite=False`` lets NaN and infinity
+    through (for the caller to say what they mean there).
     """
     if isinstance(value, (str, bytes)) or value is None:
         raise TypeError(f"{name} must be an array of numbers, got {type(value).__name__}")
@@ -41,7 +43,8 @@ def as_float_array(value, name: str, *, ndim: int | None = None, shape: tuple | 
             raise ValueError(f"{name} must have shape {want}, got {arr.shape}")
     if not allow_empty and arr.size == 0:
         raise ValueError(f"{name} must not be empty, got shape {arr.shape}")
-    check_finite(arr, name)
+    if finite:
+        check_finite(arr, name)
     return arr
 
 
@@ -109,6 +112,16 @@ def check_positive_int(value, name: str, *, minimum: int = 1) -> int:
     if value < minimum:
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value}")
     return int(value)
+
+
+def check_real(value, name: str) -> float:
+    """Refuse anything but a finite real number (bools and strings included)."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise TypeError(f"{name} must be a real number, got {value!r}")
+    value = float(value)
+    if not np.isfinite(value):
+        raise ValueError(f"{name} must be a finite number, got {value}")
+    return value
 
 
 def check_positive_float(value, name: str, *, strict: bool = True) -> float:

@@ -24,6 +24,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from ._validation import check_positive_int
 from .interface import make_controller
 
 __all__ = ["ControllerCheckError", "check_controller"]
@@ -72,6 +73,9 @@ def _box(system, initial):
             initial = (-np.ones(system.state_dim), np.ones(system.state_dim))
     if isinstance(initial, (UniformBox, GaussianInitial)):
         box = initial
+    elif isinstance(initial, (str, bytes)) or not hasattr(initial, "__len__") or len(initial) != 2:
+        raise TypeError(f"initial must be a UniformBox, a GaussianInitial or (low, high) of the initial "
+                        f"states, got {initial!r}")
     else:
         box = UniformBox(*(np.atleast_1d(b) for b in initial))
     if box.dim != system.state_dim:
@@ -144,7 +148,17 @@ def check_controller(name: str, system=None, reward=None, *, settings: Mapping |
         raise TypeError(f"system and reward must be a System and a Reward or TimeVariantReward (or "
                         f"zero-argument functions returning them), got {type(system).__name__} and "
                         f"{type(reward).__name__}")
+    if settings is not None and not isinstance(settings, Mapping):
+        raise TypeError(f"settings must be a mapping of make_controller's keyword settings, got "
+                        f"{type(settings).__name__}")
     settings = dict(settings or {})
+    check_positive_int(horizon, "horizon")
+    check_positive_int(steps, "steps")
+    if (isinstance(seeds, (str, bytes)) or not hasattr(seeds, "__len__") or len(seeds) != 2
+            or any(isinstance(s, bool) or not isinstance(s, (int, np.integer)) or s < 0 for s in seeds)
+            or seeds[0] == seeds[1]):
+        raise ValueError(f"seeds must be two different non-negative int seeds (the run checked twice and the "
+                         f"run in between), got {seeds!r}")
     box = _box(system, initial)
     from .study.definition import StudyError, _problem_fingerprint
 

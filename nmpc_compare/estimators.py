@@ -58,4 +58,5 @@ class MeasurementBelief(Estimator):
         self._one = _frozen(np.ones(1))
 
     def update(self, k: int, y: np.ndarray) -> GaussianMixture:
-        return GaussianMixture._trusted(self._one, _frozen(np.asarray(y, dtype=float)[None]), self._cov)
+        y = self.system.check_measurement(y, "y")      # (a float (p,) array in a few comparisons)
+        return GaussianMixture._trusted(self._one, _frozen(np.array(y, dtype=float)[None]), self._cov)

@@ -18,6 +18,7 @@ from __future__ import annotations
 import abc
 import inspect
 import math
+import numbers
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -103,6 +104,8 @@ def as_generator(rng) -> np.random.Generator:
     """A Generator from a Generator, a SeedSequence, an int seed, or None (fresh entropy)."""
     if isinstance(rng, np.random.Generator):
         return rng
+    if isinstance(rng, (int, np.integer)) and not isinstance(rng, bool) and rng < 0:
+        raise ValueError(f"rng must be a non-negative int seed (or a Generator, SeedSequence or None), got {rng}")
     if rng is None or isinstance(rng, (np.random.SeedSequence, int, np.integer)) and not isinstance(rng, bool):
         return np.random.default_rng(rng)
     raise TypeError(f"rng must be a numpy Generator, SeedSequence, int seed or None, got {type(rng).__name__}")
@@ -210,6 +213,13 @@ class Controller(abc.ABC):
             if interrupt is not None:    # Ctrl-C inside a C extension's call (CasADi's DM.__array__)
                 raise interrupt from None
             raise
+        if not isinstance(choice, Choice):
+            raise TypeError(f"{self.name}: _decide must return a Choice, got {type(choice).__name__} at step {k}")
+        v = choice.predicted_value
+        if isinstance(v, np.ndarray) and v.ndim == 0 and v.dtype.kind in "iuf":
+            v = v[()]                               # a 0-d array of a number
+        if isinstance(v, (bool, np.bool_)) or not isinstance(v, (numbers.Real, np.floating, np.integer)):
+            raise TypeError(f"{self.name}: the Choice's predicted_value must be a real number, got {v!r} at step {k}")
         if not np.isfinite(choice.predicted_value):
             raise FloatingPointError(f"{self.name}: the predicted value at step {k} is not finite "
                                      f"({choice.predicted_value}); {_where_not_finite(self.system, k, belief)}")

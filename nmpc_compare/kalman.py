@@ -105,7 +105,8 @@ class _KalmanEstimator(Estimator):
     def applied(self, k: int, u) -> None:
         if not self._awaiting_input or k != self._next_k:
             raise RuntimeError(f"{type(self).__name__}: applied({k}) without a preceding update({k})")
-        u = as_float_array(np.atleast_1d(np.asarray(u, dtype=float)), "u", shape=(self.system.input_dim,))
+        u = as_float_array(u, "u", allow_empty=True)       # text and objects refused, naming u
+        u = as_float_array(np.atleast_1d(u), "u", shape=(self.system.input_dim,))
         self._predict(k, u)
         self._check_belief("the prediction from step {} with u = {}", k, u)
         self._next_k = k + 1

@@ -12,13 +12,12 @@ Every operation returns a new object; the arrays are stored read-only.
 
 from __future__ import annotations
 
-import numbers
 from dataclasses import dataclass
 
 import numpy as np
 
 from . import kernels
-from ._validation import as_float_array, check_positive_int, check_spd
+from ._validation import as_float_array, check_positive_int, check_real, check_spd
 
 __all__ = ["GaussianMixture", "DiracMixture", "MixtureFunction", "expectation"]
 
@@ -44,23 +43,14 @@ def _check_density_weights(weights: np.ndarray, name: str) -> None:
         raise ValueError(f"{name} of a density must sum to 1, got {total:.12g}")
 
 
-def _check_real(value, name: str) -> float:
-    """Refuse anything but a finite real number (bools and strings included)."""
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise TypeError(f"{name} must be a real number, got {value!r}")
-    value = float(value)
-    if not np.isfinite(value):
-        raise ValueError(f"{name} must be a finite number, got {value}")
-    return value
-
 
 def _check_points(points, dim: int, name: str) -> np.ndarray:
-    pts = np.asarray(points, dtype=float)
+    pts = as_float_array(points, name)              # text, objects and NaN refused, naming it
     if pts.ndim == 1 and dim is not None:
         pts = pts[None, :] if pts.shape[0] == dim else pts
     if pts.ndim != 2 or pts.shape[1] != dim:
         raise ValueError(f"{name} must have shape (M, {dim}) (or ({dim},) for one point), got {np.shape(points)}")
-    return as_float_array(pts, name)
+    return pts
 
 
 @dataclass(frozen=True, eq=False)
@@ -152,7 +142,7 @@ class GaussianMixture:
 
     def as_function(self, scale: float = 1.0) -> "MixtureFunction":
         """This density times ``scale`` (a finite real number) as a (signed) mixture function."""
-        scale = _check_real(scale, "scale")
+        scale = check_real(scale, "scale")
         return MixtureFunction(gm_weights=scale * self.weights, gm_means=self.means, gm_covs=self.covs)
 
 
@@ -270,7 +260,7 @@ class MixtureFunction:
 
     def scaled(self, factor: float) -> "MixtureFunction":
         """factor * g, for a finite real number factor."""
-        factor = _check_real(factor, "factor")
+        factor = check_real(factor, "factor")
         return MixtureFunction(gm_weights=factor * self.gm_weights, gm_means=self.gm_means,
                                gm_covs=self.gm_covs, dm_weights=factor * self.dm_weights,
                                dm_points=self.dm_points, dim=self.dim, validate=False)

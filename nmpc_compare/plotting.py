@@ -13,9 +13,12 @@ import matplotlib
 
 matplotlib.use("Agg")
 
+import numbers  # noqa: E402
+
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from ._validation import check_positive_int, check_real  # noqa: E402
 from .mixtures import GaussianMixture, MixtureFunction  # noqa: E402
 
 __all__ = ["plot_reward", "default_range"]
@@ -33,7 +36,12 @@ def _as_function(function) -> MixtureFunction:
 
 
 def _check_range(value, name: str) -> tuple[float, float]:
-    lo, hi = (float(v) for v in value)
+    if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != 2:
+        raise ValueError(f"{name} must be (low, high), got {value!r}")
+    try:
+        lo, hi = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be (low, high) of numbers, got {value!r}") from None
     if not (np.isfinite(lo) and np.isfinite(hi) and hi > lo):
         raise ValueError(f"{name} must be (low, high) with finite low < high, got {value!r}")
     return lo, hi
@@ -89,6 +97,18 @@ def plot_reward(function, ax=None, x_range=None, alpha_range=None, *,
         labels = tuple(f"x_{i + 1}" for i in range(g.dim))
     elif isinstance(labels, str) or len(labels) < g.dim:
         raise ValueError(f"labels must name each of the function's {g.dim} coordinate(s), got {labels!r}")
+    check_positive_int(resolution, "resolution", minimum=2)
+    if not (isinstance(levels, numbers.Integral) and not isinstance(levels, bool) and levels >= 1) and not (
+            hasattr(levels, "__len__") and not isinstance(levels, (str, bytes)) and len(levels) >= 1):
+        raise ValueError(f"levels must be a number of contour levels >= 1 or a sequence of levels, got {levels!r}")
+    if wall is not None:
+        wall = check_real(wall, "wall")
+    if ax is not None:
+        from matplotlib.axes import Axes
+        if not isinstance(ax, Axes):
+            raise TypeError(f"ax must be a matplotlib Axes, got {type(ax).__name__}")
+        if kind == "surface" and getattr(ax, "name", None) != "3d":
+            raise ValueError("ax must be a 3-D Axes (projection='3d') for kind='surface'")
     x_lo, x_hi = _check_range(default_range(g, 0) if x_range is None else x_range, "x_range")
     xs = np.linspace(x_lo, x_hi, resolution)
 

@@ -44,6 +44,16 @@ def _call_sym(fn, *args):
         return fn(*args[: _arity(fn)])
 
 
+def _time_step(k) -> int:
+    """``k`` if it is a time step (a non-negative integer), else ValueError naming it: a
+    time-variant model would be evaluated at k = NaN or 1.5 without complaint."""
+    if type(k) is int and k >= 0:            # the common case, in a hot path
+        return k
+    if isinstance(k, np.integer) and k >= 0:
+        return int(k)
+    raise ValueError(f"k must be a non-negative integer time step, got {k!r}")
+
+
 def _evaluate_symbolic(fn, name: str, called_with: str, *args, column: bool = True):
     """The user's callable ``name`` on the symbols ``args`` as one SX (a column from a list or
     tuple of entries if ``column``); ValueError in one line naming it if it raises."""
@@ -97,15 +107,11 @@ def _duplicate_pairs(arr: np.ndarray) -> list:
 def _validate_inputs(inputs) -> np.ndarray:
     if isinstance(inputs, (str, bytes)) or inputs is None:
         raise TypeError(f"inputs must be an array of input values (|U|,) or (|U|, m), got {type(inputs).__name__}")
-    try:
-        arr = np.asarray(inputs, dtype=float)
-    except (TypeError, ValueError) as exc:     # strings, ragged rows, objects
-        raise TypeError(f"inputs must be an array of numbers (|U|,) or (|U|, m) ({exc})") from None
+    arr = as_float_array(inputs, "inputs", allow_empty=True)   # text, ragged rows, objects, NaN refused
     if arr.ndim == 1:
         arr = arr[:, None]
     if arr.ndim != 2:
         raise ValueError(f"inputs must have shape (|U|,) or (|U|, m), got {np.shape(inputs)}")
-    arr = as_float_array(arr, "inputs", allow_empty=True)
     if arr.shape[0] == 0 or arr.shape[1] == 0:
         raise ValueError("inputs must hold at least one input value (the input set U is empty)")
     if arr.shape[0] == 1 and arr.shape[1] > 1:
@@ -392,6 +398,7 @@ class System:
 
     def _eval(self, key, x, u, k):
         """Evaluate function ``key`` at broadcast (x, u) -> (*batch, rows, cols)."""
+        k = _time_step(k)
         x = np.asarray(x, dtype=float)
         u = np.asarray(u, dtype=float)
         sx, su = x.shape, u.shape
@@ -417,6 +424,7 @@ class System:
         """Q_k(x, u) for x (..., d), u (..., m), broadcast -> (..., d, d)."""
         q = self._fns["Q_const"]
         if q is not None:   # one read-only broadcast view per pair of (x, u) shapes, made once
+            _time_step(k)
             shapes = (np.shape(x), np.shape(u))
             views = self._fns["Q_views"]
             view = views.get(shapes)     # one lookup: a pair of shapes seen before was checked
@@ -436,6 +444,7 @@ class System:
 
     def measure_mean(self, x, k: int = 0) -> np.ndarray:
         """h_k(x) for x (..., d) -> (..., p)."""
+        k = _time_step(k)
         x = np.asarray(x, dtype=float)
         sx = x.shape
         if not sx or sx[-1] != self.state_dim:
@@ -449,6 +458,7 @@ class System:
 
     def measurement_jacobian(self, x, k: int = 0) -> np.ndarray:
         """dh_k/dx at one state x (d,) -> (p, d)."""
+        k = _time_step(k)
         x = np.asarray(x, dtype=float)
         if x.shape != (self.state_dim,):
             raise ValueError(f"x must have shape ({self.state_dim},) (one state), got {x.shape}")
@@ -475,7 +485,7 @@ class System:
 
     def input_index(self, u) -> int:
         """Index of input value u in U; ValueError if u is not a member."""
-        u = np.atleast_1d(np.asarray(u, dtype=float))
+        u = np.atleast_1d(as_float_array(u, "input", allow_empty=True))
         if u.shape != (self.input_dim,):
             raise ValueError(f"input must have shape ({self.input_dim},) (one value of U), got {u.shape}")
         hits = np.flatnonzero(np.all(np.isclose(self.inputs, u[None, :], rtol=0, atol=INPUT_ATOL), axis=1))

@@ -378,8 +378,27 @@ class HybridTransition:
             batch = predict_online(self.system, self.placement, w, m, c, self.system.inputs, k)
         if not np.isfinite(batch.lost_mass) or batch.lost_mass >= 1.0 - 1e-12:
             raise ValueError("the density has no mass on the Dirac points (it lies off the grid)")
+        if not (np.all(np.isfinite(batch.means)) and np.all(np.isfinite(batch.covs))):
+            raise FloatingPointError(self._where_not_finite(density, k))
         return [Prediction(GaussianMixture(batch.weights, batch.means[j], batch.covs[j], validate=False),
                            float(batch.lost_mass)) for j in range(self.system.n_inputs)]
+
+    def _where_not_finite(self, density: GaussianMixture, k: int) -> str:
+        """The first Dirac point of the prediction (error path) where a(x, u) or Q(x, u) is not finite."""
+        if isinstance(self.placement, FixedGrid):
+            points = self.placement.points
+        else:                                   # placed on the density's moments, as predict_online
+            points = self.placement.place(*kernels.gm_moments(density.weights, density.means, density.covs))[0]
+        for u in self.system.inputs:
+            for what, fn in (("a(x, u)", self.system.mean_next), ("Q(x, u)", self.system.process_cov)):
+                with np.errstate(all="ignore"):
+                    value = fn(points, u, k)
+                bad = ~np.isfinite(value.reshape(len(points), -1)).all(axis=1)
+                if bad.any():
+                    return (f"the system's {what} is {value[bad][0].tolist()} at the Dirac point x = "
+                            f"{points[bad][0].tolist()} (u = {u.tolist()}, k = {k}): the density's spread "
+                            f"reaches where the model is not defined")
+        return "the prediction is not finite (a(x, u) and Q(x, u) are finite at its Dirac points)"
 
     def predict(self, density: GaussianMixture, u, k: int = 0) -> Prediction:
         """Predicted density for one input value u (a member of U)."""

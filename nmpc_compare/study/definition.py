@@ -166,6 +166,10 @@ class ControllerSpec:
             raise TypeError(f"controller name must be a non-empty string, got {self.name!r}")
         if not isinstance(self.settings, Mapping):
             raise TypeError(f"settings of controller {self.name!r} must be a mapping, got {type(self.settings).__name__}")
+        odd = [k for k in self.settings if not isinstance(k, str)]
+        if odd:             # keyword arguments of the controller's factory
+            raise TypeError(f"settings of controller {self.name!r} must have setting names (str) as keys, "
+                            f"got {odd[0]!r}")
         # numpy arrays and scalars as the lists and numbers they hold (a prior's mean and
         # covariance are naturally arrays; study.json stores them as lists either way)
         object.__setattr__(self, "settings", _without_numpy(self.settings))
@@ -394,8 +398,15 @@ class Study:
     source: str | None = field(default=None, compare=False)
 
     def __post_init__(self):
-        if not isinstance(self.experiment, str) or not self.experiment or "/" in self.experiment:
-            raise ValueError(f"experiment must be a non-empty name without '/', got {self.experiment!r}")
+        if (not isinstance(self.experiment, str) or not self.experiment.strip() or "/" in self.experiment
+                or "\\" in self.experiment or self.experiment in (".", "..")
+                or not self.experiment.isprintable() or self.experiment != self.experiment.strip()):
+            # the CLI's default output directory is out/EXPERIMENT
+            raise ValueError(f"experiment must be a non-empty printable name without '/', '\\' or outer "
+                             f"spaces, and not '.' or '..', got {self.experiment!r}")
+        if self.source is not None and not isinstance(self.source, str):
+            raise TypeError(f"source must be a registered experiment's name or a study file's path (str), "
+                            f"got {type(self.source).__name__}")
         for name in ("system", "reward"):
             value = getattr(self, name)
             if not callable(value):
@@ -407,6 +418,13 @@ class Study:
         if isinstance(self.controllers, (str, bytes)) or not hasattr(self.controllers, "__iter__"):
             raise TypeError("controllers must be a sequence of names, (name, settings) pairs, "
                             "(name, settings, label) triples or ControllerSpecs")
+        if isinstance(self.controllers, (Mapping, set, frozenset)):
+            # a mapping iterates over its keys alone (the settings would be lost), and a set in no
+            # fixed order (the first controller is the default baseline)
+            pairs = " (list(controllers.items()) of a {name: settings} dict)" if isinstance(self.controllers, Mapping) else ""
+            raise TypeError(f"controllers must be a sequence (list or tuple) of names, (name, settings) pairs, "
+                            f"(name, settings, label) triples or ControllerSpecs{pairs}, got a "
+                            f"{type(self.controllers).__name__}")
         specs = tuple(_as_spec(c) for c in self.controllers)
         if not specs:
             raise ValueError("controllers must name at least one controller")
@@ -436,7 +454,7 @@ class Study:
         for s in self.controllers:
             if s.label == label:
                 return s
-        raise KeyError(label)
+        raise KeyError(f"no controller labelled {label!r} in the study; its labels: {', '.join(self.labels)}")
 
     def replace(self, **changes) -> "Study":
         """A new study with some fields changed (validated again).
@@ -872,6 +890,8 @@ class RunNoise:
 
 def run_noise(study: Study, run: int, state_dim: int, measurement_dim: int) -> RunNoise:
     """The initial state, the noise sequences and the controller's seed of run ``run``."""
+    if isinstance(run, bool) or not isinstance(run, (int, np.integer)) or run < 0:
+        raise ValueError(f"run must be a non-negative integer (a run's number), got {run!r}")
     ss = run_seed_sequence(study.seed, run)
     x0 = study.initial.sample(np.random.default_rng(_child(ss, 0)))
     w = np.random.default_rng(_child(ss, 1)).standard_normal((study.steps, state_dim))

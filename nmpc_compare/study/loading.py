@@ -36,7 +36,10 @@ def _registered() -> dict:
         raise StudyError(str(exc)) from None
 
 
-def _study_from_module(module, where: str) -> Study:
+def _study_from_module(module, where: str, path: str | None = None) -> Study:
+    """The study a module defines; ``path``: the user's study file it was loaded from (whose
+    ``make_study()`` raising is the user's error, said in one line naming the file's line;
+    a registered experiment's is this package's, with its traceback)."""
     # A make_study imported from elsewhere (say, to build on a registered experiment) does not
     # hide the file's own ``study``; a file that defines both is ambiguous.
     make = getattr(module, "make_study", None)
@@ -46,7 +49,14 @@ def _study_from_module(module, where: str) -> Study:
     if hasattr(module, "study"):
         study = module.study
     elif make is not None:
-        study = make()
+        if path is None:
+            study = make()
+        else:
+            try:
+                study = make()
+            except (Exception, SystemExit) as exc:
+                raise StudyError(f"the study file {path}: make_study() raised{_where_in(exc, path)}: "
+                                 f"{_one_line(exc)}") from exc
     else:
         raise StudyError(f"{where} defines neither a module-level 'study' nor a 'make_study()' function")
     if not isinstance(study, Study):
@@ -114,13 +124,24 @@ def _import_file(path: str):
             sys.modules[name] = loaded
         else:
             del sys.modules[name]
-        if not isinstance(exc, Exception):  # Ctrl-C and the like go on as they are
+        if not isinstance(exc, (Exception, SystemExit)):  # Ctrl-C and the like go on as they are
             raise
         # one line for the command line: the error and where in the study file it arose
-        where = [f for f in traceback.extract_tb(exc.__traceback__) if os.path.abspath(f.filename) == path]
-        at = f" (line {where[-1].lineno})" if where else ""
-        raise StudyError(f"the study file {path} failed to load{at}: {type(exc).__name__}: {exc}") from exc
+        raise StudyError(f"the study file {path} failed to load{_where_in(exc, path)}: {_one_line(exc)}") from exc
     return module
+
+
+def _where_in(exc: BaseException, path: str) -> str:
+    """" (line N)" of the last frame of ``exc``'s traceback in the file ``path``, or ""."""
+    where = [f for f in traceback.extract_tb(exc.__traceback__) if os.path.abspath(f.filename) == path]
+    return f" (line {where[-1].lineno})" if where else ""
+
+
+def _one_line(exc: BaseException) -> str:
+    """The exception's type and message on one line (a study file calling sys.exit says so)."""
+    if isinstance(exc, SystemExit):
+        return f"it called sys.exit({exc.code!r})"
+    return " ".join(f"{type(exc).__name__}: {exc}".split())
 
 
 def load_experiment(source: str) -> Study:
@@ -144,7 +165,7 @@ def load_experiment(source: str) -> Study:
         path = os.path.abspath(source)
         if not os.path.isfile(path):
             raise StudyError(f"no study file {source!r}")
-        study = _study_from_module(_import_file(path), source)
+        study = _study_from_module(_import_file(path), source, path)
         return study.replace(source=path)
     known = ", ".join(sorted(EXPERIMENTS)) or "none"
     raise StudyError(f"unknown experiment {source!r}; registered: {known} (or give the path of a .py file)")

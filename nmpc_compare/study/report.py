@@ -33,6 +33,7 @@ import numpy as np
 from .definition import ControllerSpec, StudyError, initial_from_description
 from .statistics import StudyStatistics, study_statistics
 from .._files import atomic_write, dumps_strict
+from .._validation import check_positive_int
 from .figures import (_draw, _draw_value_function, _example_run, _fig_differences, _fig_reward, _fig_step_reward,
                       _fig_trajectories, _one_line, _trajectory_box, reward_peaks)
 from .store import MANIFEST, ResultStore, atomic_write_text
@@ -648,6 +649,11 @@ def write_report(out, *, study=None, command: str | None = None, workers: int = 
     if getattr(multiprocessing.current_process(), "_inheriting", False):
         from .execution import _GUARD_HINT     # a worker re-importing the main script
         raise RuntimeError(f"write_report was called while a worker process was starting: {_GUARD_HINT}")
+    from .definition import Study
+    if study is not None and not isinstance(study, Study):
+        hint = " (load it with load_experiment(...))" if isinstance(study, (str, os.PathLike)) else ""
+        raise TypeError(f"study must be a Study or None, got {type(study).__name__}{hint}")
+    check_positive_int(workers, "workers")
     store = ResultStore(out)
     store.manifest()                    # a directory without a study is refused, not created
     dest = store.root if to is None else _report_destination(store, to)
@@ -689,6 +695,13 @@ def _write_report(out, study, command, workers, dest) -> StudyStatistics:
     manifest = ResultStore(out).manifest()
     if command is None:
         command = manifest.get("command")
+    try:
+        other = study is not None and not _same_problem(manifest, study)
+    except Exception:       # a system or reward that cannot be built: said below, as for a loaded study
+        other = False
+    if other:               # its reward and value-function figures would be drawn next to runs of another problem
+        raise StudyError(f"the study given to write_report has another system or reward than the one the runs "
+                         f"in {root} were stored for; pass that study, or none (its study file is loaded)")
     summary = summary_dict(definition, stats)
     # a directory other than ``out`` is cleared of stale figures only if it held a report: a
     # figure-named file in any other one is not this package's to delete

@@ -33,6 +33,8 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from scipy import stats
 
+from .._validation import as_float_array
+
 __all__ = ["ControllerStats", "TestResult", "PairedComparison", "StudyStatistics", "holm",
            "paired_comparison", "controller_stats", "study_statistics", "runs_frame"]
 
@@ -197,9 +199,13 @@ def _ratio_ci(xa: np.ndarray, xb: np.ndarray, ratio: float, mean_b: float, scale
 
 def paired_comparison(a: str, b: str, xa, xb) -> PairedComparison:
     """Compare the paired samples xa (a's run rewards) and xb (b's) of equal length."""
-    xa, xb = np.asarray(xa, dtype=float), np.asarray(xb, dtype=float)
+    xa, xb = (as_float_array(x, name, allow_empty=True, finite=False) for x, name in ((xa, "xa"), (xb, "xb")))
     if xa.shape != xb.shape or xa.ndim != 1:
         raise ValueError(f"xa and xb must be paired 1-D samples of equal length, got {xa.shape} and {xb.shape}")
+    for x, name in ((xa, "xa"), (xb, "xb")):
+        if not np.all(np.isfinite(x)):
+            raise ValueError(f"{name} must be finite; entry {int(np.flatnonzero(~np.isfinite(x))[0])} is {x[~np.isfinite(x)][0]} "
+                             f"(a failed run's NaN in runs_frame()? compare the runs both completed)")
     diff = xa - xb
     n = diff.size
     nan = float("nan")

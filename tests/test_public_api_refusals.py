@@ -1,0 +1,261 @@
+"""Bad input to the public API is refused naming the argument (a fuzzing audit of the public
+API found each of these accepted silently, or failing deep inside numpy, CasADi or Bonmin)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from nmpc_compare import GaussianMixture, HybridTransition, MixtureFunction, System, make_controller
+from nmpc_compare.estimators import MeasurementBelief
+from nmpc_compare.examples.robot_wall import robot_wall_reward, robot_wall_system
+from nmpc_compare.interface import Choice, Controller
+from nmpc_compare.study import ControllerSpec, Study, UniformBox, paired_comparison, run_noise
+
+
+def _cli(*args, cwd):
+    return subprocess.run([sys.executable, "-m", "nmpc_compare.cli", *args], capture_output=True, text=True,
+                          cwd=cwd, timeout=300)
+
+
+# ------------------------------------------------------------------------------ study files
+@pytest.mark.parametrize("body, said", [
+    ('def make_study():\n    raise RuntimeError("boom")\n', "make_study() raised (line 2): RuntimeError: boom"),
+    ("import sys\nsys.exit(3)\n", "failed to load (line 2): it called sys.exit(3)"),
+])
+def test_a_study_file_that_raises_in_make_study_or_exits_gets_one_line_and_status_2(tmp_path, body, said):
+    (tmp_path / "s.py").write_text(body)
+    for command in (["run", "s.py", "--out", str(tmp_path / "out")], ["accuracy", "s.py"]):
+        done = _cli(*command, cwd=tmp_path)
+        assert done.returncode == 2, done.stderr
+        assert "Traceback" not in done.stderr and len(done.stderr.strip().splitlines()) == 1, done.stderr
+        assert said in done.stderr
+
+
+def _study(**changes):
+    fields = dict(experiment="x", system=robot_wall_system, reward=robot_wall_reward,
+                  initial=UniformBox([0.0, 0.0], [1.0, 1.0]), controllers=["deterministic"])
+    return Study(**{**fields, **changes})
+
+
+def test_controllers_given_as_a_dict_or_set_are_refused_not_stripped_of_their_settings():
+    with pytest.raises(TypeError, match=r"list\(controllers.items\(\)\)"):
+        _study(controllers={"stochastic-tree": {"points_per_axis": 3}})
+    with pytest.raises(TypeError, match="got a set"):
+        _study(controllers={"deterministic", "stochastic-tree"})
+    assert dict(_study(controllers=list({"stochastic-tree": {"points_per_axis": 3}}.items()))
+                .controllers[0].settings) == {"points_per_axis": 3}
+
+
+@pytest.mark.parametrize("name", ["..", ".", "a\nb", " x", "a\\b"])
+def test_an_experiment_name_that_is_no_directory_name_is_refused(name):
+    with pytest.raises(ValueError, match="experiment must be"):
+        _study(experiment=name)
+
+
+def test_a_study_source_and_setting_names_of_other_types_are_refused():
+    with pytest.raises(TypeError, match="source must be"):
+        _study(source=5)
+    with pytest.raises(TypeError, match="setting names"):
+        ControllerSpec("deterministic", {1: 2})
+
+
+def test_run_noise_and_spec_name_what_is_wrong():
+    study = _study()
+    for run in (-1, 1.5, "0", True):
+        with pytest.raises(ValueError, match="run must be a non-negative integer"):
+            run_noise(study, run, 2, 2)
+    with pytest.raises(KeyError, match="no controller labelled 'nope'.*deterministic"):
+        study.spec("nope")
+
+
+# ------------------------------------------------------------------------------ controllers
+def test_ekf_bonmin_refuses_a_time_limit_that_would_fail_every_solve():
+    system, reward = robot_wall_system(), robot_wall_reward()
+    for limit in ("5", -1.0, 0.0, float("nan"), True):
+        with pytest.raises(ValueError, match="'bonmin.time_limit' must be a positive number"):
+            make_controller("ekf-bonmin", system, reward, horizon=2, solver_options={"bonmin.time_limit": limit})
+    with pytest.raises(TypeError, match="option names"):
+        make_controller("ekf-ipopt", system, reward, horizon=2, solver_options={1: 2})
+    ctrl = make_controller("ekf-bonmin", system, reward, horizon=2, solver_options={"bonmin.time_limit": 5})
+    ctrl.reset(0)
+    assert not ctrl.step(0, np.array([3.0, 0.3])).fell_back          # a valid one still solves
+
+
+def test_a_negative_seed_is_refused_naming_it():
+    ctrl = make_controller("stochastic-tree", robot_wall_system(), robot_wall_reward(), horizon=2)
+    with pytest.raises(ValueError, match="rng must be a non-negative int seed"):
+        ctrl.reset(-1)
+
+
+class _Returns(Controller):
+    name = "returns"
+
+    def __init__(self, system, reward, value, **kwargs):
+        super().__init__(system, reward, **kwargs)
+        self.value = value
+
+    def _decide(self, k, belief):
+        return self.value
+
+
+@pytest.mark.parametrize("value, said", [
+    (Choice(input_index=0, predicted_value=np.array([1.0])), "predicted_value must be a real number"),
+    (Choice(input_index=0, predicted_value=None), "predicted_value must be a real number"),
+    (Choice(input_index=0, predicted_value="1"), "predicted_value must be a real number"),
+    (1, "_decide must return a Choice, got int"),
+])
+def test_the_choice_of_a_users_controller_is_checked(value, said):
+    ctrl = _Returns(robot_wall_system(), robot_wall_reward(), value, horizon=2)
+    ctrl.reset(0)
+    with pytest.raises(TypeError, match=said):
+        ctrl.step(0, np.array([3.0, 0.3]))
+    ok = _Returns(robot_wall_system(), robot_wall_reward(), Choice(input_index=1, predicted_value=np.array(2.0)),
+                  horizon=2)
+    ok.reset(0)
+    assert ok.step(0, np.array([3.0, 0.3])).predicted_value == 2.0        # a 0-d array of a number
+
+
+class _Measurement:
+    sequential = False
+
+    def reset(self, rng):
+        pass
+
+    def update(self, k, y):
+        return np.asarray(y)            # the measurement itself, not a belief
+
+    def applied(self, k, u):
+        pass
+
+
+def test_the_deterministic_controller_checks_its_estimators_belief():
+    ctrl = make_controller("deterministic", robot_wall_system(), robot_wall_reward(), horizon=2,
+                           estimator=_Measurement())
+    ctrl.reset(0)
+    with pytest.raises(TypeError, match=r"belief of its estimator \(_Measurement\) must be a GaussianMixture"):
+        ctrl.step(0, np.array([3.0, 0.3]))
+
+
+def test_the_measurement_belief_checks_its_measurement_and_keeps_its_own_copy():
+    belief = MeasurementBelief(robot_wall_system())
+    with pytest.raises(ValueError, match=r"y must have shape \(2,\)"):
+        belief.update(0, [1.0])
+    with pytest.raises(ValueError, match="y must be finite"):
+        belief.update(0, [np.nan, 0.0])
+    y = np.array([3.0, 0.3])
+    b = belief.update(0, y)
+    y[0] = 99.0                         # the caller's array, changed afterwards
+    np.testing.assert_array_equal(b.means, [[3.0, 0.3]])
+
+
+# ------------------------------------------------------------------------------ models
+def _sqrt_system():
+    return System(dynamics=lambda x, u: ca.vertcat(ca.sqrt(x[0]), x[1] + u), state_dim=2,
+                  inputs=[-0.2, 0.0, 0.2], process_noise=0.01 * np.eye(2), measurement_noise=np.eye(2))
+
+
+def test_a_prediction_through_a_model_undefined_at_its_dirac_points_is_refused_naming_one():
+    with np.errstate(invalid="ignore"):
+        with pytest.raises(FloatingPointError, match=r"a\(x, u\) is \[nan, .*\] at the Dirac point x = \[-"):
+            HybridTransition(_sqrt_system()).predict(GaussianMixture.gaussian([0.1, 0.0], np.eye(2)), [0.2])
+    far = HybridTransition(_sqrt_system()).predict(GaussianMixture.gaussian([4.0, 0.0], 0.01 * np.eye(2)), [0.2])
+    assert far.density.mean()[0] == pytest.approx(2.0, abs=0.01)     # where it is defined: sqrt(4)
+
+
+@pytest.mark.parametrize("call", [
+    lambda: GaussianMixture.gaussian([0, 0], np.eye(2)).pdf(["0", "0"]),
+    lambda: System(dynamics=lambda x, u: x + u, state_dim=1, inputs=["0.1", "0.2"], process_noise=[[1.0]],
+                   measurement_noise=[[1.0]]),
+    lambda: robot_wall_system().input_index("0.2"),
+    lambda: GaussianMixture.gaussian([0, 0], np.eye(2)).pdf("ab"),
+])
+def test_numbers_given_as_text_are_refused_naming_the_argument(call):
+    with pytest.raises(TypeError, match="must be an array of numbers"):
+        call()
+
+
+def test_a_time_step_that_is_not_a_non_negative_integer_is_refused_by_the_models_methods():
+    tv = System(dynamics=lambda x, u, k: x + u * k, state_dim=1, inputs=[-1.0, 1.0], process_noise=[[0.1]],
+                measurement_noise=[[0.1]], time_variant=True)
+    for k in (float("nan"), 1.5, -1, True, None, "a"):
+        for call in (lambda: tv.mean_next([1.0], [1.0], k), lambda: tv.process_cov([1.0], [1.0], k),
+                     lambda: tv.jacobian_x([1.0], [1.0], k), lambda: tv.measure_mean([1.0], k)):
+            with pytest.raises(ValueError, match="k must be a non-negative integer time step"):
+                call()
+    assert tv.mean_next([1.0], [1.0], np.int64(2)) == pytest.approx([3.0])
+
+
+# ------------------------------------------------------------------------------ statistics and tools
+def test_paired_comparison_names_a_failed_runs_nan():
+    with pytest.raises(ValueError, match="xa must be finite; entry 1 is nan.*failed run"):
+        paired_comparison("a", "b", [1.0, np.nan, 2.0], [1.0, 1.5, 1.0])
+    with pytest.raises(ValueError, match="xb must be finite; entry 2 is inf"):
+        paired_comparison("a", "b", [1.0, 2.0, 2.0], [1.0, 1.5, np.inf])
+
+
+@pytest.mark.parametrize("kwargs, error, said", [
+    ({"steps": 0}, ValueError, "steps must be an integer >= 1"),
+    ({"steps": 1.5}, TypeError, "steps must be an integer"),
+    ({"seeds": (1,)}, ValueError, "seeds must be two different"),
+    ({"seeds": (3, 3)}, ValueError, "seeds must be two different"),
+    ({"seeds": 5}, ValueError, "seeds must be two different"),
+    ({"settings": [1]}, TypeError, "settings must be a mapping"),
+    ({"initial": "box"}, TypeError, "initial must be a UniformBox"),
+])
+def test_check_controller_refuses_bad_arguments_naming_them(kwargs, error, said):
+    from nmpc_compare.checker import check_controller
+    with pytest.raises(error, match=said):
+        check_controller("deterministic", **kwargs)
+
+
+@pytest.mark.parametrize("kwargs, error, said", [
+    ({"resolution": 1}, ValueError, "resolution must be an integer >= 2"),
+    ({"levels": -1}, ValueError, "levels must be"),
+    ({"ax": 5}, TypeError, "ax must be a matplotlib Axes"),
+    ({"x_range": 5}, ValueError, r"x_range must be \(low, high\)"),
+    ({"x_range": (1, 2, 3)}, ValueError, r"x_range must be \(low, high\)"),
+    ({"wall": "x"}, TypeError, "wall must be a real number"),
+    ({"wall": float("nan")}, ValueError, "wall must be a finite number"),
+])
+def test_plot_reward_refuses_bad_arguments_naming_them(kwargs, error, said):
+    from nmpc_compare.plotting import plot_reward
+    with pytest.raises(error, match=said):
+        plot_reward(robot_wall_reward().stage(0).state, **kwargs)
+
+
+def test_plot_reward_needs_a_3d_axes_for_a_surface():
+    import matplotlib.pyplot as plt
+    from nmpc_compare.plotting import plot_reward
+    fig, ax = plt.subplots()
+    try:
+        with pytest.raises(ValueError, match="3-D Axes"):
+            plot_reward(robot_wall_reward().stage(0).state, ax=ax, kind="surface")
+    finally:
+        plt.close(fig)
+
+
+def test_write_report_refuses_a_study_of_another_problem_and_bad_workers(tmp_path):
+    from nmpc_compare.study import run_study, write_report
+    study = _study(runs=2, steps=2, seed=1)
+    run_study(study, tmp_path / "s", workers=1)
+    other = study.replace(reward=_other_reward)
+    with pytest.raises(Exception, match="another system or reward"):
+        write_report(tmp_path / "s", study=other)
+    with pytest.raises(TypeError, match="study must be a Study or None, got str"):
+        write_report(tmp_path / "s", study="robot-wall")
+    for workers in (0, "a"):
+        with pytest.raises((TypeError, ValueError), match="workers must be an integer"):
+            write_report(tmp_path / "s", workers=workers)
+    write_report(tmp_path / "s", study=study)                        # its own study draws its figures
+    assert os.path.exists(tmp_path / "s" / "reward.png")
+
+
+def _other_reward():
+    from nmpc_compare import Reward
+    return Reward(MixtureFunction(gm_weights=[1.0], gm_means=[[3.0, 0.0]], gm_covs=[np.eye(2)]))
