@@ -14,7 +14,7 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["gm_sum", "grid_sum"]
+__all__ = ["gm_sum", "grid_sum", "shifted_log_pairwise_2d"]
 
 
 def _jit(**options):
@@ -191,3 +191,60 @@ def grid_sum(means, first, spacing, sizes, half_inv_var, log_c, weights, window)
             for e in range(a, last):
                 pre[e + 1] = pre[e] * f[offsets[e] + idx[e]]
     return out
+
+
+@_jit(nogil=True)
+def shifted_log_pairwise_2d(points, means, a00, a10, a11, logdet, const, log_w):  # pragma: no cover
+    """The first half of ``kernels.log_weighted_pairwise`` in the plane, fused into one pass.
+
+    points (B, L, 2), means (B, K, 2); the inverse Cholesky factors' entries a00, a10, a11 and
+    the log-determinants (Bc, Kc) with Bc in {1, B}, Kc in {1, K} (broadcast); const = 2 log 2 pi;
+    log_w (B, K). Returns s (B, K, L) = log N(points_l; means_k, C_k) + log_w_k - shift_l and
+    shift (B, 1, L), the largest of those sums over k (0 where it is not finite). Every value is
+    computed with the same operations in the same order as numpy's ``log_normal_pairwise``
+    (``_maha_coords``), ``logk + log_w``, ``np.max`` and the shift, so the results are the same
+    to the last bit; the exponential and the sums stay with numpy (whose exp this is not).
+    """
+    B, L, _ = points.shape
+    K = means.shape[1]
+    Bc, Kc = a00.shape
+    s = np.empty((B, K, L))
+    shift = np.empty((B, 1, L))
+    for b in range(B):
+        bc = b if Bc > 1 else 0
+        for k in range(K):
+            kc = k if Kc > 1 else 0
+            i00 = a00[bc, kc]
+            i10 = a10[bc, kc]
+            i11 = a11[bc, kc]
+            ld = logdet[bc, kc]
+            lw = log_w[b, k]
+            m0 = means[b, k, 0]
+            m1 = means[b, k, 1]
+            for l in range(L):
+                d0 = points[b, l, 0] - m0
+                d1 = points[b, l, 1] - m1
+                z0 = i00 * d0
+                out = z0 * z0
+                z1 = i10 * d0
+                z1 = z1 + i11 * d1
+                out = out + z1 * z1
+                out = out + ld
+                out = out + const
+                out = out * -0.5
+                v = out + lw
+                s[b, k, l] = v
+                if k == 0:
+                    shift[b, 0, l] = v
+                else:                          # np.maximum: NaN propagates
+                    top = shift[b, 0, l]
+                    if not (top >= v or math.isnan(top)):
+                        shift[b, 0, l] = v
+        for l in range(L):
+            top = shift[b, 0, l]
+            if not math.isfinite(top):
+                top = 0.0
+                shift[b, 0, l] = 0.0
+            for k in range(K):
+                s[b, k, l] = s[b, k, l] - top
+    return s, shift

@@ -285,9 +285,9 @@ def predict_batch(system: System, w, m, c, points, log_omega, inputs, k: int = 0
     weights (points (L, d) and log_omega (L,) for one set of points, as on a FixedGrid); inputs (U, m).
     Only the shape of log_omega is checked: this is the hot path.
     """
-    logk = kernels.log_normal_pairwise(points, m, c)                         # (..., K, L)
     with np.errstate(divide="ignore"):
-        log_f = kernels.log_weighted_sum_exp(logk, np.log(w)[..., :, None], axis=-2)   # (..., L)
+        log_w = np.log(w)
+    log_f = kernels.log_weighted_pairwise(points, m, c, log_w)                      # (..., L)
     log_omega = np.asarray(log_omega)
     if log_omega.shape != points.shape[:-1]:
         raise ValueError(f"log_omega must have the points' shape without their last axis, "

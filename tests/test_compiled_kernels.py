@@ -93,3 +93,38 @@ def test_a_separable_grid_sum_with_a_diagonal_covariance_per_mean_equals_the_poi
     np.testing.assert_allclose(kern.with_variances(means[:-1], same[:-1]), plain(means[:-1]), rtol=1e-12, atol=0)
     with pytest.raises(TypeError, match="with_variances"):
         kern(means)
+
+
+def _planar_cov(rng, thin=False):
+    q, _ = np.linalg.qr(rng.standard_normal((2, 2)))
+    c = (q * (rng.uniform(1e-6, 1e-4, 2) if thin else rng.uniform(0.05, 2.0, 2))) @ q.T
+    return 0.5 * (c + c.T)
+
+
+@pytest.mark.parametrize("shared", [False, True])
+def test_the_fused_planar_level_kernel_is_numpys_composition_to_the_bit_and_scipys_density(shared):
+    """The tree levels' log sum_k w_k N(p_l; m_k, C_k) in the plane is one compiled pass; it must
+    give numpy's composition bit for bit (the study's results do not depend on which ran) and
+    scipy's mixture density. Zero weights, thin covariances and far points included."""
+    rng = np.random.default_rng(3 + shared)
+    B, K, L = 7, 5, 9
+    points = rng.normal(size=(B, L, 2)) * 2.0
+    points[0, 0] = [40.0, -40.0]                       # no density left: -inf
+    means = rng.normal(size=(B, K, 2))
+    w = rng.dirichlet(np.ones(K), size=B)
+    w[1, 2] = 0.0
+    if shared:                                         # constant process noise, broadcast
+        covs = np.broadcast_to(_planar_cov(rng), (B, K, 2, 2))
+    else:
+        covs = np.stack([[_planar_cov(rng, thin=(b == 2)) for _ in range(K)] for b in range(B)])
+    with np.errstate(divide="ignore"):
+        log_w = np.log(w)
+        composed = kernels.log_weighted_sum_exp(kernels.log_normal_pairwise(points, means, covs),
+                                                log_w[..., :, None], axis=-2)
+    fused = kernels.log_weighted_pairwise(points, means, covs, log_w)
+    np.testing.assert_array_equal(fused, composed)
+    for b in range(B):
+        dens = sum(w[b, k] * mvn(means[b, k], covs[b, k]).pdf(points[b]) for k in range(K))
+        finite = dens > 1e-280
+        np.testing.assert_allclose(np.exp(fused[b][finite]), dens[finite], rtol=1e-9)
+        assert np.all(np.exp(fused[b][~finite]) <= 1e-280)

@@ -221,8 +221,10 @@ def test_an_exhaustive_search_that_cannot_fit_in_memory_is_refused_when_built(na
     monkeypatch.setattr(interface, "EXHAUSTIVE_MEMORY_LIMIT", peak)
     with pytest.raises(ValueError, match="horizon"):
         make_controller(name, system, reward, horizon=6)       # the estimate is above the peak ...
-    monkeypatch.setattr(interface, "EXHAUSTIVE_MEMORY_LIMIT", 4 * peak)
-    make_controller(name, system, reward, horizon=6)           # ... by less than 4x
+    # ... by less than 4x (6x for the tree search in the plane, whose level kernels are one
+    # compiled pass without numpy's temporaries)
+    monkeypatch.setattr(interface, "EXHAUSTIVE_MEMORY_LIMIT", (6 if name == "stochastic-tree" else 4) * peak)
+    make_controller(name, system, reward, horizon=6)
 
 
 def test_a_long_horizon_dp_in_three_dimensions_builds_and_bounds_its_fallback():

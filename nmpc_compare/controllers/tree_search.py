@@ -56,7 +56,9 @@ class StochasticTreeSearch(Controller):
     @staticmethod
     def bytes_per_sequence(points_per_axis: int, state_dim: int) -> int:
         """Memory of one sequence at the deepest level, an upper estimate: the measured peak is
-        0.6–0.9 of it (L = points_per_axis ** d components in d dimensions)."""
+        0.6–0.9 of it, and in the plane about 0.2 of it (the level kernels are one compiled pass
+        there, ``kernels.log_weighted_pairwise``) (L = points_per_axis ** d components in d
+        dimensions)."""
         L, d = points_per_axis ** state_dim, state_dim
         return 8 * L * (2 * L + 2 + 2 * d + 2 * d * d)
 
