@@ -25,6 +25,10 @@ DOCS = Path(__file__).resolve().parent
 START, END = "<!-- table:start -->", "<!-- table:end -->"
 
 
+def _tiny(v: float) -> str:
+    """A coordinate that is zero up to the optimiser's tolerance, without its noise digits."""
+    return "0 (|alpha| < 1e-8)" if abs(v) < 1e-8 else f"{v:.1e}"
+
 def reward_facts(g) -> dict:
     """Maximum (found numerically) and a few characteristic values of the reward."""
     res = minimize(lambda z: -g(z)[0], x0=[1.0, 0.0], method="Nelder-Mead",
@@ -46,7 +50,7 @@ def table() -> str:
     f = reward_facts(robot_wall.robot_wall_state_reward())
     rows.append("")
     rows.append(f"Measured by `docs/make_figures.py`: maximum {f['max']:.4f} at (x, alpha) = "
-                f"({f['argmax'][0]:.4f}, {f['argmax'][1]:.1e}) (Nelder-Mead from (1, 0)); minimum over the "
+                f"({f['argmax'][0]:.4f}, {_tiny(f['argmax'][1])}) (Nelder-Mead from (1, 0)); minimum over the "
                 f"plotted region {f['min']:.4f} at ({f['argmin'][0]:.2f}, {f['argmin'][1]:.2f}).")
     rows.append("")
     rows.append("| x (alpha = 0) | " + " | ".join(f"{x:g}" for x in f["at"]) + " |")

@@ -5,7 +5,9 @@
 On the measurements of the stored stochastic-tree and stochastic-dp runs of a robot-wall study
 (the beliefs N(y_k, R) a closed loop visits), each spacing's first-step decisions and predicted
 values are compared with those of a grid spaced 0.5 process-noise std per axis; the median
-online step time is measured in the same loop. docs/hybrid_densities.md gives the table.
+online step time is measured in the same loop. docs/hybrid_densities.md gives the table. Last,
+the default DP's first inputs on those beliefs are compared with the tree search's (5 x 5 and
+7 x 7 online points): docs/results/robot_wall.md quotes the shares.
 """
 
 import sys
@@ -47,6 +49,16 @@ def main(out: str = "out/robot-wall") -> None:
     for spacing, (counts, inputs, values, step) in found.items():
         print(f"| {spacing} | {' x '.join(map(str, counts))} | {100 * np.mean(inputs == ref_inputs):.2f} % "
               f"| {np.median(np.abs(values - ref_values)):.1e} | {1e6 * step:.0f} µs |")
+    first = {}
+    for name, settings in (("stochastic-dp", {}), ("stochastic-tree", {}), ("tree 7 x 7", {"points_per_axis": 7})):
+        ctrl = make_controller(name if name != "tree 7 x 7" else "stochastic-tree", system, reward, horizon=4,
+                               **settings)
+        ctrl.reset(np.random.default_rng(0))
+        first[name] = np.array([ctrl.step(k, y).input_index for k, y in beliefs])
+    print(f"the default DP chooses the tree search's first input on "
+          f"{100 * np.mean(first['stochastic-dp'] == first['stochastic-tree']):.1f} % of the beliefs; the tree "
+          f"search with 5 x 5 and 7 x 7 points agree on "
+          f"{100 * np.mean(first['stochastic-tree'] == first['tree 7 x 7']):.1f} %")
 
 
 if __name__ == "__main__":

@@ -4,7 +4,9 @@ study file's hash. Kept in the results' manifest per command, and listed in repo
 from __future__ import annotations
 
 import datetime
+import functools
 import hashlib
+import pathlib
 import platform
 from importlib import metadata
 
@@ -13,7 +15,9 @@ DISTRIBUTIONS = ("nmpc-compare", "numpy", "scipy", "casadi", "filterpy", "numba"
 
 
 def software() -> dict:
-    """{name: version} of Python, the DISTRIBUTIONS installed, and the platform."""
+    """{name: version} of Python, the DISTRIBUTIONS installed, the package's own source code
+    ("nmpc-compare source", ``source_digest``: its version does not change between commits),
+    and the platform."""
     out = {"python": platform.python_version()}
     for name in DISTRIBUTIONS:
         try:
@@ -22,8 +26,32 @@ def software() -> dict:
             if name == "nmpc-compare":          # run from a checkout that is not installed
                 from . import __version__
                 out[name] = f"{__version__} (not installed)"
+    out["nmpc-compare source"] = source_digest()
     out["platform"] = platform.platform()
     return out
+
+
+#: The packages whose code makes a study's numbers: this one, its baselines, its experiments.
+SOURCE_PACKAGES = ("nmpc_compare", "baselines", "experiments")
+
+
+@functools.lru_cache(maxsize=1)
+def source_digest() -> str:
+    """The first 12 hex digits of the SHA-256 of every .py file of SOURCE_PACKAGES as imported
+    (their paths relative to the package and their bytes, in sorted order): the same for the
+    same code, in a checkout or installed, and another for any edit."""
+    import importlib.util
+    digest = hashlib.sha256()
+    for package in SOURCE_PACKAGES:
+        spec = importlib.util.find_spec(package)
+        folders = list(spec.submodule_search_locations or ()) if spec is not None else []
+        for folder in folders:
+            root = pathlib.Path(folder)
+            for path in sorted(root.rglob("*.py")):
+                digest.update(f"{package}/{path.relative_to(root).as_posix()}\0".encode())
+                digest.update(path.read_bytes())
+                digest.update(b"\0")
+    return digest.hexdigest()[:12]
 
 
 def file_sha256(path) -> str | None:

@@ -446,15 +446,26 @@ def test_the_report_says_which_commands_and_software_made_its_runs(tmp_path, cap
         assert main(["run", str(path), "--runs", runs, "--workers", "1", "--out", out, "--no-progress"]) == 0
     history = json.load(open(os.path.join(out, "study.json")))["history"]
     assert len(history) == 2 and "--runs 2" in history[0]["command"] and "--runs 3" in history[1]["command"]
+    # the package's own code, which its version (the same for every commit) does not tell apart
+    import importlib
+    import pathlib
+    code = hashlib.sha256()
+    for package in ("nmpc_compare", "baselines", "experiments"):
+        root = pathlib.Path(importlib.import_module(package).__file__).parent
+        for f in sorted(root.rglob("*.py")):
+            code.update(f"{package}/{f.relative_to(root).as_posix()}\0".encode() + f.read_bytes() + b"\0")
+    own_code = code.hexdigest()[:12]
     digest = hashlib.sha256(path.read_bytes()).hexdigest()
     for h in history:
         assert h["source_sha256"] == digest and h["source_file"] == str(path)
         assert h["software"]["numpy"] == np.__version__ and h["software"]["casadi"] == metadata.version("casadi")
         assert h["software"]["python"] == ".".join(map(str, sys.version_info[:3]))
+        assert h["software"]["nmpc-compare source"] == own_code
     text = open(os.path.join(out, "report.md")).read()
     section = text[text.index("## Provenance"):]
     rows = [ln for ln in section.splitlines() if ln.startswith("| 20")]
-    assert len(rows) == 2 and all(f"| {np.__version__} |" in r and f"| {digest[:12]} |" in r for r in rows)
+    assert len(rows) == 2 and all(f"| {np.__version__} |" in r and f"| {digest[:12]} |" in r
+                                  and f"| {own_code} |" in r for r in rows)
     assert "has changed since the last command" not in section
     path.write_text(HEATER_STUDY + "\n# an edit\n")            # the report says the file changed
     assert main(["report", out]) == 0
@@ -463,3 +474,36 @@ def test_the_report_says_which_commands_and_software_made_its_runs(tmp_path, cap
     with pytest.raises(SystemExit) as exit_:
         main(["--version"])
     assert exit_.value.code == 0 and capsys.readouterr().out.strip() == f"nmpc-compare {metadata.version('nmpc-compare')}"
+
+
+def test_the_documented_heater_has_a_region_for_the_dp_controllers_default_grid():
+    """docs/own_study.md says the DP's default grid covers the system's region: the heater of
+    its example must have one (a docs audit: adding "stochastic-dp" to it failed with "the
+    system has no region")."""
+    from nmpc_compare import make_controller
+    text = open(os.path.join(ROOT, "docs", "own_study.md")).read()
+    namespace: dict = {}
+    exec(compile(re.findall(r"```python\n(.*?)```", text, re.S)[0], "heater.py", "exec"), namespace)
+    system, reward = namespace["heater"](), namespace["comfort"]()
+    assert system.input_names == ("power",)
+    dp = make_controller("stochastic-dp", system, reward, horizon=3)
+    dp.reset(0)
+    decision = dp.step(0, [19.0])
+    assert not decision.fell_back and decision.input_index in (0, 1, 2)
+
+
+def test_the_documented_pendulum_with_its_dirac_penalties_and_terminal_reward_runs_as_said(capsys):
+    """docs/own_study.md, "More of the model and the reward": the block runs and prints the
+    input it says; the controllers the page says refuse its Dirac parts in g_0 do."""
+    from nmpc_compare import make_controller
+    text = open(os.path.join(ROOT, "docs", "own_study.md")).read()
+    block = re.findall(r"```python\n(.*?)```", text, re.S)[-1]
+    namespace: dict = {}
+    exec(compile(block, "pendulum.py", "exec"), namespace)
+    assert capsys.readouterr().out.strip() == "[-1.]"
+    system, reward = namespace["pendulum"](), namespace["upright"]()
+    assert system.time_variant and system.region is not None and reward.terminal.n_dm == 0
+    assert not np.allclose(system.process_cov([0.0, 0.0], [1.0], 0), system.process_cov([0.0, 0.0], [0.0], 0))
+    for name in ("deterministic", "particle"):
+        with pytest.raises(ValueError, match="Dirac"):
+            make_controller(name, system, reward, horizon=3, estimator=namespace["ekf"])

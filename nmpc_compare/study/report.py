@@ -556,7 +556,7 @@ def _markdown(definition, stats: StudyStatistics, figures: list[str], command: s
 
 
 #: The versions the provenance table shows, in its columns (the manifest keeps them all).
-_PROVENANCE_COLUMNS = ("nmpc-compare", "python", "numpy", "scipy", "casadi")
+_PROVENANCE_COLUMNS = ("nmpc-compare", "nmpc-compare source", "python", "numpy", "scipy", "casadi")
 
 
 def _provenance_lines(history) -> list:
@@ -566,8 +566,10 @@ def _provenance_lines(history) -> list:
     lines = ["## Provenance", ""]
     if history:
         lines += ["The commands that ran the study in this directory (UTC; the versions each ran with; the "
-                  "study file's SHA-256, first 12 digits; `study.json` keeps the first and the latest 49, with "
-                  "the platform; a command from before this record has no time or versions):", "",
+                  "study file's SHA-256, first 12 digits; \"nmpc-compare source\": the same of the package's "
+                  "own code, which tells commits apart where its version does not; `study.json` keeps the first "
+                  "and the latest 49, with the platform; a command from before this record has no time or "
+                  "versions):", "",
                   "| at | command | " + " | ".join(_PROVENANCE_COLUMNS) + " | study file |",
                   "|" + "|".join(["---"] * (3 + len(_PROVENANCE_COLUMNS))) + "|"]
         for h in history:
