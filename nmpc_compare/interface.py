@@ -336,6 +336,9 @@ def register_controller(name: str, factory: Callable[..., Controller] | None = N
     def _register(f):
         if not isinstance(name, str) or not name:
             raise ValueError("name must be a non-empty string")
+        if not callable(f):
+            raise TypeError(f"factory must be callable (a Controller subclass or a function "
+                            f"(system, reward, **settings) -> Controller), got {type(f).__name__}")
         _REGISTRY[name] = f
         return f
     return _register if factory is None else _register(factory)

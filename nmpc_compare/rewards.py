@@ -95,6 +95,8 @@ class Reward:
 
     def stage(self, n: int) -> StageReward:
         """The stage reward g_n."""
+        if type(n) is not int and (isinstance(n, bool) or not isinstance(n, np.integer)) or n < 0:
+            raise ValueError(f"n must be a stage index, a non-negative integer, got {n!r}")
         if self._repeat:
             return self._stages[0]
         if not 0 <= n < len(self._stages):

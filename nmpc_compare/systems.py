@@ -89,15 +89,22 @@ def _refuse_nan_constant(expr, name: str) -> None:
                              f"symbol into NaN: use numpy's (np.sin) or CasADi's (casadi.sin) instead")
 
 
-#: Two members of U closer than this in every component are one input (``input_index``).
-INPUT_ATOL = 1e-12
+#: Two members of U closer than this share of the largest |value| of U in every component are
+#: one input (``input_index``): relative, so that inputs in small units (1e-13 A) stay apart.
+INPUT_RTOL = 1e-12
+
+
+def _input_tolerance(arr: np.ndarray) -> np.ndarray:
+    """The tolerance (m,) within which two values of U's components are the same (INPUT_RTOL)."""
+    return INPUT_RTOL * np.max(np.abs(arr), axis=0)
 
 
 def _duplicate_pairs(arr: np.ndarray) -> list:
-    """Pairs (a, b), a < b, of rows equal within INPUT_ATOL in every component (for more than
-    1024 rows, exact duplicates only: the pairwise comparison would be too large)."""
+    """Pairs (a, b), a < b, of rows equal within INPUT_RTOL of U's scale in every component (for
+    more than 1024 rows, exact duplicates only: the pairwise comparison would be too large)."""
     if arr.shape[0] <= 1024:
-        close = np.all(np.abs(arr[:, None, :] - arr[None, :, :]) <= INPUT_ATOL, axis=-1)   # (|U|, |U|)
+        tol = _input_tolerance(arr)
+        close = np.all(np.abs(arr[:, None, :] - arr[None, :, :]) <= tol, axis=-1)   # (|U|, |U|)
         return [(int(a), int(b)) for a, b in zip(*np.nonzero(np.triu(close, k=1)))]
     order = np.lexsort(arr.T[::-1])
     same = np.flatnonzero(np.all(arr[order[1:]] == arr[order[:-1]], axis=1))
@@ -121,7 +128,8 @@ def _validate_inputs(inputs) -> np.ndarray:
     pairs = _duplicate_pairs(arr)
     if pairs:             # System.input_index could not tell them apart
         shown = ", ".join(f"rows {a} and {b} ({arr[a].tolist()}, {arr[b].tolist()})" for a, b in pairs[:3])
-        raise ValueError(f"inputs must not contain duplicated input values (equal within {INPUT_ATOL:g}): {shown}")
+        raise ValueError(f"inputs must not contain duplicated input values (equal within {INPUT_RTOL:g} of the "
+                         f"largest |value| of U): {shown}")
     arr.setflags(write=False)
     return arr
 
@@ -488,7 +496,8 @@ class System:
         u = np.atleast_1d(as_float_array(u, "input", allow_empty=True))
         if u.shape != (self.input_dim,):
             raise ValueError(f"input must have shape ({self.input_dim},) (one value of U), got {u.shape}")
-        hits = np.flatnonzero(np.all(np.isclose(self.inputs, u[None, :], rtol=0, atol=INPUT_ATOL), axis=1))
+        tol = _input_tolerance(self.inputs)
+        hits = np.flatnonzero(np.all(np.abs(self.inputs - u[None, :]) <= tol, axis=1))
         if hits.size == 0:
             raise ValueError(f"input {u.tolist()} is not a member of the input set {self.inputs.tolist()}")
         return int(hits[0])

@@ -46,6 +46,9 @@ __all__ = ["OnlinePlacement", "FixedGrid", "PredictionBatch", "Prediction", "pre
 
 
 PLACEMENT_RULES = ("gauss-hermite", "grid", "moment-matched")
+#: The most points per axis an online placement takes (numpy's Gauss-Hermite weights underflow
+#: to NaN from about 400; a tree search with 100^d components per density is out of reach anyway).
+MAX_POINTS_PER_AXIS = 100
 #: The most points a box grid may have (10 million: 160 MB of points in 2-D, before any kernel).
 MAX_GRID_POINTS = 10_000_000
 
@@ -81,6 +84,8 @@ class OnlinePlacement:
 
     def __post_init__(self):
         check_positive_int(self.points_per_axis, "points_per_axis")
+        if self.points_per_axis > MAX_POINTS_PER_AXIS:   # Gauss-Hermite weights underflow from about 400
+            raise ValueError(f"points_per_axis must be at most {MAX_POINTS_PER_AXIS}, got {self.points_per_axis}")
         check_positive_float(self.spread, "spread")
         if self.rule not in PLACEMENT_RULES:
             raise ValueError(f"rule must be one of {', '.join(map(repr, PLACEMENT_RULES))}, got {self.rule!r}")
@@ -186,6 +191,18 @@ class FixedGrid:
         for name, arr in (("points", pts), ("weights", w)):
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
+        if (self.lower is None) != (self.upper is None):
+            raise ValueError("lower and upper (the grid's box) must be given together, or neither")
+        if self.lower is not None:
+            d = pts.shape[1]
+            lower = as_float_array(self.lower, "lower", shape=(d,))
+            upper = as_float_array(self.upper, "upper", shape=(d,))
+            if np.any(upper <= lower):
+                raise ValueError(f"upper must exceed lower on every axis, got lower={lower.tolist()}, "
+                                 f"upper={upper.tolist()}")
+            for name, arr in (("lower", lower), ("upper", upper)):
+                arr.setflags(write=False)
+                object.__setattr__(self, name, arr)
 
     @classmethod
     def box(cls, lower, upper, counts) -> "FixedGrid":
@@ -198,7 +215,7 @@ class FixedGrid:
             raise ValueError(f"counts must be {d} positive integers (points per axis), got {counts.tolist()}")
         if np.any(upper <= lower):
             raise ValueError(f"upper must exceed lower on every axis, got lower={lower.tolist()}, upper={upper.tolist()}")
-        total = int(np.prod([int(n) for n in counts]))           # exact: no integer overflow
+        total = math.prod(int(n) for n in counts)               # Python ints: no int64 overflow
         if total > MAX_GRID_POINTS:
             raise ValueError(f"counts {counts.tolist()} make {total:.3g} grid points, more than MAX_GRID_POINTS = "
                              f"{MAX_GRID_POINTS:.0e} (nmpc_compare.transition); use fewer points per axis or a "
@@ -230,7 +247,7 @@ class FixedGrid:
     def axes(self) -> tuple | None:
         """The per-axis coordinates of a tensor (box) grid whose points are their 'ij' product, else None."""
         axes = tuple(np.unique(self.points[:, j]) for j in range(self.dim))
-        if int(np.prod([a.size for a in axes])) != self.n_points:
+        if math.prod(a.size for a in axes) != self.n_points:
             return None
         mesh = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, self.dim)
         return axes if np.array_equal(mesh, self.points) else None
@@ -254,6 +271,10 @@ class FixedGrid:
             raise ValueError("aliasing needs a box grid (FixedGrid.box)")
         cov = as_float_array(cov, "cov", shape=(self.dim, self.dim))
         check_spd(cov, "cov")
+        n_probe = check_positive_int(n_probe, "n_probe")
+        margin = check_positive_float(margin, "margin", strict=False)
+        if rng is not None and not isinstance(rng, np.random.Generator):
+            raise TypeError(f"rng must be a numpy Generator or None, got {type(rng).__name__}")
         rng = np.random.default_rng(0) if rng is None else rng
         std = np.sqrt(np.diag(cov))
         lo, hi = self.lower + margin * std, self.upper - margin * std
@@ -377,7 +398,11 @@ class HybridTransition:
         else:                       # as the controllers predict, whatever the rule
             batch = predict_online(self.system, self.placement, w, m, c, self.system.inputs, k)
         if not np.isfinite(batch.lost_mass) or batch.lost_mass >= 1.0 - 1e-12:
-            raise ValueError("the density has no mass on the Dirac points (it lies off the grid)")
+            if isinstance(self.placement, FixedGrid):
+                raise ValueError("the density has no mass on the Dirac points (it lies off the grid)")
+            raise ValueError("the density has no mass on its own Dirac points: its components lie far apart "
+                             "against their widths for the placement's points, which sit on its overall moments; "
+                             "use more points per axis, or OnlinePlacement(rule=\"moment-matched\")")
         if not (np.all(np.isfinite(batch.means)) and np.all(np.isfinite(batch.covs))):
             raise FloatingPointError(self._where_not_finite(density, k))
         return [Prediction(GaussianMixture(batch.weights, batch.means[j], batch.covs[j], validate=False),

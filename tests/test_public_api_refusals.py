@@ -259,3 +259,91 @@ def test_write_report_refuses_a_study_of_another_problem_and_bad_workers(tmp_pat
 def _other_reward():
     from nmpc_compare import Reward
     return Reward(MixtureFunction(gm_weights=[1.0], gm_means=[[3.0, 0.0]], gm_covs=[np.eye(2)]))
+
+
+# ------------------------------------------------------------------------------ grids, indices, registry
+def test_grid_sizes_are_counted_without_int64_overflow():
+    from nmpc_compare.controllers.dp import default_grid
+    from nmpc_compare.transition import FixedGrid
+    for counts in ([65536] * 4, [2 ** 21] * 3):           # np.prod wrapped these to 0 and -2^63
+        with pytest.raises(ValueError, match="more than MAX_GRID_POINTS"):
+            FixedGrid.box([0.0] * len(counts), [1.0] * len(counts), counts)
+    with pytest.raises(ValueError, match="more than MAX_GRID_POINTS"):
+        default_grid(robot_wall_system(), 1e-9)             # it asked numpy for 179 GiB
+
+
+def test_a_grids_box_and_its_aliasing_probe_are_checked():
+    from nmpc_compare.transition import FixedGrid
+    pts, w = np.array([[0.0], [1.0]]), np.array([0.5, 0.5])
+    with pytest.raises(ValueError, match="lower and upper .* together"):
+        FixedGrid(pts, w, lower=[0.0])
+    with pytest.raises(TypeError, match="lower must be an array of numbers"):
+        FixedGrid(pts, w, lower="abc", upper=[1.0])
+    with pytest.raises(ValueError, match=r"upper must have shape \(1,\)"):
+        FixedGrid(pts, w, lower=[0.0], upper=[1.0, 2.0])
+    grid = FixedGrid.box([0.0], [10.0], [41])
+    for kwargs, error in (({"n_probe": 0}, ValueError), ({"margin": float("nan")}, ValueError),
+                          ({"margin": -5.0}, ValueError), ({"rng": 0}, TypeError)):
+        with pytest.raises(error):
+            grid.aliasing([[0.25]], **kwargs)
+
+
+def test_too_many_online_points_per_axis_are_refused_before_their_weights_underflow():
+    from nmpc_compare.transition import OnlinePlacement
+    with pytest.raises(ValueError, match="points_per_axis must be at most 100"):
+        OnlinePlacement(points_per_axis=400)
+    z, log_w = OnlinePlacement(points_per_axis=100).unit_rule(1)
+    assert np.all(np.isfinite(log_w)) and np.exp(log_w) @ np.exp(-0.5 * z[:, 0] ** 2) / np.sqrt(2 * np.pi) \
+        == pytest.approx(1.0, rel=1e-9)        # the rule still integrates the standard normal
+
+
+def test_stage_indices_must_be_integers():
+    reward = robot_wall_reward()
+    for n in (1.5, "a", True, -1):
+        with pytest.raises(ValueError, match="n must be a stage index"):
+            reward.stage(n)
+    dp = make_controller("stochastic-dp", robot_wall_system(), reward, horizon=2)
+    with pytest.raises(ValueError, match="n must be a stage"):
+        dp.state_values([[3.0, 0.0]], n=1.5)
+    with pytest.raises(ValueError, match="value functions exist for n = 1..2"):
+        dp.value_function_at(0).J(1.5)
+    for lower, upper, said in (([np.nan, 0.0], [1.0, 1.0], "lower must be finite"),
+                               ([1.0, 1.0], [0.0, 0.0], "upper must not be below lower"),
+                               ([0.0, 0.0, 0.0], [1.0, 1.0, 1.0], r"lower must have shape \(2,\)")):
+        with pytest.raises(ValueError, match=said):
+            dp.check_initial_states(lower, upper)
+
+
+def test_holm_and_register_controller_refuse_what_they_cannot_use():
+    from nmpc_compare import register_controller
+    from nmpc_compare.study import holm
+    with pytest.raises(ValueError, match=r"pvalues must lie in \[0, 1\]"):
+        holm([-0.5, 0.5])
+    with pytest.raises(ValueError, match="pvalues must have 1 dimension"):
+        holm([[0.1, 0.2], [0.3, 0.4]])
+    np.testing.assert_allclose(holm([0.01, np.nan, 0.04]), [0.02, np.nan, 0.04])     # Holm by hand
+    with pytest.raises(TypeError, match="factory must be callable"):
+        register_controller("x", 5)
+
+
+def test_a_completed_run_file_whose_rewards_are_null_is_refused_as_damaged(tmp_path):
+    import json
+    from nmpc_compare.study import ResultStore, run_study
+    study = _study(runs=2, steps=2, seed=1)
+    run_study(study, tmp_path / "s", workers=1)
+    store = ResultStore(tmp_path / "s")
+    path = store.path(study.spec("deterministic").key, 1)
+    data = json.load(open(path))
+    data["rewards"] = [None] * len(data["rewards"])
+    json.dump(data, open(path, "w"))
+    with pytest.raises(Exception, match="a completed run whose rewards are not all numbers"):
+        store.records()
+
+
+def test_an_online_placement_that_misses_a_far_apart_mixture_says_so_not_off_the_grid():
+    from nmpc_compare.transition import OnlinePlacement
+    system = System(dynamics=lambda x, u: x + u, state_dim=1, inputs=[-0.1, 0.1], process_noise=[[0.01]],
+                    measurement_noise=[[0.01]])
+    bimodal = GaussianMixture([0.5, 0.5], [[-1.0], [1.0]], [[[0.01]], [[0.01]]])
+    with pytest.raises(ValueError, match="no mass on its own Dirac points.*moment-matched"):
+        HybridTransition(system, OnlinePlacement(points_per_axis=1)).predict_all(bimodal)

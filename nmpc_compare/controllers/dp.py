@@ -32,6 +32,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import math
 import os
 import pathlib
 from collections.abc import Mapping
@@ -45,7 +46,7 @@ from .._compiled import WINDOW_STD
 from .._files import atomic_write
 from .._hashing import significant
 from .._validation import check_belief as _check_belief
-from .._validation import check_positive_float, check_positive_int
+from .._validation import as_float_array, check_positive_float, check_positive_int
 from ..interface import Choice, Controller, register_controller, search_fits
 from ..mixtures import MixtureFunction
 from ..rewards import REWARD_TYPES, Reward, TimeVariantReward
@@ -142,7 +143,7 @@ def default_grid(system: System, spacing_std: float = DEFAULT_SPACING_STD, horiz
     # a time-variant system: the times 0 … N - 2 where the first plan integrates against the grid
     std = _smallest_noise_std(system, probe, range(max(horizon - 1, 1)) if system.time_variant else (0,))
     counts = np.ceil((hi - lo) / (spacing_std * std)).astype(int) + 1
-    total = int(np.prod([int(n) for n in counts]))
+    total = math.prod(int(n) for n in counts)                 # Python ints: no int64 overflow
     if total > MAX_GRID_POINTS:
         raise ValueError(f"grid: the default grid over the system's region, spaced {spacing_std} process-noise "
                          f"std per axis, would have {counts.tolist()} = {total:.3g} points, more than "
@@ -164,9 +165,9 @@ def _as_grid(grid, system: System, horizon: int = 1) -> FixedGrid:
     axes = grid.axes
     single = [] if axes is None else [j for j, a in enumerate(axes) if a.size < 2]
     if single:
-        raise ValueError(f"grid has a single point on axis {single[0]}; the value function is interpolated "
-                         f"between grid points, so every axis needs at least 2 (with 1, no belief is covered "
-                         f"and every step falls back to the tree search)")
+        raise ValueError(f"grid has a single point on axis {single[0]}; the value function is a Dirac "
+                         f"mixture on the grid's points, weighted by their cells, so every axis needs at least "
+                         f"2 (with 1, no belief is covered and every step falls back to the tree search)")
     return grid
 
 
@@ -250,7 +251,7 @@ class ValueFunction:
         return self.meta.get("start_time")
 
     def J(self, n: int) -> MixtureFunction:
-        if not 1 <= n <= self.horizon:
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 1 <= n <= self.horizon:
             raise ValueError(f"value functions exist for n = 1..{self.horizon}, asked for {n}")
         return self.stages[n - 1]
 
@@ -1059,8 +1060,11 @@ class DynamicProgrammingController(Controller):
 
     def check_initial_states(self, lower, upper) -> None:
         """Refuse a grid whose box covers none of the initial states in [lower, upper]."""
-        lo = np.asarray(lower, dtype=float)
-        hi = np.asarray(upper, dtype=float)
+        d = self.system.state_dim
+        lo = as_float_array(np.atleast_1d(lower) if np.ndim(lower) == 0 else lower, "lower", shape=(d,))
+        hi = as_float_array(np.atleast_1d(upper) if np.ndim(upper) == 0 else upper, "upper", shape=(d,))
+        if np.any(hi < lo):
+            raise ValueError(f"upper must not be below lower, got lower={lo.tolist()}, upper={hi.tolist()}")
         glo, ghi = self.grid.points.min(axis=0), self.grid.points.max(axis=0)
         if np.any(hi < glo) or np.any(lo > ghi):
             raise ValueError(f"the DP grid [{glo.tolist()}, {ghi.tolist()}] covers none of the initial "
@@ -1078,7 +1082,7 @@ class DynamicProgrammingController(Controller):
         if x.ndim != 2 or x.shape[1] != sys.state_dim or not np.all(np.isfinite(x)):
             raise ValueError(f"x must be finite states of shape (B, {sys.state_dim}), got shape {x.shape}"
                              + ("" if np.all(np.isfinite(x)) else " with NaN or inf"))
-        if not 0 <= n < self.horizon:
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 0 <= n < self.horizon:
             raise ValueError(f"n must be a stage 0..{self.horizon - 1} of the plan, got {n!r}")
         vf = self.value_function_at(k)
         means = sys.mean_next(x[:, None, :], sys.inputs[None], k + n)      # (B, |U|, d)

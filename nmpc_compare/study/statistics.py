@@ -48,7 +48,9 @@ WILCOXON_EXACT_MAX = 50
 
 def holm(pvalues) -> np.ndarray:
     """Holm's step-down adjusted p-values (NaN entries are left out and stay NaN)."""
-    p = np.asarray(pvalues, dtype=float)
+    p = as_float_array(pvalues, "pvalues", ndim=1, allow_empty=True, finite=False)
+    if np.any((p < 0) | (p > 1)):
+        raise ValueError(f"pvalues must lie in [0, 1] (NaN for a missing test), got {p[(p < 0) | (p > 1)][0]}")
     out = np.full(p.shape, np.nan)
     ok = np.flatnonzero(np.isfinite(p))
     m = ok.size

@@ -121,6 +121,8 @@ def _mismatch(record: RunRecord, key: str, run: int, steps: int, identities) -> 
         if len(value) != n or (isinstance(value, np.ndarray) and name in ("states", "inputs", "measurements")
                                and value.ndim != 2):
             return f"is damaged ({name} has {len(value)} entries where the study's {steps} steps give {n})"
+    if record.status == "ok" and not np.all(np.isfinite(np.asarray(record.rewards, dtype=float))):
+        return "is damaged (a completed run whose rewards are not all numbers)"
     return None
 
 
