@@ -95,7 +95,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from nmpc_compare._validation import as_float_array, check_positive_int
+from nmpc_compare._validation import as_float_array, check_positive_int, check_spd
 from nmpc_compare.interface import Choice, Controller, register_controller
 from nmpc_compare.kalman import EKFEstimator
 from nmpc_compare.rewards import REWARD_TYPES
@@ -701,7 +701,17 @@ class _EKFNMPCBase(Controller):
         if idx.shape != (self.horizon,) or np.any(idx < 0) or np.any(idx >= self.system.n_inputs):
             raise ValueError(f"input_indices must be {self.horizon} indices in 0..{self.system.n_inputs - 1}, "
                              f"got {input_indices!r}")
-        return self._sequence_value(idx, self._params(k, np.asarray(m, float), P))
+        return self._sequence_value(idx, self._params(k, *self._checked_gaussian(k, m, P)))
+
+    def _checked_gaussian(self, k, m, P) -> tuple:
+        """(m (d,), P (d, d)) of a public method's belief N(m, P) at time step k, refused naming them."""
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0:
+            raise ValueError(f"k must be a non-negative integer time step, got {k!r}")
+        d = self.system.state_dim
+        m = as_float_array(m, "m", shape=(d,))
+        P = as_float_array(P, "P", shape=(d, d))
+        check_spd(P, "P")
+        return m, P
 
     def _sequence_value(self, seq, params) -> float:
         return float(self._objective_fn(self._decision_from_sequence(seq), params))
@@ -805,8 +815,12 @@ class EKFIpoptNMPC(_EKFNMPCBase):
     def relaxed_objective(self, k: int, m, P, values) -> float:
         """The objective IPOPT maximises at continuous inputs ``values`` (N, m) (or (N,) for scalar
         inputs): g^u interpolated over U with its kinks rounded (``KINK_SMOOTHING``)."""
-        vals = np.asarray(values, dtype=float).reshape(self.horizon, self.system.input_dim)
-        return float(self._objective_fn(vals.T.reshape(-1, order="F"), self._params(k, np.asarray(m, float), P)))
+        vals = as_float_array(values, "values")
+        if vals.size != self.horizon * self.system.input_dim:
+            raise ValueError(f"values must be {self.horizon} inputs of dimension {self.system.input_dim} "
+                             f"((N, m) or (N,)), got shape {vals.shape}")
+        vals = vals.reshape(self.horizon, self.system.input_dim)
+        return float(self._objective_fn(vals.T.reshape(-1, order="F"), self._params(k, *self._checked_gaussian(k, m, P))))
 
     def _neighbours(self, u0: np.ndarray) -> np.ndarray:
         """Indices of the members of U enclosing u0 per component (the two nearest if none)."""

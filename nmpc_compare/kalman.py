@@ -84,6 +84,8 @@ class _KalmanEstimator(Estimator):
         self._set(np.zeros(self.system.state_dim), np.eye(self.system.state_dim))
 
     def update(self, k: int, y) -> GaussianMixture:
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0:
+            raise ValueError(f"k must be a non-negative integer time step, got {k!r}")
         y = self.system.check_measurement(y, "y")
         if self._next_k is None:
             if self._prior_mean is None:

@@ -347,3 +347,28 @@ def test_an_online_placement_that_misses_a_far_apart_mixture_says_so_not_off_the
     bimodal = GaussianMixture([0.5, 0.5], [[-1.0], [1.0]], [[[0.01]], [[0.01]]])
     with pytest.raises(ValueError, match="no mass on its own Dirac points.*moment-matched"):
         HybridTransition(system, OnlinePlacement(points_per_axis=1)).predict_all(bimodal)
+
+
+def test_the_ekf_baselines_public_objectives_and_the_kalman_filters_check_their_arguments():
+    from nmpc_compare.kalman import EKFEstimator
+    system, reward = robot_wall_system(), robot_wall_reward()
+    ipopt = make_controller("ekf-ipopt", system, reward, horizon=2)
+    m, P = [3.0, 0.1], np.diag([0.25, 0.01])
+    for args, said in (((0, m, -np.eye(2), [0, 1]), "P must be positive definite"),
+                       ((0, [np.nan, 0.0], P, [0, 1]), "m must be finite"),
+                       ((0, [3.0], P, [0, 1]), r"m must have shape \(2,\)"),
+                       ((-1, m, P, [0, 1]), "k must be a non-negative integer")):
+        with pytest.raises(ValueError, match=said):
+            ipopt.objective(*args)
+    with pytest.raises(ValueError, match="values must be finite"):
+        ipopt.relaxed_objective(0, m, P, [np.nan, 0.0])
+    with pytest.raises(ValueError, match="values must be 2 inputs"):
+        ipopt.relaxed_objective(0, m, P, [0.0, 0.1, 0.2])
+    # at members of U the relaxed objective is the objective (its kinks are rounded between them)
+    assert ipopt.relaxed_objective(0, m, P, system.inputs[[0, 2], 0]) == pytest.approx(
+        ipopt.objective(0, m, P, [0, 2]), rel=1e-6)
+    ekf = EKFEstimator(system)
+    ekf.reset()
+    for k in (-1, "a", 1.5):
+        with pytest.raises(ValueError, match="k must be a non-negative integer time step"):
+            ekf.update(k, [3.0, 0.1])
