@@ -123,7 +123,8 @@ class GaussianMixture:
 
     def logpdf(self, points) -> np.ndarray:
         """Log density at one point (d,) -> (1,), or at a batch (M, d) -> (M,); accurate far in
-        the tails (where ``pdf`` underflows to 0, this stays finite)."""
+        the tails (where ``pdf`` underflows to 0, this stays finite, as long as the squared
+        Mahalanobis distance is a float: -inf beyond about 1e154 standard deviations)."""
         pts = _check_points(points, self.dim, "points")
         logk = kernels.log_normal_pairwise(pts, self.means, self.covs)
         with np.errstate(divide="ignore"):
@@ -261,6 +262,10 @@ class MixtureFunction:
     def scaled(self, factor: float) -> "MixtureFunction":
         """factor * g, for a finite real number factor."""
         factor = check_real(factor, "factor")
+        with np.errstate(over="ignore"):
+            big = not (np.all(np.isfinite(factor * self.gm_weights)) and np.all(np.isfinite(factor * self.dm_weights)))
+        if big:
+            raise ValueError(f"factor {factor:g} makes a weight overflow to infinity")
         return MixtureFunction(gm_weights=factor * self.gm_weights, gm_means=self.gm_means,
                                gm_covs=self.gm_covs, dm_weights=factor * self.dm_weights,
                                dm_points=self.dm_points, dim=self.dim, validate=False)

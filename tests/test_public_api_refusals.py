@@ -372,3 +372,10 @@ def test_the_ekf_baselines_public_objectives_and_the_kalman_filters_check_their_
     for k in (-1, "a", 1.5):
         with pytest.raises(ValueError, match="k must be a non-negative integer time step"):
             ekf.update(k, [3.0, 0.1])
+
+
+def test_scaling_a_reward_until_its_weights_overflow_is_refused():
+    g = MixtureFunction(gm_weights=[2.0], gm_means=[[0.0]], gm_covs=[[[1.0]]])
+    with pytest.raises(ValueError, match="overflow"):
+        g.scaled(1e308)
+    assert g.scaled(-3.0).gm_weights.tolist() == [-6.0]
