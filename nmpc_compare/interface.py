@@ -29,7 +29,7 @@ import numpy as np
 
 from ._validation import check_positive_int
 from .rewards import REWARD_TYPES, Reward
-from .systems import System
+from .systems import System, first_not_finite
 
 __all__ = ["Decision", "Choice", "Controller", "register_controller", "make_controller", "controller_defaults",
            "controller_constants", "controller_settings",
@@ -286,15 +286,12 @@ def _where_not_finite(system: System, k: int, belief) -> str:
         steps = np.sqrt(np.clip(scale, 0.0, None))[:, None] * axes.T          # (d, d): one std per axis
         for c in (1.0, 2.0, 3.0):
             points = x + c * np.concatenate([steps, -steps])                   # (2d, d)
-            for u in system.inputs:
-                for what, fn in checks[::2]:
-                    with np.errstate(all="ignore"):
-                        value = fn(points, u, k)
-                    bad = ~np.isfinite(value.reshape(len(points), -1)).all(axis=1)
-                    if bad.any():
-                        return (f"the system's {what} is not finite at x = {points[bad][0].tolist()}, {c:g} "
-                                f"standard deviation(s) from the belief's mean x = {x.tolist()}, u = {u.tolist()}: "
-                                f"the belief's spread reaches where the model is not defined")
+            found = first_not_finite(system, points, k, checks[::2])
+            if found is not None:
+                what, _, at, u = found
+                return (f"the system's {what} is not finite at x = {at.tolist()}, {c:g} standard deviation(s) "
+                        f"from the belief's mean x = {x.tolist()}, u = {u.tolist()}: the belief's spread reaches "
+                        f"where the model is not defined")
     return (f"a(x, u), da/dx and Q(x, u) are finite at the belief's mean x = {x.tolist()} and up to 3 standard "
             f"deviations from it for every u, so it arises further along the horizon: check where the "
             f"model, noise and reward are defined")

@@ -54,6 +54,20 @@ def _time_step(k) -> int:
     raise ValueError(f"k must be a non-negative integer time step, got {k!r}")
 
 
+def first_not_finite(system, points: np.ndarray, k: int, checks) -> tuple | None:
+    """(what, value, x, u) at the first of ``points`` (P, d), for the first u of U and the first
+    (what, fn) of ``checks`` (such as ("a(x, u)", system.mean_next)) whose value is not finite;
+    None if all are (an error path: says where a model is not defined)."""
+    for u in system.inputs:
+        for what, fn in checks:
+            with np.errstate(all="ignore"):
+                value = fn(points, u, k)
+            bad = ~np.isfinite(value.reshape(len(points), -1)).all(axis=1)
+            if bad.any():
+                return what, value[bad][0], points[bad][0], u
+    return None
+
+
 def _evaluate_symbolic(fn, name: str, called_with: str, *args, column: bool = True):
     """The user's callable ``name`` on the symbols ``args`` as one SX (a column from a list or
     tuple of entries if ``column``); ValueError in one line naming it if it raises."""

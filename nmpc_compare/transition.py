@@ -36,7 +36,7 @@ import numpy as np
 from . import kernels
 from ._validation import as_float_array, check_positive_float, check_positive_int, check_spd
 from .mixtures import GaussianMixture
-from .systems import System
+from .systems import System, first_not_finite
 
 _LOG_2PI = math.log(2.0 * math.pi)
 
@@ -414,16 +414,13 @@ class HybridTransition:
             points = self.placement.points
         else:                                   # placed on the density's moments, as predict_online
             points = self.placement.place(*kernels.gm_moments(density.weights, density.means, density.covs))[0]
-        for u in self.system.inputs:
-            for what, fn in (("a(x, u)", self.system.mean_next), ("Q(x, u)", self.system.process_cov)):
-                with np.errstate(all="ignore"):
-                    value = fn(points, u, k)
-                bad = ~np.isfinite(value.reshape(len(points), -1)).all(axis=1)
-                if bad.any():
-                    return (f"the system's {what} is {value[bad][0].tolist()} at the Dirac point x = "
-                            f"{points[bad][0].tolist()} (u = {u.tolist()}, k = {k}): the density's spread "
-                            f"reaches where the model is not defined")
-        return "the prediction is not finite (a(x, u) and Q(x, u) are finite at its Dirac points)"
+        found = first_not_finite(self.system, points, k, (("a(x, u)", self.system.mean_next),
+                                                           ("Q(x, u)", self.system.process_cov)))
+        if found is None:
+            return "the prediction is not finite (a(x, u) and Q(x, u) are finite at its Dirac points)"
+        what, value, x, u = found
+        return (f"the system's {what} is {value.tolist()} at the Dirac point x = {x.tolist()} (u = {u.tolist()}, "
+                f"k = {k}): the density's spread reaches where the model is not defined")
 
     def predict(self, density: GaussianMixture, u, k: int = 0) -> Prediction:
         """Predicted density for one input value u (a member of U)."""

@@ -160,12 +160,16 @@ def test_the_documented_controller_passes_the_check_and_runs_in_a_study(tmp_path
         spec.loader.exec_module(module)
         from nmpc_compare.examples.robot_wall import robot_wall_reward, robot_wall_system
         system, reward = robot_wall_system(), robot_wall_reward()
-        shoot = make_controller("random-shooting", system, reward, horizon=3, samples=2000)
-        det = make_controller("deterministic", system, reward, horizon=3)
-        shoot.reset(1), det.reset(1)
-        for k, y in enumerate(np.random.default_rng(4).uniform([-0.5, -0.8], [6.0, 0.8], size=(10, 2))):
-            a, b = shoot.step(k, y), det.step(k, y)
-            assert a.input_index == b.input_index and a.predicted_value == pytest.approx(b.predicted_value, rel=1e-12)
+
+        def as_deterministic(reward, seed, steps):
+            shoot = make_controller("random-shooting", system, reward, horizon=3, samples=2000)
+            det = make_controller("deterministic", system, reward, horizon=3)
+            shoot.reset(1), det.reset(1)
+            for k, y in enumerate(np.random.default_rng(seed).uniform([-0.5, -0.8], [6.0, 0.8], size=(steps, 2))):
+                a, b = shoot.step(k, y), det.step(k, y)
+                assert a.input_index == b.input_index
+                assert a.predicted_value == pytest.approx(b.predicted_value, rel=1e-12)
+        as_deterministic(reward, 4, 10)
         # and with a reward that changes with time (its plans take stages k ... k + N - 1)
         from nmpc_compare import MixtureFunction, TimeVariantReward
 
@@ -173,13 +177,7 @@ def test_the_documented_controller_passes_the_check_and_runs_in_a_study(tmp_path
             g = reward.stage(0).state
             means = g.gm_means + ([0.0, 0.4] if k >= 3 else 0.0)
             return MixtureFunction(gm_weights=g.gm_weights, gm_means=means, gm_covs=g.gm_covs)
-        timed = TimeVariantReward(stage)
-        shoot = make_controller("random-shooting", system, timed, horizon=3, samples=2000)
-        det = make_controller("deterministic", system, timed, horizon=3)
-        shoot.reset(1), det.reset(1)
-        for k, y in enumerate(np.random.default_rng(5).uniform([-0.5, -0.8], [6.0, 0.8], size=(6, 2))):
-            a, b = shoot.step(k, y), det.step(k, y)
-            assert a.input_index == b.input_index and a.predicted_value == pytest.approx(b.predicted_value, rel=1e-12)
+        as_deterministic(TimeVariantReward(stage), 5, 6)
     finally:
         _REGISTRY.pop("random-shooting", None)
 
