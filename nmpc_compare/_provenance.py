@@ -37,20 +37,20 @@ SOURCE_PACKAGES = ("nmpc_compare", "baselines", "experiments")
 
 @functools.lru_cache(maxsize=1)
 def source_digest() -> str:
-    """The first 12 hex digits of the SHA-256 of every .py file of SOURCE_PACKAGES as imported
-    (their paths relative to the package and their bytes, in sorted order): the same for the
-    same code, in a checkout or installed, and another for any edit."""
-    import importlib.util
+    """The first 12 hex digits of the SHA-256 of every .py file of SOURCE_PACKAGES next to this
+    package (their paths relative to the package and their bytes, in sorted order): the same for
+    the same code, in a checkout or installed, and another for any edit. Found beside this
+    package's folder, not on sys.path, where a user's own ``experiments`` may come first."""
     digest = hashlib.sha256()
+    here = pathlib.Path(__file__).resolve().parent.parent
     for package in SOURCE_PACKAGES:
-        spec = importlib.util.find_spec(package)
-        folders = list(spec.submodule_search_locations or ()) if spec is not None else []
-        for folder in folders:
-            root = pathlib.Path(folder)
-            for path in sorted(root.rglob("*.py")):
-                digest.update(f"{package}/{path.relative_to(root).as_posix()}\0".encode())
-                digest.update(path.read_bytes())
-                digest.update(b"\0")
+        root = here / package
+        if not (root / "__init__.py").is_file():
+            continue
+        for path in sorted(root.rglob("*.py")):
+            digest.update(f"{package}/{path.relative_to(root).as_posix()}\0".encode())
+            digest.update(path.read_bytes())
+            digest.update(b"\0")
     return digest.hexdigest()[:12]
 
 

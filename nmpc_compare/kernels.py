@@ -52,13 +52,13 @@ def blocks(batch: int, M: int, per_pair: int) -> list:
     return [slice(i, min(i + size, M)) for i in range(0, M, size)] if M > size else [slice(0, M)]
 
 
-def _ro(arr: np.ndarray, dtype=float) -> np.ndarray:
-    """A read-only C-contiguous view of ``arr`` (a copy only if it is not C-contiguous ``dtype``),
-    for the compiled sums: numba compiles one specialisation per combination of read-only and
-    writeable arguments (1-4 s each on a cold cache), so every call passes read-only ones."""
-    view = np.ascontiguousarray(arr, dtype=dtype).view()
-    view.flags.writeable = False
-    return view
+def _c(arr: np.ndarray, dtype=float) -> np.ndarray:
+    """``arr`` as a writeable C-contiguous ``dtype`` array (a copy only if it is not one), for the
+    compiled sums: numba compiles one specialisation per combination of read-only and writeable
+    arguments (1-4 s each on a cold cache), so every call passes writeable ones (the arrays a
+    step computes are; a read-only view per call cost 0.5 µs, a check 0.1 µs)."""
+    arr = np.ascontiguousarray(arr, dtype=dtype)
+    return arr if arr.flags.writeable else arr.copy()
 
 
 def _batch(w, m, c) -> int:
@@ -220,7 +220,7 @@ def _planar_factors(covs: np.ndarray):
         inv, logdet = _chol_inv_logdet(covs if q is None else q[None, None])
         if inv.ndim != 4 or logdet.shape != inv.shape[:2]:
             return None
-        hit = tuple(_ro(a) for a in (inv[..., 0, 0], inv[..., 1, 0], inv[..., 1, 1], logdet))
+        hit = tuple(_c(a) for a in (inv[..., 0, 0], inv[..., 1, 0], inv[..., 1, 1], logdet))
         if key is not None:
             if len(_PLANAR_FACTORS) >= 64:
                 _PLANAR_FACTORS.clear()
@@ -234,19 +234,20 @@ def log_weighted_pairwise(points: np.ndarray, means: np.ndarray, covs: np.ndarra
     (..., L, d), means (..., K, d), covs (..., K, d, d), log_weights (..., K).
 
     The same numbers as ``log_weighted_sum_exp(log_normal_pairwise(points, means, covs),
-    log_weights[..., :, None], axis=-2)``, bit for bit. For a batch (B, ...) of planar
+    log_weights[..., :, None], axis=-2)``, bit for bit. For a batch (B, ...) of planar float64
     densities (the tree search's levels) the kernels, the weights and the shift are one
     compiled pass instead of a dozen numpy passes over (B, K, L); the exponential and the
     sums stay numpy's. Where the density is 0, the result is -inf (without a warning).
     """
     if (points.ndim == 3 and means.ndim == 3 and points.shape[-1] == 2 and means.shape[-1] == 2
+            and points.dtype == np.float64 and means.dtype == np.float64     # numpy's differences in their dtype
             and points.shape[0] == means.shape[0] and means.shape[1] > 0
             and log_weights.shape == means.shape[:-1]):
         B, K = means.shape[:2]
         factors = _planar_factors(covs)
         if factors is not None and factors[0].shape[0] in (1, B) and factors[0].shape[1] in (1, K):
-            s, shift = _compiled.shifted_log_pairwise_2d(_ro(points), _ro(means), *factors,
-                                                         2 * _LOG_2PI, _ro(log_weights))
+            s, shift = _compiled.shifted_log_pairwise_2d(_c(points), _c(means), *factors,
+                                                         2 * _LOG_2PI, _c(log_weights))
             np.exp(s, out=s)
             with np.errstate(divide="ignore"):
                 out = np.log(np.sum(s, axis=-2, keepdims=True)) + shift
@@ -340,7 +341,9 @@ class SharedCovarianceKernel:
         far = self._err_per_sq * (sq_m + self._sq_p_max) > EXPANDED_LOG_TOL
         if far.any():                   # their distances from the differences themselves
             out = np.empty((mt.shape[0], self._weights.shape[1]))
-            out[far] = self._exact_rows(means[far])
+            idx = np.flatnonzero(far)
+            for part in blocks(self._pt.shape[0], idx.size, means.shape[1] + 4):   # (B, G) arrays held at once
+                out[idx[part]] = self._exact_rows(means[idx[part]])
             near = ~far
             if near.any():
                 out[near] = self._expanded_rows(mt[near], sq_m[near])
@@ -400,12 +403,12 @@ class SeparableGridKernel:
         self._spacing = np.array([(a[-1] - a[0]) / (a.size - 1) if a.size > 1 else 1.0 for a in axes])
         self._uniform = all(a.size == 1 or np.allclose(np.diff(a), sp, rtol=1e-9, atol=0)
                             for a, sp in zip(axes, self._spacing)) and np.all(self._spacing > 0)
-        self._sizes_arr = _ro(np.array(self._sizes), dtype=np.int64)
-        self._axis_half_inv_var = _ro(0.5 / var)
+        self._sizes_arr = _c(np.array(self._sizes), dtype=np.int64)
+        self._axis_half_inv_var = _c(0.5 / var)
         self._total_log_c = float(-0.5 * np.log(2 * np.pi * var).sum())
-        self._weights_gk = _ro(weights)
-        self._window = _ro(_compiled.WINDOW_STD * np.sqrt(var))
-        self._first, self._spacing = _ro(self._first), _ro(self._spacing)
+        self._weights_gk = _c(weights)
+        self._window = _c(_compiled.WINDOW_STD * np.sqrt(var))
+        self._first, self._spacing = _c(self._first), _c(self._spacing)
 
     def _factors(self, m: np.ndarray, variances: np.ndarray | None = None) -> list:
         diff = self._coords - m[:, self._which]                               # (B, n_0 + n_1 + ...)
@@ -431,8 +434,8 @@ class SeparableGridKernel:
                              f"got shape {means.shape}")
         m = np.ascontiguousarray(means.reshape(-1, means.shape[-1]), dtype=float)
         if self._uniform:
-            out = _compiled.grid_sum(_ro(m), self._first, self._spacing, self._sizes_arr,
-                                     self._axis_half_inv_var[None], _ro(np.array([self._total_log_c])),
+            out = _compiled.grid_sum(_c(m), self._first, self._spacing, self._sizes_arr,
+                                     self._axis_half_inv_var[None], _c(np.array([self._total_log_c])),
                                      self._weights_gk, self._window[None])
             return out.reshape(batch + (self._k,))
         return self.reference(m).reshape(batch + (self._k,))
@@ -444,9 +447,9 @@ class SeparableGridKernel:
         m = np.ascontiguousarray(means, dtype=float).reshape(-1, len(self._sizes))
         v = np.ascontiguousarray(variances, dtype=float).reshape(m.shape)
         if self._uniform:
-            return _compiled.grid_sum(_ro(m), self._first, self._spacing, self._sizes_arr, _ro(0.5 / v),
-                                      _ro(-0.5 * np.log(2 * np.pi * v).sum(axis=1)), self._weights_gk,
-                                      _ro(_compiled.WINDOW_STD * np.sqrt(v)))
+            return _compiled.grid_sum(_c(m), self._first, self._spacing, self._sizes_arr, _c(0.5 / v),
+                                      _c(-0.5 * np.log(2 * np.pi * v).sum(axis=1)), self._weights_gk,
+                                      _c(_compiled.WINDOW_STD * np.sqrt(v)))
         return self.reference(m, v)
 
     def reference(self, means: np.ndarray, variances: np.ndarray | None = None) -> np.ndarray:
@@ -468,15 +471,15 @@ class GMEvaluator:
 
     def __init__(self, weights: np.ndarray, means: np.ndarray, covs: np.ndarray):
         self._inv, logdet = _chol_inv_logdet(np.array(covs, dtype=float))     # a copy: one factor each
-        self._inv = _ro(np.tril(self._inv))
-        self._means = _ro(means)
+        self._inv = _c(np.tril(self._inv))
+        self._means = _c(means)
         d = self._means.shape[-1]
-        self._log_c = _ro(-0.5 * (logdet + d * _LOG_2PI))                  # (M,)
-        self._weights = _ro(weights)
+        self._log_c = _c(-0.5 * (logdet + d * _LOG_2PI))                  # (M,)
+        self._weights = _c(weights)
 
     def __call__(self, points: np.ndarray) -> np.ndarray:
         d = self._means.shape[-1]
-        flat = _ro(points.reshape(-1, d))
+        flat = _c(points.reshape(-1, d))
         return _compiled.gm_sum(flat, self._means, self._inv, self._log_c, self._weights).reshape(points.shape[:-1])
 
     def reference(self, points: np.ndarray) -> np.ndarray:

@@ -95,7 +95,11 @@ class Reward:
 
     def stage(self, n: int) -> StageReward:
         """The stage reward g_n."""
-        if type(n) is not int and (isinstance(n, bool) or not isinstance(n, np.integer)) or n < 0:
+        if type(n) is not int:
+            if not (isinstance(n, np.integer) or isinstance(n, np.ndarray) and n.ndim == 0 and n.dtype.kind in "iu"):
+                raise ValueError(f"n must be a stage index, a non-negative integer, got {n!r}")
+            n = int(n)
+        if n < 0:
             raise ValueError(f"n must be a stage index, a non-negative integer, got {n!r}")
         if self._repeat:
             return self._stages[0]

@@ -49,8 +49,8 @@ def _time_step(k) -> int:
     time-variant model would be evaluated at k = NaN or 1.5 without complaint."""
     if type(k) is int and k >= 0:            # the common case, in a hot path
         return k
-    if isinstance(k, np.integer) and k >= 0:
-        return int(k)
+    if (isinstance(k, np.integer) or isinstance(k, np.ndarray) and k.ndim == 0 and k.dtype.kind in "iu") and k >= 0:
+        return int(k)                       # a numpy integer, or a 0-d array of one
     raise ValueError(f"k must be a non-negative integer time step, got {k!r}")
 
 
@@ -103,22 +103,29 @@ def _refuse_nan_constant(expr, name: str) -> None:
                              f"symbol into NaN: use numpy's (np.sin) or CasADi's (casadi.sin) instead")
 
 
-#: Two members of U closer than this share of the largest |value| of U in every component are
-#: one input (``input_index``): relative, so that inputs in small units (1e-13 A) stay apart.
+#: Two input values a and b of a component are the same within INPUT_RTOL max(|a|, |b|) plus
+#: INPUT_RTOL times the smallest nonzero |value| U has in that component (1 if it has none):
+#: relative, so that inputs in small units (2e-13 A apart) and values 12 decades apart (0, 1e-6,
+#: 1e6) stay apart, while a computed 0.3 - 0.1 - 0.2 is the member 0.
 INPUT_RTOL = 1e-12
 
 
-def _input_tolerance(arr: np.ndarray) -> np.ndarray:
-    """The tolerance (m,) within which two values of U's components are the same (INPUT_RTOL)."""
-    return INPUT_RTOL * np.max(np.abs(arr), axis=0)
+def _input_floor(arr: np.ndarray) -> np.ndarray:
+    """The absolute part (m,) of the input tolerance of U (|U|, m) (``INPUT_RTOL``)."""
+    mags = np.where(arr != 0.0, np.abs(arr), np.inf).min(axis=0)
+    return INPUT_RTOL * np.where(np.isfinite(mags), mags, 1.0)
+
+
+def _same_inputs(a: np.ndarray, b: np.ndarray, floor: np.ndarray) -> np.ndarray:
+    """Whether input values a and b (broadcast, last axis m) are one, component by component."""
+    return np.abs(a - b) <= INPUT_RTOL * np.maximum(np.abs(a), np.abs(b)) + floor
 
 
 def _duplicate_pairs(arr: np.ndarray) -> list:
-    """Pairs (a, b), a < b, of rows equal within INPUT_RTOL of U's scale in every component (for
+    """Pairs (a, b), a < b, of rows equal within the input tolerance in every component (for
     more than 1024 rows, exact duplicates only: the pairwise comparison would be too large)."""
     if arr.shape[0] <= 1024:
-        tol = _input_tolerance(arr)
-        close = np.all(np.abs(arr[:, None, :] - arr[None, :, :]) <= tol, axis=-1)   # (|U|, |U|)
+        close = np.all(_same_inputs(arr[:, None, :], arr[None, :, :], _input_floor(arr)), axis=-1)   # (|U|, |U|)
         return [(int(a), int(b)) for a, b in zip(*np.nonzero(np.triu(close, k=1)))]
     order = np.lexsort(arr.T[::-1])
     same = np.flatnonzero(np.all(arr[order[1:]] == arr[order[:-1]], axis=1))
@@ -142,8 +149,8 @@ def _validate_inputs(inputs) -> np.ndarray:
     pairs = _duplicate_pairs(arr)
     if pairs:             # System.input_index could not tell them apart
         shown = ", ".join(f"rows {a} and {b} ({arr[a].tolist()}, {arr[b].tolist()})" for a, b in pairs[:3])
-        raise ValueError(f"inputs must not contain duplicated input values (equal within {INPUT_RTOL:g} of the "
-                         f"largest |value| of U): {shown}")
+        raise ValueError(f"inputs must not contain duplicated input values (equal within {INPUT_RTOL:g} "
+                         f"relative): {shown}")
     arr.setflags(write=False)
     return arr
 
@@ -393,8 +400,9 @@ class System:
     def check_measurement(self, y, name: str = "measurement") -> np.ndarray:
         """Validate one measurement (p,); a plain number is the measurement of a system with p = 1."""
         if type(y) is np.ndarray and y.dtype == np.float64 and y.shape == self.measurement_noise.shape[:1] \
-                and np.isfinite(y).all():
-            return y            # the common case, checked without the general conversion
+                and (all(map(math.isfinite, y.tolist())) if y.size <= 16 else np.isfinite(y).all()):
+            return y            # the common case, checked without the general conversion (and, for
+            #                     a few entries, in Python: 0.3 µs, np.isfinite 1.3 µs)
         if self.measurement_dim == 1 and np.ndim(y) == 0 and np.asarray(y).dtype.kind in "iuf":
             y = [y]             # a real number (not a bool, None or a string: their kinds differ)
         return as_float_array(y, name, shape=(self.measurement_dim,))
@@ -510,8 +518,7 @@ class System:
         u = np.atleast_1d(as_float_array(u, "input", allow_empty=True))
         if u.shape != (self.input_dim,):
             raise ValueError(f"input must have shape ({self.input_dim},) (one value of U), got {u.shape}")
-        tol = _input_tolerance(self.inputs)
-        hits = np.flatnonzero(np.all(np.abs(self.inputs - u[None, :]) <= tol, axis=1))
+        hits = np.flatnonzero(np.all(_same_inputs(self.inputs, u[None, :], _input_floor(self.inputs)), axis=1))
         if hits.size == 0:
             raise ValueError(f"input {u.tolist()} is not a member of the input set {self.inputs.tolist()}")
         return int(hits[0])

@@ -46,9 +46,6 @@ __all__ = ["OnlinePlacement", "FixedGrid", "PredictionBatch", "Prediction", "pre
 
 
 PLACEMENT_RULES = ("gauss-hermite", "grid", "moment-matched")
-#: The most points per axis an online placement takes (numpy's Gauss-Hermite weights underflow
-#: to NaN from about 400; a tree search with 100^d components per density is out of reach anyway).
-MAX_POINTS_PER_AXIS = 100
 #: The most points a box grid may have (10 million: 160 MB of points in 2-D, before any kernel).
 MAX_GRID_POINTS = 10_000_000
 
@@ -84,11 +81,17 @@ class OnlinePlacement:
 
     def __post_init__(self):
         check_positive_int(self.points_per_axis, "points_per_axis")
-        if self.points_per_axis > MAX_POINTS_PER_AXIS:   # Gauss-Hermite weights underflow from about 400
-            raise ValueError(f"points_per_axis must be at most {MAX_POINTS_PER_AXIS}, got {self.points_per_axis}")
         check_positive_float(self.spread, "spread")
         if self.rule not in PLACEMENT_RULES:
             raise ValueError(f"rule must be one of {', '.join(map(repr, PLACEMENT_RULES))}, got {self.rule!r}")
+        if self.rule != "grid" and self.points_per_axis > 100:
+            # numpy's Gauss-Hermite weights underflow to NaN from about 400 points
+            with np.errstate(all="ignore"):
+                w = np.polynomial.hermite_e.hermegauss(self.points_per_axis)[1]
+            if not (np.all(np.isfinite(w)) and np.all(w > 0)):
+                raise ValueError(f"points_per_axis = {self.points_per_axis} is too many for the {self.rule} rule: "
+                                 f"its Gauss-Hermite weights are not all finite and positive (use fewer, or "
+                                 f"rule='grid')")
 
     def n_points(self, dim: int) -> int:
         return self.points_per_axis ** dim

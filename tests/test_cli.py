@@ -507,3 +507,28 @@ def test_the_documented_pendulum_with_its_dirac_penalties_and_terminal_reward_ru
     for name in ("deterministic", "particle"):
         with pytest.raises(ValueError, match="Dirac"):
             make_controller(name, system, reward, horizon=3, estimator=namespace["ekf"])
+
+
+def test_the_source_hash_changes_with_the_code_and_not_with_the_working_directory(tmp_path):
+    """The provenance's "nmpc-compare source": the same for a copy of the same code, whatever a
+    folder with its own ``experiments`` package beside the command holds, and another after an
+    edit (a review: it hashed the first ``experiments`` on sys.path)."""
+    import shutil
+    from nmpc_compare._provenance import source_digest
+    copy = tmp_path / "copy"
+    for package in ("nmpc_compare", "baselines", "experiments"):
+        shutil.copytree(os.path.join(ROOT, package), copy / package,
+                        ignore=shutil.ignore_patterns("__pycache__"))
+    shadow = tmp_path / "shadow"
+    (shadow / "experiments").mkdir(parents=True)
+    (shadow / "experiments" / "__init__.py").write_text("EXPERIMENTS = {}\n")
+    code = "from nmpc_compare._provenance import source_digest; print(source_digest())"
+
+    def digest():
+        res = subprocess.run([sys.executable, "-c", code], cwd=shadow, capture_output=True, text=True,
+                             timeout=120, env=dict(os.environ, PYTHONPATH=f"{shadow}{os.pathsep}{copy}"))
+        assert res.returncode == 0, res.stderr
+        return res.stdout.strip()
+    assert digest() == source_digest()
+    (copy / "baselines" / "particle.py").write_text((copy / "baselines" / "particle.py").read_text() + "\n# an edit\n")
+    assert digest() != source_digest()

@@ -59,8 +59,10 @@ def test_an_experiment_name_that_is_no_directory_name_is_refused(name):
 
 
 def test_a_study_source_and_setting_names_of_other_types_are_refused():
+    import pathlib
     with pytest.raises(TypeError, match="source must be"):
         _study(source=5)
+    assert _study(source=pathlib.Path("/tmp/s.py")).source == "/tmp/s.py"      # a path is a path
     with pytest.raises(TypeError, match="setting names"):
         ControllerSpec("deterministic", {1: 2})
 
@@ -189,6 +191,11 @@ def test_a_time_step_that_is_not_a_non_negative_integer_is_refused_by_the_models
             with pytest.raises(ValueError, match="k must be a non-negative integer time step"):
                 call()
     assert tv.mean_next([1.0], [1.0], np.int64(2)) == pytest.approx([3.0])
+    assert tv.mean_next([1.0], [1.0], np.array(2)) == pytest.approx([3.0])          # a 0-d integer array
+    from nmpc_compare import Reward
+    g = robot_wall_reward().stage(0).state
+    stages = Reward([g, g.scaled(2.0)])
+    assert stages.stage(np.array(1)).state.gm_weights.tolist() == (2.0 * g.gm_weights).tolist()
 
 
 # ------------------------------------------------------------------------------ statistics and tools
@@ -254,6 +261,10 @@ def test_write_report_refuses_a_study_of_another_problem_and_bad_workers(tmp_pat
             write_report(tmp_path / "s", workers=workers)
     write_report(tmp_path / "s", study=study)                        # its own study draws its figures
     assert os.path.exists(tmp_path / "s" / "reward.png")
+    # the same problem with other steps, horizon or initial states (a study file's defaults,
+    # say, after `run --steps 2`) is the runs' problem (a review: it was refused as "another")
+    for same in (study.replace(steps=5), study.replace(horizon=3), study.replace(initial=UniformBox([0.0, 0.0], [2.0, 1.0]))):
+        write_report(tmp_path / "s", study=same)
 
 
 def _other_reward():
@@ -282,19 +293,22 @@ def test_a_grids_box_and_its_aliasing_probe_are_checked():
     with pytest.raises(ValueError, match=r"upper must have shape \(1,\)"):
         FixedGrid(pts, w, lower=[0.0], upper=[1.0, 2.0])
     grid = FixedGrid.box([0.0], [10.0], [41])
-    for kwargs, error in (({"n_probe": 0}, ValueError), ({"margin": float("nan")}, ValueError),
-                          ({"margin": -5.0}, ValueError), ({"rng": 0}, TypeError)):
-        with pytest.raises(error):
+    for kwargs, error, said in (({"n_probe": 0}, ValueError, "n_probe must be"),
+                                ({"margin": float("nan")}, ValueError, "margin must be"),
+                                ({"margin": -5.0}, ValueError, "margin must be"), ({"rng": 0}, TypeError, "rng must be")):
+        with pytest.raises(error, match=said):
             grid.aliasing([[0.25]], **kwargs)
 
 
 def test_too_many_online_points_per_axis_are_refused_before_their_weights_underflow():
     from nmpc_compare.transition import OnlinePlacement
-    with pytest.raises(ValueError, match="points_per_axis must be at most 100"):
-        OnlinePlacement(points_per_axis=400)
-    z, log_w = OnlinePlacement(points_per_axis=100).unit_rule(1)
-    assert np.all(np.isfinite(log_w)) and np.exp(log_w) @ np.exp(-0.5 * z[:, 0] ** 2) / np.sqrt(2 * np.pi) \
-        == pytest.approx(1.0, rel=1e-9)        # the rule still integrates the standard normal
+    for rule in ("gauss-hermite", "moment-matched"):
+        with pytest.raises(ValueError, match="points_per_axis = 400 is too many for the"):
+            OnlinePlacement(points_per_axis=400, rule=rule)
+    for n, rule in ((300, "gauss-hermite"), (400, "grid")):    # legal: the rules integrate N(0, 1)
+        z, log_w = OnlinePlacement(points_per_axis=n, rule=rule).unit_rule(1)
+        mass = np.exp(log_w) @ np.exp(-0.5 * z[:, 0] ** 2) / np.sqrt(2 * np.pi)
+        assert np.all(np.isfinite(log_w)) and mass == pytest.approx(1.0, rel=2e-2 if rule == "grid" else 1e-9)
 
 
 def test_stage_indices_must_be_integers():

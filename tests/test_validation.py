@@ -193,12 +193,16 @@ def test_empty_or_duplicated_sets_and_empty_grids_are_refused(make, exc, match):
 
 # ------------------------------------------------- dimension mismatches between objects
 def test_inputs_closer_than_input_index_can_tell_apart_are_duplicates_and_named():
-    with pytest.raises(ValueError, match=r"duplicated input values \(equal within 1e-12 of the largest "
-                                         r"\|value\| of U\): rows 1 and 3 \(\[0.5\], \[0.5000000000001\]\)"):
+    with pytest.raises(ValueError, match=r"duplicated input values \(equal within 1e-12 relative\): "
+                                         r"rows 1 and 3 \(\[0.5\], \[0.5000000000001\]\)"):
         make_system(inputs=[0.0, 0.5, 1.0, 0.5 + 1e-13])
     # relative to U's scale: inputs in small units are no duplicates (an audit: 2e-13 A apart were)
     small = make_system(inputs=[-2e-13, 0.0, 2e-13])
     assert [small.input_index([u]) for u in (-2e-13, 0.0, 2e-13)] == [0, 1, 2]
+    # ... and so do values 12 decades apart, while a computed zero is the member 0 (a review)
+    wide = make_system(inputs=[0.0, 1e-6, 1e6])
+    assert [wide.input_index([u]) for u in (0.0, 1e-6, 1e6 * (1 + 1e-15))] == [0, 1, 2]
+    assert make_system(inputs=[-1.0, 0.0, 1.0]).input_index([0.3 - 0.1 - 0.2]) == 1
     assert make_system(inputs=[0.0, 0.5, 1.0, 0.5 + 1e-9]).input_index([0.5 + 1e-9]) == 3
     many = np.arange(2000.0)                  # the large-set path: exact duplicates, named
     with pytest.raises(ValueError, match=r"duplicated input values .*rows 7 and 1999 \(\[7.0\], \[7.0\]\)"):

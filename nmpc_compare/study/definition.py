@@ -404,6 +404,8 @@ class Study:
             # the CLI's default output directory is out/EXPERIMENT
             raise ValueError(f"experiment must be a non-empty printable name without '/', '\\' or outer "
                              f"spaces, and not '.' or '..', got {self.experiment!r}")
+        if isinstance(self.source, os.PathLike):
+            object.__setattr__(self, "source", os.fspath(self.source))
         if self.source is not None and not isinstance(self.source, str):
             raise TypeError(f"source must be a registered experiment's name or a study file's path (str), "
                             f"got {type(self.source).__name__}")

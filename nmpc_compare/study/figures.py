@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ._text import one_line
 from .definition import ControllerSpec, initial_from_description, scoring_reward
 from .._files import atomic_write
 
@@ -513,9 +514,8 @@ def _category_colour(i: int, n: int):
     return colormaps["viridis"](i / max(n - 1, 1))
 
 
-def _one_line(exc: BaseException, limit: int = 300) -> str:
-    text = f"{type(exc).__name__}: " + " ".join(str(exc).split())
-    return text if len(text) <= limit else text[:limit - 1] + "…"
+#: The longest exception message a note of the report quotes.
+NOTE_LIMIT = 300
 
 
 #: What building or evaluating the DP for the figure can raise for a model it cannot handle
@@ -534,13 +534,13 @@ def _draw_value_function(path, study, definition):
             return why
         return _saved(path, _value_function_drawing(ctrl, definition))
     except _EXPECTED_FIGURE_ERRORS as exc:
-        return f"building or evaluating the DP controller for it failed ({_one_line(exc)})"
+        return f"building or evaluating the DP controller for it failed ({one_line(exc, NOTE_LIMIT)})"
     except Exception as exc:
         import traceback
         import warnings
         warnings.warn("value_function.png: drawing it raised an unexpected error:\n" + traceback.format_exc(),
                       RuntimeWarning, stacklevel=2)
-        return (f"drawing it raised an unexpected error ({_one_line(exc)}), a bug in nmpc-compare; "
+        return (f"drawing it raised an unexpected error ({one_line(exc, NOTE_LIMIT)}), a bug in nmpc-compare; "
                 "its traceback was given as a RuntimeWarning")
 
 

@@ -16,6 +16,7 @@ import os
 import sys
 import traceback
 
+from ._text import one_line
 from .definition import Study, StudyError, _content_hash
 
 __all__ = ["load_experiment", "experiment_names"]
@@ -56,7 +57,7 @@ def _study_from_module(module, where: str, path: str | None = None) -> Study:
                 study = make()
             except (Exception, SystemExit) as exc:
                 raise StudyError(f"the study file {path}: make_study() raised{_where_in(exc, path)}: "
-                                 f"{_one_line(exc)}") from exc
+                                 f"{one_line(exc)}") from exc
     else:
         raise StudyError(f"{where} defines neither a module-level 'study' nor a 'make_study()' function")
     if not isinstance(study, Study):
@@ -127,7 +128,7 @@ def _import_file(path: str):
         if not isinstance(exc, (Exception, SystemExit)):  # Ctrl-C and the like go on as they are
             raise
         # one line for the command line: the error and where in the study file it arose
-        raise StudyError(f"the study file {path} failed to load{_where_in(exc, path)}: {_one_line(exc)}") from exc
+        raise StudyError(f"the study file {path} failed to load{_where_in(exc, path)}: {one_line(exc)}") from exc
     return module
 
 
@@ -135,13 +136,6 @@ def _where_in(exc: BaseException, path: str) -> str:
     """" (line N)" of the last frame of ``exc``'s traceback in the file ``path``, or ""."""
     where = [f for f in traceback.extract_tb(exc.__traceback__) if os.path.abspath(f.filename) == path]
     return f" (line {where[-1].lineno})" if where else ""
-
-
-def _one_line(exc: BaseException) -> str:
-    """The exception's type and message on one line (a study file calling sys.exit says so)."""
-    if isinstance(exc, SystemExit):
-        return f"it called sys.exit({exc.code!r})"
-    return " ".join(f"{type(exc).__name__}: {exc}".split())
 
 
 def load_experiment(source: str) -> Study:

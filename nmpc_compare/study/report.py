@@ -34,8 +34,9 @@ from .definition import ControllerSpec, StudyError, initial_from_description
 from .statistics import StudyStatistics, study_statistics
 from .._files import atomic_write, dumps_strict
 from .._validation import check_positive_int
-from .figures import (_draw, _draw_value_function, _example_run, _fig_differences, _fig_reward, _fig_step_reward,
-                      _fig_trajectories, _one_line, _trajectory_box, reward_peaks)
+from ._text import one_line
+from .figures import (NOTE_LIMIT, _draw, _draw_value_function, _example_run, _fig_differences, _fig_reward,
+                      _fig_step_reward, _fig_trajectories, _trajectory_box, reward_peaks)
 from .store import MANIFEST, ResultStore, atomic_write_text
 
 __all__ = ["write_report", "summary_dict", "load_results", "lost_mass_summary", "stored_elsewhere",
@@ -627,6 +628,14 @@ def _planning_reward_lines(study, horizon: int, figures) -> list:
             f"with other rewards as well, not drawn: {' and '.join(parts)} differ from it.", ""]
 
 
+def _as_stored(study, definition: dict):
+    """``study`` with the stored definition's runs, steps, seed, horizon and initial states (the
+    distribution the runs were drawn from): what its identity is compared as."""
+    study = study.replace(**{k: definition[k] for k in ("runs", "steps", "seed", "horizon")})
+    initial = initial_from_description(definition.get("initial"))
+    return study if initial is None else study.replace(initial=initial)
+
+
 def _same_problem(manifest: dict, study) -> bool:
     """Whether ``study`` has the system and reward the stored runs were made with: the stored
     identity is that of the stored definition and the problem's fingerprint."""
@@ -697,8 +706,8 @@ def _write_report(out, study, command, workers, dest) -> StudyStatistics:
     manifest = ResultStore(out).manifest()
     if command is None:
         command = manifest.get("command")
-    try:
-        other = study is not None and not _same_problem(manifest, study)
+    try:                    # compared as the runs were made: their steps, horizon and initial states
+        other = study is not None and not _same_problem(manifest, _as_stored(study, definition))
     except Exception:       # a system or reward that cannot be built: said below, as for a loaded study
         other = False
     if other:               # its reward and value-function figures would be drawn next to runs of another problem
@@ -714,17 +723,14 @@ def _write_report(out, study, command, workers, dest) -> StudyStatistics:
         try:
             from .loading import load_experiment
             study = naming = load_experiment(definition["source"])
-            study = study.replace(**{k: definition[k] for k in ("runs", "steps", "seed", "horizon")})
-            initial = initial_from_description(definition.get("initial"))
-            if initial is not None:                     # the distribution the runs were drawn from
-                study = study.replace(initial=initial)
+            study = _as_stored(study, definition)
             # a study file edited since its runs were stored would draw another reward or system
             # next to them: the figures need the same problem (the other identity fields can
             # differ, e.g. a study made with .replace(experiment=...) from the file's)
             if not _same_problem(manifest, study):
                 study, edited = None, definition["source"]
         except Exception as exc:   # the report of the stored runs does not need it, but says so
-            study, unloadable = None, f"{definition['source']} could not be loaded ({_one_line(exc)})"
+            study, unloadable = None, f"{definition['source']} could not be loaded ({one_line(exc, NOTE_LIMIT)})"
     elif study is None:
         unloadable = ("the runs were stored from a Study made in Python, with no study file to load its "
                       "system and reward from; `write_report(DIR, study=study)` draws them")
@@ -733,7 +739,7 @@ def _write_report(out, study, command, workers, dest) -> StudyStatistics:
         try:
             system, reward = study.problem
         except Exception as exc:
-            study, unloadable = None, f"the study's system or reward could not be built ({_one_line(exc)})"
+            study, unloadable = None, f"the study's system or reward could not be built ({one_line(exc, NOTE_LIMIT)})"
     state_names = list(system.state_names) if system is not None else None
     input_names = list(system.input_names) if system is not None else None
     jobs = []       # (file, function, arguments); each returns True if it drew, else falsy or why not
