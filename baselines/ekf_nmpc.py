@@ -99,6 +99,7 @@ from nmpc_compare._validation import as_float_array, check_positive_int, check_s
 from nmpc_compare.interface import Choice, Controller, register_controller
 from nmpc_compare.kalman import EKFEstimator
 from nmpc_compare.rewards import REWARD_TYPES
+from nmpc_compare.systems import INPUT_RTOL, _input_floor
 
 __all__ = ["EKFIpoptNMPC", "EKFBonminNMPC", "ekf_objective", "ekf_sequence_values", "spread_members",
            "EXHAUSTIVE_LIMIT", "BBB_OPTIONS", "BONMIN_REFUSED"]
@@ -826,10 +827,13 @@ class EKFIpoptNMPC(_EKFNMPCBase):
         """Indices of the members of U enclosing u0 per component (the two nearest if none)."""
         U = self.system.inputs
         ok = np.ones(U.shape[0], dtype=bool)
+        # a relaxed value on a member is that member, within the input tolerance (relative: U
+        # in small units, 4e-13 apart, had every member "next to" any value with 1e-12 absolute)
+        tol = INPUT_RTOL * np.abs(u0) + _input_floor(U)
         for c in range(U.shape[1]):
             levels = np.unique(U[:, c])
-            lo = levels[levels <= u0[c] + 1e-12]
-            hi = levels[levels >= u0[c] - 1e-12]
+            lo = levels[levels <= u0[c] + tol[c]]
+            hi = levels[levels >= u0[c] - tol[c]]
             allowed = [lv for lv in (lo.max() if lo.size else None, hi.min() if hi.size else None) if lv is not None]
             ok &= np.isin(U[:, c], allowed)
         idx = np.flatnonzero(ok)

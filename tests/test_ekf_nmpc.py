@@ -831,3 +831,33 @@ def test_the_next_solve_starts_from_the_last_one_shifted_and_a_failed_one_applie
     d = ctrl.step(3, np.array([2.3, 0.1]))
     assert d.fell_back and "previous plan shifted" in d.fallback_reason
     assert d.diagnostics["sequence"] == plan[1:] + plan[-1:] and d.input_index == plan[1]
+
+
+@pytest.mark.parametrize("unit", [1.0, 1e-13])
+def test_ekf_ipopt_finds_the_middle_input_of_a_set_in_small_units(unit):
+    """A randomized audit: with U = {-4, 0, 4} x 1e-13 (legal: inputs are told apart relative to
+    their scale) the candidates next to the relaxed optimum u = 0 were chosen with an absolute
+    1e-12, so every member was "next to" it and the optimum, the middle one, never applied.
+    Oracle: the exhaustive search over U^N of the same objective."""
+    from baselines.ekf_nmpc import ekf_sequence_values
+    system = System(dynamics=lambda x, u: x + u / unit, state_dim=1, inputs=np.array([-4.0, 0.0, 4.0]) * unit,
+                    process_noise=np.array([[0.1]]), measurement_noise=np.array([[0.1]]))
+    reward = Reward(MixtureFunction(gm_weights=[1.0], gm_means=[[0.0]], gm_covs=[[[0.5]]]))
+    m, P = np.array([0.0]), np.array([[0.2]])
+    values = ekf_sequence_values(system, reward, m, P, 0, 2)
+    best = np.unravel_index(int(np.argmax(values)), values.shape)
+    class Fixed:                        # the belief N(m, P) at every step
+        sequential = False
+
+        def reset(self, rng=None):
+            pass
+
+        def update(self, k, y):
+            return GaussianMixture.gaussian(m, P)
+
+        def applied(self, k, u):
+            pass
+    ctrl = make_controller("ekf-ipopt", system, reward, horizon=2, estimator=Fixed())
+    ctrl.reset(0)
+    decision = ctrl.step(0, np.zeros(1))
+    assert decision.input_index == best[0] == 1
