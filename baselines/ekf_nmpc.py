@@ -690,7 +690,7 @@ class _EKFNMPCBase(Controller):
             success = bool(stats.get("success", False))
             return np.asarray(out["x"]).reshape(-1), status, success, stats
         except RuntimeError as exc:   # CasADi raises on evaluation errors inside the solver
-            return None, f"solver error: {exc}".splitlines()[0][:200], False, {}
+            return None, _solver_error(exc), False, {}
 
     def _quiet(self):
         return contextlib.nullcontext()
@@ -965,6 +965,16 @@ def _bonmin_refusal(bonmin: Mapping) -> str | None:
         detail = next((line.strip() for line in log.getvalue().splitlines() if "Option:" in line), None)
         return f"{reason} {detail}" if detail else reason
     return None
+
+
+def _solver_error(exc: RuntimeError) -> str:
+    """A solver's exception in one line: CasADi's first line (which function failed) and its
+    last (why), without the source locations."""
+    lines = [line.strip() for line in str(exc).strip().splitlines() if line.strip()] or ["(no message)"]
+    first = re.sub(r"\s+(at\s+)?\S+\.cpp:\d+:?$", "", lines[0]).strip()
+    cause = lines[-1].split(": ", 1)[-1] if ".cpp:" in lines[-1] else lines[-1]
+    text = first if len(lines) == 1 or cause in first else f"{first} ... {cause}"
+    return f"solver error: {text}"[:300]
 
 
 @register_controller("ekf-bonmin")

@@ -861,3 +861,14 @@ def test_ekf_ipopt_finds_the_middle_input_of_a_set_in_small_units(unit):
     ctrl.reset(0)
     decision = ctrl.step(0, np.zeros(1))
     assert decision.input_index == best[0] == 1
+
+
+def test_a_solver_error_is_said_with_its_cause_in_one_line():
+    """A randomized audit: Bonmin's fallback reason kept only CasADi's first line, which names no cause."""
+    from baselines.ekf_nmpc import _solver_error
+    raw = ("Error in Function::call for 'ekf_bonmin_solver' [BonminInterface] at .../casadi/core/function.cpp:1655:\n"
+           "Error in Function::call for 'ekf_bonmin_solver' [BonminInterface] at .../casadi/core/function.cpp:514:\n"
+           ".../casadi/interfaces/bonmin/bonmin_interface.cpp:480: Uncaught error in Bonmin")
+    assert _solver_error(RuntimeError(raw)) == ("solver error: Error in Function::call for 'ekf_bonmin_solver' "
+                                                "[BonminInterface] ... Uncaught error in Bonmin")
+    assert _solver_error(RuntimeError("one line")) == "solver error: one line"
