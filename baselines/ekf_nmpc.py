@@ -95,7 +95,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from nmpc_compare._validation import as_float_array, check_positive_int, check_spd
+from nmpc_compare._validation import as_float_array, check_positive_int, check_spd, check_time_step
 from nmpc_compare.interface import Choice, Controller, register_controller
 from nmpc_compare.kalman import EKFEstimator
 from nmpc_compare.rewards import REWARD_TYPES
@@ -706,8 +706,7 @@ class _EKFNMPCBase(Controller):
 
     def _checked_gaussian(self, k, m, P) -> tuple:
         """(m (d,), P (d, d)) of a public method's belief N(m, P) at time step k, refused naming them."""
-        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0:
-            raise ValueError(f"k must be a non-negative integer time step, got {k!r}")
+        k = check_time_step(k)
         d = self.system.state_dim
         m = as_float_array(m, "m", shape=(d,))
         P = as_float_array(P, "P", shape=(d, d))

@@ -17,6 +17,7 @@ __all__ = [
     "check_positive_int",
     "check_positive_float",
     "check_real",
+    "check_time_step",
 ]
 
 
@@ -112,6 +113,17 @@ def check_positive_int(value, name: str, *, minimum: int = 1) -> int:
     if value < minimum:
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value}")
     return int(value)
+
+
+def check_time_step(k) -> int:
+    """``k`` as an int if it is a time step (a non-negative integer: an int, a numpy integer or a
+    0-d array of one), else ValueError naming it (a time-variant model would be evaluated at
+    k = NaN or 1.5 without complaint). Bools are refused."""
+    if type(k) is int and k >= 0:            # the common case, in hot paths
+        return k
+    if (isinstance(k, np.integer) or isinstance(k, np.ndarray) and k.ndim == 0 and k.dtype.kind in "iu") and k >= 0:
+        return int(k)
+    raise ValueError(f"k must be a non-negative integer time step, got {k!r}")
 
 
 def check_real(value, name: str) -> float:

@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from ._validation import check_positive_int
+from ._validation import check_positive_int, check_time_step
 from .rewards import REWARD_TYPES, Reward
 from .systems import System, first_not_finite
 
@@ -171,8 +171,7 @@ class Controller(abc.ABC):
     def plan_reward(self, k: int) -> Reward:
         """The reward of the plan that starts at time k (stages k … k + N - 1 of a
         ``TimeVariantReward``; the reward itself otherwise)."""
-        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0:
-            raise ValueError(f"k must be a non-negative integer time step, got {k!r}")
+        k = check_time_step(k)
         return self.reward.at(k, self.horizon)
 
     def reset(self, rng=None) -> None:
@@ -194,8 +193,7 @@ class Controller(abc.ABC):
         """Decide the input at time step k from the new measurement y_k (p,)."""
         if not self._reset_called:
             raise RuntimeError(f"{self.name}: call reset(rng) before the first step")
-        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0:
-            raise ValueError(f"k must be a non-negative integer time step, got {k!r}")
+        k = check_time_step(k)
         last = getattr(self, "_last_step", None)
         if last is not None and k != last + 1 and getattr(self.estimator, "sequential", False):
             raise ValueError(f"{self.name}: step({k}) out of order: its estimator "

@@ -31,7 +31,7 @@ from __future__ import annotations
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter, MerweScaledSigmaPoints, UnscentedKalmanFilter
 
-from ._validation import as_float_array, check_positive_float, check_spd
+from ._validation import as_float_array, check_positive_float, check_spd, check_time_step
 from .estimators import Estimator
 from .mixtures import GaussianMixture
 from .systems import System
@@ -84,8 +84,7 @@ class _KalmanEstimator(Estimator):
         self._set(np.zeros(self.system.state_dim), np.eye(self.system.state_dim))
 
     def update(self, k: int, y) -> GaussianMixture:
-        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0:
-            raise ValueError(f"k must be a non-negative integer time step, got {k!r}")
+        k = check_time_step(k)
         y = self.system.check_measurement(y, "y")
         if self._next_k is None:
             if self._prior_mean is None:

@@ -21,7 +21,7 @@ import casadi as ca
 import numpy as np
 
 from ._numpy_replay import NumpyForm
-from ._validation import as_float_array, check_spd
+from ._validation import as_float_array, check_spd, check_time_step
 
 __all__ = ["System"]
 
@@ -42,16 +42,6 @@ def _call_sym(fn, *args):
         warnings.filterwarnings("ignore", message=r"\s*casadi: a numpy function was called on a casadi value",
                                 category=FutureWarning)
         return fn(*args[: _arity(fn)])
-
-
-def _time_step(k) -> int:
-    """``k`` if it is a time step (a non-negative integer), else ValueError naming it: a
-    time-variant model would be evaluated at k = NaN or 1.5 without complaint."""
-    if type(k) is int and k >= 0:            # the common case, in a hot path
-        return k
-    if (isinstance(k, np.integer) or isinstance(k, np.ndarray) and k.ndim == 0 and k.dtype.kind in "iu") and k >= 0:
-        return int(k)                       # a numpy integer, or a 0-d array of one
-    raise ValueError(f"k must be a non-negative integer time step, got {k!r}")
 
 
 def first_not_finite(system, points: np.ndarray, k: int, checks) -> tuple | None:
@@ -428,7 +418,7 @@ class System:
 
     def _eval(self, key, x, u, k):
         """Evaluate function ``key`` at broadcast (x, u) -> (*batch, rows, cols)."""
-        k = _time_step(k)
+        k = check_time_step(k)
         x = np.asarray(x, dtype=float)
         u = np.asarray(u, dtype=float)
         sx, su = x.shape, u.shape
@@ -454,7 +444,7 @@ class System:
         """Q_k(x, u) for x (..., d), u (..., m), broadcast -> (..., d, d)."""
         q = self._fns["Q_const"]
         if q is not None:   # one read-only broadcast view per pair of (x, u) shapes, made once
-            _time_step(k)
+            check_time_step(k)
             shapes = (np.shape(x), np.shape(u))
             views = self._fns["Q_views"]
             view = views.get(shapes)     # one lookup: a pair of shapes seen before was checked
@@ -474,7 +464,7 @@ class System:
 
     def measure_mean(self, x, k: int = 0) -> np.ndarray:
         """h_k(x) for x (..., d) -> (..., p)."""
-        k = _time_step(k)
+        k = check_time_step(k)
         x = np.asarray(x, dtype=float)
         sx = x.shape
         if not sx or sx[-1] != self.state_dim:
@@ -488,7 +478,7 @@ class System:
 
     def measurement_jacobian(self, x, k: int = 0) -> np.ndarray:
         """dh_k/dx at one state x (d,) -> (p, d)."""
-        k = _time_step(k)
+        k = check_time_step(k)
         x = np.asarray(x, dtype=float)
         if x.shape != (self.state_dim,):
             raise ValueError(f"x must have shape ({self.state_dim},) (one state), got {x.shape}")

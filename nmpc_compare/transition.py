@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import kernels
-from ._validation import as_float_array, check_positive_float, check_positive_int, check_spd
+from ._validation import as_float_array, check_positive_float, check_positive_int, check_spd, check_time_step
 from .mixtures import GaussianMixture
 from .systems import System, first_not_finite
 
@@ -387,8 +387,7 @@ class HybridTransition:
 
         ``k``: the time step, a non-negative integer (as ``Controller.step`` requires).
         """
-        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0:
-            raise ValueError(f"k must be a non-negative integer time step, got {k!r}")
+        k = check_time_step(k)
         if not isinstance(density, GaussianMixture):
             raise TypeError(f"density must be a GaussianMixture, got {type(density).__name__}")
         if density.dim != self.system.state_dim:
