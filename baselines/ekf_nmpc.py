@@ -74,13 +74,16 @@ input of U on the first step).
 
 Solver output is silenced (IPOPT print_level 0; Bonmin's log levels 0 and, because its B-BB
 node log ignores them, stdout — file descriptor 1 and ``sys.stdout`` — sent to /dev/null
-during the solve, under a process-wide lock).
+during the solve, under a process-wide lock). CasADi's own warnings during a solve (such as
+"NaN detected" where the model is not defined), which it writes to ``sys.stderr``, become the
+step's ``diagnostics["solver_warnings"]`` (each once), and a fallback's reason names the first.
 """
 
 from __future__ import annotations
 
 import contextlib
 import ctypes
+import dataclasses
 import io
 import itertools
 import math
@@ -397,6 +400,9 @@ def _stdout_silenced(capture=None):
             os.close(saved)
 
 
+#: A warning CasADi writes during a solve: 'CasADi - <time> WARNING("<message>") [<source>]'.
+_CASADI_WARNING = re.compile(r'WARNING\("(.*)"\)')
+
 #: Solver statuses that mean the solve was stopped by Ctrl-C (Bonmin handles SIGINT itself).
 INTERRUPTED_STATUSES = ("USER_INTERRUPT",)
 
@@ -520,6 +526,7 @@ class _EKFNMPCBase(Controller):
         self._solver = self._build_solver(x, f, g)
         self._warm = None
         self._previous_plan = None
+        self._solve_warnings: list = []       # CasADi's warnings during the step's solves
 
     # subclass API -------------------------------------------------------------------
     def _formulate(self):
@@ -671,6 +678,8 @@ class _EKFNMPCBase(Controller):
         value = ekf_objective(self.system, self.plan_reward(k), m, P, k, seq)
         self._remember(seq)
         diagnostics.update(sequence=[int(i) for i in seq], fallback=how)
+        if self._solve_warnings:                # what CasADi saw: a NaN of the model, say
+            reason = f"{reason}, after CasADi's warning {self._solve_warnings[0]!r}"
         return Choice(input_index=int(seq[0]), predicted_value=value, fell_back=True,
                       fallback_reason=f"{reason}; input from {how}", diagnostics=diagnostics)
 
@@ -679,9 +688,14 @@ class _EKFNMPCBase(Controller):
         self._warm = self._decision_from_sequence(self._previous_plan)
 
     def _solve(self, x0, params, bounds: dict, scale: float):
-        """Call the solver on J / ``scale``; returns (x, status, success, stats)."""
+        """Call the solver on J / ``scale``; returns (x, status, success, stats).
+
+        CasADi's warnings during the solve (a NaN in an evaluation of the model, say), which it
+        writes to ``sys.stderr``, are kept in ``self._solve_warnings`` for the step's diagnostics
+        instead (anything else written there goes on to stderr)."""
+        errors = io.StringIO()
         try:
-            with _interrupt_after_solve(), self._quiet():
+            with _interrupt_after_solve(), self._quiet(), contextlib.redirect_stderr(errors):
                 out = self._solver(x0=x0, p=np.append(params, scale), **bounds)
             stats = self._solver.stats()
             status = str(stats.get("return_status", "unknown"))
@@ -691,6 +705,20 @@ class _EKFNMPCBase(Controller):
             return np.asarray(out["x"]).reshape(-1), status, success, stats
         except RuntimeError as exc:   # CasADi raises on evaluation errors inside the solver
             return None, _solver_error(exc), False, {}
+        finally:
+            self._keep_warnings(errors.getvalue())
+
+    def _keep_warnings(self, text: str) -> None:
+        """Add CasADi's distinct warnings in ``text`` to the step's; write the rest to stderr."""
+        rest = []
+        for line in text.splitlines():
+            found = _CASADI_WARNING.search(line)
+            if found is None:
+                rest.append(line)
+            elif found.group(1) not in self._solve_warnings:
+                self._solve_warnings.append(found.group(1))
+        if any(line.strip() for line in rest):
+            sys.stderr.write("\n".join(rest) + "\n")
 
     def _quiet(self):
         return contextlib.nullcontext()
@@ -723,7 +751,12 @@ class _EKFNMPCBase(Controller):
 
     def _decide(self, k, belief) -> Choice:
         m, P = belief.mean(), belief.cov()
-        return self._decide_gaussian(k, m, P)
+        self._solve_warnings = []
+        choice = self._decide_gaussian(k, m, P)
+        if self._solve_warnings:
+            choice = dataclasses.replace(choice, diagnostics={**choice.diagnostics,
+                                                              "solver_warnings": list(self._solve_warnings)})
+        return choice
 
 
 @register_controller("ekf-ipopt")

@@ -441,6 +441,63 @@ def test_solvers_are_silent(capfd):
     assert out == "" and err == ""
 
 
+class _FixedBelief:
+    """An estimator whose belief is always the same Gaussian mixture."""
+    sequential = False
+
+    def __init__(self, gm):
+        self.gm = gm
+
+    def reset(self, rng=None):
+        pass
+
+    def update(self, k, y):
+        return self.gm
+
+    def applied(self, k, u):
+        pass
+
+
+@pytest.mark.parametrize("name", ["ekf-ipopt", "ekf-bonmin"])
+def test_casadi_warnings_of_a_failed_solve_are_its_diagnostics_not_stderr(capfd, name):
+    """A model undefined between the members of U (the sqrt of a polynomial negative between
+    them) from stage 1 on: the solvers fail on a NaN gradient; CasADi's warnings about it,
+    which it writes to sys.stderr, are the step's diagnostics and named in its fallback reason."""
+    U = np.array([-0.4, -0.2, 0.0, 0.2, 0.4])
+
+    def dynamics(x, u, k):
+        p = (u + 0.4) * (u + 0.2) * u * (u - 0.2) * (u - 0.4)
+        return ca.vertcat(x[0] + 0.5 * ca.sin(x[1]) + ca.if_else(k >= 1, 1e-2 * ca.sqrt(p), 0), 0.9 * x[1] + u)
+
+    sysm = System(dynamics=dynamics, state_dim=2, inputs=U, process_noise=np.diag([0.05, 0.02]),
+                  measurement_noise=np.eye(2) * 0.1, time_variant=True)
+    rew = Reward(StageReward(MixtureFunction(gm_weights=[1.0], gm_means=[[1.0, 0.0]],
+                                             gm_covs=[np.diag([0.5, 0.3])])))
+    m, P = np.array([0.3, 0.1]), np.diag([0.1, 0.1])
+    ctrl = make_controller(name, sysm, rew, horizon=3, estimator=_FixedBelief(GaussianMixture.gaussian(m, P)))
+    ctrl.reset(0)
+    capfd.readouterr()
+    d = ctrl.step(0, np.zeros(2))
+    out, err = capfd.readouterr()
+    assert out == "" and err == ""
+    assert d.fell_back
+    warnings = d.diagnostics["solver_warnings"]
+    assert warnings and all("NaN detected" in w for w in warnings)
+    assert len(set(warnings)) == len(warnings)                  # each once
+    assert f"after CasADi's warning {warnings[0]!r}" in d.fallback_reason
+    values = ekf_sequence_values(sysm, rew, m, P, 0, 3)         # the fallback's exhaustive search
+    assert d.input_index == np.unravel_index(np.argmax(values), values.shape)[0]
+
+
+def test_other_text_on_stderr_during_a_solve_still_reaches_stderr(capfd):
+    ctrl = make_controller("ekf-ipopt", robot_wall_system(), robot_wall_reward(), horizon=2)
+    ctrl._solve_warnings = []
+    ctrl._keep_warnings('CasADi - 2026-12-25 03:42:57 WARNING("solver:nlp_f failed: NaN detected") [x.cpp:1]\n'
+                        "a user's own line\n")
+    assert ctrl._solve_warnings == ["solver:nlp_f failed: NaN detected"]
+    assert capfd.readouterr().err == "a user's own line\n"
+
+
 @pytest.mark.parametrize("options, key, reason", [
     ({"bonmin.no_such_option": 1}, "bonmin.no_such_option", "No such BONMIN option"),
     ({"bonmin.time_limit": 5, "bonmin.node_comparison": "bogus"}, "bonmin.node_comparison", "not a valid setting"),
