@@ -134,6 +134,7 @@ BONMIN_REFUSED = (
 
 _LOG_2PI = float(np.log(2.0 * np.pi))
 _STDOUT_LOCK = threading.Lock()
+_STDERR_LOCK = threading.Lock()         # always taken after _STDOUT_LOCK, never before
 try:
     _LIBC = ctypes.CDLL(None)
 except OSError:  # pragma: no cover - no C library handle on this platform
@@ -398,6 +399,14 @@ def _stdout_silenced(capture=None):
             os.dup2(saved, 1)
             os.close(devnull)
             os.close(saved)
+
+
+@contextlib.contextmanager
+def _stderr_to(stream):
+    """``sys.stderr`` replaced by ``stream``, under a process-wide lock: the replacement is
+    global, and a Dask worker's threads solve at the same time (each with its own solver)."""
+    with _STDERR_LOCK, contextlib.redirect_stderr(stream):
+        yield
 
 
 #: A warning CasADi writes during a solve: 'CasADi - <time> WARNING("<message>") [<source>]'.
@@ -695,7 +704,7 @@ class _EKFNMPCBase(Controller):
         instead (anything else written there goes on to stderr)."""
         errors = io.StringIO()
         try:
-            with _interrupt_after_solve(), self._quiet(), contextlib.redirect_stderr(errors):
+            with _interrupt_after_solve(), self._quiet(), _stderr_to(errors):
                 out = self._solver(x0=x0, p=np.append(params, scale), **bounds)
             stats = self._solver.stats()
             status = str(stats.get("return_status", "unknown"))

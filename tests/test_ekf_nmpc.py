@@ -489,6 +489,40 @@ def test_casadi_warnings_of_a_failed_solve_are_its_diagnostics_not_stderr(capfd,
     assert d.input_index == np.unravel_index(np.argmax(values), values.shape)[0]
 
 
+def test_warnings_are_kept_per_controller_when_threads_solve_at_once():
+    """Dask's worker threads step their own controllers at the same time: sys.stderr, which the
+    solves replace, is the original afterwards, and each step keeps its own warnings."""
+    import sys
+    import threading
+    U = np.array([-0.4, -0.2, 0.0, 0.2, 0.4])
+
+    def dynamics(x, u, k):
+        p = (u + 0.4) * (u + 0.2) * u * (u - 0.2) * (u - 0.4)
+        return ca.vertcat(x[0] + ca.if_else(k >= 1, 1e-2 * ca.sqrt(p), 0), 0.9 * x[1] + u)
+
+    sysm = System(dynamics=dynamics, state_dim=2, inputs=U, process_noise=np.diag([0.05, 0.02]),
+                  measurement_noise=np.eye(2) * 0.1, time_variant=True)
+    rew = Reward(StageReward(MixtureFunction(gm_weights=[1.0], gm_means=[[1.0, 0.0]],
+                                             gm_covs=[np.diag([0.5, 0.3])])))
+    belief = _FixedBelief(GaussianMixture.gaussian([0.3, 0.1], np.diag([0.1, 0.1])))
+    ctrls = [make_controller("ekf-ipopt", sysm, rew, horizon=3, estimator=belief) for _ in range(3)]
+    original = sys.stderr
+    kept = {i: [] for i in range(len(ctrls))}
+
+    def run(i):
+        ctrls[i].reset(i)
+        for k in range(8):
+            kept[i].append(ctrls[i].step(k, np.zeros(2)).diagnostics.get("solver_warnings"))
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(len(ctrls))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert sys.stderr is original
+    assert all(w and all("NaN detected" in line for line in w) for steps in kept.values() for w in steps)
+
+
 def test_other_text_on_stderr_during_a_solve_still_reaches_stderr(capfd):
     ctrl = make_controller("ekf-ipopt", robot_wall_system(), robot_wall_reward(), horizon=2)
     ctrl._solve_warnings = []
