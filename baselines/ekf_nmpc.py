@@ -102,7 +102,6 @@ from nmpc_compare._validation import as_float_array, check_positive_int, check_s
 from nmpc_compare.interface import Choice, Controller, register_controller
 from nmpc_compare.kalman import EKFEstimator
 from nmpc_compare.rewards import REWARD_TYPES
-from nmpc_compare.systems import INPUT_RTOL, _input_floor
 
 __all__ = ["EKFIpoptNMPC", "EKFBonminNMPC", "ekf_objective", "ekf_sequence_values", "spread_members",
            "EXHAUSTIVE_LIMIT", "BBB_OPTIONS", "BONMIN_REFUSED"]
@@ -870,7 +869,7 @@ class EKFIpoptNMPC(_EKFNMPCBase):
         ok = np.ones(U.shape[0], dtype=bool)
         # a relaxed value on a member is that member, within the input tolerance (relative: U
         # in small units, 4e-13 apart, had every member "next to" any value with 1e-12 absolute)
-        tol = INPUT_RTOL * np.abs(u0) + _input_floor(U)
+        tol = self.system.input_tolerance(u0)
         for c in range(U.shape[1]):
             levels = np.unique(U[:, c])
             lo = levels[levels <= u0[c] + tol[c]]

@@ -503,6 +503,15 @@ class System:
         chol = np.linalg.cholesky(self.measurement_noise)
         return self.measure_mean(x, k) + (chol @ eps if eps.ndim == 1 else (chol @ eps[..., None])[..., 0])
 
+    def input_tolerance(self, u) -> np.ndarray:
+        """(m,) per component, how far a value may be from the input value u (m,) and still be
+        the same input: ``INPUT_RTOL`` |u| plus ``INPUT_RTOL`` times U's smallest nonzero
+        magnitude in that component (what ``input_index`` and the duplicate check apply)."""
+        u = np.atleast_1d(as_float_array(u, "u"))
+        if u.shape != (self.input_dim,):
+            raise ValueError(f"u must have shape ({self.input_dim},) (one input value), got {u.shape}")
+        return INPUT_RTOL * np.abs(u) + _input_floor(self.inputs)
+
     def input_index(self, u) -> int:
         """Index of input value u in U; ValueError if u is not a member."""
         u = np.atleast_1d(as_float_array(u, "input", allow_empty=True))

@@ -209,6 +209,18 @@ def test_inputs_closer_than_input_index_can_tell_apart_are_duplicates_and_named(
         make_system(inputs=np.append(many[:-1], 7.0))
 
 
+def test_input_tolerance_is_what_input_index_applies():
+    wide = make_system(inputs=[0.0, 1e-6, 1e6])
+    # by hand: 1e-12 |u| + 1e-12 x the smallest nonzero |member| (1e-6)
+    assert wide.input_tolerance([1e6]) == pytest.approx([1e-6 + 1e-18], rel=1e-12)
+    assert wide.input_tolerance([0.0]) == pytest.approx([1e-18], rel=1e-12)
+    assert wide.input_index([1e6 + 0.5e-6]) == 2
+    with pytest.raises(ValueError, match="not a member"):
+        wide.input_index([1e6 + 2e-6])
+    with pytest.raises(ValueError, match=r"u must have shape \(1,\)"):
+        wide.input_tolerance([1.0, 2.0])
+
+
 def test_dimension_mismatch_system_density_reward():
     system = robot_wall_system()
     tr = HybridTransition(system)
