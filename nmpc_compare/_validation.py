@@ -18,6 +18,7 @@ __all__ = [
     "check_positive_float",
     "check_real",
     "check_time_step",
+    "check_index",
 ]
 
 
@@ -121,9 +122,17 @@ def check_time_step(k) -> int:
     k = NaN or 1.5 without complaint). Bools are refused."""
     if type(k) is int and k >= 0:            # the common case, in hot paths
         return k
-    if (isinstance(k, np.integer) or isinstance(k, np.ndarray) and k.ndim == 0 and k.dtype.kind in "iu") and k >= 0:
-        return int(k)
-    raise ValueError(f"k must be a non-negative integer time step, got {k!r}")
+    return check_index(k, "k", "a non-negative integer time step")
+
+
+def check_index(value, name: str, what: str) -> int:
+    """``value`` as an int if it is a non-negative integer (an int, a numpy integer or a 0-d
+    integer array; no bool), else ValueError "``name`` must be ``what``, got ..."."""
+    if type(value) is int or isinstance(value, np.integer) or (
+            isinstance(value, np.ndarray) and value.ndim == 0 and value.dtype.kind in "iu"):
+        if value >= 0:
+            return int(value)
+    raise ValueError(f"{name} must be {what}, got {value!r}")
 
 
 def check_real(value, name: str) -> float:

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._validation import as_float_array
+from ._validation import as_float_array, check_index
 from .mixtures import GaussianMixture, MixtureFunction
 
 __all__ = ["StageReward", "Reward", "TimeVariantReward", "REWARD_TYPES"]
@@ -95,12 +95,8 @@ class Reward:
 
     def stage(self, n: int) -> StageReward:
         """The stage reward g_n."""
-        if type(n) is not int:
-            if not (isinstance(n, np.integer) or isinstance(n, np.ndarray) and n.ndim == 0 and n.dtype.kind in "iu"):
-                raise ValueError(f"n must be a stage index, a non-negative integer, got {n!r}")
-            n = int(n)
-        if n < 0:
-            raise ValueError(f"n must be a stage index, a non-negative integer, got {n!r}")
+        if type(n) is not int or n < 0:
+            n = check_index(n, "n", "a stage index, a non-negative integer")
         if self._repeat:
             return self._stages[0]
         if not 0 <= n < len(self._stages):

@@ -319,8 +319,16 @@ def test_stage_indices_must_be_integers():
     dp = make_controller("stochastic-dp", robot_wall_system(), reward, horizon=2)
     with pytest.raises(ValueError, match="n must be a stage"):
         dp.state_values([[3.0, 0.0]], n=1.5)
-    with pytest.raises(ValueError, match="value functions exist for n = 1..2"):
+    with pytest.raises(ValueError, match=r"n must be a stage 1..2 \(value functions exist for those\), got 1.5"):
         dp.value_function_at(0).J(1.5)
+    with pytest.raises(ValueError, match="got 3"):
+        dp.value_function_at(0).J(3)
+    with pytest.raises(ValueError, match="k must be a non-negative integer time step"):
+        dp.state_values([[3.0, 0.0]], n=1, k=-1)
+    # a 0-d integer array is a stage index, as for Reward.stage
+    vf = dp.value_function_at(0)
+    assert vf.J(np.array(2)) is vf.J(2)
+    assert np.array_equal(dp.state_values([[3.0, 0.0]], n=np.array(1)), dp.state_values([[3.0, 0.0]], n=1))
     for lower, upper, said in (([np.nan, 0.0], [1.0, 1.0], "lower must be finite"),
                                ([1.0, 1.0], [0.0, 0.0], "upper must not be below lower"),
                                ([0.0, 0.0, 0.0], [1.0, 1.0, 1.0], r"lower must have shape \(2,\)")):

@@ -46,7 +46,7 @@ from .._compiled import WINDOW_STD
 from .._files import atomic_write
 from .._hashing import significant
 from .._validation import check_belief as _check_belief
-from .._validation import as_float_array, check_positive_float, check_positive_int
+from .._validation import as_float_array, check_index, check_positive_float, check_positive_int, check_time_step
 from ..interface import Choice, Controller, register_controller, search_fits
 from ..mixtures import MixtureFunction
 from ..rewards import REWARD_TYPES, Reward, TimeVariantReward
@@ -251,8 +251,10 @@ class ValueFunction:
         return self.meta.get("start_time")
 
     def J(self, n: int) -> MixtureFunction:
-        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 1 <= n <= self.horizon:
-            raise ValueError(f"value functions exist for n = 1..{self.horizon}, asked for {n}")
+        what = f"a stage 1..{self.horizon} (value functions exist for those)"
+        n = check_index(n, "n", what)
+        if not 1 <= n <= self.horizon:
+            raise ValueError(f"n must be {what}, got {n}")
         return self.stages[n - 1]
 
     def save(self, path) -> None:
@@ -1082,8 +1084,10 @@ class DynamicProgrammingController(Controller):
         if x.ndim != 2 or x.shape[1] != sys.state_dim or not np.all(np.isfinite(x)):
             raise ValueError(f"x must be finite states of shape (B, {sys.state_dim}), got shape {x.shape}"
                              + ("" if np.all(np.isfinite(x)) else " with NaN or inf"))
-        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 0 <= n < self.horizon:
-            raise ValueError(f"n must be a stage 0..{self.horizon - 1} of the plan, got {n!r}")
+        what = f"a stage 0..{self.horizon - 1} of the plan"
+        n, k = check_index(n, "n", what), check_time_step(k)
+        if n >= self.horizon:
+            raise ValueError(f"n must be {what}, got {n}")
         vf = self.value_function_at(k)
         means = sys.mean_next(x[:, None, :], sys.inputs[None], k + n)      # (B, |U|, d)
         if sys.has_constant_noise and not sys.time_variant:   # the separable grid kernel, once per stage
