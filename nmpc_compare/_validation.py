@@ -135,11 +135,16 @@ def check_index(value, name: str, what: str) -> int:
     raise ValueError(f"{name} must be {what}, got {value!r}")
 
 
-def check_real(value, name: str) -> float:
-    """Refuse anything but a finite real number (bools and strings included)."""
+def _real(value, name: str) -> float:
+    """``value`` as a float if it is a real number (no bool, no string), else TypeError."""
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
         raise TypeError(f"{name} must be a real number, got {value!r}")
-    value = float(value)
+    return float(value)
+
+
+def check_real(value, name: str) -> float:
+    """Refuse anything but a finite real number (bools and strings included)."""
+    value = _real(value, name)
     if not np.isfinite(value):
         raise ValueError(f"{name} must be a finite number, got {value}")
     return value
@@ -147,9 +152,7 @@ def check_real(value, name: str) -> float:
 
 def check_positive_float(value, name: str, *, strict: bool = True) -> float:
     """Refuse a non-finite, negative (or, if ``strict``, zero) number."""
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise TypeError(f"{name} must be a real number, got {value!r}")
-    value = float(value)
+    value = _real(value, name)
     if not np.isfinite(value) or value < 0 or (strict and value == 0):
         raise ValueError(f"{name} must be a {'positive' if strict else 'non-negative'} finite number, got {value}")
     return value
