@@ -72,10 +72,17 @@ def gm_sum(points, means, inv, log_c, weights):  # pragma: no cover - compiled
                 logk[j] = lk
                 if lk > top:
                     top = lk
+        if top == -np.inf:      # every kernel underflows (|x - n_j|^2 overflowed): the sum is 0,
+            nan = False         # but a NaN kernel or an infinite covariance (a broken model) is NaN
+            for j in range(M):
+                if math.isnan(logk[j]) or not math.isfinite(log_c[j]):
+                    nan = True
+            out[b] = np.nan if nan else 0.0
+            continue
         acc = 0.0
         for j in range(M):
             acc += weights[j] * math.exp(logk[j] - top)
-        out[b] = acc * math.exp(top) if M else 0.0
+        out[b] = acc * math.exp(top)
     return out
 
 

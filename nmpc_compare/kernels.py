@@ -184,10 +184,15 @@ def log_normal_product_pairwise(means_a, covs_a, means_b, covs_b) -> np.ndarray:
     return log_normal(diff, cov)
 
 
+def _finite_or_zero(shift: np.ndarray) -> np.ndarray:
+    """A max shift of log kernels with 0 where it is not finite: where every kernel is
+    exp(-inf) = 0 (a squared distance that overflowed), exp(logk - 0) gives 0, not NaN."""
+    return np.where(np.isfinite(shift), shift, 0.0)
+
+
 def signed_weighted_sum_exp(logk: np.ndarray, weights: np.ndarray, axis) -> np.ndarray:
     """sum(weights * exp(logk)) over ``axis``, computed with a max shift (weights may be signed)."""
-    shift = np.max(logk, axis=axis, keepdims=True)
-    shift = np.where(np.isfinite(shift), shift, 0.0)
+    shift = _finite_or_zero(np.max(logk, axis=axis, keepdims=True))
     total = np.sum(weights * np.exp(logk - shift), axis=axis, keepdims=True)
     return np.squeeze(total * np.exp(shift), axis=axis)
 
@@ -195,8 +200,7 @@ def signed_weighted_sum_exp(logk: np.ndarray, weights: np.ndarray, axis) -> np.n
 def log_weighted_sum_exp(logk: np.ndarray, log_weights: np.ndarray, axis) -> np.ndarray:
     """log sum(exp(log_weights + logk)) over ``axis`` for non-negative weights."""
     s = logk + log_weights
-    shift = np.max(s, axis=axis, keepdims=True)
-    shift = np.where(np.isfinite(shift), shift, 0.0)
+    shift = _finite_or_zero(np.max(s, axis=axis, keepdims=True))
     s -= shift                       # in place: s is this function's own array
     np.exp(s, out=s)
     out = np.log(np.sum(s, axis=axis, keepdims=True)) + shift
@@ -352,7 +356,7 @@ class SharedCovarianceKernel:
 
     def _expanded_rows(self, mt: np.ndarray, sq_m: np.ndarray) -> np.ndarray:
         logk = (mt @ self._pt.T) - 0.5 * self._sq_p                        # (B, G), without -|m|^2/2
-        shift = logk.max(axis=1, keepdims=True)
+        shift = _finite_or_zero(logk.max(axis=1, keepdims=True))
         vals = np.exp(logk - shift) @ self._weights                        # (B, K)
         scale = np.exp(shift[:, 0] - 0.5 * sq_m + self._log_c)
         return vals * scale[:, None]
@@ -369,7 +373,7 @@ class SharedCovarianceKernel:
                 w = w + diff[j] * self._inv_t[j, i]
             sq = sq + w * w
         logk = -0.5 * sq
-        shift = logk.max(axis=1, keepdims=True)
+        shift = _finite_or_zero(logk.max(axis=1, keepdims=True))     # -inf: every kernel underflows
         vals = np.exp(logk - shift) @ self._weights
         return vals * np.exp(shift[:, 0] + self._log_c)[:, None]
 
@@ -490,6 +494,8 @@ class GMEvaluator:
         inv = self._inv.reshape((M,) + extra + (d, d))
         logk = self._log_c.reshape((M,) + extra) - 0.5 * _maha(inv, diff)   # (M, ...), finite
         shift = logk.max(axis=0)
+        if np.all(np.isfinite(self._log_c)):     # as the compiled sum: 0 where every kernel underflows
+            shift = _finite_or_zero(shift)
         terms = np.exp(logk - shift) * self._weights.reshape((M,) + extra)
         return terms.sum(axis=0) * np.exp(shift)
 

@@ -128,3 +128,24 @@ def test_the_fused_planar_level_kernel_is_numpys_composition_to_the_bit_and_scip
         finite = dens > 1e-280
         np.testing.assert_allclose(np.exp(fused[b][finite]), dens[finite], rtol=1e-9)
         assert np.all(np.exp(fused[b][~finite]) <= 1e-280)
+
+
+@pytest.mark.parametrize("d", [1, 2, 3])
+def test_kernels_are_zero_where_every_squared_distance_overflows(d):
+    """At 1e160 the squared distance to every component overflows to inf: the density is 0
+    (scipy's too), not NaN from exp(-inf - (-inf)) of the max shift."""
+    rng = np.random.default_rng(10 + d)
+    means = rng.normal(size=(3, d))
+    covs = np.stack([np.eye(d) * s for s in (0.5, 1.0, 2.0)])
+    w = np.array([1.0, -0.4, 0.7])
+    far = np.vstack([np.full(d, 1e160), np.zeros(d)])
+    want = sum(w[j] * mvn(means[j], covs[j]).pdf(far) for j in range(3))
+    assert want[0] == 0.0 and want[1] != 0.0
+    ev = kernels.GMEvaluator(w, means, covs)
+    np.testing.assert_allclose(ev(far), want, rtol=1e-12, atol=0)
+    np.testing.assert_allclose(ev.reference(far), want, rtol=1e-12, atol=0)
+    # the Dirac points' kernel under one shared covariance: sum_i v_i N(m; p_i, C)
+    shared = kernels.SharedCovarianceKernel(means, w[:, None], covs[1])
+    np.testing.assert_allclose(shared(far)[:, 0], sum(w[j] * mvn(means[j], covs[1]).pdf(far) for j in range(3)),
+                               rtol=1e-12, atol=0)
+    np.testing.assert_allclose(kernels.gm_pdf(w, means, covs, far), want, rtol=1e-12, atol=0)

@@ -2,6 +2,7 @@
 a model that leaves its domain during a run. Each gets an error that names the cause."""
 
 import math
+import re
 import warnings
 
 import casadi as ca
@@ -129,6 +130,25 @@ def test_a_non_finite_prediction_from_the_beliefs_spread_names_the_point_it_reac
                                       r"deviation\(s\) from the belief's mean x = \[0.05\], u = \[0.0\]: the belief's "
                                       r"spread reaches where the model is not defined$"):
         ctrl.step(0, np.array([0.05]))
+
+
+@pytest.mark.parametrize("name", ["stochastic-tree", "stochastic-dp"])
+def test_a_belief_too_large_for_float64_to_resolve_its_spread_is_named(name):
+    """A measurement of 1e300 m: the spread 0.5 is below the spacing of float64 there (1.5e284),
+    so the placed points round to the mean. Before: 'it arises further along the horizon'."""
+    from nmpc_compare.examples.robot_wall import robot_wall_reward, robot_wall_system
+    ctrl = make_controller(name, robot_wall_system(), robot_wall_reward(), horizon=2)
+    ctrl.reset(0)
+    spacing = np.spacing(1e300)
+    assert spacing > 1e280
+    with np.errstate(all="ignore"), pytest.raises(
+            FloatingPointError, match=r"the belief's mean x = \[1e\+300, 0.0\] is so large against its standard "
+                                      r"deviations \[0.5, 0.05\] that float64 cannot tell the points of its spread "
+                                      r"apart \(its spacing there is \[" + re.escape(repr(float(spacing)))):
+        ctrl.step(0, np.array([1e300, 0.0]))
+    # far, but resolvable: nothing is near any reward component, and every input is worth 0
+    ctrl.reset(0)
+    assert ctrl.step(0, np.array([1e8, 0.0])).predicted_value == 0.0
 
 
 @pytest.mark.parametrize("where", ["process_noise", "measurement"])
