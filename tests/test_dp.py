@@ -1090,6 +1090,10 @@ def test_diagonal_varying_noise_takes_the_windowed_grid_kernel_and_agrees_with_t
     fast = DynamicProgrammingController(system, reward, horizon=4, grid=grid)
     fast_values = [fast.input_values(0, b) for b in beliefs_2d + [two]]
     assert len(calls) >= 3                                   # two backups and the online step
+    X = np.array([[0.3, -0.2], [1.2, 0.4], [-1.0, 0.8], [2.5, -2.5]])
+    before = len(calls)
+    fast_q = [fast.state_values(X, n) for n in (0, 1, 2)]    # the value-function figure's
+    assert len(calls) == before + 3                          # windowed too (a figure took 41 s)
     monkeypatch.setattr(dp_module, "_diagonal_grid_kernel", lambda *a: None)
     general = DynamicProgrammingController(system, reward, horizon=4, grid=grid)
     for n in (1, 2, 3):
@@ -1099,6 +1103,8 @@ def test_diagonal_varying_noise_takes_the_windowed_grid_kernel_and_agrees_with_t
         v_gen, mass_gen = general.input_values(0, b)
         np.testing.assert_allclose(v, v_gen, rtol=1e-10)
         np.testing.assert_allclose(mass, mass_gen, rtol=1e-10)
+    for n, q in zip((0, 1, 2), fast_q):
+        np.testing.assert_allclose(q, general.state_values(X, n), rtol=1e-10, atol=1e-13)
     # correlated noise has no such factorisation: the general sums
     corr = System(dynamics=system.dynamics, state_dim=2, inputs=system.inputs, measurement_noise=system.measurement_noise,
                   process_noise=lambda x, u: ca.vertcat(ca.horzcat(0.05 + 0.01 * x[0] ** 2, 0.01),

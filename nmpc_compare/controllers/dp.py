@@ -437,6 +437,26 @@ def _diagonal_grid_kernel(system: System, grid: FixedGrid, weights: np.ndarray):
     return kern if kern._uniform else None
 
 
+def _expected_under_varying_noise(system: System, grid: FixedGrid, J: MixtureFunction, m: np.ndarray,
+                                  c: np.ndarray) -> np.ndarray:
+    """E{J(x')} for x' ~ N(m (..., d), c (..., d, d)) -> (...,), each mean with its own noise.
+    J's grid part (its last G Dirac points, as the backups build it) is summed windowed per
+    mean when the noise is diagonal on a uniform tensor grid; everything else pairwise."""
+    one = np.ones(m.shape[:-1] + (1,))
+    G = grid.n_points
+    if J.n_dm >= G and np.array_equal(J.dm_points[-G:], grid.points):
+        diag = _diagonal_grid_kernel(system, grid, J.dm_weights[-G:])
+        if diag is not None:
+            rest = MixtureFunction(gm_weights=J.gm_weights, gm_means=J.gm_means, gm_covs=J.gm_covs,
+                                   dm_weights=J.dm_weights[:-G], dm_points=J.dm_points[:-G],
+                                   dim=system.state_dim, validate=False)
+            d = system.state_dim
+            var = np.diagonal(np.broadcast_to(c, m.shape + (d,)), axis1=-2, axis2=-1)
+            grid_part = diag.with_variances(m.reshape(-1, d), var.reshape(-1, d))[:, 0].reshape(m.shape[:-1])
+            return rest.expect_under_gm(one, m[..., None, :], c[..., None, :, :]) + grid_part
+    return J.expect_under_gm(one, m[..., None, :], c[..., None, :, :])
+
+
 def _window_points(system: System, grid: FixedGrid, horizon: int, k0: int = 0) -> int:
     """Grid points in one diagonal kernel's window, on average: over a lattice of the grid's box
     (at most 4096 points), every input and the plan's times k0 … k0 + N - 2 (the costliest), the
@@ -589,19 +609,7 @@ def build_value_function(system: System, reward: Reward | TimeVariantReward, hor
             m, c = means, covs
         if system.has_constant_noise:
             return _ExpectationUnderQ(J, system.process_noise, grid=grid)(m)[..., 0]
-        one = np.ones(m.shape[:-1] + (1,))
-        G = grid.n_points
-        if J.n_dm >= G and np.array_equal(J.dm_points[-G:], mu):       # J's grid part, last
-            diag = _diagonal_grid_kernel(system, grid, J.dm_weights[-G:])
-            if diag is not None:        # diagonal noise: the grid part windowed, per mean
-                rest = MixtureFunction(gm_weights=J.gm_weights, gm_means=J.gm_means, gm_covs=J.gm_covs,
-                                       dm_weights=J.dm_weights[:-G], dm_points=J.dm_points[:-G],
-                                       dim=system.state_dim, validate=False)
-                d = system.state_dim
-                var = np.diagonal(np.broadcast_to(c, m.shape + (d,)), axis1=-2, axis2=-1)
-                grid_part = diag.with_variances(m.reshape(-1, d), var.reshape(-1, d))[:, 0].reshape(m.shape[:-1])
-                return rest.expect_under_gm(one, m[..., None, :], c[..., None, :, :]) + grid_part
-        return J.expect_under_gm(one, m[..., None, :], c[..., None, :, :])
+        return _expected_under_varying_noise(system, grid, J, m, c)
 
     J = plan.terminal
     stages = [J]
@@ -1098,8 +1106,8 @@ class DynamicProgrammingController(Controller):
                     cache.clear()
                 cache[key] = _ExpectationUnderQ(vf.J(n + 1), sys.process_noise, grid=self.grid)
             z = cache[key](means)[..., 0]                                   # (B, |U|)
-        else:
+        else:               # the grid part windowed where the noise is diagonal, as in the build
             covs = sys.process_cov(x[:, None, :], sys.inputs[None], k + n)
-            z = vf.expected_next(n + 1, means, covs)
+            z = _expected_under_varying_noise(sys, self.grid, vf.J(n + 1), means, covs)
         stage = self.plan_reward(k).stage(n)
         return stage.state.evaluate_gm(x)[:, None] + stage.input_values(sys.n_inputs)[None] + z
