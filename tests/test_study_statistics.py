@@ -532,3 +532,30 @@ def test_the_report_says_when_few_paired_runs_cannot_reach_significance(runs):
         assert note.startswith(f"**Few paired runs:** `a` on {runs}. ") and f"({smallest:.3g} for n = {runs};" in note
     else:
         assert not notes
+
+
+@pytest.mark.parametrize("outlier", [-1e9, 1e9])
+def test_one_run_of_huge_reward_does_not_turn_the_other_runs_differences_into_rounding(outlier):
+    """A statistics audit: rounding was judged against the largest reward of the whole sample,
+    so one run of reward 1e9 (a divergent run, in both controllers) made every difference below
+    1e-3 in the other runs a tie: a controller better in all 29 of them by about 5e-4 came out
+    identical to the baseline (0 wins, t-test, Wilcoxon and sign p = 1, d_z NaN). Rounding is
+    the run's own: against scipy.stats on the same pairs."""
+    rng = np.random.default_rng(21)
+    xb = rng.uniform(0.4, 0.6, 30)
+    d = rng.normal(5e-4, 2e-4, 30)
+    assert np.all(d[1:] > 0)
+    xb[0] = outlier
+    xa = xb + d
+    c = paired_comparison("a", "b", xa, xb)
+    # run 0's difference is below 1e-12 of its own rewards: a tie; the other 29 are wins
+    assert (c.wins, c.ties, c.losses) == (29, 1, 0) and c.win_rate == pytest.approx(29 / 30)
+    assert c.sign.pvalue == pytest.approx(stats.binomtest(29, 29).pvalue, rel=1e-12)
+    ref = stats.ttest_rel(xa, xb)
+    assert c.ttest.pvalue == pytest.approx(ref.pvalue, rel=1e-9)
+    assert c.cohen_dz == pytest.approx(np.mean(xa - xb) / np.std(xa - xb, ddof=1), rel=1e-9)
+    ci = ref.confidence_interval(0.95)
+    assert c.ci95_difference == pytest.approx((ci.low, ci.high), rel=1e-9)
+    nz = (xa - xb)[1:]
+    assert c.wilcoxon.method == "exact"
+    assert c.wilcoxon.pvalue == pytest.approx(stats.wilcoxon(nz, method="exact").pvalue, rel=1e-12)

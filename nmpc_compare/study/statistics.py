@@ -18,11 +18,13 @@ Between the other controllers, ``pairwise`` compares every pair (a before b in t
 order) the same way on the runs both completed, with Holm per test across those pairs (a
 second family: a reviewer asking "is DP as good as the tree search?" asks it there).
 
-A difference within 1e-12 of the largest reward (``ROUNDING``) is rounding, not a difference:
-it is a tie, and a pair whose differences are all ties is identical (t-test p = 1, d_z NaN);
-for the Wilcoxon ranks, magnitudes are taken on that resolution, so that equal ones tie.
-Differences whose standard deviation is below that (a constant shift up to rounding) count as
-constant: no t statistic (p NaN), d_z = ±inf, a zero-width interval.
+A difference within 1e-12 (``ROUNDING``) of the larger |reward| of its own run (the two
+rewards it is the difference of) is rounding, not a difference: it is a tie, and a pair whose
+differences are all ties is identical (t-test p = 1, d_z NaN); for the Wilcoxon ranks, two
+magnitudes that differ by no more than their runs' rounding tie. Differences that one constant
+matches up to each run's rounding (a constant shift) count as constant: no t statistic (p NaN),
+d_z = ±inf, a zero-width interval. (Each run's own rounding, not the sample's largest reward:
+one run of reward 1e9 would otherwise make every difference below 1e-3 in the others a tie.)
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ __all__ = ["ControllerStats", "TestResult", "PairedComparison", "StudyStatistics
 
 TESTS = ("ttest_rel", "wilcoxon", "sign")
 
-#: Relative to the largest reward: differences this small are rounding (ties).
+#: Relative to the larger |reward| of a run's two: differences this small are rounding (ties).
 ROUNDING = 1e-12
 #: The Wilcoxon p-value is exact for at most this many nonzero differences (ties or not).
 WILCOXON_EXACT_MAX = 50
@@ -138,6 +140,29 @@ def _is_constant(x: np.ndarray, scale: float = 0.0) -> bool:
     return float(np.std(x, ddof=1)) <= ROUNDING * max(float(np.max(np.abs(x))), scale)
 
 
+def _rounding(xa: np.ndarray, xb: np.ndarray) -> np.ndarray:
+    """Each pair's rounding: ROUNDING times the larger magnitude of its two values."""
+    return ROUNDING * np.maximum(np.abs(xa), np.abs(xb))
+
+
+def _constant_within(x: np.ndarray, tol: np.ndarray) -> bool:
+    """Whether one constant lies within tol_i of every x_i (the sample is constant up to each
+    entry's own rounding)."""
+    return bool(x.size) and float(np.max(x - tol)) <= float(np.min(x + tol))
+
+
+def _tie_magnitudes(nonzero: np.ndarray, tol: np.ndarray) -> np.ndarray:
+    """The nonzero differences with magnitudes equal up to rounding (neighbours in order no
+    further apart than their two roundings; chained) set to the smallest of them, signs kept."""
+    m = np.abs(nonzero)
+    order = np.argsort(m, kind="stable")
+    ms, ts = m[order], tol[order]
+    first = np.r_[True, np.diff(ms) > ts[1:] + ts[:-1]]
+    snapped = np.empty_like(m)
+    snapped[order] = ms[np.flatnonzero(first)][np.cumsum(first) - 1]
+    return np.sign(nonzero) * snapped
+
+
 def _signed_rank_null(doubled_ranks: np.ndarray) -> np.ndarray:
     """The null distribution of W+ = the sum of the ranks of the positive differences when each
     sign is + or - with probability 1/2: P(2 W+ = j) for j = 0 ... sum(doubled_ranks), from the
@@ -179,23 +204,27 @@ def _wilcoxon(nonzero: np.ndarray) -> TestResult:
     return TestResult("wilcoxon", float(w.statistic), float(w.pvalue), method="exact")
 
 
-def _mean_ci(x: np.ndarray, scale: float = 0.0) -> tuple:
+def _mean_ci(x: np.ndarray, scale: float = 0.0, constant: bool | None = None) -> tuple:
+    """The 95 % t-interval of the mean of x; zero-width where x is constant (``constant``, or
+    else up to ROUNDING of its largest magnitude or of ``scale``)."""
     if x.size < 2:
         return _nan_ci()
-    if _is_constant(x, scale):
+    if _is_constant(x, scale) if constant is None else constant:
         m = float(np.mean(x))
         return (m, m)
     ci = stats.ttest_1samp(x, 0.0).confidence_interval(0.95)
     return (float(ci.low), float(ci.high))
 
 
-def _ratio_ci(xa: np.ndarray, xb: np.ndarray, ratio: float, mean_b: float, scale: float) -> tuple:
+def _ratio_ci(xa: np.ndarray, xb: np.ndarray, ratio: float, mean_b: float) -> tuple:
     """The delta-method 95 % interval of mean(a) / mean(b): the t-interval of the linearised
     residuals a - R b, divided by mean(b)."""
     residual = xa - ratio * xb
     if residual.size < 2:
         return _nan_ci()
-    low, high = _mean_ci(residual - np.mean(residual), scale)     # centred: the half-width
+    centred = residual - np.mean(residual)
+    constant = _constant_within(centred, _rounding(xa, ratio * xb))
+    low, high = _mean_ci(centred, constant=constant)     # centred: the half-width
     return (ratio + low / mean_b, ratio + high / mean_b)
 
 
@@ -211,14 +240,15 @@ def paired_comparison(a: str, b: str, xa, xb) -> PairedComparison:
     diff = xa - xb
     n = diff.size
     nan = float("nan")
-    scale = float(max(np.max(np.abs(xa)), np.max(np.abs(xb)))) if n else 0.0
-    signed = np.where(np.abs(diff) <= ROUNDING * scale, 0.0, diff)      # rounding is a tie
+    tol = _rounding(xa, xb)                         # each run's own rounding
+    signed = np.where(np.abs(diff) <= tol, 0.0, diff)      # rounding is a tie
     wins, losses = int(np.sum(signed > 0)), int(np.sum(signed < 0))
     ties = n - wins - losses
     nonzero = wins + losses
     identical = n >= 1 and nonzero == 0
+    constant = n >= 2 and _constant_within(diff, tol)
     sd = float(np.std(diff, ddof=1)) if n >= 2 else nan
-    if n >= 2 and not identical and not _is_constant(diff, scale):
+    if n >= 2 and not identical and not constant:
         t = stats.ttest_rel(xa, xb)
         ttest = TestResult("ttest_rel", float(t.statistic), float(t.pvalue))
         dz = float(np.mean(diff) / sd)
@@ -228,22 +258,20 @@ def paired_comparison(a: str, b: str, xa, xb) -> PairedComparison:
         ttest = TestResult("ttest_rel", nan, 1.0 if n >= 2 and identical else nan)
         dz = nan if n < 2 or identical else float(np.sign(np.mean(diff)) * np.inf)
     if nonzero >= 1:
-        # magnitudes equal up to rounding are ties for the ranks too: on a grid of ROUNDING x scale
-        # (> 0 here: a nonzero difference exceeds it)
-        resolution = ROUNDING * scale
-        nz = signed[signed != 0]
-        wilcoxon = _wilcoxon(np.sign(nz) * np.round(np.abs(nz) / resolution) * resolution)
+        # magnitudes equal up to rounding are ties for the ranks too
+        keep = signed != 0
+        wilcoxon = _wilcoxon(_tie_magnitudes(signed[keep], tol[keep]))
         s = stats.binomtest(wins, nonzero, 0.5)
         sign = TestResult("sign", float(wins), float(s.pvalue))
     else:
         wilcoxon = TestResult("wilcoxon", nan, 1.0 if n else nan)
         sign = TestResult("sign", 0.0, 1.0 if n else nan)
     mean_b = float(np.mean(xb)) if n else nan
-    ci_diff = _mean_ci(diff, scale)
+    ci_diff = _mean_ci(diff, constant=constant)
     if mean_b > 0:
         normalized = float(np.mean(xa)) / mean_b
         normalized_ci = (1.0 + ci_diff[0] / mean_b, 1.0 + ci_diff[1] / mean_b)
-        ratio_ci = _ratio_ci(xa, xb, normalized, mean_b, scale)
+        ratio_ci = _ratio_ci(xa, xb, normalized, mean_b)
     else:
         normalized, normalized_ci, ratio_ci = nan, _nan_ci(), _nan_ci()
     return PairedComparison(a=a, b=b, n_pairs=n, baseline_mean=mean_b,
