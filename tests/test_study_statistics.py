@@ -534,6 +534,22 @@ def test_the_report_says_when_few_paired_runs_cannot_reach_significance(runs):
         assert not notes
 
 
+def test_the_report_explains_a_constant_shift():
+    """A statistics audit: a controller better by exactly 0.1 in every run showed a blank t-test,
+    d_z = inf and a zero-width normalised interval without a word."""
+    from nmpc_compare.study.report import _markdown
+    x = [0.5 + 0.01 * r for r in range(10)]
+    records = {"base": [_record("base", r, [x[r]] * 3) for r in range(10)],
+               "up": [_record("up", r, [x[r] + 0.125] * 3) for r in range(10)],
+               "noisy": [_record("noisy", r, [x[r] + 0.1 + 0.01 * (-1) ** r] * 3) for r in range(10)]}
+    stats = study_statistics(records, "base")
+    assert math.isinf(stats.comparison("up").cohen_dz) and math.isnan(stats.comparison("up").ttest.pvalue)
+    definition = {"experiment": "x", "runs": 10, "steps": 3, "seed": 0, "baseline": "base", "horizon": 2,
+                  "initial": {"type": "uniform", "low": [0.0], "high": [1.0]}}
+    (note,) = [ln for ln in _markdown(definition, stats, [], None).splitlines() if ln.startswith("**Constant")]
+    assert note.startswith("**Constant differences:** `up`: every paired difference") and "noisy" not in note
+
+
 @pytest.mark.parametrize("outlier", [-1e9, 1e9])
 def test_one_run_of_huge_reward_does_not_turn_the_other_runs_differences_into_rounding(outlier):
     """A statistics audit: rounding was judged against the largest reward of the whole sample,

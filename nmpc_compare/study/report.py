@@ -530,6 +530,12 @@ def _markdown(definition, stats: StudyStatistics, figures: list[str], command: s
                   f"({2.0 ** (1 - n):.3g} for n = {n}; larger when zero differences drop out), so below 6 "
                   "neither can reach 0.05; with 1, the t-test is undefined. Such a study shows that the "
                   "controllers run, not which is better."]
+    shifted = [f"`{p.a}`" for p in stats.comparisons if p.n_pairs >= 2 and math.isinf(p.cohen_dz)]
+    if shifted:
+        lines += ["", f"**Constant differences:** {', '.join(shifted)}: every paired difference from the "
+                  "baseline is the same up to rounding (a constant shift), so the t-test is undefined (its "
+                  "p-value tends to 0; shown as –), d_z is infinite and the normalised interval has zero "
+                  "width (it takes the baseline's mean as known; the ratio interval carries its spread)."]
     missing = sum(c.n_missing for c in stats.controllers)
     if missing:
         lines += ["", f"**{missing} (controller, run) pairs not computed yet** (re-run the same command to "
