@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import inspect
 import math
+import os
 import warnings
 from dataclasses import dataclass, field
 
@@ -67,8 +68,28 @@ def _evaluate_symbolic(fn, name: str, called_with: str, *args, column: bool = Tr
             return ca.vertcat(*out)
         return out if isinstance(out, ca.SX) else ca.SX(out)
     except Exception as exc:  # e.g. CasADi's out-of-bounds index when u or x has too few entries
-        why = " ".join(str(exc).split()) or type(exc).__name__   # one line (CasADi's assertions span two)
-        raise ValueError(f"{name} could not be evaluated with {called_with}: {why}") from exc
+        why = " ".join(str(exc).split())            # one line (CasADi's assertions span two)
+        if not isinstance(exc, RuntimeError) or not why:          # CasADi's own errors are RuntimeErrors
+            why = f"{type(exc).__name__}: {why}" if why else type(exc).__name__   # KeyError: 'b'
+        where = _user_frame(exc)
+        if "truth value of a CasADi" in why:
+            why += " (x and u are CasADi symbols: use casadi.if_else, casadi.fmax/fmin or smooth functions " \
+                   "instead of Python's if, max and min)"
+        raise ValueError(f"{name} could not be evaluated with {called_with}: {why}"
+                         + (f" (at {where})" if where else "")) from exc
+
+
+def _user_frame(exc: BaseException) -> str:
+    """"file:line in function" of the innermost frame of ``exc``'s traceback outside this
+    package and CasADi (the user's own model code), or ""."""
+    import traceback
+    own = os.path.dirname(os.path.abspath(__file__))
+    frames = [f for f in traceback.extract_tb(exc.__traceback__)
+              if not os.path.abspath(f.filename).startswith(own) and "casadi" not in f.filename]
+    if not frames:
+        return ""
+    f = frames[-1]
+    return f"{f.filename}:{f.lineno} in {f.name}"
 
 
 def _names(names, what: str, count: int, of: str, default: tuple) -> tuple:

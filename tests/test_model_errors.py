@@ -161,6 +161,21 @@ def test_a_model_callable_that_raises_is_named_in_one_line(where):
         _pump_tank(**kw)
 
 
+def test_an_exception_in_the_users_model_names_its_type_and_the_users_line():
+    """A new user's KeyError in dynamics came out as "...: 'b'", without its type or where."""
+    table = {"a": 1.0}
+
+    def dynamics(x, u):
+        return x + table["b"] * u
+    line = dynamics.__code__.co_firstlineno + 1
+    with pytest.raises(ValueError, match=rf"^dynamics could not be evaluated with a state of size 1 and an input of "
+                                         rf"size 1: KeyError: 'b' \(at {re.escape(__file__)}:{line} in dynamics\)$"):
+        _pump_tank(dynamics=dynamics)
+    with pytest.raises(ValueError, match=r"truth value of a CasADi SXElem symbolic expression\. \(x and u are CasADi "
+                                         r"symbols: use casadi\.if_else"):
+        _pump_tank(dynamics=lambda x, u: x if x[0] > 0 else x + u)
+
+
 @pytest.mark.parametrize("y", [["1.0"], np.array(["1.0"]), "1.0", [b"1"]])
 def test_a_measurement_given_as_text_is_refused(y):
     """numpy reads "1.0" as 1.0; a number given as text is most likely a parsing mistake upstream."""
