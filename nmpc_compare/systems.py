@@ -224,6 +224,19 @@ def _check_noise_batch(q: np.ndarray, x, u, k) -> None:
                          f"u={ub.tolist()}, k={k}: {q[bad].tolist()}")
 
 
+def _check_noise(cov: np.ndarray, name: str) -> None:
+    """check_spd, and for a singular (semi-definite) noise covariance the usual remedy."""
+    try:
+        check_spd(cov, name)
+    except ValueError as exc:
+        evals = np.linalg.eigvalsh(0.5 * (cov + cov.T)) if np.all(np.isfinite(cov)) else None
+        if evals is None or evals[0] < -1e-12 * max(abs(evals[-1]), 1e-300) or "symmetric" in str(exc):
+            raise
+        raise ValueError(f"{exc}: a channel without noise is not supported (the densities are Gaussians); "
+                         f"give it a small variance of its own (say 1e-6 of the others) and check the "
+                         f"closed form's accuracy with 'nmpc-compare accuracy'") from None
+
+
 @dataclass(frozen=True, eq=False)
 class System:
     """A noisy nonlinear system with a finite input set U.
@@ -237,8 +250,9 @@ class System:
     state_dim : d.
     inputs : the finite input set, (|U|,) for scalar inputs or (|U|, m).
     process_noise : constant Q (d, d), or a callable ``(x, u[, k]) -> (d, d)`` CasADi expression
-        for inhomogeneous (state/input/time dependent) noise.
-    measurement_noise : R (p, p).
+        for inhomogeneous (state/input/time dependent) noise; positive definite (the hybrid
+        densities are Gaussians in x': a noise-free channel needs a small variance of its own).
+    measurement_noise : R (p, p), positive definite.
     measurement : callable ``(x[, k]) -> (p,)``; default the identity y = x + v.
     time_variant : declare that ``dynamics`` or ``process_noise`` depends on k (a bool).
         Required when one does (checked on the CasADi expressions at construction); allowed
@@ -305,7 +319,7 @@ class System:
             fns["Q_diagonal"] = all(q_expr[i, j].is_zero() for i in range(d) for j in range(d) if i != j)
         else:
             q = as_float_array(self.process_noise, "process_noise", shape=(d, d))
-            check_spd(q, "process_noise")
+            _check_noise(q, "process_noise")
             q.setflags(write=False)
             object.__setattr__(self, "process_noise", q)
             fns["Q"] = ca.Function("Q", [x, u, k], [ca.SX(ca.DM(q))], ["x", "u", "k"], ["Q"])
@@ -327,7 +341,7 @@ class System:
         fns["h"] = ca.Function("h", [x, k], [h_expr], ["x", "k"], ["y"])
         fns["H"] = ca.Function("H", [x, k], [ca.jacobian(h_expr, x)], ["x", "k"], ["H"])
         r = as_float_array(self.measurement_noise, "measurement_noise", shape=(p, p))
-        check_spd(r, "measurement_noise")
+        _check_noise(r, "measurement_noise")
         r.setflags(write=False)
         object.__setattr__(self, "measurement_noise", r)
         fns["identity_measurement"] = self.measurement is None

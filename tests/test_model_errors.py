@@ -183,3 +183,18 @@ def test_a_measurement_given_as_text_is_refused(y):
     ctrl.reset(0)
     with pytest.raises(TypeError, match=r"^measurement must be an array of numbers, got "):
         ctrl.step(0, y)
+
+
+@pytest.mark.parametrize("which", ["process_noise", "measurement_noise"])
+def test_a_noise_free_channel_is_refused_with_the_remedy(which):
+    """A new user: noise in only some channels is common in control; the refusal said only
+    'smallest eigenvalue 0'. An indefinite matrix gets no such hint (it is no noise model)."""
+    singular = {which: np.diag([0.0, 0.01])}
+    kw = {"process_noise": np.eye(2) * 0.01, "measurement_noise": np.eye(2) * 0.01}
+    make = lambda **over: System(dynamics=lambda x, u: ca.vertcat(x[0] + 0.1 * x[1], x[1] + 0.1 * u), state_dim=2,
+                                 inputs=[-1.0, 0.0, 1.0], **{**kw, **over})
+    with pytest.raises(ValueError, match=rf"^{which} must be positive definite \(smallest eigenvalue 0\): a channel "
+                                         r"without noise is not supported .* give it a small variance of its own"):
+        make(**singular)
+    with pytest.raises(ValueError, match=rf"^{which} must be positive definite \(smallest eigenvalue -0.1\)$"):
+        make(**{which: np.diag([-0.1, 0.01])})
