@@ -215,7 +215,7 @@ class FixedGrid:
         upper = as_float_array(upper, "upper", shape=(d,))
         counts = np.asarray(counts)
         if counts.shape != (d,) or not np.issubdtype(counts.dtype, np.integer) or np.any(counts < 1):
-            raise ValueError(f"counts must be {d} positive integers (points per axis), got {counts.tolist()}")
+            raise ValueError(f"counts must be {d} positive integer(s), the points per axis, got {counts.tolist()}")
         if np.any(upper <= lower):
             raise ValueError(f"upper must exceed lower on every axis, got lower={lower.tolist()}, upper={upper.tolist()}")
         total = math.prod(int(n) for n in counts)               # Python ints: no int64 overflow

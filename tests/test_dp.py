@@ -1157,3 +1157,20 @@ def test_the_moment_matched_placement_predicts_a_mixture_belief_as_its_moment_ma
     np.testing.assert_allclose(got_mass, want_mass, rtol=1e-12)
     default, _ = dp4.input_values(0, mixture)
     assert np.max(np.abs(default - got)) > 1e-6           # the default samples the mixture instead
+
+
+def test_the_grid_setting_takes_numbers_for_a_scalar_state_and_its_refusals_name_it():
+    """A new user wrote grid=(0.0, 6.0, 50) for a scalar state: 'lower must have 1 dimension(s)'."""
+    scalar = System(dynamics=lambda x, u: x + u, state_dim=1, inputs=[-0.5, 0.0, 0.5], process_noise=[[0.05]],
+                    measurement_noise=[[0.05]], region=([0.0], [6.0]))
+    reward = Reward(MixtureFunction(gm_weights=[1.0], gm_means=[[3.0]], gm_covs=[[[0.5]]]))
+    dp = DynamicProgrammingController(scalar, reward, horizon=2, grid=(0.0, 6.0, 50))
+    np.testing.assert_array_equal(dp.grid.points[:, 0], np.linspace(0.0, 6.0, 50))
+    robot = robot_wall_system()
+    one_count = DynamicProgrammingController(robot, robot_wall_reward(), horizon=2, grid=([0.0, -1.5], [7.0, 1.5], 11))
+    assert [a.size for a in one_count.grid.axes] == [11, 11]
+    for bad, said in (((6.0, 0.0, 50), "upper must exceed lower"), (([0.0], [6.0], [0]), "counts must be 1 positive")):
+        with pytest.raises(ValueError, match=rf"^grid: {said}.* e\.g\. \(0\.0, 6\.0, 50\) for this state of dimension 1"):
+            DynamicProgrammingController(scalar, reward, horizon=2, grid=bad)
+    with pytest.raises(ValueError, match=r"^grid: lower must have 1 dimension\(s\).*dimension 2; got \(0.0, 7.0, 21\)\)$"):
+        DynamicProgrammingController(robot, robot_wall_reward(), horizon=2, grid=(0.0, 7.0, 21))

@@ -152,11 +152,27 @@ def default_grid(system: System, spacing_std: float = DEFAULT_SPACING_STD, horiz
     return FixedGrid.box(lo, hi, counts)
 
 
+def _box_from_triple(grid, d: int) -> FixedGrid:
+    """FixedGrid.box of a ``grid`` setting (lower, upper, counts): for a scalar state the three
+    may be numbers, and one count serves every axis; a refusal names the setting."""
+    lower, upper, counts = grid
+    if d == 1:
+        lower, upper = np.atleast_1d(lower), np.atleast_1d(upper)
+    if isinstance(counts, (int, np.integer)) and not isinstance(counts, bool):
+        counts = [int(counts)] * d
+    try:
+        return FixedGrid.box(lower, upper, counts)
+    except (TypeError, ValueError) as exc:
+        example = "(0.0, 6.0, 50)" if d == 1 else f"({[0.0] * d}, {[1.0] * d}, {[20] * d})"
+        raise type(exc)(f"grid: {exc} (the setting is (lower (d,), upper (d,), counts (d,) or one count for every "
+                        f"axis), e.g. {example} for this state of dimension {d}; got {grid!r})") from None
+
+
 def _as_grid(grid, system: System, horizon: int = 1) -> FixedGrid:
     if grid is None:
         return default_grid(system, horizon=horizon)
     if isinstance(grid, (tuple, list)) and len(grid) == 3:
-        grid = FixedGrid.box(*grid)
+        grid = _box_from_triple(grid, system.state_dim)
     if not isinstance(grid, FixedGrid):
         raise TypeError("grid must be a FixedGrid, a (lower, upper, counts) triple, or None for the default")
     if grid.dim != system.state_dim:
