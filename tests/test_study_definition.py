@@ -266,7 +266,8 @@ def test_preflight_names_every_refusing_controller():
                                                   controllers=["deterministic", "stochastic-tree", "particle",
                                                                ("particle", {"n_particles": 0}, "particle-0")])
     # (the particle NMPC takes a Dirac terminal reward: its expectation given the previous state)
-    with pytest.raises(StudyError, match=r"controller 'deterministic': .*Dirac.*; controller 'particle-0': "
+    with pytest.raises(StudyError, match=r"controller 'deterministic' \(the study's baseline, always run; the study "
+                                         r"file's baseline= chooses another\): .*Dirac.*; controller 'particle-0': "
                                          r".*n_particles"):
         run_study(study, "/nonexistent/never-created", workers=1)
     # several refused for the same reason: one sentence naming them (a new-user review read six
@@ -275,7 +276,8 @@ def test_preflight_names_every_refusing_controller():
     with pytest.raises(StudyError) as info:
         run_study(study, "/nonexistent/never-created", workers=1)
     text = str(info.value)
-    assert text.startswith("controllers 'deterministic', 'det-3': ") and text.count("Dirac") == 1, text
+    assert text.startswith("controllers 'deterministic' (the study's baseline, always run; the study file's "
+                           "baseline= chooses another), 'det-3': ") and text.count("Dirac") == 1, text
 
 
 def test_a_constant_added_to_the_record_is_a_change(tmp_path):

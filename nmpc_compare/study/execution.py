@@ -61,8 +61,11 @@ def preflight(study: Study) -> None:
         except Exception as exc:    # e.g. a missing optional dependency (ImportError) of a user's controller
             refused.setdefault(f" could not be built ({type(exc).__name__}: {exc})", []).append(spec.label)
     if refused:
+        def named(label):           # the baseline runs even where --controllers leaves it out
+            return repr(label) + (" (the study's baseline, always run; the study file's baseline= "
+                                  "chooses another)" if label == study.baseline else "")
         raise StudyError("; ".join(f"controller{'s' if len(labels) > 1 else ''} "
-                                   f"{', '.join(repr(label) for label in labels)}{why}"
+                                   f"{', '.join(named(label) for label in labels)}{why}"
                                    for why, labels in refused.items()))
 
 
