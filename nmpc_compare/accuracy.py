@@ -166,15 +166,15 @@ class AccuracyReport:
         lines = [f"{self.experiment}: {self.controller} {self.settings or ''} (horizon N = {self.horizon}{when}), "
                  f"closed form against {self.samples} Monte Carlo samples per belief",
                  f"beliefs: {self.beliefs_from}",
-                 f"{'run':>4} {'lost mass':>10} {'err@choice':>11} {'max |err|':>10} {'spread':>9} "
+                 f"{'run':>4} {'|lost mass|':>11} {'err@choice':>11} {'max |err|':>10} {'spread':>9} "
                  f"{'MC se':>8} {'u0 cf/mc':>9} {'regret':>9} {'± se':>8} {'held out':>9}"]
         for b in self.beliefs:
-            lines.append(f"{b.run:>4} {b.max_abs_lost_mass:>10.3f} {b.error_at_choice:>+11.2e} "
+            lines.append(f"{b.run:>4} {b.max_abs_lost_mass:>11.3f} {b.error_at_choice:>+11.2e} "
                          f"{b.max_abs_error:>10.2e} {b.value_spread:>9.3g} {b.mc_se:>8.1e} "
                          f"{b.first_input_closed_form:>4}/{b.first_input_monte_carlo:<4} {b.regret:>9.2e} "
                          f"{b.regret_se:>8.1e} {b.regret_held_out:>+9.2e}")
         lines += [
-            f"lost mass: median {s['lost_mass_median']:.3f}, max {s['lost_mass_max']:.3f}",
+            f"largest |lost mass| of a belief's tree: median {s['lost_mass_median']:.3f}, max {s['lost_mass_max']:.3f}",
             f"|closed form - MC| at the chosen sequence: median {s['abs_error_at_choice_median']:.2e}, "
             f"max {s['abs_error_at_choice_max']:.2e} ({100 * s['error_over_spread_median']:.1f} % of the "
             f"spread between sequences, median); over all sequences, the largest error is "

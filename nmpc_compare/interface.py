@@ -175,7 +175,8 @@ class Controller(abc.ABC):
         return self.reward.at(k, self.horizon)
 
     def reset(self, rng=None) -> None:
-        """Start a new run. ``rng``: Generator, SeedSequence or int seed; all randomness comes from it."""
+        """Start a new run. ``rng``: Generator, SeedSequence or int seed; all randomness comes from it
+        (None: fresh entropy from the OS, so a run with a randomised controller does not repeat)."""
         self.rng = as_generator(rng)
         self.estimator.reset(self.rng)
         self._reset()

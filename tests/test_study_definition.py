@@ -624,3 +624,12 @@ def test_gaussian_initial_states_have_the_given_moments_and_are_another_study(tm
     text = (out / "report.md").read_text()
     assert "initial states Gaussian with mean (3, 0.1) and standard deviations (1, 0.2), correlated" in text
     assert (out / "reward.png").exists() and "not redrawn" not in text and "left out" not in text
+
+
+def test_an_unknown_experiment_with_a_py_file_of_its_name_here_suggests_the_file(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(StudyError, match=r"unknown experiment 'tank'; .*\.py file\)$"):
+        load_experiment("tank")
+    (tmp_path / "tank.py").write_text("study = None\n")
+    with pytest.raises(StudyError, match=r"unknown experiment 'tank'; .*; did you mean tank\.py\?$"):
+        load_experiment("tank")

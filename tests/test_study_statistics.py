@@ -526,7 +526,9 @@ def test_the_report_says_when_few_paired_runs_cannot_reach_significance(runs):
             wilcoxon(np.full(runs, 0.1) + 0.01 * np.arange(runs)).pvalue
     definition = {"experiment": "x", "runs": runs, "steps": 3, "seed": 0, "baseline": "base", "horizon": 2,
                   "initial": {"type": "uniform", "low": [0.0], "high": [1.0]}}
-    notes = [ln for ln in _markdown(definition, stats, [], None).splitlines() if ln.startswith("**Few paired runs")]
+    text = _markdown(definition, stats, [], None)
+    assert f"\n{runs} run{'s' if runs > 1 else ''} of 3 steps, horizon N = 2" in text      # not "1 runs"
+    notes = [ln for ln in text.splitlines() if ln.startswith("**Few paired runs")]
     if runs <= 5:
         (note,) = notes
         assert note.startswith(f"**Few paired runs:** `a` on {runs}. ") and f"({smallest:.3g} for n = {runs};" in note

@@ -162,4 +162,5 @@ def load_experiment(source: str) -> Study:
         study = _study_from_module(_import_file(path), source, path)
         return study.replace(source=path)
     known = ", ".join(sorted(EXPERIMENTS)) or "none"
-    raise StudyError(f"unknown experiment {source!r}; registered: {known} (or give the path of a .py file)")
+    hint = f"; did you mean {source}.py?" if os.path.isfile(f"{source}.py") else ""
+    raise StudyError(f"unknown experiment {source!r}; registered: {known} (or give the path of a .py file){hint}")

@@ -444,6 +444,11 @@ def _controller_lines(definition) -> list:
     return lines + [""]
 
 
+def _count(n: int, noun: str) -> str:
+    """"1 run", "3 runs"."""
+    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
+
+
 def _markdown(definition, stats: StudyStatistics, figures: list[str], command: str | None, *,
               stored: tuple = (), approximation: tuple = (), study=None, stored_runs: dict | None = None) -> str:
     """report.md's text. ``stored``: the StoredController-s the definition leaves out;
@@ -451,7 +456,8 @@ def _markdown(definition, stats: StudyStatistics, figures: list[str], command: s
     ``stored_runs``: the runs stored past the definition's (``stored_runs_beyond``)."""
     base = definition["baseline"]
     lines = [f"# Study `{definition['experiment']}`", ""]
-    lines += [f"{definition['runs']} runs of {definition['steps']} steps, horizon N = {definition['horizon']}, "
+    lines += [f"{_count(definition['runs'], 'run')} of {_count(definition['steps'], 'step')}, "
+              f"horizon N = {definition['horizon']}, "
               f"seed {definition['seed']}, baseline `{base}`; {_initial_text(definition['initial'])}.", ""]
     if command:
         lines += ["Command:", "", f"    {command}", ""]
