@@ -22,6 +22,7 @@ import math
 import os
 import shlex
 import sys
+import time
 
 __all__ = ["main"]
 
@@ -178,7 +179,9 @@ def _run(args) -> int:
     # the figures in the local pool's processes too (its fork server is up after a study ran)
     workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
     drew_here = args.scheduler or outcome.computed < 2 or workers < 2
+    started = time.perf_counter()
     stats = write_report(out, study=study, workers=1 if drew_here else workers)
+    report_s = time.perf_counter() - started        # statistics and figures, after the runs
     total = study.runs * len(study.controllers)
     # counted as the progress bar counts: one closed loop of one controller in one run
     again = f" ({outcome.retried} of them stored as failed before)" if outcome.retried else ""
@@ -186,7 +189,9 @@ def _run(args) -> int:
           f"{outcome.skipped} already stored, "
           f"{outcome.failed} failed now, in {outcome.wall_time_s:.1f} s"
           + (f" (after {outcome.preflight_s:.1f} s building and checking the controllers)"
-             if outcome.preflight_s >= 1.0 else "") + f"; report: {os.path.join(out, 'report.md')}",
+             if outcome.preflight_s >= 1.0 else "")
+          + (f"; report, written in {report_s:.1f} s" if report_s >= 1.0 else "; report")
+          + f": {os.path.join(out, 'report.md')}",
           file=sys.stderr)
     for line in summary_lines(stats, study.runs):
         print(line, file=sys.stderr)

@@ -64,6 +64,8 @@ def test_run_then_report_and_refuse_another_study(capsys, tmp_path):
     assert main(argv) == 0
     err = capsys.readouterr().err
     assert "6 (controller, run) pairs computed" in err   # the baseline is always included
+    # the report's own time is said where it is a second or more (a new user's took 41 s, silently)
+    assert re.search(r"; report(, written in \d+\.\d s)?: " + re.escape(os.path.join(out, "report.md")), err), err
     summary = json.load(open(os.path.join(out, "summary.json")))
     assert set(summary) == {"experiment", "runs", "steps", "seed", "baseline", "controllers", "comparisons"}
     assert (summary["experiment"], summary["runs"], summary["steps"], summary["baseline"]) == \
