@@ -115,7 +115,8 @@ def test_every_record_figure_gives_a_controller_the_same_colour(robot_out):
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     FigureCanvasAgg(traj).draw()
     (legend,) = traj.legends
-    assert [t.get_text() for t in legend.get_texts()] == ["deterministic", "stochastic-tree", "stochastic-dp"]
+    assert [t.get_text().split(" (same as ")[0] for t in legend.get_texts()] == \
+        ["deterministic", "stochastic-tree", "stochastic-dp"]
     box = legend.get_window_extent()
     assert all(ax.get_legend() is None and not box.overlaps(ax.get_window_extent()) for ax in traj.axes)
     # below the two states, the applied input of each controller, held over its step
@@ -813,7 +814,7 @@ def test_odd_labels_keep_the_tables_and_figures_whole(tmp_path):
     assert "`base \\| 1` (baseline)" in text and f"`{long}`" in text     # whole in the text
     definition, records, stats = load_results(out)
     fig = trajectories_figure(records, 0, ["level"])
-    labels = [t.get_text() for t in fig.legends[0].get_texts()]
+    labels = [t.get_text().split(" (same as ")[0] for t in fig.legends[0].get_texts()]
     assert labels == ["base | 1", long[:39] + "…"]
     # a controller whose runs all failed has no mean: "–" in the closing lines, as in the report
     failed = {"base": [_record("base", r, [0.5] * 3) for r in range(2)],
@@ -839,3 +840,25 @@ def test_a_two_dimensional_reward_figure_shows_the_example_runs_paths(robot_out)
         (path,) = [line for line in ax.get_lines() if line.get_label() == f"{label}, run 0"]
         np.testing.assert_array_equal(np.column_stack(path.get_data()), recs[0].states[:, :2])
     assert not [line for line in reward_figure(study, definition).axes[0].get_lines() if "run 0" in line.get_label()]
+
+
+def test_controllers_with_the_same_run_say_so_in_the_legend(robot_out):
+    """A new user could not see stochastic-tree in run 0's figures: its path was the DP's, and the
+    nested widths differ by a fraction of a pixel at the figure's scale."""
+    _, out = robot_out
+    _, records, _ = load_results(out)
+    records = dict(records)
+    records["twin"] = records["deterministic"]           # the same run, by construction
+    traj = trajectories_figure(records, 0, ["x", "alpha"])
+    (legend,) = traj.legends
+    names = [t.get_text() for t in legend.get_texts()]
+    assert names[0].startswith("deterministic (same as ") and names[-1].startswith("twin (same as deterministic")
+    assert "twin" in names[0]
+    for label, name in zip(records, names):     # each says which others share its run, if any
+        others = [o for o in records if o != label and np.array_equal(records[o][0].states, records[label][0].states)
+                  and np.array_equal(records[o][0].inputs, records[label][0].inputs)]
+        assert name == (f"{label} (same as {', '.join(others)})" if others else label)
+    assert [line.get_label() for line in traj.axes[0].get_lines()] == list(records)     # the lines keep theirs
+    steps = step_reward_figure(records, 0)
+    assert [t.get_text() for t in steps.axes[0].get_legend().get_texts()][-1].startswith(
+        "twin (run 0 same as deterministic")

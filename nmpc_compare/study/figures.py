@@ -59,6 +59,24 @@ def _saved(path, fig) -> bool:
     return True
 
 
+def _same_runs(records: dict, run: int) -> dict:
+    """label -> the other labels whose run ``run`` has the same states and inputs (their lines
+    coincide, and nested widths alone hide one under the other at the figure's scale)."""
+    recs = {label: r[run] for label, r in records.items()}
+    return {a: [b for b, rb in recs.items() if b != a and np.array_equal(ra.states, rb.states)
+                and np.array_equal(ra.inputs, rb.inputs)] for a, ra in recs.items()}
+
+
+def _said_same(names: list, records: dict, same: dict, which: str) -> list:
+    """The legend's names, the records' first (in their order) with the labels whose run is the
+    same: "stochastic-tree (same as stochastic-dp)"; the lines keep their plain labels."""
+    out = list(names)
+    for i, label in enumerate(list(records)[:len(out)]):
+        if same[label]:
+            out[i] = f"{out[i]} ({which}same as {', '.join(map(_short, same[label]))})"
+    return out
+
+
 def trajectories_figure(records: dict, run: int, state_names=None, best_states=None, input_names=None):
     """Run ``run``'s true states of every controller over the steps, one panel per state (Fig. 4a),
     then the applied inputs u_k, one panel per input component (held over each step).
@@ -68,6 +86,7 @@ def trajectories_figure(records: dict, run: int, state_names=None, best_states=N
     d, m = first.states.shape[1], first.inputs.shape[1]
     fig, axes = _figure(1, d + m, (8.4, 2.6 * d + 1.6 * m))
     colours, widths = _colours(records), _widths(len(records))
+    same = _same_runs(records, run)
     for (label, recs), lw in zip(records.items(), widths):
         rec = recs[run]
         k = np.arange(rec.states.shape[0])
@@ -91,7 +110,8 @@ def trajectories_figure(records: dict, run: int, state_names=None, best_states=N
         ax.grid(alpha=0.3)
     axes[-1, 0].set_xlabel("step k")
     axes[0, 0].set_title(f"true states and applied inputs of run {run}")
-    fig.legend(*axes[0, 0].get_legend_handles_labels(), loc="outside right upper", fontsize=8)  # off the data
+    handles, names = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, _said_same(names, records, same, ""), loc="outside right upper", fontsize=8)  # off the data
     return fig
 
 
@@ -100,6 +120,7 @@ def step_reward_figure(records: dict, run: int, time_variant: bool = False):
     (``time_variant``: the reward varies with k, and its axis says g_k)."""
     fig, axes = _figure(2, 1, (10.0, 3.8))
     colours, widths = _colours(records), _widths(len(records))
+    same = _same_runs(records, run)
     for (label, recs), lw in zip(records.items(), widths):
         rec = recs[run]
         axes[0, 0].plot(np.arange(rec.rewards.size), rec.rewards, marker=".", ms=2 + lw, lw=lw,
@@ -114,7 +135,8 @@ def step_reward_figure(records: dict, run: int, time_variant: bool = False):
         ax.set_xlabel("step k")
         ax.set_ylabel("g_k(x_k, u_k)" if time_variant else "g_0(x_k, u_k)")
         ax.grid(alpha=0.3)
-    axes[0, 0].legend(fontsize=8)
+    handles, names = axes[0, 0].get_legend_handles_labels()
+    axes[0, 0].legend(handles, _said_same(names, records, same, f"run {run} "), fontsize=8)
     return fig
 
 
