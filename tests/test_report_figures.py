@@ -862,3 +862,24 @@ def test_controllers_with_the_same_run_say_so_in_the_legend(robot_out):
     steps = step_reward_figure(records, 0)
     assert [t.get_text() for t in steps.axes[0].get_legend().get_texts()][-1].startswith(
         "twin (run 0 same as deterministic")
+
+
+def test_the_policy_panels_title_wraps_instead_of_running_into_the_value_panels(robot_out):
+    """A new user's input names ("speed [m/step]", "heading [rad]") ran the two titles together."""
+    import dataclasses
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from nmpc_compare import make_controller
+    from nmpc_compare.examples.robot_wall import robot_wall_reward, robot_wall_system
+    from nmpc_compare.study.figures import _value_function_drawing
+    _, out = robot_out
+    definition, _, _ = load_results(out)
+    plain = robot_wall_system()
+    named = dataclasses.replace(plain, input_names=("steering rate of the robot [rad/step]",))
+    for system, wrapped in ((plain, False), (named, True)):
+        fig = _value_function_drawing(make_controller("stochastic-dp", system, robot_wall_reward(), horizon=2),
+                                      definition)
+        FigureCanvasAgg(fig).draw()
+        value_ax, policy_ax = [a for a in fig.axes if a.get_title()]
+        assert ("\n" in policy_ax.get_title()) == wrapped
+        renderer = fig.canvas.get_renderer()
+        assert not value_ax.title.get_window_extent(renderer).overlaps(policy_ax.title.get_window_extent(renderer))

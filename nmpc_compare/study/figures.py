@@ -526,7 +526,10 @@ def _value_function_2d(ctrl, lo, hi, names, when):
     bar.ax.set_yticklabels([_input_text(u) for u in system.inputs])
     ax.set_xlabel(names[0])
     ax.set_ylabel(names[1])
-    ax.set_title(f"DP input {_input_label(system)} at stage 0 (state known)" + when)
+    title = f"DP input {_input_label(system)} at stage 0 (state known)" + when
+    if len(title) > 50:         # long input names: two lines, not into the value panel's title
+        title = title.replace(" at stage 0", "\nat stage 0", 1)
+    ax.set_title(title, fontsize=10)
     return fig
 
 
