@@ -83,9 +83,9 @@ def _user_frame(exc: BaseException) -> str:
     """"file:line in function" of the innermost frame of ``exc``'s traceback outside this
     package and CasADi (the user's own model code), or ""."""
     import traceback
-    own = os.path.dirname(os.path.abspath(__file__))
+    skipped = tuple(os.path.dirname(os.path.abspath(f)) + os.sep for f in (__file__, ca.__file__))   # ours, CasADi's
     frames = [f for f in traceback.extract_tb(exc.__traceback__)
-              if not os.path.abspath(f.filename).startswith(own) and "casadi" not in f.filename]
+              if not os.path.abspath(f.filename).startswith(skipped)]
     if not frames:
         return ""
     f = frames[-1]
