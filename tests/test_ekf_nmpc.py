@@ -937,18 +937,8 @@ def test_ekf_ipopt_finds_the_middle_input_of_a_set_in_small_units(unit):
     m, P = np.array([0.0]), np.array([[0.2]])
     values = ekf_sequence_values(system, reward, m, P, 0, 2)
     best = np.unravel_index(int(np.argmax(values)), values.shape)
-    class Fixed:                        # the belief N(m, P) at every step
-        sequential = False
-
-        def reset(self, rng=None):
-            pass
-
-        def update(self, k, y):
-            return GaussianMixture.gaussian(m, P)
-
-        def applied(self, k, u):
-            pass
-    ctrl = make_controller("ekf-ipopt", system, reward, horizon=2, estimator=Fixed())
+    ctrl = make_controller("ekf-ipopt", system, reward, horizon=2,
+                           estimator=_FixedBelief(GaussianMixture.gaussian(m, P)))   # N(m, P) at every step
     ctrl.reset(0)
     decision = ctrl.step(0, np.zeros(1))
     assert decision.input_index == best[0] == 1
