@@ -53,7 +53,8 @@ class MeasurementBelief(Estimator):
         super().__init__(system)
         if not system.has_identity_measurement:
             raise ValueError("MeasurementBelief needs the identity measurement y = x + v; "
-                             "use an EKF or UKF estimator for a general h(x)")
+                             "use an EKF or UKF estimator for a general h(x) (in a study: the setting "
+                             "estimator={'name': 'ekf', 'initial_mean': [...], 'initial_cov': [[...]]})")
         self._cov = _frozen(np.array(system.measurement_noise, dtype=float)[None])   # shared, read-only
         self._one = _frozen(np.ones(1))
 

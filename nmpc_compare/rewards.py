@@ -150,6 +150,10 @@ class TimeVariantReward:
 
     def __init__(self, stage: Callable[[int], StageReward | MixtureFunction],
                  terminal: Callable[[int], MixtureFunction] | None = None):
+        if isinstance(stage, (list, tuple)):
+            raise TypeError(f"stage must be a function k -> StageReward (or MixtureFunction), got a "
+                            f"{type(stage).__name__}: for a table over time give lambda k: table[k]; a "
+                            f"list of stages of one plan (n = 0, 1, ...) is a Reward")
         if not callable(stage) or isinstance(stage, (StageReward, MixtureFunction, Reward)):
             raise TypeError(f"stage must be a function k -> StageReward (or MixtureFunction), "
                             f"got {type(stage).__name__}; a reward that does not depend on k is a Reward")
@@ -206,6 +210,15 @@ class TimeVariantReward:
     @property
     def dim(self) -> int:
         return self._structure[0]
+
+    def __getattr__(self, name):
+        # only for names not found: a controller written for a plain Reward (reward.stage(n))
+        if name in ("stage", "terminal"):
+            raise AttributeError(f"'TimeVariantReward' has no {name}: its rewards depend on the time k; the "
+                                 f"plan that starts at time k is .at(k, N), a Reward with .{name} (in a "
+                                 f"controller: self.plan_reward(k).{name}), and time k's own is "
+                                 f".{name}_at(k)")
+        raise AttributeError(f"'TimeVariantReward' object has no attribute {name!r}")
 
     def stage_at(self, k: int) -> StageReward:
         """The stage reward g_k of time k (what a study scores the state at time k with)."""

@@ -73,8 +73,11 @@ def _evaluate_symbolic(fn, name: str, called_with: str, *args, column: bool = Tr
             why = f"{type(exc).__name__}: {why}" if why else type(exc).__name__   # KeyError: 'b'
         where = _user_frame(exc)
         if "truth value of a CasADi" in why:
-            why += " (x and u are CasADi symbols: use casadi.if_else, casadi.fmax/fmin or smooth functions " \
+            why += " (x, u and k are CasADi symbols: use casadi.if_else, casadi.fmax/fmin or smooth functions " \
                    "instead of Python's if, max and min)"
+        elif "indices must be integers" in why and "SX" in why:
+            why += " (x, u and k are CasADi symbols: a table over k is casadi.pw_const(k, times[1:], values) " \
+                   "or casadi.interpolant; index x and u with integers)"
         raise ValueError(f"{name} could not be evaluated with {called_with}: {why}"
                          + (f" (at {where})" if where else "")) from exc
 
@@ -245,8 +248,11 @@ class System:
     ----------
     dynamics : callable ``(x, u[, k]) -> casadi expression (d,)``; called once with symbols:
         ``x`` is a (d, 1) CasADi symbol, and ``u`` a scalar symbol for m = 1 (``u`` and ``u[0]``
-        are the same) or an (m, 1) column for m > 1 (there ``x[0] + u`` has m entries). Write it
-        with numpy (``np.sin``) or CasADi (``casadi.sin``) functions; ``math`` ones give NaN.
+        are the same) or an (m, 1) column for m > 1 (there ``x[0] + u`` has m entries); ``k``
+        is a scalar symbol too, so a table over time is ``casadi.pw_const(k, times[1:], values)``
+        (or ``casadi.interpolant``) and a switch ``casadi.if_else(k < 5, a, b)``, not ``table[k]``
+        or a Python ``if``. Write it with numpy (``np.sin``) or CasADi (``casadi.sin``)
+        functions; ``math`` ones give NaN.
     state_dim : d.
     inputs : the finite input set, (|U|,) for scalar inputs or (|U|, m).
     process_noise : constant Q (d, d), or a callable ``(x, u[, k]) -> (d, d)`` CasADi expression

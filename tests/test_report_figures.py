@@ -852,16 +852,15 @@ def test_controllers_with_the_same_run_say_so_in_the_legend(robot_out):
     traj = trajectories_figure(records, 0, ["x", "alpha"])
     (legend,) = traj.legends
     names = [t.get_text() for t in legend.get_texts()]
-    assert names[0].startswith("deterministic (same as ") and names[-1].startswith("twin (same as deterministic")
-    assert "twin" in names[0]
-    for label, name in zip(records, names):     # each says which others share its run, if any
-        others = [o for o in records if o != label and np.array_equal(records[o][0].states, records[label][0].states)
-                  and np.array_equal(records[o][0].inputs, records[label][0].inputs)]
-        assert name == (f"{label} (same as {', '.join(others)})" if others else label)
+    assert names[0] == "deterministic" and names[-1] == "twin (same as deterministic)"
+    order = list(records)
+    for i, (label, name) in enumerate(zip(order, names)):     # each names the first earlier one of its run
+        earlier = [o for o in order[:i] if np.array_equal(records[o][0].states, records[label][0].states)
+                   and np.array_equal(records[o][0].inputs, records[label][0].inputs)]
+        assert name == (f"{label} (same as {earlier[0]})" if earlier else label)
     assert [line.get_label() for line in traj.axes[0].get_lines()] == list(records)     # the lines keep theirs
     steps = step_reward_figure(records, 0)
-    assert [t.get_text() for t in steps.axes[0].get_legend().get_texts()][-1].startswith(
-        "twin (run 0 same as deterministic")
+    assert [t.get_text() for t in steps.axes[0].get_legend().get_texts()][-1] == "twin (run 0 same as deterministic)"
 
 
 def test_the_policy_panels_title_wraps_instead_of_running_into_the_value_panels(robot_out):
@@ -875,11 +874,17 @@ def test_the_policy_panels_title_wraps_instead_of_running_into_the_value_panels(
     definition, _, _ = load_results(out)
     plain = robot_wall_system()
     named = dataclasses.replace(plain, input_names=("steering rate of the robot [rad/step]",))
-    for system, wrapped in ((plain, False), (named, True)):
-        fig = _value_function_drawing(make_controller("stochastic-dp", system, robot_wall_reward(), horizon=2),
-                                      definition)
+    from nmpc_compare import TimeVariantReward
+    stage = robot_wall_reward().stage(0)
+    timed = TimeVariantReward(lambda k: stage)            # titles say "(plan starting at k = 0)"
+    for system, reward, wrapped in ((plain, robot_wall_reward(), False), (named, robot_wall_reward(), True),
+                                    (plain, timed, True)):
+        fig = _value_function_drawing(make_controller("stochastic-dp", system, reward, horizon=2), definition)
         FigureCanvasAgg(fig).draw()
         value_ax, policy_ax = [a for a in fig.axes if a.get_title()]
         assert ("\n" in policy_ax.get_title()) == wrapped
+        assert value_ax.get_title().endswith("\n(plan starting at k = 0)") == (reward is timed)
         renderer = fig.canvas.get_renderer()
-        assert not value_ax.title.get_window_extent(renderer).overlaps(policy_ax.title.get_window_extent(renderer))
+        title = value_ax.title.get_window_extent(renderer)
+        assert not title.overlaps(policy_ax.title.get_window_extent(renderer))
+        assert title.x0 >= 0 and title.x1 <= fig.bbox.x1         # inside the canvas (it ran out on the left)

@@ -271,7 +271,7 @@ def test_a_reward_that_fails_at_a_time_the_study_reaches_is_a_study_error_saying
         tv_study(reward=ends_at_10, steps=9).identity
     # a controller's own longer horizon reaches further: refused before any run, naming it
     own = tv_study(reward=ends_at_10, controllers=["deterministic", ("stochastic-tree", {"horizon": 4}, "long")])
-    with pytest.raises(StudyError, match=r"every time 0 … 11 \(steps 8 \+ controller 'long''s horizon 4 - 1"):
+    with pytest.raises(StudyError, match=r"every time 0 … 11 \(steps 8 \+ the horizon of controller 'long' 4 - 1"):
         run_study(own, tmp_path / "own", workers=1)
     assert not (tmp_path / "own" / "runs").exists()
     # from the command line: one line, no traceback
@@ -347,7 +347,7 @@ def test_runs_of_a_controller_whose_own_horizon_reaches_further_are_not_mixed_wi
     run_study(first, tmp_path / "s", workers=1, progress=False)
     changed = tv_study(reward=step_at(11), controllers=ctrls, runs=3)
     assert changed.identity == first.identity
-    with pytest.raises(StudyError, match=r"changed at times that only controller 'long''s own horizon reaches "
+    with pytest.raises(StudyError, match=r"changed at times that only the own horizon of controller 'long' reaches "
                                          r"\(beyond those the study's identity covers: the system at 0 … 9, "
                                          r"the reward at 0 … 10\)"):
         run_study(changed, tmp_path / "s", workers=1, progress=False)
@@ -421,3 +421,38 @@ def test_a_reward_that_fails_at_time_1_is_a_study_error_too():
     from nmpc_compare.study import StudyError
     with pytest.raises(StudyError, match=r"every time 0 … 10 .*stage: <lambda>\(1\) raised IndexError"):
         tv_study(reward=fails_at_1).identity
+
+
+
+def test_mistakes_of_a_tracking_user_get_hints():
+    """A time-variant user's trial: k is a CasADi symbol too (a table SPEEDS[k] or a Python if on
+    k blamed x and u); a list given to TimeVariantReward; a controller written for a plain Reward
+    reading reward.stage(n); a non-identity measurement in a study without an EKF prior."""
+    import casadi as ca
+    from nmpc_compare import MixtureFunction, System, TimeVariantReward
+    from nmpc_compare.estimators import MeasurementBelief
+    speeds = [1.0, 0.5, 2.0]
+    kw = dict(state_dim=1, inputs=[-1.0, 0.0, 1.0], process_noise=[[0.1]], measurement_noise=[[0.1]],
+              time_variant=True)
+    with pytest.raises(ValueError, match=r"indices must be integers.*SX.*\(x, u and k are CasADi symbols: a table "
+                                         r"over k is casadi\.pw_const"):
+        System(dynamics=lambda x, u, k: x + speeds[k] * u, **kw)
+    with pytest.raises(ValueError, match=r"truth value.*\(x, u and k are CasADi symbols: use casadi\.if_else"):
+        System(dynamics=lambda x, u, k: x + u if k < 1 else x - u, **kw)
+    # the documented ways work: pw_const equals the table at every k
+    table = System(dynamics=lambda x, u, k: x + ca.pw_const(k, ca.DM([0.5, 1.5]), ca.DM(speeds)) * u, **kw)
+    assert [float(table.mean_next(np.zeros(1), np.ones(1), k)[0]) for k in range(3)] == speeds
+    g = MixtureFunction(gm_weights=[1.0], gm_means=[[0.0]], gm_covs=[[[1.0]]])
+    with pytest.raises(TypeError, match=r"got a list: for a table over time give lambda k: table\[k\]"):
+        TimeVariantReward([g, g])
+    reward = TimeVariantReward(lambda k: g)
+    with pytest.raises(AttributeError, match=r"has no stage: .* self\.plan_reward\(k\)\.stage\), and time k's own "
+                                             r"is \.stage_at\(k\)"):
+        reward.stage(0)
+    assert not hasattr(reward, "terminal") and reward.at(0, 2).stage(1) is reward.stage_at(1)
+    with pytest.raises(AttributeError, match="no attribute 'nope'"):
+        reward.nope
+    sensed = System(dynamics=lambda x, u: x + u, state_dim=1, inputs=[-1.0, 1.0], process_noise=[[0.1]],
+                    measurement_noise=[[0.1]], measurement=lambda x: ca.atan(x))
+    with pytest.raises(ValueError, match=r"estimator=\{'name': 'ekf', 'initial_mean'"):
+        MeasurementBelief(sensed)

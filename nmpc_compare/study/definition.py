@@ -548,7 +548,7 @@ class Study:
             for k in range(last + 1):
                 reward.stage_at(k), reward.terminal_at(k)
         except (ValueError, TypeError) as exc:
-            by = f"{who}'s horizon" if who else "horizon"
+            by = f"the horizon of {who}" if who else "horizon"
             factory = getattr(self.reward, "__qualname__", "reward")
             raise StudyError(f"{self._where()}: the reward factory {factory}() gives a "
                              f"time-variant reward, which a study evaluates at every time 0 … {last} "

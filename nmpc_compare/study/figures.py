@@ -59,6 +59,11 @@ def _saved(path, fig) -> bool:
     return True
 
 
+def _integer_ticks():
+    from matplotlib.ticker import MaxNLocator
+    return MaxNLocator(integer=True)
+
+
 def _same_runs(records: dict, run: int) -> dict:
     """label -> the other labels whose run ``run`` has the same states and inputs (their lines
     coincide, and nested widths alone hide one under the other at the figure's scale)."""
@@ -68,12 +73,15 @@ def _same_runs(records: dict, run: int) -> dict:
 
 
 def _said_same(names: list, records: dict, same: dict, which: str) -> list:
-    """The legend's names, the records' first (in their order) with the labels whose run is the
-    same: "stochastic-tree (same as stochastic-dp)"; the lines keep their plain labels."""
+    """The legend's names, the records' first (in their order) with the first earlier label whose
+    run is the same, which is drawn under it: "stochastic-dp (same as stochastic-tree)"; the
+    lines keep their plain labels."""
     out = list(names)
-    for i, label in enumerate(list(records)[:len(out)]):
-        if same[label]:
-            out[i] = f"{out[i]} ({which}same as {', '.join(map(_short, same[label]))})"
+    order = list(records)
+    for i, label in enumerate(order[:len(out)]):
+        earlier = [o for o in same[label] if order.index(o) < i]
+        if earlier:
+            out[i] = f"{out[i]} ({which}same as {_short(earlier[0])})"
     return out
 
 
@@ -108,6 +116,7 @@ def trajectories_figure(records: dict, run: int, state_names=None, best_states=N
         axes[d + j, 0].set_ylabel(f"input {name}")
     for ax in axes[:, 0]:
         ax.grid(alpha=0.3)
+        ax.xaxis.set_major_locator(_integer_ticks())          # steps: no 2.5
     axes[-1, 0].set_xlabel("step k")
     axes[0, 0].set_title(f"true states and applied inputs of run {run}")
     handles, names = axes[0, 0].get_legend_handles_labels()
@@ -132,6 +141,7 @@ def step_reward_figure(records: dict, run: int, time_variant: bool = False):
     axes[0, 0].set_title(f"reward per step, run {run}")
     axes[0, 1].set_title("mean reward per step over the runs")
     for ax in axes[0]:
+        ax.xaxis.set_major_locator(_integer_ticks())
         ax.set_xlabel("step k")
         ax.set_ylabel("g_k(x_k, u_k)" if time_variant else "g_0(x_k, u_k)")
         ax.grid(alpha=0.3)
@@ -430,6 +440,12 @@ def _value_function_dp(study, definition):
 _J1_TITLE = "DP value function J_1(x) = max_u {g_1(x, u) + E[J_2(x') | x, u]}"
 
 
+def _second_line(when: str) -> str:
+    """A title's addition " (plan starting at k = 0)" on a line of its own (the long J_1 title
+    ran out of the canvas with it)."""
+    return "\n" + when.strip() if when else ""
+
+
 def value_function_figure(study, definition):
     """The DP controller's J_1 over the plotted region, with its grid, and its stage-0 input for a
     known state, one colour per member of U: for a 1-D state a curve over the state above a
@@ -472,7 +488,7 @@ def _value_function_1d(ctrl, lo, hi, names, when):
             ax.plot(g, np.zeros_like(g), "|", color="C1", ms=6, transform=ax.get_xaxis_transform(),
                     label=f"DP grid ({grid.points.shape[0]} points)")
     ax.set_ylabel("J_1")
-    ax.set_title(_J1_TITLE + when, fontsize=10)
+    ax.set_title(_J1_TITLE + _second_line(when), fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     edges = np.concatenate([[xs[0]], 0.5 * (xs[1:] + xs[:-1]), [xs[-1]]])
@@ -497,7 +513,7 @@ def _value_function_2d(ctrl, lo, hi, names, when):
     def J1(x):
         return np.max(ctrl.state_values(x, n=1), axis=1)
 
-    _contour(axes[0, 0], J1, lo, hi, names, _J1_TITLE + when)
+    _contour(axes[0, 0], J1, lo, hi, names, _J1_TITLE + _second_line(when))
     axes[0, 0].title.set_fontsize(10)
     grid = getattr(ctrl, "grid", None)
     if grid is not None:

@@ -209,8 +209,8 @@ class ResultStore:
         changed since its runs were stored (``Study.reach_fingerprint``)."""
         self._check_record(stored, study, "reach", new_is_change=True, current_of=lambda spec: _reach(study, spec),
                            message=lambda label, what: (
-            f"{self.root}: the time-variant system or reward changed at times that only controller {label!r}'s "
-            f"own horizon reaches (beyond those the study's identity covers: the system at 0 … "
+            f"{self.root}: the time-variant system or reward changed at times that only the own horizon of "
+            f"controller {label!r} reaches (beyond those the study's identity covers: the system at 0 … "
             f"{study.steps + study.horizon - 2}, the reward at 0 … {study.steps + study.horizon - 1}) since its "
             f"runs were stored; choose another --out, or delete "
             f"{os.path.join(self.runs_dir, study.spec(label).key)} to compute its runs anew"))
