@@ -171,7 +171,7 @@ def test_an_exception_in_the_users_model_names_its_type_and_the_users_line():
     with pytest.raises(ValueError, match=rf"^dynamics could not be evaluated with a state of size 1 and an input of "
                                          rf"size 1: KeyError: 'b' \(at {re.escape(__file__)}:{line} in dynamics\)$"):
         _pump_tank(dynamics=dynamics)
-    with pytest.raises(ValueError, match=r"truth value of a CasADi SXElem symbolic expression\. \(x and u are CasADi "
+    with pytest.raises(ValueError, match=r"truth value of a CasADi SXElem symbolic expression\. \(x, u and k are CasADi "
                                          r"symbols: use casadi\.if_else"):
         _pump_tank(dynamics=lambda x, u: x if x[0] > 0 else x + u)
 
