@@ -128,6 +128,10 @@ def default_grid(system: System, spacing_std: float = DEFAULT_SPACING_STD, horiz
     2 exp(-2 pi^2 / 1.2^2) ≈ 2e-6 per axis (Poisson summation), and on the robot study the
     DP's values are within 1.5e-4 (median) of a grid twice as fine and more, its decisions
     unchanged (at 1.8: 0.5 % aliasing, values off by 2.5e-3, 2.3 % of the decisions changed).
+    That figure is the robot's: the backups' max over u puts kinks into J_n that the grid
+    integrates less well where rewards are narrow or move with k (a user's scalar tracking
+    task: values 6e-3 off, 0.3 % of their range, decisions unchanged in 12 of 12 beliefs; 1e-4 at
+    a spacing of 0.17 std); ``nmpc-compare accuracy`` and a finer ``spacing_std`` tell.
     """
     spacing_std = check_positive_float(spacing_std, "spacing_std")
     if system.region is None:
