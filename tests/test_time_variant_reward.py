@@ -257,6 +257,30 @@ def test_the_report_draws_a_1d_time_variant_reward_over_the_steps():
                                   for k in ks])) <= spacing
 
 
+def test_the_reward_figure_shows_what_a_tracking_study_tracks(tmp_path):
+    """A tracking user's trial: the 1-D map over (k, x) did not show the runs' x_k, and the 2-D
+    map (g_0 only) not where the reward's peak goes over the steps."""
+    out = tmp_path / "tv"
+    run_study(tv_study(), out, workers=1)
+    definition, records, _ = load_results(out)
+    ax = reward_figure(tv_study(), definition, records, 0).axes[0]
+    for label, runs in records.items():
+        (line,) = [ln for ln in ax.get_lines() if ln.get_label() == f"{label}, run 0"]
+        np.testing.assert_array_equal(line.get_ydata(), runs[0].states[:8, 0])
+    from nmpc_compare.examples.robot_wall import robot_wall_system
+    centre = lambda k: 1.0 + 0.5 * k                                      # noqa: E731  the peak moves in x
+    moving = lambda: TimeVariantReward(lambda k: MixtureFunction(        # noqa: E731
+        gm_weights=[1.0], gm_means=[[centre(k), 0.0]], gm_covs=[np.diag([0.5, 0.1])]))
+    plane = Study(experiment="tv-plane", system=robot_wall_system, reward=moving, initial=UniformBox([0.0, -0.1], [6.0, 0.1]),
+                  controllers=["deterministic"], runs=1, steps=6, seed=0, horizon=2)
+    ax = reward_figure(plane, plane.describe()).axes[0]
+    (track,) = [ln for ln in ax.get_lines() if ln.get_label().startswith("largest g_k^x")]
+    xs, ys = track.get_data()
+    lo, hi = plane.problem[0].region
+    spacing = (np.asarray(hi) - np.asarray(lo)) / 80                      # the peaks' search grid
+    assert np.all(np.abs(xs - [centre(k) for k in range(6)]) <= spacing[0]) and np.all(np.abs(ys) <= spacing[1])
+
+
 def ends_at_10():
     # defined for k <= 10 only: enough for 8 steps at N = 3 (the last terminal at 10), not more
     return TimeVariantReward(lambda k: StageReward(peak(([0.0] * 5 + [3.0] * 6)[k]), input_table=TABLE))

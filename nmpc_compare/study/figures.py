@@ -261,6 +261,14 @@ def reward_figure(study, definition, records=None, run=None):
     ax = axes[0, 0]
     if reward.time_variant and fn.dim == 1:
         _time_variant_reward(ax, reward, study.steps, lo[0], hi[0], names[0])
+        if records is not None and run is not None:         # the runs' x_k over it: the tracking
+            colours, widths = _colours(records), _widths(len(records))
+            for (label, recs), lw in zip(records.items(), widths):
+                if recs[run] is not None:
+                    x = recs[run].states[:study.steps, 0]
+                    ax.plot(np.arange(x.size), x, "-", lw=lw, color=colours[label], label=f"{_short(label)}, run {run}")
+            ax.set_ylim(lo[0], hi[0])
+            ax.legend(loc="upper right", fontsize=8)
         return fig
     title = "stage reward g_0^x(x)" + (" at k = 0 (it varies with k)" if reward.time_variant else "")
     plot_reward(fn, ax=ax, x_range=(lo[0], hi[0]), alpha_range=(lo[-1], hi[-1]),
@@ -270,7 +278,14 @@ def reward_figure(study, definition, records=None, run=None):
         paths = [(label, recs[run].states) for label, recs in records.items() if recs[run] is not None]
         ax.set_xlim(lo[0], hi[0])
         ax.set_ylim(lo[1], hi[1])
+    peaks = reward_peaks(reward, study.steps, lo, hi) if fn.dim == 2 else None
+    if peaks is not None:       # what a time-variant reward tracks, over the steps (the map is k = 0's)
+        ax.plot(peaks[:, 0], peaks[:, 1], "k--", lw=1.0, label="largest g_k^x, k = 0 … T-1")
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
     _draw_paths(ax, records, run, paths)
+    if peaks is not None and not paths:
+        ax.legend(loc="upper right", fontsize=8)
     return fig
 
 
