@@ -236,8 +236,14 @@ class TimeVariantReward:
         key = (k, int(horizon))
         hit = self._plans.get(key)
         if hit is None:
-            stages = [self._time(k + n)[0] for n in range(horizon)]
-            hit = Reward(stages, terminal=self._time(k + horizon)[1])
+            try:
+                stages = [self._time(k + n)[0] for n in range(horizon)]
+                terminal = self._time(k + horizon)[1]
+            except (ValueError, TypeError) as exc:     # say why that time: a table too short, say
+                raise type(exc)(f"{exc} (the plan that starts at time k = {k} with horizon {horizon} needs the "
+                                f"stages of times {k} … {k + horizon - 1} and the terminal reward of time "
+                                f"{k + horizon})") from exc
+            hit = Reward(stages, terminal=terminal)
             with self._lock:
                 self._plans[key] = hit
         return hit
