@@ -476,7 +476,7 @@ def test_mistakes_of_a_tracking_user_get_hints():
     assert not hasattr(reward, "terminal") and reward.at(0, 2).stage(1) is reward.stage_at(1)
     with pytest.raises(AttributeError, match="no attribute 'nope'"):
         reward.nope
-    ten = TimeVariantReward(lambda k: [g] * 10 and ([g] * 10)[k])          # a table of times 0 … 9
+    ten = TimeVariantReward(lambda k: ([g] * 10)[k])          # a table of times 0 … 9
     with pytest.raises(ValueError, match=r"raised IndexError: list index out of range \(the plan that starts at time "
                                          r"k = 8 with horizon 3 needs the stages of times 8 … 10 and the terminal "
                                          r"reward of time 11\)$"):
