@@ -577,3 +577,25 @@ def test_one_run_of_huge_reward_does_not_turn_the_other_runs_differences_into_ro
     nz = (xa - xb)[1:]
     assert c.wilcoxon.method == "exact"
     assert c.wilcoxon.pvalue == pytest.approx(stats.wilcoxon(nz, method="exact").pvalue, rel=1e-12)
+
+
+def test_wilcoxon_ties_are_not_chained_across_magnitudes_many_roundings_apart():
+    """A review: magnitudes were tied when each was within rounding of the next, so 40
+    differences 1.5e-3 apart on rewards of 1e9 (rounding 1e-3 each) became one tie, 0.0015 and
+    0.06 alike, and the Wilcoxon p-value that of the sign test (0.0022 for scipy's 0.014).
+    Only magnitudes within their two roundings of a group's smallest tie: pairs here."""
+    from nmpc_compare.study.statistics import _rounding, _tie_magnitudes
+    rng = np.random.default_rng(0)
+    n = 40
+    xb = 1e9 + rng.uniform(0.0, 1.0, n)
+    signs = np.where(rng.uniform(size=n) < 0.7, 1.0, -1.0)
+    xa = xb + signs * (1.5e-3 + 1.5e-3 * np.arange(n))
+    d, tol = xa - xb, _rounding(xa, xb)
+    snapped = np.abs(_tie_magnitudes(d, tol))
+    m = np.abs(d)
+    far = np.abs(m[:, None] - m[None, :]) > 2 * tol.max()
+    assert not np.any(far & (snapped[:, None] == snapped[None, :]))      # none of them tied
+    assert np.unique(snapped).size == n // 2
+    c = paired_comparison("a", "b", xa, xb)
+    assert c.wilcoxon.pvalue != pytest.approx(c.sign.pvalue, rel=1e-3)
+    assert c.wilcoxon.pvalue == pytest.approx(stats.wilcoxon(d).pvalue, rel=0.1)     # pairs tied: close

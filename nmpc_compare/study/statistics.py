@@ -21,7 +21,8 @@ second family: a reviewer asking "is DP as good as the tree search?" asks it the
 A difference within 1e-12 (``ROUNDING``) of the larger |reward| of its own run (the two
 rewards it is the difference of) is rounding, not a difference: it is a tie, and a pair whose
 differences are all ties is identical (t-test p = 1, d_z NaN); for the Wilcoxon ranks, two
-magnitudes that differ by no more than their runs' rounding tie. Differences that one constant
+magnitudes that differ by no more than their runs' rounding tie (grouped from the smallest up,
+each group within rounding of its smallest member: not chained). Differences that one constant
 matches up to each run's rounding (a constant shift) count as constant: no t statistic (p NaN),
 d_z = ±inf, a zero-width interval. (Each run's own rounding, not the sample's largest reward:
 one run of reward 1e9 would otherwise make every difference below 1e-3 in the others a tie.)
@@ -152,15 +153,24 @@ def _constant_within(x: np.ndarray, tol: np.ndarray) -> bool:
 
 
 def _tie_magnitudes(nonzero: np.ndarray, tol: np.ndarray) -> np.ndarray:
-    """The nonzero differences with magnitudes equal up to rounding (neighbours in order no
-    further apart than their two roundings; chained) set to the smallest of them, signs kept."""
+    """The nonzero differences with magnitudes equal up to rounding set to the smallest of
+    them, signs kept: in increasing order, a magnitude joins the group of the smallest one not
+    yet grouped (its anchor) if it is no further from the anchor than their two roundings.
+    Anchored, not chained: neighbours each within rounding of the next would otherwise tie
+    magnitudes any number of roundings apart (40 differences 1.5e-3 apart on rewards of 1e9,
+    whose rounding is 1e-3, were one tie, and the Wilcoxon test the sign test)."""
     m = np.abs(nonzero)
     order = np.argsort(m, kind="stable")
     ms, ts = m[order], tol[order]
-    first = np.r_[True, np.diff(ms) > ts[1:] + ts[:-1]]
-    snapped = np.empty_like(m)
-    snapped[order] = ms[np.flatnonzero(first)][np.cumsum(first) - 1]
-    return np.sign(nonzero) * snapped
+    snapped = np.empty_like(ms)
+    anchor = 0
+    for i in range(ms.size):
+        if ms[i] - ms[anchor] > ts[i] + ts[anchor]:
+            anchor = i
+        snapped[i] = ms[anchor]
+    out = np.empty_like(m)
+    out[order] = snapped
+    return np.sign(nonzero) * out
 
 
 def _signed_rank_null(doubled_ranks: np.ndarray) -> np.ndarray:
