@@ -281,12 +281,6 @@ def _where_not_finite(system: System, k: int, belief) -> str:
         scale, axes = np.linalg.eigh(cov)
     except Exception:
         scale = None
-    else:
-        std = np.sqrt(np.clip(np.diag(cov), 0.0, None))
-        if np.any(np.spacing(np.abs(x)) > 1e-6 * std):    # the points of its spread round to the mean
-            return (f"the belief's mean x = {x.tolist()} is so large against its standard deviations "
-                    f"{std.tolist()} that float64 cannot tell the points of its spread apart (its spacing "
-                    f"there is {np.spacing(np.abs(x)).tolist()}): check the measurement and the estimator")
     if scale is not None and np.all(np.isfinite(scale)):
         steps = np.sqrt(np.clip(scale, 0.0, None))[:, None] * axes.T          # (d, d): one std per axis
         for c in (1.0, 2.0, 3.0):
@@ -297,6 +291,12 @@ def _where_not_finite(system: System, k: int, belief) -> str:
                 return (f"the system's {what} is not finite at x = {at.tolist()}, {c:g} standard deviation(s) "
                         f"from the belief's mean x = {x.tolist()}, u = {u.tolist()}: the belief's spread reaches "
                         f"where the model is not defined")
+    if scale is not None:       # after the spread's points: a model undefined there is named first
+        std = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+        if np.any(np.spacing(np.abs(x)) > 1e-6 * std):    # the points of its spread round to the mean
+            return (f"the belief's mean x = {x.tolist()} is so large against its standard deviations "
+                    f"{std.tolist()} that float64 cannot tell the points of its spread apart (its spacing "
+                    f"there is {np.spacing(np.abs(x)).tolist()}): check the measurement and the estimator")
     return (f"a(x, u), da/dx and Q(x, u) are finite at the belief's mean x = {x.tolist()} and up to 3 standard "
             f"deviations from it for every u, so it arises further along the horizon: check where the "
             f"model, noise and reward are defined")

@@ -198,3 +198,20 @@ def test_a_noise_free_channel_is_refused_with_the_remedy(which):
         make(**singular)
     with pytest.raises(ValueError, match=rf"^{which} must be positive definite \(smallest eigenvalue -0.1\)$"):
         make(**{which: np.diag([-0.1, 0.01])})
+
+
+def test_a_spread_that_leaves_the_models_domain_is_named_far_from_the_origin_too():
+    """A review: the spread test above moved to x = 1e6 and scaled by 1e-4 (std 1.5e-5, 1.3e5
+    ulps of x there) was blamed on float64 ('so large against its standard deviations that
+    float64 cannot tell the points of its spread apart'), not on log's domain 1 std below."""
+    s, x0 = 1e-4, 1e6
+    system = System(dynamics=lambda x, u: x + 0.1 * s * np.log((x - x0) / s) + 0.5 * s * u, state_dim=1,
+                    inputs=[0.0, 0.5, 1.0], process_noise=[[(0.05 * s) ** 2]],
+                    measurement_noise=[[(0.15 * s) ** 2]], region=([x0], [x0 + 4 * s]))
+    peak = Reward(StageReward(MixtureFunction(gm_weights=[1.0], gm_means=[[x0 + 1.5 * s]], gm_covs=[[[0.3 * s * s]]])))
+    ctrl = make_controller("stochastic-tree", system, peak, horizon=2)
+    ctrl.reset(0)
+    with np.errstate(all="ignore"), pytest.raises(
+            FloatingPointError, match=r"1 standard deviation\(s\) from the belief's mean .*: the belief's spread "
+                                      r"reaches where the model is not defined$"):
+        ctrl.step(0, np.array([x0 + 0.05 * s]))
