@@ -400,12 +400,36 @@ def _stdout_silenced(capture=None):
             os.close(saved)
 
 
+class _ThreadStderr(io.TextIOBase):
+    """A stand-in for ``sys.stderr`` during one thread's solve: that thread's text goes to
+    ``captured``, every other thread's to the stream it replaced, at once (``sys.stderr`` is
+    process-global, and a Dask worker's other threads go on while a solve runs)."""
+
+    def __init__(self, captured, replaced):
+        self._captured, self._replaced, self._owner = captured, replaced, threading.get_ident()
+
+    def write(self, text):
+        target = self._captured if threading.get_ident() == self._owner else self._replaced
+        return target.write(text)
+
+    def flush(self):
+        self._replaced.flush()
+
+    def __getattr__(self, name):           # encoding, fileno, isatty, ...: the replaced stream's
+        return getattr(self._replaced, name)
+
+
 @contextlib.contextmanager
 def _stderr_to(stream):
-    """``sys.stderr`` replaced by ``stream``, under a process-wide lock: the replacement is
-    global, and a Dask worker's threads solve at the same time (each with its own solver)."""
-    with _STDERR_LOCK, contextlib.redirect_stderr(stream):
-        yield
+    """This thread's ``sys.stderr`` output sent to ``stream`` (other threads' goes on as it
+    was); one solve at a time replaces ``sys.stderr``, under a process-wide lock."""
+    with _STDERR_LOCK:
+        replaced = sys.stderr
+        sys.stderr = _ThreadStderr(stream, replaced)
+        try:
+            yield
+        finally:
+            sys.stderr = replaced
 
 
 #: A warning CasADi writes during a solve: 'CasADi - <time> WARNING("<message>") [<source>]'.
@@ -717,16 +741,17 @@ class _EKFNMPCBase(Controller):
             self._keep_warnings(errors.getvalue())
 
     def _keep_warnings(self, text: str) -> None:
-        """Add CasADi's distinct warnings in ``text`` to the step's; write the rest to stderr."""
+        """Add CasADi's distinct warnings in ``text`` to the step's; write the rest to stderr as
+        it was written."""
         rest = []
-        for line in text.splitlines():
+        for line in text.splitlines(keepends=True):
             found = _CASADI_WARNING.search(line)
             if found is None:
                 rest.append(line)
             elif found.group(1) not in self._solve_warnings:
                 self._solve_warnings.append(found.group(1))
-        if any(line.strip() for line in rest):
-            sys.stderr.write("\n".join(rest) + "\n")
+        if rest:
+            sys.stderr.write("".join(rest))
 
     def _quiet(self):
         return contextlib.nullcontext()

@@ -523,6 +523,37 @@ def test_warnings_are_kept_per_controller_when_threads_solve_at_once():
     assert all(w and all("NaN detected" in line for line in w) for steps in kept.values() for w in steps)
 
 
+def test_another_threads_stderr_during_a_solve_is_neither_kept_nor_delayed(capsys):
+    """A review: the solve replaced sys.stderr for the whole process, so another thread's
+    CasADi-style warning became this step's solver_warnings (20 of 20 steps) and never reached
+    stderr. Now only the solving thread's text is kept; the other's reaches stderr at once."""
+    import sys
+    import threading
+    ctrl = make_controller("ekf-ipopt", robot_wall_system(), robot_wall_reward(), horizon=3)
+    ctrl.reset(0)
+    line = 'CasADi - 2026-12-25 00:00:00 WARNING("from another thread") [x.cpp:1]\n'
+    stop, written = threading.Event(), []
+    original = sys.stderr
+
+    def chatter():
+        while not stop.is_set():
+            replaced = sys.stderr is not original         # a solve holds sys.stderr right now
+            sys.stderr.write(line)
+            written.append(replaced)
+            stop.wait(0.0002)
+
+    other = threading.Thread(target=chatter)
+    other.start()
+    try:
+        decisions = [ctrl.step(k, np.array([2.0, 0.1 * k])) for k in range(15)]
+    finally:
+        stop.set()
+        other.join()
+    assert any(written), "the other thread never wrote during a solve"
+    assert not any("solver_warnings" in d.diagnostics for d in decisions)
+    assert capsys.readouterr().err.count(line) == len(written)
+
+
 def test_other_text_on_stderr_during_a_solve_still_reaches_stderr(capfd):
     ctrl = make_controller("ekf-ipopt", robot_wall_system(), robot_wall_reward(), horizon=2)
     ctrl._solve_warnings = []
