@@ -599,3 +599,34 @@ def test_wilcoxon_ties_are_not_chained_across_magnitudes_many_roundings_apart():
     c = paired_comparison("a", "b", xa, xb)
     assert c.wilcoxon.pvalue != pytest.approx(c.sign.pvalue, rel=1e-3)
     assert c.wilcoxon.pvalue == pytest.approx(stats.wilcoxon(d).pvalue, rel=0.1)     # pairs tied: close
+
+
+def test_runs_whose_step_rewards_cancel_are_rounded_on_the_steps_size():
+    """A review: rounding on each run's own |average reward| fell to ~1e-29 where signed step
+    rewards cancel to ~1e-17, and the same steps summed in another order (a controller identical
+    up to rounding) came out 4 wins / 11 ties / 5 losses with tests run on that noise."""
+    rng = np.random.default_rng(3)
+    steps = [rng.normal(size=40) for _ in range(20)]
+    steps = [s - s.mean() for s in steps]                     # every run cancels: |mean| ~ 1e-17
+    base = {r: _record("base", r, s) for r, s in enumerate(steps)}
+    same = {r: _record("same", r, s[::-1]) for r, s in enumerate(steps)}    # another summation order
+    xa = np.array([same[r].average_reward for r in range(20)])
+    xb = np.array([base[r].average_reward for r in range(20)])
+    assert np.count_nonzero(xa != xb) >= 5 and np.max(np.abs(xa - xb)) < 1e-15        # rounding noise only
+    bare = paired_comparison("same", "base", xa, xb)          # without the steps' size: noise counts
+    assert bare.ties < 20
+    stats = study_statistics({"base": list(base.values()), "same": list(same.values())}, "base")
+    c = stats.comparison("same")
+    assert (c.wins, c.ties, c.losses) == (0, 20, 0) and c.ttest.pvalue == 1.0 and c.sign.pvalue == 1.0
+    sized = paired_comparison("same", "base", xa, xb, scale=[np.mean(np.abs(s)) for s in steps])
+    assert (sized.wins, sized.ties, sized.losses) == (0, 20, 0)
+    # a real difference of 1e-6 a step is still one (the steps' size is ~0.8: rounding ~1e-12)
+    better = {r: _record("better", r, s + 1e-6) for r, s in enumerate(steps)}
+    c = study_statistics({"base": list(base.values()), "better": list(better.values())}, "base").comparison("better")
+    assert (c.wins, c.ties, c.losses) == (20, 0, 0)
+    # half the runs cancel, half do not: the sample's median size is the floor without the steps
+    mixed_a = np.where(np.arange(20) % 2 == 0, xa, 0.5 + xa)
+    mixed_b = np.where(np.arange(20) % 2 == 0, xb, 0.5 + xa)
+    assert paired_comparison("a", "b", mixed_a, mixed_b).ties == 20
+    with pytest.raises(ValueError, match="scale must be non-negative"):
+        paired_comparison("a", "b", xa, xb, scale=-np.ones(20))

@@ -553,7 +553,8 @@ def _markdown(definition, stats: StudyStatistics, figures: list[str], command: s
                   "compare the rewards, the paired tests and the win rates instead."]
     methods = sorted({p.wilcoxon.method for p in stats.comparisons + stats.pairwise if p.wilcoxon.method})
     lines += ["", "win rate: share of paired runs with a strictly larger average step reward than the "
-              "baseline (ties, equal within 1e-12 of the larger of the run's two rewards, count as not winning); d_z: "
+              "baseline (ties, equal within 1e-12 of the run's size, count as not winning: the larger of its two "
+              "rewards and of their mean |step reward|); d_z: "
               "Cohen's effect size of the paired differences (mean / standard deviation); Wilcoxon: "
               "signed-rank test of the nonzero differences (zeros dropped), its p-value "
               + (" / ".join(_WILCOXON_METHODS[m] for m in methods) if methods else "–")

@@ -18,8 +18,10 @@ Between the other controllers, ``pairwise`` compares every pair (a before b in t
 order) the same way on the runs both completed, with Holm per test across those pairs (a
 second family: a reviewer asking "is DP as good as the tree search?" asks it there).
 
-A difference within 1e-12 (``ROUNDING``) of the larger |reward| of its own run (the two
-rewards it is the difference of) is rounding, not a difference: it is a tie, and a pair whose
+A difference within 1e-12 (``ROUNDING``) of its run's size is rounding, not a difference: the
+size is the largest of the run's two |rewards|, of the mean |step reward| they are averaged
+from (a run whose signed step rewards cancel to ~0 is rounded on theirs) and of the sample's
+median |reward| (a floor). Such a difference is a tie, and a pair whose
 differences are all ties is identical (t-test p = 1, d_z NaN); for the Wilcoxon ranks, two
 magnitudes that differ by no more than their runs' rounding tie (grouped from the smallest up,
 each group within rounding of its smallest member: not chained). Differences that one constant
@@ -141,9 +143,15 @@ def _is_constant(x: np.ndarray, scale: float = 0.0) -> bool:
     return float(np.std(x, ddof=1)) <= ROUNDING * max(float(np.max(np.abs(x))), scale)
 
 
-def _rounding(xa: np.ndarray, xb: np.ndarray) -> np.ndarray:
-    """Each pair's rounding: ROUNDING times the larger magnitude of its two values."""
-    return ROUNDING * np.maximum(np.abs(xa), np.abs(xb))
+def _rounding(xa: np.ndarray, xb: np.ndarray, scale: np.ndarray | None = None) -> np.ndarray:
+    """Each pair's rounding: ROUNDING times the largest of its two values' magnitudes, its
+    ``scale`` (the magnitude of what they were computed from: a run reward that is the mean of
+    step rewards cancelling to ~0 is rounded on their size, not its own) and the sample's
+    median magnitude (a floor for pairs whose scale is unknown)."""
+    size = np.maximum(np.abs(xa), np.abs(xb))
+    if scale is not None:
+        size = np.maximum(size, scale)
+    return ROUNDING * np.maximum(size, float(np.median(size)) if size.size else 0.0)
 
 
 def _constant_within(x: np.ndarray, tol: np.ndarray) -> bool:
@@ -226,23 +234,32 @@ def _mean_ci(x: np.ndarray, scale: float = 0.0, constant: bool | None = None) ->
     return (float(ci.low), float(ci.high))
 
 
-def _ratio_ci(xa: np.ndarray, xb: np.ndarray, ratio: float, mean_b: float) -> tuple:
+def _ratio_ci(xa: np.ndarray, xb: np.ndarray, ratio: float, mean_b: float, scale=None) -> tuple:
     """The delta-method 95 % interval of mean(a) / mean(b): the t-interval of the linearised
     residuals a - R b, divided by mean(b)."""
     residual = xa - ratio * xb
     if residual.size < 2:
         return _nan_ci()
     centred = residual - np.mean(residual)
-    constant = _constant_within(centred, _rounding(xa, ratio * xb))
+    rounding = _rounding(xa, ratio * xb, None if scale is None else scale * max(1.0, abs(ratio)))
+    constant = _constant_within(centred, rounding)
     low, high = _mean_ci(centred, constant=constant)     # centred: the half-width
     return (ratio + low / mean_b, ratio + high / mean_b)
 
 
-def paired_comparison(a: str, b: str, xa, xb) -> PairedComparison:
-    """Compare the paired samples xa (a's run rewards) and xb (b's) of equal length."""
+def paired_comparison(a: str, b: str, xa, xb, scale=None) -> PairedComparison:
+    """Compare the paired samples xa (a's run rewards) and xb (b's) of equal length.
+
+    ``scale``: optional, per pair, the magnitude of what its two rewards were computed from
+    (``study_statistics`` gives the larger mean |step reward| of the two runs), for the
+    rounding that decides ties (module docstring)."""
     xa, xb = (as_float_array(x, name, allow_empty=True, finite=False) for x, name in ((xa, "xa"), (xb, "xb")))
     if xa.shape != xb.shape or xa.ndim != 1:
         raise ValueError(f"xa and xb must be paired 1-D samples of equal length, got {xa.shape} and {xb.shape}")
+    if scale is not None:
+        scale = as_float_array(scale, "scale", shape=xa.shape, allow_empty=True)
+        if np.any(scale < 0):
+            raise ValueError("scale must be non-negative magnitudes, one per pair")
     for x, name in ((xa, "xa"), (xb, "xb")):
         if not np.all(np.isfinite(x)):
             raise ValueError(f"{name} must be finite; entry {int(np.flatnonzero(~np.isfinite(x))[0])} is {x[~np.isfinite(x)][0]} "
@@ -250,7 +267,7 @@ def paired_comparison(a: str, b: str, xa, xb) -> PairedComparison:
     diff = xa - xb
     n = diff.size
     nan = float("nan")
-    tol = _rounding(xa, xb)                         # each run's own rounding
+    tol = _rounding(xa, xb, scale)                  # each run's own rounding
     signed = np.where(np.abs(diff) <= tol, 0.0, diff)      # rounding is a tie
     wins, losses = int(np.sum(signed > 0)), int(np.sum(signed < 0))
     ties = n - wins - losses
@@ -281,7 +298,7 @@ def paired_comparison(a: str, b: str, xa, xb) -> PairedComparison:
     if mean_b > 0:
         normalized = float(np.mean(xa)) / mean_b
         normalized_ci = (1.0 + ci_diff[0] / mean_b, 1.0 + ci_diff[1] / mean_b)
-        ratio_ci = _ratio_ci(xa, xb, normalized, mean_b)
+        ratio_ci = _ratio_ci(xa, xb, normalized, mean_b, scale)
     else:
         normalized, normalized_ci, ratio_ci = nan, _nan_ci(), _nan_ci()
     return PairedComparison(a=a, b=b, n_pairs=n, baseline_mean=mean_b,
@@ -396,9 +413,16 @@ def _top_fallback(records) -> str | None:
 
 
 def _paired(a: str, b: str, ra: list, rb: list) -> PairedComparison:
-    pairs = [(x.average_reward, y.average_reward) for x, y in zip(ra, rb)
+    pairs = [(x.average_reward, y.average_reward, max(_step_size(x), _step_size(y))) for x, y in zip(ra, rb)
              if x is not None and y is not None and x.ok and y.ok]
-    return paired_comparison(a, b, np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs]))
+    return paired_comparison(a, b, np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs]),
+                             scale=np.array([p[2] for p in pairs]))
+
+
+def _step_size(record) -> float:
+    """The mean |step reward| of a run: the size its average reward is rounded on."""
+    rewards = np.asarray(record.rewards, dtype=float)
+    return float(np.mean(np.abs(rewards))) if rewards.size else 0.0
 
 
 def _with_holm(comps: list) -> tuple:
