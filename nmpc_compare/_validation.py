@@ -128,7 +128,7 @@ def check_time_step(k) -> int:
 def check_index(value, name: str, what: str) -> int:
     """``value`` as an int if it is a non-negative integer (an int, a numpy integer or a 0-d
     integer array; no bool), else ValueError "``name`` must be ``what``, got ..."."""
-    if type(value) is int or isinstance(value, np.integer) or (
+    if (isinstance(value, (int, np.integer)) and not isinstance(value, bool)) or (
             isinstance(value, np.ndarray) and value.ndim == 0 and value.dtype.kind in "iu"):
         if value >= 0:
             return int(value)

@@ -293,9 +293,9 @@ def _where_not_finite(system: System, k: int, belief) -> str:
                         f"where the model is not defined")
     if scale is not None:       # after the spread's points: a model undefined there is named first
         std = np.sqrt(np.clip(np.diag(cov), 0.0, None))
-        if np.any(np.spacing(np.abs(x)) > 1e-6 * std):    # the points of its spread round to the mean
+        if np.any(np.spacing(np.abs(x)) > 1e-2 * std):    # its spread's points keep 2 digits or fewer
             return (f"the belief's mean x = {x.tolist()} is so large against its standard deviations "
-                    f"{std.tolist()} that float64 cannot tell the points of its spread apart (its spacing "
+                    f"{std.tolist()} that float64 barely tells the points of its spread apart (its spacing "
                     f"there is {np.spacing(np.abs(x)).tolist()}): check the measurement and the estimator")
     return (f"a(x, u), da/dx and Q(x, u) are finite at the belief's mean x = {x.tolist()} and up to 3 standard "
             f"deviations from it for every u, so it arises further along the horizon: check where the "

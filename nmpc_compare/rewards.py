@@ -214,11 +214,11 @@ class TimeVariantReward:
     def __getattr__(self, name):
         # only for names not found: a controller written for a plain Reward (reward.stage(n))
         if name in ("stage", "terminal"):
-            raise AttributeError(f"'TimeVariantReward' has no {name}: its rewards depend on the time k; the "
+            raise AttributeError(f"{type(self).__name__!r} has no {name}: its rewards depend on the time k; the "
                                  f"plan that starts at time k is .at(k, N), a Reward with .{name} (in a "
                                  f"controller: self.plan_reward(k).{name}), and time k's own is "
                                  f".{name}_at(k)")
-        raise AttributeError(f"'TimeVariantReward' object has no attribute {name!r}")
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
     def stage_at(self, k: int) -> StageReward:
         """The stage reward g_k of time k (what a study scores the state at time k with)."""

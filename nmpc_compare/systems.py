@@ -547,7 +547,8 @@ class System:
     def input_tolerance(self, u) -> np.ndarray:
         """(m,) per component, how far a value may be from the input value u (m,) and still be
         the same input: ``INPUT_RTOL`` |u| plus ``INPUT_RTOL`` times U's smallest nonzero
-        magnitude in that component (what ``input_index`` and the duplicate check apply)."""
+        magnitude in that component (``input_index`` and the duplicate check take the larger
+        |value| of the two compared, at most 1e-12 relative more)."""
         u = np.atleast_1d(as_float_array(u, "u"))
         if u.shape != (self.input_dim,):
             raise ValueError(f"u must have shape ({self.input_dim},) (one input value), got {u.shape}")

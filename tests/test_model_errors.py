@@ -143,7 +143,7 @@ def test_a_belief_too_large_for_float64_to_resolve_its_spread_is_named(name):
     assert spacing > 1e280
     with np.errstate(all="ignore"), pytest.raises(
             FloatingPointError, match=r"the belief's mean x = \[1e\+300, 0.0\] is so large against its standard "
-                                      r"deviations \[0.5, 0.05\] that float64 cannot tell the points of its spread "
+                                      r"deviations \[0.5, 0.05\] that float64 barely tells the points of its spread "
                                       r"apart \(its spacing there is \[" + re.escape(repr(float(spacing)))):
         ctrl.step(0, np.array([1e300, 0.0]))
     # far, but resolvable: nothing is near any reward component, and every input is worth 0

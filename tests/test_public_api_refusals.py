@@ -325,9 +325,10 @@ def test_stage_indices_must_be_integers():
         dp.value_function_at(0).J(3)
     with pytest.raises(ValueError, match="k must be a non-negative integer time step"):
         dp.state_values([[3.0, 0.0]], n=1, k=-1)
-    # a 0-d integer array is a stage index, as for Reward.stage
+    # a 0-d integer array is a stage index, as for Reward.stage, and so is an int subclass
+    import enum
     vf = dp.value_function_at(0)
-    assert vf.J(np.array(2)) is vf.J(2)
+    assert vf.J(np.array(2)) is vf.J(2) is vf.J(enum.IntEnum("Stage", "ONE TWO").TWO)
     assert np.array_equal(dp.state_values([[3.0, 0.0]], n=np.array(1)), dp.state_values([[3.0, 0.0]], n=1))
     for lower, upper, said in (([np.nan, 0.0], [1.0, 1.0], "lower must be finite"),
                                ([1.0, 1.0], [0.0, 0.0], "upper must not be below lower"),

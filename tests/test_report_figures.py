@@ -859,6 +859,11 @@ def test_controllers_with_the_same_run_say_so_in_the_legend(robot_out):
                    and np.array_equal(records[o][0].inputs, records[label][0].inputs)]
         assert name == (f"{label} (same as {earlier[0]})" if earlier else label)
     assert [line.get_label() for line in traj.axes[0].get_lines()] == list(records)     # the lines keep theirs
+    # a label that begins with "_" (which matplotlib leaves out of a legend it builds) keeps its entry
+    under = {"_first": records["deterministic"], **records}
+    (legend,) = trajectories_figure(under, 0, ["x", "alpha"]).legends
+    names = [t.get_text() for t in legend.get_texts()]
+    assert names[:2] == ["_first", "deterministic (same as _first)"] and len(names) == len(under)
     steps = step_reward_figure(records, 0)
     assert [t.get_text() for t in steps.axes[0].get_legend().get_texts()][-1] == "twin (run 0 same as deterministic)"
 

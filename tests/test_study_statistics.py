@@ -543,13 +543,16 @@ def test_the_report_explains_a_constant_shift():
     x = [0.5 + 0.01 * r for r in range(10)]
     records = {"base": [_record("base", r, [x[r]] * 3) for r in range(10)],
                "up": [_record("up", r, [x[r] + 0.125] * 3) for r in range(10)],
-               "noisy": [_record("noisy", r, [x[r] + 0.1 + 0.01 * (-1) ** r] * 3) for r in range(10)]}
+               "noisy": [_record("noisy", r, [x[r] + 0.1 + 0.01 * (-1) ** r] * 3) for r in range(10)],
+               "up2": [_record("up2", r, [x[r] + 0.25] * 3) for r in range(10)]}
     stats = study_statistics(records, "base")
     assert math.isinf(stats.comparison("up").cohen_dz) and math.isnan(stats.comparison("up").ttest.pvalue)
     definition = {"experiment": "x", "runs": 10, "steps": 3, "seed": 0, "baseline": "base", "horizon": 2,
                   "initial": {"type": "uniform", "low": [0.0], "high": [1.0]}}
-    (note,) = [ln for ln in _markdown(definition, stats, [], None).splitlines() if ln.startswith("**Constant")]
-    assert note.startswith("**Constant differences:** `up`: every paired difference") and "noisy" not in note
+    note, pairwise = [ln for ln in _markdown(definition, stats, [], None).splitlines() if ln.startswith("**Constant")]
+    assert note.startswith("**Constant differences:** `up`, `up2`: every paired difference") and "noisy" not in note
+    # between the others too (a review): up - up2 is constant, up - noisy and noisy - up2 are not
+    assert pairwise.startswith("**Constant differences:** `up` - `up2`: every paired difference") and "noisy" not in pairwise
 
 
 @pytest.mark.parametrize("outlier", [-1e9, 1e9])

@@ -119,8 +119,9 @@ def trajectories_figure(records: dict, run: int, state_names=None, best_states=N
         ax.xaxis.set_major_locator(_integer_ticks())          # steps: no 2.5
     axes[-1, 0].set_xlabel("step k")
     axes[0, 0].set_title(f"true states and applied inputs of run {run}")
-    handles, names = axes[0, 0].get_legend_handles_labels()
-    fig.legend(handles, _said_same(names, records, same, ""), loc="outside right upper", fontsize=8)  # off the data
+    handles = axes[0, 0].get_lines()            # in drawing order, records first (a label may begin with _)
+    fig.legend(handles, _said_same([h.get_label() for h in handles], records, same, ""),
+               loc="outside right upper", fontsize=8)  # off the data
     return fig
 
 
@@ -145,8 +146,8 @@ def step_reward_figure(records: dict, run: int, time_variant: bool = False):
         ax.set_xlabel("step k")
         ax.set_ylabel("g_k(x_k, u_k)" if time_variant else "g_0(x_k, u_k)")
         ax.grid(alpha=0.3)
-    handles, names = axes[0, 0].get_legend_handles_labels()
-    axes[0, 0].legend(handles, _said_same(names, records, same, f"run {run} "), fontsize=8)
+    handles = axes[0, 0].get_lines()
+    axes[0, 0].legend(handles, _said_same([h.get_label() for h in handles], records, same, f"run {run} "), fontsize=8)
     return fig
 
 

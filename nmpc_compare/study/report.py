@@ -256,6 +256,11 @@ def _pairwise_lines(stats: StudyStatistics) -> list:
         tests = " | ".join(f"{_fmt_p(t.pvalue)} ({_fmt_p(t.pvalue_holm)})" for t in p.tests())
         lines.append(f"| {_cell(p.a)} | {_cell(p.b)} | {p.n_pairs} | {diff} | {ci} | {p.wins} / {p.ties} / {p.losses} "
                      f"| {tests} | {_fmt_dz(p.cohen_dz)} |")
+    shifted = [f"`{p.a}` - `{p.b}`" for p in stats.pairwise if p.n_pairs >= 2 and math.isinf(p.cohen_dz)]
+    if shifted:
+        lines += ["", f"**Constant differences:** {', '.join(shifted)}: every paired difference is the same up to "
+                  "rounding (a constant shift), so the t-test is undefined (its p-value tends to 0; shown as –), "
+                  "d_z is infinite and the interval has zero width."]
     return lines + [""]
 
 
