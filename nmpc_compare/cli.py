@@ -289,6 +289,11 @@ class _Terminated(KeyboardInterrupt):
     """SIGTERM (a timeout, ``docker stop``, a batch system's kill), handled as Ctrl-C is."""
 
 
+#: Set (to anything but empty) to see the traceback behind a one-line error: the exception a
+#: study file, a model function or a controller raised.
+TRACEBACK_VARIABLE = "NMPC_COMPARE_TRACEBACK"
+
+
 def _terminate(signum, frame):
     raise _Terminated
 
@@ -310,7 +315,14 @@ def main(argv=None) -> int:
         return {"run": _run, "report": _report, "list": _list, "bench": _bench,
                 "accuracy": _accuracy}[args.command](args)
     except (_UsageError, StudyError, ShadowedPackageError) as exc:
-        print(f"nmpc-compare: error: {exc}", file=sys.stderr)
+        # a user's own exception behind it (a study file's), unless raised "from None"
+        cause = exc.__cause__ or (None if exc.__suppress_context__ else exc.__context__)
+        if cause is not None and os.environ.get(TRACEBACK_VARIABLE):
+            import traceback
+            traceback.print_exception(cause, file=sys.stderr)
+        hint = (f" ({TRACEBACK_VARIABLE}=1 shows the traceback)"
+                if cause is not None and not os.environ.get(TRACEBACK_VARIABLE) else "")
+        print(f"nmpc-compare: error: {exc}{hint}", file=sys.stderr)
         return 2
     except BrokenPipeError:     # the reader of the output left (`| head`): nothing to say
         with contextlib.suppress(OSError):

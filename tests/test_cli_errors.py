@@ -72,6 +72,24 @@ def test_a_bad_factory_exits_2_with_one_line_naming_the_file_and_factory(case, t
     assert not out.exists()                  # refused before anything was stored
 
 
+def test_the_traceback_behind_a_one_line_error_is_one_variable_away(tmp_path, capsys, monkeypatch):
+    """A new user: the one line hid where their own code failed, with no way to see more."""
+    path = _bad_study_file(tmp_path, "raises")
+    argv = ["run", str(path), "--out", str(tmp_path / "o"), "--no-progress"]
+    monkeypatch.delenv("NMPC_COMPARE_TRACEBACK", raising=False)
+    assert main(argv) == 2
+    assert one_line_error(capsys).endswith("no such model (NMPC_COMPARE_TRACEBACK=1 shows the traceback)")
+    monkeypatch.setenv("NMPC_COMPARE_TRACEBACK", "1")
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("Traceback (most recent call last):") and f'File "{path}", line ' in err
+    assert "RuntimeError: no such model" in err and err.rstrip().splitlines()[-1].endswith("no such model")
+    # an error with nothing behind it says nothing of the sort
+    monkeypatch.delenv("NMPC_COMPARE_TRACEBACK")
+    assert main(["run", "no-such-experiment"]) == 2
+    assert "NMPC_COMPARE_TRACEBACK" not in one_line_error(capsys)
+
+
 @pytest.mark.parametrize("case", sorted(FACTORIES))
 def test_a_bad_factory_raises_a_study_error_from_the_python_api(case, tmp_path):
     study = load_experiment(str(_bad_study_file(tmp_path, case)))
