@@ -290,15 +290,18 @@ def test_the_ratio_interval_is_the_delta_method_interval_by_hand():
     assert p.normalized_ci95[1] == pytest.approx(1.0 + d + half_norm, rel=1e-12)
 
 
-def test_a_difference_of_exactly_rounding_times_the_largest_reward_is_a_tie():
-    """"Within 1e-12 of the largest reward" includes 1e-12 itself: the largest reward is 1,
-    the one difference is 1e-12 (the same float as ROUNDING x 1): a tie, not a win."""
+def test_a_difference_of_exactly_rounding_times_the_runs_size_is_a_tie():
+    """"Within 1e-12 of the run's size" includes 1e-12 itself: run 0's size is 1 (the steps'
+    scale given), its difference 1e-12 (the same float as ROUNDING x 1): a tie, not a win."""
     from nmpc_compare.study.statistics import ROUNDING, paired_comparison
 
     assert ROUNDING * 1.0 == 1e-12
-    p = paired_comparison("a", "b", [1e-12, 1.0, 0.5], [0.0, 1.0, 0.5])
+    p = paired_comparison("a", "b", [1e-12, 1.0, 0.5], [0.0, 1.0, 0.5], scale=[1.0, 1.0, 0.5])
     assert (p.wins, p.ties, p.losses) == (0, 3, 0)
     assert p.sign.pvalue == 1.0 and p.win_rate == 0.0
+    # twice that is a win
+    p = paired_comparison("a", "b", [2e-12, 1.0, 0.5], [0.0, 1.0, 0.5], scale=[1.0, 1.0, 0.5])
+    assert (p.wins, p.ties, p.losses) == (1, 2, 0)
 
 
 @pytest.mark.parametrize("shift, dz", [(-0.5, -np.inf), (0.25, np.inf)])
