@@ -425,8 +425,8 @@ def _stderr_to(stream):
     was); one solve at a time replaces ``sys.stderr``, under a process-wide lock."""
     with _STDERR_LOCK:
         replaced = sys.stderr
-        sys.stderr = _ThreadStderr(stream, replaced)
-        try:
+        try:                # (a signal between the two assignments still restores it)
+            sys.stderr = _ThreadStderr(stream, replaced)
             yield
         finally:
             sys.stderr = replaced
@@ -449,9 +449,17 @@ def _interrupt_after_solve():
     with USER_INTERRUPT: a study would store the damaged runs as completed. Restoring the
     handlers after the solve also undoes Bonmin's. (Only in the main thread, where signal
     handlers live; elsewhere the solve runs as it is.)
+
+    Yields a gate: only inside ``gate.live()`` (the solver call) does a signal's exception
+    raise at once, to stop the solver; elsewhere in the block (the silencing of stdout and
+    stderr around it, set up and undone) it is kept and raised when the block ends, so that a
+    signal at an unlucky moment cannot leave ``sys.stdout`` on a closed /dev/null (as a test
+    sending SIGTERM at random moments found, about once in 15 runs).
     """
+    gate = _SignalGate()
     if threading.current_thread() is not threading.main_thread():
-        yield
+        gate.live_now = True
+        yield gate
         return
     raised = []
     saved = {}
@@ -464,17 +472,48 @@ def _interrupt_after_solve():
                     handler(signum, frame)
                 except BaseException as exc:     # CasADi stops IPOPT on it and swallows it
                     raised.append(exc)
-                    raise
+                    if gate.live_now:
+                        raise
             signal.signal(sig, relay)
+    try:
+        yield gate
+    finally:
+        with _signals_blocked():       # both handlers back before a signal can run either
+            for sig, previous in saved.items():
+                # None: not set from Python (e.g. Bonmin's C handler); Python's default for SIGINT then
+                fallback = signal.default_int_handler if sig == signal.SIGINT else signal.SIG_DFL
+                signal.signal(sig, previous if previous is not None else fallback)
+        if raised:
+            raise raised[0]
+
+
+class _SignalGate:
+    """Whether a signal's exception raises at once (inside ``live()``) or when the block ends."""
+
+    def __init__(self):
+        self.live_now = False
+
+    @contextlib.contextmanager
+    def live(self):
+        before, self.live_now = self.live_now, True
+        try:
+            yield
+        finally:
+            self.live_now = before
+
+
+@contextlib.contextmanager
+def _signals_blocked():
+    """SIGINT and SIGTERM held back (delivered when this ends) where the platform can."""
+    block = getattr(signal, "pthread_sigmask", None)
+    if block is None:  # pragma: no cover - not POSIX
+        yield
+        return
+    previous = block(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
     try:
         yield
     finally:
-        for sig, previous in saved.items():
-            # None: not set from Python (e.g. Bonmin's C handler); Python's default for SIGINT then
-            fallback = signal.default_int_handler if sig == signal.SIGINT else signal.SIG_DFL
-            signal.signal(sig, previous if previous is not None else fallback)
-        if raised:
-            raise raised[0]
+        block(signal.SIG_SETMASK, previous)
 
 
 def spread_members(inputs, count: int) -> list[int]:
@@ -727,8 +766,9 @@ class _EKFNMPCBase(Controller):
         instead (anything else written there goes on to stderr)."""
         errors = io.StringIO()
         try:
-            with _interrupt_after_solve(), self._quiet(), _stderr_to(errors):
-                out = self._solver(x0=x0, p=np.append(params, scale), **bounds)
+            with _interrupt_after_solve() as gate, self._quiet(), _stderr_to(errors):
+                with gate.live():
+                    out = self._solver(x0=x0, p=np.append(params, scale), **bounds)
             stats = self._solver.stats()
             status = str(stats.get("return_status", "unknown"))
             if status in INTERRUPTED_STATUSES:
@@ -1022,8 +1062,9 @@ def _bonmin_refusal(bonmin: Mapping) -> str | None:
                        "bonmin": {**dict(bonmin), "time_limit": PROBE_TIME_LIMIT_S}})
     log = io.StringIO()
     try:
-        with _interrupt_after_solve(), _stdout_silenced(capture=log):
-            probe(x0=0.0, lbx=0.0, ubx=1.0)
+        with _interrupt_after_solve() as gate, _stdout_silenced(capture=log):
+            with gate.live():
+                probe(x0=0.0, lbx=0.0, ubx=1.0)
     except RuntimeError as exc:
         last = str(exc).strip().splitlines()[-1].strip()
         reason = last.split(": ", 1)[-1] if ".cpp:" in last else last
