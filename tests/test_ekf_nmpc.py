@@ -871,6 +871,41 @@ def test_a_signal_during_the_steps_interrupts_instead_of_falling_back(name, whic
     assert res.returncode == 0 and res.stdout.strip().endswith("OK"), (res.stdout, res.stderr[-2000:])
 
 
+def test_a_signal_while_stdout_is_being_restored_is_raised_after_it_is(monkeypatch):
+    """A SIGTERM test failed now and then with 'I/O operation on closed file': a signal's
+    exception raised in the middle of undoing the silencing of stdout left fd 1 or sys.stdout
+    on /dev/null. Here the CLI's SIGTERM arrives deterministically while ekf-bonmin's silencing
+    is undone (at its last flush of C's stdout): it is raised after the undoing, which completes."""
+    import os
+    import signal
+    import sys
+    import baselines.ekf_nmpc as ekf
+    from nmpc_compare.cli import _terminate, _Terminated
+    previous = signal.signal(signal.SIGTERM, _terminate)             # as the CLI does
+    try:
+        ctrl = make_controller("ekf-bonmin", robot_wall_system(), robot_wall_reward(), horizon=2)
+        ctrl.reset(0)
+        ctrl.step(0, np.array([3.0, 0.3]))
+        before_fd, before_stdout = os.fstat(1), sys.stdout
+        flush, calls = ekf._flush_c_stdout, []
+
+        def flush_then_signal():
+            flush()
+            calls.append(1)
+            if len(calls) == 2:                  # the flush in the undoing, after the solve
+                os.kill(os.getpid(), signal.SIGTERM)
+        monkeypatch.setattr(ekf, "_flush_c_stdout", flush_then_signal)
+        with pytest.raises(_Terminated):
+            ctrl.step(1, np.array([3.0, 0.3]))
+        assert len(calls) >= 2
+        after = os.fstat(1)
+        assert (after.st_dev, after.st_ino) == (before_fd.st_dev, before_fd.st_ino)     # fd 1 is back
+        assert sys.stdout is before_stdout and not sys.stdout.closed
+        assert signal.getsignal(signal.SIGTERM) is _terminate
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 # ------------------------------------------------- the objective's scale (review of the baselines)
 @pytest.mark.parametrize("name", ["ekf-ipopt", "ekf-bonmin"])
 def test_a_small_objective_is_solved_as_well_as_a_large_one(name):
