@@ -478,6 +478,7 @@ def _interrupt_after_solve():
     try:
         yield gate
     finally:
+        gate.live_now = True           # a relay left behind (a signal while restoring) raises, as before
         with _signals_blocked():       # both handlers back before a signal can run either
             for sig, previous in saved.items():
                 # None: not set from Python (e.g. Bonmin's C handler); Python's default for SIGINT then
