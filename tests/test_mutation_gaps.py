@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from scipy.stats import multivariate_normal as mvn
 
-from nmpc_compare import DiracMixture, GaussianMixture, MixtureFunction, expectation
+from nmpc_compare import GaussianMixture, MixtureFunction, expectation
 
 
 # ----------------------------------------------------------------------------- references
@@ -459,7 +459,6 @@ def test_a_time_variant_grid_a_little_too_coarse_for_later_noise_is_refused():
     """q_k = 0.1 x 0.5^k, N = 3: the first plan integrates against the grid at k = 0 and 1; a
     box grid of 14 points over [-4, 4] is spaced 8/13 = 0.615, i.e. 0.615 / sqrt(0.05) = 2.75
     noise std at k = 1 (by hand), above MAX_SPACING_STD = 2.5: refused; 16 points (2.39) are not."""
-    import casadi as ca  # noqa: F401  (the System below is symbolic)
 
     from nmpc_compare import FixedGrid, Reward, StageReward, System
     from nmpc_compare.controllers import DynamicProgrammingController
