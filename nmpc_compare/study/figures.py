@@ -68,8 +68,9 @@ def _same_runs(records: dict, run: int) -> dict:
     """label -> the other labels whose run ``run`` has the same states and inputs (their lines
     coincide, and nested widths alone hide one under the other at the figure's scale)."""
     recs = {label: r[run] for label, r in records.items()}
-    return {a: [b for b, rb in recs.items() if b != a and np.array_equal(ra.states, rb.states)
-                and np.array_equal(ra.inputs, rb.inputs)] for a, ra in recs.items()}
+    return {a: [b for b, rb in recs.items() if b != a and ra is not None and rb is not None
+                and np.array_equal(ra.states, rb.states) and np.array_equal(ra.inputs, rb.inputs)]
+            for a, ra in recs.items()}
 
 
 def _said_same(names: list, records: dict, same: dict, which: str) -> list:

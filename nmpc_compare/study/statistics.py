@@ -45,7 +45,7 @@ __all__ = ["ControllerStats", "TestResult", "PairedComparison", "StudyStatistics
 
 TESTS = ("ttest_rel", "wilcoxon", "sign")
 
-#: Relative to the larger |reward| of a run's two: differences this small are rounding (ties).
+#: Relative to a run's size (the module docstring): differences this small are rounding (ties).
 ROUNDING = 1e-12
 #: The Wilcoxon p-value is exact for at most this many nonzero differences (ties or not).
 WILCOXON_EXACT_MAX = 50
