@@ -256,12 +256,22 @@ def _pairwise_lines(stats: StudyStatistics) -> list:
         tests = " | ".join(f"{_fmt_p(t.pvalue)} ({_fmt_p(t.pvalue_holm)})" for t in p.tests())
         lines.append(f"| {_cell(p.a)} | {_cell(p.b)} | {p.n_pairs} | {diff} | {ci} | {p.wins} / {p.ties} / {p.losses} "
                      f"| {tests} | {_fmt_dz(p.cohen_dz)} |")
-    shifted = [f"`{p.a}` - `{p.b}`" for p in stats.pairwise if p.n_pairs >= 2 and math.isinf(p.cohen_dz)]
-    if shifted:
-        lines += ["", f"**Constant differences:** {', '.join(shifted)}: every paired difference is the same up to "
-                  "rounding (a constant shift), so the t-test is undefined (its p-value tends to 0; shown as –), "
-                  "d_z is infinite and the interval has zero width."]
+    lines += _constant_note([f"`{p.a}` - `{p.b}`" for p in stats.pairwise if _is_shift(p)], "", "the interval")
     return lines + [""]
+
+
+def _is_shift(p) -> bool:
+    """Whether a comparison's differences are one constant up to rounding (d_z infinite)."""
+    return p.n_pairs >= 2 and math.isinf(p.cohen_dz)
+
+
+def _constant_note(names: list, whose: str, interval: str) -> list:
+    """The note on comparisons ``names`` whose paired differences are a constant shift."""
+    if not names:
+        return []
+    return ["", f"**Constant differences:** {', '.join(names)}: every paired difference{whose} is the same up "
+            f"to rounding (a constant shift), so the t-test is undefined (its p-value tends to 0; shown as –), "
+            f"d_z is infinite and {interval} has zero width."]
 
 
 def _with_option(command: str | None, option: str, value: str) -> str | None:
@@ -541,12 +551,9 @@ def _markdown(definition, stats: StudyStatistics, figures: list[str], command: s
                   f"({2.0 ** (1 - n):.3g} for n = {n}; larger when zero differences drop out), so below 6 "
                   "neither can reach 0.05; with 1, the t-test is undefined. Such a study shows that the "
                   "controllers run, not which is better."]
-    shifted = [f"`{p.a}`" for p in stats.comparisons if p.n_pairs >= 2 and math.isinf(p.cohen_dz)]
-    if shifted:
-        lines += ["", f"**Constant differences:** {', '.join(shifted)}: every paired difference from the "
-                  "baseline is the same up to rounding (a constant shift), so the t-test is undefined (its "
-                  "p-value tends to 0; shown as –), d_z is infinite and the normalised interval has zero "
-                  "width (it takes the baseline's mean as known; the ratio interval carries its spread)."]
+    lines += _constant_note([f"`{p.a}`" for p in stats.comparisons if _is_shift(p)], " from the baseline",
+                            "the normalised interval (it takes the baseline's mean as known; the ratio interval "
+                            "carries its spread)")
     missing = sum(c.n_missing for c in stats.controllers)
     if missing:
         lines += ["", f"**{missing} (controller, run) pairs not computed yet** (re-run the same command to "
