@@ -86,7 +86,6 @@ import ctypes
 import dataclasses
 import io
 import itertools
-import math
 import os
 import re
 import signal
@@ -98,7 +97,8 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from nmpc_compare._validation import as_float_array, check_positive_int, check_spd, check_time_step
+from nmpc_compare._validation import (as_float_array, check_positive_float, check_positive_int, check_spd,
+                                      check_time_step)
 from nmpc_compare.interface import Choice, Controller, register_controller
 from nmpc_compare.kalman import EKFEstimator
 from nmpc_compare.rewards import REWARD_TYPES
@@ -1206,11 +1206,12 @@ class EKFBonminNMPC(_EKFNMPCBase):
         own = self._solver_plugin_and_options()[1]["bonmin"]
         user = _bonmin_options(self._extra_options)[1]
         if "time_limit" in user:            # the probe replaces it with its own: checked here
-            limit = user["time_limit"]
-            if (isinstance(limit, bool) or not isinstance(limit, (int, float, np.integer, np.floating))
-                    or not math.isfinite(limit) or limit <= 0):
-                raise ValueError(f"solver_options: 'bonmin.time_limit' must be a positive number of seconds, "
-                                 f"got {limit!r} (Bonmin would fail every solve, and every step fall back)")
+            try:
+                check_positive_float(user["time_limit"], "bonmin.time_limit")
+            except (TypeError, ValueError):
+                raise ValueError(f"solver_options: 'bonmin.time_limit' must be a positive number of seconds, got "
+                                 f"{user['time_limit']!r} (Bonmin would fail every solve, and every step fall back)"
+                                 ) from None
         reason = _bonmin_refusal({**own, **user})
         if reason is None:
             return

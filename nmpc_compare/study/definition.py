@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from .._hashing import significant
-from .._validation import as_float_array, check_positive_int, check_spd
+from .._validation import as_float_array, check_index, check_positive_int, check_spd
 
 __all__ = ["Study", "ControllerSpec", "UniformBox", "GaussianInitial", "StudyError", "run_seed_sequence",
            "run_noise"]
@@ -892,8 +892,7 @@ class RunNoise:
 
 def run_noise(study: Study, run: int, state_dim: int, measurement_dim: int) -> RunNoise:
     """The initial state, the noise sequences and the controller's seed of run ``run``."""
-    if isinstance(run, bool) or not isinstance(run, (int, np.integer)) or run < 0:
-        raise ValueError(f"run must be a non-negative integer (a run's number), got {run!r}")
+    run = check_index(run, "run", "a non-negative integer (a run's number)")
     ss = run_seed_sequence(study.seed, run)
     x0 = study.initial.sample(np.random.default_rng(_child(ss, 0)))
     w = np.random.default_rng(_child(ss, 1)).standard_normal((study.steps, state_dim))
