@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from nmpc_compare._validation import check_belief
-from nmpc_compare.interface import Choice, Controller, register_controller
+from nmpc_compare.interface import Choice, Controller, nan_where_not_finite, register_controller
 
 __all__ = ["DeterministicTreeSearch"]
 
@@ -19,6 +19,7 @@ class DeterministicTreeSearch(Controller):
     """Exhaustive noise-free tree search from the belief's mean (the paper: the measurement)."""
 
     name = "deterministic"
+    default_estimator = "measurement"      # the paper's N(y_k, R)
 
     def __init__(self, system, reward, *, horizon: int = 4, estimator=None):
         super().__init__(system, reward, horizon=horizon, estimator=estimator)
@@ -44,6 +45,7 @@ class DeterministicTreeSearch(Controller):
             # children: (B, |U|) — every node expanded with every input at once
             value = (value[:, None] + stage.input_values(nu)[None, :]).reshape(-1)
             x = sys.mean_next(x[:, None, :], U[None, :, :], k + n).reshape(-1, sys.state_dim)
+            value = nan_where_not_finite(value, x)     # not the reward 0 of a state at infinity
         value = value + reward.terminal.evaluate_gm(x)
         return value.reshape((nu,) * self.horizon)
 

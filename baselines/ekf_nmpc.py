@@ -100,7 +100,6 @@ import numpy as np
 from nmpc_compare._validation import (as_float_array, check_positive_float, check_positive_int, check_spd,
                                       check_time_step)
 from nmpc_compare.interface import Choice, Controller, register_controller
-from nmpc_compare.kalman import EKFEstimator
 from nmpc_compare.rewards import REWARD_TYPES
 
 __all__ = ["EKFIpoptNMPC", "EKFBonminNMPC", "ekf_objective", "ekf_sequence_values", "spread_members",
@@ -547,14 +546,13 @@ class _EKFNMPCBase(Controller):
     """Shared: symbolic EKF horizon, the solver built once, warm start, fallback."""
 
     name = "ekf-nmpc"
+    default_estimator = "ekf"         # the standard answer of the field plans from a filter
     #: Number of NLP solvers built by all instances of this class (tests count constructions).
     total_solver_constructions = 0
 
     def __init__(self, system, reward, *, horizon: int = 4, estimator=None,
                  solver_options: Mapping | None = None, starts: int = 1):
         starts = check_positive_int(starts, "starts")
-        if estimator is None:
-            estimator = EKFEstimator(system)
         super().__init__(system, reward, horizon=horizon, estimator=estimator)
         if starts > system.n_inputs + 1:
             raise ValueError(f"starts must be at most |U| + 1 = {system.n_inputs + 1} (the usual start and one "

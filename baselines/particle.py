@@ -26,7 +26,7 @@ import numpy as np
 
 from nmpc_compare import kernels
 from nmpc_compare._validation import check_belief, check_positive_int
-from nmpc_compare.interface import Choice, Controller, register_controller
+from nmpc_compare.interface import Choice, Controller, nan_where_not_finite, register_controller
 from nmpc_compare.mixtures import GaussianMixture
 
 __all__ = ["ParticleTreeSearch", "DEFAULT_PARTICLES"]
@@ -46,6 +46,7 @@ class ParticleTreeSearch(Controller):
     """
 
     name = "particle"
+    default_estimator = "measurement"      # the paper's N(y_k, R)
 
     def __init__(self, system, reward, *, horizon: int = 4, estimator=None,
                  n_particles: int = DEFAULT_PARTICLES):
@@ -87,6 +88,7 @@ class ParticleTreeSearch(Controller):
                 noise = np.einsum("busij,sj->busi", chol, eps[n])
             x = (mean + noise).reshape(B * nu, S, d)
             value = (value[:, None, :] + reward.stage(n).input_values(nu)[None, :, None]).reshape(B * nu, S)
+            value = nan_where_not_finite(value, x)     # not the reward 0 of a state at infinity
             g = reward.stage(n + 1).state if n + 1 < self.horizon else reward.terminal
             value = value + g.evaluate_gm(x.reshape(-1, d)).reshape(B * nu, S)
             if g.n_dm:          # its expectation given the previous state: N(p_j; a(x, u), Q(x, u))

@@ -35,8 +35,12 @@ def as_float_array(value, name: str, *, ndim: int | None = None, shape: tuple | 
         arr = np.asarray(value, dtype=float)
     except (TypeError, ValueError) as exc:
         raise TypeError(f"{name} must be an array of numbers ({exc})") from None
-    if not (isinstance(value, np.ndarray) and value.dtype.kind in "biuf") and _holds_text(value):
-        raise TypeError(f"{name} must be an array of numbers, got text")    # numpy reads "1.0" as 1.0
+    if not (isinstance(value, np.ndarray) and value.dtype.kind in "iuf"):
+        kind = _kind(value)
+        if kind == "b":              # numpy reads True as 1.0: a mask passed where numbers belong
+            raise TypeError(f"{name} must be an array of numbers, got booleans")
+        if kind == "text":
+            raise TypeError(f"{name} must be an array of numbers, got text")    # numpy reads "1.0" as 1.0
     if ndim is not None and arr.ndim != ndim:
         raise ValueError(f"{name} must have {ndim} dimension(s), got shape {arr.shape}")
     if shape is not None:
@@ -50,13 +54,16 @@ def as_float_array(value, name: str, *, ndim: int | None = None, shape: tuple | 
     return arr
 
 
-def _holds_text(value) -> bool:
-    """Whether a nested sequence or array (convertible to floats) holds a str or bytes entry:
-    numpy gives such a one a text dtype, unless it also holds objects (then each is looked at)."""
-    kind = np.asarray(value).dtype.kind
-    if kind != "O":
-        return kind in "US"
-    return any(isinstance(v, (str, bytes)) for v in np.asarray(value, dtype=object).reshape(-1))
+def _kind(value) -> str:
+    """numpy's dtype kind of a nested sequence or array (convertible to floats), or "text" if it
+    holds a str or bytes entry: numpy gives such a one a text dtype, unless it also holds
+    objects (then each is looked at)."""
+    kind = value.dtype.kind if isinstance(value, np.ndarray) else np.asarray(value).dtype.kind
+    if kind in "US":
+        return "text"
+    if kind == "O" and any(isinstance(v, (str, bytes)) for v in np.asarray(value, dtype=object).reshape(-1)):
+        return "text"
+    return kind
 
 
 def check_finite(arr: np.ndarray, name: str) -> None:

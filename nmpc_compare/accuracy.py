@@ -274,7 +274,7 @@ def closed_loop_start(study, ctrl, run: int, time: int, label: str = "the contro
     noise = run_noise(study, run, system.state_dim, system.measurement_dim)
     inputs = []
     with _one_blas_thread():
-        ctrl.reset(np.random.default_rng(noise.controller_seed))
+        ctrl.reset(noise.controller_generator())
         x = noise.x0
         k = 0
         try:

@@ -33,7 +33,7 @@ class _UsageError(Exception):
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message):          # one line, no usage dump
-        raise _UsageError(message)
+        raise _UsageError(message) from None     # (argparse raises it handling its own error)
 
 
 def _positive(text: str) -> int:
@@ -238,6 +238,17 @@ def _first_line(doc) -> str:
     return lines[0].strip() if lines else ""
 
 
+def _setting_text(name: str, key: str, default) -> str:
+    """"key=default" as `list` shows it; estimator=None with the estimator it stands for."""
+    from .interface import ESTIMATOR_BELIEFS, estimator_of
+    text = f"{key}={default!r}"
+    if key == "estimator" and default is None:
+        belief = ESTIMATOR_BELIEFS.get(estimator_of(name, {}))
+        if belief:
+            text += f" ({belief})"
+    return text
+
+
 def _list(args) -> int:
     import importlib
 
@@ -257,7 +268,7 @@ def _list(args) -> int:
     if shadowed:
         print(f"  (the built-in baselines are missing: {shadowed})")
     for name in controller_names():      # with their settings and defaults (--controllers, a study's settings)
-        print(f"  {name}: " + ", ".join(f"{k}={v!r}" for k, v in controller_settings(name).items()))
+        print(f"  {name}: " + ", ".join(_setting_text(name, k, v) for k, v in controller_settings(name).items()))
         what = _first_line(getattr(_REGISTRY[name], "__doc__", None))
         if what:
             print(f"      {what}")

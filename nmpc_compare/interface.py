@@ -48,6 +48,16 @@ def search_fits(n_inputs: int, horizon: int, bytes_per_sequence: float) -> bool:
     return n_inputs ** horizon * math.ceil(bytes_per_sequence) <= EXHAUSTIVE_MEMORY_LIMIT
 
 
+def nan_where_not_finite(value: np.ndarray, states: np.ndarray) -> np.ndarray:
+    """``value`` (B, ...) with NaN where a state of ``states`` (B, ..., d) is not finite: a state
+    the model sent to infinity has reward 0 there, and a search would score it so; NaN makes
+    the step say where the model is not defined. One sum first (inf and NaN reach it; 1 µs),
+    the elementwise mask only where it is not finite: the mask costs a fifth of a particle step."""
+    if math.isfinite(states.sum()):
+        return value
+    return np.where(np.isfinite(states).all(axis=-1), value, np.nan)
+
+
 @dataclass(frozen=True)
 class Decision:
     """What a controller did at one step.
@@ -78,6 +88,13 @@ class Decision:
     wall_time_s : wall-clock seconds spent in the step (estimation included).
     fell_back, fallback_reason : whether the controller used its fallback, and why.
     diagnostics : free, read-only mapping of controller-specific figures.
+    cpu_time_s : CPU seconds of the calling thread within the span of ``wall_time_s``
+        (``time.thread_time``): it moves much less than the wall time when other work on the
+        machine takes the core, which delays long steps more than short ones. (Work the step
+        hands to other threads is not counted; a study runs BLAS on one thread.)
+    offline_time_s : wall-clock seconds of the offline work done for this step before its
+        clock started (``_prepare``: e.g. the DP's value functions for a new start time of a
+        time-variant reward); 0 for a controller without ``_prepare``, NaN if not measured.
     """
 
     input: np.ndarray
@@ -87,6 +104,8 @@ class Decision:
     fell_back: bool = False
     fallback_reason: str | None = None
     diagnostics: Mapping[str, Any] = field(default_factory=dict)
+    cpu_time_s: float = math.nan
+    offline_time_s: float = math.nan
 
 
 @dataclass(frozen=True)
@@ -123,6 +142,9 @@ class Controller(abc.ABC):
     """
 
     name: str = "controller"
+    #: The estimator built when ``estimator=None``: a name of ``make_estimator``. A subclass
+    #: that builds another in its ``__init__`` says so here, so that reports name its belief.
+    default_estimator: str = "measurement"
 
     def _check_search_size(self, bytes_per_sequence: float, setting: str | None = None) -> None:
         """Refuse an exhaustive search over U^N whose deepest level would not fit in
@@ -159,8 +181,13 @@ class Controller(abc.ABC):
         reward.check(system.state_dim, system.n_inputs, self.horizon)
         self.system = system
         self.reward = reward
+        if isinstance(estimator, type):         # its methods exist, unbound: it would fail at reset
+            name = {cls.__name__: n for n, cls in _estimator_classes().items()}.get(estimator.__name__)
+            raise TypeError(f"estimator must be an estimator object or a name, got the class "
+                            f"{estimator.__name__}: give {estimator.__name__}(system)"
+                            + (f" or the name {name!r}" if name else ""))
         if estimator is None or isinstance(estimator, (str, Mapping)):
-            estimator = make_estimator("measurement" if estimator is None else estimator, system)
+            estimator = make_estimator(self.default_estimator if estimator is None else estimator, system)
         for method in ("reset", "update", "applied"):
             if not callable(getattr(estimator, method, None)):
                 raise TypeError(f"estimator must have a {method}() method, got {type(estimator).__name__}")
@@ -202,8 +229,13 @@ class Controller(abc.ABC):
                              f"step({last}) the run's next step is step({last + 1}); call reset(rng) to "
                              f"start a new run")
         y = self.system.check_measurement(measurement)
-        self._prepare(int(k))                  # offline work for time k: not part of the step time
+        offline = 0.0
+        if getattr(self._prepare, "__func__", None) is not Controller._prepare:   # (one given to the instance too)
+            t_off = time.perf_counter()
+            self._prepare(int(k))              # offline work for time k: not part of the step time
+            offline = time.perf_counter() - t_off
         t0 = time.perf_counter()
+        c0 = time.thread_time()                # (0.6 µs a call, in the wall time's span: CPU <= wall)
         try:
             belief = self.estimator.update(int(k), y)
             choice = self._decide(int(k), belief)
@@ -226,11 +258,13 @@ class Controller(abc.ABC):
         u = self.system.inputs[idx]
         self.estimator.applied(int(k), u)
         self._last_step = int(k)
-        wall = time.perf_counter() - t0
+        cpu = time.thread_time() - c0
+        t1 = time.perf_counter()
         return Decision(input=u.copy(), input_index=int(choice.input_index),
-                        predicted_value=float(choice.predicted_value), wall_time_s=wall,
+                        predicted_value=float(choice.predicted_value), wall_time_s=t1 - t0,
                         fell_back=bool(choice.fell_back), fallback_reason=choice.fallback_reason,
-                        diagnostics=MappingProxyType(dict(choice.diagnostics)))
+                        diagnostics=MappingProxyType(dict(choice.diagnostics)), cpu_time_s=cpu,
+                        offline_time_s=offline)
 
     @abc.abstractmethod
     def _decide(self, k: int, belief) -> Choice:
@@ -302,13 +336,53 @@ def _where_not_finite(system: System, k: int, belief) -> str:
             f"model, noise and reward are defined")
 
 
+#: What each estimator name plans from, for reports and listings.
+ESTIMATOR_BELIEFS = {"measurement": "N(y_k, R), the current measurement alone",
+                     "ekf": "an EKF over every measurement so far",
+                     "ukf": "a UKF over every measurement so far"}
+
+
+def estimator_of(name: str, settings: Mapping) -> str | None:
+    """The name of the estimator that the controller registered as ``name`` plans from with
+    ``settings`` ("measurement", "ekf", "ukf"), the class name of an estimator object, or None
+    where it cannot be told: a controller not registered here, or whose default is neither in
+    its signature nor declared (``default_estimator``) by a class that builds its own."""
+    spec = settings.get("estimator") if isinstance(settings, Mapping) else None
+    factory = _REGISTRY.get(name)
+    if spec is None and factory is not None:
+        spec = next((p.default for p in _setting_parameters(factory) or [] if p.name == "estimator"
+                     and p.default is not inspect.Parameter.empty), None)
+    if spec is None and isinstance(factory, type) and issubclass(factory, Controller):
+        # declared by a subclass, or no subclass builds its own (an __init__ might)
+        builder = next(c for c in factory.__mro__ if "__init__" in c.__dict__)
+        declared = next(c for c in factory.__mro__ if "default_estimator" in c.__dict__)
+        if declared is not Controller or builder is Controller:
+            spec = factory.default_estimator
+    if isinstance(spec, Mapping):
+        spec = spec.get("name")
+    if spec is None or isinstance(spec, str):
+        return spec
+    return type(spec).__name__
+
+
+def estimator_name(estimator) -> str:
+    """The name of an estimator object as ``make_estimator`` knows it ("measurement", "ekf",
+    "ukf"), else its class's name: what a study records as a controller's belief."""
+    known = {cls: name for name, cls in _estimator_classes().items()}
+    return known.get(type(estimator), type(estimator).__name__)
+
+
+def _estimator_classes() -> dict:
+    from .estimators import MeasurementBelief
+    from .kalman import EKFEstimator, UKFEstimator
+    return {"measurement": MeasurementBelief, "ekf": EKFEstimator, "ukf": UKFEstimator}
+
+
 def make_estimator(spec, system: System):
     """The estimator named by ``spec``: "measurement", "ekf" or "ukf" with their defaults, or a
     mapping {"name": one of those, **its settings} — plain data, so that a study can give an
     EKF its prior: {"name": "ekf", "initial_mean": [...], "initial_cov": [[...]]}."""
-    from .estimators import MeasurementBelief
-    from .kalman import EKFEstimator, UKFEstimator
-    known = {"measurement": MeasurementBelief, "ekf": EKFEstimator, "ukf": UKFEstimator}
+    known = _estimator_classes()
     settings = {}
     if isinstance(spec, Mapping):
         settings = dict(spec)

@@ -55,7 +55,9 @@ class Reward:
 
     ``stage``: one ``StageReward`` (or MixtureFunction) for every n, or a sequence indexed by n
     that must cover the horizon. ``terminal``: a MixtureFunction; defaults to the state part
-    of the last stage reward (g_N = g^x, as in the paper).
+    of the last stage reward (g_N = g^x, as in the paper). A controller with a shorter horizon
+    N' (the DP's fallback tree search, a controller's own ``horizon``) uses stages 0 … N'-1 and
+    the same terminal: that of the last *listed* stage by default, not stage N''s.
     """
 
     def __init__(self, stage, terminal: MixtureFunction | None = None):

@@ -56,6 +56,13 @@ def _read_only(arr: np.ndarray) -> np.ndarray:
     return arr
 
 
+def check_rule(rule, name: str = "rule") -> None:
+    """Refuse a placement rule not in PLACEMENT_RULES (``name``: what the caller calls it; the
+    controllers' setting is ``placement``)."""
+    if not isinstance(rule, str) or rule not in PLACEMENT_RULES:
+        raise ValueError(f"{name} must be one of {', '.join(map(repr, PLACEMENT_RULES))}, got {rule!r}")
+
+
 @dataclass(frozen=True)
 class OnlinePlacement:
     """L = n^d Dirac points along the principal axes of the density they are placed on.
@@ -82,8 +89,7 @@ class OnlinePlacement:
     def __post_init__(self):
         check_positive_int(self.points_per_axis, "points_per_axis")
         check_positive_float(self.spread, "spread")
-        if self.rule not in PLACEMENT_RULES:
-            raise ValueError(f"rule must be one of {', '.join(map(repr, PLACEMENT_RULES))}, got {self.rule!r}")
+        check_rule(self.rule)
         if self.rule != "grid" and self.points_per_axis > 100:
             # numpy's Gauss-Hermite weights underflow to NaN from about 400 points
             with np.errstate(all="ignore"):

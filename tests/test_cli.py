@@ -26,7 +26,8 @@ def test_list(capsys):
     out = capsys.readouterr().out
     assert "robot-wall" in out and "deterministic" in out
     # each controller with its settings and their defaults
-    assert "  stochastic-tree: horizon=4, estimator=None, points_per_axis=5, placement='gauss-hermite'" in out
+    assert ("  stochastic-tree: horizon=4, estimator=None (N(y_k, R), the current measurement alone), "
+            "points_per_axis=5, placement='gauss-hermite'") in out
     # each with the first line of its docstring, under it (experiments: on the same line)
     from nmpc_compare.controllers import StochasticTreeSearch
     lines = out.splitlines()

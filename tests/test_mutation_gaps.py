@@ -13,6 +13,8 @@ from scipy.stats import multivariate_normal as mvn
 
 from nmpc_compare import GaussianMixture, MixtureFunction, expectation
 
+from .records import run_record
+
 
 # ----------------------------------------------------------------------------- references
 def _gm_expect_dm_reference(density, v, p):
@@ -318,33 +320,28 @@ def test_a_constant_shift_has_an_infinite_effect_of_its_own_sign(shift, dz):
 
 
 def _run_record(label, run, rewards, times, fell_back=None, status="ok"):
-    from nmpc_compare.study.store import RunRecord
-
-    T = len(rewards)
-    fell = np.zeros(T, bool) if fell_back is None else np.asarray(fell_back, bool)
-    return RunRecord(label=label, key=label, name=label, settings={}, run=run, status=status,
-                     error=None if status == "ok" else "boom", traceback=None, steps_done=T,
-                     states=np.zeros((T + 1, 2)), inputs=np.zeros((T, 1)), input_indices=np.zeros(T, int),
-                     measurements=np.zeros((T, 2)), rewards=np.asarray(rewards, float),
-                     step_times=np.asarray(times, float), predicted_values=np.zeros(T), fell_back=fell,
-                     fallback_reasons=["off the grid" if f else None for f in fell], diagnostics=[None] * T)
+    return run_record(label, run, rewards, status, times=times, fell_back=fell_back)
 
 
 def test_controller_statistics_by_hand_median_step_time_and_fallback_share():
-    """The median step time over the completed runs' steps (one slow step does not move it),
-    the share of steps that fell back, and the mean and t-interval of the runs' averages
-    (scipy.stats.t) — a failed run counts in none of them."""
+    """The median step time over the stored steps (one slow step does not move it; a failed
+    run's steps before it failed count, the failing one has none), the share of steps that fell
+    back, and the mean and t-interval of the runs' averages (scipy.stats.t) — a failed run
+    counts in neither of these."""
+    import dataclasses
+
     from scipy import stats
 
     from nmpc_compare.study.statistics import controller_stats
 
+    failed = _run_record("c", 3, [9.0, 9.0, 9.0], [9.0, 9.0, 9.0], [True, True, True], status="failed")
     recs = [_run_record("c", 0, [1.0, 2.0, 3.0], [0.01, 0.02, 5.0], [False, True, False]),
             _run_record("c", 1, [2.0, 2.0, 2.0], [0.03, 0.04, 0.05]),
             _run_record("c", 2, [4.0, 4.0, 5.0], [0.06, 0.07, 0.08], [True, True, False]),
-            _run_record("c", 3, [9.0, 9.0, 9.0], [9.0, 9.0, 9.0], [True, True, True], status="failed"),
+            dataclasses.replace(failed, steps_done=1),          # failed in its step 1
             None]
     s = controller_stats("c", recs, 1.0)
-    assert s.step_time_median_s == pytest.approx(0.05, rel=1e-12)       # median of 9 times
+    assert s.step_time_median_s == pytest.approx(0.055, rel=1e-12)      # median of 9 + 1 times
     assert s.fallback_share == pytest.approx(3 / 9, rel=1e-12)
     avg = np.array([2.0, 2.0, 13.0 / 3.0])
     half = stats.t.ppf(0.975, 2) * avg.std(ddof=1) / np.sqrt(3)

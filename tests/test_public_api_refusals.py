@@ -11,7 +11,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from nmpc_compare import GaussianMixture, HybridTransition, MixtureFunction, System, make_controller
+from nmpc_compare import GaussianMixture, HybridTransition, MixtureFunction, Reward, System, make_controller
 from nmpc_compare.estimators import MeasurementBelief
 from nmpc_compare.examples.robot_wall import robot_wall_reward, robot_wall_system
 from nmpc_compare.interface import Choice, Controller
@@ -402,3 +402,99 @@ def test_scaling_a_reward_until_its_weights_overflow_is_refused():
     with pytest.raises(ValueError, match="overflow"):
         g.scaled(1e308)
     assert g.scaled(-3.0).gm_weights.tolist() == [-6.0]
+
+
+# ------------------------------------------------------------------ states sent to infinity
+@pytest.mark.parametrize("name", ["deterministic", "particle"])
+def test_a_model_that_sends_a_state_to_infinity_is_named_not_scored_as_reward_0(name):
+    """a(x, u) = x + u + inf: the reward of a state at infinity is 0, and these two controllers
+    scored it so (a finite value, an arbitrary input); the tree search and the EKF raised."""
+    system = System(dynamics=lambda x, u, k: x + u + np.inf, state_dim=1, process_noise=[[0.1]],
+                    measurement_noise=[[0.1]], inputs=[[-1.0], [1.0]])
+    reward = Reward(MixtureFunction(gm_weights=[1.0], gm_means=[[0.0]], gm_covs=[[[1.0]]]))
+    ctrl = make_controller(name, system, reward, horizon=2)
+    ctrl.reset(np.random.default_rng(0))
+    with pytest.raises(FloatingPointError, match=r"a\(x, u\) is \[inf\] at x = \[0.0\]"):
+        ctrl.step(0, np.array([0.0]))
+
+
+@pytest.mark.parametrize("name", ["deterministic", "particle"])
+def test_a_model_that_overflows_on_one_branch_of_the_horizon_is_refused(name):
+    """exp(40 x) overflows only two steps on, and only on the branches through u = +1: the
+    reward 0 there made u = -1 look best without a word."""
+    system = System(dynamics=lambda x, u, k: ca.exp(40 * x) - 1 + u, state_dim=1, process_noise=[[1e-4]],
+                    measurement_noise=[[1e-4]], inputs=[[-1.0], [1.0]])
+    reward = Reward(MixtureFunction(gm_weights=[-1.0], gm_means=[[0.0]], gm_covs=[[[1.0]]]))   # a penalty
+    ctrl = make_controller(name, system, reward, horizon=3)
+    ctrl.reset(np.random.default_rng(0))
+    with pytest.warns(RuntimeWarning), pytest.raises(FloatingPointError, match="further along the horizon"):
+        ctrl.step(0, np.array([0.0]))
+
+
+@pytest.mark.parametrize("where", ["process_noise", "inputs"])
+def test_booleans_where_numbers_belong_are_refused(where):
+    """numpy reads True as 1.0: a mask passed for Q or U was taken as numbers."""
+    args = dict(dynamics=lambda x, u, k: x + u, state_dim=1, process_noise=[[0.1]], measurement_noise=[[0.1]],
+                inputs=[[-1.0], [1.0]])
+    args[where] = np.array([[True]]) if where == "process_noise" else [[False], [True]]
+    with pytest.raises(TypeError, match=f"{where} must be an array of numbers, got booleans"):
+        System(**args)
+
+
+# ------------------------------------------------------------------- a user trial's refusals
+def test_a_usage_error_offers_no_traceback_it_does_not_have(capsys):
+    """argparse raises its error while handling its own: the hint "NMPC_COMPARE_TRACEBACK=1
+    shows the traceback" was added to every bad argument, where no code of the user's ran."""
+    from nmpc_compare.cli import main
+    assert main(["run", "robot-wall", "--workers", "two"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["nmpc-compare: error: argument --workers: expected a positive integer, got 'two'"]
+
+
+@pytest.mark.parametrize("name", ["stochastic-tree", "stochastic-dp"])
+def test_a_placement_typo_names_the_setting_placement(name):
+    with pytest.raises(ValueError, match=r"^placement must be one of 'gauss-hermite', 'grid', 'moment-matched', "
+                                         r"got 'gauss-hermit'$"):
+        make_controller(name, robot_wall_system(), robot_wall_reward(), horizon=1, placement="gauss-hermit")
+
+
+def test_an_estimator_class_instead_of_an_instance_is_refused_at_construction():
+    """The class has reset, update and applied (unbound): it was accepted, and reset(0) failed
+    with "'Generator' object has no attribute '_next_k'"."""
+    from nmpc_compare.kalman import EKFEstimator
+    with pytest.raises(TypeError, match=r"estimator must be an estimator object or a name, got the class "
+                                        r"EKFEstimator: give EKFEstimator\(system\) or the name 'ekf'"):
+        make_controller("stochastic-tree", robot_wall_system(), robot_wall_reward(), horizon=1, estimator=EKFEstimator)
+
+
+def test_an_unknown_setting_in_a_study_names_its_controller_once(tmp_path):
+    (tmp_path / "s.py").write_text(
+        "from experiments.robot_wall import make_study\n"
+        "study = make_study().replace(runs=1, steps=2, controllers=['deterministic', "
+        "('stochastic-tree', {'point_per_axis': 3})])\n")
+    done = _cli("run", "s.py", "--out", str(tmp_path / "out"), cwd=tmp_path)
+    assert done.returncode == 2
+    assert done.stderr.strip() == ("nmpc-compare: error: controller 'stochastic-tree': has no setting "
+                                   "'point_per_axis'; its settings: horizon, estimator, points_per_axis, "
+                                   "placement, spread")
+
+
+def test_the_traceback_of_a_time_variant_rewards_failing_stage_can_be_shown(tmp_path):
+    """The refusal wrapped the user's IndexError but dropped it: NMPC_COMPARE_TRACEBACK=1 showed
+    nothing, and the line offered no traceback."""
+    (tmp_path / "s.py").write_text(
+        "import numpy as np\n"
+        "from experiments.robot_wall import make_study\n"
+        "from nmpc_compare import MixtureFunction, TimeVariantReward\n"
+        "TABLE = [0.0] * 10\n"
+        "def reward():\n"
+        "    return TimeVariantReward(lambda k: MixtureFunction(gm_weights=[1.0], gm_means=[[3.0, TABLE[k]]],\n"
+        "                                                       gm_covs=[np.diag([1.0, 0.05])]))\n"
+        "study = make_study().replace(experiment='tvt', runs=1, steps=10, controllers=['deterministic'], reward=reward)\n")
+    plain = _cli("run", "s.py", "--out", str(tmp_path / "out"), cwd=tmp_path)
+    assert plain.returncode == 2 and len(plain.stderr.strip().splitlines()) == 1
+    assert "raised IndexError: list index out of range (NMPC_COMPARE_TRACEBACK=1 shows the traceback)" in plain.stderr
+    env = dict(os.environ, NMPC_COMPARE_TRACEBACK="1")
+    shown = subprocess.run([sys.executable, "-m", "nmpc_compare.cli", "run", "s.py", "--out", str(tmp_path / "out")],
+                           capture_output=True, text=True, cwd=tmp_path, timeout=300, env=env)
+    assert shown.returncode == 2 and "Traceback" in shown.stderr and "TABLE[k]" in shown.stderr

@@ -11,6 +11,8 @@ import pytest
 from nmpc_compare import MixtureFunction, Reward, System
 from nmpc_compare.study import ResultStore, Study, UniformBox, load_experiment, run_study
 from nmpc_compare.study.report import load_results
+
+from .records import run_record
 from nmpc_compare.study.figures import (differences_figure, reward_figure, step_reward_figure, trajectories_figure,
                                         value_function_figure)
 
@@ -130,8 +132,8 @@ def test_every_record_figure_gives_a_controller_the_same_colour(robot_out):
 def test_the_differences_figure_plots_each_run_as_controller_minus_baseline():
     """A mutation audit: the figure's sign flipped (baseline minus controller) had survived."""
     from nmpc_compare.study.statistics import study_statistics
-    records = {"base": [_record("base", r, [0.5, 0.5, 0.5]) for r in range(3)],
-               "a": [_record("a", r, [0.5 + 0.1 * (r + 1)] * 3) for r in range(3)]}
+    records = {"base": [run_record("base", r, [0.5, 0.5, 0.5]) for r in range(3)],
+               "a": [run_record("a", r, [0.5 + 0.1 * (r + 1)] * 3) for r in range(3)]}
     stats = study_statistics(records, "base")
     ax = differences_figure(records, "base", stats).axes[0]
     points = [col for col in ax.collections if col.get_offsets().shape[0] == 3][0]
@@ -142,17 +144,6 @@ def test_the_differences_figure_plots_each_run_as_controller_minus_baseline():
 
 
 # ------------------------------------------------- report.md: what its columns and notes say
-def _record(label, run, rewards, status="ok", diagnostics=None):
-    from nmpc_compare.study.store import RunRecord
-    T = len(rewards)
-    return RunRecord(label=label, key=label, name=label, settings={}, run=run, status=status,
-                     error=None if status == "ok" else "boom", traceback=None, steps_done=T,
-                     states=np.zeros((T + 1, 2)), inputs=np.zeros((T, 1)), input_indices=np.zeros(T, int),
-                     measurements=np.zeros((T, 2)), rewards=np.asarray(rewards, float),
-                     step_times=np.full(T, 0.001), predicted_values=np.zeros(T), fell_back=np.zeros(T, bool),
-                     fallback_reasons=[None] * T, diagnostics=[None] * T if diagnostics is None else diagnostics)
-
-
 _DEFINITION = {"experiment": "x", "steps": 3, "seed": 0, "baseline": "base", "horizon": 2,
                "initial": {"type": "uniform", "low": [0.0], "high": [1.0]}}
 
@@ -181,7 +172,7 @@ def test_each_interval_column_says_on_which_scale_it_is():
     rng = np.random.default_rng(5)
     base = rng.uniform(0.4, 0.6, 7)
     a, b = base + 0.03 + rng.normal(0, 0.02, 7), base + 0.01 + rng.normal(0, 0.02, 7)
-    records = {label: [_record(label, r, [v[r]] * 3) for r in range(7)] for label, v in
+    records = {label: [run_record(label, r, [v[r]] * 3) for r in range(7)] for label, v in
                (("base", base), ("a", a), ("b", b))}
     text = _markdown({**_DEFINITION, "runs": 7}, study_statistics(records, "base"), [], None)
     assert "paired 95 % CI" not in text                  # the header that meant two things
@@ -343,10 +334,10 @@ def test_lost_mass_is_summarised_per_controller_and_warned_above_the_threshold()
     from nmpc_compare.study.report import LOST_MASS_WARNING, _markdown, lost_mass_summary
     lost = {"tree": [[-0.5, 0.1, 0.2], [0.05, -0.9, None]],          # a failed run: no 3rd step
             "fine": [[0.01, 0.02, 0.03], [0.04, 0.05, 0.06]]}
-    records = {"base": [_record("base", r, [0.5] * 3) for r in range(2)],
-               "dp": [_record("dp", r, [0.5] * 3, diagnostics=[{"grid_mass": [1.0]}] * 3) for r in range(2)]}
+    records = {"base": [run_record("base", r, [0.5] * 3) for r in range(2)],
+               "dp": [run_record("dp", r, [0.5] * 3, diagnostics=[{"grid_mass": [1.0]}] * 3) for r in range(2)]}
     for label, runs in lost.items():
-        records[label] = [_record(label, r, [0.6] * 3, status="ok" if None not in v else "failed",
+        records[label] = [run_record(label, r, [0.6] * 3, status="ok" if None not in v else "failed",
                                   diagnostics=[None if x is None else {"sequence": [0], "max_abs_lost_mass": x}
                                                for x in v]) for r, v in enumerate(runs)]
     summary = {s.label: s for s in lost_mass_summary(records)}
@@ -635,8 +626,8 @@ def test_the_baseline_table_shows_ties_and_says_how_its_p_values_were_computed()
     from nmpc_compare.study.report import _markdown
     base = [0.5, 0.6, 0.4, 0.55, 0.45, 0.5]
     other = [0.6, 0.6, 0.4, 0.5, 0.45, 0.5]           # 1 win, 4 ties, 1 loss
-    records = {"base": [_record("base", r, [v] * 3) for r, v in enumerate(base)],
-               "a": [_record("a", r, [v] * 3) for r, v in enumerate(other)]}
+    records = {"base": [run_record("base", r, [v] * 3) for r, v in enumerate(base)],
+               "a": [run_record("a", r, [v] * 3) for r, v in enumerate(other)]}
     text = _markdown({**_DEFINITION, "runs": 6}, study_statistics(records, "base"), [], None)
     assert _column(text, "| controller |", "win rate (wins / ties / losses)", "| `a` |") == "17 % (1 / 4 / 1)"
     assert "its p-value exact (at most 50 nonzero differences; tied magnitudes share their mean rank)" in text
@@ -644,7 +635,7 @@ def test_the_baseline_table_shows_ties_and_says_how_its_p_values_were_computed()
     assert "Normalised values unstable" not in text
     # a baseline whose mean is barely positive: the ratio is flagged as unstable
     tiny = [0.02, -0.015, 0.01, -0.012, 0.004, -0.006]
-    records["base"] = [_record("base", r, [v] * 3) for r, v in enumerate(tiny)]
+    records["base"] = [run_record("base", r, [v] * 3) for r, v in enumerate(tiny)]
     text = _markdown({**_DEFINITION, "runs": 6}, study_statistics(records, "base"), [], None)
     assert "**Normalised values unstable:** the baseline's mean reward is positive but its 95 % interval" in text
 
@@ -697,8 +688,8 @@ def test_the_report_says_what_each_label_is_and_with_which_settings():
     estimators or grids read alike."""
     from nmpc_compare.study import study_statistics
     from nmpc_compare.study.report import _markdown
-    records = {"base": [_record("base", r, [0.5] * 3) for r in range(2)],
-               "coarse": [_record("coarse", r, [0.6] * 3) for r in range(2)]}
+    records = {"base": [run_record("base", r, [0.5] * 3) for r in range(2)],
+               "coarse": [run_record("coarse", r, [0.6] * 3) for r in range(2)]}
     definition = {**_DEFINITION, "runs": 2, "controllers": [
         {"label": "base", "name": "deterministic", "settings": {}},
         {"label": "coarse", "name": "stochastic-tree", "settings": {"points_per_axis": 3, "estimator": "ekf"}}]}
@@ -731,7 +722,7 @@ def test_a_three_dimensional_reward_of_obstacles_only_is_drawn_where_it_is_large
 def test_a_time_variant_reference_is_drawn_held_over_each_step():
     """The state of largest g_k^x is the reward's schedule, constant over a step: drawn with
     slopes, a review read ramps between the steps where it switches."""
-    records = {"base": [_record("base", 0, [0.5] * 3)]}
+    records = {"base": [run_record("base", 0, [0.5] * 3)]}
     best = np.array([[0.0, 2.0], [0.0, 2.0], [1.0, 2.0], [1.0, 3.0]])
     fig = trajectories_figure(records, 0, ["x", "v"], best_states=best)
     for i in range(2):
@@ -758,7 +749,7 @@ def test_the_report_says_when_the_controllers_plan_with_rewards_that_reward_png_
     import types
     from nmpc_compare.study import study_statistics
     from nmpc_compare.study.report import _markdown
-    records = {"base": [_record("base", r, [0.5] * 3) for r in range(2)]}
+    records = {"base": [run_record("base", r, [0.5] * 3) for r in range(2)]}
     definition = {**_DEFINITION, "runs": 2, "horizon": 3}
     study = types.SimpleNamespace(problem=(None, reward))
     stats = study_statistics(records, "base")
@@ -817,8 +808,8 @@ def test_odd_labels_keep_the_tables_and_figures_whole(tmp_path):
     labels = [t.get_text().split(" (same as ")[0] for t in fig.legends[0].get_texts()]
     assert labels == ["base | 1", long[:39] + "…"]
     # a controller whose runs all failed has no mean: "–" in the closing lines, as in the report
-    failed = {"base": [_record("base", r, [0.5] * 3) for r in range(2)],
-              "broken": [_record("broken", r, [0.0] * 3, status="failed") for r in range(2)]}
+    failed = {"base": [run_record("base", r, [0.5] * 3) for r in range(2)],
+              "broken": [run_record("broken", r, [0.0] * 3, status="failed") for r in range(2)]}
     (line,) = [ln for ln in summary_lines(study_statistics_of(failed), 2) if ln.lstrip().startswith("broken")]
     assert "mean –" in line and "nan" not in line
 

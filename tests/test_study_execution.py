@@ -588,6 +588,37 @@ def test_a_saved_value_function_rebuilt_under_the_same_path_is_another_result(tm
         run_study(study.replace(runs=2), tmp_path / "out", workers=1)
 
 
+def test_a_value_function_saved_again_with_the_same_values_keeps_its_study(tmp_path):
+    """A saved DP value function's file holds its build time and time-stamped zip entries: the
+    same values saved again changed the file's hash, and the study was refused, blaming the
+    package's constants or code. Its values decide; a manifest that recorded the file's bytes
+    (before) still holds while the file is the one it recorded."""
+    from nmpc_compare.study.definition import _content_hash
+    system, reward = rw.robot_wall_system(), rw.robot_wall_reward()
+    path = str(tmp_path / "vf.npz")
+    make_controller("stochastic-dp", system, reward, horizon=2).value_function.save(path)
+    first = open(path, "rb").read()
+    study = STUDY.replace(runs=1, horizon=2, controllers=["deterministic", ("stochastic-dp", {"value_function": path})])
+    run_study(study, tmp_path / "out", workers=1)
+    make_controller("stochastic-dp", system, reward, horizon=2).value_function.save(path)
+    assert open(path, "rb").read() != first          # other bytes (its build time), the same values
+    assert run_study(study.replace(runs=2), tmp_path / "out", workers=1).computed == 2
+    # an earlier manifest recorded the bytes' hash: the same file still passes
+    manifest_path = tmp_path / "out" / "study.json"
+    manifest = json.loads(manifest_path.read_text())
+    key = study.spec("stochastic-dp").key
+    manifest["constants"][key]["content of setting 'value_function'"] = _content_hash(path)
+    manifest_path.write_text(json.dumps(manifest))
+    assert run_study(study.replace(runs=3), tmp_path / "out", workers=1).computed == 2
+    # other values: refused, naming the file's values, not the package
+    from nmpc_compare import FixedGrid
+    coarse = FixedGrid.box(system.region[0], system.region[1], [9, 12])
+    make_controller("stochastic-dp", system, reward, horizon=2, grid=coarse).value_function.save(path)
+    with pytest.raises(StudyError, match=r"the values in the file\(s\) that settings of controller "
+                                         r"'stochastic-dp' name changed since its runs were stored"):
+        run_study(study.replace(runs=4), tmp_path / "out", workers=1)
+
+
 def test_the_report_draws_the_figures_of_a_study_derived_with_another_name_and_box(tmp_path):
     # the edited-file check compared whole identities: a study made with .replace(experiment=...,
     # initial=...) from a registered one lost its reward and value-function figures

@@ -7,7 +7,7 @@ import pytest
 from scipy import stats
 
 from nmpc_compare.study import holm, paired_comparison, study_statistics
-from nmpc_compare.study.store import RunRecord
+from .records import run_record
 
 
 def test_holm_known_example():
@@ -104,8 +104,8 @@ def test_normalised_value_follows_the_pairs_when_runs_fail():
     # baseline's runs, because it failed on the baseline's two best runs
     base = [0.1, 0.1, 0.9, 0.9, 0.5]
     a = [None, None, 0.85, 0.85, 0.45]
-    records = {"base": [_record("base", r, [x] * 3) for r, x in enumerate(base)],
-               "a": [_record("a", r, [x] * 3) if x is not None else _record("a", r, [0.0] * 3, status="failed")
+    records = {"base": [run_record("base", r, [x] * 3) for r, x in enumerate(base)],
+               "a": [run_record("a", r, [x] * 3) if x is not None else run_record("a", r, [0.0] * 3, status="failed")
                      for r, x in enumerate(a)]}
     s = study_statistics(records, "base")
     assert s.comparison("a").win_rate == 0.0
@@ -114,26 +114,15 @@ def test_normalised_value_follows_the_pairs_when_runs_fail():
     assert s.controller("a").normalized < 1.0
 
 
-def _record(label, run, rewards, status="ok", times=None):
-    T = len(rewards)
-    return RunRecord(label=label, key=label, name=label, settings={}, run=run, status=status,
-                     error=None if status == "ok" else "boom", traceback=None, steps_done=T,
-                     states=np.zeros((T + 1, 2)), inputs=np.zeros((T, 1)), input_indices=np.zeros(T, int),
-                     measurements=np.zeros((T, 2)), rewards=np.asarray(rewards, float),
-                     step_times=np.full(T, 0.001) if times is None else np.asarray(times),
-                     predicted_values=np.zeros(T), fell_back=np.zeros(T, bool),
-                     fallback_reasons=[None] * T, diagnostics=[None] * T)
-
-
 def test_study_statistics_pairs_only_completed_runs_and_applies_holm():
     rng = np.random.default_rng(3)
     base = rng.uniform(0.2, 0.3, (8, 4))
     a = base + 0.05 + rng.normal(0, 0.01, base.shape)
     b = base + 0.001 * rng.normal(size=base.shape)
     records = {
-        "base": [_record("base", r, base[r]) for r in range(8)],
-        "a": [_record("a", r, a[r]) if r != 2 else _record("a", r, a[r], status="failed") for r in range(8)],
-        "b": [_record("b", r, b[r]) if r != 5 else None for r in range(8)],
+        "base": [run_record("base", r, base[r]) for r in range(8)],
+        "a": [run_record("a", r, a[r]) if r != 2 else run_record("a", r, a[r], status="failed") for r in range(8)],
+        "b": [run_record("b", r, b[r]) if r != 5 else None for r in range(8)],
     }
     s = study_statistics(records, "base")
     ca, cb = s.comparison("a"), s.comparison("b")
@@ -160,8 +149,8 @@ def test_study_statistics_pairs_only_completed_runs_and_applies_holm():
 def test_report_gives_no_ratio_to_a_non_positive_baseline_mean():
     from nmpc_compare.study.report import _markdown, summary_dict
     base, a = [-0.5, -0.6, -0.4], [-0.2, -0.3, -0.25]
-    records = {"base": [_record("base", r, [x] * 3) for r, x in enumerate(base)],
-               "a": [_record("a", r, [x] * 3) for r, x in enumerate(a)]}
+    records = {"base": [run_record("base", r, [x] * 3) for r, x in enumerate(base)],
+               "a": [run_record("a", r, [x] * 3) for r, x in enumerate(a)]}
     s = study_statistics(records, "base")
     definition = {"experiment": "neg", "runs": 3, "steps": 3, "seed": 0, "baseline": "base", "horizon": 2,
                   "initial": {"type": "uniform", "low": [0.0], "high": [1.0]}}
@@ -183,10 +172,10 @@ def test_the_t_test_and_the_interval_agree_on_what_is_constant():
 def test_the_not_normalised_note_follows_the_paired_baseline_mean():
     from nmpc_compare.study.report import _markdown
     base = [-1.0, -1.0, 5.0, 5.0]                 # overall mean 2 > 0, on runs 0 and 1: -1
-    records = {"base": [_record("base", r, [x] * 3) for r, x in enumerate(base)],
-               "a": [_record("a", r, [-0.5] * 3) if r < 2 else _record("a", r, [0.0] * 3, status="failed")
+    records = {"base": [run_record("base", r, [x] * 3) for r, x in enumerate(base)],
+               "a": [run_record("a", r, [-0.5] * 3) if r < 2 else run_record("a", r, [0.0] * 3, status="failed")
                      for r in range(4)],
-               "b": [_record("b", r, [x + 0.5] * 3) for r, x in enumerate(base)]}
+               "b": [run_record("b", r, [x + 0.5] * 3) for r, x in enumerate(base)]}
     s = study_statistics(records, "base")
     assert math.isnan(s.controller("a").normalized) and s.controller("b").normalized == pytest.approx(2.5 / 2)
     definition = {"experiment": "x", "runs": 4, "steps": 3, "seed": 0, "baseline": "base", "horizon": 2,
@@ -198,10 +187,10 @@ def test_the_not_normalised_note_follows_the_paired_baseline_mean():
 
 def test_the_report_says_when_comparisons_use_fewer_runs():
     from nmpc_compare.study.report import _markdown
-    records = {"base": [_record("base", r, [0.5] * 3) for r in range(4)],
-               "a": [_record("a", r, [0.6] * 3) if r != 1 else _record("a", r, [0.0] * 3, status="failed")
+    records = {"base": [run_record("base", r, [0.5] * 3) for r in range(4)],
+               "a": [run_record("a", r, [0.6] * 3) if r != 1 else run_record("a", r, [0.0] * 3, status="failed")
                      for r in range(4)],
-               "b": [_record("b", r, [0.4 + 0.01 * r] * 3) for r in range(4)]}
+               "b": [run_record("b", r, [0.4 + 0.01 * r] * 3) for r in range(4)]}
     definition = {"experiment": "x", "runs": 4, "steps": 3, "seed": 0, "baseline": "base", "horizon": 2,
                   "initial": {"type": "uniform", "low": [0.0], "high": [1.0]}}
     text = _markdown(definition, study_statistics(records, "base"), [], None)
@@ -222,9 +211,9 @@ def test_the_most_frequent_kind_of_fallback_is_reported():
     import dataclasses
     reasons = [["off the grid: mass 0.71 < 0.9", None, "off the grid: mass 0.05 < 0.9"],
                [None, "grid too coarse: mass 1.2 > 1.1", "off the grid: mass 0.3 < 0.9"]]
-    recs = [dataclasses.replace(_record("a", r, [0.5] * 3), fell_back=np.array([w is not None for w in why]),
+    recs = [dataclasses.replace(run_record("a", r, [0.5] * 3), fell_back=np.array([w is not None for w in why]),
                                 fallback_reasons=why) for r, why in enumerate(reasons)]
-    s = study_statistics({"base": [_record("base", r, [0.4] * 3) for r in range(2)], "a": recs}, "base")
+    s = study_statistics({"base": [run_record("base", r, [0.4] * 3) for r in range(2)], "a": recs}, "base")
     assert s.controller("a").top_fallback == "3 of 4: off the grid: mass 0.71 < 0.9"
     assert s.controller("base").top_fallback is None
     assert s.controller("a").fallback_share == pytest.approx(4 / 6)
@@ -237,10 +226,10 @@ def test_pairwise_comparisons_between_the_other_controllers():
     x = {"a": base + 0.05 + rng.normal(0, 0.01, base.shape),
          "b": base + 0.04 + rng.normal(0, 0.01, base.shape),
          "c": base + rng.normal(0, 0.01, base.shape)}
-    records = {"base": [_record("base", r, base[r]) for r in range(9)]}
+    records = {"base": [run_record("base", r, base[r]) for r in range(9)]}
     for label, v in x.items():          # b fails run 4, c has run 7 missing
         records[label] = [None if (label, r) == ("c", 7) else
-                          _record(label, r, v[r], status="failed" if (label, r) == ("b", 4) else "ok")
+                          run_record(label, r, v[r], status="failed" if (label, r) == ("b", 4) else "ok")
                           for r in range(9)]
     s = study_statistics(records, "base")
     assert [(p.a, p.b) for p in s.pairwise] == [("a", "b"), ("a", "c"), ("b", "c")]
@@ -474,7 +463,7 @@ def test_the_report_shows_small_rewards_to_four_significant_digits(scale, decima
     rng = np.random.default_rng(2)
     base = scale * rng.uniform(0.2, 0.3, (6, 3))
     x = {"a": base + scale * (0.05 + rng.normal(0, 0.01, base.shape)), "b": base + scale * 0.04}
-    records = {label: [_record(label, r, v[r]) for r in range(6)] for label, v in {"base": base, **x}.items()}
+    records = {label: [run_record(label, r, v[r]) for r in range(6)] for label, v in {"base": base, **x}.items()}
     s = study_statistics(records, "base")
     definition = {"experiment": "x", "runs": 6, "steps": 3, "seed": 0, "baseline": "base", "horizon": 2,
                   "initial": {"type": "uniform", "low": [0.0], "high": [1.0]}}
@@ -494,7 +483,7 @@ def test_runs_frame_holds_the_paired_samples_run_by_run():
     from nmpc_compare.study import runs_frame
     rng = np.random.default_rng(8)
     rewards = {"base": rng.uniform(0, 1, (5, 4)), "a": rng.uniform(0, 1, (5, 4))}
-    records = {label: [_record(label, r, v[r], status="failed" if (label, r) == ("a", 1) else "ok")
+    records = {label: [run_record(label, r, v[r], status="failed" if (label, r) == ("a", 1) else "ok")
                        for r in range(5)] for label, v in rewards.items()}
     records["a"][3] = None
     frame = runs_frame(records)
@@ -516,8 +505,8 @@ def test_the_report_says_when_few_paired_runs_cannot_reach_significance(runs):
     which is what scipy gives for a controller better in every run."""
     from scipy.stats import binomtest, wilcoxon
     from nmpc_compare.study.report import _markdown
-    records = {"base": [_record("base", r, [0.5] * 3) for r in range(runs)],
-               "a": [_record("a", r, [0.6 + 0.01 * r] * 3) for r in range(runs)]}
+    records = {"base": [run_record("base", r, [0.5] * 3) for r in range(runs)],
+               "a": [run_record("a", r, [0.6 + 0.01 * r] * 3) for r in range(runs)]}
     stats = study_statistics(records, "base")
     smallest = 2.0 ** (1 - runs)
     assert stats.comparison("a").sign.pvalue == pytest.approx(smallest) == binomtest(runs, runs).pvalue
@@ -541,10 +530,10 @@ def test_the_report_explains_a_constant_shift():
     d_z = inf and a zero-width normalised interval without a word."""
     from nmpc_compare.study.report import _markdown
     x = [0.5 + 0.01 * r for r in range(10)]
-    records = {"base": [_record("base", r, [x[r]] * 3) for r in range(10)],
-               "up": [_record("up", r, [x[r] + 0.125] * 3) for r in range(10)],
-               "noisy": [_record("noisy", r, [x[r] + 0.1 + 0.01 * (-1) ** r] * 3) for r in range(10)],
-               "up2": [_record("up2", r, [x[r] + 0.25] * 3) for r in range(10)]}
+    records = {"base": [run_record("base", r, [x[r]] * 3) for r in range(10)],
+               "up": [run_record("up", r, [x[r] + 0.125] * 3) for r in range(10)],
+               "noisy": [run_record("noisy", r, [x[r] + 0.1 + 0.01 * (-1) ** r] * 3) for r in range(10)],
+               "up2": [run_record("up2", r, [x[r] + 0.25] * 3) for r in range(10)]}
     stats = study_statistics(records, "base")
     assert math.isinf(stats.comparison("up").cohen_dz) and math.isnan(stats.comparison("up").ttest.pvalue)
     definition = {"experiment": "x", "runs": 10, "steps": 3, "seed": 0, "baseline": "base", "horizon": 2,
@@ -611,8 +600,8 @@ def test_runs_whose_step_rewards_cancel_are_rounded_on_the_steps_size():
     rng = np.random.default_rng(3)
     steps = [rng.normal(size=40) for _ in range(20)]
     steps = [s - s.mean() for s in steps]                     # every run cancels: |mean| ~ 1e-17
-    base = {r: _record("base", r, s) for r, s in enumerate(steps)}
-    same = {r: _record("same", r, s[::-1]) for r, s in enumerate(steps)}    # another summation order
+    base = {r: run_record("base", r, s) for r, s in enumerate(steps)}
+    same = {r: run_record("same", r, s[::-1]) for r, s in enumerate(steps)}    # another summation order
     xa = np.array([same[r].average_reward for r in range(20)])
     xb = np.array([base[r].average_reward for r in range(20)])
     assert np.count_nonzero(xa != xb) >= 5 and np.max(np.abs(xa - xb)) < 1e-15        # rounding noise only
@@ -624,7 +613,7 @@ def test_runs_whose_step_rewards_cancel_are_rounded_on_the_steps_size():
     sized = paired_comparison("same", "base", xa, xb, scale=[np.mean(np.abs(s)) for s in steps])
     assert (sized.wins, sized.ties, sized.losses) == (0, 20, 0)
     # a real difference of 1e-6 a step is still one (the steps' size is ~0.8: rounding ~1e-12)
-    better = {r: _record("better", r, s + 1e-6) for r, s in enumerate(steps)}
+    better = {r: run_record("better", r, s + 1e-6) for r, s in enumerate(steps)}
     c = study_statistics({"base": list(base.values()), "better": list(better.values())}, "base").comparison("better")
     assert (c.wins, c.ties, c.losses) == (20, 0, 0)
     # half the runs cancel, half do not: the sample's median size is the floor without the steps

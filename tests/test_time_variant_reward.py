@@ -279,6 +279,8 @@ def test_the_reward_figure_shows_what_a_tracking_study_tracks(tmp_path):
     lo, hi = plane.problem[0].region
     spacing = (np.asarray(hi) - np.asarray(lo)) / 80                      # the peaks' search grid
     assert np.all(np.abs(xs - [centre(k) for k in range(6)]) <= spacing[0]) and np.all(np.abs(ys) <= spacing[1])
+    # points, not a line: a reference that jumps is not a path between its peaks (a user read it so)
+    assert track.get_linestyle() == "None" and track.get_marker() == "."
 
 
 def ends_at_10():

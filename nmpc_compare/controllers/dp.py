@@ -51,7 +51,7 @@ from ..interface import Choice, Controller, register_controller, search_fits
 from ..mixtures import MixtureFunction
 from ..rewards import REWARD_TYPES, Reward, TimeVariantReward
 from ..systems import System
-from ..transition import MAX_GRID_POINTS, FixedGrid, OnlinePlacement, predict_online
+from ..transition import MAX_GRID_POINTS, FixedGrid, OnlinePlacement, check_rule, predict_online
 from .tree_search import StochasticTreeSearch
 
 __all__ = ["ValueFunction", "build_value_function", "default_grid", "DynamicProgrammingController"]
@@ -767,6 +767,7 @@ class DynamicProgrammingController(Controller):
     """
 
     name = "stochastic-dp"
+    default_estimator = "measurement"      # the paper's N(y_k, R)
 
     @staticmethod
     def result_constants() -> dict:
@@ -789,6 +790,7 @@ class DynamicProgrammingController(Controller):
         self.min_grid_mass = check_positive_float(min_grid_mass, "min_grid_mass")
         if self.min_grid_mass > 1.0:
             raise ValueError(f"min_grid_mass must be in (0, 1] (a share of probability mass), got {min_grid_mass}")
+        check_rule(placement, "placement")
         self.placement = OnlinePlacement(points_per_axis, spread, placement)
         if value_function is None:
             self.grid = _as_grid(grid, system, self.horizon)

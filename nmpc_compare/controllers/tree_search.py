@@ -13,7 +13,7 @@ import numpy as np
 from .._validation import check_belief as _check_belief
 from ..interface import Choice, Controller, register_controller
 from ..mixtures import GaussianMixture
-from ..transition import OnlinePlacement, predict_online
+from ..transition import OnlinePlacement, check_rule, predict_online
 
 __all__ = ["StochasticTreeSearch", "expand_level"]
 
@@ -44,10 +44,12 @@ class StochasticTreeSearch(Controller):
     """
 
     name = "stochastic-tree"
+    default_estimator = "measurement"      # the paper's N(y_k, R)
 
     def __init__(self, system, reward, *, horizon: int = 4, estimator=None,
                  points_per_axis: int = 5, placement: str = "gauss-hermite", spread: float = 2.5):
         super().__init__(system, reward, horizon=horizon, estimator=estimator)
+        check_rule(placement, "placement")
         self.placement = OnlinePlacement(points_per_axis, spread, placement)
         d = system.state_dim
         self._check_search_size(self.bytes_per_sequence(points_per_axis, d),

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import threading
+import time
 import traceback
 
 import numpy as np
@@ -47,7 +48,7 @@ _BLAS: list = []      # this process's ThreadpoolController
 
 
 def _controller(study: Study, spec: ControllerSpec):
-    from ..interface import _REGISTRY, _load_builtin, make_controller
+    from ..interface import _REGISTRY, _estimator_classes, _load_builtin, make_controller
     # per thread as well: a Dask worker runs several tasks at once in threads, and a controller
     # carries per-run state (generator, filter, warm start) between reset and the last step;
     # and per registered factory: a study file loaded anew registers its edited controller again
@@ -58,10 +59,17 @@ def _controller(study: Study, spec: ControllerSpec):
     if ctrl is None:
         system, reward = study.problem
         settings = {"horizon": study.horizon, **dict(spec.settings)}
+        _estimator_classes()              # (their imports: the process's, not this construction's)
+        t0 = time.perf_counter()
         with _one_blas_thread():          # the DP's offline build is BLAS-heavy
             ctrl = make_controller(spec.name, system, reward, **settings)
+        _UNCLAIMED_BUILDS[id(ctrl)] = time.perf_counter() - t0
         _CONTROLLERS[key] = ctrl
     return ctrl
+
+
+#: id(controller) -> its construction's wall time, until the first run it serves records it.
+_UNCLAIMED_BUILDS: dict = {}
 
 
 def _jsonable(value, depth: int = 0):
@@ -104,12 +112,14 @@ def run_closed_loop(study: Study, label: str, run: int) -> RunRecord:
     states, inputs, indices, measurements = (blank[k] for k in ("states", "inputs", "input_indices", "measurements"))
     rewards, times, predicted, fell_back = (blank[k] for k in ("rewards", "step_times", "predicted_values",
                                                                "fell_back"))
+    cpu_times, offline_times = blank["step_cpu_times"], blank["offline_times"]
     reasons, diagnostics = blank["fallback_reasons"], blank["diagnostics"]
-    status, error, done = "ok", None, 0
+    status, error, done, built = "ok", None, 0, None
     try:
         with _one_blas_thread():
             ctrl = _controller(study, spec)
-            ctrl.reset(np.random.default_rng(noise.controller_seed))
+            built = _UNCLAIMED_BUILDS.pop(id(ctrl), None)
+            ctrl.reset(noise.controller_generator())
             x = noise.x0
             for k in range(T):
                 y = system.simulate_measurement(x, k, noise.measurement[k])
@@ -121,6 +131,8 @@ def run_closed_loop(study: Study, label: str, run: int) -> RunRecord:
                 if not np.isfinite(rewards[k]):
                     raise FloatingPointError(f"the stage reward is non-finite ({rewards[k]}) at step {k}")
                 times[k] = decision.wall_time_s
+                cpu_times[k] = getattr(decision, "cpu_time_s", np.nan)       # (a Decision of its own making)
+                offline_times[k] = getattr(decision, "offline_time_s", np.nan)
                 predicted[k] = decision.predicted_value
                 fell_back[k] = decision.fell_back
                 reasons[k] = decision.fallback_reason
@@ -139,7 +151,8 @@ def run_closed_loop(study: Study, label: str, run: int) -> RunRecord:
                      status=status, error=error, traceback=tb, steps_done=done, states=states,
                      inputs=inputs, input_indices=indices, measurements=measurements, rewards=rewards,
                      step_times=times, predicted_values=predicted, fell_back=fell_back,
-                     fallback_reasons=reasons, diagnostics=diagnostics, study=study.identity)
+                     fallback_reasons=reasons, diagnostics=diagnostics, study=study.identity,
+                     step_cpu_times=cpu_times, offline_times=offline_times, build_time_s=built)
 
 
 def stage_rewards(reward, k: int, x: np.ndarray, idx: np.ndarray, n_inputs: int) -> np.ndarray:
@@ -274,4 +287,5 @@ def _blank(study: Study, system, x0) -> dict:
     return {"states": states, "inputs": np.full((T, system.input_dim), np.nan),
             "input_indices": np.full(T, -1, dtype=int), "measurements": np.full((T, system.measurement_dim), np.nan),
             "rewards": np.full(T, np.nan), "step_times": np.full(T, np.nan), "predicted_values": np.full(T, np.nan),
+            "step_cpu_times": np.full(T, np.nan), "offline_times": np.full(T, np.nan),
             "fell_back": np.zeros(T, dtype=bool), "fallback_reasons": [None] * T, "diagnostics": [None] * T}

@@ -224,12 +224,19 @@ class ControllerSpec:
         if code is not None:
             found["source code"] = code
         for k, v in sorted(self.settings.items()):
-            paths = [v] if isinstance(v, str) else [p for p in v.values() if isinstance(p, str)] \
-                if isinstance(v, Mapping) else []          # a mapping: e.g. {start time: file}
-            paths = [p for p in paths if p and os.path.exists(p)]
+            paths = _setting_paths(v)
             if paths:
-                found[f"content of setting {k!r}"] = "/".join(_content_hash(p) for p in paths)
+                found[f"{_CONTENT} {k!r}"] = "/".join(_content_hash(p, values=True) for p in paths)
         return found
+
+    def legacy_content(self, name: str) -> str | None:
+        """The hash an earlier version recorded for the constant ``name`` ("content of setting
+        'value_function'": the files' bytes, which a value function saved again with the same
+        values changes), or None if ``name`` is not such an entry or its files are gone."""
+        if not name.startswith(_CONTENT + " "):
+            return None
+        paths = _setting_paths(self.settings.get(name[len(_CONTENT) + 1:].strip("'\"")))
+        return "/".join(_content_hash(p) for p in paths) if paths else None
 
     def describe(self) -> dict:
         return {"label": self.label, "name": self.name, "settings": dict(self.settings)}
@@ -330,9 +337,24 @@ def _plain_value(value, depth: int = 0) -> str | None:
     return f"{type(value).__name__}[" + ", ".join(members) + "]"
 
 
-def _content_hash(path: str) -> str:
+#: The constants' entry of a file or folder that a setting names.
+_CONTENT = "content of setting"
+
+
+def _setting_paths(value) -> list:
+    """The existing files or folders a setting's value names: a path, or the paths of a mapping
+    (e.g. {start time: file})."""
+    paths = [value] if isinstance(value, str) else [p for p in value.values() if isinstance(p, str)] \
+        if isinstance(value, Mapping) else []
+    return [p for p in paths if p and os.path.exists(p)]
+
+
+def _content_hash(path: str, values: bool = False) -> str:
     """A hash of a file's bytes, or of a folder's files (names and bytes, in sorted order): its
-    ``*.npz`` files if it has any (what a DP controller reads from a folder), else all of them."""
+    ``*.npz`` files if it has any (what a DP controller reads from a folder), else all of them.
+    ``values``: a ``*.npz`` file (a saved DP value function) by its arrays' names, dtypes, shapes
+    and values and its JSON header without ``build_time_s``, so that the same values saved
+    again (time-stamped zip entries, another build time) hash the same."""
     h = hashlib.sha256()
     if os.path.isfile(path):
         files = [path]
@@ -341,9 +363,33 @@ def _content_hash(path: str) -> str:
         files = [os.path.join(path, n) for n in ([n for n in names if n.endswith(".npz")] or names)]
     for f in files:
         h.update(os.path.relpath(f, path).encode())
-        with open(f, "rb") as fh:
-            h.update(fh.read())
+        if not (values and f.endswith(".npz") and _hash_npz_values(f, h)):
+            with open(f, "rb") as fh:
+                h.update(fh.read())
     return h.hexdigest()[:16]
+
+
+def _hash_npz_values(path: str, h) -> bool:
+    """Feed ``h`` the values of the npz archive ``path`` (see ``_content_hash``); False, with
+    ``h`` untouched, if it is not one numpy can read (then its bytes are what counts)."""
+    part = hashlib.sha256()
+    try:
+        data = np.load(path, allow_pickle=False)
+        if not isinstance(data, np.lib.npyio.NpzFile):      # an .npy under that name
+            return False
+        with data:
+            for name in sorted(data.files):
+                arr = data[name]
+                if name == "header":
+                    header = json.loads(bytes(arr).decode())
+                    header.pop("build_time_s", None)
+                    arr = np.frombuffer(json.dumps(header, sort_keys=True).encode(), dtype=np.uint8)
+                part.update(f"{name}:{arr.dtype.str}:{arr.shape}".encode())
+                part.update(np.ascontiguousarray(arr).tobytes())
+    except (OSError, ValueError, TypeError, KeyError, UnicodeDecodeError, AttributeError):
+        return False
+    h.update(part.digest())
+    return True
 
 
 def _as_spec(c) -> ControllerSpec:
@@ -553,7 +599,7 @@ class Study:
             raise StudyError(f"{self._where()}: the reward factory {factory}() gives a "
                              f"time-variant reward, which a study evaluates at every time 0 … {last} "
                              f"(steps {self.steps} + {by} {horizon} - 1: the last plan's terminal "
-                             f"reward): {exc}") from None
+                             f"reward): {exc}") from exc.__cause__    # the user's own exception, if any
 
     def legacy_identity(self, version: int = 1) -> str:
         """The identity an earlier fingerprint ``version`` gave this study: 1, the code before the
@@ -888,6 +934,16 @@ class RunNoise:
     process: np.ndarray                  # (T, d) standard normal
     measurement: np.ndarray              # (T, p) standard normal
     controller_seed: np.random.SeedSequence
+
+    def controller_generator(self) -> np.random.Generator:
+        """The generator a controller is reset with: the stream of ``default_rng(controller_seed)``,
+        but its ``bit_generator.seed_seq`` does not expose the study's seed and run (from which
+        the run's initial state and noise could be rebuilt; a controller bent on it could still
+        search small seeds for the stream's state); ``spawn`` gives children of this run's own."""
+        stream = np.random.PCG64(self.controller_seed)
+        opaque = np.random.PCG64(np.random.SeedSequence(self.controller_seed.generate_state(4)))
+        opaque.state = stream.state
+        return np.random.Generator(opaque)
 
 
 def run_noise(study: Study, run: int, state_dim: int, measurement_dim: int) -> RunNoise:

@@ -42,22 +42,31 @@ def check_controllers(study: Study) -> None:
                          + (f"; {shadowed}" if shadowed else ""))
 
 
-def preflight(study: Study) -> None:
+def preflight(study: Study) -> dict:
     """Build every controller once here, so that bad settings, and a DP grid that covers none
     of the study's initial states, are refused with a clear message before any run starts;
-    every refusing controller is named, not only the first."""
+    every refusing controller is named, not only the first. Returns {result key: the name of
+    the estimator it built} (``estimator_name``), the belief each plans from."""
+    from ..interface import estimator_name
     study.identity          # the system's own problems are the system's, not a controller's
     refused: dict = {}              # why -> the labels refused for it (one sentence for several)
+    beliefs: dict = {}
     for spec in study.controllers:
         if (spec.own_horizon or 0) > study.horizon:          # its plans reach further than the identity's
             study.check_reward_reach(spec.own_horizon, f"controller {spec.label!r}")
         try:
             ctrl = _controller(study, spec)
+            belief = _belief_of(ctrl, estimator_name)
+            if belief is not None:
+                beliefs[spec.key] = belief
             check = getattr(ctrl, "check_initial_states", None)
             if check is not None and hasattr(study.initial, "low"):
                 check(study.initial.low, study.initial.high)
         except (ValueError, TypeError, OSError) as exc:   # OSError: e.g. a saved file not found
-            refused.setdefault(f": {exc}", []).append(spec.label)
+            why, itself = str(exc), f"controller {spec.name!r} "
+            if spec.label == spec.name and why.startswith(itself):      # (not named twice)
+                why = why[len(itself):]
+            refused.setdefault(f": {why}", []).append(spec.label)
         except Exception as exc:    # e.g. a missing optional dependency (ImportError) of a user's controller
             refused.setdefault(f" could not be built ({type(exc).__name__}: {exc})", []).append(spec.label)
     if refused:
@@ -67,6 +76,19 @@ def preflight(study: Study) -> None:
         raise StudyError("; ".join(f"controller{'s' if len(labels) > 1 else ''} "
                                    f"{', '.join(named(label) for label in labels)}{why}"
                                    for why, labels in refused.items()))
+    return beliefs
+
+
+def _belief_of(ctrl, estimator_name) -> str | None:
+    """The name of the estimator a built controller plans from, if it has one that is an
+    estimator (reset, update, applied); None otherwise (a controller of its own making)."""
+    try:
+        est = getattr(ctrl, "estimator", None)
+        if all(callable(getattr(est, m, None)) for m in ("reset", "update", "applied")):
+            return estimator_name(est)
+    except Exception:        # an estimator property that raises: the report claims no belief
+        pass
+    return None
 
 
 #: In the error of a pair whose process died computing it.
@@ -736,13 +758,13 @@ def _quiet_cancelled_reconnect():
 
 def _execute(study, out, *, workers, client, fail_fast, retry_failed, progress, command, timeout_s) -> StudyOutcome:
     t0 = time.perf_counter()
-    preflight(study)
+    beliefs = preflight(study)
     built = time.perf_counter() - t0
     store = ResultStore(out)
     with store.lock():
         outcome = _execute_locked(study, store, workers=workers, client=client, fail_fast=fail_fast,
                                   retry_failed=retry_failed, progress=progress, command=command,
-                                  timeout_s=timeout_s)
+                                  timeout_s=timeout_s, beliefs=beliefs)
     return dataclasses.replace(outcome, preflight_s=built)
 
 
@@ -764,8 +786,8 @@ def _to_do(study, store, retry_failed: bool) -> tuple[list, dict]:
 
 
 def _execute_locked(study, store, *, workers, client, fail_fast, retry_failed, progress, command,
-                    timeout_s=None) -> StudyOutcome:
-    store.open(study, command, check=lambda: _check_stored_runs_replay(study, store))
+                    timeout_s=None, beliefs=None) -> StudyOutcome:
+    store.open(study, command, check=lambda: _check_stored_runs_replay(study, store), beliefs=beliefs)
     todo, again = _to_do(study, store, retry_failed)
     skipped = study.runs * len(study.labels) - len(todo)
     t0 = time.perf_counter()

@@ -127,21 +127,30 @@ def trajectories_figure(records: dict, run: int, state_names=None, best_states=N
 
 
 def step_reward_figure(records: dict, run: int, time_variant: bool = False):
-    """Stage reward per step: run ``run`` (Fig. 4b) and the mean over the completed runs
+    """Stage reward per step: run ``run`` (Fig. 4b) and the mean over the runs every controller
+    completed (a controller's own completed runs would favour one that fails on the hard ones)
     (``time_variant``: the reward varies with k, and its axis says g_k)."""
     fig, axes = _figure(2, 1, (10.0, 3.8))
     colours, widths = _colours(records), _widths(len(records))
     same = _same_runs(records, run)
+    n_runs = max(len(recs) for recs in records.values())
+    common = [r for r in range(n_runs) if all(r < len(recs) and recs[r] is not None and recs[r].ok
+                                              for recs in records.values())]
     for (label, recs), lw in zip(records.items(), widths):
         rec = recs[run]
         axes[0, 0].plot(np.arange(rec.rewards.size), rec.rewards, marker=".", ms=2 + lw, lw=lw,
                         color=colours[label], label=_short(label))
-        ok = [r.rewards for r in recs if r is not None and r.ok]
-        if ok:
-            axes[0, 1].plot(np.arange(ok[0].size), np.mean(ok, axis=0), lw=lw, color=colours[label],
-                            label=_short(label))
+        if common:
+            rewards = np.mean([recs[r].rewards for r in common], axis=0)
+            axes[0, 1].plot(np.arange(rewards.size), rewards, lw=lw, color=colours[label], label=_short(label))
     axes[0, 0].set_title(f"reward per step, run {run}")
-    axes[0, 1].set_title("mean reward per step over the runs")
+    if not common:
+        axes[0, 1].set_title("no run that every controller completed")
+    elif all(sum(1 for r in recs if r is not None and r.ok) == len(common) for recs in records.values()):
+        axes[0, 1].set_title("mean reward per step over the runs")
+    else:
+        axes[0, 1].set_title(f"mean reward per step over the {len(common)} run{'s' if len(common) > 1 else ''} "
+                             f"every controller completed")
     for ax in axes[0]:
         ax.xaxis.set_major_locator(_integer_ticks())
         ax.set_xlabel("step k")
@@ -270,7 +279,7 @@ def reward_figure(study, definition, records=None, run=None):
                     x = recs[run].states[:study.steps, 0]
                     ax.plot(np.arange(x.size), x, "-", lw=lw, color=colours[label], label=f"{_short(label)}, run {run}")
             ax.set_ylim(lo[0], hi[0])
-            ax.legend(loc="upper right", fontsize=8)
+            ax.legend(loc="best", fontsize=8)        # (upper right unless the runs pass there)
         return fig
     title = "stage reward g_0^x(x)" + (" at k = 0 (it varies with k)" if reward.time_variant else "")
     plot_reward(fn, ax=ax, x_range=(lo[0], hi[0]), alpha_range=(lo[-1], hi[-1]),
@@ -282,12 +291,13 @@ def reward_figure(study, definition, records=None, run=None):
         ax.set_ylim(lo[1], hi[1])
     peaks = reward_peaks(reward, study.steps, lo, hi) if fn.dim == 2 else None
     if peaks is not None:       # what a time-variant reward tracks, over the steps (the map is k = 0's)
-        ax.plot(peaks[:, 0], peaks[:, 1], "k--", lw=1.0, label="largest g_k^x, k = 0 … T-1")
+        # points, not a line: a reference that jumps would look like a path between its two peaks
+        ax.plot(peaks[:, 0], peaks[:, 1], "k.", ms=4, label="largest g_k^x at each k = 0 … T-1")
         ax.set_xlim(lo[0], hi[0])
         ax.set_ylim(lo[1], hi[1])
     _draw_paths(ax, records, run, paths)
     if peaks is not None and not paths:
-        ax.legend(loc="upper right", fontsize=8)
+        ax.legend(loc="best", fontsize=8)
     return fig
 
 
@@ -330,7 +340,7 @@ def _label_zero_level(ax) -> None:
     handles, labels = ax.get_legend_handles_labels()
     handles.append(Line2D([], [], color="w", ls="--", lw=1.2))
     labels.append("g_0^x = 0")
-    legend = ax.legend(handles, labels, loc="upper right", fontsize=8, handlelength=3.0, framealpha=0.85)
+    legend = ax.legend(handles, labels, loc="best", fontsize=8, handlelength=3.0, framealpha=0.85)
     legend.get_frame().set_facecolor("0.55")
 
 
@@ -415,7 +425,7 @@ def _draw_paths(ax, records, run, paths) -> None:
         ax.plot(states[:, 0], states[:, 1], "-", lw=lw, color=colours[label], label=f"{_short(label)}, run {run}")
         ax.plot(states[0, 0], states[0, 1], "o", ms=5, mfc="none", color=colours[label])
     if paths:
-        ax.legend(loc="upper right", fontsize=8)
+        ax.legend(loc="best", fontsize=8)      # (upper right unless the paths pass there)
     _label_zero_level(ax)          # (rebuilds the legend with a zero-level entry, if there is one)
 
 

@@ -37,7 +37,7 @@ from .._validation import check_positive_int
 from ._text import one_line
 from .figures import (NOTE_LIMIT, _draw, _draw_value_function, _example_run, _fig_differences, _fig_reward,
                       _fig_step_reward, _fig_trajectories, _trajectory_box, reward_peaks)
-from .store import MANIFEST, ResultStore, atomic_write_text
+from .store import MANIFEST, ResultStore, atomic_write_text, stored_beliefs
 
 __all__ = ["write_report", "summary_dict", "load_results", "lost_mass_summary", "stored_elsewhere",
            "stored_runs_beyond", "reward_decimals", "LostMassSummary", "StoredController", "LOST_MASS_WARNING"]
@@ -395,7 +395,9 @@ def _approximation_lines(summaries: tuple) -> list:
     threshold = summaries[0].threshold
     lines = ["## Approximation diagnostics", "",
              "Lost mass of the closed-form hybrid-density prediction (docs/hybrid_densities.md): 1 minus "
-             "the mass the Dirac points of a prediction capture (> 0: tails missed, < 0: over-counted); "
+             "the mass the Dirac points of a prediction capture (> 0: tails missed, < 0: over-counted, "
+             "by more than the whole mass where it is below -1: points spaced much wider than the process "
+             "noise each count a whole kernel's mass, and the prediction is renormalised); "
              "per step the largest |lost mass| over the step's search tree. It is a hint, calibrated "
              "on one study, the 2-D robot-wall: there the default Gauss-Hermite placement stays near 0.23 "
              f"(a 3 % covariance error after four steps), and {threshold:g} is flagged. It neither bounds "
@@ -445,17 +447,80 @@ def _approximation_lines(summaries: tuple) -> list:
     return lines + [""]
 
 
-def _controller_lines(definition) -> list:
-    """What each label of the table is: its registry name and the settings the study gives it."""
+def _fmt_seconds(t: float) -> str:
+    """A time as the report's tables give it: "0.24 ms", "1.23 s", "–" for none."""
+    if not math.isfinite(t):
+        return "–"
+    return f"{1e3 * t:.2f} ms" if t < 1.0 else f"{t:.2f} s"
+
+
+def _compute_time_lines(stats: StudyStatistics) -> list:
+    """What a step's time includes and what it leaves out, per controller: its median wall and
+    CPU time, its construction and the offline work before its steps."""
+    lines = ["**Compute time**, over every stored step (a failed run's steps before it failed "
+             "included). A step's time is `Controller.step`'s: the estimator's update and the decision. "
+             "Its wall time grows with the machine's other load, and more for long steps than for short "
+             "ones (a step longer than the scheduler's time slice waits for the core); the CPU time of "
+             "the step's thread moves much less, and is the one to compare between controllers on a "
+             "shared machine (work a controller hands to other threads is not in it; a study runs BLAS "
+             "on one thread). Neither includes the construction of a worker's controller (where the DP "
+             "builds the value functions of a time-invariant problem and the EKF baselines their "
+             "CasADi solvers; once per worker process and thread, timed in the run that first used it) "
+             "or the offline work in `_prepare` before a step's clock starts (the DP looks up its value "
+             "functions there at every step, and builds them for the new start times of a time-variant "
+             "reward); the last two columns give them, the offline work summed over every worker that "
+             "did it. A worker's first construction also carries its process's one-time costs "
+             "(imports, compiling the system's functions), and its first step those of the kernels' "
+             "first calls: compare a controller's constructions with each other, not across controllers "
+             "(the first built in a process pays most), and read the medians as robust to these, not "
+             "free of them.", "",
+             "| controller | median step time (wall) | median step time (CPU) | construction (median, builds) "
+             "| offline work before steps (total) |", "|---|---|---|---|---|"]
+    for c in stats.controllers:
+        build = f"{_fmt_seconds(c.build_time_median_s)} ({c.n_builds})" if c.n_builds else "–"
+        offline = ("none" if c.offline_time_s == 0.0 else _fmt_seconds(c.offline_time_s))
+        cpu = _fmt_seconds(c.step_cpu_time_median_s)
+        if 0 < c.n_timed_runs < c.n_stored_runs:
+            cpu += f" ({c.n_timed_runs} of {c.n_stored_runs} runs)"
+        lines.append(f"| {_cell(c.label)} | {_fmt_seconds(c.step_time_median_s)} | {cpu} | {build} | {offline} |")
+    if any(c.n_timed_runs < c.n_stored_runs for c in stats.controllers):
+        lines += ["", "(–, and \"n of m runs\": runs stored before CPU times, constructions and offline "
+                  "work were recorded have none, so those columns cover only the runs made since.)"]
+    return lines + [""]
+
+
+def _controller_lines(definition, built: dict | None = None) -> list:
+    """What each label of the table is: its registry name and the settings the study gives it,
+    and the belief it plans from: ``built`` {result key: estimator name} as the study recorded
+    its controllers' (the manifest's "beliefs"), else as far as its name and settings tell."""
     given = definition.get("controllers") or []
     if not given:
         return []
     lines = ["**Controllers** (the registry name and the settings the study gives; every other setting "
              "is the controller's default, which `nmpc-compare list` shows; the horizon is the study's "
              f"N = {definition['horizon']} unless a setting says otherwise):", ""]
+    from ..interface import ESTIMATOR_BELIEFS, _load_builtin, estimator_of
+    from .definition import ControllerSpec
+    _load_builtin()
+    beliefs = {}
     for c in given:
         settings = json.dumps(c["settings"], sort_keys=True) if c["settings"] else "defaults"
-        lines.append(f"- `{c['label']}`: `{c['name']}`, {settings}")
+        key = ControllerSpec(c["name"], c["settings"], c["label"]).key
+        est = (built or {}).get(key) or estimator_of(c["name"], c["settings"])
+        beliefs[c["label"]] = est
+        belief = f"; plans from {ESTIMATOR_BELIEFS.get(est, f'its estimator {est!r}')}" if est else ""
+        lines.append(f"- `{c['label']}`: `{c['name']}`, {settings}{belief}")
+    if len({b for b in beliefs.values() if b is not None}) > 1:
+        groups: dict = {}
+        for label, est in beliefs.items():
+            if est is not None:
+                groups.setdefault(est, []).append(f"`{label}`")
+        lines += ["", "**Different beliefs:** " + "; ".join(
+            f"{', '.join(labels)} plan{'s' if len(labels) == 1 else ''} from "
+            f"{ESTIMATOR_BELIEFS.get(est, f'the estimator {est!r}')}" for est, labels in groups.items())
+            + ". A difference between controllers of different beliefs is also one of their estimators "
+            "(with noisy measurements a filter can be worth more than the planner); to compare the "
+            "planners alone, give them the same `estimator` setting (docs/baselines.md, Estimators)."]
     return lines + [""]
 
 
@@ -465,10 +530,12 @@ def _count(n: int, noun: str) -> str:
 
 
 def _markdown(definition, stats: StudyStatistics, figures: list[str], command: str | None, *,
-              stored: tuple = (), approximation: tuple = (), study=None, stored_runs: dict | None = None) -> str:
+              stored: tuple = (), approximation: tuple = (), study=None, stored_runs: dict | None = None,
+              beliefs: dict | None = None) -> str:
     """report.md's text. ``stored``: the StoredController-s the definition leaves out;
     ``approximation``: the LostMassSummary-s of the controllers that record lost mass;
-    ``stored_runs``: the runs stored past the definition's (``stored_runs_beyond``)."""
+    ``stored_runs``: the runs stored past the definition's (``stored_runs_beyond``);
+    ``beliefs``: {result key: estimator} as the study recorded them (``_controller_lines``)."""
     base = definition["baseline"]
     lines = [f"# Study `{definition['experiment']}`", ""]
     lines += [f"{_count(definition['runs'], 'run')} of {_count(definition['steps'], 'step')}, "
@@ -495,7 +562,8 @@ def _markdown(definition, stats: StudyStatistics, figures: list[str], command: s
               "raw, with the Holm-adjusted value per test across the controllers in brackets (the "
               "intervals are not adjusted). The median step time is the median wall time of a "
               "controller's step over its stored steps, measured in the worker that ran it: it moves "
-              "with the machine's load and the executor, so compare it within one report.", ""]
+              "with the machine's load and the executor (the CPU time, which moves less, and the work "
+              "done outside the steps are under **Compute time** below).", ""]
     head = ("| controller | runs ok | failed | avg step reward | 95 % CI (reward) | normalised "
             "| normalised 95 % CI (100 % = equal) | ratio 95 % CI (delta method) | win rate (wins / ties / losses) "
             "| p t-test (Holm) | p Wilcoxon (Holm) | p sign (Holm) | d_z "
@@ -517,7 +585,7 @@ def _markdown(definition, stats: StudyStatistics, figures: list[str], command: s
         name = _cell(c.label) + (" (baseline)" if c.label == base else "")
         norm = f"{100 * c.normalized:.1f} %" if math.isfinite(c.normalized) else "–"
         ci = f"[{c.ci95[0]:.{n}f}, {c.ci95[1]:.{n}f}]" if math.isfinite(c.ci95[0]) else "–"
-        st = f"{1e3 * c.step_time_median_s:.2f} ms" if math.isfinite(c.step_time_median_s) else "–"
+        st = _fmt_seconds(c.step_time_median_s)
         fb = f"{100 * c.fallback_share:.1f} %" if math.isfinite(c.fallback_share) else "–"
         mean = f"{c.mean_reward:.{n}f}" if math.isfinite(c.mean_reward) else "–"
         lines.append(f"| {name} | {c.n_ok} | {c.n_failed} | {mean} | {ci} | {norm} | {nci} | {rci} | {win} "
@@ -542,7 +610,9 @@ def _markdown(definition, stats: StudyStatistics, figures: list[str], command: s
         lines += ["", f"**Paired on fewer runs than the study's {definition['runs']}:** {', '.join(partial)} "
                   "(the runs both it and the baseline completed; the normalised value, the win rate and "
                   "the tests count only those, and a failed run counts as neither a win nor a loss: where "
-                  "runs fail on the hard cases, read the failed column next to them)."]
+                  "runs fail on the hard cases, read the failed column next to them). The avg step reward "
+                  "and its interval are over each controller's own completed runs, so there a controller "
+                  "that fails on the hard runs looks better than it is; compare on the paired columns."]
     few = [p for p in stats.comparisons if 0 < p.n_pairs <= 5]
     if few:
         n = max(p.n_pairs for p in few)
@@ -572,7 +642,8 @@ def _markdown(definition, stats: StudyStatistics, figures: list[str], command: s
               + (" / ".join(_WILCOXON_METHODS[m] for m in methods) if methods else "–")
               + "; sign test: two-sided binomial on the signs of the nonzero differences; "
               "fallbacks: share of steps where the controller used its fallback.", ""]
-    lines += _controller_lines(definition)
+    lines += _compute_time_lines(stats)
+    lines += _controller_lines(definition, beliefs)
     lines += _pairwise_lines(stats)
     lines += _approximation_lines(approximation)
     lines += _planning_reward_lines(study, definition["horizon"], figures)
@@ -803,7 +874,7 @@ def _write_report(out, study, command, workers, dest) -> StudyStatistics:
             pass
     text = _markdown(definition, stats, figures + kept, command, stored=stored_elsewhere(root, definition),
                      approximation=lost_mass_summary(records), study=naming,
-                     stored_runs=stored_runs_beyond(root, definition))
+                     stored_runs=stored_runs_beyond(root, definition), beliefs=stored_beliefs(manifest))
     why = (f"{edited} defines another study now than the one these runs were stored for" if edited
            else unloadable)
     if why and kept:

@@ -84,7 +84,15 @@ class ControllerStats:
     """One controller's runs: mean average step reward and its 95 % CI (over its completed runs),
     the normalised mean (1.0 = baseline; on the runs both completed, NaN unless the baseline's
     mean there is positive), the number of completed, failed and missing runs, the median step
-    time, and the share of steps that fell back."""
+    time, and the share of steps that fell back.
+
+    Compute time, over every stored step (a failed run's steps before it failed included):
+    ``step_time_median_s`` the median wall time of a step, ``step_cpu_time_median_s`` the median
+    CPU time of its thread; ``offline_time_s`` the offline work done before steps' clocks started,
+    summed (over every worker that did it); ``build_time_median_s`` the median construction time
+    over the ``n_builds`` runs that built their process's instance. Those three are recorded by
+    ``n_timed_runs`` of the ``n_stored_runs`` stored runs (files written before they were
+    recorded have none; NaN and 0 builds where no run has them)."""
 
     label: str
     n_ok: int
@@ -97,6 +105,12 @@ class ControllerStats:
     fallback_share: float
     first_error: str | None = None      # "run r: message" of its first failed run
     top_fallback: str | None = None     # "n of m: reason", its most frequent kind of fallback
+    step_cpu_time_median_s: float = float("nan")
+    offline_time_s: float = float("nan")
+    build_time_median_s: float = float("nan")
+    n_builds: int = 0
+    n_timed_runs: int = 0
+    n_stored_runs: int = 0
 
 
 @dataclass(frozen=True)
@@ -388,14 +402,33 @@ def controller_stats(label: str, records: list, normalized: float) -> Controller
     missing = sum(1 for r in records if r is None)
     x = np.array([r.average_reward for r in ok])
     mean = float(np.mean(x)) if x.size else float("nan")
-    times = np.concatenate([r.step_times for r in ok]) if ok else np.zeros(0)
+    stored = ok + failures
     flags = np.concatenate([r.fell_back for r in ok]) if ok else np.zeros(0)
+    builds = [r.build_time_s for r in stored if r.build_time_s is not None]
+    offline = _stored_steps(stored, "offline_times")
     return ControllerStats(label=label, n_ok=len(ok), n_failed=failed, n_missing=missing,
                            mean_reward=mean, ci95=_mean_ci(x),
                            normalized=float(normalized),
-                           step_time_median_s=float(np.median(times)) if times.size else float("nan"),
+                           step_time_median_s=_median(_stored_steps(stored, "step_times")),
                            fallback_share=float(np.mean(flags)) if flags.size else float("nan"),
-                           first_error=first_error, top_fallback=_top_fallback(ok))
+                           first_error=first_error, top_fallback=_top_fallback(ok),
+                           step_cpu_time_median_s=_median(_stored_steps(stored, "step_cpu_times")),
+                           offline_time_s=float(np.sum(offline)) if offline.size else float("nan"),
+                           build_time_median_s=_median(np.asarray(builds, dtype=float)), n_builds=len(builds),
+                           n_timed_runs=sum(r.step_cpu_times is not None for r in stored),
+                           n_stored_runs=len(stored))
+
+
+def _stored_steps(records: list, field: str) -> np.ndarray:
+    """The finite values of a per-step timing over the records' computed steps (a failed run's
+    steps before it failed; none where the files do not record that timing)."""
+    parts = [getattr(r, field)[:r.steps_done] for r in records if getattr(r, field) is not None]
+    values = np.concatenate(parts) if parts else np.zeros(0)
+    return values[np.isfinite(values)]
+
+
+def _median(values: np.ndarray) -> float:
+    return float(np.median(values)) if values.size else float("nan")
 
 
 def _top_fallback(records) -> str | None:

@@ -23,7 +23,7 @@ import numpy as np
 from .._files import atomic_write, dumps_strict, strict_json
 from .._provenance import command_entry
 
-from .definition import _IDENTITY_FIELDS, Study, StudyError
+from .definition import _CONTENT, _IDENTITY_FIELDS, Study, StudyError
 
 __all__ = ["RunRecord", "ResultStore", "MANIFEST", "FORMAT"]
 
@@ -34,6 +34,10 @@ FORMAT = 1
 
 _ARRAYS = {"states": float, "inputs": float, "input_indices": int, "measurements": float,
            "rewards": float, "step_times": float, "predicted_values": float, "fell_back": bool}
+#: Arrays that files written before they were recorded do not have (None there).
+_LATER_ARRAYS = {"step_cpu_times": float, "offline_times": float}
+#: What two executions of the same run do not share (``same_result`` leaves them out).
+_TIMINGS = ("step_times", "step_cpu_times", "offline_times", "build_time_s")
 
 
 @dataclass(frozen=True, eq=False)
@@ -43,7 +47,11 @@ class RunRecord:
     flags and reasons, per-step diagnostics (their JSON-serialisable part); status "ok" or
     "failed" with the error message; ``steps_done`` steps completed before a failure;
     ``study``: the identity of the study it was computed for (None in files written before it
-    was recorded), checked when a study's runs are read.
+    was recorded), checked when a study's runs are read. Timings besides the step wall times
+    (None in files written before they were recorded): (T,) ``step_cpu_times``, the CPU time of
+    the step's thread; (T,) ``offline_times``, the offline work done before each step's clock
+    started; ``build_time_s``, the construction of the controller, in the one run that built
+    the instance its process (and thread) used (None in the others).
 
     Stored as strict JSON: a non-finite number is null, read back as NaN in the float arrays
     and as None in the diagnostics (and +-inf reads back as NaN)."""
@@ -68,6 +76,9 @@ class RunRecord:
     fallback_reasons: list
     diagnostics: list
     study: str | None = None
+    step_cpu_times: np.ndarray | None = None
+    offline_times: np.ndarray | None = None
+    build_time_s: float | None = None
 
     @property
     def ok(self) -> bool:
@@ -87,15 +98,21 @@ class RunRecord:
 
     @classmethod
     def from_json(cls, data: dict) -> "RunRecord":
-        kw = dict(data)
+        """The record of a run file; fields a later version added are left out (read, not kept)."""
+        known = {f.name for f in fields(cls)}
+        kw = {k: v for k, v in data.items() if k in known}
         for name, dtype in _ARRAYS.items():
             kw[name] = np.asarray(kw[name], dtype=dtype)
+        for name, dtype in _LATER_ARRAYS.items():
+            if kw.get(name) is not None:
+                kw[name] = np.asarray(kw[name], dtype=dtype)
         return cls(**kw)
 
     def same_result(self, other: "RunRecord") -> bool:
-        """Equal in everything but the wall times (which no two executions share)."""
+        """Equal in everything but the timings (which no two executions share)."""
         a, b = self.to_json(), other.to_json()
-        a.pop("step_times"), b.pop("step_times")
+        for name in _TIMINGS:
+            a.pop(name, None), b.pop(name, None)
         a.pop("traceback"), b.pop("traceback")
         a.pop("study"), b.pop("study")           # (None in files from before it was recorded)
         return dumps_strict(a, sort_keys=True) == dumps_strict(b, sort_keys=True)   # NaN as stored: null
@@ -115,15 +132,33 @@ def _mismatch(record: RunRecord, key: str, run: int, steps: int, identities) -> 
         return f"holds run {record.run} of {record.key!r}"
     lengths = {"states": steps + 1, "inputs": steps, "input_indices": steps, "measurements": steps,
                "rewards": steps, "step_times": steps, "predicted_values": steps, "fell_back": steps,
-               "fallback_reasons": steps, "diagnostics": steps}
+               "fallback_reasons": steps, "diagnostics": steps, "step_cpu_times": steps, "offline_times": steps}
     for name, n in lengths.items():
         value = getattr(record, name)
+        if value is None and name in _LATER_ARRAYS:
+            continue
         if len(value) != n or (isinstance(value, np.ndarray) and name in ("states", "inputs", "measurements")
                                and value.ndim != 2):
             return f"is damaged ({name} has {len(value)} entries where the study's {steps} steps give {n})"
     if record.status == "ok" and not np.all(np.isfinite(np.asarray(record.rewards, dtype=float))):
         return "is damaged (a completed run whose rewards are not all numbers)"
     return None
+
+
+def stored_beliefs(manifest: dict | None) -> dict:
+    """{result key: estimator name} as a manifest recorded them ({} if none, or malformed)."""
+    found = (manifest or {}).get("beliefs")
+    if not isinstance(found, dict):
+        return {}
+    return {k: v for k, v in found.items() if isinstance(k, str) and isinstance(v, str)}
+
+
+def _held_as_bytes(spec, name: str, before) -> bool:
+    """Whether a stored constant ``name`` is a file content recorded by its bytes (before the
+    values were) that the file still has: such a record still holds. (Only such a record: a
+    constant stored as null is no match for a file that is not there.)"""
+    legacy = spec.legacy_content(name)
+    return legacy is not None and before == legacy
 
 
 def atomic_write_text(path: str, text: str) -> None:
@@ -198,10 +233,16 @@ class ResultStore:
 
     def _check_constants(self, stored: dict | None, study: Study) -> None:
         """Refuse to add runs next to stored ones made with other package constants."""
-        self._check_record(stored, study, "constants", new_is_change=True, message=lambda label, what: (
-            f"{self.root}: package constants or code that shape the results of controller {label!r} "
-            f"changed since its runs were stored ({what}); choose another --out, or delete "
-            f"{os.path.join(self.runs_dir, study.spec(label).key)} to compute its runs anew"))
+        def message(label, what):
+            if all(part.startswith(_CONTENT) for part in what.split(", ")):
+                changed = f"the values in the file(s) that settings of controller {label!r} name"
+            else:
+                changed = f"package constants or code that shape the results of controller {label!r}"
+            return (f"{self.root}: {changed} changed since its runs were stored ({what}); choose another "
+                    f"--out, or delete {os.path.join(self.runs_dir, study.spec(label).key)} to compute its "
+                    f"runs anew")
+        self._check_record(stored, study, "constants", new_is_change=True, message=message,
+                           same=_held_as_bytes)
 
     def _check_reach(self, stored: dict | None, study: Study) -> None:
         """Refuse to add runs of a controller whose own longer horizon reaches times of a
@@ -216,14 +257,15 @@ class ResultStore:
             f"{os.path.join(self.runs_dir, study.spec(label).key)} to compute its runs anew"))
 
     def _check_record(self, stored: dict | None, study: Study, kind: str, *, new_is_change: bool,
-                      message, current_of=None) -> None:
+                      message, current_of=None, same=None) -> None:
         """Compare the stored record ``kind`` ("defaults" or "constants") of each result key that
         has runs with the current one (a manifest from before a record has none: unchecked).
 
         A value that differs, or a name that is gone, is a change. A name the stored record
         lacks is one only if ``new_is_change``: a setting added to the package since keeps, by
         this project's rule, the behaviour from before it in its default; a constant added to
-        the record marks a behaviour that changed."""
+        the record marks a behaviour that changed. ``same(spec, name, stored value)``: whether a
+        stored value recorded in an earlier form still holds."""
         for spec in study.controllers:
             before = (stored or {}).get(spec.key)
             current = strict_json(current_of(spec) if current_of else getattr(spec, kind)())   # a non-finite default: null
@@ -231,7 +273,8 @@ class ResultStore:
                 continue
             names = set(before) | set(current) if new_is_change else set(before)
             gone = object()           # a vanished name differs even from a stored None
-            changed = sorted(k for k in names if before.get(k, gone) != current.get(k, gone))
+            changed = sorted(k for k in names if before.get(k, gone) != current.get(k, gone)
+                             and not (same is not None and k in before and same(spec, k, before[k])))
             if not changed:
                 continue
             folder = os.path.join(self.runs_dir, spec.key)
@@ -239,10 +282,11 @@ class ResultStore:
                 what = ", ".join(f"{k}: {before.get(k)!r} -> {current.get(k)!r}" for k in changed)
                 raise StudyError(message(spec.label, what))
 
-    def open(self, study: Study, command: str | None = None, check=None) -> None:
+    def open(self, study: Study, command: str | None = None, check=None, beliefs: dict | None = None) -> None:
         """Create the directory for ``study``, or check that it holds results of the same study
         made with the same controller defaults. ``check``: called with no argument once the
-        stored manifest passed, before it is rewritten (a refusal leaves it as it was)."""
+        stored manifest passed, before it is rewritten (a refusal leaves it as it was).
+        ``beliefs``: {result key: the estimator its controller built}, kept for the report."""
         stored = None
         self._refuse_file()
         if os.path.exists(self.manifest_path):
@@ -276,6 +320,11 @@ class ResultStore:
         constants.update({spec.key: spec.constants() for spec in study.controllers})
         reach = dict((stored or {}).get("reach", {}))
         reach.update({spec.key: _reach(study, spec) for spec in study.controllers})
+        # the beliefs of the controllers it builds now replace theirs (one built without an
+        # estimator has none); those of the others stored here are kept
+        kept_beliefs = {k: v for k, v in stored_beliefs(stored).items()
+                        if k not in {spec.key for spec in study.controllers}}
+        kept_beliefs.update(beliefs or {})
         # the identities of earlier fingerprint versions this study's runs were stored under:
         # their records keep them, and are this study's (``records``)
         earlier = sorted({*(stored or {}).get("earlier_identities", ()), (stored or {}).get("identity")}
@@ -292,6 +341,8 @@ class ResultStore:
         manifest = {"format": FORMAT, "identity": study.identity, "definition": study.describe(),
                     "command": command, "defaults": defaults, "constants": constants, "reach": reach,
                     "history": history}
+        if kept_beliefs:
+            manifest["beliefs"] = kept_beliefs
         if earlier:
             manifest["earlier_identities"] = earlier
         atomic_write_text(self.manifest_path, dumps_strict(manifest, indent=2) + "\n")
