@@ -336,7 +336,8 @@ def test_robot_prediction_matches_monte_carlo(y, inputs, placement, record_prope
         g_mc, g_se = g.mean(), g.std(ddof=1) / np.sqrt(len(g))
         g_cf = expectation(d, reward)
         assert abs(g_cf - g_mc) <= N_SE * g_se + REWARD_BOUND[y][k], (k + 1, g_cf, g_mc, g_se)
-        report.append((k + 1, np.diag(rel).round(4).tolist(), round(g_cf - g_mc, 6), round(pred.lost_mass, 4)))
+        report.append((k + 1, np.diag(rel).round(4).tolist(), round(float(g_cf - g_mc), 6),
+                       round(float(pred.lost_mass), 4)))     # (plain floats: a report pytest-xdist can send)
     record_property("robot_mc_report", report)
     print(f"robot-wall from {y}, inputs {inputs}: (step, rel. var error, reward error, lost mass)", report)
 
