@@ -259,7 +259,7 @@ def _run_marked(cmd, marker, env, root, timeout):
     return res, left
 
 
-def test_a_run_timeout_records_a_hung_closed_loop_as_failed_and_the_study_goes_on(tmp_path):
+def test_a_run_timeout_records_a_hung_closed_loop_as_failed_and_the_study_goes_on(tmp_path, capsys):
     """--run-timeout: a pair computed for longer is recorded as failed (TimeoutError, naming the
     limit), its worker process is stopped, and the study finishes by itself; with --workers 1
     the pairs run in one child process, restarted after each stop (so the controller, which
@@ -299,11 +299,13 @@ def test_a_run_timeout_records_a_hung_closed_loop_as_failed_and_the_study_goes_o
                 assert two[label][r].same_result(records[label][r]), (label, r)
             elif not two[label][r].ok:
                 assert two[label][r].error == hung[1].error, (label, r)
-    # bad values, and Dask, are refused
+    # bad values are refused (here, by the CLI's main: a process each would only add its imports)
+    from nmpc_compare.cli import main
     for bad in ("0", "-1", "nan", "x"):
-        rc = subprocess.run(cmd[:5] + ["--run-timeout", bad, "--out", str(tmp_path / "b")], capture_output=True,
-                            text=True, cwd=root, timeout=60)
-        assert rc.returncode == 2 and "expected a positive number of seconds" in rc.stderr, rc.stderr
+        assert main(["run", str(path), "--run-timeout", bad, "--out", str(tmp_path / "b")]) == 2
+        err = capsys.readouterr().err
+        assert "expected a positive number of seconds" in err and len(err.strip().splitlines()) == 1, err
+    assert not os.path.exists(tmp_path / "b")
 
 
 @pytest.fixture
