@@ -309,9 +309,19 @@ def _terminate(signum, frame):
     raise _Terminated
 
 
+def _one_line_errors() -> tuple:
+    """The exceptions answered by one line and status 2. (Evaluated when one propagates: a
+    StudyError or ShadowedPackageError can only come from its module once imported, and not
+    importing them keeps ``--help`` and a mistyped argument from loading numpy and CasADi.)"""
+    found = [_UsageError]
+    for module, name in (("nmpc_compare.study.definition", "StudyError"),
+                         ("nmpc_compare.interface", "ShadowedPackageError")):
+        if module in sys.modules:
+            found.append(getattr(sys.modules[module], name))
+    return tuple(found)
+
+
 def main(argv=None) -> int:
-    from .interface import ShadowedPackageError
-    from .study import StudyError
     import signal
     import threading
     previous = args = None
@@ -325,7 +335,7 @@ def main(argv=None) -> int:
         args.argv = argv
         return {"run": _run, "report": _report, "list": _list, "bench": _bench,
                 "accuracy": _accuracy}[args.command](args)
-    except (_UsageError, StudyError, ShadowedPackageError) as exc:
+    except _one_line_errors() as exc:
         # a user's own exception behind it (a study file's), unless raised "from None"
         cause = exc.__cause__ or (None if exc.__suppress_context__ else exc.__context__)
         if cause is not None and os.environ.get(TRACEBACK_VARIABLE):

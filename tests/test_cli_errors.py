@@ -689,19 +689,24 @@ def test_output_into_a_pipe_whose_reader_left_ends_quietly():
     assert proc.returncode == 141 and err == "", (proc.returncode, err)
 
 
-def test_a_usage_error_is_answered_before_the_statistics_and_figures_are_imported():
-    # scipy.stats and matplotlib took half the time of a usage error's answer (3.1 s of which
-    # 1.8 s were theirs on a 2-core machine); a study's workers need neither
+def test_a_usage_error_is_answered_before_numpy_casadi_and_the_statistics_are_imported():
+    # their imports were the whole of a usage error's 3.1 s on a 2-core machine (0.12 s
+    # without them); a study's workers need neither the statistics nor the figures
     code = ("import sys\nfrom nmpc_compare.cli import main\n"
             "status = main(['run', 'robot-wall', '--runs', '0'])\n"
+            "heavy = ('numpy', 'casadi', 'numba', 'scipy', 'matplotlib', 'pandas')\n"
+            "print(status, sorted({m.split('.')[0] for m in sys.modules if m.split('.')[0] in heavy}))\n"
             "import nmpc_compare.study.execution, nmpc_compare.study as study\n"
-            "print(status, sorted(m for m in ('scipy.stats', 'matplotlib', 'pandas', "
+            "print(sorted(m for m in ('scipy.stats', 'matplotlib', 'pandas', "
             "'nmpc_compare.study.statistics', 'nmpc_compare.study.report') if m in sys.modules))\n"
-            "print(study.holm([0.01, 0.04]).tolist(), study.write_report.__module__)\n")
+            "import nmpc_compare\n"
+            "print(study.holm([0.01, 0.04]).tolist(), study.write_report.__module__, "
+            "nmpc_compare.GaussianMixture.__module__, nmpc_compare.kernels.__name__)\n")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert done.returncode == 0, done.stderr
-    first, second = done.stdout.splitlines()
+    first, second, third = done.stdout.splitlines()
     assert first == "2 []", done.stdout
     assert done.stderr == "nmpc-compare: error: argument --runs: expected a positive integer, got 0\n", done.stderr
+    assert second == "[]", done.stdout          # a study's modules without the statistics and report
     # and the lazily imported names are the modules' own: Holm's adjusted p-values of 0.01, 0.04
-    assert second == "[0.02, 0.04] nmpc_compare.study.report", second
+    assert third == ("[0.02, 0.04] nmpc_compare.study.report nmpc_compare.mixtures nmpc_compare.kernels"), third
