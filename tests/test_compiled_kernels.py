@@ -130,6 +130,7 @@ def test_the_fused_planar_level_kernel_is_numpys_composition_to_the_bit_and_scip
         assert np.all(np.exp(fused[b][~finite]) <= 1e-280)
 
 
+@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")   # (what the test is about)
 @pytest.mark.parametrize("d", [1, 2, 3])
 def test_kernels_are_zero_where_every_squared_distance_overflows(d):
     """At 1e160 the squared distance to every component overflows to inf: the density is 0
