@@ -226,6 +226,8 @@ class MixtureFunction:
             n_dm = 0 if dm_weights is None else np.size(dm_weights)
             if n_gm + n_dm == 0:        # also without any part (then dim is None): dim alone is no function
                 raise ValueError(_NO_COMPONENT)
+        if dim is None and (has_gm or has_dm):      # (validate=False: trusted arrays, dim from their shape)
+            dim = int(np.shape(gm_means if has_gm else dm_points)[1])
         if not has_gm:
             gm_weights, gm_means, gm_covs = np.zeros(0), np.zeros((0, dim)), np.zeros((0, dim, dim))
         if not has_dm:

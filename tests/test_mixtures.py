@@ -332,3 +332,18 @@ def test_thin_kernel_between_far_dirac_points_keeps_its_digits(s):
     halves = expectation(GaussianMixture([0.5, 0.5], [m, m], [C, C]), g)
     assert one == pytest.approx(exact, rel=1e-12)
     assert halves == pytest.approx(exact, rel=1e-12)
+
+
+def test_an_unvalidated_mixture_function_of_one_part_takes_its_dimension_from_the_arrays():
+    # MixtureFunction(validate=False) of only a GM or only a DM part failed (np.zeros((0, None)))
+    mvn = multivariate_normal
+    means, covs = np.array([[0.5, -1.0]]), np.array([[[2.0, 0.3], [0.3, 0.5]]])
+    x = np.array([[0.0, 0.0], [1.0, -1.5]])
+    gm = MixtureFunction(gm_weights=np.array([-0.7]), gm_means=means, gm_covs=covs, validate=False)
+    assert (gm.dim, gm.n_gm, gm.n_dm) == (2, 1, 0)
+    np.testing.assert_allclose(gm.evaluate_gm(x), -0.7 * mvn(means[0], covs[0]).pdf(x), rtol=1e-12)
+    dm = MixtureFunction(dm_weights=np.array([1.0, 2.0]), dm_points=x, validate=False)
+    assert (dm.dim, dm.n_gm, dm.n_dm) == (2, 0, 2)
+    belief = GaussianMixture(np.array([1.0]), means, covs)
+    # E{sum_j v_j delta(x - p_j)} under N(m, C) = sum_j v_j N(p_j; m, C)
+    np.testing.assert_allclose(expectation(belief, dm), mvn(means[0], covs[0]).pdf(x) @ [1.0, 2.0], rtol=1e-12)
