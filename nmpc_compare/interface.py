@@ -182,7 +182,7 @@ class Controller(abc.ABC):
         self.system = system
         self.reward = reward
         if isinstance(estimator, type):         # its methods exist, unbound: it would fail at reset
-            name = {cls.__name__: n for n, cls in _estimator_classes().items()}.get(estimator.__name__)
+            name = {cls: n for n, cls in _estimator_classes().items()}.get(estimator)
             raise TypeError(f"estimator must be an estimator object or a name, got the class "
                             f"{estimator.__name__}: give {estimator.__name__}(system)"
                             + (f" or the name {name!r}" if name else ""))

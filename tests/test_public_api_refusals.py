@@ -466,6 +466,14 @@ def test_an_estimator_class_instead_of_an_instance_is_refused_at_construction():
                                         r"EKFEstimator: give EKFEstimator\(system\) or the name 'ekf'"):
         make_controller("stochastic-tree", robot_wall_system(), robot_wall_reward(), horizon=1, estimator=EKFEstimator)
 
+    class OwnFilter:            # a user's class that shares the name: no hint of the built-in's name
+        def reset(self, rng): ...
+        def update(self, k, y): ...
+        def applied(self, k, u): ...
+    OwnFilter.__name__ = "EKFEstimator"
+    with pytest.raises(TypeError, match=r"got the class EKFEstimator: give EKFEstimator\(system\)$"):
+        make_controller("stochastic-tree", robot_wall_system(), robot_wall_reward(), horizon=1, estimator=OwnFilter)
+
 
 def test_an_unknown_setting_in_a_study_names_its_controller_once(tmp_path):
     (tmp_path / "s.py").write_text(
