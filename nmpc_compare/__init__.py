@@ -11,7 +11,7 @@ Public names are re-exported here; the modules hold:
 - ``estimators`` / ``kalman``: beliefs from measurements
 """
 
-import importlib
+from ._lazy import lazy_names
 
 #: Public name -> the module that holds it, imported when the name is first used: the modules
 #: bring numpy, numba, scipy and CasADi (1-2 s), which the command line need not load to answer
@@ -22,27 +22,7 @@ _PUBLIC = {**dict.fromkeys(("DiracMixture", "GaussianMixture", "MixtureFunction"
            **dict.fromkeys(("FixedGrid", "HybridTransition", "OnlinePlacement", "Prediction"), "transition"),
            **dict.fromkeys(("Controller", "Decision", "controller_names", "controller_settings", "make_controller",
                             "register_controller"), "interface")}
-
-
-def __getattr__(name: str):
-    if name in _PUBLIC:
-        value = getattr(importlib.import_module(f"{__name__}.{_PUBLIC[name]}"), name)
-    elif not name.startswith("__"):
-        try:            # a submodule used as an attribute (nmpc_compare.kernels), as before
-            value = importlib.import_module(f"{__name__}.{name}")
-        except ModuleNotFoundError as exc:
-            if exc.name != f"{__name__}.{name}":
-                raise
-            raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
-    else:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    globals()[name] = value
-    return value
-
-
-def __dir__():
-    return sorted(set(globals()) | set(_PUBLIC))
-
+__getattr__, __dir__ = lazy_names(__name__, _PUBLIC, globals(), submodules=True)   # (and submodules, as before)
 
 __all__ = [
     "DiracMixture", "GaussianMixture", "MixtureFunction", "expectation",

@@ -15,25 +15,14 @@ from .closed_loop import run_closed_loop
 from .execution import StudyOutcome, run_study
 from .loading import experiment_names, load_experiment
 from .store import ResultStore, RunRecord
+from .._lazy import lazy_names
 
 #: Imported when first used: the statistics (scipy.stats, about 1.5 s) and the report
 #: (matplotlib) are not needed to check a command line, to define a study or in its workers.
 _LAZY = {**dict.fromkeys(("ControllerStats", "PairedComparison", "StudyStatistics", "TestResult", "holm",
                           "paired_comparison", "runs_frame", "study_statistics"), "statistics"),
          **dict.fromkeys(("summary_dict", "write_report"), "report")}
-
-
-def __getattr__(name: str):
-    if name in _LAZY:
-        import importlib
-        value = getattr(importlib.import_module(f"{__name__}.{_LAZY[name]}"), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted(set(globals()) | set(_LAZY))
+__getattr__, __dir__ = lazy_names(__name__, _LAZY, globals())
 
 __all__ = [
     "Study", "ControllerSpec", "UniformBox", "GaussianInitial", "StudyError", "run_noise", "run_seed_sequence",
