@@ -344,7 +344,7 @@ def test_holm_and_register_controller_refuse_what_they_cannot_use():
         holm([-0.5, 0.5])
     with pytest.raises(ValueError, match="pvalues must have 1 dimension"):
         holm([[0.1, 0.2], [0.3, 0.4]])
-    np.testing.assert_allclose(holm([0.01, np.nan, 0.04]), [0.02, np.nan, 0.04])     # Holm by hand
+    np.testing.assert_allclose(holm([0.01, np.nan, 0.04]), [0.03, np.nan, 0.08])     # Holm by hand (m = 3)
     with pytest.raises(TypeError, match="factory must be callable"):
         register_controller("x", 5)
 

@@ -637,7 +637,38 @@ def test_the_baseline_table_shows_ties_and_says_how_its_p_values_were_computed()
     tiny = [0.02, -0.015, 0.01, -0.012, 0.004, -0.006]
     records["base"] = [run_record("base", r, [v] * 3) for r, v in enumerate(tiny)]
     text = _markdown({**_DEFINITION, "runs": 6}, study_statistics(records, "base"), [], None)
-    assert "**Normalised values unstable:** the baseline's mean reward is positive but its 95 % interval" in text
+    from scipy import stats as sps
+    ci = sps.ttest_1samp(tiny, 0.0).confidence_interval(0.95)
+    assert ("**Normalised values unstable:** the baseline's mean reward on the runs it shares with `a` "
+            f"([{ci.low:.4g}, {ci.high:.4g}] on 6) is positive but its 95 % interval there contains 0") in text
+
+
+def test_the_unstable_ratio_is_judged_on_the_runs_each_controller_shares_with_the_baseline():
+    """A review: the warning looked at the baseline's interval over all its runs, so a controller
+    that completed only the runs where the baseline's reward is near 0 had its ratio (875 %,
+    with a narrow-looking normalised interval) shown without it. Identical controllers, whose
+    ratio is 1 whatever the baseline's mean, are not flagged."""
+    from scipy import stats as sps
+    from nmpc_compare.study import study_statistics
+    from nmpc_compare.study.report import _markdown
+    base = [0.02, -0.01, 0.015, -0.012, 0.004, 0.01, 1.2, 1.1, 1.3, 0.9, 1.0, 1.25]
+    records = {"base": [run_record("base", r, [v] * 2) for r, v in enumerate(base)],
+               "few": [run_record("few", r, [v + 0.05] * 2, status="ok" if r < 6 else "failed")
+                       for r, v in enumerate(base)],
+               "same": [run_record("same", r, [v] * 2) for r, v in enumerate(base)]}
+    low = sps.ttest_1samp(base, 0.0).confidence_interval(0.95).low
+    assert low > 0                              # over all its runs the baseline's mean is clearly positive
+    paired = sps.ttest_1samp(base[:6], 0.0).confidence_interval(0.95)
+    assert paired.low < 0 < paired.high         # but not on the six runs `few` completed
+    text = _markdown({**_DEFINITION, "runs": 12}, study_statistics(records, "base"), [], None)
+    note = next(line for line in text.splitlines() if line.startswith("**Normalised values unstable:**"))
+    assert f"`few` ([{paired.low:.4g}, {paired.high:.4g}] on 6)" in note and "`same`" not in note
+    # every difference a tie: the footnote gives the p-value the table shows, 1
+    text = _markdown({**_DEFINITION, "runs": 12}, study_statistics({k: records[k] for k in ("base", "same")}, "base"),
+                     [], None)
+    assert "Normalised values unstable" not in text
+    assert _column(text, "| controller |", "p Wilcoxon (Holm)", "| `same` |") == "1 (1)"
+    assert "its p-value 1 where every paired difference is a tie (none to rank)" in text
 
 
 def test_the_report_reloads_a_study_with_the_initial_box_its_runs_were_drawn_from(tmp_path):
@@ -884,3 +915,26 @@ def test_the_policy_panels_title_wraps_instead_of_running_into_the_value_panels(
         title = value_ax.title.get_window_extent(renderer)
         assert not title.overlaps(policy_ax.title.get_window_extent(renderer))
         assert title.x0 >= 0 and title.x1 <= fig.bbox.x1         # inside the canvas (it ran out on the left)
+
+
+def test_the_report_says_why_it_has_no_trajectories_when_no_run_was_completed_by_every_controller(tmp_path):
+    """A review: with no run that every controller completed, trajectories.png and
+    step_reward.png were left out without a word."""
+    import dataclasses
+    from nmpc_compare.study import write_report
+    study = TANK.replace(experiment="tank-no-common", runs=2, steps=2)
+    out = str(tmp_path / "o")
+    run_study(study, out, workers=1, progress=False)
+    store = ResultStore(out)
+    records = store.records()
+    for label, run in (("deterministic", 0), ("stochastic-tree", 1)):     # each fails on the other's run
+        store.write(dataclasses.replace(records[label][run], status="failed", error="RuntimeError: boom"))
+    write_report(out, study=study)
+    text = open(os.path.join(out, "report.md")).read()
+    assert not os.path.exists(os.path.join(out, "trajectories.png"))
+    assert ("**trajectories.png and step_reward.png left out:** no run was completed by every controller"
+            in text)
+    store.write(records["deterministic"][0])            # run 0 completed by both again: drawn, no note
+    write_report(out, study=study)
+    text = open(os.path.join(out, "report.md")).read()
+    assert os.path.exists(os.path.join(out, "trajectories.png")) and "left out:**" not in text

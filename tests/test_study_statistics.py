@@ -15,9 +15,52 @@ def test_holm_known_example():
     # sorted 0.005*4 = 0.02, 0.01*3 = 0.03, 0.03*2 = 0.06, 0.04*1 = 0.04 -> monotone 0.06
     assert np.allclose(holm(p), [0.03, 0.06, 0.06, 0.02])
     assert np.allclose(holm([0.5, 0.9]), [1.0, 1.0])
+    # an undefined test stays NaN and counts in the family, not rejected: m = 3, by hand
+    # 0.01 * 3 = 0.03, 0.02 * 2 = 0.04 (it was left out, m = 2: 0.02, 0.02)
     out = holm([0.01, np.nan, 0.02])
-    assert np.isnan(out[1]) and np.allclose(out[[0, 2]], [0.02, 0.02])
+    assert np.isnan(out[1]) and np.allclose(out[[0, 2]], [0.03, 0.04])
+    assert np.isnan(holm([np.nan, np.nan])).all()
     assert holm([]).shape == (0,)
+
+
+def test_holm_gives_every_test_the_same_family_when_a_comparison_has_one_paired_run():
+    """A review: with one paired run, a controller's t-test is undefined (NaN) while its Wilcoxon
+    and sign tests have p = 1; the t-test family shrank to the other controller alone, whose
+    t-test p then went unadjusted while its other two tests were doubled."""
+    rng = np.random.default_rng(5)
+    base = rng.uniform(0.2, 0.3, 12)
+    good = base + 0.05 + rng.normal(0, 0.01, 12)
+    records = {"base": [run_record("base", r, [base[r]] * 2) for r in range(12)],
+               "good": [run_record("good", r, [good[r]] * 2) for r in range(12)],
+               "lone": [run_record("lone", r, [base[r] + 0.1] * 2, status="ok" if r == 0 else "failed")
+                        for r in range(12)]}
+    s = study_statistics(records, "base")
+    lone, g = s.comparison("lone"), s.comparison("good")
+    assert lone.n_pairs == 1 and math.isnan(lone.ttest.pvalue) and math.isnan(lone.ttest.pvalue_holm)
+    p_t = stats.ttest_rel(good, base).pvalue
+    p_w = stats.wilcoxon(good - base).pvalue
+    p_s = stats.binomtest(12, 12).pvalue
+    assert g.ttest.pvalue_holm == pytest.approx(min(1.0, 2 * p_t), rel=1e-12)    # a family of two
+    assert g.wilcoxon.pvalue_holm == pytest.approx(min(1.0, 2 * p_w), rel=1e-12)
+    assert g.sign.pvalue_holm == pytest.approx(min(1.0, 2 * p_s), rel=1e-12)
+
+
+def test_a_comparison_without_paired_runs_has_no_sign_statistic_and_the_baseline_no_scale():
+    base = [0.5, 0.6, 0.4]
+    records = {"base": [run_record("base", r, [x] * 2) for r, x in enumerate(base)],
+               "dead": [run_record("dead", r, [0.0] * 2, status="failed") for r in range(3)]}
+    s = study_statistics(records, "base")
+    dead = s.comparison("dead")
+    assert dead.n_pairs == 0 and math.isnan(dead.sign.statistic) and math.isnan(dead.sign.pvalue)
+    # nothing is normalised to the baseline, so it is not "100 %" either (it was 1.0)
+    assert math.isnan(s.controller("base").normalized)
+    # the baseline's mean on the runs shared with a controller, with its t-interval
+    records["half"] = [run_record("half", r, [0.7] * 2, status="ok" if r else "failed") for r in range(3)]
+    half = study_statistics(records, "base").comparison("half")
+    assert half.baseline_mean == pytest.approx(0.5)
+    ci = stats.ttest_1samp([0.6, 0.4], 0.0).confidence_interval(0.95)
+    assert half.baseline_ci95 == pytest.approx((ci.low, ci.high), rel=1e-12)
+    assert study_statistics(records, "base").controller("base").normalized == 1.0
 
 
 def test_holm_against_a_loop_implementation():

@@ -628,18 +628,22 @@ def _markdown(definition, stats: StudyStatistics, figures: list[str], command: s
     if missing:
         lines += ["", f"**{missing} (controller, run) pairs not computed yet** (re-run the same command to "
                   "complete the study)."]
-    low, high = stats.controller(base).ci95
-    if math.isfinite(low) and low <= 0.0 <= high and any(math.isfinite(p.normalized) for p in stats.comparisons):
-        lines += ["", f"**Normalised values unstable:** the baseline's mean reward is positive but its 95 % "
-                  f"interval [{low:.4g}, {high:.4g}] contains 0, so a ratio to it can take any size; "
-                  "compare the rewards, the paired tests and the win rates instead."]
+    # per comparison: each ratio divides by the baseline's mean on the runs it shares with it
+    unstable = [f"`{p.a}` ([{p.baseline_ci95[0]:.4g}, {p.baseline_ci95[1]:.4g}] on {p.n_pairs})"
+                for p in stats.comparisons if math.isfinite(p.normalized) and p.ties < p.n_pairs
+                and math.isfinite(p.baseline_ci95[0]) and p.baseline_ci95[0] <= 0.0 <= p.baseline_ci95[1]]
+    if unstable:
+        lines += ["", "**Normalised values unstable:** the baseline's mean reward on the runs it shares with "
+                  f"{', '.join(unstable)} is positive but its 95 % interval there contains 0, so a ratio to it "
+                  "can take any size; compare the rewards, the paired tests and the win rates instead."]
     methods = sorted({p.wilcoxon.method for p in stats.comparisons + stats.pairwise if p.wilcoxon.method})
     lines += ["", "win rate: share of paired runs with a strictly larger average step reward than the "
               "baseline (ties, equal within 1e-12 of the run's size, count as not winning: the larger of its two "
-              "rewards and of their mean |step reward|); d_z: "
+              "rewards and of their mean |step reward|, at least the sample's median |reward|); d_z: "
               "Cohen's effect size of the paired differences (mean / standard deviation); Wilcoxon: "
               "signed-rank test of the nonzero differences (zeros dropped), its p-value "
-              + (" / ".join(_WILCOXON_METHODS[m] for m in methods) if methods else "–")
+              + (" / ".join(_WILCOXON_METHODS[m] for m in methods) if methods
+                 else "1 where every paired difference is a tie (none to rank)")
               + "; sign test: two-sided binomial on the signs of the nonzero differences; "
               "fallbacks: share of steps where the controller used its fallback.", ""]
     lines += _compute_time_lines(stats)
@@ -885,6 +889,9 @@ def _write_report(out, study, command, workers, dest) -> StudyStatistics:
     for (name, _, _), why in zip(jobs, drawn):
         if isinstance(why, str):
             text += f"\n**{name} left out:** {why}.\n"
+    if run is None and any(r is not None for recs in records.values() for r in recs):
+        text += ("\n**trajectories.png and step_reward.png left out:** no run was completed by every "
+                 "controller (they show the first such run, all controllers side by side).\n")
     text += "\n" + "\n".join(_provenance_lines(manifest.get("history")))
     atomic_write_text(os.path.join(dest, "report.md"), text + "\n")
     return stats

@@ -12,7 +12,8 @@ the signs of the nonzero differences), win rate (share of paired runs with a str
 reward; ties count as not winning, and are counted), and the effect size Cohen's
 d_z = mean(diff) / sd(diff).
 Holm's step-down correction is applied per test across the controllers compared with the
-baseline (each test is one family of hypotheses).
+baseline (each test is one family of hypotheses, the same size for every test: a comparison
+whose test is undefined counts in it, not rejected).
 
 Between the other controllers, ``pairwise`` compares every pair (a before b in the study's
 order) the same way on the runs both completed, with Holm per test across those pairs (a
@@ -52,17 +53,19 @@ WILCOXON_EXACT_MAX = 50
 
 
 def holm(pvalues) -> np.ndarray:
-    """Holm's step-down adjusted p-values (NaN entries are left out and stay NaN)."""
+    """Holm's step-down adjusted p-values. A NaN entry (a test undefined for that comparison:
+    one paired run, say) stays NaN and counts as a hypothesis of the family that is not
+    rejected, as if its p were 1: leaving it out would shrink the family, and each test's
+    family would then have its own size."""
     p = as_float_array(pvalues, "pvalues", ndim=1, allow_empty=True, finite=False)
     if np.any((p < 0) | (p > 1)):
         raise ValueError(f"pvalues must lie in [0, 1] (NaN for a missing test), got {p[(p < 0) | (p > 1)][0]}")
     out = np.full(p.shape, np.nan)
     ok = np.flatnonzero(np.isfinite(p))
-    m = ok.size
-    if m == 0:
+    if ok.size == 0:
         return out
     order = ok[np.argsort(p[ok], kind="stable")]
-    adjusted = np.minimum(1.0, np.maximum.accumulate((m - np.arange(m)) * p[order]))
+    adjusted = np.minimum(1.0, np.maximum.accumulate((p.size - np.arange(ok.size)) * p[order]))
     out[order] = adjusted
     return out
 
@@ -122,7 +125,8 @@ class PairedComparison:
     that scale); ``ratio_ci95`` is a 95 % interval for the ratio of the two means itself, by the
     delta method (se = sd(a - R b) / (sqrt(n) mean(b)), t quantile on n - 1 degrees of freedom),
     which also carries the baseline mean's sampling error. All NaN unless mean(b) > 0, since a
-    ratio to a non-positive mean does not order controllers.
+    ratio to a non-positive mean does not order controllers. ``baseline_ci95``: the 95 %
+    t-interval of mean(b) on the paired runs (where it holds 0, the ratio can take any size).
     """
 
     a: str
@@ -142,6 +146,7 @@ class PairedComparison:
     wilcoxon: TestResult
     sign: TestResult
     ratio_ci95: tuple = (float("nan"), float("nan"))
+    baseline_ci95: tuple = (float("nan"), float("nan"))
 
     def tests(self) -> tuple:
         return (self.ttest, self.wilcoxon, self.sign)
@@ -306,7 +311,7 @@ def paired_comparison(a: str, b: str, xa, xb, scale=None) -> PairedComparison:
         sign = TestResult("sign", float(wins), float(s.pvalue))
     else:
         wilcoxon = TestResult("wilcoxon", nan, 1.0 if n else nan)
-        sign = TestResult("sign", 0.0, 1.0 if n else nan)
+        sign = TestResult("sign", 0.0 if n else nan, 1.0 if n else nan)
     mean_b = float(np.mean(xb)) if n else nan
     ci_diff = _mean_ci(diff, constant=constant)
     if mean_b > 0:
@@ -320,7 +325,8 @@ def paired_comparison(a: str, b: str, xa, xb, scale=None) -> PairedComparison:
                             ci95_difference=ci_diff, normalized=normalized, normalized_ci95=normalized_ci,
                             win_rate=wins / n if n else nan,
                             wins=wins, ties=ties, losses=losses, cohen_dz=dz,
-                            ttest=ttest, wilcoxon=wilcoxon, sign=sign, ratio_ci95=ratio_ci)
+                            ttest=ttest, wilcoxon=wilcoxon, sign=sign, ratio_ci95=ratio_ci,
+                            baseline_ci95=_mean_ci(xb))
 
 
 @dataclass(frozen=True)
@@ -479,7 +485,10 @@ def study_statistics(records: dict, baseline: str) -> StudyStatistics:
     others = [label for label in records if label != baseline]
     comps = [_paired(label, baseline, records[label], base) for label in others]
     by_label = {c.a: c.normalized for c in comps}
-    per = tuple(controller_stats(label, recs, 1.0 if base_mean > 0 else float("nan")) if label == baseline
+    # the baseline is 100 % only where something is normalised to it (each comparison divides by
+    # its mean on the runs they share, which can be <= 0 while its mean over all is not)
+    scaled = base_mean > 0 and (not comps or any(np.isfinite(c.normalized) for c in comps))
+    per = tuple(controller_stats(label, recs, 1.0 if scaled else float("nan")) if label == baseline
                 else controller_stats(label, recs, by_label[label]) for label, recs in records.items())
     pairwise = [_paired(a, b, records[a], records[b]) for i, a in enumerate(others) for b in others[i + 1:]]
     return StudyStatistics(baseline=baseline, controllers=per, comparisons=_with_holm(comps),
