@@ -1174,3 +1174,31 @@ def test_the_grid_setting_takes_numbers_for_a_scalar_state_and_its_refusals_name
             DynamicProgrammingController(scalar, reward, horizon=2, grid=bad)
     with pytest.raises(ValueError, match=r"^grid: lower must have 1 dimension\(s\).*dimension 2; got \(0.0, 7.0, 21\)\)$"):
         DynamicProgrammingController(robot, robot_wall_reward(), horizon=2, grid=(0.0, 7.0, 21))
+
+
+def test_the_default_grid_is_spaced_for_correlated_noise_across_its_diagonals():
+    """A review: spaced by sqrt(diag Q) alone, a grid aliases a correlated kernel across its
+    diagonals (correlation 0.9: grid mass 1.04-1.07, inside the 0.9-1.1 window, so no fallback,
+    values 7 % too high and some decisions changed). The default grid's values must agree with
+    a grid fine enough for the narrowest direction (0.8 of its std, 0.063), the uncorrelated
+    robot's grid stay as it was."""
+    Q = 0.04 * np.array([[1.0, 0.9], [0.9, 1.0]])
+    system = System(dynamics=lambda x, u: ca.vertcat(x[0] + u, x[1]), state_dim=2, inputs=[-0.2, 0.0, 0.2],
+                    process_noise=Q, measurement_noise=0.04 * np.eye(2), region=([-2.0, -2.0], [2.0, 2.0]))
+    reward = Reward(StageReward(MixtureFunction(gm_weights=[1.0], gm_means=[[0.5, 0.5]],
+                                                gm_covs=[np.diag([0.1, 0.1])])))
+    grid = default_grid_of(system)
+    assert grid.aliasing(Q, n_probe=500) < 1e-4          # 0.115 spaced by sqrt(diag Q)
+    fine = DynamicProgrammingController(system, reward, horizon=3, grid=FixedGrid.box([-2, -2], [2, 2], [81, 81]))
+    dp = DynamicProgrammingController(system, reward, horizon=3)
+    rng = np.random.default_rng(2)
+    for y in rng.uniform(-0.8, 0.8, size=(6, 2)):
+        belief = GaussianMixture.gaussian(y, system.measurement_noise)
+        got, mass = dp.input_values(0, belief)
+        want, _ = fine.input_values(0, belief)
+        assert np.all(np.abs(mass - 1.0) < 1e-3), mass
+        np.testing.assert_allclose(got, want, rtol=2e-3)
+    # uncorrelated noise: 1.2 std per axis as before, by hand (the robot: std 0.5 and 0.05)
+    lo, hi = SYSTEM.region
+    want = np.ceil((hi - lo) / (1.2 * np.sqrt(np.diag(SYSTEM.process_noise)))).astype(int) + 1
+    assert np.allclose(default_grid_of(SYSTEM).spacing, (hi - lo) / (want - 1))

@@ -286,7 +286,7 @@ def test_a_constant_added_to_the_record_is_a_change(tmp_path):
     study, out, store = _stored_study(tmp_path, ["deterministic", "stochastic-dp"])
     key = study.spec("stochastic-dp").key
     _edit_manifest(store, lambda m: m["constants"][key].pop("GRID_RULES"))    # made before the grid rules
-    with pytest.raises(StudyError, match=r"package constants .* 'stochastic-dp' changed .*GRID_RULES: None -> 3"):
+    with pytest.raises(StudyError, match=r"package constants .* 'stochastic-dp' changed .*GRID_RULES: None -> 4"):
         run_study(study.replace(runs=3), out, workers=1)
 
 

@@ -61,14 +61,16 @@ _FORMAT = "nmpc-compare/value-function/1"
 #: |U|^N' at most this many sequences: the whole horizon for the paper's N = 4 (81).
 FALLBACK_SEQUENCES = 20_000
 #: Version of the rules for the default grid and the grid-mass check (bump it when one of them,
-#: or DEFAULT_SPACING_STD or MAX_SPACING_STD, changes). 3: the default grid is spaced 1.2 noise
+#: or DEFAULT_SPACING_STD or MAX_SPACING_STD, changes). 4: for correlated process noise, the
+#: std per axis is narrowed by sqrt(the smallest eigenvalue of the correlation matrix)
+#: (``_spacing_std``; uncorrelated noise, the robot's included, has the grid it had). 3: the default grid is spaced 1.2 noise
 #: std per axis (before: 1.8, whose quadrature error changed 2.3 % of the robot study's DP
 #: decisions against a converged grid; docs/hybrid_densities.md), for a time-variant system at
 #: the first plan's narrowest noise, and plans meeting noise narrower than MAX_SPACING_STD
 #: allows fall back (a time-variant system's). 2: spaced
 #: for the smallest noise std over the region and the inputs (1: at the region's centre and the
 #: first input), and a step falls back on a grid mass above 2 - min_grid_mass as well.
-GRID_RULES = 3
+GRID_RULES = 4
 #: The default grid's spacing in process-noise standard deviations per axis.
 DEFAULT_SPACING_STD = 1.2
 #: For a time-variant system, a box grid spaced wider than this many process-noise std on some
@@ -106,23 +108,42 @@ def _check_start_time(k, name: str) -> int:
     return int(k)
 
 
+def _spacing_std(cov: np.ndarray) -> np.ndarray:
+    """Per axis, the std a box grid is spaced by for the noise covariances ``cov`` (..., d, d):
+    sqrt(Q_jj) times sqrt(the smallest eigenvalue of Q's correlation matrix), 1 where the axes are
+    uncorrelated. A correlated kernel is narrower across the diagonals than along the axes, and
+    spaced by sqrt(Q_jj) alone the grid aliases there (correlation 0.9: mass off by 7 %, 2 % of a
+    review's decisions changed, no fallback). Spaced c of these, every alias term
+    exp(-2 pi^2 nu' Q nu) of the Poisson sum is at most exp(-2 pi^2 |k|^2 / c^2), as for an
+    uncorrelated Q: nu' Q nu = k' C k / (c^2 lambda_min(C)) >= |k|^2 / c^2."""
+    std = np.sqrt(np.diagonal(cov, axis1=-2, axis2=-1))                          # (..., d)
+    if cov.shape[-1] == 1:
+        return std
+    corr = cov / (std[..., :, None] * std[..., None, :])
+    smallest = np.linalg.eigvalsh(corr)[..., :1]                                 # (..., 1)
+    return std * np.sqrt(np.clip(smallest, 0.0, 1.0))
+
+
 def _smallest_noise_std(system: System, points: np.ndarray, times) -> np.ndarray:
-    """The smallest process-noise std per axis over ``points`` (P, d), every input and ``times`` (d,)."""
+    """The smallest process-noise spacing std per axis (``_spacing_std``: the std, narrowed for
+    correlated noise) over ``points`` (P, d), every input and ``times`` (d,)."""
     if system.has_constant_noise:
-        return np.sqrt(np.diag(system.process_noise))
+        return _spacing_std(system.process_noise)
     d = system.state_dim
     points = points[::max(1, -(-points.shape[0] // 4096))]          # at most 4096 of them
     smallest = np.full(d, np.inf)
     for t in times:
         q = system.process_cov(points[:, None, :], system.inputs[None, :, :], t)     # (P, |U|, d, d)
-        smallest = np.minimum(smallest, np.min(np.diagonal(q, axis1=-2, axis2=-1).reshape(-1, d), axis=0))
-    return np.sqrt(smallest)
+        smallest = np.minimum(smallest, np.min(_spacing_std(q).reshape(-1, d), axis=0))
+    return smallest
 
 
 def default_grid(system: System, spacing_std: float = DEFAULT_SPACING_STD, horizon: int = 1) -> FixedGrid:
     """A box grid over ``system.region`` whose spacing is ``spacing_std`` process-noise std per axis
     (for noise that varies with x, u or k, the smallest std over the region, the inputs and, for
-    a time-variant system, the times 0 … ``horizon`` - 2 where the first plan integrates against it).
+    a time-variant system, the times 0 … ``horizon`` - 2 where the first plan integrates against it;
+    for correlated noise, each std times sqrt(the smallest eigenvalue of its correlation matrix),
+    ``_spacing_std``: at correlation 0.9 about 3.2x finer per axis).
 
     At 1.2 standard deviations the aliasing error sum_i omega_i N(mu_i; m, Q) - 1 stays below
     2 exp(-2 pi^2 / 1.2^2) ≈ 2e-6 per axis (Poisson summation), and on the robot study the
