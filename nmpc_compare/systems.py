@@ -27,22 +27,42 @@ from ._validation import as_float_array, check_spd, check_time_step
 __all__ = ["System"]
 
 
-def _arity(fn) -> int:
+def _arity(fn) -> int | None:
+    """How many of (x, u, k) a user's callable takes: its positional parameters, or a
+    casadi.Function's inputs; None where its signature does not say (``*args``: a decorator
+    without functools.wraps, say; a builtin)."""
+    if isinstance(fn, ca.Function):
+        return fn.n_in()
     try:
         params = inspect.signature(fn).parameters.values()
     except (TypeError, ValueError):
-        return 3
+        return None
+    if any(p.kind == p.VAR_POSITIONAL for p in params):
+        return None
     return sum(p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD) for p in params)
 
 
 def _call_sym(fn, *args):
-    """Call a user's symbolic callable with as many of (x, u, k) as it takes, CasADi's notice
-    about numpy functions on symbols silenced: numpy.sin and the like give the CasADi
-    expression, which is what a model is written with."""
+    """Call a user's symbolic callable with as many of (x, u, k) as it takes (all of them, then
+    one fewer, where its signature does not say), CasADi's notice about numpy functions on
+    symbols silenced: numpy.sin and the like give the CasADi expression, which is what a model
+    is written with."""
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=r"\s*casadi: a numpy function was called on a casadi value",
                                 category=FutureWarning)
-        return fn(*args[: _arity(fn)])
+        n = _arity(fn)
+        if n is not None:
+            return fn(*args[:n])
+        try:
+            return fn(*args)
+        except TypeError as first:
+            try:
+                return fn(*args[:-1])
+            except TypeError as second:
+                raise TypeError(f"its parameters could not be read from its signature (*args), and it failed "
+                                f"with {len(args)} arguments ({first}) and with {len(args) - 1} ({second}); give "
+                                f"a function of named parameters (functools.wraps keeps a decorated "
+                                f"function's)") from second
 
 
 def first_not_finite(system, points: np.ndarray, k: int, checks) -> tuple | None:
@@ -359,9 +379,13 @@ class System:
                 verb = "depends" if len(on_k) == 1 else "depend"
                 who = on_k[0] if len(on_k) == 1 else ", ".join(on_k[:-1]) + " and " + on_k[-1]
                 raise ValueError(f"{who} {verb} on k; pass time_variant=True")
+        unused = [c for c in range(m) if not ca.depends_on(a_expr, u[c])
+                  and (q_expr is None or not ca.depends_on(q_expr, u[c]))]
+        if m == 1 and unused:         # the inputs would change nothing but an input reward
+            raise ValueError("dynamics: the input u affects neither the dynamics nor the process noise, so no "
+                             "input could change the state; write the dynamics as a function of (x, u) (or "
+                             "(x, u, k)) that uses u")
         if m > 1:      # a component that changes nothing: most likely U given transposed, (m, |U|)
-            unused = [c for c in range(m) if not ca.depends_on(a_expr, u[c])
-                      and (q_expr is None or not ca.depends_on(q_expr, u[c]))]
             if unused:
                 hint = (f" (with {m} components and {inputs.shape[0]} members, was it given transposed?)"
                         if m > inputs.shape[0] else "")

@@ -215,3 +215,46 @@ def test_a_spread_that_leaves_the_models_domain_is_named_far_from_the_origin_too
             FloatingPointError, match=r"1 standard deviation\(s\) from the belief's mean .*: the belief's spread "
                                       r"reaches where the model is not defined$"):
         ctrl.step(0, np.array([x0 + 0.05 * s]))
+
+
+def _wrapped(f):
+    """A decorator without functools.wraps: the wrapper's signature is (*args, **kwargs)."""
+    def wrapper(*args, **kwargs):
+        return f(*args, **kwargs)
+    return wrapper
+
+
+def test_a_casadi_function_or_a_wrapped_model_is_called_with_its_own_arguments():
+    """A user trial: a casadi.Function (signature (*args, **kwargs)) was called with no
+    arguments, and so was a model wrapped by a decorator without functools.wraps."""
+    x, u, k = ca.SX.sym("x", 2), ca.SX.sym("u"), ca.SX.sym("k")
+    plain = System(dynamics=pendulum(np.sin), state_dim=2, inputs=[-4.0, 0.0, 4.0], **NOISE)
+    want = [1.0 + 0.05, 0.5 + 0.1 * (-9.81 * math.sin(1.0) + 4.0)]
+    as_function = ca.Function("f", [x, u], [ca.vertcat(*pendulum(ca.sin)(x, u))])
+    for dynamics in (as_function, _wrapped(pendulum(np.sin))):
+        s = System(dynamics=dynamics, state_dim=2, inputs=[-4.0, 0.0, 4.0], **NOISE)
+        assert np.allclose(s.mean_next([1.0, 0.5], [4.0]), want, rtol=0, atol=1e-14)
+        assert np.array_equal(s.mean_next([1.0, 0.5], [4.0]), plain.mean_next([1.0, 0.5], [4.0]))
+    # with k: three arguments, time-variant
+    drift = _wrapped(lambda x, u, k: [x[0] + 0.1 * k, x[1] + u])
+    s = System(dynamics=drift, state_dim=2, inputs=[-1.0, 1.0], time_variant=True, **NOISE)
+    assert np.allclose(s.mean_next([1.0, 0.5], [1.0], 3), [1.3, 1.5], rtol=0, atol=1e-14)
+    tv = ca.Function("g", [x, u, k], [ca.vertcat(x[0] + 0.1 * k, x[1] + u)])
+    s = System(dynamics=tv, state_dim=2, inputs=[-1.0, 1.0], time_variant=True, **NOISE)
+    assert np.allclose(s.mean_next([1.0, 0.5], [1.0], 3), [1.3, 1.5], rtol=0, atol=1e-14)
+    # a wrapped model that fails either way: one line naming dynamics and both attempts
+    with pytest.raises(ValueError, match=r"^dynamics could not be evaluated .*its parameters could not be read "
+                                         r"from its signature .*with 3 arguments .* and with 2"):
+        System(dynamics=_wrapped(lambda a, b, c, d: a), state_dim=2, inputs=[-1.0, 1.0], **NOISE)
+
+
+@pytest.mark.parametrize("dynamics", [lambda x: 0.9 * x, lambda x, u: 0.9 * x])
+def test_dynamics_the_input_does_not_enter_is_refused(dynamics):
+    """A user trial: a model without u was accepted, and every input predicted the same state."""
+    with pytest.raises(ValueError, match=r"^dynamics: the input u affects neither the dynamics nor the process "
+                                         r"noise"):
+        System(dynamics=dynamics, state_dim=2, inputs=[-1.0, 0.0, 1.0], **NOISE)
+    # an input that sets only the noise (a sensing or actuation mode) is a model
+    s = System(dynamics=lambda x, u: 0.9 * x, state_dim=2, inputs=[0.0, 1.0],
+               process_noise=lambda x, u: (0.01 + 0.1 * u) * np.eye(2), measurement_noise=0.01 * np.eye(2))
+    assert np.allclose(s.process_cov(np.zeros(2), np.array([1.0])), 0.11 * np.eye(2))
