@@ -86,9 +86,11 @@ def check_spd(covs: np.ndarray, name: str, *, rtol: float = 1e-9) -> None:
     """
     if covs.ndim < 2 or covs.shape[-1] != covs.shape[-2]:
         raise ValueError(f"{name} must be square matrices (..., d, d), got shape {covs.shape}")
+    # relative to each matrix's own size only: an absolute slack (1e-15 until a review) let a
+    # covariance in SI units (1e-14) be 9 % asymmetric, and the kernels read one triangle
     scale = np.maximum(np.abs(covs).max(axis=(-1, -2), keepdims=True), 1e-300)
     gap = np.abs(covs - np.swapaxes(covs, -1, -2))
-    symmetric = np.all(gap <= rtol * scale + 1e-15, axis=(-1, -2))
+    symmetric = np.all(gap <= rtol * scale, axis=(-1, -2))
     if not np.all(symmetric):
         if covs.ndim == 2:
             raise ValueError(f"{name} must be symmetric (largest |C - C^T| {gap.max():.3g})")

@@ -117,6 +117,18 @@ def test_non_spd_covariances_are_refused_everywhere(cov, match):
         FixedGrid.box([0.0, 0.0], [10.0, 10.0], [21, 21]).aliasing(cov)
 
 
+def test_symmetry_is_judged_relative_to_the_covariances_own_size():
+    """A review: an absolute slack of 1e-15 let a covariance in SI units be 9 % asymmetric,
+    [[1e-16, 9e-16], [0, 1e-14]], and the kernels, which read the lower triangle, took its
+    intended correlation 0.9 for 0. Rounding relative to its size is still accepted."""
+    with pytest.raises(ValueError, match=r"^cov must be symmetric \(largest \|C - C\^T\| 9e-16\)$"):
+        GaussianMixture.gaussian([0.0, 0.0], [[1e-16, 9e-16], [0.0, 1e-14]])
+    si = 1e-14 * np.array([[1.0, 0.3], [0.3, 2.0]])
+    si[0, 1] *= 1.0 + 1e-12                         # a product's rounding, relative 1e-12
+    g = GaussianMixture.gaussian([0.0, 0.0], si)
+    assert g.covs[0, 1, 0] == pytest.approx(0.3e-14, rel=1e-15)
+
+
 def test_a_bad_covariance_among_several_is_named_by_its_index_and_eigenvalue():
     bad = np.array([[1.0, 0.0], [0.0, -0.25]])
     with pytest.raises(ValueError) as err:
