@@ -400,11 +400,17 @@ def test_the_accuracy_check_scores_the_plans_of_the_time_it_is_given():
 
 def test_the_trajectory_figure_of_a_time_variant_reward_draws_the_state_it_rewards_most(tmp_path, monkeypatch):
     """The report's trajectories.png of a tracking study has the reference as a dashed line
-    (to the grid's spacing); a study with a plain reward has none."""
+    (where it is, not to a grid's spacing: a user trial saw it move in steps of 0.1); a study
+    with a plain reward has none."""
     from nmpc_compare.study import figures, write_report
     from nmpc_compare.study.figures import reward_peaks, trajectories_figure
     peaks = reward_peaks(tracking(), 8, [-1.0], [4.0])
-    np.testing.assert_allclose(peaks[:, 0], [reference(k) for k in range(8)], atol=5.0 / 160 / 2 + 1e-12)
+    np.testing.assert_allclose(peaks[:, 0], [reference(k) for k in range(8)], atol=1e-5)
+    # a 2-D reference between the grid's points (spacing 0.0625 and 0.025): found where it is
+    moving = TimeVariantReward(lambda k: StageReward(MixtureFunction(
+        gm_weights=[1.0], gm_means=[[0.53 * k + 0.011, 0.2 - 0.013 * k]], gm_covs=[[[0.3, 0.05], [0.05, 0.1]]])))
+    want = [[0.53 * k + 0.011, 0.2 - 0.013 * k] for k in range(6)]
+    np.testing.assert_allclose(reward_peaks(moving, 6, [-1.0, -1.0], [4.0, 1.0]), want, atol=1e-4)
     assert reward_peaks(Reward(peak(0.0)), 8, [-1.0], [4.0]) is None
     out = tmp_path / "tv"
     run_study(tv_study(), out, workers=1, progress=False)

@@ -302,16 +302,29 @@ def reward_figure(study, definition, records=None, run=None):
 
 
 def reward_peaks(reward, steps: int, lo, hi, n: int | None = None) -> np.ndarray | None:
-    """(T, d): the state of largest g_k^x at each step k = 0 … T-1 over a grid of the box
-    [lo, hi] (161 points for d = 1, 81 per axis for d = 2), for a time-variant reward of one or
-    two state dimensions; else None."""
+    """(T, d): the state of largest g_k^x in the box [lo, hi] at each step k = 0 … T-1, for a
+    time-variant reward of one or two state dimensions (else None): the best of a grid (161
+    points for d = 1, 81 per axis for d = 2), polished by a bounded local search from there, so
+    that the reference is drawn where it is, not on the grid's points."""
     d = reward.dim
     if not reward.time_variant or d > 2:
         return None
     n = n or (161 if d == 1 else 81)
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
     axes = [np.linspace(lo[i], hi[i], n) for i in range(d)]
     pts = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, d)
-    return np.stack([pts[int(np.argmax(reward.stage_at(k).state.evaluate_gm(pts)))] for k in range(steps)])
+    return np.stack([_polished_peak(reward.stage_at(k).state, pts, lo, hi) for k in range(steps)])
+
+
+def _polished_peak(g, pts: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """The grid point of ``pts`` where g's GM part is largest, moved to the local maximum near
+    it in [lo, hi] (L-BFGS-B; kept on the grid point where the search ends no higher)."""
+    from scipy.optimize import minimize
+    values = g.evaluate_gm(pts)
+    i = int(np.argmax(values))
+    found = minimize(lambda x: -float(g.evaluate_gm(x[None])[0]), pts[i], method="L-BFGS-B",
+                     bounds=list(zip(lo, hi)))
+    return found.x if np.all(np.isfinite(found.x)) and -found.fun > values[i] else pts[i]
 
 
 def _time_variant_reward(ax, reward, steps: int, lo: float, hi: float, name: str) -> None:
