@@ -1198,6 +1198,13 @@ def test_the_default_grid_is_spaced_for_correlated_noise_across_its_diagonals():
         want, _ = fine.input_values(0, belief)
         assert np.all(np.abs(mass - 1.0) < 1e-3), mass
         np.testing.assert_allclose(got, want, rtol=2e-3)
+    # too many points: the refusal says why the grid is that fine
+    wide = System(dynamics=lambda x, u: ca.vertcat(x[0] + u, x[1]), state_dim=2, inputs=[-0.2, 0.0, 0.2],
+                  process_noise=0.04 * np.array([[1.0, 0.999], [0.999, 1.0]]), measurement_noise=0.04 * np.eye(2),
+                  region=([-20.0, -20.0], [20.0, 20.0]))
+    with pytest.raises(ValueError, match=r"spaced 1.2 process-noise std per axis \(narrowed for its correlated "
+                                         r"noise\), would have \[5272, 5272\]"):
+        default_grid_of(wide)
     # uncorrelated noise: 1.2 std per axis as before, by hand (the robot: std 0.5 and 0.05)
     lo, hi = SYSTEM.region
     want = np.ceil((hi - lo) / (1.2 * np.sqrt(np.diag(SYSTEM.process_noise)))).astype(int) + 1

@@ -170,8 +170,10 @@ def default_grid(system: System, spacing_std: float = DEFAULT_SPACING_STD, horiz
     counts = np.ceil((hi - lo) / (spacing_std * std)).astype(int) + 1
     total = math.prod(int(n) for n in counts)                 # Python ints: no int64 overflow
     if total > MAX_GRID_POINTS:
+        narrowed = system.has_constant_noise and bool(np.any(std < (1 - 1e-12) * np.sqrt(np.diag(system.process_noise))))
         raise ValueError(f"grid: the default grid over the system's region, spaced {spacing_std} process-noise "
-                         f"std per axis, would have {counts.tolist()} = {total:.3g} points, more than "
+                         f"std per axis{' (narrowed for its correlated noise)' if narrowed else ''}, would have "
+                         f"{counts.tolist()} = {total:.3g} points, more than "
                          f"MAX_GRID_POINTS = {MAX_GRID_POINTS:.0e}; pass grid=FixedGrid.box(lower, upper, counts) "
                          f"or give the system a smaller region")
     return FixedGrid.box(lo, hi, counts)
