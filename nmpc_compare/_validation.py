@@ -31,6 +31,8 @@ def as_float_array(value, name: str, *, ndim: int | None = None, shape: tuple | 
     """
     if isinstance(value, (str, bytes)) or value is None:
         raise TypeError(f"{name} must be an array of numbers, got {type(value).__name__}")
+    if isinstance(value, (np.ndarray, np.generic)) and value.dtype.kind == "c":     # numpy would drop the imaginary part
+        raise TypeError(f"{name} must be an array of real numbers, got complex ones ({value.dtype})")
     try:
         arr = np.asarray(value, dtype=float)
     except (TypeError, ValueError) as exc:

@@ -209,6 +209,7 @@ class Controller(abc.ABC):
         self._reset()
         self._reset_called = True
         self._last_step = None               # the k of the run's last step
+        self._failed_step = None             # the k of a step that raised after its filter's update
 
     def _reset(self) -> None:
         """Per-run state of a subclass (none by default)."""
@@ -223,6 +224,11 @@ class Controller(abc.ABC):
             raise RuntimeError(f"{self.name}: call reset(rng) before the first step")
         k = check_time_step(k)
         last = getattr(self, "_last_step", None)
+        failed = getattr(self, "_failed_step", None)
+        if failed is not None:
+            raise RuntimeError(f"{self.name}: step({failed}) raised after its estimator "
+                               f"({type(self.estimator).__name__}) had filtered y_{failed}, so the run cannot "
+                               f"go on from it; call reset(rng) to start a new run")
         if last is not None and k != last + 1 and getattr(self.estimator, "sequential", False):
             raise ValueError(f"{self.name}: step({k}) out of order: its estimator "
                              f"({type(self.estimator).__name__}) filters from step to step, and after "
@@ -236,14 +242,28 @@ class Controller(abc.ABC):
             offline = time.perf_counter() - t_off
         t0 = time.perf_counter()
         c0 = time.thread_time()                # (0.6 µs a call, in the wall time's span: CPU <= wall)
+        sequential = getattr(self.estimator, "sequential", False)
         try:
             belief = self.estimator.update(int(k), y)
-            choice = self._decide(int(k), belief)
         except SystemError as exc:
             interrupt = _interrupt_in(exc)
             if interrupt is not None:    # Ctrl-C inside a C extension's call (CasADi's DM.__array__)
                 raise interrupt from None
             raise
+        try:
+            choice = self._decide(int(k), belief)
+            decision = self._decision(k, choice, belief, t0, c0, offline)
+        except BaseException as exc:
+            if sequential:       # the filter holds y_k and waits for u_k: a retry would filter twice
+                self._failed_step = int(k)
+            interrupt = _interrupt_in(exc) if isinstance(exc, SystemError) else None
+            if interrupt is not None:
+                raise interrupt from None
+            raise
+        return decision
+
+    def _decision(self, k: int, choice, belief, t0: float, c0: float, offline: float) -> Decision:
+        """The Decision of ``choice`` at step k, checked, with the input told to the estimator."""
         if not isinstance(choice, Choice):
             raise TypeError(f"{self.name}: _decide must return a Choice, got {type(choice).__name__} at step {k}")
         v = choice.predicted_value

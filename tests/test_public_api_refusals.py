@@ -506,3 +506,39 @@ def test_the_traceback_of_a_time_variant_rewards_failing_stage_can_be_shown(tmp_
     shown = subprocess.run([sys.executable, "-m", "nmpc_compare.cli", "run", "s.py", "--out", str(tmp_path / "out")],
                            capture_output=True, text=True, cwd=tmp_path, timeout=300, env=env)
     assert shown.returncode == 2 and "Traceback" in shown.stderr and "TABLE[k]" in shown.stderr
+
+
+def test_complex_numbers_are_refused_where_real_ones_belong():
+    """A review: numpy casts a complex array to float with a warning and drops the imaginary
+    part, so a complex measurement was filtered as its real part."""
+    ctrl = make_controller("deterministic", robot_wall_system(), robot_wall_reward(), horizon=2)
+    ctrl.reset(0)
+    with pytest.raises(TypeError, match=r"^measurement must be an array of real numbers, got complex ones"):
+        ctrl.step(0, np.array([2.0 + 1.0j, 0.1]))
+    with pytest.raises(TypeError, match=r"^cov must be an array of real numbers, got complex ones"):
+        GaussianMixture.gaussian([0.0], np.array([[1.0 + 0j]]))
+    assert ctrl.step(0, np.array([2.0, 0.1])).input_index in range(3)        # the real one is fine
+
+
+@pytest.mark.filterwarnings("ignore:invalid value encountered in sqrt:RuntimeWarning")
+@pytest.mark.parametrize("estimator, retried", [("ekf", RuntimeError), ("measurement", FloatingPointError)])
+def test_a_step_that_raised_after_the_filters_update_says_the_run_cannot_go_on(estimator, retried):
+    """A review: after a step raised inside its search, the EKF held y_0 and waited for u_0; the
+    next step(0) or step(1) said "update(0) out of order ... (expected k = 0)". A memoryless
+    belief can be asked again (and fails again, for the same reason)."""
+    system = System(dynamics=lambda x, u: ca.sqrt(x) + u, state_dim=1, inputs=[-1.0, 0.0, 1.0],
+                    process_noise=[[0.01]], measurement_noise=[[0.01]])
+    reward = Reward(MixtureFunction(gm_weights=[1.0], gm_means=[[0.2]], gm_covs=[[[0.3]]]))
+    ctrl = make_controller("deterministic", system, reward, horizon=2, estimator=estimator)
+    ctrl.reset(0)
+    with pytest.raises(FloatingPointError, match="not finite"):          # sqrt(0.5) - 1 < 0 on a branch
+        ctrl.step(0, np.array([0.5]))
+    for k in (0, 1):
+        with pytest.raises(retried) as info:
+            ctrl.step(k, np.array([0.5]))
+        if retried is RuntimeError:
+            assert str(info.value) == ("deterministic: step(0) raised after its estimator (EKFEstimator) had "
+                                       "filtered y_0, so the run cannot go on from it; call reset(rng) to start "
+                                       "a new run")
+    ctrl.reset(0)
+    assert ctrl.step(0, np.array([3.0])).input_index in range(3)
