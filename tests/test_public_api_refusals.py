@@ -418,10 +418,11 @@ def test_a_model_that_sends_a_state_to_infinity_is_named_not_scored_as_reward_0(
         ctrl.step(0, np.array([0.0]))
 
 
-@pytest.mark.parametrize("name", ["deterministic", "particle"])
+@pytest.mark.parametrize("name", ["deterministic", "particle", "stochastic-tree"])
 def test_a_model_that_overflows_on_one_branch_of_the_horizon_is_refused(name):
     """exp(40 x) overflows only two steps on, and only on the branches through u = +1: the
-    reward 0 there made u = -1 look best without a word."""
+    reward 0 there made u = -1 look best without a word (the tree search chose u = +1, whose
+    overflowing branches scored the penalty's 0, until a review)."""
     system = System(dynamics=lambda x, u, k: ca.exp(40 * x) - 1 + u, state_dim=1, process_noise=[[1e-4]],
                     measurement_noise=[[1e-4]], inputs=[[-1.0], [1.0]])
     reward = Reward(MixtureFunction(gm_weights=[-1.0], gm_means=[[0.0]], gm_covs=[[[1.0]]]))   # a penalty

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from .._validation import check_belief as _check_belief
-from ..interface import Choice, Controller, register_controller
+from ..interface import Choice, Controller, nan_where_not_finite, register_controller
 from ..mixtures import GaussianMixture
 from ..transition import OnlinePlacement, check_rule, predict_online
 
@@ -65,7 +65,9 @@ class StochasticTreeSearch(Controller):
         return 8 * L * (2 * L + 2 + 2 * d + 2 * d * d)
 
     def sequence_values(self, k: int, belief: GaussianMixture) -> np.ndarray:
-        """Closed-form expected total reward of every sequence in U^N, as (|U|,)*N."""
+        """Closed-form expected total reward of every sequence in U^N, as (|U|,)*N: NaN for a
+        sequence along which a predicted density is not finite (the model overflowed there: its
+        reward would integrate to 0 and be scored so), which the step then refuses."""
         nu = self.system.n_inputs
         _check_belief(belief, self.system.state_dim)
         w, m, c = belief.weights[None], belief.means[None], belief.covs[None]
@@ -78,6 +80,8 @@ class StochasticTreeSearch(Controller):
             value = (value[:, None] + reward.stage(n).input_values(nu)[None, :]).reshape(-1)
             g = reward.stage(n + 1).state if n + 1 < self.horizon else reward.terminal
             value = value + g.expect_under_gm(w, m, c)
+            value = nan_where_not_finite(value, m.reshape(m.shape[0], -1))    # a node's means (B, L*d)
+            value = nan_where_not_finite(value, c.reshape(c.shape[0], -1))    # and covariances
         return value.reshape((nu,) * self.horizon)
 
     def _decide(self, k, belief) -> Choice:
