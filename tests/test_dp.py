@@ -807,16 +807,18 @@ def test_a_grid_too_coarse_for_a_belief_falls_back_and_says_so():
     system = _state_noise_system()
     w, m, c = [1.0], [[1.0, 0.0]], [np.eye(2)]
     reward = Reward(MixtureFunction(gm_weights=w, gm_means=m, gm_covs=c))
-    lo, hi, h = -3.0, 3.0, 0.6
-    coarse = FixedGrid.box([lo, lo], [hi, hi], [11, 11])                 # spacing 0.6: 4.2 std at u = 0
-    axis = np.linspace(lo, hi, 11)
+    lo, hi, h = -3.0, 3.0, 6.0 / 17
+    # spacing 0.353: 2.496 std of the narrowest noise (x0 = 0, u = 0), the coarsest accepted
+    coarse = FixedGrid.box([lo, lo], [hi, hi], [18, 18])
+    assert h / np.sqrt(0.02) == pytest.approx(2.496, abs=1e-3)
+    axis = np.linspace(lo, hi, 18)
     by_hand = _dp_by_hand(_state_noise_a, _state_noise_q, system.inputs, [(w, m, c, np.zeros(5))] * 3,
                           (w, m, c), [axis, axis], 3)
     tree = StochasticTreeSearch(system, reward, horizon=3)
     R = system.measurement_noise
     ys = np.random.default_rng(5).uniform([-1.0, -1.0], [2.0, 1.0], size=(40, 2))
     kinds, reasons = set(), set()
-    for min_mass in (0.9, 0.6):           # the default, and one loose enough for some steps to pass
+    for min_mass in (0.99, 0.6):          # one strict enough for this grid to fail, one loose enough to pass
         dp = DynamicProgrammingController(system, reward, horizon=3, grid=coarse, min_grid_mass=min_mass)
         for y in ys:
             values, masses, (alpha, pm, pc) = by_hand(y, R)
@@ -848,7 +850,32 @@ def test_a_grid_too_coarse_for_a_belief_falls_back_and_says_so():
     assert reasons and all("too coarse here" in r for r in reasons), reasons
     assert not any(r.startswith("belief off the DP grid") for r in reasons)
     # the check met both of its sides, and steps that pass it
-    assert {(0.9, True, False), (0.9, False, True), (0.9, True, True), (0.6, False, False)} <= kinds, kinds
+    assert {(0.99, True, False), (0.99, False, True), (0.99, True, True), (0.6, False, False)} <= kinds, kinds
+
+
+def test_a_time_invariant_grid_coarser_than_max_spacing_std_is_refused(tmp_path):
+    """A review's robot DP spaced 2.6 noise std fell back on 2 of 800 steps, while 25 % of its
+    first inputs differed from a grid spaced 0.5 std: the mass check integrates a constant and
+    its aliasing averages out over a prediction's components, the value functions' does not.
+    The robot's grid spaced 2.5 std per axis of Q (by hand) is made, one point fewer on the
+    distance axis (2.6 std there) is refused, as is a saved value function of that grid."""
+    system, reward = robot_wall_system(), robot_wall_reward()
+    std = np.sqrt(np.diag(system.process_noise))
+    lo, hi = (np.asarray(b, float) for b in system.region)
+    fine = np.ceil((hi - lo) / (2.5 * std)).astype(int) + 1                  # spaced <= 2.5 std
+    assert np.all((hi - lo) / (fine - 1) / std <= 2.5)
+    DynamicProgrammingController(system, reward, horizon=2, grid=FixedGrid.box(lo, hi, fine))
+    counts = fine - [1, 0]
+    ratio = (hi[0] - lo[0]) / (counts[0] - 1) / std[0]
+    assert ratio > 2.5
+    with pytest.raises(ValueError, match=rf"^grid: the DP grid is too coarse for the process noise: its spacing "
+                                         rf"on axis 0 is {ratio:.3g} noise std \(at most MAX_SPACING_STD = 2.5\)"):
+        DynamicProgrammingController(system, reward, horizon=2, grid=FixedGrid.box(lo, hi, counts))
+    # a value function of a too coarse grid, saved by a version that accepted it
+    coarse = build_value_function(system, reward, 2, FixedGrid.box(lo, hi, counts))
+    coarse.save(tmp_path / "coarse.npz")
+    with pytest.raises(ValueError, match=r"^grid: the DP grid is too coarse for the process noise"):
+        DynamicProgrammingController(system, reward, horizon=2, value_function=tmp_path / "coarse.npz")
 
 
 def test_stage_dependent_rewards_with_state_dependent_noise_match_the_dp_written_out():
@@ -1012,10 +1039,11 @@ def test_a_dp_too_costly_for_state_dependent_noise_is_refused_before_it_is_built
                                          r"\|U\| x L x G = 5 x 5\^3 x \d+ = .* Gaussian kernels \(about \d+ s\), more "
                                          r"than MAX_ONLINE_KERNELS = 1e\+08 pairwise kernels' worth; pass a coarser grid="):
         DynamicProgrammingController(system, reward, horizon=2)
-    # 40^3 points: the online step passes (4e7), the build does not: 2 x 5 x 64000^2 = 4.1e10
-    box = ([-1.0, -1.0, -1.0], [4.0, 3.0, 1.5], [40] * 3)
+    # 60 x 50 x 40 points (spaced 1.8-2.3 noise std): the online step passes (7.5e7), the build
+    # does not: 2 x 5 x 120000^2 = 1.4e11
+    box = ([-1.0, -1.0, -1.0], [4.0, 3.0, 1.5], [60, 50, 40])
     with pytest.raises(ValueError, match=r"^grid: .* the DP build evaluates \(N - 2\) x \|U\| x G x G = "
-                                         r"2 x 5 x 64000 x 64000 = 4.1e\+10 .* MAX_BUILD_KERNELS"):
+                                         r"2 x 5 x 120000 x 120000 = 1.4e\+11 .* MAX_BUILD_KERNELS"):
         DynamicProgrammingController(system, reward, horizon=4, grid=box)
     assert not built
     # what the counts say: fewer points per axis shrink L
@@ -1027,9 +1055,9 @@ def test_a_dp_too_costly_for_state_dependent_noise_is_refused_before_it_is_built
     diagonal = _unicycle()
     online, build = dp_module.dp_kernel_counts(diagonal, FixedGrid.box(*box), 4, 5)
     W = online // (5 * 125)
-    assert online == 5 * 125 * W and build == 2 * 5 * 64000 * W and W < 64000 / 4
+    assert online == 5 * 125 * W and build == 2 * 5 * 120000 * W and W < 120000 / 4
     monkeypatch.setattr(dp_module, "MAX_BUILD_KERNELS", build * dp_module.WINDOWED_COST / 2)
-    with pytest.raises(ValueError, match=rf"\(N - 2\) x \|U\| x G x W = 2 x 5 x 64000 x {W} = .* grid points in "
+    with pytest.raises(ValueError, match=rf"\(N - 2\) x \|U\| x G x W = 2 x 5 x 120000 x {W} = .* grid points in "
                                          rf"kernel windows \(W = {W} on average"):
         DynamicProgrammingController(diagonal, reward, horizon=4, grid=box)
     monkeypatch.setattr(dp_module, "MAX_BUILD_KERNELS", build * dp_module.WINDOWED_COST * 2)   # now within it
@@ -1167,8 +1195,8 @@ def test_the_grid_setting_takes_numbers_for_a_scalar_state_and_its_refusals_name
     dp = DynamicProgrammingController(scalar, reward, horizon=2, grid=(0.0, 6.0, 50))
     np.testing.assert_array_equal(dp.grid.points[:, 0], np.linspace(0.0, 6.0, 50))
     robot = robot_wall_system()
-    one_count = DynamicProgrammingController(robot, robot_wall_reward(), horizon=2, grid=([0.0, -1.5], [7.0, 1.5], 11))
-    assert [a.size for a in one_count.grid.axes] == [11, 11]
+    one_count = DynamicProgrammingController(robot, robot_wall_reward(), horizon=2, grid=([0.0, -1.5], [7.0, 1.5], 30))
+    assert [a.size for a in one_count.grid.axes] == [30, 30]
     for bad, said in (((6.0, 0.0, 50), "upper must exceed lower"), (([0.0], [6.0], [0]), "counts must be 1 positive")):
         with pytest.raises(ValueError, match=rf"^grid: {said}.* e\.g\. \(0\.0, 6\.0, 50\) for this state of dimension 1"):
             DynamicProgrammingController(scalar, reward, horizon=2, grid=bad)

@@ -83,14 +83,14 @@ def test_dp_falls_back_exactly_when_the_grid_mass_is_off_one_from_either_side():
     """Guards against the DP's grid-mass check losing its upper bound (a grid too coarse for the
     noise over-counts a prediction centred on a node: mass above 2 - min_grid_mass) or testing the
     wrong input's mass against each bound."""
-    h, q, r = 1.0, 0.38 ** 2, 1e-10             # spacing 2.6 noise std: aliasing of about +-0.12
-    U = np.array([0.0, 0.25])
+    h, q, r = 1.0, 0.41 ** 2, 1e-10             # spacing 2.44 noise std: aliasing of about +-0.07
+    U = np.array([0.0, 0.125])                  # masses an eighth of the aliasing's period apart
     system = System(dynamics=lambda x, u: x + u, state_dim=1, inputs=U, process_noise=[[q]],
                     measurement_noise=[[r]])
     reward = Reward(MixtureFunction(gm_weights=[1.0], gm_means=[[0.3]], gm_covs=[[[1.0]]]))
     lo, hi, count = -6.0, 6.0, 13
     nodes = np.linspace(lo, hi, count)
-    min_mass = 0.9
+    min_mass = 0.95
     dp = DynamicProgrammingController(system, reward, horizon=2, grid=([lo], [hi], [count]),
                                       min_grid_mass=min_mass)
 

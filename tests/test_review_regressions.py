@@ -9,7 +9,7 @@ from scipy.stats import multivariate_normal as mvn
 
 from nmpc_compare import (FixedGrid, GaussianMixture, MixtureFunction, OnlinePlacement, Reward, System, kernels,
                           make_controller)
-from nmpc_compare.controllers import DynamicProgrammingController, build_value_function
+from nmpc_compare.controllers import DynamicProgrammingController, build_value_function, default_grid
 from nmpc_compare.examples.robot_wall import robot_wall_reward, robot_wall_system
 from nmpc_compare.study import load_experiment, run_closed_loop
 
@@ -121,8 +121,8 @@ def _reference_values(ctrl, belief):
 @pytest.mark.parametrize("placement", ["gauss-hermite", "grid"])
 def test_every_dp_path_against_an_independent_reference(noise, path, placement):
     s = System(_dyn, 2, [-0.2, 0.0, 0.2], noise, R, region=(np.array([-3.0, -1.6]), np.array([9.0, 1.6])))
-    ctrl = make_controller("stochastic-dp", s, REWARD, horizon=3, grid=(s.region[0], s.region[1], [25, 25]),
-                           placement=placement)
+    grid = default_grid(s, spacing_std=2.4)       # (coarse, but within MAX_SPACING_STD: a test's grid)
+    ctrl = make_controller("stochastic-dp", s, REWARD, horizon=3, grid=grid, placement=placement)
     assert (ctrl._fast is not None) == (path is not None)
     if path is not None:       # the grid kernel the constant-noise path chose
         assert [type(p) for p in ctrl._fast._parts] == [path]

@@ -575,14 +575,14 @@ def test_the_report_does_not_draw_an_edited_study_files_reward_next_to_the_store
 
 
 def test_a_saved_value_function_rebuilt_under_the_same_path_is_another_result(tmp_path):
-    # the setting is only a path: before, runs with a 945-point and a 108-point grid were mixed
+    # the setting is only a path: before, runs with a 945-point and a coarser grid were mixed
     from nmpc_compare import FixedGrid
     system, reward = rw.robot_wall_system(), rw.robot_wall_reward()
     path = str(tmp_path / "vf.npz")
     make_controller("stochastic-dp", system, reward, horizon=2).value_function.save(path)
     study = STUDY.replace(runs=1, horizon=2, controllers=["deterministic", ("stochastic-dp", {"value_function": path})])
     run_study(study, tmp_path / "out", workers=1)
-    coarse = FixedGrid.box(system.region[0], system.region[1], [9, 12])
+    coarse = FixedGrid.box(system.region[0], system.region[1], [11, 22])   # 2.5 std: the coarsest accepted
     make_controller("stochastic-dp", system, reward, horizon=2, grid=coarse).value_function.save(path)
     with pytest.raises(StudyError, match=r"content of setting 'value_function'"):
         run_study(study.replace(runs=2), tmp_path / "out", workers=1)
@@ -612,7 +612,7 @@ def test_a_value_function_saved_again_with_the_same_values_keeps_its_study(tmp_p
     assert run_study(study.replace(runs=3), tmp_path / "out", workers=1).computed == 2
     # other values: refused, naming the file's values, not the package
     from nmpc_compare import FixedGrid
-    coarse = FixedGrid.box(system.region[0], system.region[1], [9, 12])
+    coarse = FixedGrid.box(system.region[0], system.region[1], [11, 22])   # 2.5 std: the coarsest accepted
     make_controller("stochastic-dp", system, reward, horizon=2, grid=coarse).value_function.save(path)
     with pytest.raises(StudyError, match=r"the values in the file\(s\) that settings of controller "
                                          r"'stochastic-dp' name changed since its runs were stored"):

@@ -132,7 +132,7 @@ def test_a_costly_dp_build_for_a_time_variant_reward_says_it_is_repeated_per_sta
     system = _correlated(_unicycle())
     plain = Reward(MixtureFunction(gm_weights=[1.0], gm_means=[[3.0, 2.0, 0.0]], gm_covs=[np.eye(3)]))
     monkeypatch.setattr(dp_module, "build_value_function", lambda *a, **k: pytest.fail("built"))
-    box = ([-1.0, -1.0, -1.0], [4.0, 3.0, 1.5], [40] * 3)       # the build: 2 x 5 x 64000^2 kernels
+    box = ([-1.0, -1.0, -1.0], [4.0, 3.0, 1.5], [60, 50, 40])   # the build: 2 x 5 x 120000^2 kernels
     with pytest.raises(ValueError, match=r"MAX_BUILD_KERNELS") as refused:
         DynamicProgrammingController(system, plain, horizon=4, grid=box)
     assert "every start time" not in str(refused.value)

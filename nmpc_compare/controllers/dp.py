@@ -73,13 +73,15 @@ FALLBACK_SEQUENCES = 20_000
 GRID_RULES = 4
 #: The default grid's spacing in process-noise standard deviations per axis.
 DEFAULT_SPACING_STD = 1.2
-#: For a time-variant system, a box grid spaced wider than this many process-noise std on some
-#: axis (the smallest std over the grid and the inputs), at a time of a plan where the DP
-#: integrates against the grid, aliases by more than 8 % (Poisson bound 2 exp(-2 pi^2 / 2.5^2)),
-#: which the online mass check, made with the noise of the plan's first time, does not see.
-#: It is refused at construction (start time 0); a later start time's plans fall back to the
-#: tree search. (A time-invariant system's noise is the same at every stage: the mass check
-#: sees it where the belief is.)
+#: A box grid spaced wider than this many process-noise std on some axis (the smallest std over
+#: the grid and the inputs, ``_spacing_std``), at a time of a plan where the DP integrates
+#: against the grid, aliases the noise kernel's mass by up to 8 % (Poisson bound
+#: 2 exp(-2 pi^2 / 2.5^2)) and the value functions by far more, which the online mass check
+#: does not see: it integrates a constant, and its errors average out over a prediction's
+#: components (on the robot study, spaced 2.5 std, 27 % of the DP's first inputs differ from a
+#: grid spaced 0.5 std while 4 of 8000 steps fall back; docs/hybrid_densities.md). Refused at
+#: construction, and for a time-variant system at start time 0; a later start time's plans
+#: that meet narrower noise fall back to the tree search.
 MAX_SPACING_STD = 2.5
 #: What a value function's fingerprint identifies (``ValueFunction.meta``). Files written before
 #: start times were recorded have no "start_time": they are read as time-invariant ones (None).
@@ -914,24 +916,27 @@ class DynamicProgrammingController(Controller):
         return paths
 
     def _too_coarse(self, k0: int) -> str | None:
-        """Why the box grid is too coarse for a time-variant system's plans that start at ``k0``,
-        or None (``MAX_SPACING_STD``): at k0 … k0 + N - 2 the DP integrates against the grid."""
+        """Why the box grid is too coarse for the plans that start at ``k0``, or None
+        (``MAX_SPACING_STD``): at k0 … k0 + N - 2 the DP integrates against the grid (for a
+        time-invariant system, with the same noise at every k)."""
         spacing = self.grid.spacing
-        if (spacing is None or self.horizon == 1 or not self.system.time_variant
-                or self.system.has_constant_noise):      # the same noise at every k: the mass check sees it
+        if spacing is None or self.horizon == 1:
             return None
-        for t in range(k0, k0 + self.horizon - 1):
+        varies = self.system.time_variant and not self.system.has_constant_noise
+        for t in (range(k0, k0 + self.horizon - 1) if varies else (k0,)):
             ratio = spacing / _smallest_noise_std(self.system, self.grid.points, (t,))
             j = int(np.argmax(ratio))
             if ratio[j] > MAX_SPACING_STD:
-                return (f"the DP grid is too coarse for the process noise at k = {t}: its spacing on axis {j} "
+                at = f" at k = {t}" if varies else ""
+                return (f"the DP grid is too coarse for the process noise{at}: its spacing on axis {j} "
                         f"is {ratio[j]:.3g} noise std (at most MAX_SPACING_STD = {MAX_SPACING_STD})")
         return None
 
     def _refuse_coarse(self, k0: int) -> str | None:
-        """``_too_coarse(k0)``, refused with ValueError for the first plan (k0 = 0)."""
+        """``_too_coarse(k0)``, refused with ValueError for the first plan (k0 = 0) and, where the
+        noise is the same at every k, for every plan."""
         coarse = self._too_coarse(k0)
-        if coarse is not None and k0 == 0:
+        if coarse is not None and (k0 == 0 or not self.system.time_variant or self.system.has_constant_noise):
             raise ValueError(f"grid: {coarse}; pass a finer grid= (default_grid spaces it "
                              f"{DEFAULT_SPACING_STD} std)")
         return coarse
