@@ -858,6 +858,49 @@ def test_an_edit_to_what_a_study_files_controller_uses_is_an_edit_to_the_control
 
 
 # ------------------------------------------- decisions a study must not store, exits, builds
+def test_an_unprintable_error_and_a_generator_exit_are_failed_runs_a_ctrl_c_stops(tmp_path):
+    """A review: an exception whose __str__ raises, or a GeneratorExit (a BaseException), ended
+    the whole study with a traceback at that pair, on every re-run. A KeyboardInterrupt (Ctrl-C,
+    SIGTERM) still stops the study."""
+    from nmpc_compare.interface import Choice, Controller, register_controller
+
+    class Unprintable(Exception):
+        def __str__(self):
+            raise ValueError("no text")
+
+    def raiser(exc_type):
+        class Raises(Controller):
+            name = f"test-raises-{exc_type.__name__.lower()}"
+
+            def _decide(self, k, belief):
+                if k == 1:
+                    raise exc_type()
+                return Choice(input_index=0, predicted_value=0.0)
+        return Raises
+
+    kinds = (Unprintable, GeneratorExit, KeyboardInterrupt)
+    names = [f"test-raises-{t.__name__.lower()}" for t in kinds]
+    for name, kind in zip(names, kinds):
+        register_controller(name, raiser(kind))
+    try:
+        study = load_experiment("robot-wall").replace(runs=2, steps=3, horizon=1,
+                                                      controllers=["deterministic", *names[:2]])
+        outcome = run_study(study, tmp_path / "o", workers=1, progress=False)
+        assert outcome.failed == 4 and outcome.computed == 6
+        records = ResultStore(tmp_path / "o").records()
+        for name, want in zip(names[:2], ("Unprintable: (its message could not be read: str() raised ValueError)",
+                                          "GeneratorExit: ")):
+            for r in records[name]:
+                assert r.status == "failed" and r.steps_done == 1 and r.error == want, r.error
+        assert all(r.ok and r.steps_done == 3 for r in records["deterministic"])
+        with pytest.raises(KeyboardInterrupt):
+            run_study(study.replace(controllers=["deterministic", names[2]]), tmp_path / "o2", workers=1,
+                      progress=False)
+    finally:
+        for name in names:
+            _REGISTRY.pop(name, None)
+
+
 def test_an_index_outside_u_a_system_exit_and_a_failing_build_are_named(tmp_path):
     """A review: the index -1 wrapped to U's last member and the run was stored as ok (with -1,
     the value of a step not computed); a controller's SystemExit ended the study silently with

@@ -141,10 +141,15 @@ def run_closed_loop(study: Study, label: str, run: int) -> RunRecord:
                 x = next_state(system, x, u, k, noise)
                 states[k + 1] = x
                 done = k + 1
-    except (Exception, SystemExit) as exc:  # a failed run is data, not a crash of the study
+    except KeyboardInterrupt:                # Ctrl-C or SIGTERM (cli._Terminated): the study stops
+        raise
+    except BaseException as exc:  # a failed run is data, not a crash of the study (SystemExit, GeneratorExit too)
         status = "failed"
-        error = f"{type(exc).__name__}: {exc}"
-        tb = traceback.format_exc(limit=8)
+        error = f"{type(exc).__name__}: {_text_of(exc)}"
+        try:
+            tb = traceback.format_exc(limit=8)
+        except Exception as why:             # (traceback prints an unprintable one itself; be sure)
+            tb = f"(the traceback could not be formatted: {type(why).__name__})"
     else:
         tb = None
     return RunRecord(label=label, key=spec.key, name=spec.name, settings=dict(spec.settings), run=run,
@@ -153,6 +158,15 @@ def run_closed_loop(study: Study, label: str, run: int) -> RunRecord:
                      step_times=times, predicted_values=predicted, fell_back=fell_back,
                      fallback_reasons=reasons, diagnostics=diagnostics, study=study.identity,
                      step_cpu_times=cpu_times, offline_times=offline_times, build_time_s=built)
+
+
+def _text_of(exc: BaseException) -> str:
+    """str(exc), or what is known of it where its __str__ raises (a run's error must be told,
+    not end the study with a second exception)."""
+    try:
+        return str(exc)
+    except Exception as why:
+        return f"(its message could not be read: str() raised {type(why).__name__})"
 
 
 def stage_rewards(reward, k: int, x: np.ndarray, idx: np.ndarray, n_inputs: int) -> np.ndarray:
