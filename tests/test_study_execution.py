@@ -216,6 +216,37 @@ def test_a_scheduler_address_where_no_dask_answers_is_refused_not_waited_for(tmp
         server.wait(30)
 
 
+def test_a_scheduler_address_where_a_server_answers_in_another_protocol_is_refused(tmp_path):
+    """A review: an HTTP server that answers a Dask handshake with "400 Bad Request" (a proxy,
+    nginx before the dashboard) was reported as running out of memory: Dask read the reply as a
+    frame length of 3 EiB."""
+    import socket
+    import threading
+
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen(5)
+    port = server.getsockname()[1]
+
+    def answer():
+        while True:
+            try:
+                conn, _ = server.accept()
+            except OSError:                       # closed: the test is over
+                return
+            with conn:
+                conn.recv(4096)
+                conn.sendall(b"HTTP/1.1 400 Bad Request\r\nconnection: close\r\ncontent-length: 0\r\n\r\n")
+    threading.Thread(target=answer, daemon=True).start()
+    try:
+        with pytest.raises(StudyError, match=r"^no Dask scheduler at 'tcp://127.0.0.1:\d+' \(--scheduler\): something "
+                                             r"answered there, but not in Dask's protocol \("):
+            run_study(STUDY.replace(runs=1), tmp_path / "o", scheduler=f"tcp://127.0.0.1:{port}")
+    finally:
+        server.close()
+    assert not (tmp_path / "o" / "runs").exists()
+
+
 def test_another_study_is_refused(tmp_path):
     run_study(STUDY.replace(runs=1), tmp_path, workers=1)
     with pytest.raises(StudyError, match="another study"):

@@ -432,6 +432,11 @@ def _connect(address):
     exc = box.get("error")
     if isinstance(exc, (OSError, TimeoutError, ValueError)):   # ValueError: a malformed address
         raise StudyError(f"cannot connect to the Dask scheduler (--scheduler) at {address!r}: {exc}") from None
+    if isinstance(exc, Exception):   # an answer Dask could not read: an HTTP server's 400 read as a
+        raise StudyError(            # frame length of exabytes (MemoryError), say
+            f"no Dask scheduler at {address!r} (--scheduler): something answered there, but not in Dask's "
+            f"protocol ({type(exc).__name__}: {str(exc)[:200]}); is it a web server, a proxy or the "
+            f"dashboard's port instead of the scheduler's?") from None
     if exc is not None:
         raise exc
     return box["client"], True
