@@ -414,6 +414,54 @@ def test_a_damaged_run_file_is_named_with_its_repair(tmp_path):
     assert ResultStore(tmp_path).read(key, 1).same_result(before)
 
 
+def _set(field, value):
+    return lambda d: d.__setitem__(field, value)
+
+
+@pytest.mark.parametrize("damage, why", [
+    (lambda d: [], r"damaged \(TypeError: a run file holds a JSON object, this one list\)"),
+    (_set("steps_done", "5"), r"damaged \(TypeError: steps_done is '5'\)"),
+    (_set("status", "banana"), r"damaged \(ValueError: status is 'banana', not 'ok' or 'failed'\)"),
+    (_set("status", float("nan")), r"damaged \(ValueError: status is nan, not 'ok' or 'failed'\)"),
+    (_set("steps_done", 50), r"damaged \(steps_done is 50 in a completed run of the study's 6 steps\)"),
+    (lambda d: d["input_indices"].__setitem__(0, 99) or d,
+     r"damaged \(input_indices\[0\] is 99, not one of the system's 3 inputs \(a completed step's\)\); delete it"),
+], ids=["a-list", "steps-done-text", "status-banana", "status-nan", "steps-done-50", "index-99"])
+def test_a_run_file_of_the_wrong_kinds_is_named_as_damaged(tmp_path, damage, why):
+    """A store review: valid JSON of the wrong shape gave a raw AttributeError or TypeError, any
+    status counted as a failure ("first failure: run 1: None"), and a step count or an input
+    index that no closed loop stores was blamed on an edited model ("choose another --out")."""
+    study = STUDY.replace(runs=2)
+    run_study(study, tmp_path, workers=1, progress=False)
+    key = study.spec(study.labels[1]).key
+    path = ResultStore(tmp_path).path(key, 1)
+    with open(path) as fh:
+        data = json.load(fh)
+    edited = damage(data)
+    with open(path, "w") as fh:
+        json.dump(data if edited is None else edited, fh)
+    from nmpc_compare.study import write_report
+    with pytest.raises(StudyError, match=r"run file.* .*r00001\.json is " + why):
+        run_study(study.replace(runs=3), tmp_path, workers=1, progress=False)      # as `nmpc-compare run` does
+        write_report(tmp_path)
+
+
+@pytest.mark.parametrize("damage, why", [
+    (lambda raw: bytes(range(128, 256)), r"UnicodeDecodeError"),
+    (lambda raw: json.dumps({**json.loads(raw), "history": 5}).encode(), r"a study's has an identity"),
+    (lambda raw: json.dumps({**json.loads(raw), "defaults": [1]}).encode(), r"a study's has an identity"),
+    (lambda raw: json.dumps({**json.loads(raw), "identity": 7}).encode(), r"a study's has an identity"),
+], ids=["bytes", "history-5", "defaults-list", "identity-int"])
+def test_a_manifest_of_the_wrong_kinds_is_refused_as_not_a_manifest(tmp_path, damage, why):
+    from nmpc_compare.study import write_report
+    run_study(STUDY.replace(runs=1), tmp_path, workers=1, progress=False)
+    manifest = tmp_path / "study.json"
+    manifest.write_bytes(damage(manifest.read_bytes()))
+    for attempt in (lambda: write_report(tmp_path), lambda: run_study(STUDY.replace(runs=1), tmp_path, workers=1)):
+        with pytest.raises(StudyError, match=r"study\.json is not a valid manifest \(.*" + why):
+            attempt()
+
+
 def test_stored_files_are_as_readable_as_plainly_written_ones(tmp_path):
     # mkstemp makes files 0600: summary.json, study.json and the run files were private to
     # their owner while the figures were not

@@ -270,6 +270,8 @@ def _check_stored_runs_replay(study: Study, store: ResultStore) -> None:
                 continue
             wrong = next((f"{name} has shape {np.shape(getattr(rec, name))} where the study gives {shape}"
                           for name, shape in shapes.items() if np.shape(getattr(rec, name)) != shape), None)
+            if wrong is None:      # a replay of what no closed loop can have stored would blame the model
+                wrong = _impossible(rec, study.steps, system.n_inputs)
             if wrong:
                 raise StudyError(f"the run file {store.path(key, r)} is damaged ({wrong}); delete it and run the "
                                  f"study's command again to compute that run anew")
@@ -279,6 +281,19 @@ def _check_stored_runs_replay(study: Study, store: ResultStore) -> None:
             raise StudyError(f"{store.root} holds runs that are not this study's: {why}. The system or reward "
                              f"was edited where the runs go, which the study's identity (the model at fixed "
                              f"points) did not see; choose another --out")
+
+
+def _impossible(rec, steps: int, n_inputs: int) -> str | None:
+    """What of a stored run of the study's shapes no closed loop of the study stores, or None:
+    more steps done than it has, or a completed step's input index outside U."""
+    if not 0 <= rec.steps_done <= steps:
+        return f"steps_done is {rec.steps_done}, outside 0 … {steps}"
+    idx = np.asarray(rec.input_indices)[:rec.steps_done]
+    bad = np.flatnonzero((idx < 0) | (idx >= n_inputs))
+    if bad.size:
+        return (f"input_indices[{int(bad[0])}] is {int(idx[bad[0]])}, not one of the system's {n_inputs} inputs "
+                f"(a completed step's)")
+    return None
 
 
 def _applied(decision, system, k: int) -> tuple:

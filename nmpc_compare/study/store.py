@@ -36,6 +36,10 @@ _ARRAYS = {"states": float, "inputs": float, "input_indices": int, "measurements
            "rewards": float, "step_times": float, "predicted_values": float, "fell_back": bool}
 #: Arrays that files written before they were recorded do not have (None there).
 _LATER_ARRAYS = {"step_cpu_times": float, "offline_times": float}
+#: The scalar fields of a run file and what each may be (bool is refused where int is named).
+_SCALARS = {"label": str, "key": str, "name": str, "settings": dict, "run": int, "error": (str, type(None)),
+            "traceback": (str, type(None)), "steps_done": int, "study": (str, type(None)),
+            "build_time_s": (int, float, type(None))}
 #: What two executions of the same run do not share (``same_result`` leaves them out).
 _TIMINGS = ("step_times", "step_cpu_times", "offline_times", "build_time_s")
 
@@ -98,9 +102,21 @@ class RunRecord:
 
     @classmethod
     def from_json(cls, data: dict) -> "RunRecord":
-        """The record of a run file; fields a later version added are left out (read, not kept)."""
+        """The record of a run file; fields a later version added are left out (read, not kept).
+        TypeError or ValueError where a field is not of its kind (a file damaged from outside)."""
+        if not isinstance(data, dict):
+            raise TypeError(f"a run file holds a JSON object, this one {type(data).__name__}")
         known = {f.name for f in fields(cls)}
         kw = {k: v for k, v in data.items() if k in known}
+        for name, kinds in _SCALARS.items():
+            value = kw.get(name)
+            if name in kw and not (isinstance(value, kinds) and not isinstance(value, bool)):
+                raise TypeError(f"{name} is {value!r}")
+        if kw.get("status") not in ("ok", "failed"):
+            raise ValueError(f"status is {kw.get('status')!r}, not 'ok' or 'failed'")
+        for name in ("fallback_reasons", "diagnostics"):
+            if not isinstance(kw.get(name), list):
+                raise TypeError(f"{name} is not a list")
         for name, dtype in _ARRAYS.items():
             kw[name] = np.asarray(kw[name], dtype=dtype)
         for name, dtype in _LATER_ARRAYS.items():
@@ -140,6 +156,9 @@ def _mismatch(record: RunRecord, key: str, run: int, steps: int, identities) -> 
         if len(value) != n or (isinstance(value, np.ndarray) and name in ("states", "inputs", "measurements")
                                and value.ndim != 2):
             return f"is damaged ({name} has {len(value)} entries where the study's {steps} steps give {n})"
+    if not 0 <= record.steps_done <= steps or (record.status == "ok" and record.steps_done != steps):
+        return (f"is damaged (steps_done is {record.steps_done} in a{' completed' if record.status == 'ok' else ' failed'} "
+                f"run of the study's {steps} steps)")
     if record.status == "ok" and not np.all(np.isfinite(np.asarray(record.rewards, dtype=float))):
         return "is damaged (a completed run whose rewards are not all numbers)"
     return None
@@ -186,11 +205,21 @@ def _differences(stored: dict, study: Study) -> str:
     return f"{name}, stored != now: " + "; ".join(changed)
 
 
+#: A manifest's optional records and what each must be where present ("defaults" and
+#: "constants" keyed by a result key; "beliefs" is read as far as it is well formed).
+_MANIFEST_PARTS = {"earlier_identities": list, "history": list, "defaults": dict, "constants": dict,
+                   "command": (str, type(None))}
+
+
 def _is_manifest(m) -> bool:
     d = m.get("definition") if isinstance(m, dict) else None
-    return (isinstance(d, dict) and "identity" in m and isinstance(d.get("runs"), int)
+    return (isinstance(d, dict) and isinstance(m.get("identity"), str) and isinstance(d.get("runs"), int)
             and isinstance(d.get("controllers"), list) and isinstance(d.get("baseline"), str)
-            and all(isinstance(c, dict) and {"name", "settings", "label"} <= set(c) for c in d["controllers"]))
+            and all(isinstance(c, dict) and {"name", "settings", "label"} <= set(c) for c in d["controllers"])
+            and all(isinstance(m[k], kind) for k, kind in _MANIFEST_PARTS.items() if k in m)
+            and all(isinstance(h, dict) for h in m.get("history", ()))
+            and all(isinstance(i, str) for i in m.get("earlier_identities", ()))
+            and all(isinstance(v, dict) for k in ("defaults", "constants") for v in m.get(k, {}).values()))
 
 
 class ResultStore:
@@ -218,8 +247,8 @@ class ResultStore:
             raise StudyError(f"{self.root} is not a directory") from None
         except OSError as exc:
             raise StudyError(f"cannot read {self.manifest_path}: {exc.strerror or exc}") from None
-        except json.JSONDecodeError as exc:
-            raise StudyError(f"{self.manifest_path} is not a valid manifest ({exc})") from None
+        except ValueError as exc:           # JSONDecodeError, and UnicodeDecodeError for bytes that are no text
+            raise StudyError(f"{self.manifest_path} is not a valid manifest ({type(exc).__name__}: {exc})") from None
         if not _is_manifest(manifest):
             raise StudyError(f"{self.manifest_path} is not a valid manifest (a study's has an identity and a "
                              f"definition with its runs, controllers and baseline)")
