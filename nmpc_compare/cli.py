@@ -46,6 +46,16 @@ def _positive(text: str) -> int:
     return value
 
 
+def _at_most(most: int, constant: str):
+    """An argparse type: a positive integer of at most ``most`` (the study's ``constant``)."""
+    def parse(text: str) -> int:
+        value = _positive(text)
+        if value > most:
+            raise argparse.ArgumentTypeError(f"expected at most {most:.0e} ({constant}), got {value}")
+        return value
+    return parse
+
+
 def _nonnegative(text: str) -> int:
     try:
         value = int(text)
@@ -88,8 +98,8 @@ def _parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
     r = sub.add_parser("run", help="run a study (skipping the runs already stored in --out) and report it")
     r.add_argument("experiment", help="registered experiment name or path of a Python file defining a study")
-    r.add_argument("--runs", type=_positive, help="number of Monte Carlo runs R (default: the study's)")
-    r.add_argument("--steps", type=_positive, help="steps per run T (default: the study's)")
+    r.add_argument("--runs", type=_at_most(1_000_000, "MAX_RUNS"), help="number of Monte Carlo runs R (default: the study's)")
+    r.add_argument("--steps", type=_at_most(1_000_000, "MAX_STEPS"), help="steps per run T (default: the study's)")
     r.add_argument("--seed", type=_nonnegative, help="the study's seed (default: the study's)")
     r.add_argument("--workers", type=_positive, default=None,
                    help="local worker processes (default: number of CPUs)")

@@ -710,3 +710,21 @@ def test_a_usage_error_is_answered_before_numpy_casadi_and_the_statistics_are_im
     assert second == "[]", done.stdout          # a study's modules without the statistics and report
     # and the lazily imported names are the modules' own: Holm's adjusted p-values of 0.01, 0.04
     assert third == ("[0.02, 0.04] nmpc_compare.study.report nmpc_compare.mixtures nmpc_compare.kernels"), third
+
+
+@pytest.mark.parametrize("option, value, constant", [("--runs", "100000000", "MAX_RUNS"),
+                                                     ("--steps", "99999999999999999999", "MAX_STEPS")])
+def test_runs_or_steps_past_their_maximum_exit_2_before_anything_is_stored(tmp_path, capsys, option, value, constant):
+    """A store review: --steps 1e20 gave a numpy traceback ('loop of ufunc does not support
+    argument 0 of type int'), --runs 1e8 listed its pairs for minutes with no output."""
+    from nmpc_compare.study import definition
+    assert main(["run", "robot-wall", option, value, "--out", str(tmp_path / "o")]) == 2
+    most = getattr(definition, constant)
+    assert one_line_error(capsys) == (f"nmpc-compare: error: argument {option}: expected at most {most:.0e} "
+                                      f"({constant}), got {value}")
+    assert not (tmp_path / "o").exists()
+    study = load_experiment("robot-wall")
+    name = option[2:]
+    study.replace(**{name: most})                           # the maximum itself is a study
+    with pytest.raises(ValueError, match=rf"^{name} must be at most 1e\+06 \({constant}\), got {most + 1}$"):
+        study.replace(**{name: most + 1})

@@ -150,6 +150,10 @@ def _without_numpy(value):
 #: A controller label's longest UTF-8 encoding: its runs' folder, label-hash, is one file name
 #: (at most 255 bytes on common file systems).
 MAX_LABEL_BYTES = 200
+#: The most runs and steps a study may have: more is a typo (a study of 1e6 runs of the
+#: robot's six controllers takes a week on 2 cores, and T = 1e6 steps a 100 MB file a run).
+MAX_RUNS = 1_000_000
+MAX_STEPS = 1_000_000
 
 
 @dataclass(frozen=True)
@@ -489,6 +493,9 @@ class Study:
         object.__setattr__(self, "baseline", baseline)
         for name in ("runs", "steps", "horizon"):
             object.__setattr__(self, name, check_positive_int(getattr(self, name), name))
+        for name, most in (("runs", MAX_RUNS), ("steps", MAX_STEPS)):   # (a typo's 1e20 overflowed numpy,
+            if getattr(self, name) > most:                              # 1e8 runs listed its pairs for minutes)
+                raise ValueError(f"{name} must be at most {most:.0e} (MAX_{name.upper()}), got {getattr(self, name)}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
         object.__setattr__(self, "seed", int(self.seed))
