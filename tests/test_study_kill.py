@@ -205,6 +205,60 @@ def test_sigkill_while_the_report_draws_in_a_pool_leaves_no_workers_behind(tmp_p
     assert not left, f"processes left behind: {left}"
 
 
+GIL_HANG_ALWAYS_STUDY = """
+import os
+import re
+from nmpc_compare.interface import Choice, Controller, register_controller
+from experiments.robot_wall import make_study
+
+
+@register_controller("hangs-holding-the-gil")
+class HangsHoldingTheGil(Controller):
+    \"\"\"Notes that it starts, then hangs in native code that holds the GIL (a catastrophic regex).\"\"\"
+    name = "hangs-holding-the-gil"
+
+    def _decide(self, k, belief):
+        with open(os.path.join(os.path.dirname(__file__), "hung.log"), "a") as fh:
+            fh.write("hung\\n")
+        re.match(r"(a+)+$", "a" * 64 + "b")
+        return Choice(input_index=0, predicted_value=0.0)
+
+
+study = make_study().replace(experiment="gil-kill", runs=2, steps=2, horizon=1,
+                             controllers=["deterministic", "hangs-holding-the-gil"])
+"""
+
+
+def test_sigkill_of_the_main_process_while_its_workers_hang_holding_the_gil_leaves_none_behind(tmp_path):
+    """A review: the workers' watch of the study's process is a Python thread, which never runs
+    while a closed loop hangs holding the GIL: after a SIGKILL of the study's process its
+    workers computed for good (at 100 % CPU), and with them the fork server stayed. They end
+    with it now (on Linux, by the kernel)."""
+    path, out, marker, env, root = _study_file(tmp_path, "gilkill", GIL_HANG_ALWAYS_STUDY)
+    cmd = [sys.executable, "-m", "nmpc_compare.cli", "run", str(path), "--workers", "2", "--no-progress",
+           "--out", out]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env, cwd=root)
+    log = tmp_path / "hung.log"
+    try:
+        deadline = time.monotonic() + 60
+        while (not log.exists() or len(log.read_text().splitlines()) < 2) and proc.poll() is None \
+                and time.monotonic() < deadline:
+            time.sleep(0.05)                    # both workers hang
+        assert proc.poll() is None and log.exists() and len(log.read_text().splitlines()) == 2, \
+            proc.stderr.read().decode() if proc.poll() is not None else "the workers did not start to hang"
+        time.sleep(0.5)
+        os.kill(proc.pid, signal.SIGKILL)       # the main process only, not its group
+        proc.wait(30)
+        left = _gone_within(marker, 5)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(30)
+        for pid in _processes_with(marker):
+            os.kill(pid, signal.SIGKILL)
+    assert not left, f"processes left behind: {left}"
+
+
 def test_ctrl_c_to_the_process_group_ends_the_study_in_one_line_and_it_resumes(tmp_path):
     """Ctrl-C in a terminal sends SIGINT to the whole foreground group: the study's process and
     its workers. A new-user review saw, in about half the tries, a thread's traceback
@@ -409,6 +463,62 @@ def test_a_run_timeout_on_a_real_dask_cluster_stops_the_hung_pairs_and_their_wor
                                              "one, and 1 of the cluster's 1 workers has none"):
             run_study(study, tmp_path / "threads", scheduler=cluster.scheduler_address, run_timeout_s=5)
     assert not os.path.exists(tmp_path / "threads" / "runs")
+
+GIL_HANG_STUDY = _STUDY_IMPORTS + """
+import re
+
+
+@register_controller("hangs-holding-the-gil")
+class HangsHoldingTheGil(Controller):
+    \"\"\"Input 0, but hangs in native code that holds the GIL (a catastrophic regex) when its
+    first measured distance is below 3: its worker cannot even hand over the results it
+    computed before.\"\"\"
+    name = "hangs-holding-the-gil"
+
+    def _decide(self, k, belief):
+        if k == 0 and belief.mean()[0] < 3.0:
+            re.match(r"(a+)+$", "a" * 64 + "b")
+        return Choice(input_index=0, predicted_value=0.0)
+
+
+study = make_study().replace(experiment="gil-hang", runs=5, steps=2, horizon=1, seed=3,
+                             controllers=["deterministic", "hangs-holding-the-gil"])
+"""
+
+
+def test_a_run_timeout_on_dask_stops_a_pair_that_hangs_holding_the_gil_and_the_study_finishes(tmp_path, registry_restored):
+    """A review: a worker whose closed loop hung holding the GIL could not hand over the result
+    it had computed before, and the study waited for it in the collection, forever (the
+    timeout was never checked again; not even the other workers' runs were stored). The hung
+    pairs now fail with the timeout, every other pair is what a serial study stores."""
+    import distributed
+    path, out, marker, env, root = _study_file(tmp_path, "gil", GIL_HANG_STUDY)
+    study = load_experiment(str(path))
+    ref = str(tmp_path / "ref")
+    run_study(study.replace(controllers=["deterministic"]), ref, workers=1)
+    serial = ResultStore(ref).records()["deterministic"]
+    near = {r.run for r in serial if r.measurements[0, 0] < 3.0}
+    assert 0 < len(near) < study.runs, near
+    with distributed.LocalCluster(n_workers=2, processes=True, threads_per_worker=1,
+                                  dashboard_address=None) as cluster:
+        cmd = [sys.executable, "-m", "nmpc_compare.cli", "run", str(path), "--scheduler", cluster.scheduler_address,
+               "--run-timeout", "1.5", "--no-progress", "--out", out]
+        try:
+            res, left = _run_marked(cmd, marker, env, root, timeout=60)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"the study did not finish in 60 s; {count_runs(out)} runs stored")
+    assert res.returncode == 0, res.stderr
+    assert f"10 (controller, run) pairs computed, 0 already stored, {len(near)} failed now" in res.stderr, res.stderr
+    assert "Couldn't gather" not in res.stderr, res.stderr      # (the study has it computed again)
+    records = ResultStore(out).records()
+    for r in range(study.runs):
+        assert records["deterministic"][r].same_result(serial[r]), r
+        hung = records["hangs-holding-the-gil"][r]
+        if r in near:
+            assert hung.error == ("TimeoutError: the closed loop took longer than run_timeout_s = 1.5 s "
+                                  "(--run-timeout); its Dask worker process was stopped"), hung.error
+        else:
+            assert hung.ok and list(hung.input_indices) == [0, 0], (r, hung.error)
 
 
 FAIL_AND_HANG_STUDY = '''

@@ -280,24 +280,61 @@ def _guard_hint() -> str:
     return f"; if the script has no guard, {_GUARD_HINT}" if _main_is_reimported() else ""
 
 
+def _gone(pid: int) -> bool:
+    """Whether the process ``pid`` is gone (a zombie, killed but not yet reaped by its own
+    parent, is gone too)."""
+    try:
+        os.kill(pid, 0)
+    except (ProcessLookupError, PermissionError):   # PermissionError: the pid was reused
+        return True
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0] in ("Z", "X")
+    except (OSError, IndexError):      # no /proc (not Linux): os.kill is all there is
+        return False
+
+
+def _die_with_parent(pid: int) -> None:
+    """In a pool worker on Linux: have the kernel kill it (SIGKILL) when its parent process
+    ends (``PR_SET_PDEATHSIG``), which needs no Python thread: a closed loop that hangs in
+    native code holding the GIL keeps ``_watch_parent``'s from ever running. A fork server's
+    worker's parent is the fork server, which ends when the study's process ``pid`` does (its
+    "alive" pipe at EOF) unless a worker holds that pipe too: every worker gets a copy, which
+    it never uses (a fork server for its own children would be a new one), and lets go of
+    here. So the study's death ends the fork server, and that ends the workers. A parent
+    gone before this took effect is seen after. Does nothing where prctl cannot be called."""
+    if not sys.platform.startswith("linux"):
+        return
+    import signal
+    try:
+        import ctypes
+        parent = os.getppid()
+        if ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL), 0, 0, 0) != 0:   # 1: PR_SET_PDEATHSIG
+            return
+    except Exception:           # (no libc to be found, say): the watching thread is all there is
+        return
+    with contextlib.suppress(Exception):
+        from multiprocessing import forkserver
+        server = forkserver._forkserver
+        fd = server._forkserver_alive_fd
+        if fd is not None and server._forkserver_pid is None:     # inherited, not of a fork server it started
+            server._forkserver_alive_fd = None
+            os.close(fd)
+    if os.getppid() != parent or _gone(pid):
+        os._exit(1)
+
+
 def _watch_parent(pid: int) -> None:
     """In a pool worker: exit when the study's process ``pid`` is gone (killed with SIGKILL, it
-    cannot stop its workers, which would otherwise wait for work forever, holding its stdout)."""
-    def gone() -> bool:
-        try:
-            os.kill(pid, 0)
-        except (ProcessLookupError, PermissionError):   # PermissionError: the pid was reused
-            return True
-        try:           # killed but not yet reaped by its own parent (a zombie) is gone too
-            with open(f"/proc/{pid}/stat") as fh:
-                return fh.read().rsplit(")", 1)[1].split()[0] in ("Z", "X")
-        except (OSError, IndexError):      # no /proc (not Linux): os.kill is all there is
-            return False
+    cannot stop its workers, which would otherwise wait for work forever, holding its stdout,
+    or compute a hung closed loop forever): on Linux by the kernel (``_die_with_parent``),
+    elsewhere, and as well, by a thread that looks every second."""
+    _die_with_parent(pid)
 
     def watch():
         while True:
             time.sleep(1.0)
-            if gone():
+            if _gone(pid):
                 os._exit(1)
     threading.Thread(target=watch, daemon=True, name="nmpc-compare-parent-watch").start()
 
@@ -523,26 +560,19 @@ class _DaskTimeout:
             self.current.clear()
             self.stopped.clear()
 
-    def finished(self, futures):
-        """Yield the ``futures`` as they finish (a stopped pair's as cancelled), stopping the
-        overdue pairs meanwhile."""
-        from distributed import as_completed
+    def check(self) -> None:
+        """Stop the pairs overdue (looked at once every min(1, timeout_s / 4) s at most)."""
         from distributed.comm.core import CommClosedError
-        ac = as_completed(futures)
-        while not ac.is_empty():
-            if ac.has_ready():
-                yield from ac.next_batch(block=False)
-            else:
-                time.sleep(0.05)
-            if time.monotonic() - self._checked >= min(1.0, self.timeout_s / 4):
-                now = time.monotonic()
-                with self._lock:
-                    late = [(pair, entry) for pair, entry in self._started.items() if now - entry[0] > self.timeout_s]
-                try:
-                    self._stop(late, why=f"{_TIMED_OUT} run_timeout_s = {self.timeout_s:g} s (--run-timeout)")
-                except (CommClosedError, TimeoutError, OSError) as exc:
-                    raise StudyError(_lost_connection(exc)) from None
-                self._checked = time.monotonic()
+        if time.monotonic() - self._checked < min(1.0, self.timeout_s / 4):
+            return
+        now = time.monotonic()
+        with self._lock:
+            late = [(pair, entry) for pair, entry in self._started.items() if now - entry[0] > self.timeout_s]
+        try:
+            self._stop(late, why=f"{_TIMED_OUT} run_timeout_s = {self.timeout_s:g} s (--run-timeout)")
+        except (CommClosedError, TimeoutError, OSError) as exc:
+            raise StudyError(_lost_connection(exc)) from None
+        self._checked = time.monotonic()
 
     def _stop(self, pairs, why: str | None) -> None:
         """Stop the ``pairs`` ([(pair, announcement)]) still computed where they announced: cancel
@@ -616,11 +646,16 @@ def _dask(study, todo, client, fail_fast: bool = False, timeout_s: float | None 
     computed again at once (not after the others), so that a study stops at its first crash.
     With ``timeout_s``, a pair computed for longer is recorded as failed and its worker
     stopped (``_DaskTimeout``). A pair's future is let go once its record is taken: a worker
-    lost later takes no finished result with it (which the scheduler would compute again)."""
+    lost later takes no finished result with it (which the scheduler would compute again).
+    Results are collected in the background (``fetch``): a worker that cannot hand one over (its
+    next pair hangs holding the GIL, and its event loop with it) holds up neither the other
+    results nor the timeout's checks; once it is stopped, what it held is computed again."""
     from distributed import KilledWorker, as_completed
     from distributed.comm.core import CommClosedError
     futures = {}                                   # the futures whose records are not yet taken
     watch = None if timeout_s is None else _DaskTimeout(client, study, timeout_s)
+    quiet = _RescheduledGather()
+    logging.getLogger("distributed.client").addFilter(quiet)
 
     def submit(label, run):
         fut = client.submit(_task, study, label, run, None, None if watch is None else watch.topic, pure=False)
@@ -629,17 +664,40 @@ def _dask(study, todo, client, fail_fast: bool = False, timeout_s: float | None 
             watch.current[(label, run)] = fut
         return fut
 
-    def finished(futs):
-        return as_completed(futs) if watch is None else watch.finished(futs)
+    def fetch(fut):
+        """Start collecting the result of the finished ``fut`` in the client's event loop: a
+        concurrent future. Never waited for here: a worker that holds the result may not
+        answer (a hang of its next pair that holds the GIL); stopped for its time (``watch``),
+        the scheduler computes the result again elsewhere and the collection goes on there."""
+        return asyncio.run_coroutine_threadsafe(client.gather(fut, asynchronous=True), client.loop.asyncio_loop)
 
-    def outcome(fut, alone: bool):
-        """(pair, its record: None for a suspect)."""
+    def finished(futs):
+        """(future, its collected result: a done concurrent future) of the ``futs``, as each's
+        result is collected, stopping the overdue pairs meanwhile (with ``watch``)."""
+        ac, fetching = as_completed(futs), {}
+        try:
+            while fetching or not ac.is_empty():
+                for fut in ac.next_batch(block=False) if ac.has_ready() else ():
+                    fetching[fut] = fetch(fut)
+                collected = [fut for fut, got in fetching.items() if got.done()]
+                for fut in collected:
+                    yield fut, fetching.pop(fut)
+                if not collected:
+                    time.sleep(0.05)
+                if watch is not None:
+                    watch.check()
+        finally:
+            for got in fetching.values():          # (left early: collected by no one)
+                got.cancel()
+
+    def outcome(fut, got, alone: bool):
+        """(pair, its record: None for a suspect), from ``got``, its collected result."""
         pair = futures.pop(fut)
         try:
             if watch is not None and pair in watch.stopped:
                 return pair, watch.stopped.pop(pair)
             try:
-                return pair, fut.result()
+                return pair, got.result()
             except KilledWorker as exc:   # its workers died computing it, as often as the scheduler allows
                 if not alone:
                     return pair, None
@@ -654,15 +712,15 @@ def _dask(study, todo, client, fail_fast: bool = False, timeout_s: float | None 
 
     def alone(label, run):
         fut = submit(label, run)
-        for _ in finished([fut]):
+        for _, got in finished([fut]):
             pass
-        return outcome(fut, alone=True)[1]
+        return outcome(fut, got, alone=True)[1]
 
     early = True
     try:
         suspects = []
-        for fut in finished([submit(label, run) for label, run in todo]):
-            pair, record = outcome(fut, alone=False)
+        for fut, got in finished([submit(label, run) for label, run in todo]):
+            pair, record = outcome(fut, got, alone=False)
             if record is not None:
                 yield record
             elif fail_fast:
@@ -674,11 +732,23 @@ def _dask(study, todo, client, fail_fast: bool = False, timeout_s: float | None 
         early = False
     finally:
         try:
-            client.cancel([f for f in futures if not f.done()])    # first: none starts again
-        except (CommClosedError, TimeoutError, OSError):  # the scheduler is gone: nothing to cancel there
-            pass
-        if watch is not None:
-            watch.close(early)
+            try:
+                client.cancel([f for f in futures if not f.done()])    # first: none starts again
+            except (CommClosedError, TimeoutError, OSError):  # the scheduler is gone: nothing to cancel there
+                pass
+            if watch is not None:
+                watch.close(early)
+        finally:
+            logging.getLogger("distributed.client").removeFilter(quiet)
+
+
+class _RescheduledGather(logging.Filter):
+    """Drops the client's warning that it could not collect a result and has it computed
+    again: the result was on a worker stopped for its time (``_dask``'s ``fetch``), and the
+    study goes on with it computed elsewhere."""
+
+    def filter(self, record):
+        return not str(record.msg).startswith("Couldn't gather")
 
 
 def run_study(study: Study, out, *, workers: int | None = None, scheduler=None, fail_fast: bool = False,
