@@ -464,6 +464,7 @@ def test_a_run_timeout_on_a_real_dask_cluster_stops_the_hung_pairs_and_their_wor
             run_study(study, tmp_path / "threads", scheduler=cluster.scheduler_address, run_timeout_s=5)
     assert not os.path.exists(tmp_path / "threads" / "runs")
 
+
 GIL_HANG_STUDY = _STUDY_IMPORTS + """
 import re
 
