@@ -271,7 +271,7 @@ def _check_stored_runs_replay(study: Study, store: ResultStore) -> None:
             wrong = next((f"{name} has shape {np.shape(getattr(rec, name))} where the study gives {shape}"
                           for name, shape in shapes.items() if np.shape(getattr(rec, name)) != shape), None)
             if wrong is None:      # a replay of what no closed loop can have stored would blame the model
-                wrong = _impossible(rec, study.steps, system.n_inputs)
+                wrong = _impossible(rec, system.n_inputs)
             if wrong:
                 raise StudyError(f"the run file {store.path(key, r)} is damaged ({wrong}); delete it and run the "
                                  f"study's command again to compute that run anew")
@@ -283,11 +283,9 @@ def _check_stored_runs_replay(study: Study, store: ResultStore) -> None:
                              f"points) did not see; choose another --out")
 
 
-def _impossible(rec, steps: int, n_inputs: int) -> str | None:
-    """What of a stored run of the study's shapes no closed loop of the study stores, or None:
-    more steps done than it has, or a completed step's input index outside U."""
-    if not 0 <= rec.steps_done <= steps:
-        return f"steps_done is {rec.steps_done}, outside 0 … {steps}"
+def _impossible(rec, n_inputs: int) -> str | None:
+    """What of a usable stored run (``ResultStore.usable``: of the study's shapes and steps)
+    no closed loop of the study stores, or None: a completed step's input index outside U."""
     idx = np.asarray(rec.input_indices)[:rec.steps_done]
     bad = np.flatnonzero((idx < 0) | (idx >= n_inputs))
     if bad.size:
