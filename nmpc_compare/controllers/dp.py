@@ -768,7 +768,8 @@ class DynamicProgrammingController(Controller):
         (and if need be builds) the one of start time k; ``save_value_functions(folder)`` saves
         all that are held.
     grid : the DP grid (FixedGrid, (lower, upper, counts), or None for ``default_grid``, or
-        the supplied value functions' grid).
+        the supplied value functions' grid); a box grid spaced more than ``MAX_SPACING_STD``
+        process-noise std on some axis is refused (its values alias; docs/hybrid_densities.md).
     min_grid_mass : below this predicted mass on the grid (or above 2 - min_grid_mass) the step
         falls back to the tree search, and says whether the belief or its prediction leaves the
         grid or the grid is too coarse for it.
