@@ -385,7 +385,9 @@ def _check_sendable(study: Study) -> None:
 
 def start_pool(ctx, workers: int, submit_all) -> tuple:
     """(executor, futures, held): a ProcessPoolExecutor of ``workers`` forkserver processes
-    (``ctx``) given its tasks by ``submit_all(executor) -> futures`` with SIGINT and SIGTERM
+    (``ctx``, a "forkserver" context: ``_die_with_parent`` relies on the fork server being the
+    workers' parent; with "fork" or "spawn" the parent-death signal would follow the thread
+    that started each worker) given its tasks by ``submit_all(executor) -> futures`` with SIGINT and SIGTERM
     held back (``hold_signals``). The caller releases them (``release_signals(held)``) inside
     the ``with executor`` block, where leaving early stops its workers."""
     held = hold_signals()
@@ -648,8 +650,10 @@ def _dask(study, todo, client, fail_fast: bool = False, timeout_s: float | None 
     stopped (``_DaskTimeout``). A pair's future is let go once its record is taken: a worker
     lost later takes no finished result with it (which the scheduler would compute again).
     Results are collected in the background (``fetch``): a worker that cannot hand one over (its
-    next pair hangs holding the GIL, and its event loop with it) holds up neither the other
-    results nor the timeout's checks; once it is stopped, what it held is computed again."""
+    next pair hangs holding the GIL, and its event loop with it) does not hold up the timeout's
+    checks; the results the client gathers in one request with its (from other workers, too)
+    are late by at most the timeout, after which it is stopped and what it held is computed
+    again. (Without a timeout such a hang is waited for, as the local pool waits.)"""
     from distributed import KilledWorker, as_completed
     from distributed.comm.core import CommClosedError
     futures = {}                                   # the futures whose records are not yet taken
@@ -703,7 +707,8 @@ def _dask(study, todo, client, fail_fast: bool = False, timeout_s: float | None 
                     return pair, None
                 return pair, _died_record(study, *pair, f"the Dask workers {_DIED} "
                                                         f"(KilledWorker: {exc}); a crash in native code?")
-            except (CommClosedError, TimeoutError, CancelledError) as exc:   # Cancelled: "scheduler-connection-lost"
+            except (CommClosedError, TimeoutError, CancelledError, OSError) as exc:   # Cancelled: "scheduler-connection-lost";
+                # OSError: the gather still connecting when the scheduler went ("Timed out trying to connect")
                 raise StudyError(_lost_connection(exc)) from None
         finally:
             if watch is not None:
