@@ -98,6 +98,8 @@ def _parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
     r = sub.add_parser("run", help="run a study (skipping the runs already stored in --out) and report it")
     r.add_argument("experiment", help="registered experiment name or path of a Python file defining a study")
+    # the study's MAX_RUNS and MAX_STEPS, written out: importing them would load numpy for --help
+    # (tests/test_cli_errors.py checks that they agree)
     r.add_argument("--runs", type=_at_most(1_000_000, "MAX_RUNS"), help="number of Monte Carlo runs R (default: the study's)")
     r.add_argument("--steps", type=_at_most(1_000_000, "MAX_STEPS"), help="steps per run T (default: the study's)")
     r.add_argument("--seed", type=_nonnegative, help="the study's seed (default: the study's)")

@@ -450,19 +450,25 @@ def test_a_run_timeout_on_a_real_dask_cluster_stops_the_hung_pairs_and_their_wor
     # each hung pair was computed once: cancelled before its worker was stopped, not computed again
     assert len((tmp_path / "hung.log").read_text().splitlines()) == len(near)
     records = ResultStore(tmp_path / "dask").records()
-    for r in range(study.runs):
-        assert records["deterministic"][r].same_result(serial[r]), r
-        hung = records["hangs-when-near"][r]
-        if r in near:
-            assert hung.error == ("TimeoutError: the closed loop took longer than run_timeout_s = 1.5 s "
-                                  "(--run-timeout); its Dask worker process was stopped"), hung.error
-        else:
-            assert hung.ok and list(hung.input_indices) == [0, 0], (r, hung.error)
+    _check_timed_out_on_dask(records, "hangs-when-near", serial, near)
     with distributed.LocalCluster(n_workers=1, processes=False, dashboard_address=None) as cluster:
         with pytest.raises(StudyError, match="nanny of its worker kill the worker process and start a new "
                                              "one, and 1 of the cluster's 1 workers has none"):
             run_study(study, tmp_path / "threads", scheduler=cluster.scheduler_address, run_timeout_s=5)
     assert not os.path.exists(tmp_path / "threads" / "runs")
+
+
+def _check_timed_out_on_dask(records, hung_label, serial, near):
+    """The baseline's runs as the serial study's; the hung controller's runs in ``near`` failed
+    by the 1.5 s timeout on Dask, the others completed with input 0 at both steps."""
+    for r, base in enumerate(serial):
+        assert records["deterministic"][r].same_result(base), r
+        hung = records[hung_label][r]
+        if r in near:
+            assert hung.error == ("TimeoutError: the closed loop took longer than run_timeout_s = 1.5 s "
+                                  "(--run-timeout); its Dask worker process was stopped"), hung.error
+        else:
+            assert hung.ok and list(hung.input_indices) == [0, 0], (r, hung.error)
 
 
 GIL_HANG_STUDY = _STUDY_IMPORTS + """
@@ -512,14 +518,7 @@ def test_a_run_timeout_on_dask_stops_a_pair_that_hangs_holding_the_gil_and_the_s
     assert f"10 (controller, run) pairs computed, 0 already stored, {len(near)} failed now" in res.stderr, res.stderr
     assert "Couldn't gather" not in res.stderr, res.stderr      # (the study has it computed again)
     records = ResultStore(out).records()
-    for r in range(study.runs):
-        assert records["deterministic"][r].same_result(serial[r]), r
-        hung = records["hangs-holding-the-gil"][r]
-        if r in near:
-            assert hung.error == ("TimeoutError: the closed loop took longer than run_timeout_s = 1.5 s "
-                                  "(--run-timeout); its Dask worker process was stopped"), hung.error
-        else:
-            assert hung.ok and list(hung.input_indices) == [0, 0], (r, hung.error)
+    _check_timed_out_on_dask(records, "hangs-holding-the-gil", serial, near)
 
 
 FAIL_AND_HANG_STUDY = '''
