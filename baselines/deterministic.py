@@ -10,6 +10,7 @@ import numpy as np
 
 from nmpc_compare._validation import check_belief
 from nmpc_compare.interface import Choice, Controller, nan_where_not_finite, register_controller
+from nmpc_compare.mixtures import GaussianMixture
 
 __all__ = ["DeterministicTreeSearch"]
 
@@ -37,6 +38,9 @@ class DeterministicTreeSearch(Controller):
         sys, U = self.system, self.system.inputs
         nu = sys.n_inputs
         reward = self.plan_reward(k)
+        if isinstance(x0, GaussianMixture):
+            raise TypeError(f"x0 must be a state ({self.system.state_dim},), the point the deterministic search "
+                            f"plans from; got a GaussianMixture: give its mean, belief.mean()")
         x = self.system.check_state(x0, "x0")[None]       # (1, d): level 0
         value = np.zeros(1)
         for n in range(self.horizon):

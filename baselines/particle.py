@@ -31,10 +31,11 @@ from nmpc_compare.mixtures import GaussianMixture
 
 __all__ = ["ParticleTreeSearch", "DEFAULT_PARTICLES"]
 
-#: Default S: on the robot example at N = 4 a particle step then takes about as long as a
-#: step of the hybrid-density tree search (stochastic-tree, L = 25). Re-measured after the
-#: tree search got faster (medians of 120 steps each, 2-core machine, same run): stochastic-tree
-#: 3.4 ms; S = 100: 2.9 ms, S = 130: 3.3 ms, S = 160: 3.8 ms. (Before: tree 5.5 ms, S = 200: 5.8 ms.)
+#: Default S, chosen so that on the robot example at N = 4 a particle step took about as long as
+#: a step of the hybrid-density tree search (stochastic-tree, L = 25): tree 3.4 ms; S = 100:
+#: 2.9 ms, S = 130: 3.3 ms, S = 160: 3.8 ms (medians of 120 steps, 2-core machine, one run).
+#: The tree search has since become faster, and S = 140 now takes about 1.9x its step
+#: (docs/performance.md); S is left as it was, not to change the study's results.
 DEFAULT_PARTICLES = 140
 
 
@@ -52,7 +53,7 @@ class ParticleTreeSearch(Controller):
                  n_particles: int = DEFAULT_PARTICLES):
         super().__init__(system, reward, horizon=horizon, estimator=estimator)
         self.n_particles = check_positive_int(n_particles, "n_particles")
-        self._check_search_size(8 * self.n_particles * (5 * system.state_dim + 3),    # measured: 0.77 of this
+        self._check_search_size(8 * self.n_particles * self._floats_per_particle(),
                                 f"n_particles (S = {self.n_particles})")
         if self.plan_reward(0).stage(0).state.n_dm:      # (the structure of every k)
             raise ValueError("the particle controller cannot use a Dirac-mixture part in the stage-0 reward "
@@ -63,6 +64,21 @@ class ParticleTreeSearch(Controller):
                                 "later stages and the terminal reward may have one"))
         self._chol_q = np.linalg.cholesky(system.process_noise) if system.has_constant_noise else None
         self._dirac_kernels = {}      # id(reward function) -> (it, its SharedCovarianceKernel)
+
+    def _floats_per_particle(self) -> int:
+        """An upper estimate of the deepest level's floats per particle and sequence, for the
+        memory check. Peak / estimate measured with tracemalloc at S = 4000 to 400 000: 0.78 on
+        the robot; 0.65-0.95 with state-dependent noise or Dirac parts (which needed up to 3x the
+        constant-noise estimate used before). Blocked kernels hold < 0.4 GiB besides."""
+        d, varying = self.system.state_dim, not self.system.has_constant_noise
+        floats = 5 * d + 3                        # particles, inputs, means, values
+        if varying:
+            floats += 2 * d * d + 4               # Q_k(x, u) and its Cholesky factor per particle
+        plan = self.plan_reward(0)                # (the structure of every k)
+        n_dm = max([plan.stage(n).state.n_dm for n in range(1, self.horizon)] + [plan.terminal.n_dm])
+        if n_dm:       # kernels of one Dirac point at a time (blocks of more hold < 0.4 GiB at once)
+            floats += d + 7 + (2 * d * d if varying else 0)     # with Q_k(x, u): it, its inverse factor
+        return floats
 
     def particle_returns(self, k: int, belief: GaussianMixture) -> np.ndarray:
         """Total reward of every particle under every sequence, as (|U|,)*N + (S,).
@@ -99,7 +115,8 @@ class ParticleTreeSearch(Controller):
         """E{g's Dirac part (x')} for x' ~ N(mean_b, Q_k(x_b, u_b)), at each of B rows -> (B,)."""
         if self._chol_q is not None:            # one kernel per reward function, built once
             hit = self._dirac_kernels.get(id(g))
-            if hit is None:
+            if hit is None or hit[0] is not g:   # an id is unique among live objects only: the keys of
+                #                                  a copied controller are its original's functions' ids
                 if len(self._dirac_kernels) >= 1024:     # a time-variant reward: a function per time
                     self._dirac_kernels.clear()
                 kern = kernels.SharedCovarianceKernel(g.dm_points, g.dm_weights[:, None], self.system.process_noise)

@@ -339,6 +339,9 @@ def test_the_public_value_methods_check_their_arguments():
         det.sequence_values(0, np.zeros(3))
     with pytest.raises(ValueError, match=r"^k must be a non-negative integer time step, got -1"):
         det.sequence_values(-1, M0)
+    with pytest.raises(TypeError, match=r"^x0 must be a state \(2,\), .* got a GaussianMixture: give its mean, "
+                                        r"belief.mean\(\)"):
+        det.sequence_values(0, good)
 
 
 @pytest.mark.parametrize("noise", ["constant", "callable"])
@@ -374,3 +377,92 @@ def test_dirac_reward_parts_are_rao_blackwellised_to_their_exact_expectation(noi
             exact += expect(dirac if n in (0, 2) else gm, mean, var)
         se = returns[seq].std(ddof=1) / np.sqrt(S)
         assert abs(returns[seq].mean() - exact) < 4.5 * se, (seq, returns[seq].mean(), exact, se)
+
+
+def _moving_dirac_controller():
+    """A time-variant reward whose terminal Dirac point moves with t: one kernel per time."""
+    from nmpc_compare import TimeVariantReward
+
+    sysm = System(dynamics=lambda x, u: x + u, state_dim=1, inputs=(-0.5, 0.0, 0.5), process_noise=[[0.1]],
+                  measurement_noise=[[0.3]])
+    gm = MixtureFunction(gm_weights=[1.0], gm_means=[[0.0]], gm_covs=[[[1.0]]])
+    terminal = (lambda t: MixtureFunction(gm_weights=[0.1], gm_means=[[0.0]], gm_covs=[[[1.0]]],
+                                          dm_weights=[1.0], dm_points=[[1.5 * np.sin(0.7 * t)]]))
+    return ParticleTreeSearch(sysm, TimeVariantReward(lambda t: StageReward(gm), terminal=terminal),
+                              horizon=2, n_particles=20)
+
+
+def test_a_copied_controller_uses_no_kernel_of_another_times_dirac_points():
+    """The Dirac kernels are cached by id(reward function). A copy keeps the original's keys;
+    once those functions are freed a new one can get such an id, and was given the kernel of
+    another time's Dirac point (a review: 8 of 1800 times after a deepcopy, values off by 0.63)."""
+    import copy
+    import gc
+
+    from nmpc_compare import kernels
+
+    belief = GaussianMixture.gaussian([0.0], [[0.3]])
+    ctrl, fresh = _moving_dirac_controller(), _moving_dirac_controller()
+    g, other = ctrl.plan_reward(3).terminal, ctrl.plan_reward(10).terminal
+    # what a copy holds once id(g) is reused: another function's kernel under g's id
+    ctrl._dirac_kernels[id(g)] = (other, kernels.SharedCovarianceKernel(other.dm_points, other.dm_weights[:, None],
+                                                                        ctrl.system.process_noise))
+    ctrl.reset(1)
+    fresh.reset(1)
+    np.testing.assert_allclose(ctrl.sequence_values(3, belief), fresh.sequence_values(3, belief), rtol=1e-12)
+
+    ctrl = _moving_dirac_controller()           # and through a real copy (where CPython reuses the ids)
+    ctrl.reset(0)
+    for k in range(200):
+        ctrl.sequence_values(k, belief)
+    clone = copy.deepcopy(ctrl)
+    del ctrl
+    gc.collect()
+    clone.reset(5)
+    fresh.reset(5)
+    bad = [k for k in range(200, 1200) if not np.allclose(clone.sequence_values(k, belief),
+                                                          fresh.sequence_values(k, belief), rtol=1e-12, atol=1e-14)]
+    assert bad == [], f"{len(bad)} times with values other than a fresh controller's, first k = {bad[:3]}"
+
+
+def _dirac_2d(noise):
+    q = (lambda x, u: ca.vertcat(ca.horzcat(0.06 + 0.03 * x[1] ** 2, 0.02 * ca.tanh(x[0])),
+                                 ca.horzcat(0.02 * ca.tanh(x[0]), 0.03 + 0.02 * u ** 2))) if noise else np.diag([0.06, 0.03])
+    sysm = System(dynamics=lambda x, u: ca.vertcat(x[0] + 0.3 * ca.sin(x[1]), 0.9 * x[1] + u), state_dim=2,
+                  inputs=(-0.4, 0.0, 0.4), process_noise=q, measurement_noise=np.diag([0.1, 0.05]))
+    gm = MixtureFunction(gm_weights=[1.0], gm_means=[[0.5, 0.0]], gm_covs=[np.eye(2) * 0.4])
+    dirac = MixtureFunction(gm_weights=[1.0], gm_means=[[0.5, 0.0]], gm_covs=[np.eye(2) * 0.4],
+                            dm_weights=[1.0, -0.7, 0.4], dm_points=[[0.5, 0.1], [0.0, -0.2], [0.8, 0.3]])
+    return sysm, Reward([StageReward(gm), StageReward(dirac), StageReward(gm)], terminal=dirac)
+
+
+@pytest.mark.parametrize("case", ["state-dependent noise", "state-dependent noise, Dirac parts",
+                                  "constant noise, Dirac parts"])
+def test_the_memory_check_does_not_underestimate_a_steps_peak(case, monkeypatch):
+    """The exhaustive search's memory check (EXHAUSTIVE_MEMORY_LIMIT) uses the controller's
+    estimate of its bytes per sequence; with state-dependent noise or Dirac parts the peak was
+    1.3-3x the constant-noise estimate (a review), so a search that passed the check could need
+    three times the limit. Peak measured by tracemalloc (numpy's arrays); the limit set just
+    below it must refuse the controller."""
+    import tracemalloc
+
+    from nmpc_compare import interface
+
+    sysm, reward = _dirac_2d("state-dependent" in case)
+    if "Dirac" not in case:
+        reward = Reward(reward.stage(0))
+    S, horizon = 3000, 3
+    ctrl = ParticleTreeSearch(sysm, reward, horizon=horizon, n_particles=S)
+    belief = GaussianMixture.gaussian([0.4, 0.1], np.diag([0.1, 0.05]))
+    ctrl.reset(0)
+    ctrl.particle_returns(0, belief)            # compiled and cached parts first
+    tracemalloc.start()
+    try:
+        ctrl.particle_returns(0, belief)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    monkeypatch.setattr(interface, "EXHAUSTIVE_MEMORY_LIMIT", peak - 1)
+    with pytest.raises(ValueError, match=r"^n_particles: particle holds about .* per input sequence with "
+                                         r"n_particles \(S = 3000\), .*EXHAUSTIVE_MEMORY_LIMIT|^horizon: particle"):
+        ParticleTreeSearch(sysm, reward, horizon=horizon, n_particles=S)
