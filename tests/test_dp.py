@@ -265,7 +265,7 @@ def test_a_system_that_differs_at_one_input_only_is_refused(tmp_path):
                            system.mean_next(np.array([0.0]), system.inputs[unprobed]))
     path = tmp_path / "vf.npz"
     DynamicProgrammingController(system, reward, horizon=2).value_function.save(path)
-    assert json.loads(bytes(np.load(path)["header"]).decode())["fingerprint"] == 3
+    assert json.loads(bytes(np.load(path)["header"]).decode())["fingerprint"] == 4
     with pytest.raises(ValueError, match="another system"):
         DynamicProgrammingController(other, reward, horizon=2, value_function=str(path))
     # a file written before version 2 (no "fingerprint" in its header) is still read, and checked
@@ -284,10 +284,10 @@ def test_a_system_that_differs_at_one_input_only_is_refused(tmp_path):
                   if dp_module._fingerprint(_many_input_integrator(j)[0], reward, grid, 2, version=1) != old)
     with pytest.raises(ValueError, match="another system"):
         DynamicProgrammingController(_many_input_integrator(probed)[0], reward, horizon=2, value_function=str(v1))
-    header["fingerprint"] = 4
+    header["fingerprint"] = 5
     arrays["header"] = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
     np.savez(v1, **arrays)
-    with pytest.raises(ValueError, match="fingerprint version 4"):
+    with pytest.raises(ValueError, match="fingerprint version 5"):
         ValueFunction.load(v1)
 
 

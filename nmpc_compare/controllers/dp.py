@@ -89,8 +89,13 @@ _META_KEYS = ("system", "reward", "grid", "horizon", "start_time")
 #: How the system is probed (``meta["fingerprint"]``). 1: one random input per probe point
 #: (files written before version 2, which record no version); 2: every input at every point;
 #: 3: its numbers rounded to significant bits (``_hashing.significant``), not to 10 decimals,
-#: under which a model in SI units (variances near 1e-13) hashed as noise-free.
-_FINGERPRINT_VERSION = 3
+#: under which a model in SI units (variances near 1e-13) hashed as noise-free. 4: a and Q at
+#: every grid point under every input too (what the build reads): a model changed only where
+#: none of the 16 probe points falls (a review: a slippery strip of the robot's floor) was
+#: accepted, and 12 % of its decisions differed from a fresh build's.
+_FINGERPRINT_VERSION = 4
+#: Grid points per block when a and Q are hashed over the grid (version 4): bounded memory.
+_FINGERPRINT_BLOCK = 65_536
 
 
 def _plans_differ(system: System, reward) -> bool:
@@ -217,7 +222,8 @@ def _as_grid(grid, system: System, horizon: int = 1) -> FixedGrid:
 
 
 def _fingerprint(system: System, reward: Reward | TimeVariantReward, grid: FixedGrid, horizon: int,
-                 k0: int = 0, *, probe_horizon: int | None = None, version: int = _FINGERPRINT_VERSION) -> dict:
+                 k0: int = 0, *, probe_horizon: int | None = None, version: int = _FINGERPRINT_VERSION,
+                 system_digests: tuple[str, str] | None = None) -> dict:
     """Hashes identifying what a value function was built for.
 
     The system's a and Q are probed at 16 points of the grid's box under every input (version
@@ -226,7 +232,12 @@ def _fingerprint(system: System, reward: Reward | TimeVariantReward, grid: Fixed
     that starts at k0 (N is ``probe_horizon``, by default ``horizon``). A time-variant reward is
     hashed as the plan's reward ``reward.at(k0, N)`` (its stages k0 … k0 + N - 1 and terminal of
     k0 + N), a plain one as itself. ``start_time`` is k0 when the system or the reward is
-    time-variant, else None: that value function serves every start time.
+    time-variant, else None: that value function serves every start time. Version 4 hashes a
+    and Q at every grid point under every input too (``system_on_grid``).
+
+    ``system_digests``: ``(meta["system"], meta["system_on_grid"])`` of an earlier call for the
+    same time-invariant system and grid (the same at every k0), so that a controller asking at
+    each start time does not evaluate the model over the grid again.
     """
     rng = np.random.default_rng(20070709)
     lo, hi = grid.points.min(axis=0), grid.points.max(axis=0)
@@ -237,13 +248,26 @@ def _fingerprint(system: System, reward: Reward | TimeVariantReward, grid: Fixed
         probe, u = probe[:, None, :], system.inputs[None]
     parts = [system.inputs]
     n_probe = horizon if probe_horizon is None else probe_horizon
-    for t in (range(k0, k0 + n_probe) if system.time_variant else (0,)):
+    times = range(k0, k0 + n_probe) if system.time_variant else (0,)
+    if system_digests is not None:
+        if system.time_variant or version < 4:
+            raise ValueError("system_digests: only for a time-invariant system at fingerprint version >= 4")
+        times = ()
+    for t in times:
         parts += [system.mean_next(probe, u, t), system.process_cov(probe, u, t)]
+    on_grid = []
+    if version >= 4:     # every grid point under every input, in blocks (evaluated as the hash goes)
+        pts = grid.points
+        for t in times:
+            for b in range(0, pts.shape[0], _FINGERPRINT_BLOCK):
+                block = pts[b:b + _FINGERPRINT_BLOCK, None, :]
+                on_grid += [lambda block=block, t=t: system.mean_next(block, system.inputs[None], t),
+                            lambda block=block, t=t: system.process_cov(block, system.inputs[None], t)]
 
     def digest(arrays):
         h = hashlib.sha256()
         for a in arrays:
-            a = np.ascontiguousarray(a, dtype=float)
+            a = np.ascontiguousarray(a() if callable(a) else a, dtype=float)
             h.update(repr(a.shape).encode())
             h.update((significant(a) if version >= 3 else np.round(a, 10)).tobytes())
         return h.hexdigest()[:16]
@@ -259,12 +283,25 @@ def _fingerprint(system: System, reward: Reward | TimeVariantReward, grid: Fixed
                    st.state.dm_points, st.input_values(system.n_inputs)]
     t = plan.terminal
     rparts += [t.gm_weights, t.gm_means, t.gm_covs, t.dm_weights, t.dm_points]
-    meta = {"system": digest(parts), "reward": digest(rparts),
+    meta = {"system": digest(parts) if system_digests is None else system_digests[0], "reward": digest(rparts),
             "grid": digest([grid.points, grid.weights]), "horizon": int(horizon),
             "start_time": int(k0) if _plans_differ(system, reward) else None}
+    if version >= 4:    # the model where the build reads it (compared only on the same grid)
+        meta["system_on_grid"] = digest(on_grid) if system_digests is None else system_digests[1]
     if version >= 2:
         meta["fingerprint"] = int(version)
     return meta
+
+
+def _values_digest(arrays: Mapping) -> str:
+    """SHA-256 of a saved value function's arrays (names, dtypes, shapes, bytes; the header
+    aside): a file whose numbers were edited after the save is refused."""
+    h = hashlib.sha256()
+    for name in sorted(k for k in arrays if k != "header"):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(f"{name}:{a.dtype.str}:{a.shape}".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
 
 
 def _plan_key(meta: dict) -> tuple:
@@ -310,7 +347,7 @@ class ValueFunction:
         for n, J in enumerate(self.stages, start=1):
             for key in ("gm_weights", "gm_means", "gm_covs", "dm_weights", "dm_points"):
                 arrays[f"J{n}_{key}"] = getattr(J, key)
-        header = dict(self.meta, format=_FORMAT, build_time_s=self.build_time_s)
+        header = dict(self.meta, format=_FORMAT, build_time_s=self.build_time_s, values=_values_digest(arrays))
         arrays["header"] = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
         buffer = io.BytesIO()
         np.savez(buffer, **arrays)
@@ -346,12 +383,19 @@ class ValueFunction:
                 stages = tuple(MixtureFunction(**{key: data[f"J{n}_{key}"] for key in
                                                   ("gm_weights", "gm_means", "gm_covs", "dm_weights", "dm_points")})
                                for n in range(1, N + 1))
+                if any(name.startswith(f"J{N + 1}_") for name in data.files):
+                    raise ValueError(f"it holds value functions beyond its horizon {N}")
+                if "values" in header:   # written since the checksum: the numbers as saved
+                    if _values_digest({name: data[name] for name in data.files if name != "header"}) != header["values"]:
+                        raise ValueError("its numbers are not those it was saved with (checksum)")
         except FileNotFoundError:
             raise
         except Exception as exc:  # any decoding problem means the file is not a value function
             raise ValueError(f"{os.fspath(path)!r} is not a readable value-function file ({exc})") from None
         meta = {key: header[key] for key in ("system", "reward", "grid", "horizon")}
         meta["start_time"] = start
+        if "system_on_grid" in header:
+            meta["system_on_grid"] = header["system_on_grid"]
         version = header.get("fingerprint", 1)
         if isinstance(version, bool) or not isinstance(version, int) or not 1 <= version <= _FINGERPRINT_VERSION:
             raise ValueError(f"{os.fspath(path)!r} records fingerprint version {version!r}; this nmpc-compare "
@@ -403,6 +447,9 @@ class ValueFunction:
         want = _fingerprint(system, reward, grid, horizon, k0 or 0, probe_horizon=self.horizon,
                             version=self.meta.get("fingerprint", 1))
         wrong = [key for key in _META_KEYS if want[key] != self.meta.get(key)]
+        if ("system_on_grid" in want and "system" not in wrong and "grid" not in wrong
+                and want["system_on_grid"] != self.meta.get("system_on_grid")):
+            wrong.insert(0, "system")        # one that differs only at the grid's points (version 4)
         if wrong:
             raise ValueError(f"value function was built for another {', '.join(wrong)} "
                              f"(file: {self.meta}, expected: {want})")
@@ -848,6 +895,7 @@ class DynamicProgrammingController(Controller):
             self._tables = {(k or 0): self._online_tables(vf) for k, (vf, _) in sorted(given.items())}
         self._kept = dict(self._tables)          # never dropped when MAX_START_TIMES is reached
         self._by_plan = None     # {_plan_key: online tables} of held start times (``_same_plan_tables``)
+        self._system_digests = None   # (system, system_on_grid) fingerprints, once computed there
         # the fallback searches the first N' <= N steps, N' as large as keeps |U|^N' <= FALLBACK_SEQUENCES
         # and fits in memory (at least one step)
         per_sequence = StochasticTreeSearch.bytes_per_sequence(points_per_axis, system.state_dim)
@@ -1021,7 +1069,9 @@ class DynamicProgrammingController(Controller):
             for held in self._tables.values():
                 if held[0] is not None:
                     index.setdefault(_plan_key(held[0].meta), held)
-        want = _fingerprint(self.system, self.reward, self.grid, self.horizon, k)
+        want = _fingerprint(self.system, self.reward, self.grid, self.horizon, k,
+                            system_digests=self._system_digests)
+        self._system_digests = (want["system"], want["system_on_grid"])   # the same at every k
         held = index.get(_plan_key(want))
         if held is None:
             return None

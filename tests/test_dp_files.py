@@ -1,0 +1,103 @@
+"""Saved DP value functions are refused when they do not hold what the controller would build:
+a model changed only between the fingerprint's probe points, numbers edited after the save,
+stages beyond the horizon; and a study in the same process reads a file saved again since."""
+
+import json
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from nmpc_compare import FixedGrid, GaussianMixture, System
+from nmpc_compare.controllers import DynamicProgrammingController, ValueFunction
+from nmpc_compare.controllers import dp as dp_module
+from nmpc_compare.examples import robot_wall as rw
+from nmpc_compare.interface import make_controller
+from nmpc_compare.study import ResultStore, load_experiment, run_study
+from nmpc_compare.study import closed_loop
+
+SYSTEM, REWARD = rw.robot_wall_system(), rw.robot_wall_reward()
+STRIP = (2.6, 3.8)     # grid columns x = 2.8 and 3.4; none of the fingerprint's 16 probe points
+
+
+def _slippery_robot() -> System:
+    """The robot, but it moves half as far along x while in the strip STRIP of its floor."""
+    def dynamics(x, u):
+        inside = ca.logic_and(x[0] > STRIP[0], x[0] < STRIP[1])
+        step = rw.VT * ca.sin(x[1]) * ca.if_else(inside, 0.5, 1.0)
+        return ca.vertcat(x[0] + step, x[1] + u)
+    return System(dynamics=dynamics, state_dim=2, inputs=rw.INPUTS, process_noise=SYSTEM.process_noise,
+                  measurement_noise=SYSTEM.measurement_noise, region=SYSTEM.region)
+
+
+def test_a_model_changed_only_between_the_probe_points_is_refused(tmp_path):
+    slippery = _slippery_robot()
+    dp = DynamicProgrammingController(SYSTEM, REWARD, horizon=3)
+    # the strip is where the probes of version 3 do not look: that check took the file
+    v3 = [dp_module._fingerprint(s, REWARD, dp.grid, 3, version=3)["system"] for s in (SYSTEM, slippery)]
+    assert v3[0] == v3[1]
+    # and it matters: decisions there differ from a build for the slippery floor
+    fresh = DynamicProgrammingController(slippery, REWARD, horizon=3)
+    beliefs = [GaussianMixture.gaussian([x, a], SYSTEM.measurement_noise)
+               for x in np.linspace(2.0, 4.0, 9) for a in np.linspace(-0.6, 0.6, 7)]
+    differ = sum(np.argmax(dp.input_values(0, b)[0]) != np.argmax(fresh.input_values(0, b)[0]) for b in beliefs)
+    assert differ >= 3
+    path = tmp_path / "vf.npz"
+    dp.value_function.save(path)
+    with pytest.raises(ValueError, match="another system"):
+        DynamicProgrammingController(slippery, REWARD, horizon=3, value_function=str(path))
+    # the robot's own file is still taken
+    DynamicProgrammingController(SYSTEM, REWARD, horizon=3, value_function=str(path))
+
+
+def _arrays(path):
+    with np.load(path) as data:
+        arrays = {k: data[k] for k in data.files}
+    return arrays, json.loads(bytes(arrays["header"]).decode())
+
+
+def _write(path, arrays, header):
+    arrays = dict(arrays, header=np.frombuffer(json.dumps(header).encode(), dtype=np.uint8))
+    np.savez(path, **arrays)
+
+
+def test_edited_numbers_and_stages_beyond_the_horizon_are_refused(tmp_path):
+    dp = DynamicProgrammingController(SYSTEM, REWARD, horizon=2)
+    path = tmp_path / "vf.npz"
+    dp.value_function.save(path)
+    arrays, header = _arrays(path)
+    edited = dict(arrays, J1_gm_weights=arrays["J1_gm_weights"] * 1.01)
+    _write(tmp_path / "edited.npz", edited, header)
+    with pytest.raises(ValueError, match="not those it was saved with"):
+        ValueFunction.load(tmp_path / "edited.npz")
+    # a file saved before the checksum (no "values" in its header) is read as it is
+    old = {k: v for k, v in header.items() if k != "values"}
+    _write(tmp_path / "old.npz", edited, old)
+    loaded = ValueFunction.load(tmp_path / "old.npz", SYSTEM, REWARD)
+    np.testing.assert_allclose(loaded.J(1).gm_weights, 1.01 * dp.value_function.J(1).gm_weights)
+    # but not with stages J3 beyond its horizon 2, whatever its header
+    beyond = dict(arrays, **{k.replace("J2_", "J3_"): v for k, v in arrays.items() if k.startswith("J2_")})
+    _write(tmp_path / "beyond.npz", beyond, old)
+    with pytest.raises(ValueError, match="beyond its horizon 2"):
+        ValueFunction.load(tmp_path / "beyond.npz")
+
+
+def test_a_study_in_the_same_process_reads_a_value_function_saved_again_since(tmp_path):
+    """The controllers are cached per process (a serial study, a Dask worker that outlives the
+    command); the cache held the value function read from a path that was saved again since."""
+    path = str(tmp_path / "vf.npz")
+    make_controller("stochastic-dp", SYSTEM, REWARD, horizon=2).value_function.save(path)
+    study = load_experiment("robot-wall").replace(runs=3, steps=8, horizon=2,
+                                                  controllers=["deterministic", ("stochastic-dp", {"value_function": path})])
+    run_study(study, tmp_path / "fine", workers=1)
+    coarse = FixedGrid.box(SYSTEM.region[0], SYSTEM.region[1], [11, 22])   # 2.5 std: the coarsest accepted
+    make_controller("stochastic-dp", SYSTEM, REWARD, horizon=2, grid=coarse).value_function.save(path)
+    run_study(study, tmp_path / "again", workers=1)
+    closed_loop._CONTROLLERS.clear()                  # as a new process would start
+    run_study(study, tmp_path / "fresh", workers=1)
+
+    def inputs(out):
+        store, key = ResultStore(out), study.spec("stochastic-dp").key
+        return [store.read(key, r).inputs.tolist() for r in range(study.runs)]
+    assert inputs(tmp_path / "fine") != inputs(tmp_path / "fresh")    # the two files decide differently
+    assert inputs(tmp_path / "again") == inputs(tmp_path / "fresh")
