@@ -101,3 +101,44 @@ def test_a_study_in_the_same_process_reads_a_value_function_saved_again_since(tm
         return [store.read(key, r).inputs.tolist() for r in range(study.runs)]
     assert inputs(tmp_path / "fine") != inputs(tmp_path / "fresh")    # the two files decide differently
     assert inputs(tmp_path / "again") == inputs(tmp_path / "fresh")
+
+
+def test_a_value_function_saved_again_while_the_study_runs_stops_it_before_mixed_runs_are_stored(
+        tmp_path, monkeypatch):
+    """A worker reads a file saved again since it last did; the manifest records the content
+    at the start: the runs computed after other values were saved are not stored (the same
+    values saved again do not matter), and the study run again after the file is restored
+    ends with what an uninterrupted one stores."""
+    from nmpc_compare.study import StudyError
+    path = str(tmp_path / "vf.npz")
+    fine = make_controller("stochastic-dp", SYSTEM, REWARD, horizon=2)
+    fine.value_function.save(path)
+    coarse = FixedGrid.box(SYSTEM.region[0], SYSTEM.region[1], [11, 22])   # 2.5 std: the coarsest accepted
+    other = make_controller("stochastic-dp", SYSTEM, REWARD, horizon=2, grid=coarse).value_function
+    study = load_experiment("robot-wall").replace(runs=3, steps=8, horizon=2,
+                                                  controllers=["deterministic", ("stochastic-dp", {"value_function": path})])
+    key = study.spec("stochastic-dp").key
+    closed_loop._CONTROLLERS.clear()
+    run_study(study, tmp_path / "whole", workers=1)
+    real_write = ResultStore.write
+
+    def save_after_run_0(which):
+        def write(self, record):
+            real_write(self, record)
+            if record.label == "stochastic-dp" and record.run == 0:
+                which.save(path)
+        return write
+    monkeypatch.setattr(ResultStore, "write", save_after_run_0(fine.value_function))    # the same values
+    assert run_study(study, tmp_path / "same", workers=1).computed == 6
+    monkeypatch.setattr(ResultStore, "write", save_after_run_0(other))
+    with pytest.raises(StudyError, match="was saved with other values while the study ran"):
+        run_study(study, tmp_path / "mixed", workers=1)
+    store = ResultStore(tmp_path / "mixed")
+    assert store.has(key, 0) and not any(store.has(s.key, r) for s in study.controllers for r in (1, 2))
+    monkeypatch.setattr(ResultStore, "write", real_write)
+    fine.value_function.save(path)                    # restored: the study goes on where it stopped
+    assert run_study(study, tmp_path / "mixed", workers=1).computed == 4   # (both of run 0 stored)
+
+    def inputs(out):
+        return [ResultStore(out).read(key, r).inputs.tolist() for r in range(study.runs)]
+    assert inputs(tmp_path / "mixed") == inputs(tmp_path / "whole") == inputs(tmp_path / "same")

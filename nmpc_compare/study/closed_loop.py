@@ -16,7 +16,6 @@ seed. ``replay_mismatch`` checks stored runs against the model along their own i
 from __future__ import annotations
 
 import json
-import os
 import threading
 import time
 import traceback
@@ -52,10 +51,13 @@ def _controller(study: Study, spec: ControllerSpec):
     from ..interface import _REGISTRY, _estimator_classes, _load_builtin, make_controller
     # per thread as well: a Dask worker runs several tasks at once in threads, and a controller
     # carries per-run state (generator, filter, warm start) between reset and the last step;
-    # and per registered factory: a study file loaded anew registers its edited controller again
+    # and per registered factory: a study file loaded anew registers its edited controller again;
+    # and per state of the files its settings name (a saved DP value function): a file saved
+    # again since an earlier study in this process (serial, or a Dask worker that outlives the
+    # command) read it is read again, as the study's constants, which record its content now, say
     _load_builtin()
     key = (study.identity, spec.name, json.dumps(dict(spec.settings), sort_keys=True), threading.get_ident(),
-           _REGISTRY.get(spec.name), _files_signature(spec))
+           _REGISTRY.get(spec.name), spec.files_signature())
     ctrl = _CONTROLLERS.get(key)
     if ctrl is None:
         system, reward = study.problem
@@ -67,26 +69,6 @@ def _controller(study: Study, spec: ControllerSpec):
         _UNCLAIMED_BUILDS[id(ctrl)] = time.perf_counter() - t0
         _CONTROLLERS[key] = ctrl
     return ctrl
-
-
-def _files_signature(spec: ControllerSpec) -> tuple:
-    """What tells apart the files a setting names (a saved DP value function, a folder of them)
-    as they are now: (path, size, mtime, inode) of each file, a folder's included. A controller
-    cached by an earlier study in this process (serial, or a Dask worker that outlives the
-    command) read them then; a file saved again since must be read again, as the study's
-    constants, which record its content now, say."""
-    from .definition import _setting_paths
-    out = []
-    for path in [p for v in dict(spec.settings).values() for p in _setting_paths(v)]:
-        files = [path] if os.path.isfile(path) else sorted(
-            os.path.join(path, n) for n in os.listdir(path))
-        for f in files:
-            try:
-                st = os.stat(f)
-            except OSError:
-                continue
-            out.append((f, st.st_size, st.st_mtime_ns, st.st_ino))
-    return tuple(out)
 
 
 #: id(controller) -> its construction's wall time, until the first run it serves records it.

@@ -227,11 +227,34 @@ class ControllerSpec:
         code = _user_code_hash(self.name)
         if code is not None:
             found["source code"] = code
+        found.update(self.setting_contents())
+        return found
+
+    def setting_contents(self) -> dict:
+        """{"content of setting 'name'": hash} of every setting that names files or folders
+        (their values, ``_content_hash``); empty if none does."""
+        found = {}
         for k, v in sorted(self.settings.items()):
             paths = _setting_paths(v)
             if paths:
                 found[f"{_CONTENT} {k!r}"] = "/".join(_content_hash(p, values=True) for p in paths)
         return found
+
+    def files_signature(self) -> tuple:
+        """(path, size, mtime, inode) of each file the settings name, a folder's included: a
+        cheap stat that tells a file saved again since (then ``setting_contents`` says whether
+        its values changed)."""
+        out = []
+        for path in [p for v in self.settings.values() for p in _setting_paths(v)]:
+            files = [path] if os.path.isfile(path) else sorted(
+                os.path.join(path, n) for n in os.listdir(path))
+            for f in files:
+                try:
+                    st = os.stat(f)
+                except OSError:
+                    continue
+                out.append((f, st.st_size, st.st_mtime_ns, st.st_ino))
+        return tuple(out)
 
     def legacy_content(self, name: str) -> str | None:
         """The hash an earlier version recorded for the constant ``name`` ("content of setting

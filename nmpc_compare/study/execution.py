@@ -865,9 +865,38 @@ def _to_do(study, store, retry_failed: bool) -> tuple[list, dict]:
     return todo, again
 
 
+class _SettingFiles:
+    """The files the controllers' settings name (saved DP value functions), as the manifest
+    records them when the study starts. A file saved again while the study runs would have the
+    pairs computed after it (by a worker that reads it anew) stored next to the earlier ones,
+    under a manifest that records the earlier content: ``check`` refuses to store any record
+    once their values changed. A stat per record; the values are hashed again only when a
+    file's size, time or inode changed."""
+
+    def __init__(self, study: Study):
+        self.specs = [s for s in study.controllers if s.files_signature()]
+        self.seen = {s.key: (s.files_signature(), s.setting_contents()) for s in self.specs}
+
+    def check(self) -> None:
+        for spec in self.specs:
+            signature, recorded = self.seen[spec.key]
+            now = spec.files_signature()
+            if now == signature:
+                continue
+            if spec.setting_contents() != recorded:
+                raise StudyError(
+                    f"a file or folder that a setting of controller {spec.label!r} names "
+                    f"({', '.join(sorted(spec.setting_contents()))}) was saved with other values while the "
+                    f"study ran; the runs stored before are kept, the later ones are not stored (they may "
+                    f"have been computed with either): restore the file, or save the new one under another "
+                    f"path and run that study into another --out")
+            self.seen[spec.key] = (now, recorded)      # the same values saved again
+
+
 def _execute_locked(study, store, *, workers, client, fail_fast, retry_failed, progress, command,
                     timeout_s=None, beliefs=None) -> StudyOutcome:
     store.open(study, command, check=lambda: _check_stored_runs_replay(study, store), beliefs=beliefs)
+    files = _SettingFiles(study)          # the contents the manifest records, as of now
     todo, again = _to_do(study, store, retry_failed)
     skipped = study.runs * len(study.labels) - len(todo)
     t0 = time.perf_counter()
@@ -893,6 +922,7 @@ def _execute_locked(study, store, *, workers, client, fail_fast, retry_failed, p
     stopped = False
     try:
         for record in source:
+            files.check()
             store.write(record)
             computed += 1
             retried += (record.label, record.run) in again
