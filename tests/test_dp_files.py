@@ -142,3 +142,32 @@ def test_a_value_function_saved_again_while_the_study_runs_stops_it_before_mixed
     def inputs(out):
         return [ResultStore(out).read(key, r).inputs.tolist() for r in range(study.runs)]
     assert inputs(tmp_path / "mixed") == inputs(tmp_path / "whole") == inputs(tmp_path / "same")
+
+
+def test_saving_into_a_folder_that_holds_another_problems_value_functions_is_refused(tmp_path):
+    """Every .npz of a folder is read back: a save into one that holds another problem's files
+    made a folder no controller can read (refused at the load, long after)."""
+    from tests.test_dp_time_variant import GRID, N, integrator, tracking
+    system = integrator()
+    dp = DynamicProgrammingController(system, tracking(), horizon=N, grid=GRID)
+    for k in range(4):
+        dp.value_function_at(k)
+    assert len(dp.save_value_functions(tmp_path / "vf")) == 4
+    assert len(dp.save_value_functions(tmp_path / "vf")) == 4          # the same files saved again
+    fewer = DynamicProgrammingController(system, tracking(), horizon=N, grid=GRID)
+    fewer.value_function_at(1)
+    fewer.save_value_functions(tmp_path / "vf")                        # the same problem's: kept
+    DynamicProgrammingController(system, tracking(), horizon=N, value_function=tmp_path / "vf")
+    other = DynamicProgrammingController(system, tracking(jump=2), horizon=N, grid=GRID)   # another reward
+    other.value_function_at(3)
+    before = sorted(p.name for p in (tmp_path / "vf").iterdir())
+    with pytest.raises(ValueError, match=r"holds value_function_k\d\.npz, which is not one of this controller's"):
+        other.save_value_functions(tmp_path / "vf")
+    assert sorted(p.name for p in (tmp_path / "vf").iterdir()) == before    # nothing written
+    # a time-invariant one is read back from a folder that holds it alone
+    robot = DynamicProgrammingController(SYSTEM, REWARD, horizon=2)
+    with pytest.raises(ValueError, match="holds other .npz files"):
+        robot.save_value_functions(tmp_path / "vf")
+    robot.save_value_functions(tmp_path / "own")
+    robot.save_value_functions(tmp_path / "own")
+    DynamicProgrammingController(SYSTEM, REWARD, horizon=2, value_function=tmp_path / "own")

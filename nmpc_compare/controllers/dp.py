@@ -950,19 +950,35 @@ class DynamicProgrammingController(Controller):
         folder = pathlib.Path(folder)
         if folder.exists() and not folder.is_dir():
             raise ValueError(f"folder: {os.fspath(folder)!r} exists and is not a folder")
+        if self._per_start:      # (a start time whose plans fall back has none built)
+            todo = {folder / f"value_function_k{k}.npz": self._tables[k][0]
+                    for k in sorted(self._tables) if self._tables[k][0] is not None}
+        else:
+            todo = {folder / "value_function.npz": self._tables[0][0]}
+        self._refuse_foreign_files(folder, set(todo))
         folder.mkdir(parents=True, exist_ok=True)
-        if not self._per_start:
-            path = folder / "value_function.npz"
-            self._tables[0][0].save(path)
-            return [path]
-        paths = []
-        for k in sorted(self._tables):
-            if self._tables[k][0] is None:       # a start time whose plans fall back: none built
-                continue
-            path = folder / f"value_function_k{k}.npz"
-            self._tables[k][0].save(path)
-            paths.append(path)
-        return paths
+        for path, vf in todo.items():
+            vf.save(path)
+        return list(todo)
+
+    def _refuse_foreign_files(self, folder: pathlib.Path, written: set) -> None:
+        """Refuse to save into a folder whose other ``*.npz`` files, all read back with these,
+        would make it unusable: any other one for a time-invariant plan (which reads one file),
+        one of another problem (system, reward, grid or horizon) for a time-variant one."""
+        if not folder.is_dir():
+            return
+        others = sorted(p for p in folder.glob("*.npz") if p not in written)
+        if others and not self._per_start:
+            raise ValueError(f"folder: {os.fspath(folder)!r} holds other .npz files ({', '.join(p.name for p in others)}); "
+                             f"a time-invariant value function is read back from a folder that holds it alone: "
+                             f"give it a folder of its own")
+        for p in others:
+            try:
+                ValueFunction.load(p, self.system, self.reward, self.grid, self.horizon)
+            except ValueError as exc:
+                raise ValueError(f"folder: {os.fspath(folder)!r} holds {p.name}, which is not one of this "
+                                 f"controller's value functions ({exc}); every .npz in the folder is read back: "
+                                 f"give it a folder of its own") from None
 
     def _too_coarse(self, k0: int) -> str | None:
         """Why the box grid is too coarse for the plans that start at ``k0``, or None
