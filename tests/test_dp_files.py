@@ -170,4 +170,6 @@ def test_saving_into_a_folder_that_holds_another_problems_value_functions_is_ref
         robot.save_value_functions(tmp_path / "vf")
     robot.save_value_functions(tmp_path / "own")
     robot.save_value_functions(tmp_path / "own")
+    (tmp_path / "own" / "old.npz").mkdir()                # a sub-folder is not a value function
+    robot.save_value_functions(tmp_path / "own")
     DynamicProgrammingController(SYSTEM, REWARD, horizon=2, value_function=tmp_path / "own")

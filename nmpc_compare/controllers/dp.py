@@ -774,7 +774,7 @@ def _value_function_folder(folder, time_variant: bool) -> dict:
     """{recorded start time: (ValueFunction, label)} from every .npz in ``folder``
     (``time_variant``: whether the plans differ by start time, a time-variant system or reward)."""
     folder = os.fspath(folder)
-    names = sorted(n for n in os.listdir(folder) if n.endswith(".npz"))
+    names = sorted(n for n in os.listdir(folder) if n.endswith(".npz") and os.path.isfile(os.path.join(folder, n)))
     if not names:
         raise ValueError(f"value_function: the folder {folder!r} holds no .npz value-function files")
     if not time_variant and len(names) > 1:
@@ -967,7 +967,7 @@ class DynamicProgrammingController(Controller):
         one of another problem (system, reward, grid or horizon) for a time-variant one."""
         if not folder.is_dir():
             return
-        others = sorted(p for p in folder.glob("*.npz") if p not in written)
+        others = sorted(p for p in folder.glob("*.npz") if p not in written and p.is_file())
         if others and not self._per_start:
             raise ValueError(f"folder: {os.fspath(folder)!r} holds other .npz files ({', '.join(p.name for p in others)}); "
                              f"a time-invariant value function is read back from a folder that holds it alone: "
