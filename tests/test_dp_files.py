@@ -131,7 +131,7 @@ def test_a_value_function_saved_again_while_the_study_runs_stops_it_before_mixed
     monkeypatch.setattr(ResultStore, "write", save_after_run_0(fine.value_function))    # the same values
     assert run_study(study, tmp_path / "same", workers=1).computed == 6
     monkeypatch.setattr(ResultStore, "write", save_after_run_0(other))
-    with pytest.raises(StudyError, match="was saved with other values while the study ran"):
+    with pytest.raises(StudyError, match=r"was saved with other values \(or removed\) while the study ran"):
         run_study(study, tmp_path / "mixed", workers=1)
     store = ResultStore(tmp_path / "mixed")
     assert store.has(key, 0) and not any(store.has(s.key, r) for s in study.controllers for r in (1, 2))

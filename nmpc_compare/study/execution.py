@@ -886,7 +886,7 @@ class _SettingFiles:
             if spec.setting_contents() != recorded:
                 raise StudyError(
                     f"a file or folder that a setting of controller {spec.label!r} names "
-                    f"({', '.join(sorted(spec.setting_contents()))}) was saved with other values while the "
+                    f"({', '.join(sorted(recorded))}) was saved with other values (or removed) while the "
                     f"study ran; the runs stored before are kept, the later ones are not stored (they may "
                     f"have been computed with either): restore the file, or save the new one under another "
                     f"path and run that study into another --out")
