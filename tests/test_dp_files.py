@@ -173,3 +173,66 @@ def test_saving_into_a_folder_that_holds_another_problems_value_functions_is_ref
     (tmp_path / "own" / "old.npz").mkdir()                # a sub-folder is not a value function
     robot.save_value_functions(tmp_path / "own")
     DynamicProgrammingController(SYSTEM, REWARD, horizon=2, value_function=tmp_path / "own")
+
+
+class _LastBits:
+    """A system whose a and Q come out a few ulps off, as another machine's libm or SIMD path
+    gives them (``scale``: one number of a moved by that much more, a real change)."""
+
+    def __init__(self, system, seed, change=0.0):
+        self._system, self._rng, self._change = system, np.random.default_rng(seed), change
+
+    def __getattr__(self, name):
+        return getattr(self._system, name)
+
+    def _jitter(self, a):
+        return a * (1.0 + np.finfo(float).eps * self._rng.integers(-2, 3, size=np.shape(a)))
+
+    def mean_next(self, x, u, k=0):
+        a = self._jitter(self._system.mean_next(x, u, k))
+        if self._change and a.shape[0] > 16:           # one grid point's x', not a probe's
+            a[a.shape[0] // 2, 0, 0] += self._change
+        return a
+
+    def process_cov(self, x, u, k=0):
+        return self._jitter(self._system.process_cov(x, u, k))
+
+
+def test_the_fingerprint_holds_across_last_bit_differences_and_tells_real_changes_apart():
+    """Version 4 hashed every grid point's a and Q rounded to 40 significant bits: a file built
+    on another machine (its sin a last bit off) was almost surely "another system". Quantised
+    to 2^-20 of each component's scale, a few ulps do not change it, a change of 1e-3 of the
+    scale at one grid point does, and so does a variance of 4e-12 beside one of 1 (not 1e-12)."""
+    grid = DynamicProgrammingController(SYSTEM, REWARD, horizon=2).grid
+    want = dp_module._fingerprint(SYSTEM, REWARD, grid, 2)
+    for seed in range(10):
+        got = dp_module._fingerprint(_LastBits(SYSTEM, seed), REWARD, grid, 2)
+        assert (got["system"], got["system_on_grid"]) == (want["system"], want["system_on_grid"])
+    scale = np.abs(grid.points[:, 0]).max() + rw.VT
+    moved = dp_module._fingerprint(_LastBits(SYSTEM, 0, change=1e-3 * scale), REWARD, grid, 2)
+    assert moved["system"] == want["system"] and moved["system_on_grid"] != want["system_on_grid"]
+
+    def mixed(small):
+        return System(dynamics=lambda x, u: ca.vertcat(x[0] + u, x[1]), state_dim=2, inputs=[-1.0, 0.0, 1.0],
+                      process_noise=np.diag([1.0, small]), measurement_noise=np.eye(2))
+    box = FixedGrid.box([-2.0, -2.0], [2.0, 2.0], [5, 5])
+    assert (dp_module._fingerprint(mixed(1e-12), REWARD, box, 2)["system"]
+            != dp_module._fingerprint(mixed(4e-12), REWARD, box, 2)["system"])
+
+
+def test_a_file_saved_before_the_checksum_and_saved_again_keeps_its_studys_content_hash(tmp_path):
+    """The study records a value function's values, its header without its build time: the
+    checksum and the on-grid digest, added to the header since, made a file of an earlier
+    version, read and saved again with the same values, another file to a study that used it."""
+    from nmpc_compare.study.definition import _content_hash
+    path = tmp_path / "vf.npz"
+    DynamicProgrammingController(SYSTEM, REWARD, horizon=2).value_function.save(path)
+    arrays, header = _arrays(path)
+    for key in ("values", "system_on_grid"):
+        header.pop(key)
+    old = dict(header, **dp_module._fingerprint(SYSTEM, REWARD, ValueFunction.load(path).grid, 2, version=3))
+    _write(path, arrays, old)                                  # as the previous version wrote it
+    before = _content_hash(str(path), values=True)
+    ValueFunction.load(path, SYSTEM, REWARD).save(path)
+    assert "values" in _arrays(path)[1]
+    assert _content_hash(str(path), values=True) == before

@@ -92,10 +92,14 @@ _META_KEYS = ("system", "reward", "grid", "horizon", "start_time")
 #: under which a model in SI units (variances near 1e-13) hashed as noise-free. 4: a and Q at
 #: every grid point under every input too (what the build reads): a model changed only where
 #: none of the 16 probe points falls (a review: a slippery strip of the robot's floor) was
-#: accepted, and 12 % of its decisions differed from a fresh build's.
+#: accepted, and 12 % of its decisions differed from a fresh build's; and a and Q as multiples of
+#: a small share of each component's scale (``_model_quantised``), not to significant bits, under
+#: which the last-bit differences of another machine almost surely changed the grid's digest.
 _FINGERPRINT_VERSION = 4
-#: Grid points per block when a and Q are hashed over the grid (version 4): bounded memory.
-_FINGERPRINT_BLOCK = 65_536
+#: Numbers of a and Q per block when they are hashed over the grid (version 4): bounded memory.
+_FINGERPRINT_VALUES = 2 ** 22
+#: Bits of each model component's scale kept by the version-4 fingerprint (``_model_quantised``).
+_QUANTUM_BITS = 20
 
 
 def _plans_differ(system: System, reward) -> bool:
@@ -221,6 +225,64 @@ def _as_grid(grid, system: System, horizon: int = 1) -> FixedGrid:
     return grid
 
 
+def _model_quantised(a: np.ndarray, n_component_axes: int) -> tuple:
+    """The model's numbers ``a`` (..., components) as integer multiples of 2^-QUANTUM_BITS of each
+    component's largest magnitude over the leading (point, input) axes (version 4), with those
+    scales' exponents and where ``a`` is finite. Another machine's libm or SIMD path moves a's
+    last bits; a number then crosses a rounding boundary with odds near 2^-31 per number (at 40
+    significant bits, 2^-12: one of the 17 000 numbers of the robot's grid almost surely did).
+    Scaled per component, a variance of 1e-13 beside one of 1 is still told apart."""
+    a = np.asarray(a, dtype=float)
+    finite = np.isfinite(a)
+    a = np.where(finite, a, 0.0)
+    lead = tuple(range(a.ndim - n_component_axes))
+    top = np.max(np.abs(a), axis=lead, keepdims=True)
+    _, e = np.frexp(top * (1.0 + 2.0 ** -10))       # (not at an exact power of two, as 8.0 is)
+    q = np.ldexp(1.0, e - _QUANTUM_BITS)
+    return np.round(a / q).astype(np.int64), e.astype(np.int64), finite
+
+
+def _system_digests(system: System, grid: FixedGrid, times, version: int) -> tuple[str, str | None]:
+    """(``meta["system"]``, ``meta["system_on_grid"]``) of ``_fingerprint``: a and Q at 16 probe
+    points of the grid's box under every input (version 1: one random input per point) at each
+    time of ``times``; from version 4 at every grid point too, in blocks of bounded size (a
+    constant Q once, at the probes). None for the second before version 4."""
+    rng = np.random.default_rng(20070709)
+    lo, hi = grid.points.min(axis=0), grid.points.max(axis=0)
+    probe = rng.uniform(lo, hi, size=(16, system.state_dim))
+    if version == 1:
+        u = system.inputs[rng.integers(system.n_inputs, size=16)]
+    else:                                   # broadcast to (16, |U|, ...): every point, every input
+        probe, u = probe[:, None, :], system.inputs[None]
+
+    def update(h, a, n_component_axes):
+        a = np.ascontiguousarray(a, dtype=float)
+        h.update(repr(a.shape).encode())
+        if version >= 4:
+            for part in _model_quantised(a, n_component_axes):
+                h.update(np.ascontiguousarray(part).tobytes())
+        else:
+            h.update((significant(a) if version >= 3 else np.round(a, 10)).tobytes())
+
+    h = hashlib.sha256()
+    update(h, system.inputs, 1)
+    for t in times:
+        update(h, system.mean_next(probe, u, t), 1)
+        update(h, system.process_cov(probe, u, t), 2)
+    if version < 4:
+        return h.hexdigest()[:16], None
+    g = hashlib.sha256()
+    pts, d, n_u = grid.points, system.state_dim, system.n_inputs
+    block = max(1, _FINGERPRINT_VALUES // (n_u * (d + d * d)))
+    for t in times:
+        for b in range(0, pts.shape[0], block):
+            x = pts[b:b + block, None, :]
+            update(g, system.mean_next(x, system.inputs[None], t), 1)
+            if not system.has_constant_noise:
+                update(g, system.process_cov(x, system.inputs[None], t), 2)
+    return h.hexdigest()[:16], g.hexdigest()[:16]
+
+
 def _fingerprint(system: System, reward: Reward | TimeVariantReward, grid: FixedGrid, horizon: int,
                  k0: int = 0, *, probe_horizon: int | None = None, version: int = _FINGERPRINT_VERSION,
                  system_digests: tuple[str, str] | None = None) -> dict:
@@ -239,35 +301,19 @@ def _fingerprint(system: System, reward: Reward | TimeVariantReward, grid: Fixed
     same time-invariant system and grid (the same at every k0), so that a controller asking at
     each start time does not evaluate the model over the grid again.
     """
-    rng = np.random.default_rng(20070709)
-    lo, hi = grid.points.min(axis=0), grid.points.max(axis=0)
-    probe = rng.uniform(lo, hi, size=(16, system.state_dim))
-    if version == 1:
-        u = system.inputs[rng.integers(system.n_inputs, size=16)]
-    else:                                   # broadcast to (16, |U|, ...): every point, every input
-        probe, u = probe[:, None, :], system.inputs[None]
-    parts = [system.inputs]
     n_probe = horizon if probe_horizon is None else probe_horizon
     times = range(k0, k0 + n_probe) if system.time_variant else (0,)
     if system_digests is not None:
         if system.time_variant or version < 4:
             raise ValueError("system_digests: only for a time-invariant system at fingerprint version >= 4")
-        times = ()
-    for t in times:
-        parts += [system.mean_next(probe, u, t), system.process_cov(probe, u, t)]
-    on_grid = []
-    if version >= 4:     # every grid point under every input, in blocks (evaluated as the hash goes)
-        pts = grid.points
-        for t in times:
-            for b in range(0, pts.shape[0], _FINGERPRINT_BLOCK):
-                block = pts[b:b + _FINGERPRINT_BLOCK, None, :]
-                on_grid += [lambda block=block, t=t: system.mean_next(block, system.inputs[None], t),
-                            lambda block=block, t=t: system.process_cov(block, system.inputs[None], t)]
+        sys_digest, on_grid_digest = system_digests
+    else:
+        sys_digest, on_grid_digest = _system_digests(system, grid, times, version)
 
     def digest(arrays):
         h = hashlib.sha256()
         for a in arrays:
-            a = np.ascontiguousarray(a() if callable(a) else a, dtype=float)
+            a = np.ascontiguousarray(a, dtype=float)
             h.update(repr(a.shape).encode())
             h.update((significant(a) if version >= 3 else np.round(a, 10)).tobytes())
         return h.hexdigest()[:16]
@@ -283,11 +329,11 @@ def _fingerprint(system: System, reward: Reward | TimeVariantReward, grid: Fixed
                    st.state.dm_points, st.input_values(system.n_inputs)]
     t = plan.terminal
     rparts += [t.gm_weights, t.gm_means, t.gm_covs, t.dm_weights, t.dm_points]
-    meta = {"system": digest(parts) if system_digests is None else system_digests[0], "reward": digest(rparts),
+    meta = {"system": sys_digest, "reward": digest(rparts),
             "grid": digest([grid.points, grid.weights]), "horizon": int(horizon),
             "start_time": int(k0) if _plans_differ(system, reward) else None}
     if version >= 4:    # the model where the build reads it (compared only on the same grid)
-        meta["system_on_grid"] = digest(on_grid) if system_digests is None else system_digests[1]
+        meta["system_on_grid"] = on_grid_digest
     if version >= 2:
         meta["fingerprint"] = int(version)
     return meta

@@ -380,8 +380,8 @@ def _content_hash(path: str, values: bool = False) -> str:
     """A hash of a file's bytes, or of a folder's files (names and bytes, in sorted order): its
     ``*.npz`` files if it has any (what a DP controller reads from a folder), else all of them.
     ``values``: a ``*.npz`` file (a saved DP value function) by its arrays' names, dtypes, shapes
-    and values and its JSON header without ``build_time_s``, so that the same values saved
-    again (time-stamped zip entries, another build time) hash the same."""
+    and values and its JSON header without ``_DERIVED_HEADER_KEYS``, so that the same values
+    saved again (time-stamped zip entries, another build time) hash the same."""
     h = hashlib.sha256()
     if os.path.isfile(path):
         files = [path]
@@ -394,6 +394,13 @@ def _content_hash(path: str, values: bool = False) -> str:
             with open(f, "rb") as fh:
                 h.update(fh.read())
     return h.hexdigest()[:16]
+
+
+#: Header entries of a saved value function that are not its values: its build time, the
+#: checksum of its arrays (hashed themselves), the model's digest at the grid points (since
+#: fingerprint version 4; the DP checks it against the study's model). Left out, a file saved
+#: before them and saved again with the same values hashes as it did.
+_DERIVED_HEADER_KEYS = ("build_time_s", "values", "system_on_grid")
 
 
 def _hash_npz_values(path: str, h) -> bool:
@@ -409,7 +416,8 @@ def _hash_npz_values(path: str, h) -> bool:
                 arr = data[name]
                 if name == "header":
                     header = json.loads(bytes(arr).decode())
-                    header.pop("build_time_s", None)
+                    for key in _DERIVED_HEADER_KEYS:
+                        header.pop(key, None)
                     arr = np.frombuffer(json.dumps(header, sort_keys=True).encode(), dtype=np.uint8)
                 part.update(f"{name}:{arr.dtype.str}:{arr.shape}".encode())
                 part.update(np.ascontiguousarray(arr).tobytes())
