@@ -236,3 +236,30 @@ def test_a_file_saved_before_the_checksum_and_saved_again_keeps_its_studys_conte
     ValueFunction.load(path, SYSTEM, REWARD).save(path)
     assert "values" in _arrays(path)[1]
     assert _content_hash(str(path), values=True) == before
+
+
+@pytest.mark.parametrize("time_variant", [False, True])
+def test_reading_a_folder_of_value_functions_evaluates_the_model_over_the_grid_once_per_time(
+        tmp_path, monkeypatch, time_variant):
+    """Each file's check evaluated the model at every grid point for each time it covers: 40
+    files of a time-invariant system 40 times (a 3-D DP: seconds each), of a time-variant one
+    N times per file. Now once per time the files cover, however many there are."""
+    from tests.test_dp_time_variant import GRID, N, Q, R, U, integrator, tracking
+    system = (System(dynamics=lambda x, u, k: x + u * (1.0 + 0.01 * k), state_dim=1, inputs=list(U),
+                     process_noise=[[Q]], measurement_noise=[[R]], time_variant=True)
+              if time_variant else integrator())
+    dp = DynamicProgrammingController(system, tracking(), horizon=N, grid=GRID)
+    starts = 8
+    for k in range(starts):
+        dp.value_function_at(k)
+    dp.save_value_functions(tmp_path / "vf")
+    times, real = [], System.mean_next
+
+    def counting(self, x, u, k=0):
+        if np.shape(x)[0] == GRID.n_points:
+            times.append(k)
+        return real(self, x, u, k)
+    monkeypatch.setattr(System, "mean_next", counting)
+    again = DynamicProgrammingController(system, tracking(), horizon=N, value_function=tmp_path / "vf")
+    assert sorted(times) == (list(range(starts + N - 1)) if time_variant else [0])
+    assert sorted(again._kept) == list(range(starts))

@@ -242,11 +242,14 @@ def _model_quantised(a: np.ndarray, n_component_axes: int) -> tuple:
     return np.round(a / q).astype(np.int64), e.astype(np.int64), finite
 
 
-def _system_digests(system: System, grid: FixedGrid, times, version: int) -> tuple[str, str | None]:
+def _system_digests(system: System, grid: FixedGrid, times, version: int, memo: dict | None = None,
+                    grid_key: str = "") -> tuple[str, str | None]:
     """(``meta["system"]``, ``meta["system_on_grid"]``) of ``_fingerprint``: a and Q at 16 probe
     points of the grid's box under every input (version 1: one random input per point) at each
     time of ``times``; from version 4 at every grid point too, in blocks of bounded size (a
-    constant Q once, at the probes). None for the second before version 4."""
+    constant Q once, at the probes), None for it before. ``memo``: version 4's digests of each
+    time, kept for later calls on the same system (keyed by the grid's digest ``grid_key``), so
+    that the files of many start times evaluate the model over the grid once per time."""
     rng = np.random.default_rng(20070709)
     lo, hi = grid.points.min(axis=0), grid.points.max(axis=0)
     probe = rng.uniform(lo, hi, size=(16, system.state_dim))
@@ -266,26 +269,37 @@ def _system_digests(system: System, grid: FixedGrid, times, version: int) -> tup
 
     h = hashlib.sha256()
     update(h, system.inputs, 1)
-    for t in times:
-        update(h, system.mean_next(probe, u, t), 1)
-        update(h, system.process_cov(probe, u, t), 2)
     if version < 4:
+        for t in times:
+            update(h, system.mean_next(probe, u, t), 1)
+            update(h, system.process_cov(probe, u, t), 2)
         return h.hexdigest()[:16], None
     g = hashlib.sha256()
     pts, d, n_u = grid.points, system.state_dim, system.n_inputs
     block = max(1, _FINGERPRINT_VALUES // (n_u * (d + d * d)))
     for t in times:
-        for b in range(0, pts.shape[0], block):
-            x = pts[b:b + block, None, :]
-            update(g, system.mean_next(x, system.inputs[None], t), 1)
-            if not system.has_constant_noise:
-                update(g, system.process_cov(x, system.inputs[None], t), 2)
+        key = (version, int(t), grid_key)
+        sub = None if memo is None else memo.get(key)
+        if sub is None:
+            at_probes, on_grid = hashlib.sha256(), hashlib.sha256()
+            update(at_probes, system.mean_next(probe, u, t), 1)
+            update(at_probes, system.process_cov(probe, u, t), 2)
+            for b in range(0, pts.shape[0], block):
+                x = pts[b:b + block, None, :]
+                update(on_grid, system.mean_next(x, system.inputs[None], t), 1)
+                if not system.has_constant_noise:
+                    update(on_grid, system.process_cov(x, system.inputs[None], t), 2)
+            sub = (at_probes.digest(), on_grid.digest())
+            if memo is not None:
+                memo[key] = sub
+        h.update(sub[0])
+        g.update(sub[1])
     return h.hexdigest()[:16], g.hexdigest()[:16]
 
 
 def _fingerprint(system: System, reward: Reward | TimeVariantReward, grid: FixedGrid, horizon: int,
                  k0: int = 0, *, probe_horizon: int | None = None, version: int = _FINGERPRINT_VERSION,
-                 system_digests: tuple[str, str] | None = None) -> dict:
+                 memo: dict | None = None) -> dict:
     """Hashes identifying what a value function was built for.
 
     The system's a and Q are probed at 16 points of the grid's box under every input (version
@@ -297,18 +311,11 @@ def _fingerprint(system: System, reward: Reward | TimeVariantReward, grid: Fixed
     time-variant, else None: that value function serves every start time. Version 4 hashes a
     and Q at every grid point under every input too (``system_on_grid``).
 
-    ``system_digests``: ``(meta["system"], meta["system_on_grid"])`` of an earlier call for the
-    same time-invariant system and grid (the same at every k0), so that a controller asking at
-    each start time does not evaluate the model over the grid again.
+    ``memo``: a dict kept by the caller for one system (``_system_digests``): the model is
+    then evaluated over the grid once per time, however many files are checked.
     """
     n_probe = horizon if probe_horizon is None else probe_horizon
     times = range(k0, k0 + n_probe) if system.time_variant else (0,)
-    if system_digests is not None:
-        if system.time_variant or version < 4:
-            raise ValueError("system_digests: only for a time-invariant system at fingerprint version >= 4")
-        sys_digest, on_grid_digest = system_digests
-    else:
-        sys_digest, on_grid_digest = _system_digests(system, grid, times, version)
 
     def digest(arrays):
         h = hashlib.sha256()
@@ -329,8 +336,10 @@ def _fingerprint(system: System, reward: Reward | TimeVariantReward, grid: Fixed
                    st.state.dm_points, st.input_values(system.n_inputs)]
     t = plan.terminal
     rparts += [t.gm_weights, t.gm_means, t.gm_covs, t.dm_weights, t.dm_points]
+    grid_digest = digest([grid.points, grid.weights])
+    sys_digest, on_grid_digest = _system_digests(system, grid, times, version, memo, grid_digest)
     meta = {"system": sys_digest, "reward": digest(rparts),
-            "grid": digest([grid.points, grid.weights]), "horizon": int(horizon),
+            "grid": grid_digest, "horizon": int(horizon),
             "start_time": int(k0) if _plans_differ(system, reward) else None}
     if version >= 4:    # the model where the build reads it (compared only on the same grid)
         meta["system_on_grid"] = on_grid_digest
@@ -454,12 +463,12 @@ class ValueFunction:
         return vf
 
     def check_matches(self, system: System, reward: Reward | TimeVariantReward, grid: FixedGrid, horizon: int,
-                      *, k0: int | None = None) -> None:
+                      *, k0: int | None = None, memo: dict | None = None) -> None:
         """Refuse this value function for another system, reward, grid, horizon or start time.
 
         ``k0``: the start time it is to serve. With a time-variant system or reward the value
         function serves only the start time it was built for; None checks it against the one it
-        records. Otherwise it serves every k0.
+        records. Otherwise it serves every k0. ``memo``: as for ``_fingerprint`` (one system's).
         """
         if k0 is not None:
             k0 = _check_start_time(k0, "k0")
@@ -491,7 +500,7 @@ class ValueFunction:
         # the system is probed at the times this value function covers, so that another horizon
         # is reported as that alone
         want = _fingerprint(system, reward, grid, horizon, k0 or 0, probe_horizon=self.horizon,
-                            version=self.meta.get("fingerprint", 1))
+                            version=self.meta.get("fingerprint", 1), memo=memo)
         wrong = [key for key in _META_KEYS if want[key] != self.meta.get(key)]
         if ("system_on_grid" in want and "system" not in wrong and "grid" not in wrong
                 and want["system_on_grid"] != self.meta.get("system_on_grid")):
@@ -906,6 +915,8 @@ class DynamicProgrammingController(Controller):
         #: whether the plans differ by start time (a time-variant system or reward): one value
         #: function per start time k, else one for every k
         self._per_start = _plans_differ(system, reward)
+        #: the model's fingerprint digests of each time (``_system_digests``), computed once
+        self._fingerprints = {}
         self.min_grid_mass = check_positive_float(min_grid_mass, "min_grid_mass")
         if self.min_grid_mass > 1.0:
             raise ValueError(f"min_grid_mass must be in (0, 1] (a share of probability mass), got {min_grid_mass}")
@@ -926,7 +937,7 @@ class DynamicProgrammingController(Controller):
             refused = []
             for k, (vf, label) in given.items():
                 try:
-                    vf.check_matches(system, reward, g, self.horizon, k0=k)
+                    vf.check_matches(system, reward, g, self.horizon, k0=k, memo=self._fingerprints)
                 except ValueError as exc:
                     refused.append((k, f"{label}: {exc}"))
             if refused:              # the first in full, and which start times are refused in all
@@ -941,7 +952,6 @@ class DynamicProgrammingController(Controller):
             self._tables = {(k or 0): self._online_tables(vf) for k, (vf, _) in sorted(given.items())}
         self._kept = dict(self._tables)          # never dropped when MAX_START_TIMES is reached
         self._by_plan = None     # {_plan_key: online tables} of held start times (``_same_plan_tables``)
-        self._system_digests = None   # (system, system_on_grid) fingerprints, once computed there
         # the fallback searches the first N' <= N steps, N' as large as keeps |U|^N' <= FALLBACK_SEQUENCES
         # and fits in memory (at least one step)
         per_sequence = StochasticTreeSearch.bytes_per_sequence(points_per_axis, system.state_dim)
@@ -1020,7 +1030,8 @@ class DynamicProgrammingController(Controller):
                              f"give it a folder of its own")
         for p in others:
             try:
-                ValueFunction.load(p, self.system, self.reward, self.grid, self.horizon)
+                ValueFunction.load(p).check_matches(self.system, self.reward, self.grid, self.horizon,
+                                                    memo=self._fingerprints)
             except ValueError as exc:
                 raise ValueError(f"folder: {os.fspath(folder)!r} holds {p.name}, which is not one of this "
                                  f"controller's value functions ({exc}); every .npz in the folder is read back: "
@@ -1131,9 +1142,7 @@ class DynamicProgrammingController(Controller):
             for held in self._tables.values():
                 if held[0] is not None:
                     index.setdefault(_plan_key(held[0].meta), held)
-        want = _fingerprint(self.system, self.reward, self.grid, self.horizon, k,
-                            system_digests=self._system_digests)
-        self._system_digests = (want["system"], want["system_on_grid"])   # the same at every k
+        want = _fingerprint(self.system, self.reward, self.grid, self.horizon, k, memo=self._fingerprints)
         held = index.get(_plan_key(want))
         if held is None:
             return None
