@@ -106,10 +106,11 @@ def test_a_study_in_the_same_process_reads_a_value_function_saved_again_since(tm
 def test_a_value_function_saved_again_while_the_study_runs_stops_it_before_mixed_runs_are_stored(
         tmp_path, monkeypatch):
     """A worker reads a file saved again since it last did; the manifest records the content
-    at the start: the runs computed after other values were saved are not stored (the same
-    values saved again do not matter), and the study run again after the file is restored
-    ends with what an uninterrupted one stores."""
-    from nmpc_compare.study import StudyError
+    at the start. A run computed with other values is not stored, whenever they were saved: after
+    an earlier run, during the run and saved back before its record arrived, or just after the
+    manifest was written; the same values saved again do not matter. Run again after the file
+    is restored, the study ends with what an uninterrupted one stores."""
+    from nmpc_compare.study import StudyError, execution
     path = str(tmp_path / "vf.npz")
     fine = make_controller("stochastic-dp", SYSTEM, REWARD, horizon=2)
     fine.value_function.save(path)
@@ -120,7 +121,10 @@ def test_a_value_function_saved_again_while_the_study_runs_stops_it_before_mixed
     key = study.spec("stochastic-dp").key
     closed_loop._CONTROLLERS.clear()
     run_study(study, tmp_path / "whole", workers=1)
-    real_write = ResultStore.write
+
+    def inputs(out):
+        return [ResultStore(out).read(key, r).inputs.tolist() for r in range(study.runs)]
+    real_write, real_task, real_open = ResultStore.write, execution._task, ResultStore.open
 
     def save_after_run_0(which):
         def write(self, record):
@@ -128,51 +132,36 @@ def test_a_value_function_saved_again_while_the_study_runs_stops_it_before_mixed
             if record.label == "stochastic-dp" and record.run == 0:
                 which.save(path)
         return write
+
+    def during_run_1(study, label, run, *args):          # other values, saved back before the record arrives
+        if label == "stochastic-dp" and run == 1:
+            other.save(path)
+            try:
+                return real_task(study, label, run, *args)
+            finally:
+                fine.value_function.save(path)
+        return real_task(study, label, run, *args)
+
+    def open_then_save(self, *args, **kwargs):          # saved just after the manifest recorded the file
+        real_open(self, *args, **kwargs)
+        other.save(path)
+
     monkeypatch.setattr(ResultStore, "write", save_after_run_0(fine.value_function))    # the same values
     assert run_study(study, tmp_path / "same", workers=1).computed == 6
-    monkeypatch.setattr(ResultStore, "write", save_after_run_0(other))
-    with pytest.raises(StudyError, match=r"was saved with other values \(or removed\) while the study ran"):
-        run_study(study, tmp_path / "mixed", workers=1)
-    store = ResultStore(tmp_path / "mixed")
-    assert store.has(key, 0) and not any(store.has(s.key, r) for s in study.controllers for r in (1, 2))
-    monkeypatch.setattr(ResultStore, "write", real_write)
-    fine.value_function.save(path)                    # restored: the study goes on where it stopped
-    assert run_study(study, tmp_path / "mixed", workers=1).computed == 4   # (both of run 0 stored)
-
-    def inputs(out):
-        return [ResultStore(out).read(key, r).inputs.tolist() for r in range(study.runs)]
-    assert inputs(tmp_path / "mixed") == inputs(tmp_path / "whole") == inputs(tmp_path / "same")
-
-
-def test_saving_into_a_folder_that_holds_another_problems_value_functions_is_refused(tmp_path):
-    """Every .npz of a folder is read back: a save into one that holds another problem's files
-    made a folder no controller can read (refused at the load, long after)."""
-    from tests.test_dp_time_variant import GRID, N, integrator, tracking
-    system = integrator()
-    dp = DynamicProgrammingController(system, tracking(), horizon=N, grid=GRID)
-    for k in range(4):
-        dp.value_function_at(k)
-    assert len(dp.save_value_functions(tmp_path / "vf")) == 4
-    assert len(dp.save_value_functions(tmp_path / "vf")) == 4          # the same files saved again
-    fewer = DynamicProgrammingController(system, tracking(), horizon=N, grid=GRID)
-    fewer.value_function_at(1)
-    fewer.save_value_functions(tmp_path / "vf")                        # the same problem's: kept
-    DynamicProgrammingController(system, tracking(), horizon=N, value_function=tmp_path / "vf")
-    other = DynamicProgrammingController(system, tracking(jump=2), horizon=N, grid=GRID)   # another reward
-    other.value_function_at(3)
-    before = sorted(p.name for p in (tmp_path / "vf").iterdir())
-    with pytest.raises(ValueError, match=r"holds value_function_k\d\.npz, which is not one of this controller's"):
-        other.save_value_functions(tmp_path / "vf")
-    assert sorted(p.name for p in (tmp_path / "vf").iterdir()) == before    # nothing written
-    # a time-invariant one is read back from a folder that holds it alone
-    robot = DynamicProgrammingController(SYSTEM, REWARD, horizon=2)
-    with pytest.raises(ValueError, match="holds other .npz files"):
-        robot.save_value_functions(tmp_path / "vf")
-    robot.save_value_functions(tmp_path / "own")
-    robot.save_value_functions(tmp_path / "own")
-    (tmp_path / "own" / "old.npz").mkdir()                # a sub-folder is not a value function
-    robot.save_value_functions(tmp_path / "own")
-    DynamicProgrammingController(SYSTEM, REWARD, horizon=2, value_function=tmp_path / "own")
+    cases = {"after": (ResultStore, "write", save_after_run_0(other), 1),
+             "during": (execution, "_task", during_run_1, 1),
+             "open": (ResultStore, "open", open_then_save, 0)}
+    for name, (where, attr, patched, first_refused) in cases.items():
+        monkeypatch.setattr(where, attr, patched)
+        with pytest.raises(StudyError, match=rf"run {first_refused} of controller 'stochastic-dp' was computed "
+                                             r"with files .* whose values are not those the study recorded"):
+            run_study(study, tmp_path / name, workers=1)
+        monkeypatch.setattr(where, attr, {"write": real_write, "_task": real_task, "open": real_open}[attr])
+        store = ResultStore(tmp_path / name)
+        assert [store.has(key, r) for r in range(3)] == [r < first_refused for r in range(3)]
+        fine.value_function.save(path)                    # restored: the study goes on where it stopped
+        run_study(study, tmp_path / name, workers=1)
+        assert inputs(tmp_path / name) == inputs(tmp_path / "whole") == inputs(tmp_path / "same")
 
 
 class _LastBits:

@@ -63,12 +63,23 @@ def _controller(study: Study, spec: ControllerSpec):
         system, reward = study.problem
         settings = {"horizon": study.horizon, **dict(spec.settings)}
         _estimator_classes()              # (their imports: the process's, not this construction's)
+        files = spec.files_signature()
+        before = spec.setting_contents() if files else None
         t0 = time.perf_counter()
         with _one_blas_thread():          # the DP's offline build is BLAS-heavy
             ctrl = make_controller(spec.name, system, reward, **settings)
         _UNCLAIMED_BUILDS[id(ctrl)] = time.perf_counter() - t0
+        if files:     # what it read: the files as they were before and after it read them
+            after = spec.setting_contents()
+            _CONTENTS_READ[id(ctrl)] = before if after == before else {
+                name: f"changed while read ({before.get(name)} before, {after.get(name)} after)"
+                for name in sorted(set(before) | set(after))}
         _CONTROLLERS[key] = ctrl
     return ctrl
+
+
+#: id(cached controller) -> the content hashes of the files its settings name, as it read them.
+_CONTENTS_READ: dict = {}
 
 
 #: id(controller) -> its construction's wall time, until the first run it serves records it.
@@ -117,11 +128,12 @@ def run_closed_loop(study: Study, label: str, run: int) -> RunRecord:
                                                                "fell_back"))
     cpu_times, offline_times = blank["step_cpu_times"], blank["offline_times"]
     reasons, diagnostics = blank["fallback_reasons"], blank["diagnostics"]
-    status, error, done, built = "ok", None, 0, None
+    status, error, done, built, contents = "ok", None, 0, None, None
     try:
         with _one_blas_thread():
             ctrl = _controller(study, spec)
             built = _UNCLAIMED_BUILDS.pop(id(ctrl), None)
+            contents = _CONTENTS_READ.get(id(ctrl))
             ctrl.reset(noise.controller_generator())
             x = noise.x0
             for k in range(T):
@@ -160,7 +172,8 @@ def run_closed_loop(study: Study, label: str, run: int) -> RunRecord:
                      inputs=inputs, input_indices=indices, measurements=measurements, rewards=rewards,
                      step_times=times, predicted_values=predicted, fell_back=fell_back,
                      fallback_reasons=reasons, diagnostics=diagnostics, study=study.identity,
-                     step_cpu_times=cpu_times, offline_times=offline_times, build_time_s=built)
+                     step_cpu_times=cpu_times, offline_times=offline_times, build_time_s=built,
+                     setting_contents=contents)
 
 
 def _text_of(exc: BaseException) -> str:

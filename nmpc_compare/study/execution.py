@@ -25,7 +25,7 @@ import numpy as np
 
 from ._signals import hold_signals, release_signals
 from .closed_loop import _blank, _check_stored_runs_replay, _controller, _one_blas_thread, run_closed_loop
-from .definition import Study, StudyError, run_noise
+from .definition import _CONTENT, Study, StudyError, run_noise
 from .store import ResultStore, RunRecord
 
 __all__ = ["run_closed_loop", "run_study", "StudyOutcome", "check_controllers"]
@@ -866,37 +866,36 @@ def _to_do(study, store, retry_failed: bool) -> tuple[list, dict]:
 
 
 class _SettingFiles:
-    """The files the controllers' settings name (saved DP value functions), as the manifest
-    records them when the study starts. A file saved again while the study runs would have the
-    pairs computed after it (by a worker that reads it anew) stored next to the earlier ones,
-    under a manifest that records the earlier content: ``check`` refuses to store any record
-    once their values changed. A stat per record; the values are hashed again only when a
-    file's size, time or inode changed."""
+    """The content the manifest records of the files the controllers' settings name (saved DP
+    value functions), against which each record's ``setting_contents``, the files as its
+    worker's controller read them, is checked before it is stored: a file saved with other
+    values while the study runs (then read anew by a worker), or another file at the same path
+    on a Dask worker's machine, would have runs of other values stored under a manifest that
+    records these."""
 
-    def __init__(self, study: Study):
-        self.specs = [s for s in study.controllers if s.files_signature()]
-        self.seen = {s.key: (s.files_signature(), s.setting_contents()) for s in self.specs}
+    def __init__(self, study: Study, store: ResultStore):
+        constants = store.manifest().get("constants", {})
+        self.recorded = {spec.key: {name: value for name, value in constants.get(spec.key, {}).items()
+                                    if name.startswith(_CONTENT + " ")}
+                         for spec in study.controllers if spec.files_signature()}
 
-    def check(self) -> None:
-        for spec in self.specs:
-            signature, recorded = self.seen[spec.key]
-            now = spec.files_signature()
-            if now == signature:
-                continue
-            if spec.setting_contents() != recorded:
-                raise StudyError(
-                    f"a file or folder that a setting of controller {spec.label!r} names "
-                    f"({', '.join(sorted(recorded))}) was saved with other values (or removed) while the "
-                    f"study ran; the runs stored before are kept, the later ones are not stored (they may "
-                    f"have been computed with either): restore the file, or save the new one under another "
-                    f"path and run that study into another --out")
-            self.seen[spec.key] = (now, recorded)      # the same values saved again
+    def check(self, record: RunRecord) -> None:
+        read = record.setting_contents
+        if read is None or record.key not in self.recorded or read == self.recorded[record.key]:
+            return
+        raise StudyError(
+            f"run {record.run} of controller {record.label!r} was computed with files its settings name "
+            f"({', '.join(f'{name}: {value}' for name, value in sorted(read.items()))}) whose values are not "
+            f"those the study recorded at its start ({', '.join(sorted(self.recorded[record.key].values()))}): "
+            f"the file was saved again (or removed) while the study ran, or a Dask worker's machine holds "
+            f"another file at that path; the runs stored before are kept, this one is not: restore the "
+            f"file, or save the new one under another path and run that study into another --out")
 
 
 def _execute_locked(study, store, *, workers, client, fail_fast, retry_failed, progress, command,
                     timeout_s=None, beliefs=None) -> StudyOutcome:
     store.open(study, command, check=lambda: _check_stored_runs_replay(study, store), beliefs=beliefs)
-    files = _SettingFiles(study)          # the contents the manifest records, as of now
+    files = _SettingFiles(study, store)          # the contents the manifest records
     todo, again = _to_do(study, store, retry_failed)
     skipped = study.runs * len(study.labels) - len(todo)
     t0 = time.perf_counter()
@@ -922,7 +921,7 @@ def _execute_locked(study, store, *, workers, client, fail_fast, retry_failed, p
     stopped = False
     try:
         for record in source:
-            files.check()
+            files.check(record)
             store.write(record)
             computed += 1
             retried += (record.label, record.run) in again

@@ -39,7 +39,7 @@ _LATER_ARRAYS = {"step_cpu_times": float, "offline_times": float}
 #: The scalar fields of a run file and what each may be (bool is refused where int is named).
 _SCALARS = {"label": str, "key": str, "name": str, "settings": dict, "run": int, "error": (str, type(None)),
             "traceback": (str, type(None)), "steps_done": int, "study": (str, type(None)),
-            "build_time_s": (int, float, type(None))}
+            "build_time_s": (int, float, type(None)), "setting_contents": (dict, type(None))}
 #: What two executions of the same run do not share (``same_result`` leaves them out).
 _TIMINGS = ("step_times", "step_cpu_times", "offline_times", "build_time_s")
 
@@ -55,7 +55,9 @@ class RunRecord:
     (None in files written before they were recorded): (T,) ``step_cpu_times``, the CPU time of
     the step's thread; (T,) ``offline_times``, the offline work done before each step's clock
     started; ``build_time_s``, the construction of the controller, in the one run that built
-    the instance its process (and thread) used (None in the others).
+    the instance its process (and thread) used (None in the others). ``setting_contents``: the
+content hashes (``ControllerSpec.setting_contents``) of the files its controller read, such as a
+saved DP value function (None if its settings name none, or in files written before).
 
     Stored as strict JSON: a non-finite number is null, read back as NaN in the float arrays
     and as None in the diagnostics (and +-inf reads back as NaN)."""
@@ -83,6 +85,7 @@ class RunRecord:
     step_cpu_times: np.ndarray | None = None
     offline_times: np.ndarray | None = None
     build_time_s: float | None = None
+    setting_contents: dict | None = None
 
     @property
     def ok(self) -> bool:
@@ -131,6 +134,7 @@ class RunRecord:
             a.pop(name, None), b.pop(name, None)
         a.pop("traceback"), b.pop("traceback")
         a.pop("study"), b.pop("study")           # (None in files from before it was recorded)
+        a.pop("setting_contents"), b.pop("setting_contents")     # (likewise; the manifest has them)
         return dumps_strict(a, sort_keys=True) == dumps_strict(b, sort_keys=True)   # NaN as stored: null
 
 
