@@ -164,6 +164,48 @@ def test_a_value_function_saved_again_while_the_study_runs_stops_it_before_mixed
         assert inputs(tmp_path / name) == inputs(tmp_path / "whole") == inputs(tmp_path / "same")
 
 
+def test_saving_into_a_folder_that_holds_another_problems_value_functions_is_refused(tmp_path):
+    """Every .npz of a folder is read back: a save into one that holds another problem's files
+    made a folder no controller can read (refused at the load, long after)."""
+    from tests.test_dp_time_variant import GRID, N, integrator, tracking
+    system = integrator()
+    dp = DynamicProgrammingController(system, tracking(), horizon=N, grid=GRID)
+    for k in range(4):
+        dp.value_function_at(k)
+    assert len(dp.save_value_functions(tmp_path / "vf")) == 4
+    assert len(dp.save_value_functions(tmp_path / "vf")) == 4          # the same files saved again
+    fewer = DynamicProgrammingController(system, tracking(), horizon=N, grid=GRID)
+    fewer.value_function_at(1)
+    fewer.save_value_functions(tmp_path / "vf")                        # the same problem's: kept
+    DynamicProgrammingController(system, tracking(), horizon=N, value_function=tmp_path / "vf")
+    other = DynamicProgrammingController(system, tracking(jump=2), horizon=N, grid=GRID)   # another reward
+    other.value_function_at(3)
+    before = sorted(p.name for p in (tmp_path / "vf").iterdir())
+    with pytest.raises(ValueError, match=r"holds value_function_k\d\.npz, which is not one of this controller's"):
+        other.save_value_functions(tmp_path / "vf")
+    assert sorted(p.name for p in (tmp_path / "vf").iterdir()) == before    # nothing written
+    # a copy of a start time's file under another name would hold it twice
+    (tmp_path / "vf" / "backup_k2.npz").write_bytes((tmp_path / "vf" / "value_function_k2.npz").read_bytes())
+    with pytest.raises(ValueError, match=r"holds backup_k2.npz, the value function of start time k = 2"):
+        dp.save_value_functions(tmp_path / "vf")
+    (tmp_path / "vf" / "backup_k2.npz").unlink()
+    (tmp_path / "vf" / "value_function_k1.npz").unlink()
+    (tmp_path / "vf" / "value_function_k1.npz").mkdir()
+    with pytest.raises(ValueError, match=r"holds folders named as the files to be written \(value_function_k1.npz\)"):
+        dp.save_value_functions(tmp_path / "vf")
+    assert (tmp_path / "vf" / "value_function_k0.npz").is_file() and (tmp_path / "vf" / "value_function_k1.npz").is_dir()
+    (tmp_path / "vf" / "value_function_k1.npz").rmdir()
+    # a time-invariant one is read back from a folder that holds it alone
+    robot = DynamicProgrammingController(SYSTEM, REWARD, horizon=2)
+    with pytest.raises(ValueError, match="holds other .npz files"):
+        robot.save_value_functions(tmp_path / "vf")
+    robot.save_value_functions(tmp_path / "own")
+    robot.save_value_functions(tmp_path / "own")
+    (tmp_path / "own" / "old.npz").mkdir()                # a sub-folder is not a value function
+    robot.save_value_functions(tmp_path / "own")
+    DynamicProgrammingController(SYSTEM, REWARD, horizon=2, value_function=tmp_path / "own")
+
+
 class _LastBits:
     """A system whose a and Q come out a few ulps off, as another machine's libm or SIMD path
     gives them (``scale``: one number of a moved by that much more, a real change)."""
@@ -252,3 +294,18 @@ def test_reading_a_folder_of_value_functions_evaluates_the_model_over_the_grid_o
     again = DynamicProgrammingController(system, tracking(), horizon=N, value_function=tmp_path / "vf")
     assert sorted(times) == (list(range(starts + N - 1)) if time_variant else [0])
     assert sorted(again._kept) == list(range(starts))
+
+
+def test_a_file_saved_again_replaces_the_controller_this_process_holds(tmp_path):
+    """A controller was cached per state of its files: a notebook or a Dask worker that ran a
+    study after each save held one DP controller (and its value function) per save."""
+    path = str(tmp_path / "vf.npz")
+    vf = make_controller("stochastic-dp", SYSTEM, REWARD, horizon=2).value_function
+    study = load_experiment("robot-wall").replace(runs=1, steps=2, horizon=2,
+                                                  controllers=["deterministic", ("stochastic-dp", {"value_function": path})])
+    closed_loop._CONTROLLERS.clear()
+    for n in range(3):
+        vf.save(path)                                   # the same values, a new file each time
+        run_study(study, tmp_path / f"out{n}", workers=1)
+    held = [c for _, c in closed_loop._CONTROLLERS.values() if isinstance(c, DynamicProgrammingController)]
+    assert len(held) == 1

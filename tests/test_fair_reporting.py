@@ -371,7 +371,7 @@ def test_the_report_names_the_belief_the_study_built_and_the_latest_build_replac
         shutil.rmtree(tmp_path / "runs" / key)
         Switch.WITH_EKF = False
         from nmpc_compare.study.closed_loop import _CONTROLLERS
-        for k in [k for k, c in _CONTROLLERS.items() if isinstance(c, Switch)]:
+        for k in [k for k, (_, c) in _CONTROLLERS.items() if isinstance(c, Switch)]:
             del _CONTROLLERS[k]
         run_study(study, tmp_path, workers=1, progress=False)
         assert _json.loads((tmp_path / "study.json").read_text())["beliefs"][key] == "measurement"

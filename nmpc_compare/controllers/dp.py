@@ -1020,22 +1020,32 @@ class DynamicProgrammingController(Controller):
     def _refuse_foreign_files(self, folder: pathlib.Path, written: set) -> None:
         """Refuse to save into a folder whose other ``*.npz`` files, all read back with these,
         would make it unusable: any other one for a time-invariant plan (which reads one file),
-        one of another problem (system, reward, grid or horizon) for a time-variant one."""
+        one of another problem (system, reward, grid or horizon) or of a start time saved now for
+        a time-variant one; or a folder named as a file to be written."""
         if not folder.is_dir():
             return
+        taken = sorted(p.name for p in written if p.exists() and not p.is_file())
+        if taken:
+            raise ValueError(f"folder: {os.fspath(folder)!r} holds folders named as the files to be written "
+                             f"({', '.join(taken)})")
         others = sorted(p for p in folder.glob("*.npz") if p not in written and p.is_file())
         if others and not self._per_start:
             raise ValueError(f"folder: {os.fspath(folder)!r} holds other .npz files ({', '.join(p.name for p in others)}); "
                              f"a time-invariant value function is read back from a folder that holds it alone: "
                              f"give it a folder of its own")
+        starts = {k for k in self._tables if self._tables[k][0] is not None}
         for p in others:
             try:
-                ValueFunction.load(p).check_matches(self.system, self.reward, self.grid, self.horizon,
-                                                    memo=self._fingerprints)
+                vf = ValueFunction.load(p)
+                vf.check_matches(self.system, self.reward, self.grid, self.horizon, memo=self._fingerprints)
             except ValueError as exc:
                 raise ValueError(f"folder: {os.fspath(folder)!r} holds {p.name}, which is not one of this "
                                  f"controller's value functions ({exc}); every .npz in the folder is read back: "
                                  f"give it a folder of its own") from None
+            if vf.start_time in starts:
+                raise ValueError(f"folder: {os.fspath(folder)!r} holds {p.name}, the value function of start time "
+                                 f"k = {vf.start_time}, which value_function_k{vf.start_time}.npz is to hold: the "
+                                 f"folder would hold it twice (and be refused); remove {p.name}")
 
     def _too_coarse(self, k0: int) -> str | None:
         """Why the box grid is too coarse for the plans that start at ``k0``, or None

@@ -52,18 +52,21 @@ def _controller(study: Study, spec: ControllerSpec):
     # per thread as well: a Dask worker runs several tasks at once in threads, and a controller
     # carries per-run state (generator, filter, warm start) between reset and the last step;
     # and per registered factory: a study file loaded anew registers its edited controller again;
-    # and per state of the files its settings name (a saved DP value function): a file saved
-    # again since an earlier study in this process (serial, or a Dask worker that outlives the
-    # command) read it is read again, as the study's constants, which record its content now, say
+    # and built again when the files its settings name (a saved DP value function) changed
+    # since (their stat): a file saved again since an earlier study in this process (serial,
+    # or a Dask worker that outlives the command) read it is read again, replacing the old one
     _load_builtin()
     key = (study.identity, spec.name, json.dumps(dict(spec.settings), sort_keys=True), threading.get_ident(),
-           _REGISTRY.get(spec.name), spec.files_signature())
-    ctrl = _CONTROLLERS.get(key)
+           _REGISTRY.get(spec.name))
+    files = spec.files_signature()
+    held = _CONTROLLERS.get(key)
+    ctrl = held[1] if held is not None and held[0] == files else None
     if ctrl is None:
+        if held is not None:
+            _CONTENTS_READ.pop(id(held[1]), None), _UNCLAIMED_BUILDS.pop(id(held[1]), None)
         system, reward = study.problem
         settings = {"horizon": study.horizon, **dict(spec.settings)}
         _estimator_classes()              # (their imports: the process's, not this construction's)
-        files = spec.files_signature()
         before = spec.setting_contents() if files else None
         t0 = time.perf_counter()
         with _one_blas_thread():          # the DP's offline build is BLAS-heavy
@@ -74,7 +77,7 @@ def _controller(study: Study, spec: ControllerSpec):
             _CONTENTS_READ[id(ctrl)] = before if after == before else {
                 name: f"changed while read ({before.get(name)} before, {after.get(name)} after)"
                 for name in sorted(set(before) | set(after))}
-        _CONTROLLERS[key] = ctrl
+        _CONTROLLERS[key] = (files, ctrl)
     return ctrl
 
 

@@ -241,19 +241,22 @@ class ControllerSpec:
         return found
 
     def files_signature(self) -> tuple:
-        """(path, size, mtime, inode) of each file the settings name, a folder's included: a
+        """(path, size, mtime, ctime, inode) of each file the settings name, a folder's included: a
         cheap stat that tells a file saved again since (then ``setting_contents`` says whether
         its values changed)."""
         out = []
         for path in [p for v in self.settings.values() for p in _setting_paths(v)]:
-            files = [path] if os.path.isfile(path) else sorted(
-                os.path.join(path, n) for n in os.listdir(path))
+            try:
+                files = [path] if os.path.isfile(path) else sorted(
+                    os.path.join(path, n) for n in os.listdir(path))
+            except OSError:          # removed since it was found (the content check says so)
+                continue
             for f in files:
                 try:
                     st = os.stat(f)
                 except OSError:
                     continue
-                out.append((f, st.st_size, st.st_mtime_ns, st.st_ino))
+                out.append((f, st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino))
         return tuple(out)
 
     def legacy_content(self, name: str) -> str | None:
