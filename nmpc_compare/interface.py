@@ -368,6 +368,7 @@ def estimator_of(name: str, settings: Mapping) -> str | None:
     where it cannot be told: a controller not registered here, or whose default is neither in
     its signature nor declared (``default_estimator``) by a class that builds its own."""
     spec = settings.get("estimator") if isinstance(settings, Mapping) else None
+    _load_builtin()                 # the baselines register when first asked for (any of them)
     factory = _REGISTRY.get(name)
     if spec is None and factory is not None:
         spec = next((p.default for p in _setting_parameters(factory) or [] if p.name == "estimator"
