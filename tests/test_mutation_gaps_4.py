@@ -18,6 +18,7 @@ from nmpc_compare.study import study_statistics
 from nmpc_compare.study.report import _markdown, summary_dict
 
 from .records import run_record
+from .test_report_figures import _column
 
 _DEFINITION = {"experiment": "x", "runs": 8, "steps": 3, "seed": 0, "baseline": "base", "horizon": 2,
                "initial": {"type": "uniform", "low": [0.0], "high": [1.0]}}
@@ -72,16 +73,6 @@ def _references():
         for label, q in zip(("a", "b", "f"), adjusted):
             ref[label][test + "_holm"] = q
     return ref
-
-
-def _column(text, header_start, column, row_start):
-    """The cell of ``column`` in the row starting with ``row_start`` of the table whose header
-    starts with ``header_start``."""
-    lines = text.splitlines()
-    h = next(i for i, line in enumerate(lines) if line.startswith(header_start))
-    names = [c.strip() for c in lines[h].strip("|").split("|")]
-    row = next(line for line in lines[h + 2:] if line.startswith(row_start))
-    return [c.strip() for c in row.strip("|").split("|")][names.index(column)]
 
 
 # ------------------------------------------------------------------ summary.json
