@@ -154,7 +154,8 @@ def test_a_value_function_saved_again_while_the_study_runs_stops_it_before_mixed
     for name, (where, attr, patched, first_refused) in cases.items():
         monkeypatch.setattr(where, attr, patched)
         with pytest.raises(StudyError, match=rf"run {first_refused} of controller 'stochastic-dp' was computed "
-                                             r"with files .* whose values are not those the study recorded"):
+                                             rf"with files its settings name \(value_function = {path!r}; read "
+                                             r"as \w+\) whose values are not those the study recorded"):
             run_study(study, tmp_path / name, workers=1)
         monkeypatch.setattr(where, attr, {"write": real_write, "_task": real_task, "open": real_open}[attr])
         store = ResultStore(tmp_path / name)

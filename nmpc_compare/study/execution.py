@@ -883,9 +883,11 @@ class _SettingFiles:
         read = record.setting_contents
         if read is None or record.key not in self.recorded or read == self.recorded[record.key]:
             return
+        entries = {f"{_CONTENT} {k!r}": f"{k} = {v!r}" for k, v in dict(record.settings).items()}
+        named = ", ".join(entries.get(name, name) for name in sorted(read))
         raise StudyError(
             f"run {record.run} of controller {record.label!r} was computed with files its settings name "
-            f"({', '.join(f'{name}: {value}' for name, value in sorted(read.items()))}) whose values are not "
+            f"({named}; read as {', '.join(str(v) for _, v in sorted(read.items()))}) whose values are not "
             f"those the study recorded at its start ({', '.join(sorted(self.recorded[record.key].values()))}): "
             f"the file was saved again (or removed) while the study ran, or a Dask worker's machine holds "
             f"another file at that path; the runs stored before are kept, this one is not: restore the "
