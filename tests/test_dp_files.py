@@ -3,6 +3,7 @@ a model changed only between the fingerprint's probe points, numbers edited afte
 stages beyond the horizon; and a study in the same process reads a file saved again since."""
 
 import json
+import re
 
 import casadi as ca
 import numpy as np
@@ -154,7 +155,7 @@ def test_a_value_function_saved_again_while_the_study_runs_stops_it_before_mixed
     for name, (where, attr, patched, first_refused) in cases.items():
         monkeypatch.setattr(where, attr, patched)
         with pytest.raises(StudyError, match=rf"run {first_refused} of controller 'stochastic-dp' was computed "
-                                             rf"with files its settings name \(value_function = {path!r}; read "
+                                             rf"with files its settings name \(value_function = {re.escape(repr(path))}; read "
                                              r"as \w+\) whose values are not those the study recorded"):
             run_study(study, tmp_path / name, workers=1)
         monkeypatch.setattr(where, attr, {"write": real_write, "_task": real_task, "open": real_open}[attr])
