@@ -109,8 +109,9 @@ def test_a_value_function_saved_again_while_the_study_runs_stops_it_before_mixed
     """A worker reads a file saved again since it last did; the manifest records the content
     at the start. A run computed with other values is not stored, whenever they were saved: after
     an earlier run, during the run and saved back before its record arrived, or just after the
-    manifest was written; the same values saved again do not matter. Run again after the file
-    is restored, the study ends with what an uninterrupted one stores."""
+    manifest was written; nor is the failure of a controller refusing a file of another system
+    saved there (a failed run is final); the same values saved again do not matter. Run again
+    after the file is restored, the study ends with what an uninterrupted one stores."""
     from nmpc_compare.study import StudyError, execution
     path = str(tmp_path / "vf.npz")
     fine = make_controller("stochastic-dp", SYSTEM, REWARD, horizon=2)
@@ -149,7 +150,9 @@ def test_a_value_function_saved_again_while_the_study_runs_stops_it_before_mixed
 
     monkeypatch.setattr(ResultStore, "write", save_after_run_0(fine.value_function))    # the same values
     assert run_study(study, tmp_path / "same", workers=1).computed == 6
+    foreign = DynamicProgrammingController(_slippery_robot(), REWARD, horizon=2).value_function
     cases = {"after": (ResultStore, "write", save_after_run_0(other), 1),
+             "refused": (ResultStore, "write", save_after_run_0(foreign), 1),    # the build fails on it
              "during": (execution, "_task", during_run_1, 1),
              "open": (ResultStore, "open", open_then_save, 0)}
     for name, (where, attr, patched, first_refused) in cases.items():

@@ -15,6 +15,7 @@ seed. ``replay_mismatch`` checks stored runs against the model along their own i
 
 from __future__ import annotations
 
+import contextlib
 import json
 import threading
 import time
@@ -131,7 +132,7 @@ def run_closed_loop(study: Study, label: str, run: int) -> RunRecord:
                                                                "fell_back"))
     cpu_times, offline_times = blank["step_cpu_times"], blank["offline_times"]
     reasons, diagnostics = blank["fallback_reasons"], blank["diagnostics"]
-    status, error, done, built, contents = "ok", None, 0, None, None
+    status, error, done, built, contents, ctrl = "ok", None, 0, None, None, None
     try:
         with _one_blas_thread():
             ctrl = _controller(study, spec)
@@ -163,6 +164,9 @@ def run_closed_loop(study: Study, label: str, run: int) -> RunRecord:
         raise
     except BaseException as exc:  # a failed run is data, not a crash of the study (SystemExit, GeneratorExit too)
         status = "failed"
+        if ctrl is None:          # its controller's build failed: on the files as they are now
+            with contextlib.suppress(Exception):
+                contents = spec.setting_contents() or None
         error = f"{type(exc).__name__}: {_text_of(exc)}"
         try:
             tb = traceback.format_exc(limit=8)
