@@ -2,9 +2,10 @@
 study/loading.py and study/figures.py): each test checks one property against an independent
 reference (values counted by hand from the records it builds, the documented exit status and
 message, matplotlib artists' data compared with the records read directly) and fails on the
-mutant it was written for (56 mutants, 25 killed before, these 26 tests for 27 of the other 31,
+mutant it was written for (56 mutants, 25 killed before, these 27 tests for 28 of the other 31,
 0 equivalent; left: the value-function figure's 1-D grid ticks beyond the plotted region, its
-1-D policy strip and 2-D J_1 map read at the wrong DP stage, and the first of two DP controllers)."""
+1-D policy strip read at stage 1 (in the tank problem stages 0 and 1 choose alike), and the
+first of two DP controllers)."""
 
 import dataclasses
 import os
@@ -341,3 +342,33 @@ def test_a_full_disk_while_writing_the_report_is_one_line_saying_the_runs_are_ke
     assert main(["report", str(tmp_path)]) == 2
     assert capsys.readouterr().err.strip().splitlines() == [
         f"nmpc-compare: error: No space left on device ({tmp_path / 'report.md'}); the runs stored before it are kept"]
+
+
+def test_the_2d_value_function_map_is_j_1_in_closed_form_at_horizon_two(monkeypatch):
+    """At N = 2, J_1(x) = g(x) + max_u E[g(x')], x' ~ N(a(x, u), Q): for the robot's GM reward a
+    sum of Gaussians in a(x, u), written out here with scipy. The map is drawn from that function
+    (the campaign's survivor: the map read at stage 0, J_0, under the title J_1)."""
+    from scipy.stats import multivariate_normal as mvn
+
+    from nmpc_compare.examples import robot_wall as rw
+    from nmpc_compare.study import figures
+    study = load_experiment("robot-wall").replace(runs=1, steps=2, horizon=2,
+                                                  controllers=["deterministic", "stochastic-dp"])
+    drawn = {}
+    real = figures._contour
+
+    def capture(ax, fn, *args, **kwargs):
+        drawn.setdefault("J", fn)
+        return real(ax, fn, *args, **kwargs)
+    monkeypatch.setattr(figures, "_contour", capture)
+    assert figures.value_function_figure(study, study.describe()) is not None
+    rng = np.random.default_rng(5)
+    x = np.column_stack([rng.uniform(0.5, 5.5, 40), rng.uniform(-0.6, 0.6, 40)])
+    Q = np.asarray(rw.robot_wall_system().process_noise)
+
+    def g(points, extra):
+        return sum(w * mvn(m, c + extra).pdf(points)
+                   for w, m, c in zip(rw.REWARD_WEIGHTS, rw.REWARD_MEANS, rw.REWARD_COVS))
+    nxt = [np.column_stack([x[:, 0] + rw.VT * np.sin(x[:, 1]), x[:, 1] + u]) for u in rw.INPUTS]
+    want = g(x, 0.0) + np.max([g(a, Q) for a in nxt], axis=0)
+    np.testing.assert_allclose(drawn["J"](x), want, rtol=1e-9, atol=1e-12)
