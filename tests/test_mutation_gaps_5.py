@@ -2,10 +2,9 @@
 study/loading.py and study/figures.py): each test checks one property against an independent
 reference (values counted by hand from the records it builds, the documented exit status and
 message, matplotlib artists' data compared with the records read directly) and fails on the
-mutant it was written for (56 mutants, 25 killed before, these 27 tests for 28 of the other 31,
-0 equivalent; left: the value-function figure's 1-D grid ticks beyond the plotted region, its
-1-D policy strip read at stage 1 (in the tank problem stages 0 and 1 choose alike), and the
-first of two DP controllers)."""
+mutant it was written for (56 mutants, 25 killed before, these 28 tests for 29 of the other 31,
+0 equivalent; left: the value-function figure's 1-D grid ticks beyond the plotted region, and
+the first of two DP controllers)."""
 
 import dataclasses
 import os
@@ -372,3 +371,47 @@ def test_the_2d_value_function_map_is_j_1_in_closed_form_at_horizon_two(monkeypa
     nxt = [np.column_stack([x[:, 0] + rw.VT * np.sin(x[:, 1]), x[:, 1] + u]) for u in rw.INPUTS]
     want = g(x, 0.0) + np.max([g(a, Q) for a in nxt], axis=0)
     np.testing.assert_allclose(drawn["J"](x), want, rtol=1e-9, atol=1e-12)
+
+
+def _tank_stages_reward():
+    """A stage reward peaking at level 40, a terminal one at 30."""
+    from nmpc_compare import StageReward
+    return Reward(StageReward(MixtureFunction(gm_weights=[2.0], gm_means=[[40.0]], gm_covs=[[[9.0]]])),
+                  terminal=MixtureFunction(gm_weights=[1.0], gm_means=[[30.0]], gm_covs=[[[4.0]]]))
+
+
+def test_the_1d_policy_strip_is_the_stage_0_input_where_stage_1_would_choose_otherwise():
+    """A terminal reward that peaks at 30 beside a stage reward at 40: at N = 2 the last stage
+    steers to 30 and the first, with one stage still to come, elsewhere. The strip's input is
+    the stage-0 argmax of E[J_1(x')] with J_1 in closed form, by Gauss-Hermite quadrature, at
+    the levels where it is clear (the campaign's survivor: the strip read at stage 1)."""
+    from scipy.stats import norm
+
+    from nmpc_compare.study import Study, UniformBox
+    from nmpc_compare.study.figures import value_function_figure
+
+    from .test_report_figures import tank_with_region
+    study = Study(experiment="tank-stages", system=tank_with_region, reward=_tank_stages_reward,
+                  initial=UniformBox([30.0], [50.0]), controllers=["deterministic", "stochastic-dp"],
+                  runs=1, steps=2, seed=3, horizon=2)
+    fig = value_function_figure(study, study.describe())
+    curve_ax = next(a for a in fig.axes if a.get_title().startswith("DP value function"))
+    x, _ = next(line for line in curve_ax.get_lines() if line.get_label() == "J_1").get_data()
+    strip_ax = next(a for a in fig.axes if a.get_title().startswith("DP input inflow at stage 0"))
+    choice = np.asarray(strip_ax.collections[0].get_array()).reshape(-1)
+    inputs = np.array([0.0, 2.0, 5.0])
+
+    def last_stage(v):                       # E[g_N(x')] per input, x' ~ N(0.9 v + u, 1)
+        return norm.pdf(0.9 * np.asarray(v)[:, None] + inputs[None], 30.0, np.sqrt(4.0 + 1.0))
+
+    def J1(v):
+        return 2.0 * norm.pdf(v, 40.0, 3.0) + last_stage(v).max(axis=1)
+    z, w = np.polynomial.hermite_e.hermegauss(60)
+    means = 0.9 * x[:, None] + inputs[None]
+    q0 = np.stack([J1((means[:, j, None] + z[None]).ravel()).reshape(x.size, -1) @ (w / w.sum())
+                   for j in range(3)], axis=1)
+    ranked = np.sort(q0, axis=1)
+    clear = (ranked[:, -1] - ranked[:, -2] > 1e-3) & (x > 25.0) & (x < 56.0)
+    otherwise = clear & (np.argmax(q0, axis=1) != np.argmax(last_stage(x), axis=1))
+    assert otherwise.sum() > 50
+    np.testing.assert_array_equal(choice[clear], np.argmax(q0[clear], axis=1))
