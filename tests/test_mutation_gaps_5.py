@@ -8,6 +8,7 @@ the first of two DP controllers)."""
 
 import dataclasses
 import os
+import sys
 import types
 
 import numpy as np
@@ -20,6 +21,19 @@ from nmpc_compare.study.figures import (differences_figure, reward_figure, rewar
                                         step_reward_figure, trajectories_figure)
 
 from .records import run_record
+
+
+@pytest.fixture(autouse=True)
+def _own_import_path(monkeypatch, tmp_path):
+    """A study file loaded here puts its folder first on sys.path, which every process spawned
+    later in this pytest worker inherits: its json.py then shadowed the standard library's in a
+    Dask nanny of another test (CI: "partially initialized module 'json'"). Restored after each
+    test, with the modules imported from the test's folder."""
+    monkeypatch.setattr(sys, "path", list(sys.path))
+    yield
+    for name, module in list(sys.modules.items()):
+        if str(getattr(module, "__file__", None) or "").startswith(str(tmp_path)):
+            del sys.modules[name]
 
 
 # ------------------------------------------------------------------ cli.py
@@ -235,7 +249,6 @@ def test_a_study_file_named_like_an_imported_module_loads(tmp_path):
 
 
 def test_a_package_next_to_the_study_file_is_its_own_on_the_second_load(tmp_path):
-    import sys
     pkg = tmp_path / "s16_helpers_pkg"
     pkg.mkdir()
     (pkg / "__init__.py").write_text("RUNS = 4\n")
