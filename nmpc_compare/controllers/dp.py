@@ -424,25 +424,23 @@ class ValueFunction:
             if system is None:
                 raise TypeError("k0 is checked against a system: give system and reward with it")
         try:
-            with np.load(os.fspath(path), allow_pickle=False) as data:
-                header = json.loads(bytes(data["header"]).decode())
-                if header.get("format") != _FORMAT:
-                    raise ValueError("format")
-                N = int(header["horizon"])
-                start = header.get("start_time")
-                if start is not None:
-                    start = _check_start_time(start, "start_time")
-                g = FixedGrid(data["grid_points"], data["grid_weights"],
-                              data["grid_lower"] if "grid_lower" in data else None,
-                              data["grid_upper"] if "grid_upper" in data else None)
-                stages = tuple(MixtureFunction(**{key: data[f"J{n}_{key}"] for key in
-                                                  ("gm_weights", "gm_means", "gm_covs", "dm_weights", "dm_points")})
-                               for n in range(1, N + 1))
-                if any(name.startswith(f"J{N + 1}_") for name in data.files):
-                    raise ValueError(f"it holds value functions beyond its horizon {N}")
-                if "values" in header:   # written since the checksum: the numbers as saved
-                    if _values_digest({name: data[name] for name in data.files if name != "header"}) != header["values"]:
-                        raise ValueError("its numbers are not those it was saved with (checksum)")
+            with np.load(os.fspath(path), allow_pickle=False) as archive:
+                data = {name: archive[name] for name in archive.files}      # each member read once
+            header = json.loads(bytes(data["header"]).decode())
+            if header.get("format") != _FORMAT:
+                raise ValueError("format")
+            N = int(header["horizon"])
+            start = header.get("start_time")
+            if start is not None:
+                start = _check_start_time(start, "start_time")
+            g = FixedGrid(data["grid_points"], data["grid_weights"], data.get("grid_lower"), data.get("grid_upper"))
+            stages = tuple(MixtureFunction(**{key: data[f"J{n}_{key}"] for key in
+                                              ("gm_weights", "gm_means", "gm_covs", "dm_weights", "dm_points")})
+                           for n in range(1, N + 1))
+            if any(name.startswith(f"J{N + 1}_") for name in data):
+                raise ValueError(f"it holds value functions beyond its horizon {N}")
+            if "values" in header and _values_digest(data) != header["values"]:   # (written since the checksum)
+                raise ValueError("its numbers are not those it was saved with (checksum)")
         except FileNotFoundError:
             raise
         except Exception as exc:  # any decoding problem means the file is not a value function
@@ -1011,29 +1009,30 @@ class DynamicProgrammingController(Controller):
                     for k in sorted(self._tables) if self._tables[k][0] is not None}
         else:
             todo = {folder / "value_function.npz": self._tables[0][0]}
-        self._refuse_foreign_files(folder, set(todo))
+        self._refuse_foreign_files(folder, todo)
         folder.mkdir(parents=True, exist_ok=True)
         for path, vf in todo.items():
             vf.save(path)
         return list(todo)
 
-    def _refuse_foreign_files(self, folder: pathlib.Path, written: set) -> None:
+    def _refuse_foreign_files(self, folder: pathlib.Path, todo: dict) -> None:
         """Refuse to save into a folder whose other ``*.npz`` files, all read back with these,
         would make it unusable: any other one for a time-invariant plan (which reads one file),
         one of another problem (system, reward, grid or horizon) or of a start time saved now for
-        a time-variant one; or a folder named as a file to be written."""
+        a time-variant one; or a folder named as a file to be written (``todo``: {path: the
+        value function to be saved there})."""
         if not folder.is_dir():
             return
-        taken = sorted(p.name for p in written if p.exists() and not p.is_file())
+        taken = sorted(p.name for p in todo if p.exists() and not p.is_file())
         if taken:
             raise ValueError(f"folder: {os.fspath(folder)!r} holds folders named as the files to be written "
                              f"({', '.join(taken)})")
-        others = sorted(p for p in folder.glob("*.npz") if p not in written and p.is_file())
+        others = sorted(p for p in folder.glob("*.npz") if p not in todo and p.is_file())
         if others and not self._per_start:
             raise ValueError(f"folder: {os.fspath(folder)!r} holds other .npz files ({', '.join(p.name for p in others)}); "
                              f"a time-invariant value function is read back from a folder that holds it alone: "
                              f"give it a folder of its own")
-        starts = {k for k in self._tables if self._tables[k][0] is not None}
+        starts = {vf.start_time for vf in todo.values()}
         for p in others:
             try:
                 vf = ValueFunction.load(p)

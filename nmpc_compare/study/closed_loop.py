@@ -63,8 +63,9 @@ def _controller(study: Study, spec: ControllerSpec):
     held = _CONTROLLERS.get(key)
     ctrl = held[1] if held is not None and held[0] == files else None
     if ctrl is None:
-        if held is not None:
-            _CONTENTS_READ.pop(id(held[1]), None), _UNCLAIMED_BUILDS.pop(id(held[1]), None)
+        if held is not None:             # its records of the one it replaces
+            _CONTENTS_READ.pop(id(held[1]), None)
+            _UNCLAIMED_BUILDS.pop(id(held[1]), None)
         system, reward = study.problem
         settings = {"horizon": study.horizon, **dict(spec.settings)}
         _estimator_classes()              # (their imports: the process's, not this construction's)

@@ -56,8 +56,8 @@ class RunRecord:
     the step's thread; (T,) ``offline_times``, the offline work done before each step's clock
     started; ``build_time_s``, the construction of the controller, in the one run that built
     the instance its process (and thread) used (None in the others). ``setting_contents``: the
-content hashes (``ControllerSpec.setting_contents``) of the files its controller read, such as a
-saved DP value function (None if its settings name none, or in files written before).
+    content hashes (``ControllerSpec.setting_contents``) of the files its controller read, such
+    as a saved DP value function (None if its settings name none, or in files written before).
 
     Stored as strict JSON: a non-finite number is null, read back as NaN in the float arrays
     and as None in the diagnostics (and +-inf reads back as NaN)."""
